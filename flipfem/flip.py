@@ -21,7 +21,7 @@ in the fixed mesh.
 from __future__ import annotations
 
 import numpy as np
-from dolfinx import fem, la
+from dolfinx import fem
 from petsc4py import PETSc
 
 from flipfem import operators, particles, transfer
@@ -177,11 +177,11 @@ class Transfer:
             self._scalar.x.array[:] = np.bincount(
                 lm.cell_dofs.ravel(), weights=np.repeat(self.volume0 / 2**d, 2**d),
                 minlength=self._scalar.x.array.size)
-            self._vertex_volume = self._sum_vertex_contributions(self._scalar, 1).copy()
+            self._vertex_volume = lm.complete_vertex_sums(self._scalar, 1).copy()
         w = self._work.x.array.reshape(-1, d)
         w[:] = 0.0
         operators.cell_to_vertex(self.a0, vstar / self.volume0 - 1.0, lm.cell_dofs, w)
-        self._sum_vertex_contributions(self._work, d)
+        lm.complete_vertex_sums(self._work, d)
         vv = self._vertex_volume
         w *= (beta * vv ** (2.0 / d - 1.0))[:, None]
         wd, Q = lm.wall_constraints
@@ -190,14 +190,6 @@ class Transfer:
         self._work.x.scatter_forward()
         dx = transfer.g2p_vertex(lm, store, self._work)
         return particles.relocate(lm, store, store.x + dx)
-
-    def _sum_vertex_contributions(self, f: fem.Function, bs: int) -> np.ndarray:
-        """Complete the local per-cell contributions in ``f``: ghost sums to their owners,
-        periodic slaves onto masters (and back), owners to ghosts (collective)."""
-        f.x.scatter_reverse(la.ScatterMode.add)
-        self.lm.periodic_fold.fold(f.x.array, bs)
-        f.x.scatter_forward()
-        return f.x.array
 
     def destroy(self) -> None:
         if self._ksp is not None:

@@ -197,16 +197,26 @@ def _fastest_mode(k, half, profile, ctx, key=None):
     if key is not None and key in _MODES:
         return _MODES[key]
     rho, U, Bx, g, p_top, width = profile
+    eta = _eta(ctx)
+    if eta > 0.0:   # the resistive layer, ~ a S^(-1/3) thin, needs a finer collocation
+        N, map_c = 200, 5.0
+    else:
+        N, map_c = 96, (3.0 if width < 0.1 * half else None)
     mode = eigenmode.fastest(k, half, rho, U, Bx, g=g, gamma=ctx.physics.gamma, p_top=p_top,
-                             N=96, map_c=3.0 if width < 0.1 * half else None)
+                             eta=eta, N=N, map_c=map_c)
     if key is not None:
         _MODES[key] = mode
     return mode
 
 
+def _eta(ctx) -> float:
+    """The magnetic diffusivity the linear theory includes (0 unless 'resistive')."""
+    return ctx.physics.eta if "resistive" in ctx.physics.terms else 0.0
+
+
 def _mode_key(p, ctx):
     return (tuple(sorted(p.items())), tuple(ctx.lo), tuple(ctx.hi), ctx.physics.gamma,
-            ctx.physics.gravity)
+            ctx.physics.gravity, _eta(ctx))
 
 
 def _layer_growth(profile_of):
@@ -501,4 +511,79 @@ register(InitialCondition(
             Option("velocity", "float_list", None, "uniform velocity (default at rest)",
                    unit="length/time", length="dim")),
     state=_contact_state,
+))
+
+
+# -- resistive: field_sine and tearing ---------------------------------------------------------
+def _field_sine_state(p, x, ctx):
+    n, d = x.shape
+    z = x[:, -1] - ctx.lo[-1]
+    k = 2.0 * np.pi * p["mode"] / ctx.size[-1]
+    B = np.zeros((n, d))
+    B[:, 0] = p["field"] * np.sin(k * z)
+    pressure = p["pressure"] + 0.5 * (p["field"] ** 2 - B[:, 0] ** 2)
+    return {"density": np.full(n, p["density"]), "pressure": pressure,
+            "velocity": np.zeros((n, d)), "magnetic_field": B}
+
+
+register(InitialCondition(
+    name="field_sine",
+    help="B_x = B0 sin(k z) at rest in total-pressure balance, p + B^2/2 = p0 + B0^2/2: "
+         "with resistivity the field decays as exp(-eta k^2 t) (periodic along z)",
+    params=(_density(), _pressure(help="gas pressure where B_x = B0 (p0)"),
+            Option("field", "float", 1e-2, "amplitude B0", unit="sqrt(mu0 energy/length^d)"),
+            Option("mode", "int", 1, "number of wavelengths along the last direction", lo=1)),
+    state=_field_sine_state,
+    needs=frozenset({"magnetic"}),
+))
+
+
+def _tearing_profile(p, ctx):
+    """(rho, U, B_x, g, p at the top wall, width) of the Harris sheet."""
+    B0, a = p["field"], p["width"]
+    half = 0.5 * ctx.size[-1]
+
+    def rho(z):
+        return np.full_like(z, p["density"])
+
+    def U(z):
+        return np.zeros_like(z)
+
+    def bx(z):
+        return B0 * np.tanh(z / a)
+
+    p_top = 0.5 * B0**2 * (1.0 + p["beta"]) - 0.5 * bx(np.array(half)) ** 2
+    return rho, U, bx, 0.0, float(p_top), a
+
+
+def _tearing_state(p, x, ctx):
+    z, k, half = _layer(p, x, ctx)
+    n, d = x.shape
+    B0, a = p["field"], p["width"]
+    B = np.zeros((n, d))
+    B[:, 0] = B0 * np.tanh(z / a)
+    pressure = 0.5 * B0**2 * (1.0 + p["beta"]) - 0.5 * B[:, 0] ** 2
+    state = {"density": np.full(n, p["density"]), "pressure": pressure,
+             "velocity": np.zeros((n, d)), "magnetic_field": B}
+    _add_mode(p, x, z, k, half, state, _tearing_profile(p, ctx), ctx)
+    return state
+
+
+register(InitialCondition(
+    name="tearing",
+    help="Harris current sheet B_x = B0 tanh(z/a) at the middle of the box, uniform density, "
+         "total-pressure balance p + B^2/2 = (1 + beta) B0^2/2, periodic along x, one seeded "
+         "resistive (tearing) eigenmode; S = a B0 / (sqrt(rho) eta)",
+    params=(_density(),
+            Option("field", "float", 1.0, "asymptotic field B0", unit="sqrt(mu0 energy/length^d)",
+                   lo=0.0, lo_open=True),
+            Option("width", "float", 1.0, "sheet half-width a", unit="length", lo=0.0,
+                   lo_open=True),
+            Option("beta", "float", 5.0, "plasma beta 2 p / B0^2 far from the sheet", lo=0.0,
+                   lo_open=True),
+            _amplitude(1e-4, "peak v_z of the seeded mode"), _mode(), _seeding()),
+    state=_tearing_state,
+    dims=(2,),
+    needs=frozenset({"magnetic"}),
+    growth=_layer_growth(_tearing_profile),
 ))

@@ -244,6 +244,15 @@ class LogicalMesh:
         out[self.cell_dofs.ravel()] = self.cell_vertices.ravel()
         return out
 
+    def complete_vertex_sums(self, f: fem.Function, bs: int = 1) -> np.ndarray:
+        """Complete per-cell contributions accumulated in the local array of ``f`` (block size
+        ``bs``): ghost sums to their owners, periodic slaves onto masters (and back), owners to
+        ghosts. Returns ``f.x.array`` (collective)."""
+        f.x.scatter_reverse(la.ScatterMode.add)
+        self.periodic_fold.fold(f.x.array, bs)
+        f.x.scatter_forward()
+        return f.x.array
+
     @cached_property
     def periodic_fold(self) -> PeriodicFold:
         return PeriodicFold(self)

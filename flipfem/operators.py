@@ -161,3 +161,41 @@ def cell_gradient(A: np.ndarray, V: np.ndarray, phi: np.ndarray,
     """Cell-average gradient of a vertex field, (G phi)_c = (1/V_c) sum_v phi_v A_cv,
     shape (n_cells, d); exact for linear phi."""
     return np.einsum("cvi,cv->ci", A, phi[cell_dofs]) / V[:, None]
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis; in 2D the z component a_x b_y - a_y b_x, shape (..., 1)."""
+    if a.shape[-1] == 2:
+        return (a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0])[..., None]
+    return np.cross(a, b)
+
+
+def curl_components(d: int) -> int:
+    """Components of a vertex curl: J = curl B is J_z (1) in 2D, a vector (3) in 3D."""
+    return 1 if d == 2 else 3
+
+
+def vertex_curl(A: np.ndarray, b: np.ndarray, cell_dofs: np.ndarray, out: np.ndarray) -> None:
+    """Accumulate the conjugate curl of a cell vector field,
+
+        (C b)_v = -sum_c A_cv x b_c     (= integral of S_v curl b for piecewise-constant b),
+
+    into the local vertex array ``out`` (n_dofs, 1 in 2D / 3 in 3D): the vertex current
+    J_v = (C B)_v / V_v. It is the adjoint of :func:`cell_curl`:
+    sum_v E_v . (C b)_v = sum_c V_c b_c . (curl E)_c. Ghost entries need a reverse scatter."""
+    contrib = -_cross(A, b[:, None, :])                       # (n, 2^d, nc)
+    for i in range(contrib.shape[2]):
+        out[:, i] += np.bincount(cell_dofs.ravel(), weights=contrib[:, :, i].ravel(),
+                                 minlength=out.shape[0])
+
+
+def cell_curl(A: np.ndarray, V: np.ndarray, E: np.ndarray, cell_dofs: np.ndarray) -> np.ndarray:
+    """Cell average of the curl of a vertex field, (curl E)_c = (1/V_c) sum_v A_cv x E_v,
+    shape (n_cells, d); E has 1 component (E_z) in 2D, 3 in 3D. Exact for linear E."""
+    Ec = E[cell_dofs]                                         # (n, 2^d, nc)
+    if A.shape[2] == 2:
+        c = np.stack([np.einsum("cv,cv->c", A[:, :, 1], Ec[:, :, 0]),
+                      -np.einsum("cv,cv->c", A[:, :, 0], Ec[:, :, 0])], axis=1)
+    else:
+        c = np.cross(A, Ec).sum(axis=1)
+    return c / V[:, None]

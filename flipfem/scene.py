@@ -73,6 +73,9 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
         Option("gamma", "float", 5.0 / 3.0, "ratio of specific heats", lo=1.0, lo_open=True),
         Option("eta", "float", 0.0, "magnetic diffusivity (resistivity / mu0); needs 'resistive'",
                unit="length^2/time", lo=0.0),
+        Option("sustain_current", "bool", False, "resistive: E = eta (J - J0), J0 the first "
+               "step's current (an applied field holding the initial equilibrium against its "
+               "diffusion, as in tearing studies)"),
         Option("gravity", "float_list", None, "gravitational acceleration vector; needs 'gravity'",
                unit="length/time^2", length="dim"),
     ),
@@ -466,6 +469,9 @@ def _check_physics(physics, at):
                          "must be > 0 when 'resistive' is among physics.terms")
     if physics["eta"] > 0.0 and "resistive" not in terms:
         raise SceneError(at("physics", "eta"), "physics.eta",
+                         "is set but 'resistive' is not among physics.terms")
+    if physics["sustain_current"] and "resistive" not in terms:
+        raise SceneError(at("physics", "sustain_current"), "physics.sustain_current",
                          "is set but 'resistive' is not among physics.terms")
     if "gravity" in terms and physics["gravity"] is None:
         raise SceneError(at("physics", "gravity"), "physics.gravity",

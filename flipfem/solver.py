@@ -159,6 +159,9 @@ class LagrangianStep:
     def destroy(self) -> None:
         for obj in (self.snes, self.J, self.x, self.r):
             obj.destroy()
+        for term in self.terms:
+            if hasattr(term, "destroy"):
+                term.destroy()
 
     # -- residual -------------------------------------------------------------------------------
     def _local_velocity(self, u_owned: np.ndarray) -> np.ndarray:
@@ -264,6 +267,9 @@ class LagrangianStep:
         if ok:
             u1 = self._restore_momentum(u1)
         R = self.residual(u1)  # final state of the terms (p*, e^{n+1}) at the solution
+        for term in self.terms:  # updates made once per step, at the solution (resistivity)
+            if hasattr(term, "finish"):
+                term.finish(self.geo, self.terms)
         rnorm = np.sqrt(self.comm.allreduce(float(np.sum(R * R)), op=MPI.SUM))
         ua = self._local_velocity(u1).copy()
         ut = self.theta * ua + (1.0 - self.theta) * self.grid.u0

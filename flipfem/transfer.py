@@ -267,9 +267,7 @@ def p2g_vertex(lm, store, values: np.ndarray, out: fem.Function) -> fem.Function
     arr = out.x.array.reshape(-1, bs)
     arr[:] = 0.0
     _p2g_vertex(store.cell, store.xi, q, lm.cell_dofs, arr)
-    out.x.scatter_reverse(la.ScatterMode.add)
-    lm.periodic_fold.fold(out.x.array, bs)
-    out.x.scatter_forward()
+    lm.complete_vertex_sums(out, bs)
     return out
 
 

@@ -67,3 +67,42 @@ def test_divergence_of_linear_field_and_adjoint_gradient():
     operators.cell_to_vertex(A, p, lm.cell_dofs, F)
     lhs = np.sum(V * p * operators.divergence(A, V, u[lm.cell_dofs]))
     assert lhs == pytest.approx(np.sum(u * F), rel=1e-13)     # <p, V div u> = <u, F>
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_curl_pair_is_adjoint_and_exact_for_linear_fields(d):
+    """The resistive curl pair: cell_curl is exact for a linear vertex field E (curl of
+    E = W x is constant), and <E, C b> = <b, V curl E> to round-off on a distorted mesh."""
+    from mpi4py import MPI
+
+    X = distorted((4,) * d, seed=5)
+    lm = mesh.build(X, comm=MPI.COMM_SELF)
+    xc = cells_of(lm)
+    V, A = operators.volume_gradients(xc)
+    nc = operators.curl_components(d)
+    rng = np.random.default_rng(6)
+    W = rng.standard_normal((nc, d))
+    ndof = lm.dof_logical.size
+    # vertex coordinates in dof order
+    xdof = np.zeros((ndof, d))
+    xdof[lm.cell_dofs.ravel()] = xc.reshape(-1, d)
+    E = xdof @ W.T                                              # linear E, (ndof, nc)
+    c = operators.cell_curl(A, V, E, lm.cell_dofs)
+    if d == 2:   # curl(E_z z) = (dE/dy, -dE/dx)
+        exact = np.array([W[0, 1], -W[0, 0]])
+    else:        # curl E = eps_ijk dE_k/dx_j
+        exact = np.array([W[2, 1] - W[1, 2], W[0, 2] - W[2, 0], W[1, 0] - W[0, 1]])
+    assert np.allclose(c, exact[None], rtol=0, atol=1e-12)
+    b = rng.standard_normal((lm.num_owned, d))
+    Er = rng.standard_normal((ndof, nc))
+    Cb = np.zeros((ndof, nc))
+    operators.vertex_curl(A, b, lm.cell_dofs, Cb)
+    lhs = np.sum(Er * Cb)
+    rhs = np.sum(V[:, None] * b * operators.cell_curl(A, V, Er, lm.cell_dofs))
+    assert lhs == pytest.approx(rhs, rel=1e-12)
+    # a uniform field has no current at interior vertices
+    Cu = np.zeros((ndof, nc))
+    operators.vertex_curl(A, np.tile(rng.standard_normal(d), (lm.num_owned, 1)),
+                          lm.cell_dofs, Cu)
+    count = np.bincount(lm.cell_dofs.ravel(), minlength=ndof)
+    assert np.abs(Cu[count == 2**d]).max() < 1e-13

@@ -84,6 +84,7 @@ BAD = [
     ("[physics]\nterms = [\"magnetic\"]\n", "physics.terms"),
     ("[physics]\nterms = [\"hydro\", \"magnetic\", \"resistive\"]\n", "physics.eta"),
     ("[physics]\neta = 1e-3\n", "physics.eta"),
+    ("[physics]\nsustain_current = true\n", "physics.sustain_current"),
     ("[physics]\nterms = [\"hydro\", \"gravity\"]\n", "physics.gravity"),
     ("[particles]\nper_cell = [0, 4]\n", "particles.per_cell"),
     ("[particles]\nper_cell = [2, 2, 2]\n", "particles.per_cell"),

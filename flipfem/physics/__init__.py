@@ -11,8 +11,9 @@ terms that the scene lists (``physics.terms``) from :data:`TERMS`, and runs only
 from flipfem.physics.gravity import Gravity
 from flipfem.physics.magnetic import Magnetic
 from flipfem.physics.pressure import Pressure
+from flipfem.physics.resistive import Resistive
 
 #: scene term name -> class
-TERMS = {"hydro": Pressure, "gravity": Gravity, "magnetic": Magnetic}
+TERMS = {"hydro": Pressure, "gravity": Gravity, "magnetic": Magnetic, "resistive": Resistive}
 
-__all__ = ["TERMS", "Gravity", "Magnetic", "Pressure"]
+__all__ = ["TERMS", "Gravity", "Magnetic", "Pressure", "Resistive"]

@@ -33,6 +33,7 @@ class Magnetic:
 
     def begin(self, grid) -> None:
         self.B0 = grid.magnetic_field
+        self.x0 = grid.x0
         self.v0 = grid.volume0
         self.a0 = grid.a0
         self.bb = 0.5 * np.sum(self.B0**2, axis=1)
