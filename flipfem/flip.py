@@ -166,24 +166,28 @@ class Transfer:
 
         r_c = V*_c / V_c - 1, V*_c = sum_p V_p W_c, measures how far the particles' arrangement
         leaves cell c over- (r > 0) or under-covered (r < 0), whatever the density. Particles
-        are displaced down its gradient, dx_v = beta h_v^2 sum_c r_c A_cv / V_v (= -beta h^2
-        grad r; no normal component at walls), interpolated with S_v, then relocated. Masses,
+        are displaced down its gradient, dx_v = beta sum_c r_c H_c A_cv / V_v (= -beta H grad r;
+        no normal component at walls), interpolated with S_v, then relocated. H_c = sum_a
+        t_a t_a^T, t_a the cell's mean edge vector along logical direction a, is the cell's
+        metric (h^2 I on a square cell): a stretched cell's particles move by about beta r times
+        the cell's width in each direction, not by its mean size. Masses,
         velocities, energies and moments travel unchanged: mass, momentum and energy are
         conserved exactly; a smooth field carried by the particles is resampled at O(dx).
         """
         lm, d = self.lm, self.d
         vstar = transfer.p2g_cell(lm, store, store.extra["volume"], self.shape)[:, 0]
-        if self._vertex_volume is None:    # V_v = sum_c V_c / 2^d
+        if self._vertex_volume is None:    # V_v = sum_c V_c / 2^d, and H_c A_cv
             self._scalar.x.array[:] = np.bincount(
                 lm.cell_dofs.ravel(), weights=np.repeat(self.volume0 / 2**d, 2**d),
                 minlength=self._scalar.x.array.size)
             self._vertex_volume = lm.complete_vertex_sums(self._scalar, 1).copy()
+            t = operators.edge_vectors(self.x0)
+            self._metric_a = np.einsum("cai,caj,cvj->cvi", t, t, self.a0)
         w = self._work.x.array.reshape(-1, d)
         w[:] = 0.0
-        operators.cell_to_vertex(self.a0, vstar / self.volume0 - 1.0, lm.cell_dofs, w)
+        operators.cell_to_vertex(self._metric_a, vstar / self.volume0 - 1.0, lm.cell_dofs, w)
         lm.complete_vertex_sums(self._work, d)
-        vv = self._vertex_volume
-        w *= (beta * vv ** (2.0 / d - 1.0))[:, None]
+        w *= (beta / self._vertex_volume)[:, None]
         wd, Q = lm.wall_constraints
         if wd.size:
             w[wd] -= np.einsum("nij,nj->ni", Q, w[wd])

@@ -219,8 +219,9 @@ def _mode_key(p, ctx):
             ctx.physics.gravity, _eta(ctx))
 
 
-def _layer_growth(profile_of):
-    """growth() of a layer condition: k along x, v_z, and the eigenvalue of its profile."""
+def _layer_growth(profile_of, component=-1):
+    """growth() of a layer condition: k along x, the velocity component projected (v_z, or
+    v_x for a mode whose v_z is odd across the layer) and the eigenvalue of its profile."""
     def growth(p, ctx):
         d = len(ctx.lo)
         k = 2.0 * np.pi * p["mode"] / ctx.size[0]
@@ -228,7 +229,7 @@ def _layer_growth(profile_of):
         mode = _fastest_mode(k, 0.5 * ctx.size[-1], profile, ctx, _mode_key(p, ctx))
         kv = np.zeros(d)
         kv[0] = k
-        return {"k": kv, "component": d - 1, "rate": max(mode.sigma.real, 0.0)}
+        return {"k": kv, "component": component % d, "rate": max(mode.sigma.real, 0.0)}
     return growth
 
 
@@ -585,5 +586,5 @@ register(InitialCondition(
     state=_tearing_state,
     dims=(2,),
     needs=frozenset({"magnetic"}),
-    growth=_layer_growth(_tearing_profile),
+    growth=_layer_growth(_tearing_profile, component=0),   # v_z of the tearing mode is odd
 ))

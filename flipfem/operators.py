@@ -118,6 +118,17 @@ def volume_gradients(xc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return vol, grad
 
 
+def edge_vectors(xc: np.ndarray) -> np.ndarray:
+    """Mean edge vector t_a of each cell along each logical direction a (the columns of the
+    Jacobian of the trilinear map at the cell centre), shape (n_cells, d, d) as [c, a, i]."""
+    d = xc.shape[2]
+    out = np.empty((xc.shape[0], d, d))
+    for a in range(d):
+        lo = [v for v in range(2**d) if not (v >> a) & 1]
+        out[:, a] = np.mean([xc[:, v | (1 << a)] - xc[:, v] for v in lo], axis=0)
+    return out
+
+
 def step_averaged(x0: np.ndarray, dx: np.ndarray):
     """Volumes at both ends of a move x0 -> x0 + dx and the Simpson-averaged A over it.
 

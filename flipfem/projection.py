@@ -27,6 +27,11 @@ from petsc4py import PETSc
 
 from flipfem import operators, transfer
 
+#: a projected field is accepted when max |D B| / (|B|_max max_v sum_c |A_cv|) is below this
+#: (the issue's round-off target), even if the Krylov solve stopped at MAX_IT iterations
+DIVB_TOL = 1e-10
+MAX_IT = 500
+
 
 @dataclass
 class ProjectionResult:
@@ -53,7 +58,7 @@ class Projection:
         ksp.setType("gmres")
         ksp.getPC().setType("hypre")
         self.rtol = rtol
-        ksp.setTolerances(rtol=rtol, atol=1e-50, max_it=2000)
+        ksp.setTolerances(rtol=rtol, atol=1e-50, max_it=MAX_IT)
         ksp.setFromOptions()
         self.ksp = ksp
         # the constants on the non-slave dofs (slave rows are identity rows)
@@ -110,15 +115,20 @@ class Projection:
         self.ksp.setTolerances(rtol=self.rtol, atol=self.rtol * max(mmax * scale, 1e-300))
         self.phi.x.array[:] = 0.0
         self.ksp.solve(self.rhs.vector, self.phi.vector)
-        if self.ksp.getConvergedReason() <= 0:
-            raise RuntimeError(f"projection solve failed: KSP reason "
-                               f"{self.ksp.getConvergedReason()}")
+        reason = self.ksp.getConvergedReason()
         if pf.active:
             self.phi.x.array[pf.slaves] = pf.master_values(self.phi.x.array)[:, 0]
         self.phi.x.scatter_forward()
         gphi = operators.cell_gradient(self.A, self.V, self.phi.x.array, lm.cell_dofs)
         B = M - gphi
-        return ProjectionResult(B=B, grad_phi=gphi, divb=self.relative_divergence(B),
+        divb = self.relative_divergence(B)
+        # strongly stretched cells put the Krylov round-off floor near the requested
+        # tolerance: a solve that stalls there is accepted if B is solenoidal to DIVB_TOL
+        if reason <= 0 and not (reason == PETSc.KSP.ConvergedReason.DIVERGED_MAX_IT
+                                and divb < DIVB_TOL):
+            raise RuntimeError(f"projection solve failed: KSP reason {reason}, relative "
+                               f"div B {divb:.2e}")
+        return ProjectionResult(B=B, grad_phi=gphi, divb=divb,
                                 iterations=self.ksp.getIterationNumber())
 
     def relative_divergence(self, B: np.ndarray) -> float:
