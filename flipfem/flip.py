@@ -144,15 +144,26 @@ class Transfer:
             self._moments_to_particles(store, grid, result)
 
     def _moments_to_particles(self, store, grid, result) -> None:
-        """mu_p += V_p sum_c W_c dM_c, dM = dB - (I - F^{-T}) G phi (the paper's
-        dM/dt = dB/dt - (grad u) . grad phi: grad phi is carried as a gradient field), with the
-        particle volume V_p = m_p / rho_p, rho_p interpolated from rho_c = m_c / V_c^{n+1}."""
+        """The particle's magnetization M_p = mu_p / V_p changes by the interpolated grid
+        change, mu_p^{n+1} = V_p^{n+1} (mu_p^n / V_p^n + sum_c W_c dM_c), with
+        dM = dB - (I - F^{-T}) G phi (the paper's dM/dt = dB/dt - (grad u) . grad phi: grad phi
+        is carried as a gradient field) and the particle volumes V_p = m_p / rho_p, rho_p
+        interpolated from rho_c = m_c / V_c^n and m_c / V_c^{n+1}.
+
+        The factor V_p^{n+1} / V_p^n on the old moment matters: dB of a compression contains
+        -B div u dt, which the crowding of the particles on the fixed grid already supplies;
+        adding V_p dB alone to mu_p counted the compression twice (a perpendicular
+        magnetosonic wave then ran at sqrt(a^2 + 2 b^2) instead of sqrt(a^2 + b^2)). With it,
+        d mu_p = V_p (dB + B div u dt) = V_p (B . grad) u dt: the frozen-in flux of a particle.
+        """
         lm = self.lm
         carried = np.einsum("cij,cj->ci", result.gradient_map, grid.grad_phi)
         dM = result.magnetic_field - grid.magnetic_field + carried - grid.grad_phi
+        rho0 = grid.cell_mass / grid.volume0
         rho1 = grid.cell_mass / result.volume1
-        g = transfer.g2p_cell(lm, store, np.column_stack([dM, rho1]), self.shape)
-        store.extra["moment"] += (store.mass / g[:, -1])[:, None] * g[:, :-1]
+        g = transfer.g2p_cell(lm, store, np.column_stack([dM, rho0, rho1]), self.shape)
+        store.extra["moment"] *= (g[:, -2] / g[:, -1])[:, None]
+        store.extra["moment"] += (store.mass / g[:, -1])[:, None] * g[:, :-2]
     def move(self, store: particles.ParticleStore, result: StepResult, dt: float) -> dict:
         """x_p += dt sum_v S_v u^theta_v, then relocate (collective)."""
         w = self._work.x.array.reshape(-1, self.d)
