@@ -80,3 +80,56 @@ def fluctuation_energy(store, comm: MPI.Comm = MPI.COMM_WORLD) -> float:
     comm.Allreduce(local, tot, op=MPI.SUM)
     du = u - tot[1:] / tot[0]
     return comm.allreduce(0.5 * float(np.sum(m[:, None] * du * du)), op=MPI.SUM)
+
+
+def wave_coefficient(store, k: np.ndarray, direction: np.ndarray,
+                     comm: MPI.Comm = MPI.COMM_WORLD) -> complex:
+    """a_k = sum_p m_p (u_p . e) exp(-i k . x_p) / sum_p m_p: the k-th Fourier coefficient of
+    the velocity along a direction e (collective). A wave u = A e cos(k.x - omega t) has
+    a_k = (A/2) |e|^2 exp(-i omega t) (up to a constant phase from the origin).
+
+    Args:
+        k: wavevector, shape (d,).
+        direction: the velocity direction projected (e.g. the eigenvector), shape (d,).
+    """
+    phase = np.exp(-1j * (store.x @ np.asarray(k, dtype=float)))
+    ue = store.velocity @ np.asarray(direction, dtype=float)
+    local = np.array([np.sum(store.mass * ue * phase), store.mass.sum()], dtype=complex)
+    g = np.empty_like(local)
+    comm.Allreduce(local, g, op=MPI.SUM)
+    return complex(g[0] / g[1].real)
+
+
+@dataclass(frozen=True)
+class PhaseFit:
+    """Least-squares fits of a complex mode a(t) = a0 exp((rate - i omega) t) over a window:
+    arg a (unwrapped) = arg a0 - omega t and ln|a| = ln|a0| + rate t."""
+
+    omega: float        # angular frequency (signed: > 0 when the phase falls)
+    rate: float         # growth rate of |a| (< 0: damping)
+    phase_residual: float   # rms deviation of arg a from its line (radians)
+    t0: float
+    t1: float
+    points: int
+
+
+def fit_phase(t: np.ndarray, a: np.ndarray, t0: float | None = None,
+              t1: float | None = None) -> PhaseFit:
+    """Fit the frequency and the growth rate of a complex mode history over t0 <= t <= t1
+    (default: all of it). The phase is unwrapped, so samples must be closer than half a period.
+    """
+    t = np.asarray(t, dtype=float)
+    a = np.asarray(a, dtype=complex)
+    t0 = t[0] if t0 is None else t0
+    t1 = t[-1] if t1 is None else t1
+    w = (t >= t0) & (t <= t1) & (np.abs(a) > 0)
+    if w.sum() < 3:
+        raise ValueError(f"fewer than 3 points in the fit window [{t0}, {t1}]")
+    A = np.column_stack([np.ones(w.sum()), t[w]])
+    arg = np.unwrap(np.angle(a[w]))
+    cp, *_ = np.linalg.lstsq(A, arg, rcond=None)
+    ca, *_ = np.linalg.lstsq(A, np.log(np.abs(a[w])), rcond=None)
+    res = arg - A @ cp
+    return PhaseFit(omega=float(-cp[1]), rate=float(ca[1]),
+                    phase_residual=float(np.sqrt(np.mean(res**2))), t0=float(t[w][0]),
+                    t1=float(t[w][-1]), points=int(w.sum()))
