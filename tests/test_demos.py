@@ -12,7 +12,8 @@ import pytest
 from mpi4py import MPI
 
 DEMOS = Path(__file__).resolve().parent.parent / "demos"
-LISTED = ["demo_rayleigh_taylor.py", "demo_kelvin_helmholtz.py", "demo_field_loop.py"]
+LISTED = ["demo_rayleigh_taylor.py", "demo_kelvin_helmholtz.py", "demo_field_loop.py",
+          "demo_alfven_wave.py"]
 
 
 def test_every_demo_is_listed():

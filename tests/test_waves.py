@@ -1,0 +1,154 @@
+"""Linear MHD waves (validation.md "Linear MHD waves", the Athena++ linear-wave test).
+
+Each run seeds one exact ideal-MHD eigenmode (:func:`flipfem.initial.linear_wave`) with k
+oblique to the mesh on a quiet (lattice) start, amplitude |du| = 1e-4, and fits the phase and
+log-modulus of the projected Fourier coefficient a(t) of the velocity along the eigenvector
+(:mod:`flipfem.waves`), every step over the run. Default solver settings (theta = 1/2).
+The three-resolution convergence study is ``benchmarks/bench_waves.py`` (RESULTS.md, "Linear
+MHD waves"); here each wave runs once, over half a period, at 32 cells per wavelength.
+
+Runtime (serial, this machine, shared): about 70 s for the file (see the report in
+RESULTS.md's section).
+"""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from flipfem import initial, simulation, waves
+from flipfem import scene as scn
+
+
+def run(kind, n, geometry, steps_per_period, periods=0.5, extra=()):
+    """Measure one wave; the end time is ``periods`` of its exact period."""
+    over = waves.box(kind, n, geometry, steps_per_period)
+    sc = scn.load(f"{kind}_wave", [*over, *extra])
+    sim = simulation.Simulation(sc)
+    try:
+        w = initial.linear_wave(kind, sc.initial.params, initial.context(sc, sim.lm))
+        m = waves.measure(sim, kind, t_end=periods * w.period)
+    finally:
+        sim.destroy()
+    print(f"{kind} {geometry} {' '.join(extra)}: {m.cells_per_wavelength:.1f} cells/wavelength,"
+          f" {m.steps} steps: speed {m.speed:.5f} (exact {m.speed_exact:.5f}, error "
+          f"{m.speed_error:+.3e}), loss per period {m.loss_per_period:.3e}, phase residual "
+          f"{m.phase_residual:.1e} rad, {m.seconds:.1f} s")
+    return m
+
+
+def _jacobian(rho, p, gamma, B):
+    """1D linearised ideal MHD along x, primitive (rho, u_x, u_y, u_z, B_y, B_z, p):
+    dq/dt + J dq/dx = 0."""
+    Bx, By, Bz = B
+    J = np.zeros((7, 7))
+    J[0, 1] = rho
+    J[1, 4], J[1, 5], J[1, 6] = By / rho, Bz / rho, 1.0 / rho
+    J[2, 4] = J[3, 5] = -Bx / rho
+    J[4, 1], J[4, 2] = By, -Bx
+    J[5, 1], J[5, 3] = Bz, -Bx
+    J[6, 1] = gamma * p
+    return J
+
+
+@pytest.mark.parametrize("direction", ["right", "left"])
+@pytest.mark.parametrize("kind,modes,perp2,speed", [
+    ("alfven", [1, 1, 0], 0.5, 1.0), ("alfven", [1, 1, 1], 0.5, 1.0),
+    ("fast", [1, 1, 1], 0.5, 2.0), ("slow", [1, 1, 1], 0.5, 0.5),
+    ("fast", [1, 1, 0], 0.5, 2.0), ("slow", [1, 1, 0], 0.5, 0.5),
+    ("fast", [1, 1], 0.0, np.sqrt(2 + np.sqrt(3))), ("slow", [1, 1], 0.0, np.sqrt(2 - np.sqrt(3))),
+])
+def test_eigenvectors_solve_linearised_ideal_mhd(kind, modes, perp2, speed, direction):
+    """J r = c r to round-off in the wave's own frame, |du| = 1, dB . k = 0 (div-free), and the
+    phase speeds: Athena++'s 1, 2, 0.5 with B = (1, sqrt 2, 0.5); in 2D (B_perp2 = 0)
+    c^2 = 2 -+ sqrt 3."""
+    d = len(modes)
+    gamma = 5.0 / 3.0
+    ctx = initial.Context(physics=SimpleNamespace(gamma=gamma), lo=np.zeros(d),
+                          hi=np.array([3.0, 1.5, 1.5][:d]))
+    p = {"density": 1.0, "pressure": None, "field_parallel": 1.0, "field_perp1": np.sqrt(2.0),
+         "field_perp2": perp2, "modes": modes, "amplitude": 1e-4, "direction": direction}
+    w = initial.linear_wave(kind, p, ctx)
+    sign = 1.0 if direction == "right" else -1.0
+    assert w.speed == pytest.approx(sign * speed, rel=1e-14)
+    F = np.eye(3)
+    F[:d, :d] = w.frame
+    pad = np.zeros(3 - d)
+    u, b, B0 = (F @ np.concatenate([v, pad]) for v in (w.du, w.dB, w.B0))
+    r = np.concatenate([[w.drho], u, b[1:], [w.dp]])
+    assert np.abs(_jacobian(1.0, 1.0 / gamma, gamma, B0) @ r - w.speed * r).max() < 1e-14
+    assert np.linalg.norm(w.du) == pytest.approx(1.0, rel=1e-14)
+    assert abs(w.k @ w.dB) < 1e-14 * np.linalg.norm(w.k)
+    assert B0 == pytest.approx([1.0, np.sqrt(2.0), perp2], rel=1e-14)
+
+
+def test_perpendicular_magnetosonic_wave():
+    """k along x, B = sqrt 2 along y (mesh-aligned), 32 cells per wavelength: the fast speed
+    sqrt(a^2 + b^2) = sqrt 3 within 1 % (measured -0.2 %). This is the test of the G2P of the
+    magnetic moment: adding V_p dB to mu_p without the volume factor counted the compression
+    twice and ran the wave at 2.213 (sqrt(a^2 + 2 b^2) = 2.236)."""
+    sc = scn.load("fast_wave", ["mesh.cells=[32, 2]", "mesh.size=[1.0, 0.0625]",
+                                "initial.field_parallel=0.0", "initial.modes=[1, 0]",
+                                f"time.dt={1 / np.sqrt(3) / 32!r}"])
+    sim = simulation.Simulation(sc)
+    m = waves.measure(sim, "fast", t_end=0.5 / np.sqrt(3.0))
+    sim.destroy()
+    print(f"perpendicular fast wave: speed {m.speed:.5f}, error {m.speed_error:+.3e}")
+    assert m.speed_exact == pytest.approx(np.sqrt(3.0), rel=1e-14)
+    assert abs(m.speed_error) < 0.01
+
+
+def test_alfven_wave_oblique_32_cells_per_wavelength():
+    """2.5D Alfven wave (k at 63.4 degrees to x in the x-y plane, u and B along
+    (0, -0.5, sqrt 2)/1.5 in (k, e_perp1, z)), 72 x 36 x 1 cells = 32.2 cells per wavelength,
+    32 steps per period, half a period. Phase speed within 1 % of c_A = 1 (the study in
+    benchmarks/bench_waves.py measures -0.59 % over a full period here, converging at second
+    order). Amplitude loss per period (fitted ln|a| slope over the run, times the period) below
+    1 %: theta = 1/2 conserves energy, so the loss is the grid-scale smoothing of the
+    transfers and the hourglass viscosity (measured 0.27 % per period); theta = 1 would lose
+    some 20 % per period at this step."""
+    m = run("alfven", 36, "2.5d", 32)
+    assert m.cells_per_wavelength > 32.0
+    assert abs(m.speed_error) < 0.01
+    assert 0.0 <= m.loss_per_period < 0.01
+    # the phase advances linearly: one wave, not a mixture (measured residual 1.7e-4 rad)
+    assert m.phase_residual < 1e-2
+
+
+def test_alfven_left_and_right_going_waves_agree():
+    """The left-going wave is the right-going one under x -> -x (u -> -u, B -> B), which maps
+    the periodic box and the cell-centred particle lattice onto themselves: the scheme should
+    give the same speed error and damping (Athena++'s regression asks identical errors).
+    Tolerance 1e-6 absolute on both: the Newton and Krylov tolerances (1e-8, 1e-6 relative)
+    leave differences far below it. 10.7 cells per wavelength, half a period."""
+    right = run("alfven", 12, "2.5d", 32)
+    left = run("alfven", 12, "2.5d", 32, extra=("initial.direction=left",))
+    assert right.speed_exact == -left.speed_exact == 1.0
+    assert abs(right.speed_error - left.speed_error) < 1e-6
+    assert abs(right.loss_per_period - left.loss_per_period) < 1e-6
+
+
+@pytest.mark.parametrize("kind,steps", [("fast", 32), ("slow", 64)])
+def test_fast_and_slow_waves_oblique_2d(kind, steps):
+    """2D fast and slow waves, B in the plane (1, sqrt 2) along (k, e_perp1): c_fast =
+    sqrt(2 + sqrt 3) = 1.93185, c_slow = sqrt(2 - sqrt 3) = 0.51764; 72 x 36 cells = 32.2 per
+    wavelength, half a period. Phase speeds within 1 %. The slow wave needs 64 steps per
+    period: at 32 its step is 3.9 fast-wave Courant numbers and the error is -1.8 % (the
+    study in benchmarks/bench_waves.py)."""
+    m = run(kind, 36, "2d", steps)
+    assert abs(m.speed_error) < 0.01
+    assert -0.005 <= m.loss_per_period < 0.02
+
+
+@pytest.mark.mpi
+def test_alfven_wave_truly_oblique_3d():
+    """3D Alfven wave with k = 2 pi (1/3, 2/3, 2/3) (oblique to every mesh plane) in Athena++'s
+    3 x 1.5 x 1.5 box, 16 x 8 x 8 cells = 5.3 cells per wavelength, 16 steps per period,
+    half a period (serial and on 2 ranks). At this coarse resolution the error is set by the
+    resolution, not by the obliqueness: the tolerance is the measured 2.5D error at about the
+    same resolution (bench_waves.py: -5.2 % at 5.4 cells per wavelength in the x-y plane)
+    with a margin, |error| < 8 %, and the damping below 10 % per period."""
+    m = run("alfven", 8, "3d", 16)
+    assert m.cells_per_wavelength == pytest.approx(16 / 3, rel=1e-12)
+    assert abs(m.speed_error) < 0.08
+    assert 0.0 <= m.loss_per_period < 0.10
