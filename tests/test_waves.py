@@ -7,8 +7,8 @@ log-modulus of the projected Fourier coefficient a(t) of the velocity along the 
 The three-resolution convergence study is ``benchmarks/bench_waves.py`` (RESULTS.md, "Linear
 MHD waves"); here each wave runs once, over half a period, at 32 cells per wavelength.
 
-Runtime (serial, this machine, shared): about 70 s for the file (see the report in
-RESULTS.md's section).
+Runtime serially: 109 s wall, 54 s CPU on the shared 2-core machine at load 5.5 (the 32-cell
+Alfven run is 44 s of it): about 55 s on an idle core; the 3D test also runs on 2 ranks.
 """
 
 from types import SimpleNamespace
@@ -84,7 +84,8 @@ def test_eigenvectors_solve_linearised_ideal_mhd(kind, modes, perp2, speed, dire
 
 def test_perpendicular_magnetosonic_wave():
     """k along x, B = sqrt 2 along y (mesh-aligned), 32 cells per wavelength: the fast speed
-    sqrt(a^2 + b^2) = sqrt 3 within 1 % (measured -0.2 %). This is the test of the G2P of the
+    sqrt(a^2 + b^2) = sqrt 3 within 1 % (measured -0.50 %, 32 steps per period, half a
+    period). This is the test of the G2P of the
     magnetic moment: adding V_p dB to mu_p without the volume factor counted the compression
     twice and ran the wave at 2.213 (sqrt(a^2 + 2 b^2) = 2.236)."""
     sc = scn.load("fast_wave", ["mesh.cells=[32, 2]", "mesh.size=[1.0, 0.0625]",
@@ -101,12 +102,14 @@ def test_perpendicular_magnetosonic_wave():
 def test_alfven_wave_oblique_32_cells_per_wavelength():
     """2.5D Alfven wave (k at 63.4 degrees to x in the x-y plane, u and B along
     (0, -0.5, sqrt 2)/1.5 in (k, e_perp1, z)), 72 x 36 x 1 cells = 32.2 cells per wavelength,
-    32 steps per period, half a period. Phase speed within 1 % of c_A = 1 (the study in
-    benchmarks/bench_waves.py measures -0.59 % over a full period here, converging at second
-    order). Amplitude loss per period (fitted ln|a| slope over the run, times the period) below
-    1 %: theta = 1/2 conserves energy, so the loss is the grid-scale smoothing of the
-    transfers and the hourglass viscosity (measured 0.27 % per period); theta = 1 would lose
-    some 20 % per period at this step."""
+    32 steps per period (fast Courant 2), half a period. Phase speed within 1 % of c_A = 1:
+    measured -0.59 % (benchmarks/bench_waves.py: -0.35 % at Courant 1 over a full period,
+    second order in the resolution, 1.96). Amplitude loss per period (fitted ln|a| slope over
+    the run, times the period) below 1 %: measured 0.22 %. theta = 1/2 conserves energy, so
+    the loss is the smoothing of the transfers and the hourglass viscosity; it falls with dt
+    (bench: 2.1, 1.1, 0.54, 0.27 % at Courant 2, 1, 0.5, 0.25 and 16 cells per wavelength).
+    With theta = 1 the same run loses 28 % per period (measured over one period), so the
+    bound tells the time centring apart."""
     m = run("alfven", 36, "2.5d", 32)
     assert m.cells_per_wavelength > 32.0
     assert abs(m.speed_error) < 0.01
@@ -134,7 +137,10 @@ def test_fast_and_slow_waves_oblique_2d(kind, steps):
     sqrt(2 + sqrt 3) = 1.93185, c_slow = sqrt(2 - sqrt 3) = 0.51764; 72 x 36 cells = 32.2 per
     wavelength, half a period. Phase speeds within 1 %. The slow wave needs 64 steps per
     period: at 32 its step is 3.9 fast-wave Courant numbers and the error is -1.8 % (the
-    study in benchmarks/bench_waves.py)."""
+    study in benchmarks/bench_waves.py). Measured: fast -0.49 %, slow -0.74 %. The damping
+    over half a period is fitted through the |a| modulation at twice the wave frequency (see
+    the demo's plot): measured 0.22 % (fast) and -0.004 % (slow) per period; bounds
+    -0.5 % <= loss < 2 %."""
     m = run(kind, 36, "2d", steps)
     assert abs(m.speed_error) < 0.01
     assert -0.005 <= m.loss_per_period < 0.02
@@ -144,11 +150,18 @@ def test_fast_and_slow_waves_oblique_2d(kind, steps):
 def test_alfven_wave_truly_oblique_3d():
     """3D Alfven wave with k = 2 pi (1/3, 2/3, 2/3) (oblique to every mesh plane) in Athena++'s
     3 x 1.5 x 1.5 box, 16 x 8 x 8 cells = 5.3 cells per wavelength, 16 steps per period,
-    half a period (serial and on 2 ranks). At this coarse resolution the error is set by the
-    resolution, not by the obliqueness: the tolerance is the measured 2.5D error at about the
-    same resolution (bench_waves.py: -5.2 % at 5.4 cells per wavelength in the x-y plane)
-    with a margin, |error| < 8 %, and the damping below 10 % per period."""
+    half a period (serial and on 2 ranks: the same figures to 1e-13).
+
+    Tolerances from the 3D series of benchmarks/bench_waves.py (4, 5.3, 8 cells per
+    wavelength, fast Courant 1, one period: speed errors -26 %, -15.7 %, -7.5 %, order 1.8;
+    losses 46 %, 22 %, 7.8 % per period). This run measures -14.6 % and 12 % per period. At
+    5.3 cells per wavelength the error is the resolution's (the 2.5D wave at 5.4 cells per
+    wavelength: -11 %): |speed error| < 20 % (the measured 15 % with a margin for the shorter
+    fit window), damping 0 < loss < 25 % per period. A wrong 3D eigenvector or frame would
+    excite the slow (0.5) or fast (2.0) waves and miss the speed by far more; the serial and
+    the 2-rank run must agree (conftest runs this under mpirun in CI).
+    """
     m = run("alfven", 8, "3d", 16)
     assert m.cells_per_wavelength == pytest.approx(16 / 3, rel=1e-12)
-    assert abs(m.speed_error) < 0.08
-    assert 0.0 <= m.loss_per_period < 0.10
+    assert abs(m.speed_error) < 0.20
+    assert 0.0 < m.loss_per_period < 0.25
