@@ -18,6 +18,7 @@ import pytest
 
 from flipfem import initial, simulation, waves
 from flipfem import scene as scn
+from flipfem.options import SceneError
 
 
 def run(kind, n, geometry, steps_per_period, periods=0.5, extra=()):
@@ -80,6 +81,30 @@ def test_eigenvectors_solve_linearised_ideal_mhd(kind, modes, perp2, speed, dire
     assert np.linalg.norm(w.du) == pytest.approx(1.0, rel=1e-14)
     assert abs(w.k @ w.dB) < 1e-14 * np.linalg.norm(w.k)
     assert B0 == pytest.approx([1.0, np.sqrt(2.0), perp2], rel=1e-14)
+
+
+def _params(**kw):
+    p = {"density": 1.0, "pressure": None, "field_parallel": 1.0, "field_perp1": np.sqrt(2.0),
+         "field_perp2": 0.0, "modes": None, "amplitude": 1e-4, "direction": "right"}
+    return p | kw
+
+
+def test_invalid_wave_set_ups_are_rejected():
+    """2D has no out-of-plane field and no Alfven mode; with B along k the magnetosonic mode at
+    c = b_par is transverse (degenerate with the Alfven wave); a scene asks for 3D Alfven."""
+    ctx2 = initial.Context(physics=SimpleNamespace(gamma=5 / 3), lo=np.zeros(2),
+                           hi=np.array([2.0, 1.0]))
+    with pytest.raises(ValueError, match="in-plane"):
+        initial.linear_wave("fast", _params(field_perp2=0.5), ctx2)
+    with pytest.raises(ValueError, match="3D mesh"):
+        initial.linear_wave("alfven", _params(), ctx2)
+    with pytest.raises(ValueError, match="transverse"):   # c_fast = b_par = 2 > a = 1
+        initial.linear_wave("fast", _params(field_parallel=2.0, field_perp1=0.0), ctx2)
+    w = initial.linear_wave("slow", _params(field_parallel=2.0, field_perp1=0.0), ctx2)
+    assert w.speed == pytest.approx(1.0) and w.dB == pytest.approx([0.0, 0.0])  # sound wave
+    with pytest.raises(SceneError, match="not 2D"):
+        scn.load("alfven_wave", ["mesh.cells=[8, 4]", "mesh.size=[2.0, 1.0]",
+                                 "mesh.periodic=[true, true]", "initial.modes=[1, 1]"])
 
 
 def test_perpendicular_magnetosonic_wave():
