@@ -81,7 +81,8 @@ if MPI.COMM_WORLD.rank == 0:
     ax.plot(tt / wave.period, np.cos(wave.omega * tt), "k-", lw=0.8,
             label="exact cos(omega t), c = 1")
     ax.set_ylabel("Re a(t) / a(0)")
-    ax.legend(loc="lower left", fontsize=8)
+    ax.set_ylim(-1.55, 1.1)
+    ax.legend(loc="lower center", ncol=3, fontsize=7)
     ax.set_title(f"Alfven wave at 63.4 deg, 2.5D, {m.cells_per_wavelength:.1f} cells/wavelength")
     bx.axhline(1.0, color="k", lw=0.8)
     bx.set_xlabel("t / period")
@@ -90,6 +91,7 @@ if MPI.COMM_WORLD.rank == 0:
     fig.tight_layout()
     fig.savefig(out / "growth.png", dpi=120)
     (out / "result.txt").write_text(f"{m.speed:.10f}\n")
-# measured -2.7 % at 10.7 cells per wavelength and -0.9 % at 21.5 (bench_waves.py: second order)
+# measured -2.93 % at 10.7 cells per wavelength (CI) and -0.75 % at 21.5 (loss 3.2 % and 0.43 %
+# per period); bench_waves.py: second order
 assert abs(m.speed_error) < (0.05 if CI else 0.02)
 assert abs(left.speed_error - m.speed_error) < 1e-6
