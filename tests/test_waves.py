@@ -11,6 +11,7 @@ Runtime serially: 109 s wall, 54 s CPU on the shared 2-core machine at load 5.5 
 Alfven run is 44 s of it): about 55 s on an idle core; the 3D test also runs on 2 ranks.
 """
 
+import functools
 from types import SimpleNamespace
 
 import numpy as np
@@ -21,8 +22,10 @@ from flipfem import scene as scn
 from flipfem.options import SceneError
 
 
+@functools.lru_cache(maxsize=8)
 def run(kind, n, geometry, steps_per_period, periods=0.5, extra=()):
-    """Measure one wave; the end time is ``periods`` of its exact period."""
+    """Measure one wave; the end time is ``periods`` of its exact period (cached: the
+    convergence and the left/right tests share a run)."""
     over = waves.box(kind, n, geometry, steps_per_period)
     sc = scn.load(f"{kind}_wave", [*over, *extra])
     sim = simulation.Simulation(sc)
@@ -143,14 +146,30 @@ def test_alfven_wave_oblique_32_cells_per_wavelength():
     assert m.phase_residual < 1e-2
 
 
+def test_alfven_wave_converges_at_second_order():
+    """2.5D Alfven wave at 3.6, 7.2, 14.3 cells per wavelength (n = 4, 8, 16), 4 n steps per
+    period (fast Courant 0.45), half a period: the least-squares order of the phase-speed
+    error and of the mode error |a(t)/a(0) - exp(-i omega t)| over the three is at least 1.3
+    (measured 1.87 and 1.84: errors -19 %, -5.6 %, -1.4 %; the full study, 8 to 32 cells per
+    wavelength over a period, benchmarks/bench_waves.py: 1.96 and 1.95)."""
+    ms = [run("alfven", n, "2.5d", 4 * n) for n in (4, 8, 16)]
+    cpw = np.log([m.cells_per_wavelength for m in ms])
+    order_speed = -np.polyfit(cpw, np.log([abs(m.speed_error) for m in ms]), 1)[0]
+    order_mode = -np.polyfit(cpw, np.log([m.mode_error for m in ms]), 1)[0]
+    print(f"Alfven 2.5D orders: phase speed {order_speed:.2f}, mode error {order_mode:.2f}")
+    assert all(m.speed_error < 0 for m in ms)   # lagging, as every resolution of the study
+    assert order_speed >= 1.3
+    assert order_mode >= 1.3
+
+
 def test_alfven_left_and_right_going_waves_agree():
     """The left-going wave is the right-going one under x -> -x (u -> -u, B -> B), which maps
     the periodic box and the cell-centred particle lattice onto themselves: the scheme should
     give the same speed error and damping (Athena++'s regression asks identical errors).
     Tolerance 1e-6 absolute on both: the Newton and Krylov tolerances (1e-8, 1e-6 relative)
-    leave differences far below it. 10.7 cells per wavelength, half a period."""
-    right = run("alfven", 12, "2.5d", 32)
-    left = run("alfven", 12, "2.5d", 32, extra=("initial.direction=left",))
+    leave differences far below it. 7.2 cells per wavelength, half a period."""
+    right = run("alfven", 8, "2.5d", 32)
+    left = run("alfven", 8, "2.5d", 32, extra=("initial.direction=left",))
     assert right.speed_exact == -left.speed_exact == 1.0
     assert abs(right.speed_error - left.speed_error) < 1e-6
     assert abs(right.loss_per_period - left.loss_per_period) < 1e-6
