@@ -4,11 +4,14 @@ Each run seeds one exact ideal-MHD eigenmode (:func:`flipfem.initial.linear_wave
 oblique to the mesh on a quiet (lattice) start, amplitude |du| = 1e-4, and fits the phase and
 log-modulus of the projected Fourier coefficient a(t) of the velocity along the eigenvector
 (:mod:`flipfem.waves`), every step over the run. Default solver settings (theta = 1/2).
-The three-resolution convergence study is ``benchmarks/bench_waves.py`` (RESULTS.md, "Linear
-MHD waves"); here each wave runs once, over half a period, at 32 cells per wavelength.
+The full three-resolution study (8 to 32 cells per wavelength, one period, every wave) is
+``benchmarks/bench_waves.py`` (RESULTS.md, "Linear MHD waves"); here the waves run over half a
+period, at 32 cells per wavelength for the 1 % checks, and the Alfven wave at 3.6, 7.2 and 14.3
+cells per wavelength for a cheap order check. Load average 8.4 during the timing below.
 
-Runtime serially: 109 s wall, 54 s CPU on the shared 2-core machine at load 5.5 (the 32-cell
-Alfven run is 44 s of it): about 55 s on an idle core; the 3D test also runs on 2 ranks.
+Runtime serially: 112 s wall, 60 s CPU on the shared 2-core machine under load (the 32-cell
+Alfven run is 47 s wall of it), so about 60 s on an idle core; the 3D test (6 s) also runs on
+2 ranks.
 """
 
 import functools
