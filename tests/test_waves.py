@@ -118,7 +118,7 @@ def test_perpendicular_magnetosonic_wave():
     sqrt(a^2 + b^2) = sqrt 3 within 1 % (measured -0.50 %, 32 steps per period, half a
     period). This is the test of the G2P of the
     magnetic moment: adding V_p dB to mu_p without the volume factor counted the compression
-    twice and ran the wave at 2.213 (sqrt(a^2 + 2 b^2) = 2.236)."""
+    twice and ran this wave at 2.235 (+29 %; sqrt(a^2 + 2 b^2) = 2.236)."""
     sc = scn.load("fast_wave", ["mesh.cells=[32, 2]", "mesh.size=[1.0, 0.0625]",
                                 "initial.field_parallel=0.0", "initial.modes=[1, 0]",
                                 f"time.dt={1 / np.sqrt(3) / 32!r}"])
