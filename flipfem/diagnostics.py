@@ -30,6 +30,27 @@ def mode_coefficient(store, k: np.ndarray, component: int,
     return complex(g[0] / g[1].real)
 
 
+def field_mode_coefficient(store, k: np.ndarray, component: int,
+                           comm: MPI.Comm = MPI.COMM_WORLD) -> complex:
+    """b_k = sum_p mu_{p,component} exp(-i k . x_p) / sum_p V_p: the k-th Fourier coefficient
+    of a magnetic field component (mu_p the particles' moments, V_p their volumes; the masses
+    stand in for the volumes when the particles carry none) (collective)."""
+    phase = np.exp(-1j * (store.x @ np.asarray(k, dtype=float)))
+    vol = store.extra["volume"] if "volume" in store.extra else store.mass
+    local = np.array([np.sum(store.extra["moment"][:, component] * phase), vol.sum()],
+                     dtype=complex)
+    g = np.empty_like(local)
+    comm.Allreduce(local, g, op=MPI.SUM)
+    return complex(g[0] / g[1].real)
+
+
+def mode_amplitude(store, growth: dict, comm: MPI.Comm = MPI.COMM_WORLD) -> float:
+    """|coefficient| of the mode an initial condition's ``growth()`` names: a velocity
+    component (default) or, with ``growth["quantity"] == "field"``, a field component."""
+    f = field_mode_coefficient if growth.get("quantity") == "field" else mode_coefficient
+    return abs(f(store, growth["k"], growth["component"], comm))
+
+
 @dataclass(frozen=True)
 class GrowthFit:
     """Least-squares fit ln a(t) = ln a0 + rate t over a window."""
@@ -55,19 +76,22 @@ def fit_growth(t: np.ndarray, amplitude: np.ndarray, t0: float, t1: float) -> Gr
                      t0=float(t[w][0]), t1=float(t[w][-1]), points=int(w.sum()))
 
 
-def mode_history(sim, k, component: int, t_end: float, every: int = 1):
-    """Advance ``sim`` to ``t_end``, recording |a_k| of a velocity component (collective).
+def mode_history(sim, k, component: int, t_end: float, every: int = 1,
+                 quantity: str = "velocity"):
+    """Advance ``sim`` to ``t_end``, recording |a_k| of a velocity component (or, with
+    ``quantity="field"``, |b_k| of a field component) (collective).
 
     Returns:
         times (m,) and amplitudes (m,) as arrays, the first entry at the current time.
     """
+    mode = {"k": k, "component": component, "quantity": quantity}
     times = [sim.t]
-    amps = [abs(mode_coefficient(sim.store, k, component, sim.comm))]
+    amps = [mode_amplitude(sim.store, mode, sim.comm)]
     while sim.t < t_end * (1 - 1e-12):
         sim.advance(dt_max=t_end - sim.t)
         if sim.step % every == 0:
             times.append(sim.t)
-            amps.append(abs(mode_coefficient(sim.store, k, component, sim.comm)))
+            amps.append(mode_amplitude(sim.store, mode, sim.comm))
     return np.array(times), np.array(amps)
 
 

@@ -64,7 +64,8 @@ class InitialCondition:
         needs: physics terms the condition requires (e.g. ``{"magnetic"}``).
         requires: optional ``requires(params) -> set of terms`` for needs that depend on the
             parameters (a field strength > 0 needs ``magnetic``).
-        growth: optional ``growth(params, ctx) -> {"k": (d,), "component": int, "rate": float}``:
+        growth: optional ``growth(params, ctx) -> {"k": (d,), "component": int, "rate": float,
+            "quantity": "velocity" | "field"}`` (quantity optional, default velocity):
             the seeded mode's wavevector, the velocity component to project and the linear
             growth rate of the initialised profile (runs record and plot the mode).
     """
@@ -219,9 +220,10 @@ def _mode_key(p, ctx):
             ctx.physics.gravity, _eta(ctx))
 
 
-def _layer_growth(profile_of, component=-1):
-    """growth() of a layer condition: k along x, the velocity component projected (v_z, or
-    v_x for a mode whose v_z is odd across the layer) and the eigenvalue of its profile."""
+def _layer_growth(profile_of, quantity="velocity"):
+    """growth() of a layer condition: k along x, the component projected (v_z, or for a
+    tearing mode, whose v_z is odd across the sheet, the field across it, B_z) and the
+    eigenvalue of its profile."""
     def growth(p, ctx):
         d = len(ctx.lo)
         k = 2.0 * np.pi * p["mode"] / ctx.size[0]
@@ -229,7 +231,8 @@ def _layer_growth(profile_of, component=-1):
         mode = _fastest_mode(k, 0.5 * ctx.size[-1], profile, ctx, _mode_key(p, ctx))
         kv = np.zeros(d)
         kv[0] = k
-        return {"k": kv, "component": component % d, "rate": max(mode.sigma.real, 0.0)}
+        return {"k": kv, "component": d - 1, "quantity": quantity,
+                "rate": max(mode.sigma.real, 0.0)}
     return growth
 
 
@@ -783,5 +786,5 @@ register(InitialCondition(
     state=_tearing_state,
     dims=(2,),
     needs=frozenset({"magnetic"}),
-    growth=_layer_growth(_tearing_profile, component=0),   # v_z of the tearing mode is odd
+    growth=_layer_growth(_tearing_profile, quantity="field"),
 ))

@@ -213,7 +213,7 @@ def run(scene, folder: str | None = None, quiet: bool = False,
     def mode_row():
         if growth is None:
             return {}
-        a = abs(diagnostics.mode_coefficient(sim.store, growth["k"], growth["component"], comm))
+        a = diagnostics.mode_amplitude(sim.store, growth, comm)
         history.append((sim.t, a))
         return {"mode_amplitude": a}
     progress = io.Progress(T.end, quiet=quiet, comm=comm)
