@@ -51,6 +51,9 @@ class Transfer:
         self.magnetic = scene.has("magnetic")
         self.divb = 0.0
         self.magnetic_energy = 0.0
+        self.field_transfer = scene.solver.field_transfer
+        self._field_operator = self._field_mat = self._field_ksp = None
+        self.field_iterations, self.field_reason, self.field_residual = 0, 0, 0.0
         if self.magnetic:
             from flipfem.projection import Projection
 
@@ -144,15 +147,102 @@ class Transfer:
             self._moments_to_particles(store, grid, result)
 
     def _moments_to_particles(self, store, grid, result) -> None:
-        """mu_p += V_p sum_c W_c dM_c, dM = dB - (I - F^{-T}) G phi (the paper's
+        """G2P of the magnetization change dM = dB - (I - F^{-T}) G phi (the paper's
         dM/dt = dB/dt - (grad u) . grad phi: grad phi is carried as a gradient field), with the
-        particle volume V_p = m_p / rho_p, rho_p interpolated from rho_c = m_c / V_c^{n+1}."""
+        particle volume V_p = m_p / rho_p, rho_p interpolated from rho_c = m_c / V_c^{n+1}.
+
+        ``solver.field_transfer = "interpolate"``: mu_p += V_p sum_c W_c dM_c. Re-depositing
+        these increments gives sum_p dmu_p W_c / V_c = (A dM)_c / V_c, A the particle-weighted
+        cell mass matrix below: a smoothing of dM (its row sums are ~ V_c), the numerical
+        diffusion the paper mentions. ``"mass_matrix"``: see :meth:`field_increments`.
+        """
         lm = self.lm
         carried = np.einsum("cij,cj->ci", result.gradient_map, grid.grad_phi)
         dM = result.magnetic_field - grid.magnetic_field + carried - grid.grad_phi
         rho1 = grid.cell_mass / result.volume1
-        g = transfer.g2p_cell(lm, store, np.column_stack([dM, rho1]), self.shape)
-        store.extra["moment"] += (store.mass / g[:, -1])[:, None] * g[:, :-1]
+        if self.field_transfer == "interpolate":
+            g = transfer.g2p_cell(lm, store, np.column_stack([dM, rho1]), self.shape)
+            store.extra["moment"] += (store.mass / g[:, -1])[:, None] * g[:, :-1]
+            return
+        vp = store.mass / transfer.g2p_cell(lm, store, rho1, self.shape)[:, 0]
+        store.extra["moment"] += self.field_increments(store, vp, dM)
+
+    def field_increments(self, store, vp: np.ndarray, dM: np.ndarray) -> np.ndarray:
+        """The mass-matrix field transfer (Burgess, Sulsky & Brackbill 1992, applied to the
+        magnetization): moment increments whose re-deposit reproduces dM exactly (collective).
+
+            dmu_p = V_p sum_c' W_c'(x_p) y_c',    A y = V_c dM,
+            A_cc' = sum_p V_p W_c(x_p) W_c'(x_p)   (the particle-weighted cell mass matrix),
+
+        so that sum_p dmu_p W_c(x_p) / V_c = (A y)_c / V_c = dM_c: the next P2G (before the
+        particles move) deposits M^n + dM, not a smoothed dM. Among all increments with that
+        deposit this is the one of least sum_p |dmu_p|^2 / V_p = sum_p V_p |dB_p|^2 (dB_p =
+        dmu_p / V_p): the particles' field change of least energy. For a field that varies
+        slowly on the scale of the shape, A ~ V_c and y ~ dM (the interpolation, which is the
+        first term of y = V dM + (V - A) V^{-1} dM + ...).
+
+        A is symmetric positive semidefinite and applied matrix-free, A y = P2G(V_p G2P(y)),
+        each of its d components alike; it is solved by CG (PETSc KSP, options prefix
+        ``flipfem_field_``, Jacobi preconditioner from diag A = sum_p V_p W_c^2), from the
+        interpolation's y = dM, to ||V dM - A y|| <= 1e-12 ||V dM|| (the unpreconditioned
+        residual, i.e. the re-deposit error). Cells that no particle reaches (diag A = 0) have
+        zero rows and columns; there y = 0 (the identity is put on their diagonal and their
+        right-hand side is zeroed): their dM is not carried, as with interpolation, which has
+        no particle to sample it there either. If A is singular elsewhere (few particles
+        around many cells), W y only depends on y's component in the range of A, so CG's
+        iterate is kept after ``max_it`` (500) and the re-deposit error is recorded in
+        ``field_residual`` (with ``field_iterations`` and ``field_reason``).
+
+        V_p is the interpolation's m_p / rho_p (rho_p from m_c / V_c^{n+1}), not the shifting
+        volume store.extra["volume"]: the two transfers then differ only by the solve (the
+        identity above holds for any V_p > 0; V_p only decides how a cell's dM is shared
+        among its particles), "interpolate" is unchanged, and both work with either
+        ``solver.density``.
+
+        Args:
+            vp: the particle volumes V_p, shape (n,).
+            dM: the magnetization change of the owned cells, shape (num_owned, d).
+
+        Returns:
+            dmu_p, shape (n, d).
+        """
+        lm, d, n = self.lm, self.d, self.lm.num_owned
+        op = self._field_operator
+        if op is None:
+            op = self._field_operator = _CellMassOperator(lm, self.shape, d)
+            A = PETSc.Mat().createPython(((n * d, None), (n * d, None)), op, comm=lm.comm)
+            A.setUp()
+            ksp = PETSc.KSP().create(lm.comm)
+            ksp.setOptionsPrefix("flipfem_field_")
+            ksp.setType("cg")
+            ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
+            ksp.getPC().setType("jacobi")
+            ksp.setTolerances(rtol=1e-12, atol=1e-300, max_it=500)
+            ksp.setInitialGuessNonzero(True)
+            ksp.setFromOptions()
+            self._field_mat, self._field_ksp = A, ksp
+            self._field_y, self._field_b = A.createVecs()
+        op.update(store, vp)
+        self._field_mat.assemble()      # a new state: the Jacobi preconditioner is rebuilt
+        b, y = self._field_b, self._field_y
+        rhs = self.volume0[:, None] * dM
+        rhs[op.empty] = 0.0
+        guess = np.array(dM, dtype=float)
+        guess[op.empty] = 0.0
+        b.array[:] = rhs.ravel()
+        y.array[:] = guess.ravel()
+        ksp = self._field_ksp
+        ksp.setOperators(self._field_mat)
+        ksp.solve(b, y)
+        self.field_iterations = ksp.getIterationNumber()
+        self.field_reason = ksp.getConvergedReason()
+        bnorm = b.norm()
+        self.field_residual = ksp.getResidualNorm() / bnorm if bnorm > 0 else 0.0
+        if self.field_reason < 0 and self.field_reason != PETSc.KSP.ConvergedReason.DIVERGED_ITS:
+            raise RuntimeError(f"field transfer solve failed (KSP reason {self.field_reason})")
+        yc = y.array.reshape(n, d)
+        return vp[:, None] * transfer.g2p_cell(lm, store, yc, self.shape)
+
     def move(self, store: particles.ParticleStore, result: StepResult, dt: float) -> dict:
         """x_p += dt sum_v S_v u^theta_v, then relocate (collective)."""
         w = self._work.x.array.reshape(-1, self.d)
@@ -194,5 +284,53 @@ class Transfer:
     def destroy(self) -> None:
         if self._ksp is not None:
             self._ksp.destroy()
+        if self._field_ksp is not None:
+            self._field_ksp.destroy()
+            self._field_mat.destroy()
+            self._field_y.destroy()
+            self._field_b.destroy()
         if self._mat is not None:
             self._mat.destroy()
+
+
+class _CellMassOperator:
+    """The particle-weighted cell mass matrix as a PETSc Python (shell) matrix, acting on the
+    owned cells' d-vectors y (interleaved, cell-major):
+
+        (A y)_c = sum_p V_p W_c(x_p) sum_c' W_c'(x_p) y_c'  (+ y_c where no particle reaches c),
+
+    i.e. P2G(V_p G2P(y)) (collective); diag A_c = sum_p V_p W_c(x_p)^2 for Jacobi.
+    """
+
+    def __init__(self, lm, shape: str, d: int):
+        self.lm, self.shape, self.d = lm, shape, d
+        self.store = self.vp = None
+
+    def update(self, store, vp: np.ndarray) -> None:
+        """Take the particles' current positions and volumes; recompute the diagonal."""
+        from dolfinx import la
+
+        from flipfem.shapes import get_shape
+
+        lm = self.lm
+        self.store, self.vp = store, np.ascontiguousarray(vp, dtype=float)
+        w = get_shape(self.shape).weights(store.xi, lm.wall_lo[store.cell],
+                                          lm.wall_hi[store.cell])
+        nb = lm.neighbours[store.cell]
+        hit = w != 0.0       # the deposit kernel's rule (also skips -1 behind walls)
+        halo = la.vector(lm.halo_map, 1)
+        halo.array[:] = np.bincount(nb[hit], weights=(self.vp[:, None] * w * w)[hit],
+                                    minlength=halo.array.size)
+        halo.scatter_reverse(la.ScatterMode.add)
+        self.diag = halo.array[: lm.num_owned].copy()
+        self.empty = self.diag == 0.0
+
+    def mult(self, mat, x, y) -> None:
+        yc = x.array_r.reshape(-1, self.d)
+        g = transfer.g2p_cell(self.lm, self.store, yc, self.shape)
+        out = transfer.p2g_cell(self.lm, self.store, self.vp[:, None] * g, self.shape)
+        out[self.empty] = yc[self.empty]
+        y.array[:] = out.ravel()
+
+    def getDiagonal(self, mat, diag) -> None:
+        diag.array[:] = np.repeat(np.where(self.empty, 1.0, self.diag), self.d)

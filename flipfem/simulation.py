@@ -104,9 +104,13 @@ class Simulation:
                         ctl.max_per_cell, self.scene.particles.cell_shape)
             controlled = {"control_created": c["created"], "control_removed": c["removed"],
                           "control_skipped": c["skipped"], "control_seconds": c["seconds"]}
+        field = {}
+        if self.transfer.magnetic and self.transfer.field_transfer == "mass_matrix":
+            field = {"field_iterations": self.transfer.field_iterations,
+                     "field_residual": self.transfer.field_residual}
         return {"dt": dt, "snes_iterations": result.snes_iterations,
                 "krylov_iterations": result.krylov_iterations, "retries": len(tries) - 1,
-                **moved, **controlled}
+                **moved, **controlled, **field}
 
     def totals(self) -> dict:
         """Particle totals, and for magnetic scenes the grid field's energy sum V |B|^2 / 2
