@@ -20,6 +20,8 @@ in the fixed mesh.
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 from dolfinx import fem
 from petsc4py import PETSc
@@ -222,6 +224,10 @@ class Transfer:
             ksp.setFromOptions()
             self._field_mat, self._field_ksp = A, ksp
             self._field_y, self._field_b = A.createVecs()
+            # a Python-context Mat left to interpreter teardown crashes PETSc's finalisation:
+            # destroy these at exit (atexit runs before it) if destroy() was not called
+            self._field_finalizer = weakref.finalize(self, _destroy_all, ksp, A,
+                                                     self._field_y, self._field_b)
         op.update(store, vp)
         self._field_mat.assemble()      # a new state: the Jacobi preconditioner is rebuilt
         b, y = self._field_b, self._field_y
@@ -285,12 +291,14 @@ class Transfer:
         if self._ksp is not None:
             self._ksp.destroy()
         if self._field_ksp is not None:
-            self._field_ksp.destroy()
-            self._field_mat.destroy()
-            self._field_y.destroy()
-            self._field_b.destroy()
+            self._field_finalizer()
         if self._mat is not None:
             self._mat.destroy()
+
+
+def _destroy_all(*objects) -> None:
+    for obj in objects:
+        obj.destroy()
 
 
 class _CellMassOperator:
