@@ -125,9 +125,11 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                hi=1.0),
         Option("field_transfer", "str", "interpolate",
                "G2P of the magnetization change dM: interpolate (mu_p += V_p sum_c W_c dM_c; "
-               "re-depositing smooths dM, a numerical diffusion ~ (kh)^2/4 of dM per step) "
+               "re-depositing smooths dM: a mode loses ~ (kh)^2/4 of its dM, a numerical "
+               "diffusion) "
                "or mass_matrix (CG on the particle-weighted cell mass matrix, so that "
-               "re-depositing gives dM exactly; ~5-40 CG iterations, each a cell G2P + P2G)",
+               "re-depositing gives dM exactly, to 1e-12; CG iterations per step: ~5 on a "
+               "particle lattice, ~70 in the MHD Kelvin-Helmholtz scene, each a cell G2P + P2G)",
                choices=("interpolate", "mass_matrix")),
         Option("projection_rtol", "float", 1e-12, "tolerance of the div-cleaning projection",
                lo=0.0, lo_open=True, hi=1.0, hi_open=True),
