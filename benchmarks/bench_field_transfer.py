@@ -9,7 +9,8 @@
     internal + magnetic from the particles (the grid step alone conserves it to ~1e-13, Joule
     heat = field energy lost).
 (b) MHD Kelvin-Helmholtz, the default scene (24 x 48 cells, 3 x 3 per cell, dt = 0.02,
-    theta = 1/2): total-energy drift (E - E0) / E0 and / W0 after ``--kh-steps`` (200) steps,
+    theta = 1/2; the mass matrix at each CG tolerance of ``--kh-rtols``): total-energy drift
+    (E - E0) / E0 and / W0 after ``--kh-steps`` (200) steps,
     whole cycle (transfers, relocation, shifting included).
 (c) Cost: median process-CPU ms per step of each run (the first step left out; on a shared
     machine the better one-core figure than wall time), and of the part spent in the field G2P
@@ -89,8 +90,10 @@ def decay(n: int, transfer: str, end: float = 1.0, dt: float = 0.01) -> dict:
     return out
 
 
-def kh(transfer: str, steps: int, cells=None) -> dict:
+def kh(transfer: str, steps: int, cells=None, rtol=None) -> dict:
     over = [f"solver.field_transfer={transfer}", "solver.theta=0.5", "time.end=1e9"]
+    if rtol is not None:
+        over.append(f"solver.field_transfer_rtol={rtol}")
     if cells:
         over.append(f"mesh.cells={cells}")
     s = scn.load("default", over)
@@ -116,6 +119,8 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--cells", default="16,32,64", help="cells per wavelength of (a)")
     p.add_argument("--kh-steps", type=int, default=200)
+    p.add_argument("--kh-rtols", default="1e-12,1e-10,1e-8",
+                   help="solver.field_transfer_rtol values of the mass-matrix runs of (b)")
     p.add_argument("--quick", action="store_true", help="tiny sizes, print only")
     a = p.parse_args(argv)
     head = header("Field transfer: interpolation against the cell mass matrix "
@@ -131,9 +136,12 @@ def main(argv=None):
                            f"{r['ms']:.1f}", f"{r['field_ms']:.2f}"])
             print(" | ".join(rows_a[-1]), flush=True)
     rows_b = []
-    for tr in TRANSFERS:
-        r = kh(tr, 3 if a.quick else a.kh_steps, "[8, 16]" if a.quick else None)
-        rows_b.append([tr, str(r["steps"]), f"{r['t']:.2f}", f"{r['drift_E']:+.3e}",
+    variants = [("interpolate", None)] + [("mass_matrix", float(x))
+                                          for x in a.kh_rtols.split(",")]
+    for tr, rtol in variants:
+        r = kh(tr, 3 if a.quick else a.kh_steps, "[8, 16]" if a.quick else None, rtol)
+        name = tr if rtol is None else f"{tr}, rtol {rtol:g}"
+        rows_b.append([name, str(r["steps"]), f"{r['t']:.2f}", f"{r['drift_E']:+.3e}",
                        f"{r['drift_W']:+.3e}", f"{r['W_ratio']:.4f}",
                        f"{r['its']:.1f} ({r['its_max']})", f"{r['ms']:.0f}",
                        f"{r['field_ms']:.1f}"])
@@ -145,9 +153,10 @@ def main(argv=None):
              "4 x n periodic cells, 2 x 2 particles per cell, dt = 0.01, t = 0..1. eta error: "
              "the fitted decay rate of W (least squares of log W over all steps, / 2 k^2) "
              "against eta. Energy drift: (E(1) - E(0)) / W0, whole cycle. div B: the largest "
-             "relative discrete divergence. CG: mass-matrix iterations per step (rtol 1e-12, "
-             "Jacobi, from y = dM). ms/step: median CPU time of the steps after the "
-             "first, whole step; field ms: the field G2P alone.", "",
+             "relative discrete divergence. CG: mass-matrix iterations per step (the default "
+             "solver.field_transfer_rtol = 1e-10, Jacobi, from y = dM). ms/step: median CPU "
+             "time of the steps after the first, whole step; field ms: the field G2P alone.",
+             "",
              *table(["n", "transfer", "eta error", "energy drift / W0", "max div B", "CG its",
                      "CPU ms/step", "field ms/step"], rows_a), "",
              f"(b) MHD Kelvin-Helmholtz, the `default` scene (24 x 48, 3 x 3 per cell, dt 0.02, "

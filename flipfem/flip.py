@@ -180,16 +180,17 @@ class Transfer:
         particles move) deposits M^n + dM, not a smoothed dM. Among all increments with that
         deposit this is the one of least sum_p |dmu_p|^2 / V_p = sum_p V_p |dB_p|^2 (dB_p =
         dmu_p / V_p): the particles' field change of least energy. For a field that varies
-        slowly on the scale of the shape, A ~ V_c and y ~ dM (the interpolation, which is the
-        first term of y = V dM + (V - A) V^{-1} dM + ...).
+        slowly on the scale of the shape, A ~ V_c and y ~ dM: with E = I - V^{-1} A,
+        y = (I - E)^{-1} dM = dM + E dM + ..., the interpolation being its first term.
 
         A is symmetric positive semidefinite and applied matrix-free, A y = P2G(V_p G2P(y)),
         each of its d components alike; it is solved by CG (PETSc KSP, options prefix
         ``flipfem_field_``, Jacobi preconditioner from diag A = sum_p V_p W_c^2), from the
-        interpolation's y = dM, to ||V dM - A y|| <= 1e-12 ||V dM|| (the unpreconditioned
-        residual, i.e. the re-deposit error). Cells that no particle reaches (diag A = 0) have
-        zero rows and columns; there y = 0 (the identity is put on their diagonal and their
-        right-hand side is zeroed): their dM is not carried, as with interpolation, which has
+        interpolation's y = dM, to ||V dM - A y|| <= rtol ||V dM|| (rtol =
+        ``solver.field_transfer_rtol``, default 1e-10; the unpreconditioned residual, i.e. the
+        re-deposit error). Cells that no particle reaches (diag A = 0) have zero rows and
+        columns; there y = 0 (the identity is put on their diagonal and their right-hand side
+        is zeroed): their dM is not carried, as with interpolation, which has
         no particle to sample it there either. If A is singular elsewhere (few particles
         around many cells), W y only depends on y's component in the range of A, so CG's
         iterate is kept after ``max_it`` (500) and the re-deposit error is recorded in
@@ -219,7 +220,8 @@ class Transfer:
             ksp.setType("cg")
             ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
             ksp.getPC().setType("jacobi")
-            ksp.setTolerances(rtol=1e-12, atol=1e-300, max_it=500)
+            ksp.setTolerances(rtol=self.scene.solver.field_transfer_rtol, atol=1e-300,
+                             max_it=500)
             ksp.setInitialGuessNonzero(True)
             ksp.setFromOptions()
             self._field_mat, self._field_ksp = A, ksp

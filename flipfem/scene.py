@@ -128,9 +128,13 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                "re-depositing smooths dM: a mode loses ~ (kh)^2/4 of its dM, a numerical "
                "diffusion) "
                "or mass_matrix (CG on the particle-weighted cell mass matrix, so that "
-               "re-depositing gives dM exactly, to 1e-12; CG iterations per step: ~5 on a "
-               "particle lattice, ~70 in the MHD Kelvin-Helmholtz scene, each a cell G2P + P2G)",
+               "re-depositing gives dM to solver.field_transfer_rtol; CG iterations per step: "
+               "~5 on a particle lattice, ~40-70 in the MHD Kelvin-Helmholtz scene, each a cell "
+               "G2P + P2G)",
                choices=("interpolate", "mass_matrix")),
+        Option("field_transfer_rtol", "float", 1e-10,
+               "mass_matrix: CG tolerance on the re-deposit error ||V dM - A y|| / ||V dM||",
+               lo=0.0, lo_open=True, hi=1.0, hi_open=True),
         Option("projection_rtol", "float", 1e-12, "tolerance of the div-cleaning projection",
                lo=0.0, lo_open=True, hi=1.0, hi_open=True),
         Option("retries", "int", 3, "times a failed step is retried with dt/2", lo=0, hi=20),

@@ -50,8 +50,9 @@ def _redeposit_error(lm, store, shape, dmu, dM, V):
 @pytest.mark.mpi
 @pytest.mark.parametrize("periodic_z", [True, False])
 def test_mass_matrix_redeposit_reproduces_dM(periodic_z):
-    """Re-depositing the mass-matrix increments gives back dM to the CG tolerance (1e-12
-    relative; 2x for the gap between CG's recursive and the true residual; measured ~1e-12),
+    """Re-depositing the mass-matrix increments gives back dM to the CG tolerance
+    (solver.field_transfer_rtol, 1e-10 by default; 2x for the gap between CG's recursive and
+    the true residual, measured below 1x),
     for jittered particles, a smooth and a random dM, with walls (the folded weights) and with
     a hole of 3 x 3 empty cells (its centre cell is reached by no particle: its dM is dropped,
     the identity holds everywhere else). Interpolation smooths dM: measured 7 % error for the
@@ -66,10 +67,11 @@ def test_mass_matrix_redeposit_reproduces_dM(periodic_z):
     smooth = np.column_stack([np.sin(2 * np.pi * z), 0.5 * np.cos(2 * np.pi * z)])
     random = rng.standard_normal((lm.num_owned, 2))
     vp = st.mass / 1.0
+    tol = 2.0 * sim.scene.solver.field_transfer_rtol
     for dM, interp_min in ((smooth, 0.05), (random, 0.5)):
         dmu = tr.field_increments(st, vp, dM)
         assert tr.field_reason > 0
-        assert _redeposit_error(lm, st, tr.shape, dmu, dM, V) <= 2e-12
+        assert _redeposit_error(lm, st, tr.shape, dmu, dM, V) <= tol
         dmu_i = vp[:, None] * transfer.g2p_cell(lm, st, dM, tr.shape)
         assert _redeposit_error(lm, st, tr.shape, dmu_i, dM, V) > interp_min
     # a hole: no particles in the cells i in 3..5, j in 6..8
@@ -80,7 +82,7 @@ def test_mass_matrix_redeposit_reproduces_dM(periodic_z):
     assert tr.field_reason > 0 and np.all(np.isfinite(dmu))
     assert np.array_equal(tr._field_operator.empty, unreached)
     kept = np.where(unreached[:, None], 0.0, smooth)
-    assert _redeposit_error(lm, st, tr.shape, dmu, kept, V) <= 2e-12
+    assert _redeposit_error(lm, st, tr.shape, dmu, kept, V) <= tol
     sim.destroy()
 
 
@@ -108,7 +110,7 @@ def test_mass_matrix_transfer_decays_at_the_grid_rate_and_conserves_energy():
     on the G2P. Interpolation hands them a smoothed dM: the field decays too slowly (measured
     eta error -5.03 %, i.e. -3.8 % from the grid's rate) and the whole-cycle total energy
     rises by 5.5e-3 W0. The mass-matrix transfer: measured -1.280 % (5e-6 from the grid's
-    rate) and a drift of 1.8e-6 W0 (the 1e-12 CG tolerance and the SNES tolerance).
+    rate) and a drift of 1.8e-6 W0 (the CG and SNES tolerances).
     (At t = 1 and 16 / 32 / 64 cells per wavelength, see benchmarks/RESULTS.md.) ~4 s."""
     kh = 2 * np.pi / 16
     grid_rate = np.sinc(kh / 2 / np.pi) ** 2 - 1.0      # np.sinc(x) = sin(pi x) / (pi x)
