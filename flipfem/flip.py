@@ -309,7 +309,9 @@ class _CellMassOperator:
 
         (A y)_c = sum_p V_p W_c(x_p) sum_c' W_c'(x_p) y_c'  (+ y_c where no particle reaches c),
 
-    i.e. P2G(V_p G2P(y)) (collective); diag A_c = sum_p V_p W_c(x_p)^2 for Jacobi.
+    i.e. P2G(V_p G2P(y)) (collective); diag A_c = sum_p V_p W_c(x_p)^2 for Jacobi (summed
+    per stencil entry: on a periodic direction of fewer than 3 cells, where two entries are
+    the same cell, it is only approximate, which affects the preconditioner, not A).
     """
 
     def __init__(self, lm, shape: str, d: int):
