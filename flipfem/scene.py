@@ -124,8 +124,17 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
         Option("flip", "float", 1.0, "FLIP/PIC blend: 1 = pure FLIP, 0 = pure PIC", lo=0.0,
                hi=1.0),
         Option("field_transfer", "str", "interpolate",
-               "G2P of the magnetization change: plain interpolation or cell mass matrix",
+               "G2P of the magnetization change dM: interpolate (mu_p += V_p sum_c W_c dM_c; "
+               "re-depositing smooths dM: a mode loses ~ (kh)^2/4 of its dM, a numerical "
+               "diffusion) "
+               "or mass_matrix (CG on the particle-weighted cell mass matrix, so that "
+               "re-depositing gives dM to solver.field_transfer_rtol; CG iterations per step: "
+               "~5 on a particle lattice, ~40-70 in the MHD Kelvin-Helmholtz scene, each a cell "
+               "G2P + P2G)",
                choices=("interpolate", "mass_matrix")),
+        Option("field_transfer_rtol", "float", 1e-10,
+               "mass_matrix: CG tolerance on the re-deposit error ||V dM - A y|| / ||V dM||",
+               lo=0.0, lo_open=True, hi=1.0, hi_open=True),
         Option("projection_rtol", "float", 1e-12, "tolerance of the div-cleaning projection",
                lo=0.0, lo_open=True, hi=1.0, hi_open=True),
         Option("retries", "int", 3, "times a failed step is retried with dt/2", lo=0, hi=20),
