@@ -189,8 +189,8 @@ class Transfer:
             A_cc' = sum_p V_p W_c(x_p) W_c'(x_p)   (the particle-weighted cell mass matrix),
 
         so that sum_p dmu_p W_c(x_p) / V_c = (A y)_c / V_c = dM_c: re-deposited (before the
-        particles move) the increments give dM itself, not a smoothed dM. Among all increments with that
-        deposit this is the one of least sum_p |dmu_p|^2 / V_p = sum_p V_p |dB_p|^2 (dB_p =
+        particles move) the increments give dM itself, not a smoothed dM. Among all
+        increments with that deposit this is the one of least sum_p |dmu_p|^2 / V_p = sum_p V_p |dB_p|^2 (dB_p =
         dmu_p / V_p): the particles' field change of least energy. For a field that varies
         slowly on the scale of the shape, A ~ V_c and y ~ dM: with E = I - V^{-1} A,
         y = (I - E)^{-1} dM = dM + E dM + ..., the interpolation being its first term.
