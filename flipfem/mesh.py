@@ -222,6 +222,15 @@ class LogicalMesh:
         """Scalar cell space (density, pressure, internal energy)."""
         return fem.FunctionSpace(self.msh, ("DG", 0))
 
+    def halo_vector(self, m: int = 1):
+        """A reusable DOLFINx vector on :attr:`halo_map` with ``m`` values per cell (one per
+        ``m``, created on first use: creating a vector costs about as much as scattering it).
+        Its contents are whatever the last user left: callers set what they read."""
+        key = ("halo_vector", m)
+        if key not in self._cache:
+            self._cache[key] = la.vector(self.halo_map, m)
+        return self._cache[key]
+
     def vector_space(self, kind: str = "Q1", components: int | None = None):
         """Vector Q1 or DG0 space with ``components`` (default d) components."""
         family = {"Q1": ("Lagrange", 1), "DG0": ("DG", 0)}[kind]
@@ -443,6 +452,14 @@ class PeriodicFold:
                                      n_owned + np.searchsorted(remote, self.masters_global))
         self.master_index = self.master_index.astype(np.int32)
         self.active = comm.allreduce(self.slaves.size, op=MPI.SUM) > 0
+        self._vectors = {}
+
+    def _vector(self, bs: int):
+        """The work vector on :attr:`fold_map` of block size ``bs`` (created once: creating
+        one costs more than the fold itself)."""
+        if bs not in self._vectors:
+            self._vectors[bs] = la.vector(self.fold_map, bs)
+        return self._vectors[bs]
 
     def fold(self, values: np.ndarray, bs: int = 1) -> None:
         """Fold owned slave sums onto masters and copy back, in place (collective).
@@ -455,10 +472,12 @@ class PeriodicFold:
         if not self.active:
             return
         v = values[: self.n_owned * bs].reshape(-1, bs)
-        w = la.vector(self.fold_map, bs)
+        w = self._vector(bs)
         wa = w.array.reshape(-1, bs)
-        wa[:] = 0.0
-        np.add.at(wa, self.master_index, v[self.slaves])
+        # wa = 0, then wa[master_index] += v[slaves] in order (= np.add.at, bit for bit)
+        vs = v[self.slaves]
+        for j in range(bs):
+            wa[:, j] = np.bincount(self.master_index, weights=vs[:, j], minlength=wa.shape[0])
         w.scatter_reverse(la.ScatterMode.add)
         v[: self.n_owned] += wa[: self.n_owned]
         wa[: self.n_owned] = v[: self.n_owned]
@@ -472,7 +491,7 @@ class PeriodicFold:
             values: owned entries (at least ``n_owned * bs``) of a Q1 array.
         """
         v = values[: self.n_owned * bs].reshape(-1, bs)
-        w = la.vector(self.fold_map, bs)
+        w = self._vector(bs)
         wa = w.array.reshape(-1, bs)
         wa[: self.n_owned] = v[: self.n_owned]
         w.scatter_forward()

@@ -118,6 +118,88 @@ def volume_gradients(xc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return vol, grad
 
 
+@njit(cache=True)
+def _step_geometry2(x0, ut, cell_dofs, dt, dx, v1, abar):
+    # bilinear quadrilateral, vertices v = a + 2 b: V = (d1 x d2) / 2 with the diagonals
+    # d1 = x3 - x0, d2 = x2 - x1, so A_3 = -A_0 = (d2_y, -d2_x) / 2, A_2 = -A_1 = (-d1_y, d1_x) / 2:
+    # linear in x, hence Abar (Simpson) = A at the midpoint x0 + dx / 2
+    n = x0.shape[0]
+    xh = np.empty((4, 2))
+    x1 = np.empty((4, 2))
+    for c in range(n):
+        for v in range(4):
+            dof = cell_dofs[c, v]
+            for i in range(2):
+                dxi = dt * ut[dof, i]
+                dx[c, v, i] = dxi
+                xh[v, i] = x0[c, v, i] + 0.5 * dxi
+                x1[v, i] = x0[c, v, i] + dxi
+        v1[c] = 0.5 * ((x1[3, 0] - x1[0, 0]) * (x1[2, 1] - x1[1, 1])
+                       - (x1[3, 1] - x1[0, 1]) * (x1[2, 0] - x1[1, 0]))
+        d1x, d1y = xh[3, 0] - xh[0, 0], xh[3, 1] - xh[0, 1]
+        d2x, d2y = xh[2, 0] - xh[1, 0], xh[2, 1] - xh[1, 1]
+        abar[c, 3, 0] = 0.5 * d2y
+        abar[c, 3, 1] = -0.5 * d2x
+        abar[c, 0, 0] = -0.5 * d2y
+        abar[c, 0, 1] = 0.5 * d2x
+        abar[c, 2, 0] = -0.5 * d1y
+        abar[c, 2, 1] = 0.5 * d1x
+        abar[c, 1, 0] = 0.5 * d1y
+        abar[c, 1, 1] = -0.5 * d1x
+
+
+@njit(cache=True)
+def _step_geometry3(x0, a0, ut, cell_dofs, dt, dx, v1, abar):
+    n, nv, d = x0.shape
+    xh = np.empty_like(x0)
+    x1 = np.empty_like(x0)
+    for c in range(n):
+        for v in range(nv):
+            dof = cell_dofs[c, v]
+            for i in range(d):
+                dxi = dt * ut[dof, i]
+                dx[c, v, i] = dxi
+                xh[c, v, i] = x0[c, v, i] + 0.5 * dxi
+                x1[c, v, i] = x0[c, v, i] + dxi
+    vh = np.empty(n)
+    ah = np.empty_like(x0)
+    a1 = np.empty_like(x0)
+    _volume_gradients3(xh, vh, ah)
+    _volume_gradients3(x1, v1, a1)
+    for c in range(n):
+        for v in range(nv):
+            for i in range(d):
+                abar[c, v, i] = (a0[c, v, i] + 4.0 * ah[c, v, i] + a1[c, v, i]) / 6.0
+
+
+def step_geometry(x0: np.ndarray, a0: np.ndarray, ut: np.ndarray, cell_dofs: np.ndarray,
+                  dt: float):
+    """The moved mesh of a step with vertex velocity ``ut`` (local array (n_dofs, d)):
+    dx_cv = dt u_v over the vertices v of each cell, V_c^{n+1} = V_c(x0 + dx) and the
+    Simpson-averaged Abar = (A(x0) + 4 A(x0 + dx / 2) + A(x0 + dx)) / 6 (``a0`` = A(x0)),
+    in one pass: the same quantities as :func:`step_averaged`, equal to round-off.
+
+    In 2D V_c is quadratic in the vertex positions, V = (d1 x d2) / 2 with the cell's
+    diagonals d1 = x_3 - x_0, d2 = x_2 - x_1 (vertex order a + 2 b), so A_cv is linear in
+    them and Abar = A(x0 + dx / 2) exactly: both come in closed form. In 3D the Gauss-rule
+    kernels of :func:`volume_gradients` run on x0 + dx / 2 and x0 + dx.
+
+    Returns:
+        dx (n_cells, 2^d, d), V1 (n_cells,), Abar (n_cells, 2^d, d).
+    """
+    x0 = np.ascontiguousarray(x0, dtype=np.float64)
+    ut = np.ascontiguousarray(ut, dtype=np.float64)
+    dx = np.empty_like(x0)
+    v1 = np.empty(x0.shape[0])
+    abar = np.empty_like(x0)
+    if x0.shape[2] == 2:
+        _step_geometry2(x0, ut, cell_dofs, float(dt), dx, v1, abar)
+    else:
+        _step_geometry3(x0, np.ascontiguousarray(a0, dtype=np.float64), ut, cell_dofs,
+                        float(dt), dx, v1, abar)
+    return dx, v1, abar
+
+
 def step_averaged(x0: np.ndarray, dx: np.ndarray):
     """Volumes at both ends of a move x0 -> x0 + dx and the Simpson-averaged A over it.
 
@@ -140,11 +222,23 @@ def cell_to_vertex(A: np.ndarray, p: np.ndarray, cell_dofs: np.ndarray, out: np.
     """Accumulate sum_c p_c A_cv into the local vertex array ``out`` (n_dofs, d): the force of
     cell pressures p (minus the discrete pressure gradient). Ghost entries then need a reverse
     scatter."""
-    d = A.shape[2]
-    contrib = A * p[:, None, None]
-    for i in range(d):
-        out[:, i] += np.bincount(cell_dofs.ravel(), weights=contrib[:, :, i].ravel(),
-                                 minlength=out.shape[0])
+    _cell_to_vertex(np.ascontiguousarray(A, dtype=np.float64),
+                    np.ascontiguousarray(p, dtype=np.float64), cell_dofs, out)
+
+
+@njit(cache=True)
+def _cell_to_vertex(A, p, cell_dofs, out):
+    # the sums of np.bincount per component (from zero, in cell-vertex order), then added
+    n, nv, d = A.shape
+    acc = np.zeros((out.shape[0], d))
+    for c in range(n):
+        for v in range(nv):
+            dof = cell_dofs[c, v]
+            for i in range(d):
+                acc[dof, i] += A[c, v, i] * p[c]
+    for k in range(out.shape[0]):
+        for i in range(d):
+            out[k, i] += acc[k, i]
 
 
 def vertex_divergence(A: np.ndarray, b: np.ndarray, cell_dofs: np.ndarray,

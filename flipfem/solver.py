@@ -82,6 +82,7 @@ class Geometry:
     v1: np.ndarray     # cell volumes at x^{n+1}
     abar: np.ndarray   # step-averaged A_cv
     dt: float = 0.0    # the step (u^theta = dx / dt)
+    utheta: np.ndarray | None = None  # u^theta, local vertex array (n_local_dofs, d)
 
 
 @dataclass
@@ -172,11 +173,10 @@ class LagrangianStep:
         return ua
 
     def geometry(self, utheta_local: np.ndarray, dt: float) -> Geometry:
-        dx = dt * utheta_local[self.lm.cell_dofs]
-        _, ah = operators.volume_gradients(self.grid.x0 + 0.5 * dx)
-        v1, a1 = operators.volume_gradients(self.grid.x0 + dx)
-        abar = (self.grid.a0 + 4.0 * ah + a1) / 6.0
-        return Geometry(dx=dx, v1=v1, abar=abar, dt=dt)
+        """x^{n+1} = x^n + dt u^theta: dx, V^{n+1} and the step-averaged A (Simpson)."""
+        dx, v1, abar = operators.step_geometry(self.grid.x0, self.grid.a0, utheta_local,
+                                               self.lm.cell_dofs, dt)
+        return Geometry(dx=dx, v1=v1, abar=abar, dt=dt, utheta=utheta_local)
 
     def residual(self, u_owned: np.ndarray) -> np.ndarray:
         """R(u) on the owned dofs, shape (n_owned, d); NaN where the mesh would tangle."""

@@ -281,7 +281,7 @@ def p2g_cell(lm, store, values: np.ndarray, shape: str = "quadratic_bspline") ->
     """
     q = _as2d(values)
     m = q.shape[1]
-    halo = la.vector(lm.halo_map, m)
+    halo = lm.halo_vector(m)
     acc = halo.array.reshape(-1, m)
     acc[:] = 0.0
     _p2g_cell(_kind(shape), store.cell, store.xi, q, lm.neighbours, lm.wall_lo, lm.wall_hi, acc)
@@ -312,7 +312,7 @@ def g2p_cell(lm, store, cell_values: np.ndarray, shape: str = "quadratic_bspline
     """
     g = _as2d(cell_values)
     m = g.shape[1]
-    halo = la.vector(lm.halo_map, m)
+    halo = lm.halo_vector(m)
     arr = halo.array.reshape(-1, m)
     arr[: lm.num_owned] = g
     halo.scatter_forward()

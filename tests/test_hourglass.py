@@ -1,5 +1,7 @@
 """Hourglass viscosity: the grid-scale filter and the force on the hourglass patterns."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 from mpi4py import MPI
@@ -52,3 +54,99 @@ def test_orthogonal_bases_annihilate_linear_fields_on_distorted_cells(d):
     u = a + x0 @ B.T
     assert np.abs(np.einsum("ckv,cvi->cki", g, u)).max() < 1e-13
     assert np.abs(g).max() > 0.5
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("cells, periodic",
+                         [((6, 5), (True, False)), ((3, 4, 3), (False, True, True))])
+def test_force_and_heat_match_the_cellwise_formula(cells, periodic):
+    """The sparse-operator force of :class:`Hourglass` (G, the filter matrix, halo scatters)
+    equals F_v = -sum_c gamma_kv (L^T C L q)_ck, q_ck = sum_v gamma_kv u_v, evaluated cell by
+    cell on the whole logical mesh (the neighbours from the cells' logical indices), after the
+    solver's reverse scatter and periodic fold; its heat is dt C |L q|^2 / m. Distorted cells,
+    walls and periodic wraps, serial and across ranks (about 0.3 s)."""
+    from dolfinx import fem, la
+
+    from flipfem.physics.hourglass import Hourglass
+
+    comm = MPI.COMM_WORLD
+    d = len(cells)
+    rng = np.random.default_rng(2)
+    X = mesh.box_vertices(cells, (1.0,) * d)
+    inner = tuple(slice(1, -1) for _ in range(d))
+    X[inner] += 0.05 * rng.uniform(-1, 1, X[inner].shape) / max(cells)
+    lm = mesh.build(X, periodic=periodic, comm=comm)
+
+    # reference on the whole mesh, logical numbering
+    vdims = tuple(n + 1 for n in cells)
+    U = rng.standard_normal((*vdims, d))
+    for a in range(d):  # periodic: the max face is the min face
+        if periodic[a]:
+            idx = [slice(None)] * d
+            idx[a] = -1
+            src = [slice(None)] * d
+            src[a] = 0
+            U[tuple(idx)] = U[tuple(src)]
+    U = U.reshape(-1, d)
+    gcv = lm.global_cell_vertices
+    xg = lm.vertex_coords[gcv]
+    Vg, Ag = operators.volume_gradients(xg)
+    gg = orthogonal_bases(xg, Vg, Ag)
+    N = len(gcv)
+    q = np.einsum("ckv,cvi->cki", gg, U[gcv])
+    ijk = lm.global_cell_ijk
+    nbrs = [[] for _ in range(N)]
+    for c in range(N):
+        for a in range(d):
+            for s in (-1, 1):
+                j = ijk[c].copy()
+                j[a] += s
+                if periodic[a]:
+                    j[a] %= cells[a]
+                elif not 0 <= j[a] < cells[a]:
+                    continue
+                nbrs[c].append(int(np.ravel_multi_index(tuple(j), cells)))
+    Lq = np.stack([0.5 * (q[c] - np.mean(q[nbrs[c]], axis=0)) for c in range(N)])
+    C = 1.0 + 0.5 * np.sin(3.0 * np.arange(N))
+    mass = 1.0 + 0.1 * np.arange(N)
+    w = C[:, None, None] * Lq
+    r = 0.5 * w
+    for c in range(N):
+        for nb in nbrs[c]:
+            r[nb] -= 0.5 * w[c] / len(nbrs[c])
+    contrib = -np.einsum("ckv,cki->cvi", gg, r)
+    F = np.stack([np.bincount(gcv.ravel(), weights=contrib[:, :, i].ravel(), minlength=len(U))
+                  for i in range(d)], axis=1)
+    Fw = F.reshape((*vdims, d))
+    for a in range(d):  # fold: slave sums onto masters, masters back to the slaves
+        if periodic[a]:
+            idx = [slice(None)] * d
+            idx[a] = -1
+            src = [slice(None)] * d
+            src[a] = 0
+            Fw[tuple(src)] += Fw[tuple(idx)]
+            Fw[tuple(idx)] = Fw[tuple(src)]
+    dt = 0.01
+    heat = dt * C * np.sum(Lq**2, axis=(1, 2)) / mass
+
+    # the term, on this rank's cells
+    scene = SimpleNamespace(physics=SimpleNamespace(gamma=5.0 / 3.0))
+    hg = Hourglass(scene, lm, 3.0)
+    x0 = lm.vertex_coords[lm.cell_vertices]
+    V0, A0 = operators.volume_gradients(x0)
+    own = lm.cell_logical
+    grid = SimpleNamespace(x0=x0, volume0=V0, a0=A0, cell_mass=mass[own],
+                           cell_energy=np.ones(len(own)), magnetic_field=None)
+    hg.begin(grid)
+    hg.C = C[own]
+    f = fem.Function(lm.vector_space("Q1"))
+    fa = f.x.array.reshape(-1, d)
+    fa[:] = 0.0
+    hg.cell_force(SimpleNamespace(utheta=U[lm.dof_logical], dt=dt), 0.5, fa)
+    f.x.scatter_reverse(la.ScatterMode.add)
+    lm.periodic_fold.fold(f.x.array, d)
+    n_owned = lm.Q1.dofmap.index_map.size_local
+    ref = F[lm.dof_logical[:n_owned]]
+    assert np.abs(F).max() > 0.1
+    assert np.abs(fa[:n_owned] - ref).max() < 1e-13 * np.abs(F).max()
+    assert np.abs(hg.heat - heat[own]).max() < 1e-13 * heat.max()

@@ -14,11 +14,19 @@ f: :meth:`adjoint` applies L^T.
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
 from dolfinx import la
 
 
 class GridScaleFilter:
-    """The filter L and its adjoint on the owned cells of a logical mesh."""
+    """The filter L and its adjoint on the owned cells of a logical mesh.
+
+    L is held as a sparse matrix from the halo-space cells (owned, then halo) to the owned
+    cells, :attr:`matrix` (n_owned x n_halo_space; 1/2 on the diagonal, -1 / (2 n_c) at the
+    n_c face neighbours), and its transpose :attr:`matrix_t`: :meth:`apply` is a forward halo
+    scatter and one sparse product, :meth:`adjoint` one sparse product and a reverse (add)
+    scatter.
+    """
 
     def __init__(self, lm):
         self.lm = lm
@@ -27,38 +35,39 @@ class GridScaleFilter:
         faces = [centre + s * 3**a for a in range(d) for s in (-1, 1)]
         self.faces = lm.neighbours[:, faces]                       # (n, 2d), -1 at walls
         self.valid = self.faces >= 0
-        self.safe = np.where(self.valid, self.faces, 0)
         self.count = np.maximum(self.valid.sum(axis=1), 1).astype(np.float64)
-        # scatter pattern of the adjoint: owned cell c sends to its face neighbours
-        self._src = np.nonzero(self.valid)[0]
-        self._dst = self.faces[self.valid]
-        self._vectors = {}
+        n = lm.num_owned
+        n_halo = lm.halo_map.size_local + lm.halo_map.num_ghosts
+        src, slot = np.nonzero(self.valid)
+        rows = np.concatenate([np.arange(n), src])
+        cols = np.concatenate([np.arange(n), self.faces[src, slot]])
+        vals = np.concatenate([np.full(n, 0.5), -0.5 / self.count[src]])
+        # duplicate entries (a neighbour met twice, e.g. 2 cells across a period) add up
+        self.matrix = sp.csr_matrix((vals, (rows, cols)), shape=(n, n_halo))
+        self.matrix_t = self.matrix.T.tocsr()
 
     def _vector(self, f: np.ndarray):
         m = int(np.prod(f.shape[1:])) if f.ndim > 1 else 1
-        if m not in self._vectors:
-            self._vectors[m] = la.vector(self.lm.halo_map, m)
-        vec = self._vectors[m]
-        return vec, vec.array.reshape((-1, *f.shape[1:]))
+        vec = self.lm.halo_vector(m)
+        return vec, vec.array.reshape(-1, m)
+
+    def apply_halo(self, f_halo: np.ndarray) -> np.ndarray:
+        """L f from halo-space values ``f_halo`` (n_halo_space, m), already scattered forward:
+        shape (n_owned, m) (local)."""
+        return self.matrix @ f_halo
 
     def apply(self, f: np.ndarray) -> np.ndarray:
         """L f for owned-cell values ``f`` of shape (n, ...) (collective)."""
         vec, arr = self._vector(f)
         n = f.shape[0]
-        arr[:n] = f
+        arr[:n] = f.reshape(n, -1)
         vec.scatter_forward()
-        mask = self.valid.reshape(self.valid.shape + (1,) * (f.ndim - 1))
-        s = np.where(mask, arr[self.safe], 0.0).sum(axis=1)
-        return 0.5 * (f - s / self.count.reshape((-1,) + (1,) * (f.ndim - 1)))
+        return self.apply_halo(arr).reshape(f.shape)
 
     def adjoint(self, r: np.ndarray) -> np.ndarray:
         """L^T r for owned-cell values ``r`` of shape (n, ...) (collective)."""
         vec, arr = self._vector(r)
         n = r.shape[0]
-        w = (-0.5 * r / self.count.reshape((-1,) + (1,) * (r.ndim - 1))).reshape(n, -1)
-        flat = arr.reshape(arr.shape[0], -1)
-        for j in range(flat.shape[1]):
-            flat[:, j] = np.bincount(self._dst, weights=w[self._src, j], minlength=flat.shape[0])
-        arr[:n] += 0.5 * r
+        arr[:] = self.matrix_t @ r.reshape(n, -1)
         vec.scatter_reverse(la.ScatterMode.add)
-        return arr[:n].copy()
+        return arr[:n].reshape(r.shape).copy()

@@ -43,6 +43,8 @@ damps the resolved shear: Kelvin-Helmholtz -9.1 % at kappa = 1.
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
+from dolfinx import la
 
 from flipfem.physics.gridscale import GridScaleFilter
 
@@ -67,20 +69,44 @@ def orthogonal_bases(x0: np.ndarray, volume: np.ndarray, a0: np.ndarray) -> np.n
 
 
 class Hourglass:
-    """Grid-scale hourglass viscosity (``solver.hourglass`` = kappa > 0 turns it on)."""
+    """Grid-scale hourglass viscosity (``solver.hourglass`` = kappa > 0 turns it on).
+
+    The force is linear in u^theta, F = -G^T L^T C L G u^theta, and evaluated in every
+    residual (every Krylov iteration), so it is applied as sparse products: G (the gamma_ckv of
+    the owned cells, from the local vertex dofs to the (cell, k) rows; built once per mesh
+    geometry x^n, which is fixed) and the filter matrix L of
+    :class:`~flipfem.physics.gridscale.GridScaleFilter`, with one forward halo scatter (q to the
+    halo cells) and one reverse (L^T's contributions to them) per evaluation.
+    """
 
     name = "hourglass"
 
     def __init__(self, scene, lm, kappa: float):
         self.kappa = float(kappa)
         self.gamma_gas = scene.physics.gamma
+        self.lm = lm
         self.cell_dofs = lm.cell_dofs
         self.d = lm.dim
+        imap = lm.Q1.dofmap.index_map
+        self.n_dofs = imap.size_local + imap.num_ghosts
         self.filter = GridScaleFilter(lm)
+        self._x0 = None
+        self._lq = None
+
+    def _operator(self, grid) -> None:
+        """gamma_ckv at x^n and the sparse G: (G u)_(c k) = sum_v gamma_ckv u_v."""
+        self.g = orthogonal_bases(grid.x0, grid.volume0, grid.a0)
+        n, nk, nv = self.g.shape
+        rows = np.repeat(np.arange(n * nk), nv)
+        cols = np.repeat(self.cell_dofs[:, None, :], nk, axis=1).ravel()
+        self.G = sp.csr_matrix((self.g.ravel(), (rows, cols)), shape=(n * nk, self.n_dofs))
+        self.G_t = self.G.T.tocsr()
+        self._x0 = grid.x0
 
     def begin(self, grid) -> None:
         d = self.d
-        self.g = orthogonal_bases(grid.x0, grid.volume0, grid.a0)
+        if grid.x0 is not self._x0:
+            self._operator(grid)
         m = grid.cell_mass
         c2 = self.gamma_gas * (self.gamma_gas - 1.0) * np.maximum(grid.cell_energy, 0.0)
         if grid.magnetic_field is not None:
@@ -89,21 +115,33 @@ class Hourglass:
         h = grid.volume0 ** (1.0 / d)
         self.C = self.kappa * m * np.sqrt(c2) / (4.0**d * h)
         self.m = m
-        self.heat = np.zeros_like(m)
+        self._m_safe = np.where(m > 0, m, 1.0)
+        self._lq = None
 
     def cell_force(self, geo, theta: float, out: np.ndarray) -> None:
-        """Add F_v = -sum_c gamma_kv (L^T C L q)_ck (q from u^theta = dx / dt) to ``out``; the
-        work of the step goes to ``heat`` (specific energy per cell)."""
-        q = np.einsum("ckv,cvi->cki", self.g, geo.dx) / geo.dt
-        lq = self.filter.apply(q)
-        r = self.filter.adjoint(self.C[:, None, None] * lq)
-        force = -np.einsum("ckv,cki->cvi", self.g, r)
-        flat = self.cell_dofs.ravel()
-        for i in range(self.d):
-            out[:, i] += np.bincount(flat, weights=force[:, :, i].ravel(),
-                                     minlength=out.shape[0])
-        m = np.where(self.m > 0, self.m, 1.0)
-        self.heat = np.where(self.m > 0, geo.dt * self.C * np.sum(lq * lq, axis=(1, 2)) / m, 0.0)
+        """Add F_v = -sum_c gamma_kv (L^T C L q)_ck (q = G u^theta) to ``out`` (collective);
+        the work of the step goes to :attr:`heat`."""
+        n, nk, d = self.g.shape[0], self.g.shape[1], self.d
+        m = nk * d
+        vec = self.lm.halo_vector(m)
+        arr = vec.array.reshape(-1, m)
+        # q_(c k), i = sum_v gamma_ckv u^theta_vi, stored (n, nk d) = (n, nk, d)
+        arr[:n] = (self.G @ geo.utheta).reshape(n, m)
+        vec.scatter_forward()
+        lq = self.filter.apply_halo(arr)                          # (L q)_c, (n, nk d)
+        arr[:] = self.filter.matrix_t @ (self.C[:, None] * lq)    # L^T C L q, halo cells too
+        vec.scatter_reverse(la.ScatterMode.add)
+        out -= self.G_t @ arr[:n].reshape(n * nk, d)
+        self._lq, self._dt = lq, geo.dt
+
+    @property
+    def heat(self) -> np.ndarray:
+        """dt C_c |(L q)_c|^2 / m_c of the last :meth:`cell_force` (0 where m_c = 0)."""
+        if self._lq is None:
+            return np.zeros_like(self.m)
+        lq = self._lq
+        return np.where(self.m > 0, self._dt * self.C * np.sum(lq * lq, axis=1) / self._m_safe,
+                        0.0)
 
     def pc_blocks(self, a0, dt, theta, out) -> None:
         """theta dt C_c sum_k gamma_kv^2 / 4 (the diagonal of L^T L is about 1/4) on the
