@@ -350,10 +350,11 @@ def mass_matrix(lm, store, bs: int = 1, mat: PETSc.Mat | None = None) -> PETSc.M
         mat.setValuesRCV(gdofs.astype(PETSc.IntType), gdofs.astype(PETSc.IntType),
                          ae.reshape(-1, nv * nv), addv=PETSc.InsertMode.ADD_VALUES)
     else:
-        rows = (gdofs[:, :, None] * bs + np.arange(bs)[None, None]).reshape(-1, nv * bs)
-        blk = np.einsum("cvw,ij->cviwj", ae, np.eye(bs)).reshape(-1, (nv * bs) ** 2)
-        rows = rows.astype(PETSc.IntType)
-        mat.setValuesRCV(rows, rows, blk, addv=PETSc.InsertMode.ADD_VALUES)
+        # M_vw I: the same element matrix for each component, no zero cross-component entries
+        vals = ae.reshape(-1, nv * nv)
+        for i in range(bs):
+            rows = (gdofs * bs + i).astype(PETSc.IntType)
+            mat.setValuesRCV(rows, rows, vals, addv=PETSc.InsertMode.ADD_VALUES)
     slaves = _slave_global(lm)
     if bs > 1:
         slaves = (slaves[:, None] * bs + np.arange(bs)[None]).ravel()
