@@ -68,13 +68,14 @@ class Transfer:
         else:
             u = self._u0.x.array.reshape(-1, d)
             u[:] = self._mom.x.array.reshape(-1, d) / np.where(mv > 0, mv, 1.0)[:, None]
-        q = transfer.p2g_cell(lm, store, np.column_stack([store.mass, store.mass * store.energy]),
-                              self.shape)
+        # one deposit for m_p, m_p e_p (and V_p): the kernel sums each column on its own
+        cols = [store.mass, store.mass * store.energy]
+        if "volume" in store.extra:
+            cols.append(store.extra["volume"])
+        q = transfer.p2g_cell(lm, store, np.column_stack(cols), self.shape)
         m_c = q[:, 0]
         e_c = np.where(m_c > 0, q[:, 1] / np.where(m_c > 0, m_c, 1.0), 0.0)
-        vstar = None
-        if "volume" in store.extra:
-            vstar = transfer.p2g_cell(lm, store, store.extra["volume"], self.shape)[:, 0]
+        vstar = q[:, 2].copy() if "volume" in store.extra else None
         B = gphi = None
         if self.magnetic:
             B, gphi = self.magnetic_field(store)
@@ -129,17 +130,25 @@ class Transfer:
             store.velocity = a * (store.velocity + du) + (1.0 - a) * unew
         else:
             store.velocity += du
+        # one gather for all the cell fields (each column is interpolated on its own)
+        cols = {}
         if result.cell_energy is not None:
-            de = transfer.g2p_cell(lm, store, result.cell_energy - grid.cell_energy, self.shape)
+            cols["de"] = result.cell_energy - grid.cell_energy
             if a < 1.0:
-                enew = transfer.g2p_cell(lm, store, result.cell_energy, self.shape)
-                store.energy = a * (store.energy + de[:, 0]) + (1.0 - a) * enew[:, 0]
-            else:
-                store.energy += de[:, 0]
+                cols["enew"] = result.cell_energy
         if "volume" in store.extra:
             # V_p follows its cells' compression: V_p *= sum_c W_c V_c^{n+1} / V_c^n
-            ratio = transfer.g2p_cell(lm, store, result.volume1 / grid.volume0 - 1.0, self.shape)
-            store.extra["volume"] *= 1.0 + ratio[:, 0]
+            cols["ratio"] = result.volume1 / grid.volume0 - 1.0
+        if cols:
+            g = transfer.g2p_cell(lm, store, np.column_stack(list(cols.values())), self.shape)
+            at = {k: g[:, j] for j, k in enumerate(cols)}
+        if result.cell_energy is not None:
+            if a < 1.0:
+                store.energy = a * (store.energy + at["de"]) + (1.0 - a) * at["enew"]
+            else:
+                store.energy += at["de"]
+        if "volume" in store.extra:
+            store.extra["volume"] *= 1.0 + at["ratio"]
         if result.magnetic_field is not None:
             self._moments_to_particles(store, grid, result)
 

@@ -14,47 +14,75 @@ f: :meth:`adjoint` applies L^T.
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as sp
 from dolfinx import la
+from numba import njit
+
+
+@njit(cache=True)
+def _apply(fh, faces, count, out):
+    """out_c = (f_c - sum_{valid faces} f_nb / count_c) / 2 for the owned cells, f from the
+    halo-space array ``fh`` (n_halo_space, m)."""
+    n, nf = faces.shape
+    m = fh.shape[1]
+    for c in range(n):
+        for j in range(m):
+            s = 0.0
+            for a in range(nf):
+                nb = faces[c, a]
+                if nb >= 0:
+                    s += fh[nb, j]
+            out[c, j] = 0.5 * (fh[c, j] - s / count[c])
+
+
+@njit(cache=True)
+def _adjoint(r, faces, count, out):
+    """out = L^T r on the halo-space cells (owned entries and the contributions to halo
+    cells, before the reverse scatter); ``out`` (n_halo_space, m) is overwritten."""
+    n, nf = faces.shape
+    m = r.shape[1]
+    out[:, :] = 0.0
+    for c in range(n):
+        for j in range(m):
+            w = -0.5 * r[c, j] / count[c]
+            for a in range(nf):
+                nb = faces[c, a]
+                if nb >= 0:
+                    out[nb, j] += w
+    for c in range(n):
+        for j in range(m):
+            out[c, j] += 0.5 * r[c, j]
 
 
 class GridScaleFilter:
-    """The filter L and its adjoint on the owned cells of a logical mesh.
-
-    L is held as a sparse matrix from the halo-space cells (owned, then halo) to the owned
-    cells, :attr:`matrix` (n_owned x n_halo_space; 1/2 on the diagonal, -1 / (2 n_c) at the
-    n_c face neighbours), and its transpose :attr:`matrix_t`: :meth:`apply` is a forward halo
-    scatter and one sparse product, :meth:`adjoint` one sparse product and a reverse (add)
-    scatter.
-    """
+    """The filter L and its adjoint on the owned cells of a logical mesh (numba kernels over
+    the face neighbours; one halo scatter each)."""
 
     def __init__(self, lm):
         self.lm = lm
         d = lm.dim
         centre = (3**d - 1) // 2
         faces = [centre + s * 3**a for a in range(d) for s in (-1, 1)]
-        self.faces = lm.neighbours[:, faces]                       # (n, 2d), -1 at walls
+        self.faces = np.ascontiguousarray(lm.neighbours[:, faces])   # (n, 2d), -1 at walls
         self.valid = self.faces >= 0
         self.count = np.maximum(self.valid.sum(axis=1), 1).astype(np.float64)
-        n = lm.num_owned
-        n_halo = lm.halo_map.size_local + lm.halo_map.num_ghosts
-        src, slot = np.nonzero(self.valid)
-        rows = np.concatenate([np.arange(n), src])
-        cols = np.concatenate([np.arange(n), self.faces[src, slot]])
-        vals = np.concatenate([np.full(n, 0.5), -0.5 / self.count[src]])
-        # duplicate entries (a neighbour met twice, e.g. 2 cells across a period) add up
-        self.matrix = sp.csr_matrix((vals, (rows, cols)), shape=(n, n_halo))
-        self.matrix_t = self.matrix.T.tocsr()
 
     def _vector(self, f: np.ndarray):
         m = int(np.prod(f.shape[1:])) if f.ndim > 1 else 1
         vec = self.lm.halo_vector(m)
         return vec, vec.array.reshape(-1, m)
 
-    def apply_halo(self, f_halo: np.ndarray) -> np.ndarray:
+    def apply_halo(self, f_halo: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """L f from halo-space values ``f_halo`` (n_halo_space, m), already scattered forward:
         shape (n_owned, m) (local)."""
-        return self.matrix @ f_halo
+        if out is None:
+            out = np.empty((self.faces.shape[0], f_halo.shape[1]))
+        _apply(f_halo, self.faces, self.count, out)
+        return out
+
+    def adjoint_halo(self, r: np.ndarray, out_halo: np.ndarray) -> None:
+        """L^T r for owned-cell values ``r`` (n_owned, m) into the halo-space array
+        ``out_halo`` (overwritten), to be finished by a reverse (add) scatter (local)."""
+        _adjoint(np.ascontiguousarray(r, dtype=np.float64), self.faces, self.count, out_halo)
 
     def apply(self, f: np.ndarray) -> np.ndarray:
         """L f for owned-cell values ``f`` of shape (n, ...) (collective)."""
@@ -68,6 +96,6 @@ class GridScaleFilter:
         """L^T r for owned-cell values ``r`` of shape (n, ...) (collective)."""
         vec, arr = self._vector(r)
         n = r.shape[0]
-        arr[:] = self.matrix_t @ r.reshape(n, -1)
+        self.adjoint_halo(r.reshape(n, -1), arr)
         vec.scatter_reverse(la.ScatterMode.add)
         return arr[:n].reshape(r.shape).copy()

@@ -43,8 +43,8 @@ damps the resolved shear: Kelvin-Helmholtz -9.1 % at kappa = 1.
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as sp
 from dolfinx import la
+from numba import njit
 
 from flipfem.physics.gridscale import GridScaleFilter
 
@@ -68,15 +68,43 @@ def orthogonal_bases(x0: np.ndarray, volume: np.ndarray, a0: np.ndarray) -> np.n
     return G[None] - np.einsum("cki,cvi->ckv", gx, a0) / volume[:, None, None]
 
 
+@njit(cache=True)
+def _content(g, cell_dofs, u, q):
+    """q[c, k d + i] = sum_v g[c, k, v] u[dof(c, v), i] for the owned cells."""
+    n, nk, nv = g.shape
+    d = u.shape[1]
+    for c in range(n):
+        for k in range(nk):
+            for i in range(d):
+                s = 0.0
+                for v in range(nv):
+                    s += g[c, k, v] * u[cell_dofs[c, v], i]
+                q[c, k * d + i] = s
+
+
+@njit(cache=True)
+def _force(g, cell_dofs, r, out):
+    """out[dof(c, v), i] -= sum_k g[c, k, v] r[c, k d + i]: F = -G^T r on the local dofs."""
+    n, nk, nv = g.shape
+    d = out.shape[1]
+    for c in range(n):
+        for v in range(nv):
+            dof = cell_dofs[c, v]
+            for i in range(d):
+                s = 0.0
+                for k in range(nk):
+                    s += g[c, k, v] * r[c, k * d + i]
+                out[dof, i] -= s
+
+
 class Hourglass:
     """Grid-scale hourglass viscosity (``solver.hourglass`` = kappa > 0 turns it on).
 
     The force is linear in u^theta, F = -G^T L^T C L G u^theta, and evaluated in every
-    residual (every Krylov iteration), so it is applied as sparse products: G (the gamma_ckv of
-    the owned cells, from the local vertex dofs to the (cell, k) rows; built once per mesh
-    geometry x^n, which is fixed) and the filter matrix L of
-    :class:`~flipfem.physics.gridscale.GridScaleFilter`, with one forward halo scatter (q to the
-    halo cells) and one reverse (L^T's contributions to them) per evaluation.
+    residual (every Krylov iteration): numba kernels apply G (the gamma_ckv of the owned cells,
+    computed once per mesh geometry x^n, which is fixed), the filter L and L^T
+    (:class:`~flipfem.physics.gridscale.GridScaleFilter`) and G^T, with one forward halo
+    scatter (q to the halo cells) and one reverse (L^T's contributions to them).
     """
 
     name = "hourglass"
@@ -87,26 +115,15 @@ class Hourglass:
         self.lm = lm
         self.cell_dofs = lm.cell_dofs
         self.d = lm.dim
-        imap = lm.Q1.dofmap.index_map
-        self.n_dofs = imap.size_local + imap.num_ghosts
         self.filter = GridScaleFilter(lm)
         self._x0 = None
         self._lq = None
 
-    def _operator(self, grid) -> None:
-        """gamma_ckv at x^n and the sparse G: (G u)_(c k) = sum_v gamma_ckv u_v."""
-        self.g = orthogonal_bases(grid.x0, grid.volume0, grid.a0)
-        n, nk, nv = self.g.shape
-        rows = np.repeat(np.arange(n * nk), nv)
-        cols = np.repeat(self.cell_dofs[:, None, :], nk, axis=1).ravel()
-        self.G = sp.csr_matrix((self.g.ravel(), (rows, cols)), shape=(n * nk, self.n_dofs))
-        self.G_t = self.G.T.tocsr()
-        self._x0 = grid.x0
-
     def begin(self, grid) -> None:
         d = self.d
-        if grid.x0 is not self._x0:
-            self._operator(grid)
+        if grid.x0 is not self._x0:  # gamma_ckv at x^n (the fixed mesh: computed once)
+            self.g = np.ascontiguousarray(orthogonal_bases(grid.x0, grid.volume0, grid.a0))
+            self._x0 = grid.x0
         m = grid.cell_mass
         c2 = self.gamma_gas * (self.gamma_gas - 1.0) * np.maximum(grid.cell_energy, 0.0)
         if grid.magnetic_field is not None:
@@ -121,17 +138,15 @@ class Hourglass:
     def cell_force(self, geo, theta: float, out: np.ndarray) -> None:
         """Add F_v = -sum_c gamma_kv (L^T C L q)_ck (q = G u^theta) to ``out`` (collective);
         the work of the step goes to :attr:`heat`."""
-        n, nk, d = self.g.shape[0], self.g.shape[1], self.d
-        m = nk * d
-        vec = self.lm.halo_vector(m)
-        arr = vec.array.reshape(-1, m)
-        # q_(c k), i = sum_v gamma_ckv u^theta_vi, stored (n, nk d) = (n, nk, d)
-        arr[:n] = (self.G @ geo.utheta).reshape(n, m)
+        nk, d = self.g.shape[1], self.d
+        vec = self.lm.halo_vector(nk * d)
+        arr = vec.array.reshape(-1, nk * d)
+        _content(self.g, self.cell_dofs, geo.utheta, arr)    # q_(c k) i, owned rows
         vec.scatter_forward()
-        lq = self.filter.apply_halo(arr)                          # (L q)_c, (n, nk d)
-        arr[:] = self.filter.matrix_t @ (self.C[:, None] * lq)    # L^T C L q, halo cells too
+        lq = self.filter.apply_halo(arr)                      # (L q)_c, (n, nk d)
+        self.filter.adjoint_halo(self.C[:, None] * lq, arr)   # L^T C L q, halo cells too
         vec.scatter_reverse(la.ScatterMode.add)
-        out -= self.G_t @ arr[:n].reshape(n * nk, d)
+        _force(self.g, self.cell_dofs, arr, out)
         self._lq, self._dt = lq, geo.dt
 
     @property
