@@ -279,7 +279,7 @@ def p2g_cell(lm, store, values: np.ndarray, shape: str = "quadratic_bspline") ->
     """
     q = _as2d(values)
     m = q.shape[1]
-    halo = la.vector(lm.halo_map, m)
+    halo = lm.halo_vector(m)
     acc = halo.array.reshape(-1, m)
     acc[:] = 0.0
     _p2g_cell(_kind(shape), store.cell, store.xi, q, lm.neighbours, lm.wall_lo, lm.wall_hi, acc)
@@ -310,7 +310,7 @@ def g2p_cell(lm, store, cell_values: np.ndarray, shape: str = "quadratic_bspline
     """
     g = _as2d(cell_values)
     m = g.shape[1]
-    halo = la.vector(lm.halo_map, m)
+    halo = lm.halo_vector(m)
     arr = halo.array.reshape(-1, m)
     arr[: lm.num_owned] = g
     halo.scatter_forward()
@@ -348,10 +348,11 @@ def mass_matrix(lm, store, bs: int = 1, mat: PETSc.Mat | None = None) -> PETSc.M
         mat.setValuesRCV(gdofs.astype(PETSc.IntType), gdofs.astype(PETSc.IntType),
                          ae.reshape(-1, nv * nv), addv=PETSc.InsertMode.ADD_VALUES)
     else:
-        rows = (gdofs[:, :, None] * bs + np.arange(bs)[None, None]).reshape(-1, nv * bs)
-        blk = np.einsum("cvw,ij->cviwj", ae, np.eye(bs)).reshape(-1, (nv * bs) ** 2)
-        rows = rows.astype(PETSc.IntType)
-        mat.setValuesRCV(rows, rows, blk, addv=PETSc.InsertMode.ADD_VALUES)
+        # M_vw I: the same element matrix for each component, no zero cross-component entries
+        vals = ae.reshape(-1, nv * nv)
+        for i in range(bs):
+            rows = (gdofs * bs + i).astype(PETSc.IntType)
+            mat.setValuesRCV(rows, rows, vals, addv=PETSc.InsertMode.ADD_VALUES)
     slaves = _slave_global(lm)
     if bs > 1:
         slaves = (slaves[:, None] * bs + np.arange(bs)[None]).ravel()

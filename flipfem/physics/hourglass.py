@@ -43,6 +43,8 @@ damps the resolved shear: Kelvin-Helmholtz -9.1 % at kappa = 1.
 from __future__ import annotations
 
 import numpy as np
+from dolfinx import la
+from numba import njit
 
 from flipfem.physics.gridscale import GridScaleFilter
 
@@ -66,21 +68,62 @@ def orthogonal_bases(x0: np.ndarray, volume: np.ndarray, a0: np.ndarray) -> np.n
     return G[None] - np.einsum("cki,cvi->ckv", gx, a0) / volume[:, None, None]
 
 
+@njit(cache=True)
+def _content(g, cell_dofs, u, q):
+    """q[c, k d + i] = sum_v g[c, k, v] u[dof(c, v), i] for the owned cells."""
+    n, nk, nv = g.shape
+    d = u.shape[1]
+    for c in range(n):
+        for k in range(nk):
+            for i in range(d):
+                s = 0.0
+                for v in range(nv):
+                    s += g[c, k, v] * u[cell_dofs[c, v], i]
+                q[c, k * d + i] = s
+
+
+@njit(cache=True)
+def _force(g, cell_dofs, r, out):
+    """out[dof(c, v), i] -= sum_k g[c, k, v] r[c, k d + i]: F = -G^T r on the local dofs."""
+    n, nk, nv = g.shape
+    d = out.shape[1]
+    for c in range(n):
+        for v in range(nv):
+            dof = cell_dofs[c, v]
+            for i in range(d):
+                s = 0.0
+                for k in range(nk):
+                    s += g[c, k, v] * r[c, k * d + i]
+                out[dof, i] -= s
+
+
 class Hourglass:
-    """Grid-scale hourglass viscosity (``solver.hourglass`` = kappa > 0 turns it on)."""
+    """Grid-scale hourglass viscosity (``solver.hourglass`` = kappa > 0 turns it on).
+
+    The force is linear in u^theta, F = -G^T L^T C L G u^theta, and evaluated in every
+    residual (every Krylov iteration): numba kernels apply G (the gamma_ckv of the owned cells,
+    computed once per mesh geometry x^n, which is fixed), the filter L and L^T
+    (:class:`~flipfem.physics.gridscale.GridScaleFilter`) and G^T, with one forward halo
+    scatter (q to the halo cells) and one reverse (L^T's contributions to them).
+    """
 
     name = "hourglass"
 
     def __init__(self, scene, lm, kappa: float):
         self.kappa = float(kappa)
         self.gamma_gas = scene.physics.gamma
+        self.lm = lm
         self.cell_dofs = lm.cell_dofs
         self.d = lm.dim
         self.filter = GridScaleFilter(lm)
+        self._x0 = None
+        self._lq = None
 
     def begin(self, grid) -> None:
         d = self.d
-        self.g = orthogonal_bases(grid.x0, grid.volume0, grid.a0)
+        if grid.x0 is not self._x0:  # gamma_ckv at x^n (the fixed mesh: computed once)
+            self.g = np.ascontiguousarray(orthogonal_bases(grid.x0, grid.volume0, grid.a0))
+            self._x0 = grid.x0
         m = grid.cell_mass
         c2 = self.gamma_gas * (self.gamma_gas - 1.0) * np.maximum(grid.cell_energy, 0.0)
         if grid.magnetic_field is not None:
@@ -89,21 +132,31 @@ class Hourglass:
         h = grid.volume0 ** (1.0 / d)
         self.C = self.kappa * m * np.sqrt(c2) / (4.0**d * h)
         self.m = m
-        self.heat = np.zeros_like(m)
+        self._m_safe = np.where(m > 0, m, 1.0)
+        self._lq = None
 
     def cell_force(self, geo, theta: float, out: np.ndarray) -> None:
-        """Add F_v = -sum_c gamma_kv (L^T C L q)_ck (q from u^theta = dx / dt) to ``out``; the
-        work of the step goes to ``heat`` (specific energy per cell)."""
-        q = np.einsum("ckv,cvi->cki", self.g, geo.dx) / geo.dt
-        lq = self.filter.apply(q)
-        r = self.filter.adjoint(self.C[:, None, None] * lq)
-        force = -np.einsum("ckv,cki->cvi", self.g, r)
-        flat = self.cell_dofs.ravel()
-        for i in range(self.d):
-            out[:, i] += np.bincount(flat, weights=force[:, :, i].ravel(),
-                                     minlength=out.shape[0])
-        m = np.where(self.m > 0, self.m, 1.0)
-        self.heat = np.where(self.m > 0, geo.dt * self.C * np.sum(lq * lq, axis=(1, 2)) / m, 0.0)
+        """Add F_v = -sum_c gamma_kv (L^T C L q)_ck (q = G u^theta) to ``out`` (collective);
+        the work of the step goes to :attr:`heat`."""
+        nk, d = self.g.shape[1], self.d
+        vec = self.lm.halo_vector(nk * d)
+        arr = vec.array.reshape(-1, nk * d)
+        _content(self.g, self.cell_dofs, geo.utheta, arr)    # q_(c k) i, owned rows
+        vec.scatter_forward()
+        lq = self.filter.apply_halo(arr)                      # (L q)_c, (n, nk d)
+        self.filter.adjoint_halo(self.C[:, None] * lq, arr)   # L^T C L q, halo cells too
+        vec.scatter_reverse(la.ScatterMode.add)
+        _force(self.g, self.cell_dofs, arr, out)
+        self._lq, self._dt = lq, geo.dt
+
+    @property
+    def heat(self) -> np.ndarray:
+        """dt C_c |(L q)_c|^2 / m_c of the last :meth:`cell_force` (0 where m_c = 0)."""
+        if self._lq is None:
+            return np.zeros_like(self.m)
+        lq = self._lq
+        return np.where(self.m > 0, self._dt * self.C * np.sum(lq * lq, axis=1) / self._m_safe,
+                        0.0)
 
     def pc_blocks(self, a0, dt, theta, out) -> None:
         """theta dt C_c sum_k gamma_kv^2 / 4 (the diagonal of L^T L is about 1/4) on the
