@@ -157,3 +157,86 @@ def fit_phase(t: np.ndarray, a: np.ndarray, t0: float | None = None,
     return PhaseFit(omega=float(-cp[1]), rate=float(ca[1]),
                     phase_residual=float(np.sqrt(np.mean(res**2))), t0=float(t[w][0]),
                     t1=float(t[w][-1]), points=int(w.sum()))
+
+
+class FieldDiagnostics:
+    """Current density, vorticity and (3D) the integral of J . B on the fixed mesh, with the
+    conjugate curl of :mod:`flipfem.operators` (collective calls).
+
+    J_v = (C B)_v / V_v at the vertices (C B = -sum_c A_cv x B_c, V_v = sum_c V_c / 2^d);
+    vorticity omega_c = (1 / V_c) sum_v A_cv x u_v per cell from the lumped grid velocity;
+    int J . B = sum_c V_c B_c . (mean of J over the cell's vertices). In 2D J and omega are
+    the z components and J . B = 0 identically (B in the plane), so j_dot_b is 3D only; the
+    magnetic helicity int A . B is likewise zero in 2D and is not computed.
+    """
+
+    def __init__(self, lm):
+        from dolfinx import fem
+
+        from flipfem import operators
+
+        self.lm, self.d = lm, lm.dim
+        self.nc = operators.curl_components(lm.dim)
+        xc = lm.vertex_coords[lm.cell_vertices]
+        self.V, self.A = operators.volume_gradients(xc)
+        self._j = fem.Function(lm.Q1 if self.nc == 1 else lm.vector_space("Q1", self.nc))
+        vv = fem.Function(lm.Q1)
+        vv.x.array[:] = np.bincount(lm.cell_dofs.ravel(), weights=np.repeat(self.V / 2**self.d,
+                                                                             2**self.d),
+                                    minlength=vv.x.array.size)
+        self.vertex_volume = lm.complete_vertex_sums(vv, 1).copy()
+        n = lm.Q1.dofmap.index_map.size_local
+        once = np.zeros(vv.x.array.size, bool)
+        once[:n] = True
+        if lm.periodic_fold.active:
+            once[lm.periodic_fold.slaves] = False
+        self._once = once
+        self._m = fem.Function(lm.Q1)
+        self._mom = fem.Function(lm.vector_space("Q1"))
+
+    def current(self, B: np.ndarray) -> np.ndarray:
+        """J at every local vertex (owned + ghost), shape (n_dofs, 1 in 2D / 3 in 3D)."""
+        from flipfem import operators
+
+        j = self._j.x.array.reshape(-1, self.nc)
+        j[:] = 0.0
+        operators.vertex_curl(self.A, B, self.lm.cell_dofs, j)
+        self.lm.complete_vertex_sums(self._j, self.nc)
+        return j / self.vertex_volume[:, None]
+
+    def row(self, store, B: np.ndarray) -> dict:
+        """current_max, current_rms, vorticity_rms (and j_dot_b in 3D) for the diagnostics."""
+        from flipfem import transfer
+
+        comm = self.lm.comm
+        J = self.current(B)
+        j2 = np.sum(J**2, axis=1)
+        jmax = comm.allreduce(float(j2[self._once].max()) if self._once.any() else 0.0,
+                              op=MPI.MAX)
+        sums = np.array([np.sum((self.vertex_volume * j2)[self._once]),
+                         np.sum(self.vertex_volume[self._once])])
+        transfer.lumped_mass(self.lm, store, self._m)
+        transfer.p2g_vertex(self.lm, store, store.mass[:, None] * store.velocity, self._mom)
+        mv = self._m.x.array
+        u = self._mom.x.array.reshape(-1, self.d) / np.where(mv > 0, mv, 1.0)[:, None]
+        uc = u[self.lm.cell_dofs]
+        if self.d == 2:
+            w = np.einsum("cv,cv->c", self.A[:, :, 0], uc[:, :, 1]) - np.einsum(
+                "cv,cv->c", self.A[:, :, 1], uc[:, :, 0])
+            w2 = w**2 / self.V**2
+        else:
+            w2 = np.sum(np.cross(self.A, uc).sum(axis=1) ** 2, axis=1) / self.V**2
+        local = np.concatenate([sums, [np.sum(self.V * w2), np.sum(self.V)]])
+        if self.d == 3:
+            Jc = J[self.lm.cell_dofs].mean(axis=1)
+            local = np.concatenate([local, [np.sum(self.V * np.sum(B * Jc, axis=1))]])
+        g = np.empty_like(local)
+        comm.Allreduce(local, g, op=MPI.SUM)
+        out = {"current_max": np.sqrt(jmax), "current_rms": np.sqrt(g[0] / g[1]),
+               "vorticity_rms": np.sqrt(g[2] / g[3])}
+        if self.d == 3:
+            out["j_dot_b"] = g[4]
+        return out
+
+
+FIELD_COLUMNS = ("current_max", "current_rms", "vorticity_rms", "j_dot_b")

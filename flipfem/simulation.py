@@ -60,6 +60,7 @@ class Simulation:
         self.t = 0.0
         self.step = 0
         self.h = _cell_widths(self.lm)
+        self._fields = None
 
     def cfl_dt(self, grid) -> float:
         """dt = cfl min_c h_c / (c_c + |u|_c) (c the sound speed, |u| the largest vertex speed
@@ -113,14 +114,18 @@ class Simulation:
                 **moved, **controlled, **field}
 
     def totals(self) -> dict:
-        """Particle totals, and for magnetic scenes the grid field's energy sum V |B|^2 / 2
-        and relative div B at the current particle state (collective)."""
+        """Particle totals, and for magnetic scenes the grid field's energy sum V |B|^2 / 2,
+        relative div B, current density, vorticity (and in 3D int J . B) at the current
+        particle state (:class:`flipfem.diagnostics.FieldDiagnostics`; collective)."""
         row = totals(self.store, self.comm)
         if self.transfer.magnetic:
-            self.transfer.magnetic_field(self.store)
+            B, _ = self.transfer.magnetic_field(self.store)
             row["magnetic"] = self.transfer.magnetic_energy
             row["divb"] = self.transfer.divb
             row["total"] += row["magnetic"]
+            if self._fields is None:
+                self._fields = diagnostics.FieldDiagnostics(self.lm)
+            row.update(self._fields.row(self.store, B))
         return row
 
     def destroy(self) -> None:
@@ -208,6 +213,8 @@ def run(scene, folder: str | None = None, quiet: bool = False,
                        "control_seconds")
     if scene.control.enabled:
         extra += control_columns
+    if sim.transfer.magnetic:
+        extra += diagnostics.FIELD_COLUMNS[: 3 if lm.dim == 2 else 4]
     ic = initial.get(scene.initial.kind)
     growth = ic.growth(scene.initial.params, initial.context(scene, lm)) if ic.growth else None
     history = []

@@ -99,3 +99,19 @@ def test_joule_heat_balances_the_field_energy_lost():
         sim.transfer.to_particles(sim.store, grid, res)
         sim.transfer.move(sim.store, res, 0.02)
     sim.destroy()
+
+
+def test_current_density_diagnostic_matches_the_sine_field(tmp_path):
+    """B_x = B0 sin(k z) has J_z = -B0 k cos(k z): rms B0 k / sqrt 2, max B0 k (k = 2 pi,
+    B0 = 1e-2). The vertex current of the conjugate curl, at 32 cells per wavelength, is
+    within 1 % of both (the cell deposit and J's stencil smooth at O((k h)^2) = 4 %, measured
+    -0.6 %); the field is at rest, so the vorticity is zero."""
+    path = tmp_path / "sine.toml"
+    path.write_text(SINE.format(n=32, w=0.125))
+    sim = simulation.Simulation(scn.load(str(path)))
+    row = sim.totals()
+    sim.destroy()
+    k = 2 * np.pi
+    assert row["current_rms"] == pytest.approx(1e-2 * k / np.sqrt(2), rel=0.01)
+    assert row["current_max"] == pytest.approx(1e-2 * k, rel=0.01)
+    assert row["vorticity_rms"] == 0.0
