@@ -74,8 +74,8 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
         Option("eta", "float", 0.0, "magnetic diffusivity (resistivity / mu0); needs 'resistive'",
                unit="length^2/time", lo=0.0),
         Option("sustain_current", "bool", False, "resistive: E = eta (J - J0), J0 the first "
-               "step's current (an applied field holding the initial equilibrium against its "
-               "diffusion, as in tearing studies)"),
+               "step's current averaged over each layer of the last direction (an applied field "
+               "holding a sheet's equilibrium against its diffusion, as in tearing studies)"),
         Option("gravity", "float_list", None, "gravitational acceleration vector; needs 'gravity'",
                unit="length/time^2", length="dim"),
     ),

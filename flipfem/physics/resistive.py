@@ -16,9 +16,11 @@ W = sum_c V_c |B_c|^2 / 2 then changes by exactly
 
 and that work is the Joule heat given to the cells (vertex heat shared with weights
 V_c / (2^d V_v)): kinetic + internal + magnetic energy stay conserved to the CG tolerance.
-J0 = 0 unless ``physics.sustain_current``: then J0 is the current of the first step's field,
-so the applied field E0 = eta J0 holds the initial equilibrium against its own diffusion (the
-standard tearing set-up; the heat is then E . J, not eta |J|^2).
+J0 = 0 unless ``physics.sustain_current``: then J0 is the current of the first step's field
+averaged over each logical layer of the last direction (the sheet's equilibrium current, without
+the perturbation seeded along it), so the applied field E0 = eta J0 holds the initial
+equilibrium against its own diffusion (the standard tearing set-up; the heat is then E . J,
+not eta |J|^2).
 
 The increment curl_c(E) is solenoidal in the conjugate sense on parallelogram cells; the next
 step's projection B = M - grad phi removes what a distorted cell leaves.
@@ -117,6 +119,23 @@ class Resistive:
         return operators.cell_curl(self.A1, self.V1, self.electric_field(self.current(B)),
                                    self.lm.cell_dofs)
 
+    def layer_average(self, J: np.ndarray) -> np.ndarray:
+        """J averaged over the vertices of each logical layer of the last direction (the
+        layer of a sheet): the equilibrium's current without a perturbation seeded along
+        the sheet (collective)."""
+        lm = self.lm
+        nz = lm.ncells[-1] + 1
+        vdims = tuple(n + 1 for n in lm.ncells)
+        layer = np.unravel_index(lm.dof_logical, vdims)[-1]
+        own = np.zeros(J.shape[0], bool)
+        own[: self.n_owned_dofs] = self._once
+        sums = np.zeros((nz, self.nc + 1))
+        np.add.at(sums, layer[own], np.column_stack([J[own], np.ones(own.sum())]))
+        tot = np.empty_like(sums)
+        self.comm.Allreduce(sums, tot, op=MPI.SUM)
+        mean = tot[:, :-1] / np.maximum(tot[:, -1:], 1.0)
+        return mean[layer]
+
     # -- the step ---------------------------------------------------------------------------
     def finish(self, geo, terms) -> None:
         """Diffuse the magnetic term's B^{n+1} over the step and record the Joule heat."""
@@ -126,7 +145,7 @@ class Resistive:
         dt, th = geo.dt, self.theta
         Bs = mag.B1
         if self.sustain and self.J0 is None:
-            self.J0 = self.current(Bs)
+            self.J0 = self.layer_average(self.current(Bs))
         # (V + th dt V K) B1 = V (B* - (1 - th) dt K B*) + dt V curl_c(eta J0)
         rhs = Bs - (1.0 - th) * dt * self.apply_k(Bs)
         if self.J0 is not None:
