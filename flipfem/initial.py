@@ -715,6 +715,41 @@ register(InitialCondition(
 ))
 
 
+# -- orszag_tang (Orszag & Tang 1979; the 2D MHD vortex of Athena++ and most MHD codes) -------
+def _orszag_tang_state(p, x, ctx):
+    """v = v0 (-sin 2 pi y, sin 2 pi x), B = B0 (-sin 2 pi y, sin 4 pi x), uniform rho and p,
+    with (x, y) the position relative to the box's lower corner in units of its size.
+    B = curl(A_z z) with A_z = B0 (cos 4 pi x / (4 pi) + cos 2 pi y / (2 pi)): divergence-free.
+    """
+    n, d = x.shape
+    s = (x - ctx.lo) / ctx.size
+    two_pi = 2.0 * np.pi
+    u = np.empty((n, d))
+    u[:, 0] = -p["speed"] * np.sin(two_pi * s[:, 1])
+    u[:, 1] = p["speed"] * np.sin(two_pi * s[:, 0])
+    B = np.empty((n, d))
+    B[:, 0] = -p["field"] * np.sin(two_pi * s[:, 1])
+    B[:, 1] = p["field"] * np.sin(2.0 * two_pi * s[:, 0])
+    return {"density": np.full(n, p["density"]), "pressure": np.full(n, p["pressure"]),
+            "velocity": u, "magnetic_field": B}
+
+
+register(InitialCondition(
+    name="orszag_tang",
+    help="Orszag-Tang vortex on the periodic box: v = v0 (-sin 2 pi y, sin 2 pi x), "
+         "B = B0 (-sin 2 pi y, sin 4 pi x), uniform rho and p (coordinates in units of the box)",
+    params=(_density(25.0 / (36.0 * np.pi), help="uniform mass density (default 25/(36 pi))"),
+            _pressure(5.0 / (12.0 * np.pi), help="uniform gas pressure (default 5/(12 pi))"),
+            Option("speed", "float", 1.0, "v0: the vortex speed", unit="length/time"),
+            Option("field", "float", 1.0 / np.sqrt(4.0 * np.pi),
+                   "B0: the field amplitude (default 1/sqrt(4 pi))",
+                   unit="sqrt(mu0 energy/length^d)", lo=0.0, lo_open=True)),
+    state=_orszag_tang_state,
+    dims=(2,),
+    needs=frozenset({"magnetic"}),
+))
+
+
 # -- resistive: field_sine and tearing ---------------------------------------------------------
 def _field_sine_state(p, x, ctx):
     n, d = x.shape
