@@ -19,7 +19,7 @@
 # is a particle variable (moments mu_p = B V_p), projected to a solenoidal B every step.
 #
 # Run: `python demos/demo_mhd_kelvin_helmholtz.py` (or under `mpirun -n 2 python -m mpi4py`).
-# With `CI` set the run stops at t = 1.5 instead of the scene's 2.5.
+# With `CI` set the run stops at t = 1.0 instead of the scene's 2.5.
 
 import os
 import sys
@@ -38,7 +38,7 @@ out = Path(sys.argv[1] if len(sys.argv) > 1 else "runs/demo_mhd_kelvin_helmholtz
 
 # ## Linear theory for the initialised profile, with the field and without it
 sim = simulation.Simulation(scn.load("default"))
-t_end = 1.5 if CI else sim.scene.time.end
+t_end = 1.0 if CI else sim.scene.time.end
 params = sim.scene.initial.params
 ic = initial.get(sim.scene.initial.kind)
 ctx = initial.context(sim.scene, sim.lm)

@@ -1,0 +1,106 @@
+"""Energy budget of the Orszag-Tang vortex (scene ``orszag_tang``), step by step.
+
+Each FLIP cycle is split into its three parts and the change of the total energy
+E = kinetic + internal + magnetic is summed over the run for each:
+
+    P2G:     E of the grid at the step start (u^n with the consistent mass matrix M,
+             1/2 u.M u; cell internal energy; sum V |B|^2 / 2 of the projected field)
+             minus E of the particles (sum m u^2 / 2 + m e, and the field energy of their
+             re-deposited, projected moments);
+    solver:  E of the grid at the end of the implicit Lagrangian step minus at its start
+             (theta = 1/2: zero to the solver tolerance);
+    G2P:     E of the particles after the FLIP update, the move and the field transfer
+             minus E of the grid at the step end.
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_orszag_energy.py [key=value ...]   # scene overrides
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+from mpi4py import MPI
+
+from flipfem import scene as scn
+from flipfem import simulation
+from flipfem.physics.magnetic import magnetic_energy
+
+
+def grid_energy(step, grid, res):
+    """(kinetic, internal, magnetic) energy of the grid at both ends of one Lagrangian step,
+    shape (2, 3) (collective)."""
+    M = grid.mass_matrix
+    pf = step.lm.periodic_fold
+    n = step.n_owned
+
+    def ke(u):
+        x, y = M.createVecs()
+        x.getArray()[:] = u[:n].ravel()
+        M.mult(x, y)
+        prod = (u[:n] * y.getArray().reshape(-1, step.d)).sum(axis=1)
+        prod[pf.slaves] = 0.0
+        return 0.5 * prod.sum()
+
+    local = np.array([
+        [ke(grid.u0), np.sum(grid.cell_mass * grid.cell_energy),
+         magnetic_energy(grid.magnetic_field, grid.volume0)],
+        [ke(res.u1), np.sum(grid.cell_mass * res.cell_energy),
+         magnetic_energy(res.magnetic_field, res.volume1)]])
+    return step.comm.allreduce(local, op=MPI.SUM)
+
+
+KINDS = ("kinetic", "internal", "magnetic")
+
+
+def particle_energy(sim):
+    row = sim.totals()
+    return np.array([row[k] for k in KINDS])
+
+
+def main(overrides):
+    sim = simulation.Simulation(scn.load("orszag_tang", overrides))
+    sc, step = sim.scene, sim.step_solver
+    t_end = sc.time.end
+    e_start = sim.totals()["total"]
+    parts = {"P2G": np.zeros(3), "solver": np.zeros(3), "G2P": np.zeros(3)}
+    worst_solver = 0.0
+    t0 = time.perf_counter()
+    while sim.t < t_end * (1 - 1e-12):
+        e_particles = particle_energy(sim)
+        grid = sim.transfer.to_grid(sim.store)
+        dt = min(sim.cfl_dt(grid), t_end - sim.t)
+        step.begin(grid)
+        res = step.solve(dt)
+        if not res.converged:
+            raise RuntimeError(f"step {sim.step + 1}: SNES reason {res.reason}")
+        g0, g1 = grid_energy(step, grid, res)
+        sim.transfer.to_particles(sim.store, grid, res)
+        sim.transfer.move(sim.store, res, dt)
+        if sc.particles.shift > 0.0 and "volume" in sim.store.extra:
+            sim.transfer.even_out(sim.store, sc.particles.shift)
+        sim.t += dt
+        sim.step += 1
+        e_after = particle_energy(sim)
+        parts["P2G"] += g0 - e_particles
+        parts["solver"] += g1 - g0
+        parts["G2P"] += e_after - g1
+        worst_solver = max(worst_solver, abs(g1.sum() - g0.sum()) / g0.sum())
+    e_end = sim.totals()["total"]
+    sim.destroy()
+    if MPI.COMM_WORLD.rank == 0:
+        print(f"orszag_tang {' '.join(overrides)}: {sim.step} steps to t = {sim.t:.4g} in "
+              f"{time.perf_counter() - t0:.1f} s; (E_end - E_0) / E_0 = "
+              f"{(e_end - e_start) / e_start:+.4e}")
+        for k, v in parts.items():
+            print(f"  {k:7s} sum of changes / E_0 = {v.sum() / e_start:+.4e}  ("
+                  + ", ".join(f"{n} {x / e_start:+.3e}" for n, x in zip(KINDS, v, strict=True))
+                  + ")")
+        print(f"  largest |solver change| / E in one step: {worst_solver:.2e}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
