@@ -35,6 +35,41 @@ def test_projection_is_solenoidal_to_round_off(periodic):
     pr.destroy()
 
 
+def test_orszag_tang_state_and_solenoidal_deposit():
+    """The orszag_tang condition: v = (-sin 2 pi y, sin 2 pi x), B = B0 (-sin 2 pi y,
+    sin 4 pi x), B0 = 1/sqrt(4 pi), rho = 25/(36 pi), p = 5/(12 pi) at random points; each B
+    component depends on the other coordinate only, so on a uniform 16^2 mesh with uniform
+    particles the deposited magnetization is already discretely solenoidal (measured relative
+    div 9e-16; the field loop's deposit has > 1e-3) and the projection leaves it
+    (runtime 1.7 s on a loaded machine).
+    """
+    from flipfem import initial
+
+    s = scn.load("orszag_tang", ["mesh.cells=[16, 16]"])
+    ic = initial.get("orszag_tang")
+    assert ic.dims == (2,) and "magnetic" in ic.needs
+    x = np.random.default_rng(3).random((50, 2))
+    ctx = initial.Context(physics=s.physics, lo=np.zeros(2), hi=np.ones(2))
+    st = ic.state(s.initial.params, x, ctx)
+    sx, sy = np.sin(2 * np.pi * x[:, 0]), np.sin(2 * np.pi * x[:, 1])
+    assert np.allclose(st["velocity"], np.column_stack([-sy, sx]), rtol=0, atol=1e-14)
+    B0 = 1 / np.sqrt(4 * np.pi)
+    assert np.allclose(st["magnetic_field"],
+                       B0 * np.column_stack([-sy, np.sin(4 * np.pi * x[:, 0])]), rtol=0,
+                       atol=1e-14)
+    assert np.allclose(st["density"], 25 / (36 * np.pi)) and np.allclose(st["pressure"],
+                                                                         5 / (12 * np.pi))
+    X = mesh.box_vertices(s.mesh.cells, s.mesh.size, s.mesh.origin)
+    lm = mesh.build(X, s.mesh.periodic)
+    store = particles.seed(lm, s)
+    M = transfer.p2g_cell(lm, store, store.extra["moment"]) / lm.cell_volumes[: lm.num_owned,
+                                                                              None]
+    pr = projection.Projection(lm)
+    assert pr.relative_divergence(M) < 1e-12
+    assert np.allclose(pr.project(M).B, M, rtol=0, atol=1e-12 * np.abs(M).max())
+    pr.destroy()
+
+
 def field_loop_retained(overrides):
     sim = simulation.Simulation(scn.load("field_loop", overrides))
     sim.transfer.to_grid(sim.store)
