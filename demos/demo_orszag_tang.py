@@ -15,9 +15,13 @@
 #
 # What can be checked is the energy budget. The implicit step with theta = 1/2 conserves
 # kinetic + internal + magnetic energy to the solver tolerance on the grid; the total the
-# particles carry changes only through the transfers (the field transfer and the FLIP
-# increments). We record the three energies against time and their sum, and plot the
-# final cell density m_c / V_c (a P2G deposit, gathered to rank 0).
+# particles carry changes only through the transfers. We record the three energies against
+# time and their sum, and plot the final cell density m_c / V_c (a P2G deposit, gathered to
+# rank 0). Measured at 64^2 (benchmarks/RESULTS.md, bench_orszag_energy.py): the grid step
+# keeps E to 1.7e-14 E_0 over the run; the particles' total falls by 2.53 % of E_0 by t = 0.5
+# (4.67 / 3.19 / 2.53 % at 16 / 32 / 64), all of it field energy lost when the moments are
+# re-deposited at the moved particles (a numerical resistivity at the current sheets); the
+# magnetic energy grows to W/W0 = 1.429.
 #
 # Run: `python demos/demo_orszag_tang.py` (or under `mpirun -n 2 python -m mpi4py`).
 # With `CI` set, 32 x 32 cells to t = 0.25; otherwise the scene's 64 x 64 to t = 0.5.
