@@ -164,17 +164,26 @@ def test_mhd_grid_step_conserves_energy():
     sim = simulation.Simulation(scn.load("kelvin_helmholtz", [
         'physics.terms=["hydro", "magnetic"]', "initial.field=0.3", "initial.amplitude=0.05",
         "solver.snes_rtol=1e-12", "solver.snes_atol=1e-16"]))
+    conserving_grid_steps(sim, 5, 0.02)
+    sim.destroy()
+
+
+def conserving_grid_steps(sim, steps, dt, after_step=None):
+    """Run ``steps`` FLIP steps by hand, asserting that each Lagrangian grid step conserves
+    kinetic + internal + magnetic energy to 1e-10 of the kinetic energy (theta = 1/2, tight
+    solver tolerances); ``after_step(step_solver)`` runs after each grid step."""
     step = sim.step_solver
-    for _ in range(5):
+    for _ in range(steps):
         grid = sim.transfer.to_grid(sim.store)
         step.begin(grid)
-        res = step.solve(0.02)
+        res = step.solve(dt)
         assert res.converged
         e0, e1, ke1 = grid_energy(step, grid, res)
         assert abs(e1 - e0) <= 1e-10 * ke1, (e1 - e0) / ke1
+        if after_step is not None:
+            after_step(step)
         sim.transfer.to_particles(sim.store, grid, res)
-        sim.transfer.move(sim.store, res, 0.02)
-    sim.destroy()
+        sim.transfer.move(sim.store, res, dt)
 
 
 def test_magnetic_rayleigh_taylor_growth_and_stabilisation():

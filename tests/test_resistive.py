@@ -9,7 +9,7 @@ resistive eigenmode.
 
 import numpy as np
 import pytest
-from test_mhd import grid_energy
+from test_mhd import conserving_grid_steps
 
 from flipfem import scene as scn
 from flipfem import simulation
@@ -85,19 +85,13 @@ def test_joule_heat_balances_the_field_energy_lost():
         'physics.terms=["hydro", "magnetic", "resistive"]', "physics.eta=1e-2",
         "initial.field=0.3", "initial.amplitude=0.05", "initial.seed=simple",
         "solver.snes_rtol=1e-12", "solver.snes_atol=1e-16"]))
-    step = sim.step_solver
-    term = next(t for t in step.terms if t.name == "resistive")
-    for _ in range(3):
-        grid = sim.transfer.to_grid(sim.store)
-        step.begin(grid)
-        res = step.solve(0.02)
-        assert res.converged
-        e0, e1, ke1 = grid_energy(step, grid, res)
-        assert abs(e1 - e0) <= 1e-10 * ke1, (e1 - e0) / ke1
+
+    def joule_balance(step):
+        term = next(t for t in step.terms if t.name == "resistive")
         assert term.joule > 0.0
         assert term.joule == pytest.approx(term.magnetic_loss, rel=1e-8)
-        sim.transfer.to_particles(sim.store, grid, res)
-        sim.transfer.move(sim.store, res, 0.02)
+
+    conserving_grid_steps(sim, 3, 0.02, joule_balance)
     sim.destroy()
 
 
