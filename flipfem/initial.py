@@ -199,8 +199,10 @@ def _fastest_mode(k, half, profile, ctx, key=None):
         return _MODES[key]
     rho, U, Bx, g, p_top, width = profile
     eta = _eta(ctx)
-    if eta > 0.0:   # the resistive layer, ~ a S^(-1/3) thin, needs a finer collocation
-        N, map_c = 200, 5.0
+    if eta > 0.0:   # the resistive layer, ~ a S^(-1/3) thin, needs a finer collocation:
+        # N = 120 (map 4) gives the tearing rate to 6 digits up to S = a / eta = 1e3 (and
+        # 1e4 with walls at 7.5 a, but -2.8 % with walls at 15 a); N = 200 (map 5) to 1e4
+        N, map_c = (120, 4.0) if width / eta <= 3000.0 else (200, 5.0)
     else:
         N, map_c = 96, (3.0 if width < 0.1 * half else None)
     mode = eigenmode.fastest(k, half, rho, U, Bx, g=g, gamma=ctx.physics.gamma, p_top=p_top,
