@@ -113,9 +113,9 @@ def mhd_kh(field, boost=0.0, extra=()):
 
 def test_mhd_kelvin_helmholtz_growth_stability_and_boost():
     """Field along the flow: B = 0.1 (Alfven Mach number 10, sub-critical): growth within
-    5 % of the eigenvalue (measured -0.47 % with the defaults; -1.15 % with the cell density,
-    +0.035 % with neither it nor the hourglass viscosity); boosted by 5 V0 the rate changes by
-    < 2 % (measured 1.5e-5); B = 0.6 (Alfven Mach 1.7 < 2: stable): the mode does not grow
+    5 % of the eigenvalue (measured -0.82 % with the defaults since the moment G2P follows
+    the particle volume (-0.47 % before); boosted by 5 V0 the rate changes by < 2 % (measured
+    1.3e-5); B = 0.6 (Alfven Mach 1.7 < 2: stable): the mode does not grow
     (measured: its amplitude falls to 0.005 of the seed)."""
     a, L = 0.05, 0.706611033196
     k = 2 * np.pi / L
