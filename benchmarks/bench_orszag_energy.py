@@ -27,31 +27,7 @@ from mpi4py import MPI
 
 from flipfem import scene as scn
 from flipfem import simulation
-from flipfem.physics.magnetic import magnetic_energy
-
-
-def grid_energy(step, grid, res):
-    """(kinetic, internal, magnetic) energy of the grid at both ends of one Lagrangian step,
-    shape (2, 3) (collective)."""
-    M = grid.mass_matrix
-    pf = step.lm.periodic_fold
-    n = step.n_owned
-
-    def ke(u):
-        x, y = M.createVecs()
-        x.getArray()[:] = u[:n].ravel()
-        M.mult(x, y)
-        prod = (u[:n] * y.getArray().reshape(-1, step.d)).sum(axis=1)
-        prod[pf.slaves] = 0.0
-        return 0.5 * prod.sum()
-
-    local = np.array([
-        [ke(grid.u0), np.sum(grid.cell_mass * grid.cell_energy),
-         magnetic_energy(grid.magnetic_field, grid.volume0)],
-        [ke(res.u1), np.sum(grid.cell_mass * res.cell_energy),
-         magnetic_energy(res.magnetic_field, res.volume1)]])
-    return step.comm.allreduce(local, op=MPI.SUM)
-
+from flipfem.solver import grid_energies
 
 KINDS = ("kinetic", "internal", "magnetic")
 
@@ -77,7 +53,7 @@ def main(overrides):
         res = step.solve(dt)
         if not res.converged:
             raise RuntimeError(f"step {sim.step + 1}: SNES reason {res.reason}")
-        g0, g1 = grid_energy(step, grid, res)
+        g0, g1 = grid_energies(step, grid, res)
         sim.transfer.to_particles(sim.store, grid, res)
         sim.transfer.move(sim.store, res, dt)
         if sc.particles.shift > 0.0 and "volume" in sim.store.extra:

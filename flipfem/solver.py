@@ -307,6 +307,35 @@ class LagrangianStep:
         return u1 + shift[None, :]
 
 
+def grid_energies(step: LagrangianStep, grid: GridState, res: StepResult) -> np.ndarray:
+    """(kinetic, internal, magnetic) energy of the grid at both ends of one Lagrangian step,
+    shape (2, 3): 1/2 u.M u over the non-slave rows (consistent mass matrix), sum m_c e_c and
+    sum V_c |B_c|^2 / 2 (zero without a field) (collective)."""
+    from flipfem.physics.magnetic import magnetic_energy
+
+    M = grid.mass_matrix
+    pf = step.lm.periodic_fold
+    n = step.n_owned
+
+    def ke(u):
+        x, y = M.createVecs()
+        x.getArray()[:] = u[:n].ravel()
+        M.mult(x, y)
+        prod = (u[:n] * y.getArray().reshape(-1, step.d)).sum(axis=1)
+        prod[pf.slaves] = 0.0
+        return 0.5 * prod.sum()
+
+    def w(B, V):
+        return 0.0 if B is None else magnetic_energy(B, V)
+
+    local = np.array([
+        [ke(grid.u0), np.sum(grid.cell_mass * grid.cell_energy),
+         w(grid.magnetic_field, grid.volume0)],
+        [ke(res.u1), np.sum(grid.cell_mass * res.cell_energy),
+         w(res.magnetic_field, res.volume1)]])
+    return step.comm.allreduce(local, op=MPI.SUM)
+
+
 class _FDJacobian:
     """J v = (R(u + h v) - R(u)) / h, h = sqrt(eps) (1 + |u|) / |v| (global norms)."""
 

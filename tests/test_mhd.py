@@ -9,7 +9,6 @@ import pytest
 
 from flipfem import diagnostics, eigenmode, mesh, particles, projection, simulation, transfer
 from flipfem import scene as scn
-from flipfem.physics.magnetic import magnetic_energy
 
 
 @pytest.mark.mpi
@@ -131,29 +130,11 @@ def test_mhd_kelvin_helmholtz_growth_stability_and_boost():
 
 
 def grid_energy(step, grid, res):
-    """Kinetic (1/2 u.Mu over non-slave rows), internal and magnetic energy of the grid at
-    both ends of one Lagrangian step (collective)."""
-    from mpi4py import MPI
+    """Total grid energy at both ends of one Lagrangian step and the final kinetic energy."""
+    from flipfem.solver import grid_energies
 
-    M = grid.mass_matrix
-    pf = step.lm.periodic_fold
-    n = step.n_owned
-
-    def ke(u):
-        x, y = M.createVecs()
-        x.getArray()[:] = u[:n].ravel()
-        M.mult(x, y)
-        prod = (u[:n] * y.getArray().reshape(-1, step.d)).sum(axis=1)
-        prod[pf.slaves] = 0.0
-        return 0.5 * prod.sum()
-
-    local = np.array([
-        ke(grid.u0) + np.sum(grid.cell_mass * grid.cell_energy)
-        + magnetic_energy(grid.magnetic_field, grid.volume0),
-        ke(res.u1) + np.sum(grid.cell_mass * res.cell_energy)
-        + magnetic_energy(res.magnetic_field, res.volume1),
-        ke(res.u1)])
-    return step.comm.allreduce(local, op=MPI.SUM)
+    e = grid_energies(step, grid, res)
+    return e[0].sum(), e[1].sum(), e[1, 0]
 
 
 @pytest.mark.mpi
