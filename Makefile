@@ -51,7 +51,7 @@ test: setup
 	$(MAKE) --no-print-directory test-serial test-mpi
 
 test-serial: setup
-	$(PY) -m pytest -q $(PYTEST_ARGS)
+	$(PY) -m pytest -q --durations=15 $(PYTEST_ARGS)
 
 test-mpi: setup
 	timeout 900 $(MPIRUN) -n 2 $(PY) -m mpi4py -m pytest -q -m mpi -p no:cacheprovider $(PYTEST_ARGS)
