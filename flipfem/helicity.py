@@ -1,0 +1,240 @@
+"""Magnetic helicity H = int A . B of the grid field in a periodic 3D box, and its budget.
+
+The vector potential lives on the vertices, B on the cells, tied by the conjugate curl pair of
+:mod:`flipfem.operators`: K = cell_curl (vertex A -> cell, (K A)_c = (1/V_c) sum_v A_cv x A_v)
+and C = vertex_curl (cell B -> vertex, (C B)_v = -sum_c A_cv x B_c) with C = K^T W,
+W = diag(V_c). A is the least-squares vector potential of B in the Coulomb gauge,
+
+    min_A  sum_c V_c |(K A)_c - B_c|^2      with  (div A)_c = (1/V_c) sum_v A_cv . A_v = 0,
+
+i.e. the vector Laplacian (curl curl - grad div) on the vertices,
+
+    (K^T W K + D^T W D) A = C B,   A_v . e_i row:  sum_c (1/V_c) [(A_cv . A_cw) delta_ij
+                                                        + A_cv,i A_cw,j - A_cv,j A_cw,i],
+
+(D = the cell divergence of a vertex field, D^T W p = sum_c p_c A_cv), solved matrix-free by
+PETSc CG (Jacobi, diag = sum_c |A_cv|^2 / V_c; options prefix ``flipfem_helicity_``; the
+previous A is the initial guess). Its null space is the constants of each component (and, on
+grids with even cell counts, the hourglass modes, which neither K nor D sees; C B is orthogonal
+to them and so is the solution) and is removed; the gauge is completed by mean A = 0,
+sum_v V_v A_v = 0 (V_v = sum_c V_c / 2^d). For a solenoidal B of zero mean in the periodic box,
+K A = B exactly (to the solve's tolerance): B lies in the range of K.
+
+Helicity and J . B use the same cell average Pi (the mean over a cell's 2^d vertices, the exact
+cell average of a trilinear field on a parallelepiped):
+
+    H = sum_c V_c B_c . (Pi A)_c,       (J . B) = sum_c V_c B_c . (Pi J)_c,  J_v = (C B)_v / V_v
+
+(the second is :class:`flipfem.diagnostics.FieldDiagnostics`' j_dot_b).
+
+Budget. The resistive step (flipfem/physics/resistive.py) is B^{n+1} = B^n - dt K E,
+E = eta J(B^{n+1/2}) at theta = 1/2. H(B) = B^T S B with S = W Pi L^+ C. On a uniform periodic
+grid every operator is a product of commuting one-dimensional difference and average stencils,
+so S is symmetric, D J = 0 (D C = 0 in Fourier: sigma . (sigma x .) = 0) and
+K^T W Pi = Pi^T W K; then exactly
+
+    H^{n+1} - H^n = 2 (B^{n+1} - B^n)^T S B^{n+1/2} = -2 dt eta (J . B)(B^{n+1/2}),
+
+the discrete form of dH/dt = -2 eta int J . B with the midpoint field B^{n+1/2} = (B^n +
+B^{n+1}) / 2. On distorted (non-uniform) meshes the commutations hold to truncation error
+only: the budget then closes to O(h^2), not to round-off.
+
+Gauge invariance: A -> A + g with K g = 0 (e.g. a discrete gradient g = -V_v^{-1} sum_c psi_c
+A_cv on a uniform grid) changes H by B^T W Pi g = a^T Pi^T W K g = 0 for B = K a (solenoidal,
+zero mean), so H does not depend on the gauge. A uniform field B0 is outside the range of K;
+it adds B0 . sum_c V_c (Pi A)_c = B0 . sum_v V_v A_v, zero in the mean A = 0 gauge (the
+helicity of a periodic box with a mean field is gauge dependent; this is the stated choice).
+
+Walls are not supported. With perfectly conducting walls (B . n = 0, n x E = 0) the continuous
+helicity is gauge invariant and its budget has no surface term, but the discrete solve would
+need a wall condition on A (n x A = 0) that this operator does not impose; across open
+boundaries (B . n != 0) only a relative helicity (Berger & Field 1984) is meaningful.
+:class:`Helicity` raises ValueError on a mesh with a non-periodic direction, and the helicity
+column is only written for fully periodic 3D magnetic scenes. In 2D B is in the plane, A = A_z
+e_z and A . B = 0 identically: nothing is computed.
+"""
+
+from __future__ import annotations
+
+import weakref
+
+import numpy as np
+from dolfinx import fem
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from flipfem import operators
+
+
+class Helicity:
+    """The vector potential, helicity and J . B of cell fields on a fixed periodic 3D mesh
+    (collective construction and calls).
+
+    Args:
+        lm: the LogicalMesh (3D, periodic in every direction).
+        rtol: relative tolerance of the CG solve for A.
+    """
+
+    def __init__(self, lm, rtol: float = 1e-10):
+        if lm.dim != 3:
+            raise ValueError("magnetic helicity needs a 3D mesh: in 2D B is in the plane and "
+                             "A . B = 0 identically")
+        if not all(lm.periodic):
+            raise ValueError("magnetic helicity is implemented for periodic boxes only: with "
+                             "walls the vector potential needs a wall condition (n x A = 0) "
+                             "and open boundaries a relative helicity; mesh periodic = "
+                             f"{tuple(lm.periodic)}")
+        self.lm, self.comm = lm, lm.comm
+        xc = lm.vertex_coords[lm.cell_vertices]
+        self.V, self.A = operators.volume_gradients(xc)
+        self.dofs = lm.cell_dofs
+        space = lm.vector_space("Q1", 3)
+        self._a = fem.Function(space)        # the potential (owned + ghost, slaves = masters)
+        self._y = fem.Function(space)        # vertex sums
+        self._s = fem.Function(lm.Q1)
+        pf = lm.periodic_fold
+        self.n = lm.Q1.dofmap.index_map.size_local
+        once = np.ones(self.n, bool)
+        if pf.active:
+            once[pf.slaves] = False
+        self._once = once                     # owned, non-slave: each vertex once
+        self._s.x.array[:] = np.bincount(self.dofs.ravel(),
+                                         weights=np.repeat(self.V / 8.0, 8),
+                                         minlength=self._s.x.array.size)
+        self.vertex_volume = lm.complete_vertex_sums(self._s, 1).copy()
+        self._s.x.array[:] = np.bincount(
+            self.dofs.ravel(), weights=(np.sum(self.A**2, axis=2) / self.V[:, None]).ravel(),
+            minlength=self._s.x.array.size)
+        diag = lm.complete_vertex_sums(self._s, 1)[: self.n].copy()
+        diag[~once] = 1.0
+        self._diag = np.repeat(diag, 3)
+        self.total_volume = self.comm.allreduce(float(self.V.sum()), op=MPI.SUM)
+
+        N = self.n * 3
+        self._mat = PETSc.Mat().createPython(((N, None), (N, None)), _Laplacian(self),
+                                             comm=self.comm)
+        self._mat.setUp()
+        self._x, self._b = self._mat.createVecs()
+        self._x.set(0.0)
+        vecs = []
+        for i in range(3):
+            v = self._mat.createVecLeft()
+            arr = v.getArray().reshape(-1, 3)
+            arr[:] = 0.0
+            arr[once, i] = 1.0
+            v.normalize()
+            vecs.append(v)
+        self._null_vecs = vecs
+        self.nullspace = PETSc.NullSpace().create(vectors=vecs, comm=self.comm)
+        self._mat.setNullSpace(self.nullspace)
+        ksp = PETSc.KSP().create(self.comm)
+        ksp.setOptionsPrefix("flipfem_helicity_")
+        ksp.setOperators(self._mat)
+        ksp.setType("cg")
+        ksp.getPC().setType("jacobi")
+        ksp.setInitialGuessNonzero(True)
+        ksp.setTolerances(rtol=rtol, atol=1e-300, max_it=5000)
+        ksp.setFromOptions()
+        self.ksp = ksp
+        self.iterations = 0
+        # a Python-context Mat left to interpreter teardown crashes PETSc's finalisation:
+        # destroy the PETSc objects at exit (atexit runs before it) unless destroy() did
+        self._finalizer = weakref.finalize(self, _destroy_all, ksp, self._mat, self._x,
+                                           self._b, self.nullspace, *vecs)
+
+    # -- the operators ------------------------------------------------------------------------
+    def _complete(self, f: fem.Function) -> np.ndarray:
+        """Vertex sums over ranks and periodic images; the owned entries, slaves zeroed."""
+        arr = self.lm.complete_vertex_sums(f, 3)[: self.n * 3].reshape(-1, 3).copy()
+        arr[~self._once] = 0.0
+        return arr
+
+    def _set_potential(self, owned: np.ndarray) -> np.ndarray:
+        """Put owned vertex values (slave entries ignored) into the local array, slaves taking
+        their masters' values, ghosts forward-scattered; returns the local array (n_dofs, 3)."""
+        a = self._a.x.array.reshape(-1, 3)
+        a[: self.n] = owned
+        pf = self.lm.periodic_fold
+        if pf.active:
+            a[pf.slaves] = pf.master_values(self._a.x.array, 3)
+        self._a.x.scatter_forward()
+        return a
+
+    def apply(self, owned: np.ndarray) -> np.ndarray:
+        """(K^T W K + D^T W D) A on the owned vertices (slave rows zero)."""
+        a = self._set_potential(owned)
+        curl = operators.cell_curl(self.A, self.V, a, self.dofs)
+        div = operators.divergence(self.A, self.V, a[self.dofs])
+        y = self._y.x.array.reshape(-1, 3)
+        y[:] = 0.0
+        operators.vertex_curl(self.A, curl, self.dofs, y)
+        operators.cell_to_vertex(self.A, div, self.dofs, y)
+        return self._complete(self._y)
+
+    def curl_transpose(self, B: np.ndarray) -> np.ndarray:
+        """(C B)_v = -sum_c A_cv x B_c on the owned vertices (slave rows zero)."""
+        y = self._y.x.array.reshape(-1, 3)
+        y[:] = 0.0
+        operators.vertex_curl(self.A, B, self.dofs, y)
+        return self._complete(self._y)
+
+    def vector_potential(self, B: np.ndarray) -> np.ndarray:
+        """A of the owned cells' field B (num_owned, 3) in the Coulomb gauge with mean A = 0,
+        at every local vertex (owned + ghost, periodic slaves = masters), shape (n_dofs, 3)."""
+        self._b.getArray()[:] = self.curl_transpose(B).ravel()
+        self.nullspace.remove(self._b)
+        self.ksp.solve(self._b, self._x)
+        reason = self.ksp.getConvergedReason()
+        if reason <= 0:
+            raise RuntimeError(f"vector potential solve failed: KSP reason {reason}")
+        self.iterations = self.ksp.getIterationNumber()
+        a = self._set_potential(self._x.getArray(readonly=True).reshape(-1, 3))
+        w = self.vertex_volume[: self.n][self._once]
+        local = np.concatenate([w @ a[: self.n][self._once], [w.sum()]])
+        g = np.empty_like(local)
+        self.comm.Allreduce(local, g, op=MPI.SUM)
+        a -= g[:3] / g[3]
+        return a.copy()
+
+    def current(self, B: np.ndarray) -> np.ndarray:
+        """J_v = (C B)_v / V_v at every local vertex, shape (n_dofs, 3)."""
+        y = self._y.x.array.reshape(-1, 3)
+        y[:] = 0.0
+        operators.vertex_curl(self.A, B, self.dofs, y)
+        self.lm.complete_vertex_sums(self._y, 3)
+        return y / self.vertex_volume[:, None]
+
+    def cell_dot(self, B: np.ndarray, vertex_field: np.ndarray) -> float:
+        """sum_c V_c B_c . (Pi f)_c, Pi the mean over the cell's vertices (global)."""
+        fc = vertex_field[self.dofs].mean(axis=1)
+        return self.comm.allreduce(float(np.sum(self.V * np.sum(B * fc, axis=1))), op=MPI.SUM)
+
+    def helicity(self, B: np.ndarray, A: np.ndarray | None = None) -> float:
+        """H = sum_c V_c B_c . (Pi A)_c, A the Coulomb potential of B unless given (global)."""
+        return self.cell_dot(B, self.vector_potential(B) if A is None else A)
+
+    def j_dot_b(self, B: np.ndarray) -> float:
+        """int J . B = sum_c V_c B_c . (Pi J)_c (global; = FieldDiagnostics' j_dot_b)."""
+        return self.cell_dot(B, self.current(B))
+
+    def destroy(self) -> None:
+        self._finalizer()
+
+
+def _destroy_all(*objects) -> None:
+    for obj in objects:
+        obj.destroy()
+
+
+class _Laplacian:
+    """The vector Laplacian K^T W K + D^T W D of :class:`Helicity` as a PETSc Python matrix on
+    the owned vertices' 3-vectors (interleaved; periodic slave rows and columns are zero)."""
+
+    def __init__(self, h: Helicity):
+        self.h = h
+
+    def mult(self, mat, x, y) -> None:
+        y.getArray()[:] = self.h.apply(x.getArray(readonly=True).reshape(-1, 3)).ravel()
+
+    def getDiagonal(self, mat, d) -> None:
+        d.getArray()[:] = self.h._diag
