@@ -167,7 +167,10 @@ class FieldDiagnostics:
     vorticity omega_c = (1 / V_c) sum_v A_cv x u_v per cell from the lumped grid velocity;
     int J . B = sum_c V_c B_c . (mean of J over the cell's vertices). In 2D J and omega are
     the z components and J . B = 0 identically (B in the plane), so j_dot_b is 3D only; the
-    magnetic helicity int A . B is likewise zero in 2D and is not computed.
+    magnetic helicity int A . B is likewise zero in 2D and is not computed. On a fully periodic
+    3D mesh the row also has the helicity H = sum_c V_c B_c . (mean of A over the cell's
+    vertices), A the Coulomb-gauge vector potential of :class:`flipfem.helicity.Helicity`
+    (one warm-started CG solve per row); with walls it is left out (see that module).
     """
 
     def __init__(self, lm):
@@ -193,6 +196,11 @@ class FieldDiagnostics:
         self._once = once
         self._m = fem.Function(lm.Q1)
         self._mom = fem.Function(lm.vector_space("Q1"))
+        self.helicity = None
+        if has_helicity(lm):
+            from flipfem.helicity import Helicity
+
+            self.helicity = Helicity(lm)
 
     def current(self, B: np.ndarray) -> np.ndarray:
         """J at every local vertex (owned + ghost), shape (n_dofs, 1 in 2D / 3 in 3D)."""
@@ -236,7 +244,26 @@ class FieldDiagnostics:
                "vorticity_rms": np.sqrt(g[2] / g[3])}
         if self.d == 3:
             out["j_dot_b"] = g[4]
+        if self.helicity is not None:
+            out["helicity"] = self.helicity.helicity(B)
         return out
+
+    def destroy(self) -> None:
+        if self.helicity is not None:
+            self.helicity.destroy()
 
 
 FIELD_COLUMNS = ("current_max", "current_rms", "vorticity_rms", "j_dot_b")
+
+
+def has_helicity(lm) -> bool:
+    """Whether the field diagnostics of ``lm`` include the helicity: 3D, periodic in every
+    direction (:mod:`flipfem.helicity`)."""
+    return lm.dim == 3 and all(lm.periodic)
+
+
+def field_columns(lm) -> tuple[str, ...]:
+    """The diagnostics.csv columns of :meth:`FieldDiagnostics.row` on ``lm``: j_dot_b in 3D,
+    helicity on fully periodic 3D meshes."""
+    cols = FIELD_COLUMNS[: 3 if lm.dim == 2 else 4]
+    return cols + (("helicity",) if has_helicity(lm) else ())

@@ -825,3 +825,29 @@ register(InitialCondition(
     needs=frozenset({"magnetic"}),
     growth=_layer_growth(_tearing_profile, quantity="field"),
 ))
+
+
+# -- helicity: the helical (force-free) field ---------------------------------------------------
+def _field_helix_state(p, x, ctx):
+    n, d = x.shape
+    k = 2.0 * np.pi * p["mode"] / ctx.size[-1]
+    kz = k * (x[:, -1] - ctx.lo[-1])
+    B = np.zeros((n, d))
+    B[:, 0] = p["field"] * np.sin(kz)
+    B[:, 1] = p["field"] * np.cos(kz)
+    return {"density": np.full(n, p["density"]), "pressure": np.full(n, p["pressure"]),
+            "velocity": np.zeros((n, d)), "magnetic_field": B}
+
+
+register(InitialCondition(
+    name="field_helix",
+    help="helical force-free field B = B0 (sin k z, cos k z, 0) at rest, uniform rho and p "
+         "(|B| = B0, curl B = k B): A = B / k, helicity B0^2 V / k, and with resistivity the "
+         "field decays as exp(-eta k^2 t) staying force-free (periodic along z)",
+    params=(_density(), _pressure(),
+            Option("field", "float", 1e-2, "amplitude B0", unit="sqrt(mu0 energy/length^d)"),
+            Option("mode", "int", 1, "number of wavelengths along z", lo=1)),
+    state=_field_helix_state,
+    dims=(3,),
+    needs=frozenset({"magnetic"}),
+))

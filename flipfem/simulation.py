@@ -115,8 +115,9 @@ class Simulation:
 
     def totals(self) -> dict:
         """Particle totals, and for magnetic scenes the grid field's energy sum V |B|^2 / 2,
-        relative div B, current density, vorticity (and in 3D int J . B) at the current
-        particle state (:class:`flipfem.diagnostics.FieldDiagnostics`; collective)."""
+        relative div B, current density, vorticity (and in 3D int J . B; on periodic 3D
+        meshes the magnetic helicity) at the current particle state
+        (:class:`flipfem.diagnostics.FieldDiagnostics`; collective)."""
         row = totals(self.store, self.comm)
         if self.transfer.magnetic:
             B, _ = self.transfer.magnetic_field(self.store)
@@ -131,6 +132,8 @@ class Simulation:
     def destroy(self) -> None:
         self.step_solver.destroy()
         self.transfer.destroy()
+        if self._fields is not None:
+            self._fields.destroy()
 
 
 def _cell_widths(lm) -> np.ndarray:
@@ -214,7 +217,7 @@ def run(scene, folder: str | None = None, quiet: bool = False,
     if scene.control.enabled:
         extra += control_columns
     if sim.transfer.magnetic:
-        extra += diagnostics.FIELD_COLUMNS[: 3 if lm.dim == 2 else 4]
+        extra += diagnostics.field_columns(lm)
     ic = initial.get(scene.initial.kind)
     growth = ic.growth(scene.initial.params, initial.context(scene, lm)) if ic.growth else None
     history = []
