@@ -61,6 +61,7 @@ import weakref
 import numpy as np
 from dolfinx import fem
 from mpi4py import MPI
+from numba import njit
 from petsc4py import PETSc
 
 from flipfem import operators
@@ -161,7 +162,17 @@ class Helicity:
         return a
 
     def apply(self, owned: np.ndarray) -> np.ndarray:
-        """(K^T W K + D^T W D) A on the owned vertices (slave rows zero)."""
+        """(K^T W K + D^T W D) A on the owned vertices (slave rows zero): per cell
+        -sum_c A_cv x (K A)_c + A_cv (D A)_c, in one compiled pass (= operators.vertex_curl
+        of operators.cell_curl plus operators.cell_to_vertex of operators.divergence)."""
+        a = self._set_potential(owned)
+        y = self._y.x.array.reshape(-1, 3)
+        y[:] = 0.0
+        _vector_laplacian(self.A, self.V, a, self.dofs, y)
+        return self._complete(self._y)
+
+    def apply_reference(self, owned: np.ndarray) -> np.ndarray:
+        """:meth:`apply` composed from the operators of :mod:`flipfem.operators` (tests)."""
         a = self._set_potential(owned)
         curl = operators.cell_curl(self.A, self.V, a, self.dofs)
         div = operators.divergence(self.A, self.V, a[self.dofs])
@@ -224,6 +235,33 @@ class Helicity:
 def _destroy_all(*objects) -> None:
     for obj in objects:
         obj.destroy()
+
+
+@njit(cache=True)
+def _vector_laplacian(A, V, a, cell_dofs, out):
+    # out_v += -A_cv x curl_c + A_cv div_c,  curl_c = sum_w A_cw x a_w / V_c,
+    # div_c = sum_w A_cw . a_w / V_c
+    n, nv, _ = A.shape
+    for c in range(n):
+        c0 = c1 = c2 = dv = 0.0
+        for v in range(nv):
+            dof = cell_dofs[c, v]
+            g0, g1, g2 = A[c, v, 0], A[c, v, 1], A[c, v, 2]
+            a0, a1, a2 = a[dof, 0], a[dof, 1], a[dof, 2]
+            c0 += g1 * a2 - g2 * a1
+            c1 += g2 * a0 - g0 * a2
+            c2 += g0 * a1 - g1 * a0
+            dv += g0 * a0 + g1 * a1 + g2 * a2
+        c0 /= V[c]
+        c1 /= V[c]
+        c2 /= V[c]
+        dv /= V[c]
+        for v in range(nv):
+            dof = cell_dofs[c, v]
+            g0, g1, g2 = A[c, v, 0], A[c, v, 1], A[c, v, 2]
+            out[dof, 0] += -(g1 * c2 - g2 * c1) + g0 * dv
+            out[dof, 1] += -(g2 * c0 - g0 * c2) + g1 * dv
+            out[dof, 2] += -(g0 * c1 - g1 * c0) + g2 * dv
 
 
 class _Laplacian:

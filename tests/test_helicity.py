@@ -77,7 +77,8 @@ def test_helical_field_helicity_converges_at_second_order():
 @pytest.mark.mpi
 def test_helicity_is_gauge_invariant_and_its_resistive_rate_is_exact():
     """A random solenoidal field B = K a (a random vertex potential, 6 x 8 x 10 periodic cells;
-    rank-dependent seeds): the Coulomb A (CG, ~50 iterations) reproduces B, and H computed with
+    rank-dependent seeds): the compiled vector Laplacian equals its composition from
+    flipfem.operators; the Coulomb A (CG, ~50 iterations) reproduces B, and H computed with
     it equals H with the random a (another gauge; measured 5e-12 relative) and with A plus a
     discrete gradient g = -V_v^-1 sum_c psi_c A_cv (K g = 0; measured 1e-15 relative). H is
     quadratic in B, so the central difference along dB = -K J is its exact derivative: it
@@ -87,6 +88,8 @@ def test_helicity_is_gauge_invariant_and_its_resistive_rate_is_exact():
     comm = lm.comm
     rng = np.random.default_rng(1 + comm.rank)
     a = hel._set_potential(rng.standard_normal((hel.n, 3))).copy()
+    ref = hel.apply_reference(a[: hel.n])
+    assert np.allclose(hel.apply(a[: hel.n]), ref, rtol=0, atol=1e-12 * np.abs(ref).max())
     B = operators.cell_curl(hel.A, hel.V, a, lm.cell_dofs)
     A = hel.vector_potential(B)
     bmax = comm.allreduce(float(np.abs(B).max()), op=MPI.MAX)
