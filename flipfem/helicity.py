@@ -36,8 +36,11 @@ K^T W Pi = Pi^T W K; then exactly
     H^{n+1} - H^n = 2 (B^{n+1} - B^n)^T S B^{n+1/2} = -2 dt eta (J . B)(B^{n+1/2}),
 
 the discrete form of dH/dt = -2 eta int J . B with the midpoint field B^{n+1/2} = (B^n +
-B^{n+1}) / 2. On distorted (non-uniform) meshes the commutations hold to truncation error
-only: the budget then closes to O(h^2), not to round-off.
+B^{n+1}) / 2. On distorted (non-uniform) meshes the commutations hold only to truncation
+error: on a smoothly distorted periodic cube (5 % sinusoidal displacement, ABC field) the
+relative error of dH/dt against -2 eta int J . B measured 1.7e-7 / 6.4e-10 at 8^3 / 16^3
+cells (then the CG floor), and the gauge dependence below 4.8e-7 / 3.2e-8 / 2.0e-9 at 8^3 /
+16^3 / 32^3 (tests/test_helicity.py).
 
 Gauge invariance: A -> A + g with K g = 0 (e.g. a discrete gradient g = -V_v^{-1} sum_c psi_c
 A_cv on a uniform grid) changes H by B^T W Pi g = a^T Pi^T W K g = 0 for B = K a (solenoidal,

@@ -1,7 +1,8 @@
 """Magnetic helicity H = int A . B (flipfem/helicity.py): the Coulomb-gauge vector potential of
 the conjugate curl pair, gauge invariance, and the resistive budget dH/dt = -2 eta int J . B.
 
-Runtime (serial, idle machine): about 5 s for the file after the first (numba-caching) run.
+Runtime (idle machine, after the first numba-caching run): 6.6 s for the file serially, 13 s
+for its mpi tests on 2 ranks.
 """
 
 import numpy as np
@@ -115,6 +116,40 @@ def test_helicity_is_gauge_invariant_and_its_resistive_rate_is_exact():
     hel.destroy()
 
 
+@pytest.mark.mpi
+def test_distorted_mesh_budget_and_gauge_hold_to_truncation_error():
+    """The ABC field B = curl a, a = (sin kz + cos ky, sin kx + cos kz, sin ky + cos kx) / k at
+    the vertices, on a unit periodic cube whose vertices are displaced sinusoidally by 5 % of
+    the period / 2 pi: the symmetry of the helicity form is then only approximate. Measured:
+    H(Coulomb A) / H(a) - 1 = 4.8e-7 / 3.2e-8 and the resistive rate against -2 int J . B
+    -1.7e-7 / -6.4e-10 at 8^3 / 16^3 cells. Bounds: below 1e-6, and falling by 4x or more
+    with h. ~1 s."""
+    k = 2.0 * np.pi
+    gauge, budget = [], []
+    for n in (8, 16):
+        X = mesh.box_vertices((n, n, n), (1.0, 1.0, 1.0))
+        x = [X[..., i].copy() for i in range(3)]
+        for i in range(3):
+            X[..., i] += 0.05 * np.sin(k * x[(i + 1) % 3]) * np.sin(k * x[(i + 2) % 3]) / k
+        lm = mesh.build(X, (True, True, True), MPI.COMM_WORLD)
+        hel = Helicity(lm)
+        xv = lm.vertex_coords[lm.dof_logical]
+        av = np.column_stack([np.sin(k * xv[:, 2]) + np.cos(k * xv[:, 1]),
+                              np.sin(k * xv[:, 0]) + np.cos(k * xv[:, 2]),
+                              np.sin(k * xv[:, 1]) + np.cos(k * xv[:, 0])]) / k
+        a = hel._set_potential(av[: hel.n]).copy()
+        B = operators.cell_curl(hel.A, hel.V, a, lm.cell_dofs)
+        H = hel.helicity(B)
+        gauge.append(abs(hel.cell_dot(B, a) / H - 1.0))
+        dB = -operators.cell_curl(hel.A, hel.V, hel.current(B), lm.cell_dofs)
+        eps = 1e-3
+        rate = (hel.helicity(B + eps * dB) - hel.helicity(B - eps * dB)) / (2 * eps)
+        budget.append(abs(rate / (-2.0 * hel.j_dot_b(B)) - 1.0))
+        hel.destroy()
+    assert max(gauge + budget) < 1e-6, (gauge, budget)
+    assert gauge[1] < gauge[0] / 4 and budget[1] < budget[0] / 4, (gauge, budget)
+
+
 def _budget(tmp_path, transfer, steps=5):
     """Steps of the resistive helical field: per step Delta H and -2 eta dt (J . B) at the
     midpoint field (B^n + B^{n+1}) / 2, from the grid field of the particles."""
@@ -126,6 +161,7 @@ def _budget(tmp_path, transfer, steps=5):
     h_start = H0 = hel.helicity(B0)
     first = sim.totals()
     assert first["helicity"] == pytest.approx(H0, rel=1e-9)
+    assert first["j_dot_b"] == pytest.approx(hel.j_dot_b(B0), rel=1e-12)
     rows = []
     for _ in range(steps):
         sim.advance()
