@@ -13,7 +13,12 @@ falling with S, the code's own (numerical) resistivity takes over. Writes RESULT
 Usage::
 
     .venv/bin/python benchmarks/bench_tearing.py [--lundquist 100,1000]
-        [--set mesh.cells=[16,128] ...] [--efolds 5] [--window 0.5]
+        [--set mesh.cells=[16,128] ...] [--efolds 5] [--window 0.5] [--tag NAME]
+
+The seed must stay linear: the island width 4 sqrt(psi / B0') must stay below the resistive
+layer's (~0.085 a at S = 1e3, thinner at larger S) to the end of the run, or the Rutherford
+(nonlinear) slow-down lowers the fitted rate. The scene's peak v_z of 1e-4 breaks this already
+at S = 1e3 (local rates falling over the run); use ``--set initial.amplitude=1e-7``.
 """
 
 from __future__ import annotations
@@ -56,6 +61,8 @@ def main(argv=None):
     p.add_argument("--set", action="append", default=[], help="scene override (repeatable)")
     p.add_argument("--efolds", type=float, default=5.0)
     p.add_argument("--window", type=float, default=0.5)
+    p.add_argument("--tag", default="", help="name of a separate RESULTS.md section (runs "
+                   "in parallel each write their own)")
     p.add_argument("--dt-efold", type=float, default=0.02,
                    help="largest step as a fraction of the e-folding time")
     a = p.parse_args(argv)
@@ -70,13 +77,13 @@ def main(argv=None):
         print(" | ".join(rows[-1]), flush=True)
     expo = [f"{np.log(rates[i + 1] / rates[i]) / np.log(Ss[i + 1] / Ss[i]):.3f}"
             for i in range(len(Ss) - 1)]
-    lines = [*header("Tearing"), "",
+    lines = [*header("Tearing" + (f", {a.tag}" if a.tag else "")), "",
              f"Overrides: {' '.join(a.set) or '(scene defaults)'}; {a.efolds:g} e-folds, fit "
              f"over the last {a.window:.0%}; local exponents d ln gamma / d ln S: "
              f"{', '.join(expo) or '-'}.", ""]
     lines += table(["S", "linmhd rate", "measured", "error", "fit residual", "window",
                     "steps", "Krylov/step", "wall s"], rows)
-    write_section("tearing", lines)
+    write_section("tearing" + (f" {a.tag}" if a.tag else ""), lines)
 
 
 if __name__ == "__main__":

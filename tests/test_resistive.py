@@ -113,22 +113,23 @@ def test_current_density_diagnostic_matches_the_sine_field(tmp_path):
 
 def test_tearing_mode_grows_at_the_resistive_eigenvalue():
     """Harris sheet B_x = tanh(z), k a = 0.5, beta = 5, S = 100 (eta = 1e-2; the benchmark
-    bench_tearing.py runs S = 1e3..1e4 on the scene's full box), walls at |z| = 7.5 (linmhd:
-    the rate 0.03825 differs from that with walls at 15 by 0.3 %), 24 x 48 cells clustered at
-    the sheet, the mass-matrix field transfer, dt = 1. The B_z Fourier coefficient of the
-    seeded eigenmode is fitted over t in [60, 100] (2.3 e-folds, after the start-up
-    transient): measured -5.5 % (the rate is still rising: -4.6 % over [80, 100]); 16 x 64
-    cells give -4.7 % over [80, 100]; with the interpolated field transfer -13.5 %). Bound:
-    the issue's 10 %."""
+    bench_tearing.py runs S = 1e3..1e4 on the scene's mesh), walls at |z| = 7.5 (linmhd: the
+    rate 0.03825 differs from that with walls at 15 by 0.3 %), 24 x 48 cells clustered at the
+    sheet, the mass-matrix field transfer, dt = 2, the scene's seed (peak v_z 1e-7: linear to
+    the end). The B_z Fourier coefficient of the seeded eigenmode is fitted over t in
+    [40, 100] (2.3 e-folds, after the start-up transient). Measured with a 1e-6 seed: +2.4 %
+    (+2.4 % over [80, 100] as well: the local rate is flat); dt = 1: +1.4 %. A 1e-4 seed
+    (island as wide as the layer) gave -5.5 % at dt = 1 and local rates falling through the
+    run; the interpolated field transfer -13.5 % (16 x 64). Bound: the issue's 10 %."""
     from flipfem import diagnostics, initial
 
     s = scn.load("tearing", ["physics.eta=1e-2", "mesh.size=[12.566370614359172, 15.0]",
                              "mesh.origin=[0.0, -7.5]", "mesh.cells=[24, 48]",
-                             "mesh.grading_ratio=[1.0, 6.0]", "time.dt=1.0", "time.end=100"])
+                             "mesh.grading_ratio=[1.0, 6.0]", "time.dt=2.0", "time.end=100"])
     sim = simulation.Simulation(s)
     g = initial.get("tearing").growth(s.initial.params, initial.context(s, sim.lm))
     assert g["quantity"] == "field" and g["rate"] == pytest.approx(0.03825, rel=1e-3)
     t, a = diagnostics.mode_history(sim, g["k"], g["component"], s.time.end, quantity="field")
     sim.destroy()
-    fit = diagnostics.fit_growth(t, a, 60.0, 100.0)
+    fit = diagnostics.fit_growth(t, a, 40.0, 100.0)
     assert fit.rate == pytest.approx(g["rate"], rel=0.10), fit
