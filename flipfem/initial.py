@@ -68,6 +68,9 @@ class InitialCondition:
             "quantity": "velocity" | "field"}`` (quantity optional, default velocity):
             the seeded mode's wavevector, the velocity component to project and the linear
             growth rate of the initialised profile (runs record and plot the mode).
+        check: optional ``check(params, mesh) -> [(key, problem), ...]``: scene-level checks
+            of the parameters against the ``[mesh]`` section (a dict with ``dim``, ``kind``,
+            ``size``, ``periodic``); :func:`flipfem.scene.load` reports the first problem.
     """
 
     name: str
@@ -78,6 +81,7 @@ class InitialCondition:
     needs: frozenset[str] = field(default_factory=frozenset)
     requires: Callable[[Mapping], set] | None = None
     growth: Callable[[Mapping, Context], dict] | None = None
+    check: Callable[[Mapping, Mapping], list] | None = None
 
     def terms_needed(self, params: Mapping) -> set:
         return set(self.needs) | (self.requires(params) if self.requires else set())
@@ -461,28 +465,142 @@ register(InitialCondition(
 ))
 
 
-# -- field_loop (Gardiner & Stone 2005) --------------------------------------------------------
+# -- field_loop (Gardiner & Stone 2005, 2008) -------------------------------------------------
+#: the default 3D loop axis (normalised on use): Gardiner & Stone's tilt, periodic in 1 x 1 x 2
+LOOP_AXIS = (1.0, 0.0, 2.0)
+#: largest |m_i| of an axis parallel to (m_1 L_x, m_2 L_y, m_3 L_z) (a periodic loop axis)
+LOOP_MAX_WINDING = 8
+
+
+def loop_axis(axis, size, radius) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The unit loop axis a of a 3D field loop in a periodic box of edges ``size`` = L, its
+    winding numbers m and the images of the axis line that can come within R of the box.
+
+    The loop's pattern is periodic in the box only if the axis line closes on itself in the
+    torus: a parallel to (m_1 L_1, m_2 L_2, m_3 L_3) with integers m (Gardiner & Stone 2008:
+    a = (-1, 0, 2)/sqrt 5 in a 1 x 1 x 2 box, m = (-1, 0, 1)). The images of the line
+    (translations n . L) then form a 2D lattice across a; loops of radius R of neighbouring
+    images must not overlap: 2 R <= the shortest perpendicular lattice distance.
+
+    Returns (a, m, shifts): shifts (k, 3) are translations n L, one per distinct image line
+    that can come within R of the central box, for the minimum-image distance r_perp.
+    Raises ValueError with the reason when the axis does not fit.
+    """
+    a = np.asarray(axis, dtype=float)
+    L = np.asarray(size, dtype=float)
+    norm = float(np.linalg.norm(a))
+    if a.shape != (3,) or not np.isfinite(norm) or norm == 0.0:
+        raise ValueError(f"initial.axis {tuple(axis)} is not a nonzero 3-vector")
+    a = a / norm
+    b = a / L                   # per box edge: integers m up to a common factor
+    ref = np.abs(b[np.abs(b) > 1e-12 * np.abs(b).max()]).min()
+    m = None
+    for q in range(1, LOOP_MAX_WINDING + 1):
+        t = q * b / ref
+        if np.all(np.abs(t) <= LOOP_MAX_WINDING + 0.5) and np.allclose(t, np.round(t),
+                                                                         rtol=0, atol=1e-9):
+            m = np.round(t).astype(int)
+            break
+    if m is None:
+        raise ValueError(f"initial.axis {tuple(axis)} is not periodic in the {tuple(L)} box: "
+                         "it must be parallel to (m1 Lx, m2 Ly, m3 Lz) with integers "
+                         f"|m_i| <= {LOOP_MAX_WINDING} (e.g. [1, 0, 2] in a 1 x 1 x 2 box)")
+    m = m // np.gcd.reduce(np.abs(m))
+    # translations n L: a line image repeats every m L along a, so one within distance
+    # R + (half diagonal) of the box centre has a representative with |n L| <= that + |m L|/2
+    reach = radius + 0.5 * float(np.linalg.norm(L))
+    K = np.ceil((reach + 0.5 * float(np.linalg.norm(m * L))) / L).astype(int) + 1
+    n = np.array(np.meshgrid(*[np.arange(-k, k + 1) for k in K], indexing="ij"))
+    shifts = n.reshape(3, -1).T * L
+    perp = shifts - np.outer(shifts @ a, a)
+    dist = np.linalg.norm(perp, axis=1)
+    tiny = 1e-9 * float(L.max())
+    spacing = dist[dist > tiny].min()
+    if 2.0 * radius > spacing * (1.0 + 1e-12):
+        raise ValueError(f"initial.radius {radius:g}: loops of neighbouring periodic images of "
+                         f"the axis {tuple(np.round(a, 6))} overlap (their distance is "
+                         f"{spacing:.6g}; need 2 R <= that)")
+    # one translation per distinct image line that can come within R of the central box
+    near = dist <= reach + tiny
+    _, first = np.unique(np.round(perp[near] / tiny), axis=0, return_index=True)
+    return a, m, shifts[near][np.sort(first)]
+
+
+def _field_loop_3d(p, x, centre, ctx):
+    """B = curl(A a), A = A0 (R - r_perp) for r_perp < R (0 outside), r_perp the distance
+    from the nearest periodic image of the axis line through the centre:
+    B = A0 a x e_r (e_r the unit vector from the line, across a), so B . a = 0."""
+    n = x.shape[0]
+    if p["radius"] <= 0.0:
+        raise ValueError("initial.radius must be > 0")
+    a, _, shifts = loop_axis(p["axis"] or LOOP_AXIS, ctx.size, p["radius"])
+    L = ctx.size
+    r0 = x - centre
+    r0 = r0 - L * np.round(r0 / L)          # fold into the central box image
+    best = np.full(n, np.inf)
+    rperp = np.zeros((n, 3))
+    for s in shifts:                       # a few dozen translations, vectorized over points
+        rv = r0 - s
+        rv = rv - np.outer(rv @ a, a)
+        dist = np.linalg.norm(rv, axis=1)
+        closer = dist < best
+        best = np.where(closer, dist, best)
+        rperp[closer] = rv[closer]
+    inside = best < p["radius"]
+    rr = np.where(best > 0, best, 1.0)
+    B = np.where(inside[:, None], p["strength"] * np.cross(a, rperp) / rr[:, None], 0.0)
+    return B
+
+
 def _field_loop_state(p, x, ctx):
     n, d = x.shape
     centre = 0.5 * (ctx.lo + ctx.hi) if p["centre"] is None else np.asarray(p["centre"])
-    r_vec = x - centre
-    r = np.linalg.norm(r_vec[:, :2], axis=1)
-    inside = r < p["radius"]
-    A0 = p["strength"]
-    B = np.zeros((n, d))
-    rr = np.where(r > 0, r, 1.0)
-    # B = curl(A_z z), A_z = A0 (R - r) inside the loop: B = A0 (-y/r, x/r)
-    B[:, 0] = np.where(inside, -A0 * r_vec[:, 1] / rr, 0.0)
-    B[:, 1] = np.where(inside, A0 * r_vec[:, 0] / rr, 0.0)
+    if d == 3:
+        B = _field_loop_3d(p, x, centre, ctx)
+    else:
+        if p["axis"] is not None:
+            raise ValueError("field_loop: initial.axis is for 3D meshes (the 2D loop's axis "
+                             "is z)")
+        r_vec = x - centre
+        r = np.linalg.norm(r_vec[:, :2], axis=1)
+        inside = r < p["radius"]
+        A0 = p["strength"]
+        B = np.zeros((n, d))
+        rr = np.where(r > 0, r, 1.0)
+        # B = curl(A_z z), A_z = A0 (R - r) inside the loop: B = A0 (-y/r, x/r)
+        B[:, 0] = np.where(inside, -A0 * r_vec[:, 1] / rr, 0.0)
+        B[:, 1] = np.where(inside, A0 * r_vec[:, 0] / rr, 0.0)
     u = np.tile(np.asarray(p["velocity"] or (0.0,) * d, dtype=float), (n, 1))
     return {"density": np.full(n, p["density"]), "pressure": np.full(n, p["pressure"]),
             "velocity": u, "magnetic_field": B}
 
 
+def _field_loop_check(p, mesh) -> list[tuple[str, str]]:
+    """Scene-level checks of the 3D loop on a box mesh: the axis is 3D only and periodic in
+    the box, neighbouring loops do not overlap, and the box is periodic along every
+    direction the axis winds through (the cylinder crosses those faces)."""
+    if mesh["dim"] == 2:
+        return [("axis", "only for 3D meshes (the 2D loop's axis is z)")] \
+            if p["axis"] is not None else []
+    if mesh["kind"] != "box":
+        return []
+    try:
+        _, m, _ = loop_axis(p["axis"] or LOOP_AXIS, mesh["size"], p["radius"])
+    except ValueError as err:
+        key = "radius" if str(err).startswith("initial.radius") else "axis"
+        return [(key, str(err).removeprefix(f"initial.{key} "))]
+    bad = [i for i in range(3) if m[i] != 0 and not mesh["periodic"][i]]
+    if bad:
+        return [("axis", f"the loop axis crosses the faces of direction(s) {bad}; the mesh "
+                 "must be periodic there (mesh.periodic)")]
+    return []
+
+
 register(InitialCondition(
     name="field_loop",
-    help="weak magnetic field loop A_z = A0 (R - r) advected by a uniform flow "
-         "(Gardiner & Stone 2005): exact solution is pure translation",
+    help="weak magnetic field loop A = A0 (R - r) along an axis (z in 2D; 3D: initial.axis, "
+         "periodic in the box) advected by a uniform flow (Gardiner & Stone 2005, 2008): "
+         "exact solution is pure translation",
     params=(_density(), _pressure(),
             Option("strength", "float", 1e-3, "A0: the loop's field strength",
                    unit="sqrt(mu0 energy/length^d)", lo=0.0, lo_open=True),
@@ -491,10 +609,15 @@ register(InitialCondition(
             Option("velocity", "float_list", None, "uniform flow velocity (default at rest)",
                    unit="length/time", length="dim"),
             Option("centre", "float_list", None, "loop centre (default: the box centre)",
-                   unit="length", length="dim")),
+                   unit="length", length="dim"),
+            Option("axis", "float_list", None, "3D only: direction of the loop "
+                   "axis (normalised), parallel to (m1 Lx, m2 Ly, m3 Lz) with integers m so "
+                   "that the loop is periodic in the box (default (1, 0, 2)/sqrt 5: "
+                   "Gardiner & Stone's tilt in a 1 x 1 x 2 box)", length=(3,))),
     state=_field_loop_state,
-    dims=(2,),
+    dims=(2, 3),
     needs=frozenset({"magnetic"}),
+    check=_field_loop_check,
 ))
 
 

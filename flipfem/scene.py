@@ -401,6 +401,8 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
     if dim not in ic.dims:
         raise SceneError(at("initial", "kind"), "initial.kind",
                          f"{ic_name!r} supports {ic.dims}D meshes, not {dim}D")
+    for key, problem in (ic.check(params, mesh) if ic.check else []):
+        raise SceneError(at("initial", key), f"initial.{key}", problem)
     missing = ic.terms_needed(params) - set(physics["terms"])
     if missing:
         raise SceneError(at("physics", "terms"), "physics.terms",
