@@ -1,0 +1,101 @@
+"""3D field loop (Gardiner & Stone 2008; issue 5 item (h)): retained magnetic energy, div B
+and the axial field B . a vs resolution, moving / 5x faster / static.
+
+The ``field_loop_3d`` scene: triply periodic 1 x 1 x 2 box, loop axis a = (1, 0, 2)/sqrt 5,
+A0 = 1e-3, R = 0.3, rho = p = 1, v = (1, 1, 2) (and 5 v, and 0) to t = 1, on n x n x 2n
+hexahedra (0.6 n cells across the loop diameter), 2^3 particles per cell, dt = 0.4 / n
+(|v_z| dt / h = 0.8 for v). For each run: the grid magnetic energy at t = 0 relative to the
+exact loop's W = A0^2 pi R^2 sqrt 5 / 2 (what the deposit and projection keep of the
+discontinuous loop), the energy kept from t = 0 to t = 1, the largest relative div B of any
+step, max_c |B_c . a| / A0 of the projected grid field at t = 0 and over the run (the exact
+solution has none; the deposit has exactly none), and the wall time.
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_field_loop_3d.py [--n 8,12,16] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+
+import numpy as np
+from _report import header, table, write_section
+
+from flipfem import initial, simulation
+from flipfem import scene as scn
+
+VELOCITIES = {"moving": "[1.0, 1.0, 2.0]", "5x faster": "[5.0, 5.0, 10.0]",
+              "static": "[0.0, 0.0, 0.0]"}
+A0, R = 1e-3, 0.3
+
+
+def run(n, velocity):
+    t0 = time.perf_counter()
+    sim = simulation.Simulation(scn.load("field_loop_3d", [
+        f"mesh.cells=[{n}, {n}, {2 * n}]", f"time.dt={0.4 / n!r}",
+        f"initial.velocity={velocity}"]))
+    p = sim.scene.initial.params
+    a = initial.loop_axis(p["axis"] or initial.LOOP_AXIS, sim.scene.mesh.size, R)[0]
+    tr = sim.transfer
+
+    def axial():
+        B, _ = tr.magnetic_field(sim.store)
+        return float(np.abs(B @ a).max()) / A0
+
+    ax = [axial()]
+    w0 = tr.magnetic_energy
+    divb, steps = [], 0
+    while sim.t < sim.scene.time.end * (1 - 1e-12):
+        sim.advance(dt_max=sim.scene.time.end - sim.t)
+        divb.append(tr.divb)
+        ax.append(axial())
+        steps += 1
+    kept = tr.magnetic_energy / w0
+    sim.destroy()
+    exact = 0.5 * A0**2 * np.pi * R**2 * np.sqrt(5.0)
+    return {"w0": w0 / exact, "kept": kept, "divb": max(divb), "ax0": ax[0], "axmax": max(ax),
+            "steps": steps, "wall": time.perf_counter() - t0}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", default="8,12,16", help="cells across the box width (x, y)")
+    ap.add_argument("--quick", action="store_true", help="n = 4, print only")
+    a = ap.parse_args()
+    ns = [4] if a.quick else [int(x) for x in a.n.split(",")]
+    rows, res = [], {}
+    for n in ns:
+        for name, v in VELOCITIES.items():
+            r = run(n, v)
+            res[n, name] = r
+            rows.append([str(n), f"{0.6 * n:.1f}", name, str(r["steps"]), f"{r['w0']:.4f}",
+                         f"{r['kept']:.7f}", f"{r['divb']:.1e}", f"{r['ax0']:.2e}",
+                         f"{r['axmax']:.2e}", f"{r['wall']:.0f}"])
+            print(" | ".join(rows[-1]), flush=True)
+    gal = []
+    for n in ns:
+        ref = res[n, "moving"]["kept"]
+        gal.append([str(n), *(f"{res[n, k]['kept'] / ref - 1:+.1e}"
+                              for k in ("5x faster", "static"))])
+    if a.quick:
+        return
+    lines = [*header("Field loop 3D (bench_field_loop_3d.py)"), "",
+             "Scene `field_loop_3d` (axis (1, 0, 2)/sqrt 5, triply periodic 1 x 1 x 2, A0 = 1e-3, "
+             "R = 0.3), n x n x 2n hexahedra, 2^3 particles per cell, dt = 0.4/n, t = 1. "
+             "W(0)/exact: grid energy at t = 0 over A0^2 pi R^2 sqrt5 / 2; kept: W(1)/W(0); "
+             "B.a: max_c |B_c . a| / A0 of the projected grid field (t = 0, and the largest "
+             "over all steps).", "",
+             *table(["n", "cells across 2R", "loop", "steps", "W(0)/exact", "kept",
+                     "max div B", "B.a t=0", "B.a max", "wall s"], rows), "",
+             "Galilean invariance: kept relative to the moving loop's.", "",
+             *table(["n", "5x faster", "static"], gal)]
+    write_section("field-loop-3d", lines)
+
+
+if __name__ == "__main__":
+    main()
