@@ -19,9 +19,17 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+# The projection's hypre BoomerAMG with HMIS coarsening and ext+i interpolation (unless
+# --amg default): with flipfem's defaults (Falgout, classical) one projection of the
+# 12 x 12 x 24 periodic box took 5-9 s (53 GMRES iterations) against 0.2 s at 8 x 8 x 16;
+# HMIS / ext+i takes 1.2 s and 0.05 s (div B at round-off either way).
+os.environ["PETSC_OPTIONS"] = (os.environ.get("PETSC_OPTIONS", "") + (
+    "" if "default" in sys.argv else " -flipfem_projection_pc_hypre_boomeramg_coarsen_type HMIS"
+    " -flipfem_projection_pc_hypre_boomeramg_interp_type ext+i")).strip()
 
 import numpy as np
 from _report import header, table, write_section
@@ -42,19 +50,23 @@ def run(n, velocity):
     p = sim.scene.initial.params
     a = initial.loop_axis(p["axis"] or initial.LOOP_AXIS, sim.scene.mesh.size, R)[0]
     tr = sim.transfer
+    ax = []
+    project = tr.magnetic_field
 
-    def axial():
-        B, _ = tr.magnetic_field(sim.store)
-        return float(np.abs(B @ a).max()) / A0
+    def magnetic_field(store):     # every projection of the run records max |B_c . a|
+        B, gphi = project(store)
+        ax.append(float(np.abs(B @ a).max()) / A0)
+        return B, gphi
 
-    ax = [axial()]
+    tr.magnetic_field = magnetic_field
+    tr.magnetic_field(sim.store)
     w0 = tr.magnetic_energy
     divb, steps = [], 0
     while sim.t < sim.scene.time.end * (1 - 1e-12):
         sim.advance(dt_max=sim.scene.time.end - sim.t)
         divb.append(tr.divb)
-        ax.append(axial())
         steps += 1
+    tr.magnetic_field(sim.store)
     kept = tr.magnetic_energy / w0
     sim.destroy()
     exact = 0.5 * A0**2 * np.pi * R**2 * np.sqrt(5.0)
@@ -66,6 +78,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", default="8,12,16", help="cells across the box width (x, y)")
     ap.add_argument("--quick", action="store_true", help="n = 4, print only")
+    ap.add_argument("--amg", choices=("hmis", "default"), default="hmis",
+                    help="projection AMG (set before PETSc loads; see the comment above)")
     a = ap.parse_args()
     ns = [4] if a.quick else [int(x) for x in a.n.split(",")]
     rows, res = [], {}
@@ -89,7 +103,9 @@ def main():
              "R = 0.3), n x n x 2n hexahedra, 2^3 particles per cell, dt = 0.4/n, t = 1. "
              "W(0)/exact: grid energy at t = 0 over A0^2 pi R^2 sqrt5 / 2; kept: W(1)/W(0); "
              "B.a: max_c |B_c . a| / A0 of the projected grid field (t = 0, and the largest "
-             "over all steps).", "",
+             "over all steps). Wall time with PETSC_OPTIONS="
+             f"`{os.environ.get('PETSC_OPTIONS', '')}` (the projection's AMG; see the script).",
+             "",
              *table(["n", "cells across 2R", "loop", "steps", "W(0)/exact", "kept",
                      "max div B", "B.a t=0", "B.a max", "wall s"], rows), "",
              "Galilean invariance: kept relative to the moving loop's.", "",
