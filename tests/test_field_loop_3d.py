@@ -8,10 +8,11 @@ with the 2-core machine shared (load 2.9; 30 s of it the three runs); the first 
 cache also compiles the 3D kernels and forms (about 2 min).
 
 Exact solution: a pure translation; B = curl(A a) = A0 a x e_r is perpendicular to the axis
-(B . a = 0). Measured (this set-up, serial; 2 ranks agree to the digits given in
-benchmarks/RESULTS.md "Field loop 3D"):
+(B . a = 0). Measured (this set-up, serial; under mpirun -n 2 the energies kept agree with
+serial to 15 digits and max |B . a| to 11; the 2-rank file takes 90 s on the loaded machine):
 
-* relative div B of every step's projected field <= 1.2e-14 (bound: the issue's 1e-10);
+* relative div B of every step's projected field <= 1.2e-14 serial, 1.3e-14 on 2 ranks
+  (bound: the issue's 1e-10);
 * grid magnetic energy kept from t = 0 to t = 1: 0.9999992 (moving), 0.9999991 (at rest);
 * the deposited magnetization M_c = sum_p mu_p W_c / V_c has M . a = 0 exactly at the start
   (mu_p = B(x_p) V_p, and B(x_p) . a is 0 in floating point);
