@@ -9,7 +9,8 @@ cache also compiles the 3D kernels and forms (about 2 min).
 
 Exact solution: a pure translation; B = curl(A a) = A0 a x e_r is perpendicular to the axis
 (B . a = 0). Measured (this set-up, serial; under mpirun -n 2 the energies kept agree with
-serial to 15 digits and max |B . a| to 11; the 2-rank file takes 90 s on the loaded machine):
+serial to 15 digits and max |B . a| to 11; the 2-rank file took 90 s on the loaded
+machine when it ran all three loops, and now runs the moving loop only):
 
 * relative div B of every step's projected field <= 1.2e-14 serial, 1.3e-14 on 2 ranks
   (bound: the issue's 1e-10);
@@ -24,6 +25,8 @@ serial to 15 digits and max |B . a| to 11; the 2-rank file takes 90 s on the loa
   With the axis along a mesh edge it is at round-off (1e-14 A0).
 """
 
+import functools
+
 import numpy as np
 import pytest
 from mpi4py import MPI
@@ -35,9 +38,11 @@ CASE = ["mesh.cells=[8, 8, 16]", "time.dt=0.05"]
 A0 = 1e-3
 
 
+@functools.cache
 def loop_run(velocity):
-    """Run the coarse loop to t = 1; per step: div B, max |B_c . a| / A0 of the grid field;
-    at the start: max |M_c . a| / A0 of the deposit; the retained grid magnetic energy."""
+    """Run the coarse loop to t = 1 (once per velocity and process: the tests share the
+    runs); per step: div B, max |B_c . a| / A0 of the grid field; at the start: max
+    |M_c . a| / A0 of the deposit; the retained grid magnetic energy."""
     sim = simulation.Simulation(scn.load("field_loop_3d", [*CASE,
                                                            f"initial.velocity={velocity}"]))
     comm = sim.lm.comm
@@ -70,7 +75,6 @@ def loops():
     return {v: loop_run(v) for v in ("[1.0, 1.0, 2.0]", "[5.0, 5.0, 10.0]", "[0.0, 0.0, 0.0]")}
 
 
-@pytest.mark.mpi
 def test_field_loop_3d_solenoidal_and_energy(loops):
     """div B at round-off every step (the issue's 1e-10; measured <= 1.2e-14) and the moving
     loop's magnetic energy kept to 1e-3 (measured 0.9999992 here; 8, 12 and 16 cells across
@@ -82,7 +86,6 @@ def test_field_loop_3d_solenoidal_and_energy(loops):
     assert loops["[1.0, 1.0, 2.0]"]["kept"] >= 0.999
 
 
-@pytest.mark.mpi
 def test_field_loop_3d_galilean_invariance(loops):
     """Moving, 5x faster and static loops keep the same energy to 1e-4 relative (measured
     differences ~1e-7; the 2D test's 1 % is the issue's bound, the 3D loop is held tighter
@@ -92,7 +95,6 @@ def test_field_loop_3d_galilean_invariance(loops):
         assert loops[v]["kept"] == pytest.approx(ref, rel=1e-4, abs=0)
 
 
-@pytest.mark.mpi
 def test_field_loop_3d_axial_component(loops):
     """B . a. Exactly 0 in the deposit (bound 1e-12 A0: round-off). On the projected grid
     field it is the projection's discretization error, not round-off: G phi of a mesh not
@@ -111,6 +113,19 @@ def test_field_loop_3d_axial_component(loops):
         ax = r["axial"]
         assert ax.max() < 5e-3, v
         assert np.abs(ax[::period[v]] - ax[0]).max() < 1e-5, v
+
+
+@pytest.mark.mpi
+def test_field_loop_3d_moving_loop_on_any_number_of_ranks():
+    """The moving loop alone, the checks of the three tests above (run serially on all three
+    loops), so that `mpirun -n 2` covers the 3D loop at a third of the cost: div B < 1e-10
+    every step, energy kept >= 0.999, B . a of the deposit at round-off and of the grid field
+    below 5e-3 A0. Serial and 2 ranks agree to 15 digits in the energy kept and 11 in max
+    |B . a| (measured); serially it reuses the fixture's run."""
+    r = loop_run("[1.0, 1.0, 2.0]")
+    assert r["steps"] == 20 and r["divb"] < 1e-10
+    assert r["kept"] >= 0.999
+    assert r["deposit"] < 1e-12 and r["axial"].max() < 5e-3
 
 
 @pytest.mark.mpi
