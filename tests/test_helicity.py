@@ -198,12 +198,12 @@ def test_helicity_budget_closes(tmp_path):
 
 
 @pytest.mark.mpi
-def test_run_writes_the_helicity_column(shared_tmp):
+def test_run_writes_the_helicity_column(tmp_path, shared_tmp):
     """A run of the helical field (2 x 2 x 8 cells, 2 steps) writes the helicity of the
     particles' grid field to diagnostics.csv (at 8 cells per wavelength 18.8 % below
     B0^2 V / k: the quadratic B-spline deposit), decreasing under resistivity; walls and 2D
     have no helicity column. ~2 s."""
-    s = _helix_scene(shared_tmp, n=8, end=0.1)
+    s = _helix_scene(tmp_path, n=8, end=0.1)  # per rank: ranks writing one file race
     out = shared_tmp / "run"
     simulation.run(s, str(out), quiet=True)
     MPI.COMM_WORLD.Barrier()
