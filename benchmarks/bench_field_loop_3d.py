@@ -42,11 +42,11 @@ VELOCITIES = {"moving": "[1.0, 1.0, 2.0]", "5x faster": "[5.0, 5.0, 10.0]",
 A0, R = 1e-3, 0.3
 
 
-def run(n, velocity):
+def run(n, velocity, extra=()):
     t0 = time.perf_counter()
     sim = simulation.Simulation(scn.load("field_loop_3d", [
         f"mesh.cells=[{n}, {n}, {2 * n}]", f"time.dt={0.4 / n!r}",
-        f"initial.velocity={velocity}"]))
+        f"initial.velocity={velocity}", *extra]))
     p = sim.scene.initial.params
     a = initial.loop_axis(p["axis"] or initial.LOOP_AXIS, sim.scene.mesh.size, R)[0]
     tr = sim.transfer
@@ -80,12 +80,16 @@ def main():
     ap.add_argument("--quick", action="store_true", help="n = 4, print only")
     ap.add_argument("--amg", choices=("hmis", "default"), default="hmis",
                     help="projection AMG (set before PETSc loads; see the comment above)")
+    ap.add_argument("--moments", choices=("auto", "field"), default="auto",
+                    help="particles.moments: from the loop's vector potential (auto) or "
+                         "B(x_p) V_p")
     a = ap.parse_args()
+    extra = [f"particles.moments='{a.moments}'"]
     ns = [4] if a.quick else [int(x) for x in a.n.split(",")]
     rows, res = [], {}
     for n in ns:
         for name, v in VELOCITIES.items():
-            r = run(n, v)
+            r = run(n, v, extra)
             res[n, name] = r
             rows.append([str(n), f"{0.6 * n:.1f}", name, str(r["steps"]), f"{r['w0']:.4f}",
                          f"{r['kept']:.7f}", f"{r['divb']:.1e}", f"{r['ax0']:.2e}",
@@ -98,7 +102,7 @@ def main():
                               for k in ("5x faster", "static"))])
     if a.quick:
         return
-    lines = [*header("Field loop 3D (bench_field_loop_3d.py)"), "",
+    lines = [*header(f"Field loop 3D (bench_field_loop_3d.py, moments {a.moments})"), "",
              "Scene `field_loop_3d` (axis (1, 0, 2)/sqrt 5, triply periodic 1 x 1 x 2, A0 = 1e-3, "
              "R = 0.3), n x n x 2n hexahedra, 2^3 particles per cell, dt = 0.4/n, t = 1. "
              "W(0)/exact: grid energy at t = 0 over A0^2 pi R^2 sqrt5 / 2; kept: W(1)/W(0); "
@@ -110,7 +114,8 @@ def main():
                      "max div B", "B.a t=0", "B.a max", "wall s"], rows), "",
              "Galilean invariance: kept relative to the moving loop's.", "",
              *table(["n", "5x faster", "static"], gal)]
-    write_section("field-loop-3d", lines)
+    write_section("field-loop-3d" if a.moments == "auto" else f"field-loop-3d-{a.moments}",
+                  lines)
 
 
 if __name__ == "__main__":

@@ -9,9 +9,12 @@
 # scheme), and 0.998 when the loop sits still — the difference is the price of the motion.
 #
 # In FLIP MHD the field is a particle variable: each particle carries a magnetic moment
-# mu_p = B V_p; the grid sees the magnetization M = sum mu_p W / V and the solenoidal field
-# B = M - grad phi (lap phi = div M). A uniform flow moves the particles without deforming
-# the Lagrangian grid, so the moments do not change: the loop is carried, not re-computed.
+# mu_p (B times its volume); the grid sees the magnetization M = sum mu_p W / V and the
+# solenoidal field B = M - grad phi (lap phi = div M). The scene gives the loop's A_z, so
+# the moments start as those whose deposit is the discrete curl of A_z at the vertices
+# (`particles.moments = "auto"`): solenoidal before any projection. A uniform flow moves the
+# particles without deforming the Lagrangian grid, so the moments do not change: the loop is
+# carried, not re-computed.
 # We run the loop at rest, at v = (2, 1) and at 5 v, with the same time step.
 #
 # Run: `python demos/demo_field_loop.py` (or under `mpirun -n 2 python -m mpi4py`).

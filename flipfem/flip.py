@@ -24,6 +24,7 @@ import weakref
 
 import numpy as np
 from dolfinx import fem
+from mpi4py import MPI
 from petsc4py import PETSc
 
 from flipfem import operators, particles, transfer
@@ -189,6 +190,46 @@ class Transfer:
             store.extra["moment"] += vp[:, None] * g[:, :-2]
         else:
             store.extra["moment"] += self.field_increments(store, vp, dM)
+
+    def moments_from_potential(self, store: particles.ParticleStore,
+                               potential: np.ndarray) -> dict:
+        """Set the particles' moments from a vertex vector potential (collective):
+
+            B_c = (K A)_c = (1/V_c) sum_v A_cv x A_v     (operators.cell_curl),
+            mu_p = V_p sum_c W_c(x_p) y_c,   A_m y = V_c B_c   (:meth:`field_increments`),
+
+        so that the deposit M_c = sum_p mu_p W_c / V_c is K A itself: discretely solenoidal
+        (D K = 0), so the first projection leaves it as it is, and any component that K A
+        lacks (a loop's axial field) is absent to the mass-matrix solve's tolerance. From
+        B(x_p) V_p instead, the deposit is a smoothing of B that is not solenoidal and the
+        projection's G phi adds such components (the tilted 3D loop: 3e-3 A0).
+
+        On a uniform periodic grid with a regular particle lattice, a uniform translation of
+        the particles maps the deposit through a translation-invariant operator, which
+        commutes with D: the moving deposit stays solenoidal too.
+
+        Args:
+            potential: A at the local Q1 dofs (owned and ghost), (n_dofs,) A_z in 2D,
+                (n_dofs, 3) in 3D.
+
+        Returns:
+            ``{"field_iterations", "field_residual", "deposit_error"}``: the CG solve's
+            figures and max_c |M_c - (K A)_c| / max |K A| of the new deposit.
+        """
+        lm = self.lm
+        E = np.asarray(potential, dtype=float).reshape(-1, operators.curl_components(self.d))
+        B = operators.cell_curl(self.a0, self.volume0, E, lm.cell_dofs)
+        rho_c = transfer.p2g_cell(lm, store, store.mass, self.shape)[:, 0] / self.volume0
+        vp = store.mass / transfer.g2p_cell(lm, store, rho_c, self.shape)[:, 0]
+        store.extra["moment"] = np.ascontiguousarray(self.field_increments(store, vp, B))
+        M = transfer.p2g_cell(lm, store, store.extra["moment"], self.shape)
+        M /= self.volume0[:, None]
+        comm = lm.comm
+        scale = comm.allreduce(float(np.abs(B).max(initial=0.0)), op=MPI.MAX)
+        err = comm.allreduce(float(np.abs(M - B).max(initial=0.0)), op=MPI.MAX)
+        return {"field_iterations": self.field_iterations,
+                "field_residual": self.field_residual,
+                "deposit_error": err / scale if scale > 0 else 0.0}
 
     def field_increments(self, store, vp: np.ndarray, dM: np.ndarray) -> np.ndarray:
         """The mass-matrix field transfer (Burgess, Sulsky & Brackbill 1992, applied to the

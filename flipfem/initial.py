@@ -11,8 +11,10 @@ A condition maps points to the fluid state there:
 ``ctx`` (:class:`Context`) gives the scene's physics section (gamma, gravity) and the mesh's
 bounding box, so that mode numbers and profile centres can be stated relative to the domain.
 
-Magnetic conditions (added by the MHD work) return ``"magnetic_field"`` (n, 3) or a vector
-potential; particle seeding turns densities into particle masses and fields into moments.
+Magnetic conditions return ``"magnetic_field"`` (n, d); those that can also give a vector
+potential (``potential``) let the moments start exactly solenoidal
+(:meth:`flipfem.flip.Transfer.moments_from_potential`). Particle seeding turns densities into
+particle masses and fields into moments.
 """
 
 from __future__ import annotations
@@ -71,6 +73,11 @@ class InitialCondition:
         check: optional ``check(params, mesh) -> [(key, problem), ...]``: scene-level checks
             of the parameters against the ``[mesh]`` section (a dict with ``dim``, ``kind``,
             ``size``, ``periodic``); :func:`flipfem.scene.load` reports the first problem.
+        potential: optional ``potential(params, x, ctx)``: a vector potential of the
+            condition's field, B = curl A, at points x: A_z (n,) in 2D, A (n, 3) in 3D. It
+            must be single-valued on the mesh (periodic along periodic directions). With it
+            the particles' moments can be set so that their deposit is the discrete curl of
+            the vertex A (``particles.moments``), exactly solenoidal.
     """
 
     name: str
@@ -82,6 +89,7 @@ class InitialCondition:
     requires: Callable[[Mapping], set] | None = None
     growth: Callable[[Mapping, Context], dict] | None = None
     check: Callable[[Mapping, Mapping], list] | None = None
+    potential: Callable[[Mapping, np.ndarray, Context], np.ndarray] | None = None
 
     def terms_needed(self, params: Mapping) -> set:
         return set(self.needs) | (self.requires(params) if self.requires else set())
@@ -526,19 +534,50 @@ def loop_axis(axis, size, radius) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return a, m, shifts[near][np.sort(first)]
 
 
-def _field_loop_3d(p, x, centre, ctx):
-    """B = curl(A a), A = A0 (R - r_perp) for r_perp < R (0 outside), r_perp the distance
-    from the nearest periodic image of the axis line through the centre:
-    B = A0 a x e_r (e_r the unit vector from the line, across a), so B . a = 0."""
-    n = x.shape[0]
+#: peak of 8 s (1 - s^2)^3 on [0, 1] (at s = 1/sqrt 7): the smooth profile's |B| is A0 there
+_SMOOTH_PEAK = 8.0 / np.sqrt(7.0) * (6.0 / 7.0) ** 3
+
+
+def loop_field_magnitude(p, r) -> np.ndarray:
+    """|B| = -dA/dr of the loop's potential A(r) at distances r from its axis.
+
+    profile "cone" (Gardiner & Stone): A = A0 (R - r) for r < R, |B| = A0 inside, a jump at
+    r = R. profile "smooth": A = A0 R (1 - s^2)^4 / c, s = r / R, |B| = A0 8 s (1 - s^2)^3 / c
+    with c = max of 8 s (1 - s^2)^3, so that the peak is A0 as well; B is twice continuously
+    differentiable (a convergence test of the projection's truncation error).
+    """
+    A0, R = p["strength"], p["radius"]
+    inside = r < R
+    if p["profile"] == "cone":
+        return np.where(inside, A0, 0.0)
+    s = np.where(inside, r / R, 1.0)
+    return A0 * 8.0 * s * (1.0 - s * s) ** 3 / _SMOOTH_PEAK
+
+
+def loop_potential_magnitude(p, r) -> np.ndarray:
+    """A(r) of the loop (:func:`loop_field_magnitude` is -dA/dr), 0 for r >= R."""
+    A0, R = p["strength"], p["radius"]
+    if p["profile"] == "cone":
+        return A0 * (R - np.minimum(r, R))
+    s = np.minimum(r / R, 1.0)
+    return A0 * R * (1.0 - s * s) ** 4 / _SMOOTH_PEAK
+
+
+def _loop_centre(p, ctx) -> np.ndarray:
+    return 0.5 * (ctx.lo + ctx.hi) if p["centre"] is None else np.asarray(p["centre"])
+
+
+def _loop_offset_3d(p, x, ctx) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(a, r_perp, |r_perp|): the unit axis and the offset of each point across a from the
+    nearest periodic image of the axis line through the loop centre."""
     if p["radius"] <= 0.0:
         raise ValueError("initial.radius must be > 0")
     a, _, shifts = loop_axis(p["axis"] or LOOP_AXIS, ctx.size, p["radius"])
     L = ctx.size
-    r0 = x - centre
+    r0 = x - _loop_centre(p, ctx)
     r0 = r0 - L * np.round(r0 / L)          # fold into the central box image
-    best = np.full(n, np.inf)
-    rperp = np.zeros((n, 3))
+    best = np.full(x.shape[0], np.inf)
+    rperp = np.zeros((x.shape[0], 3))
     for s in shifts:                       # a few dozen translations, vectorized over points
         rv = r0 - s
         rv = rv - np.outer(rv @ a, a)
@@ -546,30 +585,41 @@ def _field_loop_3d(p, x, centre, ctx):
         closer = dist < best
         best = np.where(closer, dist, best)
         rperp[closer] = rv[closer]
-    inside = best < p["radius"]
-    rr = np.where(best > 0, best, 1.0)
-    B = np.where(inside[:, None], p["strength"] * np.cross(a, rperp) / rr[:, None], 0.0)
-    return B
+    return a, rperp, best
+
+
+def _field_loop_3d(p, x, ctx):
+    """B = curl(A a), A = A(r_perp) (:func:`loop_field_magnitude`), r_perp the distance
+    from the nearest periodic image of the axis line through the centre:
+    B = |B|(r) a x e_r (e_r the unit vector from the line, across a), so B . a = 0."""
+    a, rperp, r = _loop_offset_3d(p, x, ctx)
+    rr = np.where(r > 0, r, 1.0)
+    return (loop_field_magnitude(p, r) / rr)[:, None] * np.cross(a, rperp)
+
+
+def _field_loop_potential(p, x, ctx) -> np.ndarray:
+    """A = A(r) a (3D); the 2D loop: A_z = A(r), r the distance from the centre."""
+    if x.shape[1] == 3:
+        a, _, r = _loop_offset_3d(p, x, ctx)
+        return loop_potential_magnitude(p, r)[:, None] * a[None, :]
+    return loop_potential_magnitude(p, np.linalg.norm(x - _loop_centre(p, ctx), axis=1))
 
 
 def _field_loop_state(p, x, ctx):
     n, d = x.shape
-    centre = 0.5 * (ctx.lo + ctx.hi) if p["centre"] is None else np.asarray(p["centre"])
     if d == 3:
-        B = _field_loop_3d(p, x, centre, ctx)
+        B = _field_loop_3d(p, x, ctx)
     else:
         if p["axis"] is not None:
             raise ValueError("field_loop: initial.axis is for 3D meshes (the 2D loop's axis "
                              "is z)")
-        r_vec = x - centre
+        r_vec = x - _loop_centre(p, ctx)
         r = np.linalg.norm(r_vec[:, :2], axis=1)
-        inside = r < p["radius"]
-        A0 = p["strength"]
         B = np.zeros((n, d))
-        rr = np.where(r > 0, r, 1.0)
-        # B = curl(A_z z), A_z = A0 (R - r) inside the loop: B = A0 (-y/r, x/r)
-        B[:, 0] = np.where(inside, -A0 * r_vec[:, 1] / rr, 0.0)
-        B[:, 1] = np.where(inside, A0 * r_vec[:, 0] / rr, 0.0)
+        g = loop_field_magnitude(p, r) / np.where(r > 0, r, 1.0)
+        # B = curl(A_z z) = |B|(r) (-y/r, x/r)
+        B[:, 0] = -g * r_vec[:, 1]
+        B[:, 1] = g * r_vec[:, 0]
     u = np.tile(np.asarray(p["velocity"] or (0.0,) * d, dtype=float), (n, 1))
     return {"density": np.full(n, p["density"]), "pressure": np.full(n, p["pressure"]),
             "velocity": u, "magnetic_field": B}
@@ -606,6 +656,10 @@ register(InitialCondition(
                    unit="sqrt(mu0 energy/length^d)", lo=0.0, lo_open=True),
             Option("radius", "float", 0.3, "loop radius R", unit="length", lo=0.0,
                    lo_open=True),
+            Option("profile", "str", "cone", "A(r): 'cone' A0 (R - r) (Gardiner & Stone: "
+                   "|B| = A0 inside, a jump at R) or 'smooth' (1 - r^2/R^2)^4 (peak |B| A0, "
+                   "B twice differentiable: for convergence studies)",
+                   choices=("cone", "smooth")),
             Option("velocity", "float_list", None, "uniform flow velocity (default at rest)",
                    unit="length/time", length="dim"),
             Option("centre", "float_list", None, "loop centre (default: the box centre)",
@@ -618,6 +672,7 @@ register(InitialCondition(
     dims=(2, 3),
     needs=frozenset({"magnetic"}),
     check=_field_loop_check,
+    potential=_field_loop_potential,
 ))
 
 

@@ -95,6 +95,11 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
         Option("cell_shape", "str", "quadratic_bspline",
                "shape function of cell quantities (density, energy, magnetization)",
                choices=("quadratic_bspline", "ngp")),
+        Option("moments", "str", "auto", "initial magnetic moments: 'field' mu_p = B(x_p) V_p; "
+               "'potential' moments whose deposit is the discrete curl of the condition's "
+               "vector potential at the vertices (exactly solenoidal, so the first projection "
+               "changes nothing); 'auto' the potential where the condition gives one",
+               choices=("auto", "field", "potential")),
     ),
     "solver": (
         Option("theta", "float", 0.5, "time centring: u_theta = theta u^{n+1} + (1-theta) u^n",
@@ -410,6 +415,10 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
 
     particles, ptab = section_values("particles", OPTIONS["particles"], dim)
     particles["per_cell"] = particles["per_cell"] or (4,) * dim
+    if particles["moments"] == "potential" and ic.potential is None:
+        raise SceneError(at("particles", "moments"), "particles.moments",
+                         f"initial condition {ic_name!r} gives no vector potential; "
+                         "use 'field' or 'auto'")
     solver, _ = section_values("solver", OPTIONS["solver"], dim)
     control, _ = section_values("control", OPTIONS["control"], dim)
     _check_control(control, particles, at)

@@ -56,11 +56,28 @@ class Simulation:
         self.lm = lm or mesh.from_scene(scene, comm)
         self.store = store if store is not None else particles.seed(self.lm, scene)
         self.transfer = flip.Transfer(self.lm, scene)
+        #: figures of the moments' start from the vector potential (empty if not used)
+        self.moments_start = {}
+        if store is None and self._moments_from_potential():
+            from flipfem import initial
+
+            ic = initial.get(scene.initial.kind)
+            X = self.lm.vertex_coords[self.lm.dof_logical]
+            A = ic.potential(scene.initial.params, X, initial.context(scene, self.lm))
+            self.moments_start = self.transfer.moments_from_potential(self.store, A)
         self.step_solver = solver.LagrangianStep(self.lm, scene)
         self.t = 0.0
         self.step = 0
         self.h = _cell_widths(self.lm)
         self._fields = None
+
+    def _moments_from_potential(self) -> bool:
+        """``particles.moments``: start the moments from the condition's vector potential?"""
+        from flipfem import initial
+
+        choice = self.scene.particles.moments
+        return (self.transfer.magnetic and choice != "field"
+                and initial.get(self.scene.initial.kind).potential is not None)
 
     def cfl_dt(self, grid) -> float:
         """dt = cfl min_c h_c / (c_c + |u|_c) (c the sound speed, |u| the largest vertex speed

@@ -6,6 +6,7 @@ magnetization and projected to a solenoidal B on the grid every step.
 
 import numpy as np
 import pytest
+from mpi4py import MPI
 
 from flipfem import diagnostics, eigenmode, mesh, particles, projection, simulation, transfer
 from flipfem import scene as scn
@@ -98,6 +99,43 @@ def test_field_loop_is_galilean_invariant():
     assert kept["[2.0, 1.0]"] >= 0.95
     for v in ("[10.0, 5.0]", "[0.0, 0.0]"):
         assert kept[v] == pytest.approx(kept["[2.0, 1.0]"], rel=0.01)
+
+
+@pytest.mark.mpi
+def test_moments_from_the_vector_potential():
+    """particles.moments: the 2D loop (A_z = A0 (R - r)) started from its potential on a
+    graded, partly periodic mesh: the deposit is the discrete curl of the vertex A_z to the
+    CG tolerance (measured 6.7e-11 of max |B|; bound 1e-8), so it is solenoidal before any
+    projection (relative div 1.8e-11 against 4.0e-2 from B(x_p) V_p; bound 1e-9) and the
+    projection leaves it.
+    'potential' for a condition that gives none is a scene error (runtime 2 s)."""
+    from flipfem import operators
+
+    base = ["mesh.cells=[32, 16]", 'mesh.grading=["geometric", "cluster"]',
+            "mesh.grading_ratio=[2.0, 2.0]", "mesh.periodic=[true, false]"]
+    div = {}
+    for moments in ("potential", "field"):
+        sim = simulation.Simulation(scn.load("field_loop", [*base,
+                                                            f"particles.moments='{moments}'"]))
+        lm, tr, st = sim.lm, sim.transfer, sim.store
+        M = transfer.p2g_cell(lm, st, st.extra["moment"], tr.shape) / tr.volume0[:, None]
+        div[moments] = tr.projection.relative_divergence(M)
+        B, _ = tr.magnetic_field(st)
+        if moments == "potential":
+            assert sim.moments_start["deposit_error"] < 1e-8
+            from flipfem import initial
+
+            ic = initial.get("field_loop")
+            A = ic.potential(sim.scene.initial.params, lm.vertex_coords[lm.dof_logical],
+                             initial.context(sim.scene, lm))
+            KA = operators.cell_curl(tr.a0, tr.volume0, A[:, None], lm.cell_dofs)
+            scale = lm.comm.allreduce(float(np.abs(KA).max()), op=MPI.MAX)
+            assert lm.comm.allreduce(float(np.abs(B - KA).max()), op=MPI.MAX) < 1e-8 * scale
+        sim.destroy()
+    assert div["potential"] < 1e-9
+    assert div["field"] > 1e-3
+    with pytest.raises(scn.SceneError, match="no vector potential"):
+        scn.load("orszag_tang", ["particles.moments='potential'"])
 
 
 def mhd_kh(field, boost=0.0, extra=()):
