@@ -12,7 +12,8 @@ solution has none; the deposit has exactly none), and the wall time.
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_field_loop_3d.py [--n 8,12,16] [--quick]
+    .venv/bin/python benchmarks/bench_field_loop_3d.py [--n 8,12,16] [--moments auto|field]
+        [--start-n 8,12,16,24] [--quick]
 """
 
 from __future__ import annotations
@@ -74,6 +75,38 @@ def run(n, velocity, extra=()):
             "steps": steps, "wall": time.perf_counter() - t0}
 
 
+def start_study(ns) -> list[str]:
+    """max and rms over cells of |B_c . a| / A0 of the first projected field, both profiles
+    and both starts of the moments, and the order between successive resolutions."""
+    rows = []
+    for profile in ("cone", "smooth"):
+        for moments in ("field", "auto"):
+            prev = None
+            for n in ns:
+                sim = simulation.Simulation(scn.load("field_loop_3d", [
+                    f"mesh.cells=[{n}, {n}, {2 * n}]", f"initial.profile='{profile}'",
+                    f"particles.moments='{moments}'"]))
+                p = sim.scene.initial.params
+                a = initial.loop_axis(p["axis"], sim.scene.mesh.size, R)[0]
+                B, _ = sim.transfer.magnetic_field(sim.store)
+                V = sim.transfer.volume0
+                ba = B @ a
+                mx = float(np.abs(ba).max()) / A0
+                rms = float(np.sqrt((V * ba**2).sum() / V.sum())) / A0
+                sim.destroy()
+                order = ("" if prev is None or moments == "auto" else
+                         f"{np.log(prev[1] / mx) / np.log(n / prev[0]):.2f} / "
+                         f"{np.log(prev[2] / rms) / np.log(n / prev[0]):.2f}")
+                prev = (n, mx, rms)
+                rows.append([profile, moments, str(n), f"{mx:.2e}", f"{rms:.2e}", order])
+                print(" | ".join(rows[-1]), flush=True)
+    return ["", "B . a of the first projected field (t = 0), serial, not timed: profile 'cone' "
+            "(Gardiner & Stone: |B| = A0, a jump at R) and 'smooth' (B twice differentiable), "
+            "moments from B(x_p) V_p ('field') or the vector potential ('auto'); order: max / "
+            "rms between successive n.", "",
+            *table(["profile", "moments", "n", "max B.a", "rms B.a", "order"], rows)]
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", default="8,12,16", help="cells across the box width (x, y)")
@@ -83,6 +116,8 @@ def main():
     ap.add_argument("--moments", choices=("auto", "field"), default="auto",
                     help="particles.moments: from the loop's vector potential (auto) or "
                          "B(x_p) V_p")
+    ap.add_argument("--start-n", default="8,12,16,24",
+                    help="resolutions of the t = 0 B . a study ('' to skip)")
     a = ap.parse_args()
     extra = [f"particles.moments='{a.moments}'"]
     ns = [4] if a.quick else [int(x) for x in a.n.split(",")]
@@ -114,6 +149,8 @@ def main():
                      "max div B", "B.a t=0", "B.a max", "wall s"], rows), "",
              "Galilean invariance: kept relative to the moving loop's.", "",
              *table(["n", "5x faster", "static"], gal)]
+    if a.start_n:
+        lines += start_study([int(x) for x in a.start_n.split(",")])
     write_section("field-loop-3d" if a.moments == "auto" else f"field-loop-3d-{a.moments}",
                   lines)
 
