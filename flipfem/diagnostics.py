@@ -167,10 +167,13 @@ class FieldDiagnostics:
     vorticity omega_c = (1 / V_c) sum_v A_cv x u_v per cell from the lumped grid velocity;
     int J . B = sum_c V_c B_c . (mean of J over the cell's vertices). In 2D J and omega are
     the z components and J . B = 0 identically (B in the plane), so j_dot_b is 3D only; the
-    magnetic helicity int A . B is likewise zero in 2D and is not computed. On a fully periodic
-    3D mesh the row also has the helicity H = sum_c V_c B_c . (mean of A over the cell's
-    vertices), A the Coulomb-gauge vector potential of :class:`flipfem.helicity.Helicity`
-    (one warm-started CG solve per row); with walls it is left out (see that module).
+    magnetic helicity int A . B is likewise zero in 2D and is not computed. On a 3D mesh (any
+    mix of periodic directions and perfectly conducting walls: flipfem has no open boundaries)
+    the row also has the helicity H = sum_c V_c B_c . (mean of A over the cell's vertices), A
+    the Coulomb-gauge vector potential of :class:`flipfem.helicity.Helicity` with n x A = 0 on
+    the walls (one warm-started CG solve per row). j_dot_b keeps the wall vertices' tangential
+    J (the wall's surface current, which the resistive E = eta P J does not see; see
+    :meth:`flipfem.helicity.Helicity.conducting_j_dot_b`).
     """
 
     def __init__(self, lm):
@@ -257,13 +260,13 @@ FIELD_COLUMNS = ("current_max", "current_rms", "vorticity_rms", "j_dot_b")
 
 
 def has_helicity(lm) -> bool:
-    """Whether the field diagnostics of ``lm`` include the helicity: 3D, periodic in every
-    direction (:mod:`flipfem.helicity`)."""
-    return lm.dim == 3 and all(lm.periodic)
+    """Whether the field diagnostics of ``lm`` include the helicity: 3D (periodic directions
+    and perfectly conducting walls, where n x A = 0; :mod:`flipfem.helicity`)."""
+    return lm.dim == 3
 
 
 def field_columns(lm) -> tuple[str, ...]:
     """The diagnostics.csv columns of :meth:`FieldDiagnostics.row` on ``lm``: j_dot_b in 3D,
-    helicity on fully periodic 3D meshes."""
+    helicity on 3D meshes."""
     cols = FIELD_COLUMNS[: 3 if lm.dim == 2 else 4]
     return cols + (("helicity",) if has_helicity(lm) else ())

@@ -1,4 +1,5 @@
-"""Magnetic helicity H = int A . B of the grid field in a periodic 3D box, and its budget.
+"""Magnetic helicity H = int A . B of the grid field in a 3D box (periodic directions and
+perfectly conducting walls), and its budget.
 
 The vector potential lives on the vertices, B on the cells, tied by the conjugate curl pair of
 :mod:`flipfem.operators`: K = cell_curl (vertex A -> cell, (K A)_c = (1/V_c) sum_v A_cv x A_v)
@@ -14,9 +15,9 @@ i.e. the vector Laplacian (curl curl - grad div) on the vertices,
 
 (D = the cell divergence of a vertex field, D^T W p = sum_c p_c A_cv), solved matrix-free by
 PETSc CG (Jacobi, diag = sum_c |A_cv|^2 / V_c; options prefix ``flipfem_helicity_``; the
-previous A is the initial guess). Its null space is the constants of each component (and, on
-grids with even cell counts, the hourglass modes, which neither K nor D sees; C B is orthogonal
-to them and so is the solution) and is removed; the gauge is completed by mean A = 0,
+previous A is the initial guess). In a periodic box its null space is the constants of each
+component (and, on grids with even cell counts, the hourglass modes, which neither K nor D
+sees; C B is orthogonal to them and so is the solution) and is removed; the gauge is completed by mean A = 0,
 sum_v V_v A_v = 0 (V_v = sum_c V_c / 2^d). For a solenoidal B of zero mean in the periodic box,
 K A = B exactly (to the solve's tolerance): B lies in the range of K.
 
@@ -48,13 +49,69 @@ zero mean), so H does not depend on the gauge. A uniform field B0 is outside the
 it adds B0 . sum_c V_c (Pi A)_c = B0 . sum_v V_v A_v, zero in the mean A = 0 gauge (the
 helicity of a periodic box with a mean field is gauge dependent; this is the stated choice).
 
-Walls are not supported. With perfectly conducting walls (B . n = 0, n x E = 0) the continuous
-helicity is gauge invariant and its budget has no surface term, but the discrete solve would
-need a wall condition on A (n x A = 0) that this operator does not impose; across open
-boundaries (B . n != 0) only a relative helicity (Berger & Field 1984) is meaningful.
-:class:`Helicity` raises ValueError on a mesh with a non-periodic direction, and the helicity
-column is only written for fully periodic 3D magnetic scenes. In 2D B is in the plane, A = A_z
-e_z and A . B = 0 identically: nothing is computed.
+Walls. Every non-periodic direction of a flipfem mesh is a perfectly conducting wall (there are
+no open boundaries). What the rest of the code does there:
+
+- the projection (flipfem/projection.py) solves L phi = D M at every vertex, wall vertices
+  included, and the conjugate divergence (D B)_v = sum_c A_cv . B_c of a wall vertex includes
+  the wall face (sum_c A_cv = the integral of S_v n over the wall): D B = 0 there is the
+  discrete B . n = 0;
+- the resistive term (flipfem/physics/resistive.py) sets E_v = eta P_v J_v with n x E = 0:
+  on a face vertex only the normal part of E is kept. (It kept the span of the normals at edge
+  and corner vertices, where n x E = 0 on each face leaves E = 0; that let curl E . n reach
+  4e-2 of the divergence scale on the walls next to an edge and is fixed: E = 0 there.)
+
+The potential gets the same condition, n x A = 0 on the wall vertices: A_v = P_v A_v with P_v
+= n n^T on a face vertex and P_v = 0 at an edge or corner (:meth:`Helicity.wall_mask`). The
+least-squares problem is posed on that subspace, P (K^T W K + D^T W D) P A = P C B, and
+solved by the same CG with the operator P L P + s (I - P) (s the Jacobi diagonal of the
+vertex: the constrained part is an identity block decoupled from the rest, and the diagonal
+stays s). The Coulomb condition D A = 0 is imposed in the least-squares sense in every cell
+(its natural boundary condition is div A = 0 on the walls). Null space: the constants e_i
+that satisfy every wall condition, i.e. all three in a periodic box, only the normal one
+(e_z for walls at z = 0, L) between the flat walls of one direction, none with walls along two
+or more directions or curved walls (:attr:`Helicity.free_constants`); K and D annihilate
+constants, so these are the null space, they are gauge freedoms (A_z = c is grad(c z), with
+c z constant on each wall) and only they are removed and fixed by mean A_i = 0. With
+tangential A zeroed the constants of the tangential components are no longer a freedom: for
+B = B0 (sin(kz + f), cos(kz + f), 0) between walls at z = 0, L = 2 pi m / k the potential is
+A = B0 (sin(kz + f) - sin f, cos(kz + f) - cos f, 0) / k (unique up to gradients), not
+B / k, and H = B0^2 / k int (1 - cos kz) dV = B0^2 V / k.
+
+Range: B = K a with P a = a has zero mean (sum_c V_c (K a)_c = sum_v (sum_c A_cv) x a_v,
+where sum_c A_cv is the wall normal times the vertex's wall area, and n x a = 0), and B . n
+= 0 (D K a = 0 at the wall vertices: measured 1e-16 on uniform boxes with walls along one,
+two and three directions). For such B the solve reproduces K A = B to its tolerance (tests).
+
+Gauge invariance and budget between walls: on a uniform box the one-dimensional difference
+and average stencils along a wall direction satisfy the summation by parts sum (delta a)(mu b)
++ (mu a)(delta b) = [a b] at the two walls; in K^T W Pi - Pi^T W K the boundary term pairs
+the tangential components of both vertex fields at the wall vertices, so it vanishes on the
+subspace P: P K^T W Pi P = P Pi^T W K P. Hence H(A + g) = H(A) for every g = P g with K g = 0
+(e.g. the discrete gradient g = -V_v^-1 sum_c psi_c A_cv of a cell field psi that is zero in
+the cells next to the walls, "chi = 0 on the walls": measured 1e-15 relative, and A_z + c),
+H is a symmetric form on such B, and with E = eta P J (the resistive term's E, n x E = 0)
+
+    H^{n+1} - H^n = -2 dt eta sum_c V_c B^{n+1/2}_c . (Pi P J(B^{n+1/2}))_c
+
+(:meth:`Helicity.conducting_j_dot_b`): the discrete dH/dt = -2 int eta J . B with no surface
+term (measured below 4e-11 relative, the CG tolerance, with walls along one, two and three
+directions). The J of a wall vertex contains the wall's
+surface current n x B / (half cell) (the discrete curl sees zero field beyond the wall); the
+resistive E does not see it (n x E = 0), and :meth:`j_dot_b` (= FieldDiagnostics' j_dot_b,
+which keeps it) differs from the conducting sum by O(h) (1.7 / 1.9 / 2.7 % for a random field
+on 6 x 8 x 10 cells with walls along one / two / three directions; nothing for a field that
+depends on z only, whose surface current is perpendicular to B). In a run, the budget between
+walls also contains the ideal step's change of H: the resistive wall condition makes the
+field near the walls slightly non-force-free and the fluid moves (|u| ~ 5e-7 for the helical
+field below), and the mass-matrix budget closes to 1e-7 of Delta H per step (1e-11 with the
+density raised 1e4 times, tests). On distorted meshes with walls the commutations hold only to
+truncation error, the discrete gradient of a cell field is curl-free only to truncation error
+near curved walls, and a discrete harmonic field (the grad u, u = 0 / 1 on the two walls, of
+the continuum) makes the system nearly singular: this is not validated (the CG needed 1114
+iterations at 8^3 and did not converge in 5000 at 16^3 on the 5 %-distorted cube with walls
+along z). In 2D B is in the plane, A = A_z e_z and A . B = 0 identically: nothing is computed,
+:class:`Helicity` raises ValueError.
 """
 
 from __future__ import annotations
@@ -71,11 +128,11 @@ from flipfem import operators
 
 
 class Helicity:
-    """The vector potential, helicity and J . B of cell fields on a fixed periodic 3D mesh
-    (collective construction and calls).
+    """The vector potential, helicity and J . B of cell fields on a fixed 3D mesh (periodic
+    directions and perfectly conducting walls; collective construction and calls).
 
     Args:
-        lm: the LogicalMesh (3D, periodic in every direction).
+        lm: the LogicalMesh (3D).
         rtol: relative tolerance of the CG solve for A.
     """
 
@@ -83,11 +140,6 @@ class Helicity:
         if lm.dim != 3:
             raise ValueError("magnetic helicity needs a 3D mesh: in 2D B is in the plane and "
                              "A . B = 0 identically")
-        if not all(lm.periodic):
-            raise ValueError("magnetic helicity is implemented for periodic boxes only: with "
-                             "walls the vector potential needs a wall condition (n x A = 0) "
-                             "and open boundaries a relative helicity; mesh periodic = "
-                             f"{tuple(lm.periodic)}")
         self.lm, self.comm = lm, lm.comm
         xc = lm.vertex_coords[lm.cell_vertices]
         self.V, self.A = operators.volume_gradients(xc)
@@ -112,6 +164,26 @@ class Helicity:
         diag = lm.complete_vertex_sums(self._s, 1)[: self.n].copy()
         diag[~once] = 1.0
         self._diag = np.repeat(diag, 3)
+        # walls: n x A = 0 at the (non-slave) wall vertices, A_v = Q_v A_v (Q_v the projector
+        # onto the normals of mesh.wall_constraints); the complement is an identity block
+        # scaled by the vertex's diagonal so that the Jacobi diagonal stays diag
+        wd, Q = lm.wall_constraints
+        keep = once[wd]
+        Q = Q[keep]
+        # an edge or corner vertex (two or three normals) has no direction normal to all its
+        # walls: A = 0 there
+        Q[np.trace(Q, axis1=1, axis2=2) > 1.5] = 0.0
+        self._wall, self._wall_Q = wd[keep], Q
+        self._wall_s = diag[self._wall][:, None]
+        # the constants e_i that satisfy every wall condition (all three in a periodic box,
+        # the normal one between flat walls of a single direction, none otherwise) are the
+        # null space (K e_i = D e_i = 0) and a gauge freedom: they are removed, mean A_i = 0
+        dev = np.abs(self._wall_Q - np.eye(3)[None]).max(axis=(0, 1)) if self._wall.size \
+            else np.zeros(3)
+        dev_all = np.empty(3)
+        self.comm.Allreduce(np.ascontiguousarray(dev, dtype=float), dev_all, op=MPI.MAX)
+        dev = dev_all
+        self.free_constants = tuple(i for i in range(3) if dev[i] < 1e-12)
         self.total_volume = self.comm.allreduce(float(self.V.sum()), op=MPI.SUM)
 
         N = self.n * 3
@@ -121,7 +193,7 @@ class Helicity:
         self._x, self._b = self._mat.createVecs()
         self._x.set(0.0)
         vecs = []
-        for i in range(3):
+        for i in self.free_constants:
             v = self._mat.createVecLeft()
             arr = v.getArray().reshape(-1, 3)
             arr[:] = 0.0
@@ -130,7 +202,8 @@ class Helicity:
             vecs.append(v)
         self._null_vecs = vecs
         self.nullspace = PETSc.NullSpace().create(vectors=vecs, comm=self.comm)
-        self._mat.setNullSpace(self.nullspace)
+        if vecs:
+            self._mat.setNullSpace(self.nullspace)
         ksp = PETSc.KSP().create(self.comm)
         ksp.setOptionsPrefix("flipfem_helicity_")
         ksp.setOperators(self._mat)
@@ -164,26 +237,47 @@ class Helicity:
         self._a.x.scatter_forward()
         return a
 
+    def wall_mask(self, owned: np.ndarray) -> np.ndarray:
+        """P A: the owned vertex field with its tangential part removed at the wall vertices
+        (A_v -> Q_v A_v, n x A = 0; a copy; the identity in a periodic box)."""
+        out = np.array(owned, dtype=float, copy=True)
+        if self._wall.size:
+            out[self._wall] = np.einsum("nij,nj->ni", self._wall_Q, out[self._wall])
+        return out
+
+    def _masked(self, owned: np.ndarray, apply) -> np.ndarray:
+        """P L P x + s (I - P) x at the wall rows, L x elsewhere (slave rows zero)."""
+        x = self.wall_mask(owned)
+        y = apply(self._set_potential(x))
+        if self._wall.size:
+            w = self._wall
+            y[w] = (np.einsum("nij,nj->ni", self._wall_Q, y[w])
+                    + self._wall_s * (owned[w] - x[w]))
+        return y
+
     def apply(self, owned: np.ndarray) -> np.ndarray:
         """(K^T W K + D^T W D) A on the owned vertices (slave rows zero): per cell
         -sum_c A_cv x (K A)_c + A_cv (D A)_c, in one compiled pass (= operators.vertex_curl
-        of operators.cell_curl plus operators.cell_to_vertex of operators.divergence)."""
-        a = self._set_potential(owned)
-        y = self._y.x.array.reshape(-1, 3)
-        y[:] = 0.0
-        _vector_laplacian(self.A, self.V, a, self.dofs, y)
-        return self._complete(self._y)
+        of operators.cell_curl plus operators.cell_to_vertex of operators.divergence); with
+        walls P (K^T W K + D^T W D) P A + s (I - P) A (s = diag, P = :meth:`wall_mask`)."""
+        def laplacian(a):
+            y = self._y.x.array.reshape(-1, 3)
+            y[:] = 0.0
+            _vector_laplacian(self.A, self.V, a, self.dofs, y)
+            return self._complete(self._y)
+        return self._masked(owned, laplacian)
 
     def apply_reference(self, owned: np.ndarray) -> np.ndarray:
         """:meth:`apply` composed from the operators of :mod:`flipfem.operators` (tests)."""
-        a = self._set_potential(owned)
-        curl = operators.cell_curl(self.A, self.V, a, self.dofs)
-        div = operators.divergence(self.A, self.V, a[self.dofs])
-        y = self._y.x.array.reshape(-1, 3)
-        y[:] = 0.0
-        operators.vertex_curl(self.A, curl, self.dofs, y)
-        operators.cell_to_vertex(self.A, div, self.dofs, y)
-        return self._complete(self._y)
+        def laplacian(a):
+            curl = operators.cell_curl(self.A, self.V, a, self.dofs)
+            div = operators.divergence(self.A, self.V, a[self.dofs])
+            y = self._y.x.array.reshape(-1, 3)
+            y[:] = 0.0
+            operators.vertex_curl(self.A, curl, self.dofs, y)
+            operators.cell_to_vertex(self.A, div, self.dofs, y)
+            return self._complete(self._y)
+        return self._masked(owned, laplacian)
 
     def curl_transpose(self, B: np.ndarray) -> np.ndarray:
         """(C B)_v = -sum_c A_cv x B_c on the owned vertices (slave rows zero)."""
@@ -194,20 +288,23 @@ class Helicity:
 
     def vector_potential(self, B: np.ndarray) -> np.ndarray:
         """A of the owned cells' field B (num_owned, 3) in the Coulomb gauge with mean A = 0,
-        at every local vertex (owned + ghost, periodic slaves = masters), shape (n_dofs, 3)."""
-        self._b.getArray()[:] = self.curl_transpose(B).ravel()
+        at every local vertex (owned + ghost, periodic slaves = masters), shape (n_dofs, 3).
+        With walls n x A = 0 at the wall vertices and mean A_i = 0 only for the components
+        in :attr:`free_constants`."""
+        self._b.getArray()[:] = self.wall_mask(self.curl_transpose(B)).ravel()
         self.nullspace.remove(self._b)
         self.ksp.solve(self._b, self._x)
         reason = self.ksp.getConvergedReason()
         if reason <= 0:
             raise RuntimeError(f"vector potential solve failed: KSP reason {reason}")
         self.iterations = self.ksp.getIterationNumber()
-        a = self._set_potential(self._x.getArray(readonly=True).reshape(-1, 3))
+        a = self._set_potential(self.wall_mask(self._x.getArray(readonly=True).reshape(-1, 3)))
         w = self.vertex_volume[: self.n][self._once]
         local = np.concatenate([w @ a[: self.n][self._once], [w.sum()]])
         g = np.empty_like(local)
         self.comm.Allreduce(local, g, op=MPI.SUM)
-        a -= g[:3] / g[3]
+        free = list(self.free_constants)
+        a[:, free] -= g[free] / g[3]
         return a.copy()
 
     def current(self, B: np.ndarray) -> np.ndarray:
@@ -230,6 +327,13 @@ class Helicity:
     def j_dot_b(self, B: np.ndarray) -> float:
         """int J . B = sum_c V_c B_c . (Pi J)_c (global; = FieldDiagnostics' j_dot_b)."""
         return self.cell_dot(B, self.current(B))
+
+    def conducting_j_dot_b(self, B: np.ndarray) -> float:
+        """sum_c V_c B_c . (Pi P J)_c: int J . B without the tangential J of the wall vertices
+        (the part of J that the resistive E = eta P J sees; = :meth:`j_dot_b` in a periodic
+        box). Global."""
+        J = self._set_potential(self.wall_mask(self.current(B)[: self.n])).copy()
+        return self.cell_dot(B, J)
 
     def destroy(self) -> None:
         self._finalizer()

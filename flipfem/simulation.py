@@ -132,8 +132,8 @@ class Simulation:
 
     def totals(self) -> dict:
         """Particle totals, and for magnetic scenes the grid field's energy sum V |B|^2 / 2,
-        relative div B, current density, vorticity (and in 3D int J . B; on periodic 3D
-        meshes the magnetic helicity) at the current particle state
+        relative div B, current density, vorticity (and in 3D int J . B and the magnetic
+        helicity) at the current particle state
         (:class:`flipfem.diagnostics.FieldDiagnostics`; collective)."""
         row = totals(self.store, self.comm)
         if self.transfer.magnetic:

@@ -8,8 +8,12 @@ resistive part of Faraday's law is integrated on that mesh with the curl pair of
 
 with E^theta from B^theta = theta B^{n+1} + (1 - theta) B* (an implicit, theta-centred step:
 one symmetric positive definite solve by CG, matrix-free), V_v = sum_c V_c / 2^d the vertex
-volume, and P_v the perfectly conducting wall condition (no tangential E at wall vertices: in
-2D, E = E_z vanishes there; in 3D only its normal part remains). The field energy
+volume, and P_v the perfectly conducting wall condition n x E = 0 (no tangential E at wall
+vertices: in 2D, E = E_z vanishes there; in 3D only its normal part remains on a face, and E = 0
+at edge and corner vertices, where every direction is tangential to one of the walls). Then
+curl_c(E) . n = 0 on the walls: the conjugate divergence of the increment vanishes at the wall
+vertices too (measured 1e-16 relative on a uniform box with walls along y and z,
+tests/test_helicity.py), so the increment keeps B . n = 0. The field energy
 W = sum_c V_c |B_c|^2 / 2 then changes by exactly
 
     W^{n+1} - W* = -dt sum_v V_v E_v^theta . J_v^theta      (at theta = 1/2),
@@ -64,7 +68,13 @@ class Resistive:
         if self.d == 2:
             self._wall_keep = np.zeros((wd.size, 1, 1))       # E_z is tangential to any wall
         else:
-            self._wall_keep = Q                               # keep the normal part of E
+            # keep the normal part of E on a face; an edge or corner vertex (two or three
+            # normals) has no direction normal to all its walls, and E = 0 there (keeping the
+            # span of its normals left n x E != 0 on each face and curl E . n != 0 on the
+            # walls next to the edge: relative div B 4e-2 from one random E)
+            keep = Q.copy()
+            keep[np.trace(Q, axis1=1, axis2=2) > 1.5] = 0.0
+            self._wall_keep = keep
         self.J0 = None
         self.heat = None
         self.joule = 0.0          # global Joule heat of the last step
