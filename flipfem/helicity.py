@@ -17,9 +17,9 @@ i.e. the vector Laplacian (curl curl - grad div) on the vertices,
 PETSc CG (Jacobi, diag = sum_c |A_cv|^2 / V_c; options prefix ``flipfem_helicity_``; the
 previous A is the initial guess). In a periodic box its null space is the constants of each
 component (and, on grids with even cell counts, the hourglass modes, which neither K nor D
-sees; C B is orthogonal to them and so is the solution) and is removed; the gauge is completed by mean A = 0,
-sum_v V_v A_v = 0 (V_v = sum_c V_c / 2^d). For a solenoidal B of zero mean in the periodic box,
-K A = B exactly (to the solve's tolerance): B lies in the range of K.
+sees; C B is orthogonal to them and so is the solution) and is removed; the gauge is
+completed by mean A = 0, sum_v V_v A_v = 0 (V_v = sum_c V_c / 2^d). For a solenoidal B of zero
+mean in the periodic box, K A = B exactly (to the solve's tolerance): B lies in the range of K.
 
 Helicity and J . B use the same cell average Pi (the mean over a cell's 2^d vertices, the exact
 cell average of a trilinear field on a parallelepiped):

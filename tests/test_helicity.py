@@ -1,8 +1,8 @@
 """Magnetic helicity H = int A . B (flipfem/helicity.py): the Coulomb-gauge vector potential of
 the conjugate curl pair, gauge invariance, and the resistive budget dH/dt = -2 eta int J . B.
 
-Runtime (idle machine, after the first numba-caching run): 6.6 s for the file serially, 13 s
-for its mpi tests on 2 ranks.
+Runtime (idle machine, after the first numba-caching run): see each test's docstring; the file
+serially RUNTIME_SERIAL, its mpi tests on 2 ranks RUNTIME_MPI.
 """
 
 import numpy as np
@@ -18,7 +18,7 @@ HELIX = """
 kind = "box"
 size = [{w}, {w}, 1.0]
 cells = [2, 2, {n}]
-periodic = [true, true, true]
+periodic = [true, true, {zper}]
 [physics]
 terms = ["hydro", "magnetic", "resistive"]
 eta = 1e-2
@@ -26,6 +26,7 @@ eta = 1e-2
 kind = "field_helix"
 field = 1e-2
 pressure = 1.0
+density = {rho}
 [particles]
 per_cell = [2, 2, 2]
 [time]
@@ -34,9 +35,10 @@ end = {end}
 """
 
 
-def _helix_scene(tmp_path, n=32, end=0.25, overrides=()):
-    path = tmp_path / f"helix{n}.toml"
-    path.write_text(HELIX.format(w=2.0 / n, n=n, end=end))
+def _helix_scene(tmp_path, n=32, end=0.25, overrides=(), walls=False, rho=1.0):
+    path = tmp_path / f"helix{n}{'w' if walls else ''}.toml"
+    path.write_text(HELIX.format(w=2.0 / n, n=n, end=end, zper="false" if walls else "true",
+                                 rho=rho))
     return scn.load(str(path), list(overrides))
 
 
@@ -150,11 +152,12 @@ def test_distorted_mesh_budget_and_gauge_hold_to_truncation_error():
     assert gauge[1] < gauge[0] / 4 and budget[1] < budget[0] / 4, (gauge, budget)
 
 
-def _budget(tmp_path, transfer, steps=5):
+def _budget(tmp_path, transfer, steps=5, walls=False, rho=1.0):
     """Steps of the resistive helical field: per step Delta H and -2 eta dt (J . B) at the
-    midpoint field (B^n + B^{n+1}) / 2, from the grid field of the particles."""
+    midpoint field (B^n + B^{n+1}) / 2 (without the walls' tangential J: the resistive E's
+    share), from the grid field of the particles."""
     sim = simulation.Simulation(_helix_scene(tmp_path, overrides=[
-        f"solver.field_transfer={transfer}"]))
+        f"solver.field_transfer={transfer}"], walls=walls, rho=rho))
     hel = Helicity(sim.lm)
     eta, dt = sim.scene.physics.eta, sim.scene.time.dt
     B0, _ = sim.transfer.magnetic_field(sim.store)
@@ -167,7 +170,7 @@ def _budget(tmp_path, transfer, steps=5):
         sim.advance()
         B1, _ = sim.transfer.magnetic_field(sim.store)
         H1 = hel.helicity(B1)
-        rows.append((H1 - H0, -2.0 * eta * dt * hel.j_dot_b(0.5 * (B0 + B1))))
+        rows.append((H1 - H0, -2.0 * eta * dt * hel.conducting_j_dot_b(0.5 * (B0 + B1))))
         B0, H0 = B1, H1
     t = sim.t
     exact = 1e-4 * hel.total_volume / (2.0 * np.pi)
@@ -198,30 +201,153 @@ def test_helicity_budget_closes(tmp_path):
 
 
 @pytest.mark.mpi
-def test_run_writes_the_helicity_column(tmp_path, shared_tmp):
-    """A run of the helical field (2 x 2 x 8 cells, 2 steps) writes the helicity of the
-    particles' grid field to diagnostics.csv (at 8 cells per wavelength 18.8 % below
-    B0^2 V / k: the quadratic B-spline deposit), decreasing under resistivity; walls and 2D
-    have no helicity column. ~2 s."""
-    s = _helix_scene(tmp_path, n=8, end=0.1)  # per rank: ranks writing one file race
-    out = shared_tmp / "run"
+@pytest.mark.parametrize("walls", [False, True])
+def test_run_writes_the_helicity_column(tmp_path, shared_tmp, walls):
+    """A run of the helical field (2 x 2 x 8 cells, 2 steps; periodic, or between walls at
+    z = 0, 1) writes the helicity of the particles' grid field to diagnostics.csv (periodic:
+    18.8 % below B0^2 V / k at 8 cells per wavelength, the quadratic B-spline deposit),
+    decreasing under resistivity; any 3D mesh (walls included: flipfem has no open
+    boundaries) has the column, 2D none. ~2 s each."""
+    s = _helix_scene(tmp_path, n=8, end=0.1, walls=walls)  # per rank: ranks writing one file race
+    out = shared_tmp / f"run{int(walls)}"
     simulation.run(s, str(out), quiet=True)
     MPI.COMM_WORLD.Barrier()
     d = io.read_diagnostics(out / "diagnostics.csv")
     h = d["helicity"]
     assert h.size == 3 and h[0] > 0.0 and np.all(np.diff(h) < 0.0)
     sim = simulation.Simulation(s)
+    assert sim.lm.periodic == (True, True, not walls)
     hel = Helicity(sim.lm)
+    assert hel.free_constants == ((2,) if walls else (0, 1, 2))
     assert h[0] == pytest.approx(hel.helicity(sim.transfer.magnetic_field(sim.store)[0]),
                                  rel=1e-9)
     hel.destroy()
     sim.destroy()
-    walled = _box((2, 2, 4), (1.0, 1.0, 1.0), (True, True, False))
-    assert "helicity" not in diagnostics.field_columns(walled)
-    assert "j_dot_b" in diagnostics.field_columns(walled)
-    with pytest.raises(ValueError, match="periodic boxes only"):
-        Helicity(walled)
+    walled = _box((2, 2, 4), (1.0, 1.0, 1.0), (True, False, False))
+    assert {"helicity", "j_dot_b"} <= set(diagnostics.field_columns(walled))
     flat = mesh.build(mesh.box_vertices((4, 4), (1.0, 1.0)), (True, True), MPI.COMM_WORLD)
     assert "helicity" not in diagnostics.field_columns(flat)
     with pytest.raises(ValueError, match="3D"):
         Helicity(flat)
+
+
+# -- perfectly conducting walls -----------------------------------------------------------------
+def test_helical_field_between_walls_has_the_wall_gauge_potential():
+    """B = (sin(kz + f), cos(kz + f), 0), f = 0.3, k = 2 pi, between walls at z = 0, 1 (cell
+    averages on 2 x 2 x n cells, periodic in x and y): with n x A = 0 the potential is
+    A = (sin(kz + f) - sin f, cos(kz + f) - cos f, 0) / k, not the periodic box's B / k (the
+    tangential constants are fixed by the walls; only A_z's constant is a gauge freedom), and
+    H = int A . B = V / k (the -cos f, -sin f terms integrate to zero over a wavelength). The
+    vertex values of that A are the exact discrete potential of the cell averages: measured
+    |A - A_exact| k <= 6e-14, and H errors -9.97 / -2.55 / -0.641 / -0.161 % at
+    n = 8 / 16 / 32 / 64 (order 1.99, the vertex average Pi; the same as in the periodic
+    box). Bounds: A within 1e-10 / k, order in [1.8, 2.2], |error| < 0.2 % at n = 64, K A = B
+    to the solve's tolerance. ~0.5 s."""
+    k, f = 2.0 * np.pi, 0.3
+    err = []
+    for n in (8, 16, 32, 64):
+        lm = _box((2, 2, n), (2.0 / n, 2.0 / n, 1.0), (True, True, False))
+        hel = Helicity(lm)
+        assert hel.free_constants == (2,)
+        z = lm.vertex_coords[lm.cell_vertices][:, :, 2]
+        z0, z1 = z.min(axis=1), z.max(axis=1)
+        B = np.zeros((lm.num_owned, 3))
+        B[:, 0] = (np.cos(k * z0 + f) - np.cos(k * z1 + f)) / (k * (z1 - z0))
+        B[:, 1] = (np.sin(k * z1 + f) - np.sin(k * z0 + f)) / (k * (z1 - z0))
+        A = hel.vector_potential(B)
+        KA = operators.cell_curl(hel.A, hel.V, A, lm.cell_dofs)
+        assert lm.comm.allreduce(float(np.abs(KA - B).max()), op=MPI.MAX) < 1e-8
+        zv = lm.vertex_coords[lm.dof_logical][:, 2]
+        exact = np.column_stack([np.sin(k * zv + f) - np.sin(f), np.cos(k * zv + f) - np.cos(f),
+                                 np.zeros_like(zv)]) / k
+        assert lm.comm.allreduce(float(np.abs(A - exact).max()), op=MPI.MAX) < 1e-10 / k
+        err.append(hel.helicity(B, A) / (hel.total_volume / k) - 1.0)
+        hel.destroy()
+    order = -np.polyfit(np.log([8, 16, 32, 64]), np.log(np.abs(err)), 1)[0]
+    assert 1.8 <= order <= 2.2, err
+    assert abs(err[-1]) < 2e-3, err
+
+
+WALLS = [(True, True, False), (True, False, False), (False, False, False)]
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("periodic", WALLS, ids=["z", "yz", "xyz"])
+def test_helicity_between_walls_is_gauge_invariant_and_its_resistive_rate_is_exact(periodic):
+    """A random potential a with n x a = 0 on the walls (6 x 8 x 10 cells, walls along z, along
+    y and z, or along all three; rank-dependent seeds) and B = K a: B . n = 0 on the walls
+    (the projection's relative div B, 1e-16); the Coulomb A with n x A = 0 reproduces B (CG,
+    77-117 iterations) and H with it equals H with a (measured below 4e-11 relative), with
+    A + g for the discrete gradient g of a cell field that is zero next to the walls (chi = 0
+    on the walls; measured 1e-15) and, with walls along z only, with A + c e_z (chi = c z).
+    The rate of H along dB = -K P J (the resistive E = P J, n x E = 0) equals -2 sum V B .
+    Pi P J (measured below 4e-11 relative); the unmasked j_dot_b, which keeps the walls'
+    surface current, differs from that sum by -1.6 / 2.0 / 2.8 % serially (seed 1; from
+    0.04 % to 24 % over seeds 1-6: J . B of a random field is a sum of terms of either sign)
+    and by 71 / -38 / 20 % on 2 ranks. 0.05 s each serially."""
+    from flipfem.projection import Projection
+
+    lm = _box((6, 8, 10), (0.6, 0.8, 1.0), periodic)
+    hel = Helicity(lm)
+    comm = lm.comm
+    assert hel.free_constants == ((2,) if periodic == (True, True, False) else ())
+    rng = np.random.default_rng(1 + comm.rank)
+    a = hel._set_potential(hel.wall_mask(rng.standard_normal((hel.n, 3)))).copy()
+    ref = hel.apply_reference(a[: hel.n])
+    assert np.allclose(hel.apply(a[: hel.n]), ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    B = operators.cell_curl(hel.A, hel.V, a, lm.cell_dofs)
+    proj = Projection(lm)
+    assert proj.relative_divergence(B) < 1e-12
+    proj.destroy()
+    A = hel.vector_potential(B)
+    assert np.array_equal(hel.wall_mask(A[: hel.n]), A[: hel.n])   # n x A = 0 exactly
+    bmax = comm.allreduce(float(np.abs(B).max()), op=MPI.MAX)
+    KA = operators.cell_curl(hel.A, hel.V, A, lm.cell_dofs)
+    assert comm.allreduce(float(np.abs(KA - B).max()), op=MPI.MAX) < 1e-8 * bmax
+    H = hel.helicity(B, A)
+    assert abs(H) > 1e-3
+    assert hel.cell_dot(B, a) == pytest.approx(H, rel=1e-9)
+    psi = rng.standard_normal(lm.num_owned)
+    psi[(lm.wall_lo | lm.wall_hi).any(axis=1)] = 0.0
+    y = hel._y.x.array.reshape(-1, 3)
+    y[:] = 0.0
+    operators.cell_to_vertex(hel.A, psi, lm.cell_dofs, y)
+    g = hel._set_potential(-hel._complete(hel._y) / hel.vertex_volume[: hel.n, None]).copy()
+    assert np.array_equal(hel.wall_mask(g[: hel.n]), g[: hel.n])   # an admissible gauge
+    gmax = comm.allreduce(float(np.abs(g).max()), op=MPI.MAX)
+    Kg = operators.cell_curl(hel.A, hel.V, g, lm.cell_dofs)
+    assert comm.allreduce(float(np.abs(Kg).max()), op=MPI.MAX) < 1e-11 * gmax
+    assert hel.cell_dot(B, A + g) == pytest.approx(H, rel=1e-12, abs=1e-12 * abs(H))
+    assert abs(hel.cell_dot(B, g)) < 1e-12 * gmax * bmax
+    if hel.free_constants:
+        assert hel.cell_dot(B, A + np.array([0.0, 0.0, 3.0])) == pytest.approx(H, rel=1e-12)
+    E = hel._set_potential(hel.wall_mask(hel.current(B)[: hel.n]))
+    dB = -operators.cell_curl(hel.A, hel.V, E, lm.cell_dofs)
+    eps = 1e-3
+    rate = (hel.helicity(B + eps * dB) - hel.helicity(B - eps * dB)) / (2 * eps)
+    assert rate == pytest.approx(-2.0 * hel.conducting_j_dot_b(B), rel=1e-9)
+    surface = hel.j_dot_b(B) / hel.conducting_j_dot_b(B) - 1.0
+    assert abs(surface) > 1e-3, surface    # the walls' surface current: the rate is not that
+    hel.destroy()
+
+
+@pytest.mark.mpi
+def test_helicity_budget_closes_between_walls(tmp_path):
+    """The helical field of test_helicity_budget_closes between walls at z = 0, 1 (2 x 2 x 32
+    cells, mass-matrix transfer, 5 steps): the resistive step's wall condition (n x E = 0)
+    makes the field near the walls slightly non-force-free, and with density 1 the fluid
+    moves (|u| ~ 4e-7): Delta H then differs from -2 eta dt sum V B . Pi P J by the ideal
+    step's share, measured 1.1e-7 / 2.6e-8 / 1.8e-8 of Delta H at 16 / 32 / 64 cells (with
+    eta = 0 the ideal step alone changes H by |dH / H| <= 2e-9 per step at 16 cells, 1e-10 at
+    32). With the density raised to 1e4 (|u| ~ 1e-10) the identity is met to 5e-11 / 7e-12 /
+    3e-12 (sum over the 5 steps) and per step below 1.1e-10. Bounds: 1e-9 per step at
+    density 1e4, 1e-6 at density 1. The start is 1.26 % below B0^2 V / k (the deposit; -4.85 /
+    -1.26 / -0.32 % at 16 / 32 / 64 cells). ~3 s."""
+    rows, h0, _ = _budget(tmp_path, "mass_matrix", walls=True, rho=1e4)
+    closure = rows[:, 0] / rows[:, 1] - 1.0
+    assert np.all(rows[:, 1] < 0.0)
+    assert np.abs(closure).max() < 1e-9, closure
+    assert abs(h0) < 0.02, h0
+    rows, _, _ = _budget(tmp_path, "mass_matrix", walls=True)
+    closure = rows[:, 0] / rows[:, 1] - 1.0
+    assert np.abs(closure).max() < 1e-6, closure

@@ -133,3 +133,40 @@ def test_tearing_mode_grows_at_the_resistive_eigenvalue():
     sim.destroy()
     fit = diagnostics.fit_growth(t, a, 40.0, 100.0)
     assert fit.rate == pytest.approx(g["rate"], rel=0.10), fit
+
+
+@pytest.mark.mpi
+def test_resistive_increment_keeps_b_normal_zero_at_walls_and_edges():
+    """3D box with walls along y and z (6 x 8 x 10 cells, edges where they meet): the
+    resistive increment curl_c(eta P J) of a random field has no normal component on the
+    walls, i.e. zero conjugate divergence at every vertex including the wall vertices
+    (measured 1e-16 relative; keeping the span of the two normals at the edge vertices, as
+    before, gave 5.1e-2 for this field). E is zero at the edge vertices and normal on the
+    faces. 0.1 s."""
+    from types import SimpleNamespace
+
+    from mpi4py import MPI
+
+    from flipfem import mesh
+    from flipfem.physics.resistive import Resistive
+    from flipfem.projection import Projection
+
+    lm = mesh.build(mesh.box_vertices((6, 8, 10), (0.6, 0.8, 1.0)), (True, False, False),
+                    MPI.COMM_WORLD)
+    scene = SimpleNamespace(physics=SimpleNamespace(eta=0.1, sustain_current=False),
+                            solver=SimpleNamespace(theta=0.5))
+    term = Resistive(scene, lm)
+    term._set_mesh(lm.vertex_coords[lm.cell_vertices])
+    B = np.random.default_rng(5 + lm.comm.rank).standard_normal((lm.num_owned, 3))
+    E = term.electric_field(term.current(B))
+    wd, Q = lm.wall_constraints
+    edge = np.trace(Q, axis1=1, axis2=2) > 1.5
+    assert edge.any() or lm.comm.size > 1
+    assert np.all(E[wd[edge]] == 0.0)
+    face = wd[~edge]
+    assert np.allclose(np.einsum("nij,nj->ni", Q[~edge], E[face]), E[face], rtol=0, atol=1e-14)
+    proj = Projection(lm)
+    assert proj.relative_divergence(B) > 0.1            # the random B itself is not solenoidal
+    assert proj.relative_divergence(term.apply_k(B)) < 1e-13
+    proj.destroy()
+    term.destroy()
