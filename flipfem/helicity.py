@@ -58,8 +58,9 @@ no open boundaries). What the rest of the code does there:
   discrete B . n = 0;
 - the resistive term (flipfem/physics/resistive.py) sets E_v = eta P_v J_v with n x E = 0:
   on a face vertex only the normal part of E is kept. (It kept the span of the normals at edge
-  and corner vertices, where n x E = 0 on each face leaves E = 0; that let curl E . n reach
-  4e-2 of the divergence scale on the walls next to an edge and is fixed: E = 0 there.)
+  and corner vertices, where n x E = 0 on each face leaves E = 0; that let the increment's
+  relative div B reach 5.1e-2 on the walls next to an edge, for the E = eta P J of a random
+  field, and is fixed: E = 0 there, 1e-16 after.)
 
 The potential gets the same condition, n x A = 0 on the wall vertices: A_v = P_v A_v with P_v
 = n n^T on a face vertex and P_v = 0 at an edge or corner (:meth:`Helicity.wall_mask`). The
@@ -82,6 +83,12 @@ Range: B = K a with P a = a has zero mean (sum_c V_c (K a)_c = sum_v (sum_c A_cv
 where sum_c A_cv is the wall normal times the vertex's wall area, and n x a = 0), and B . n
 = 0 (D K a = 0 at the wall vertices: measured 1e-16 on uniform boxes with walls along one,
 two and three directions). For such B the solve reproduces K A = B to its tolerance (tests).
+A mean field (between walls only a tangential one, e.g. the uniform B_x of a KH layer) is
+outside that range and W-orthogonal to it: the solve returns the potential of B - <B>
+(measured K A = B - <B> to 2e-10 for a random field plus 0.7 e_x) and H includes the term
+<B> . sum_v V_v A_v. That term does not change under the gauges below, but it is a choice, as
+the periodic box's mean-field term is; the physical measure there is a relative helicity
+(Berger & Field 1984), which is not implemented.
 
 Gauge invariance and budget between walls: on a uniform box the one-dimensional difference
 and average stencils along a wall direction satisfy the summation by parts sum (delta a)(mu b)
@@ -96,21 +103,28 @@ H is a symmetric form on such B, and with E = eta P J (the resistive term's E, n
 
 (:meth:`Helicity.conducting_j_dot_b`): the discrete dH/dt = -2 int eta J . B with no surface
 term (measured below 4e-11 relative, the CG tolerance, with walls along one, two and three
-directions). The J of a wall vertex contains the wall's
-surface current n x B / (half cell) (the discrete curl sees zero field beyond the wall); the
-resistive E does not see it (n x E = 0), and :meth:`j_dot_b` (= FieldDiagnostics' j_dot_b,
-which keeps it) differs from the conducting sum by O(h) (1.7 / 1.9 / 2.7 % for a random field
-on 6 x 8 x 10 cells with walls along one / two / three directions; nothing for a field that
-depends on z only, whose surface current is perpendicular to B). In a run, the budget between
-walls also contains the ideal step's change of H: the resistive wall condition makes the
-field near the walls slightly non-force-free and the fluid moves (|u| ~ 5e-7 for the helical
-field below), and the mass-matrix budget closes to 1e-7 of Delta H per step (1e-11 with the
-density raised 1e4 times, tests). On distorted meshes with walls the commutations hold only to
-truncation error, the discrete gradient of a cell field is curl-free only to truncation error
-near curved walls, and a discrete harmonic field (the grad u, u = 0 / 1 on the two walls, of
-the continuum) makes the system nearly singular: this is not validated (the CG needed 1114
-iterations at 8^3 and did not converge in 5000 at 16^3 on the 5 %-distorted cube with walls
-along z). In 2D B is in the plane, A = A_z e_z and A . B = 0 identically: nothing is computed,
+directions). The J of a wall vertex contains the wall's surface current, about n x B / (half
+a cell), because the discrete curl sees zero field beyond the wall. The resistive E does not
+see it (n x E = 0). :meth:`j_dot_b` (= FieldDiagnostics' j_dot_b) keeps it and differs from
+the conducting sum: by -1.6 / 2.0 / 2.8 % for a random field (seed 1) on 6 x 8 x 10 cells
+with walls along one / two / three directions, and from 0.04 to 24 % across seeds. It does
+not differ at all for a field that depends on z only, whose surface current is perpendicular
+to B. For a smooth field an O(h) share is expected, but that is not measured.
+
+In a run, the budget between walls also contains the ideal step's change of H: the resistive
+wall condition makes the field near the walls slightly non-force-free and the fluid moves (|u|
+~ 5e-7 for the helical field of the tests), and the mass-matrix budget closes to 1e-7 of Delta
+H per step (1e-11 with the density raised 1e4 times, tests; benchmarks/RESULTS.md "Helicity
+between walls"). On distorted meshes with curved walls (no admissible constant: no null space
+is removed) the commutations hold only to truncation error, and so does the curl-freeness of
+the gauge correction near the walls: for a smooth potential with n x a = 0 on the 5 %-distorted
+cube with walls along z, |K A - B| / |B| = 8.4e-4 / 2.7e-4, the gauge dependence 2.8e-6 /
+5.3e-7 and the rate error 2.2e-7 / 3.6e-8 at 8^3 / 16^3 cells (CG 75 / 51 iterations). A random
+potential there is not validated: the CG took 1114 iterations at 8^3 and did not converge in
+5000 at 16^3 (a near-null discrete harmonic field, the continuum's grad u with u = 0 / 1 on the
+two walls, is what a rough right-hand side excites).
+
+In 2D B is in the plane, A = A_z e_z and A . B = 0 identically: nothing is computed,
 :class:`Helicity` raises ValueError.
 """
 

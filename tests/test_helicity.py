@@ -351,3 +351,46 @@ def test_helicity_budget_closes_between_walls(tmp_path):
     rows, _, _ = _budget(tmp_path, "mass_matrix", walls=True)
     closure = rows[:, 0] / rows[:, 1] - 1.0
     assert np.abs(closure).max() < 1e-6, closure
+
+
+@pytest.mark.mpi
+def test_curved_walls_budget_and_gauge_hold_to_truncation_error():
+    """The 5 %-distorted cube of test_distorted_mesh_budget_and_gauge_hold_to_truncation_error
+    with walls along z (curved: no constant satisfies n x A = 0, no null space removed) and the
+    smooth potential a = sin^2(pi z) (ABC potential), n x a = 0 at the wall vertices. Measured
+    at 8^3 / 16^3 cells: CG 75 / 51 iterations, |K A - B| / |B| 8.4e-4 / 2.7e-4 (the gauge
+    correction of a is curl-free only to truncation error), H(A) / H(a) - 1 = -2.8e-6 /
+    -5.3e-7 and the resistive rate against -2 sum V B . Pi P J -2.2e-7 / -3.6e-8. Bounds: below
+    1e-5 and falling by 4x or more with h. (A random potential on the same mesh took 1114 CG
+    iterations at 8^3 and did not converge in 5000 at 16^3: not validated.) 0.7 s."""
+    k = 2.0 * np.pi
+    gauge, budget = [], []
+    for n in (8, 16):
+        X = mesh.box_vertices((n, n, n), (1.0, 1.0, 1.0))
+        x = [X[..., i].copy() for i in range(3)]
+        for i in range(3):
+            X[..., i] += 0.05 * np.sin(k * x[(i + 1) % 3]) * np.sin(k * x[(i + 2) % 3]) / k
+        lm = mesh.build(X, (True, True, False), MPI.COMM_WORLD)
+        hel = Helicity(lm)
+        assert hel.free_constants == ()
+        xv = lm.vertex_coords[lm.dof_logical]
+        av = np.column_stack([np.sin(k * xv[:, 2]) + np.cos(k * xv[:, 1]),
+                              np.sin(k * xv[:, 0]) + np.cos(k * xv[:, 2]),
+                              np.sin(k * xv[:, 1]) + np.cos(k * xv[:, 0])]) / k
+        av *= np.sin(np.pi * xv[:, 2:3]) ** 2
+        a = hel._set_potential(hel.wall_mask(av[: hel.n])).copy()
+        B = operators.cell_curl(hel.A, hel.V, a, lm.cell_dofs)
+        A = hel.vector_potential(B)
+        KA = operators.cell_curl(hel.A, hel.V, A, lm.cell_dofs)
+        bmax = lm.comm.allreduce(float(np.abs(B).max()), op=MPI.MAX)
+        assert lm.comm.allreduce(float(np.abs(KA - B).max()), op=MPI.MAX) < 2e-3 * bmax
+        H = hel.helicity(B, A)
+        gauge.append(abs(hel.cell_dot(B, a) / H - 1.0))
+        E = hel._set_potential(hel.wall_mask(hel.current(B)[: hel.n]))
+        dB = -operators.cell_curl(hel.A, hel.V, E, lm.cell_dofs)
+        eps = 1e-3
+        rate = (hel.helicity(B + eps * dB) - hel.helicity(B - eps * dB)) / (2 * eps)
+        budget.append(abs(rate / (-2.0 * hel.conducting_j_dot_b(B)) - 1.0))
+        hel.destroy()
+    assert max(gauge + budget) < 1e-5, (gauge, budget)
+    assert gauge[1] < gauge[0] / 4 and budget[1] < budget[0] / 4, (gauge, budget)
