@@ -122,7 +122,7 @@ cube with walls along z, |K A - B| / |B| = 8.4e-4 / 2.7e-4, the gauge dependence
 5.3e-7 and the rate error 2.2e-7 / 3.6e-8 at 8^3 / 16^3 cells (CG 75 / 51 iterations). A random
 potential there is not validated: the CG took 1114 iterations at 8^3 and did not converge in
 5000 at 16^3 (a near-null discrete harmonic field, the continuum's grad u with u = 0 / 1 on the
-two walls, is what a rough right-hand side excites).
+two walls, is the presumed cause; not investigated).
 
 In 2D B is in the plane, A = A_z e_z and A . B = 0 identically: nothing is computed,
 :class:`Helicity` raises ValueError.

@@ -1,8 +1,8 @@
 """Magnetic helicity H = int A . B (flipfem/helicity.py): the Coulomb-gauge vector potential of
 the conjugate curl pair, gauge invariance, and the resistive budget dH/dt = -2 eta int J . B.
 
-Runtime (idle machine, after the first numba-caching run): see each test's docstring; the file
-serially RUNTIME_SERIAL, its mpi tests on 2 ranks RUNTIME_MPI.
+Runtime (after the first numba-caching run, 2-vCPU VM at load average 2.5): 4.1 s for the file
+serially (12 tests; the wall tests add 1.2 s of it), 7.4 s for its mpi tests on 2 ranks.
 """
 
 import numpy as np
@@ -207,7 +207,7 @@ def test_run_writes_the_helicity_column(tmp_path, shared_tmp, walls):
     z = 0, 1) writes the helicity of the particles' grid field to diagnostics.csv (periodic:
     18.8 % below B0^2 V / k at 8 cells per wavelength, the quadratic B-spline deposit),
     decreasing under resistivity; any 3D mesh (walls included: flipfem has no open
-    boundaries) has the column, 2D none. ~2 s each."""
+    boundaries) has the column, 2D none. 0.05-0.7 s each serially."""
     s = _helix_scene(tmp_path, n=8, end=0.1, walls=walls)  # per rank: ranks writing one file race
     out = shared_tmp / f"run{int(walls)}"
     simulation.run(s, str(out), quiet=True)
@@ -242,7 +242,7 @@ def test_helical_field_between_walls_has_the_wall_gauge_potential():
     |A - A_exact| k <= 6e-14, and H errors -9.97 / -2.55 / -0.641 / -0.161 % at
     n = 8 / 16 / 32 / 64 (order 1.99, the vertex average Pi; the same as in the periodic
     box). Bounds: A within 1e-10 / k, order in [1.8, 2.2], |error| < 0.2 % at n = 64, K A = B
-    to the solve's tolerance. ~0.5 s."""
+    to the solve's tolerance. 0.04 s."""
     k, f = 2.0 * np.pi, 0.3
     err = []
     for n in (8, 16, 32, 64):
@@ -342,7 +342,7 @@ def test_helicity_budget_closes_between_walls(tmp_path):
     32). With the density raised to 1e4 (|u| ~ 1e-10) the identity is met to 5e-11 / 7e-12 /
     3e-12 (sum over the 5 steps) and per step below 1.1e-10. Bounds: 1e-9 per step at
     density 1e4, 1e-6 at density 1. The start is 1.26 % below B0^2 V / k (the deposit; -4.85 /
-    -1.26 / -0.32 % at 16 / 32 / 64 cells). ~3 s."""
+    -1.26 / -0.32 % at 16 / 32 / 64 cells). 0.2 s serially, 0.6 s on 2 ranks."""
     rows, h0, _ = _budget(tmp_path, "mass_matrix", walls=True, rho=1e4)
     closure = rows[:, 0] / rows[:, 1] - 1.0
     assert np.all(rows[:, 1] < 0.0)
