@@ -93,12 +93,13 @@ def main():
                      "(bench_alfven_transfer.py)" + (f", {a.tag}" if a.tag else "")), "",
              f"2.5D Alfven wave (bench_waves.py's box), 2n steps per period, {periods} periods. "
              "fit loss: bench_waves.py's one-fit loss per period 1 - exp(rate T) over the whole "
-             "run; amp(m): velocity mode amplitude |a| at period m over its start; dK, dW': change "
+             "run; amp(m): velocity mode amplitude |a| at period m over its start; dK, dW': "
+             "change "
              "of the wave's kinetic and magnetic (less background) energy over the run, "
              "relative; d total, d internal: change over the run relative to the wave's "
              "energy.", "",
-             *table(["cells/wl", "transfer", "phase error", "fit loss", "|a|(1)",
-                     f"|a|({half})", f"|a|({periods})", "dK", "dW'", "d total",
+             *table(["cells/wl", "transfer", "phase error", "fit loss", "amp(1)",
+                     f"amp({half})", f"amp({periods})", "dK", "dW'", "d total",
                      "d internal", "steps", "wall s"], rows)]
     if a.every_period:
         lines += ["", "amp(m) = |a(mT)| / |a(0)| at every whole period m = 0, 1, ...:", "", *series]
