@@ -265,8 +265,13 @@ def has_helicity(lm) -> bool:
     return lm.dim == 3
 
 
-def field_columns(lm) -> tuple[str, ...]:
+def field_columns(lm, resistive: bool = False) -> tuple[str, ...]:
     """The diagnostics.csv columns of :meth:`FieldDiagnostics.row` on ``lm``: j_dot_b in 3D,
-    helicity on 3D meshes."""
+    helicity on 3D meshes, and with resistivity helicity_resistive: the resistive change of
+    the helicity since t = 0, sum over the steps of -2 dt int E . B
+    (:class:`flipfem.physics.resistive.Resistive`), so that helicity(t) - helicity(0) -
+    helicity_resistive(t) is the change from everything else (the ideal step, the transfers)."""
     cols = FIELD_COLUMNS[: 3 if lm.dim == 2 else 4]
-    return cols + (("helicity",) if has_helicity(lm) else ())
+    if not has_helicity(lm):
+        return cols
+    return cols + (("helicity", "helicity_resistive") if resistive else ("helicity",))

@@ -68,6 +68,11 @@ class Simulation:
         self.step_solver = solver.LagrangianStep(self.lm, scene)
         self.t = 0.0
         self.step = 0
+        self._resistive = next((t for t in self.step_solver.terms if t.name == "resistive"),
+                               None)
+        #: 3D resistive scenes: sum over the steps of -2 dt int E . B, the resistive change of
+        #: the magnetic helicity since t = 0 (diagnostics column helicity_resistive)
+        self.helicity_resistive = 0.0
         self.h = _cell_widths(self.lm)
         self._fields = None
 
@@ -107,6 +112,9 @@ class Simulation:
             raise SolverFailure(f"step {self.step + 1} at t = {self.t:.6g}: the nonlinear solve "
                                 f"failed for dt = " + ", ".join(f"{d:.3g} (SNES reason {r})"
                                                                 for d, r in tries))
+        res = self._resistive
+        if res is not None and self.lm.dim == 3:
+            self.helicity_resistive += res.helicity_source
         self.transfer.to_particles(self.store, grid, result)
         moved = self.transfer.move(self.store, result, dt)
         if self.scene.particles.shift > 0.0 and "volume" in self.store.extra:
@@ -144,6 +152,8 @@ class Simulation:
             if self._fields is None:
                 self._fields = diagnostics.FieldDiagnostics(self.lm)
             row.update(self._fields.row(self.store, B))
+            if self._resistive is not None and "helicity" in row:
+                row["helicity_resistive"] = self.helicity_resistive
         return row
 
     def destroy(self) -> None:
@@ -234,7 +244,7 @@ def run(scene, folder: str | None = None, quiet: bool = False,
     if scene.control.enabled:
         extra += control_columns
     if sim.transfer.magnetic:
-        extra += diagnostics.field_columns(lm)
+        extra += diagnostics.field_columns(lm, resistive=sim._resistive is not None)
     ic = initial.get(scene.initial.kind)
     growth = ic.growth(scene.initial.params, initial.context(scene, lm)) if ic.growth else None
     history = []

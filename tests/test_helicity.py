@@ -231,6 +231,30 @@ def test_run_writes_the_helicity_column(tmp_path, shared_tmp, walls):
         Helicity(flat)
 
 
+@pytest.mark.mpi
+def test_run_writes_the_helicity_budget(tmp_path, shared_tmp):
+    """diagnostics.csv of a resistive 3D run has helicity_resistive, the running sum of the
+    steps' -2 dt int E . B: with the mass-matrix transfer (helix, 2 x 2 x 32, 5 steps) the
+    helicity column's change equals it row by row (the discrete identity: measured 4e-14
+    relative; bound 1e-8; with interpolation -0.95 %), and it is negative and grows in
+    size; without resistivity the column is absent (runtime ~1 s)."""
+    s = _helix_scene(tmp_path, n=32, overrides=["solver.field_transfer='mass_matrix'"])
+    out = shared_tmp / "budget"
+    simulation.run(s, str(out), quiet=True)
+    MPI.COMM_WORLD.Barrier()
+    d = io.read_diagnostics(out / "diagnostics.csv")
+    h, src = d["helicity"], d["helicity_resistive"]
+    assert src.size == 6 and src[0] == 0.0 and np.all(np.diff(src) < 0.0)
+    gap = (h - h[0]) - src
+    assert np.abs(gap[1:] / src[1:]).max() < 1e-8, gap / np.where(src != 0, src, 1)
+    ideal = _helix_scene(tmp_path, n=8, overrides=['physics.terms=["hydro", "magnetic"]',
+                                                   "physics.eta=0.0"])
+    lm = mesh.from_scene(ideal, MPI.COMM_WORLD)
+    assert "helicity" in diagnostics.field_columns(lm)
+    assert "helicity_resistive" not in diagnostics.field_columns(lm)
+    assert "helicity_resistive" in diagnostics.field_columns(lm, resistive=True)
+
+
 # -- perfectly conducting walls -----------------------------------------------------------------
 def test_helical_field_between_walls_has_the_wall_gauge_potential():
     """B = (sin(kz + f), cos(kz + f), 0), f = 0.3, k = 2 pi, between walls at z = 0, 1 (cell

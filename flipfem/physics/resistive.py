@@ -78,6 +78,7 @@ class Resistive:
         self.J0 = None
         self.heat = None
         self.joule = 0.0          # global Joule heat of the last step
+        self.helicity_source = 0.0  # 3D: the last step's -2 dt int E . B (see finish)
         self.iterations = 0
         n = lm.num_owned * self.d
         self._x = PETSc.Vec().createMPI((n, None), comm=self.comm)
@@ -178,6 +179,14 @@ class Resistive:
             float(np.sum((q * self.vertex_volume)[: self.n_owned_dofs][self._once])), op=MPI.SUM)
         cell_heat = self.V1 / 2**self.d * q[self.lm.cell_dofs].sum(axis=1)
         self.heat = np.where(self.m > 0, cell_heat / np.where(self.m > 0, self.m, 1.0), 0.0)
+        if self.d == 3:
+            # the resistive change of the magnetic helicity, -2 dt int E . B at theta:
+            # -2 dt sum_c V_c B^theta_c . (Pi E^theta)_c (Pi the mean over the cell's vertices,
+            # as in flipfem.helicity, where it is the exact discrete change on uniform grids)
+            Bt = th * B1 + (1.0 - th) * Bs
+            PiE = Et[self.lm.cell_dofs].mean(axis=1)
+            self.helicity_source = -2.0 * dt * self.comm.allreduce(
+                float(np.sum(self.V1 * np.sum(Bt * PiE, axis=1))), op=MPI.SUM)
         self.magnetic_loss = self.comm.allreduce(
             0.5 * float(np.sum(self.V1 * (np.sum(Bs**2, axis=1) - np.sum(B1**2, axis=1)))),
             op=MPI.SUM)
