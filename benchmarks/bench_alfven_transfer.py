@@ -38,11 +38,11 @@ from flipfem import simulation, waves
 B0_SQUARED = 1.0 + 2.0 + 0.25          # |B0|^2 of the wave's background field
 
 
-def run(n: int, periods: int, field_transfer: str) -> dict:
+def run(n: int, periods: int, field_transfer: str, moments: str = "auto") -> dict:
     over = waves.box("alfven", n, "2.5d", 2 * n)
     period = float(next(o for o in over if o.startswith("time.end=")).split("=")[1])
     sim = simulation.Simulation(scn.load("alfven_wave", [
-        *over, f"solver.field_transfer='{field_transfer}'"]))
+        *over, f"solver.field_transfer='{field_transfer}'", f"particles.moments='{moments}'"]))
     volume = 2.0 * 1.0 / n
     background = 0.5 * B0_SQUARED * volume
     e0 = sim.totals()
@@ -68,6 +68,9 @@ def main():
     ap.add_argument("--periods", type=int, default=10)
     ap.add_argument("--quick", action="store_true", help="n = 8, 2 periods, print only")
     ap.add_argument("--tag", default="", help="name of a separate RESULTS.md section")
+    ap.add_argument("--moments", default="auto", choices=("auto", "cell_centres"),
+                    help="particles.moments: B(x_p) V_p (auto: the wave gives no potential) "
+                         "or moments whose deposit is B at the cell centres")
     ap.add_argument("--every-period", action="store_true",
                     help="also list |a| at every whole period (the slow beat)")
     a = ap.parse_args()
@@ -76,7 +79,7 @@ def main():
     rows, series = [], []
     for n in ns:
         for ft in ("interpolate", "mass_matrix"):
-            r = run(n, periods, ft)
+            r = run(n, periods, ft, a.moments)
             series.append(f"- {r['cpw']:.1f} cells, {ft}: "
                           + ", ".join(f"{v:.4f}" for v in r["amp"]))
             half = periods // 2
@@ -91,7 +94,8 @@ def main():
     half = periods // 2
     lines = [*header("Alfven wave over many periods, by field transfer "
                      "(bench_alfven_transfer.py)" + (f", {a.tag}" if a.tag else "")), "",
-             f"2.5D Alfven wave (bench_waves.py's box), 2n steps per period, {periods} periods. "
+             f"2.5D Alfven wave (bench_waves.py's box), 2n steps per period, {periods} periods, "
+             f"particles.moments = {a.moments}. "
              "fit loss: bench_waves.py's one-fit loss per period 1 - exp(rate T) over the whole "
              "run; amp(m): velocity mode amplitude |a| at period m over its start; dK, dW': "
              "change "

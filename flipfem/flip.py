@@ -193,10 +193,10 @@ class Transfer:
 
     def moments_from_potential(self, store: particles.ParticleStore,
                                potential: np.ndarray) -> dict:
-        """Set the particles' moments from a vertex vector potential (collective):
+        """Set the particles' moments from a vertex vector potential (collective): the
+        moments of :meth:`moments_from_cell_field` for
 
             B_c = (K A)_c = (1/V_c) sum_v A_cv x A_v     (operators.cell_curl),
-            mu_p = V_p sum_c W_c(x_p) y_c,   A_m y = V_c B_c   (:meth:`field_increments`),
 
         so that the deposit M_c = sum_p mu_p W_c / V_c is K A itself: discretely solenoidal
         (D K = 0), so the first projection leaves it as it is, and any component that K A
@@ -211,14 +211,30 @@ class Transfer:
         Args:
             potential: A at the local Q1 dofs (owned and ghost), (n_dofs,) A_z in 2D,
                 (n_dofs, 3) in 3D.
+        """
+        E = np.asarray(potential, dtype=float).reshape(-1, operators.curl_components(self.d))
+        return self.moments_from_cell_field(
+            store, operators.cell_curl(self.a0, self.volume0, E, self.lm.cell_dofs))
+
+    def moments_from_cell_field(self, store: particles.ParticleStore, B: np.ndarray) -> dict:
+        """Set the particles' moments so that their deposit is the cell field B (collective):
+
+            mu_p = V_p sum_c W_c(x_p) y_c,   A_m y = V_c B_c   (:meth:`field_increments`),
+
+        M_c = sum_p mu_p W_c / V_c = B_c to the CG tolerance: the grid starts with B, not with
+        the deposit's smoothing of it (B(x_p) V_p deposits B times the shape's smoothing
+        factor, 0.91 for a wave of 7.2 cells per wavelength; with the non-dissipative
+        mass-matrix field transfer that mismatch between the particles' velocity and the
+        grid's field launches a counter-propagating wave, seen as a beat of the mode).
+
+        Args:
+            B: the field on the owned cells, (num_owned, d).
 
         Returns:
             ``{"field_iterations", "field_residual", "deposit_error"}``: the CG solve's
-            figures and max_c |M_c - (K A)_c| / max |K A| of the new deposit.
+            figures and max_c |M_c - B_c| / max |B| of the new deposit.
         """
         lm = self.lm
-        E = np.asarray(potential, dtype=float).reshape(-1, operators.curl_components(self.d))
-        B = operators.cell_curl(self.a0, self.volume0, E, lm.cell_dofs)
         rho_c = transfer.p2g_cell(lm, store, store.mass, self.shape)[:, 0] / self.volume0
         vp = store.mass / transfer.g2p_cell(lm, store, rho_c, self.shape)[:, 0]
         store.extra["moment"] = np.ascontiguousarray(self.field_increments(store, vp, B))

@@ -95,11 +95,13 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
         Option("cell_shape", "str", "quadratic_bspline",
                "shape function of cell quantities (density, energy, magnetization)",
                choices=("quadratic_bspline", "ngp")),
-        Option("moments", "str", "auto", "initial magnetic moments: 'field' mu_p = B(x_p) V_p; "
-               "'potential' moments whose deposit is the discrete curl of the condition's "
-               "vector potential at the vertices (exactly solenoidal, so the first projection "
-               "changes nothing); 'auto' the potential where the condition gives one",
-               choices=("auto", "field", "potential")),
+        Option("moments", "str", "auto", "initial magnetic moments: 'field' mu_p = B(x_p) V_p "
+               "(their deposit is B smoothed by the cell shape); 'potential' moments whose "
+               "deposit is the discrete curl of the condition's vector potential at the "
+               "vertices (exactly solenoidal, so the first projection changes nothing); "
+               "'cell_centres' moments whose deposit is B at the cell centres (no smoothing; "
+               "for waves); 'auto' the potential where the condition gives one, else 'field'",
+               choices=("auto", "field", "potential", "cell_centres")),
     ),
     "solver": (
         Option("theta", "float", 0.5, "time centring: u_theta = theta u^{n+1} + (1-theta) u^n",

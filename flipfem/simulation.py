@@ -58,13 +58,8 @@ class Simulation:
         self.transfer = flip.Transfer(self.lm, scene)
         #: figures of the moments' start from the vector potential (empty if not used)
         self.moments_start = {}
-        if store is None and self._moments_from_potential():
-            from flipfem import initial
-
-            ic = initial.get(scene.initial.kind)
-            X = self.lm.vertex_coords[self.lm.dof_logical]
-            A = ic.potential(scene.initial.params, X, initial.context(scene, self.lm))
-            self.moments_start = self.transfer.moments_from_potential(self.store, A)
+        if store is None and self.transfer.magnetic:
+            self._start_moments()
         self.step_solver = solver.LagrangianStep(self.lm, scene)
         self.t = 0.0
         self.step = 0
@@ -76,13 +71,24 @@ class Simulation:
         self.h = _cell_widths(self.lm)
         self._fields = None
 
-    def _moments_from_potential(self) -> bool:
-        """``particles.moments``: start the moments from the condition's vector potential?"""
+    def _start_moments(self) -> None:
+        """``particles.moments``: replace the seeded B(x_p) V_p by moments whose deposit is
+        the discrete curl of the condition's vector potential ("potential", and "auto" when
+        the condition gives one) or the condition's field at the cell centres
+        ("cell_centres")."""
         from flipfem import initial
 
-        choice = self.scene.particles.moments
-        return (self.transfer.magnetic and choice != "field"
-                and initial.get(self.scene.initial.kind).potential is not None)
+        scene, lm = self.scene, self.lm
+        ic = initial.get(scene.initial.kind)
+        choice = scene.particles.moments
+        ctx = initial.context(scene, lm)
+        if choice == "cell_centres":
+            centres = self.transfer.x0.mean(axis=1)
+            B = ic.state(scene.initial.params, centres, ctx)["magnetic_field"]
+            self.moments_start = self.transfer.moments_from_cell_field(self.store, B)
+        elif choice != "field" and ic.potential is not None:
+            A = ic.potential(scene.initial.params, lm.vertex_coords[lm.dof_logical], ctx)
+            self.moments_start = self.transfer.moments_from_potential(self.store, A)
 
     def cfl_dt(self, grid) -> float:
         """dt = cfl min_c h_c / (c_c + |u|_c) (c the sound speed, |u| the largest vertex speed

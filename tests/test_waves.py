@@ -212,3 +212,40 @@ def test_alfven_wave_truly_oblique_3d():
     assert m.cells_per_wavelength == pytest.approx(16 / 3, rel=1e-12)
     assert abs(m.speed_error) < 0.20
     assert 0.0 < m.loss_per_period < 0.25
+
+
+def _amplitude_at_periods(n, periods, moments):
+    """|a(mT)| / |a(0)| at whole periods m of the 2.5D Alfven wave, mass-matrix transfer."""
+    over = waves.box("alfven", n, "2.5d", 2 * n)
+    sc = scn.load("alfven_wave", [*over, "solver.field_transfer='mass_matrix'",
+                                  f"particles.moments='{moments}'"])
+    sim = simulation.Simulation(sc)
+    try:
+        w = initial.linear_wave("alfven", sc.initial.params, initial.context(sc, sim.lm))
+        m = waves.measure(sim, "alfven", t_end=periods * w.period)
+        start = dict(sim.moments_start)
+    finally:
+        sim.destroy()
+    a = np.abs(m.coefficients)
+    at = np.array([a[np.argmin(np.abs(m.times - k * w.period))] for k in range(periods + 1)])
+    return at / a[0], start
+
+
+def test_alfven_wave_without_the_start_mismatch_does_not_beat():
+    """The 2.5D Alfven wave at 7.2 cells per wavelength, mass-matrix field transfer, 10
+    periods (runtime about 7 s). Moments B(x_p) V_p deposit B times the quadratic B-spline's
+    smoothing (0.91 at this resolution), so the grid field does not match the particles'
+    velocity: the mismatch launches a counter-propagating wave, and the velocity mode sampled
+    at whole periods beats (down to 0.904 at period 9, a beat of about 17.5 periods: twice the
+    phase error; benchmarks/RESULTS.md "Alfven wave over many periods"). Moments whose deposit
+    is B at the cell centres (particles.moments = "cell_centres") start the discrete wave
+    matched: the amplitude then falls steadily, by 5e-4 per period (measured 0.9948 after 10
+    periods, every period below the last). Bounds: the field start dips below 0.95, the
+    matched start stays above 0.99 and decreases monotonically; its deposit is B to the CG
+    tolerance (bound 1e-8)."""
+    field, _ = _amplitude_at_periods(8, 10, "field")
+    matched, start = _amplitude_at_periods(8, 10, "cell_centres")
+    assert field.min() < 0.95
+    assert start["deposit_error"] < 1e-8
+    assert matched.min() > 0.99
+    assert np.all(np.diff(matched) < 0.0)
