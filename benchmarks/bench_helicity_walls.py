@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import tempfile
-from pathlib import Path
 
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -33,35 +31,14 @@ from flipfem import scene as scn
 from flipfem import simulation
 from flipfem.helicity import Helicity
 
-SCENE = """
-[mesh]
-kind = "box"
-size = [{w}, {w}, 1.0]
-cells = [2, 2, {n}]
-periodic = [true, true, false]
-[physics]
-terms = {terms}
-{eta}
-[initial]
-kind = "field_helix"
-field = 1e-2
-pressure = 1.0
-density = {rho}
-[particles]
-per_cell = [2, 2, 2]
-[time]
-dt = 0.05
-end = 1.0
-"""
-
 
 def run(n, transfer, rho, eta, steps=5):
-    terms = '["hydro", "magnetic", "resistive"]' if eta > 0 else '["hydro", "magnetic"]'
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "helix.toml"
-        path.write_text(SCENE.format(w=2.0 / n, n=n, terms=terms,
-                                     eta=f"eta = {eta}" if eta > 0 else "", rho=rho))
-        sim = simulation.Simulation(scn.load(str(path), [f"solver.field_transfer={transfer}"]))
+    physics = (["physics.eta=0.0", 'physics.terms=["hydro", "magnetic"]'] if eta == 0 else
+               [f"physics.eta={eta!r}"])
+    sim = simulation.Simulation(scn.load("field_helix", [
+        f"mesh.cells=[2, 2, {n}]", f"mesh.size=[{2.0 / n!r}, {2.0 / n!r}, 1.0]",
+        "mesh.periodic=[true, true, false]", "time.end=1.0", f"initial.density={rho!r}",
+        f"solver.field_transfer={transfer}", *physics]))
     hel = Helicity(sim.lm)
     dt = sim.scene.time.dt
     B0, _ = sim.transfer.magnetic_field(sim.store)

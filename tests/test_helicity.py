@@ -13,33 +13,26 @@ from flipfem import diagnostics, io, mesh, operators, simulation
 from flipfem import scene as scn
 from flipfem.helicity import Helicity
 
-HELIX = """
-[mesh]
-kind = "box"
-size = [{w}, {w}, 1.0]
-cells = [2, 2, {n}]
-periodic = [true, true, {zper}]
-[physics]
-terms = ["hydro", "magnetic", "resistive"]
-eta = 1e-2
-[initial]
-kind = "field_helix"
-field = 1e-2
-pressure = 1.0
-density = {rho}
-[particles]
-per_cell = [2, 2, 2]
-[time]
-dt = 0.05
-end = {end}
-"""
+
+def _helix_scene(n=32, end=0.25, overrides=(), walls=False, rho=1.0):
+    """The built-in field_helix scene on 2 x 2 x n cubic cells (periodic, or between walls at
+    z = 0, 1)."""
+    return scn.load("field_helix", [f"mesh.cells=[2, 2, {n}]",
+                                    f"mesh.size=[{2.0 / n!r}, {2.0 / n!r}, 1.0]",
+                                    f"mesh.periodic=[true, true, {str(not walls).lower()}]",
+                                    f"time.end={end!r}", f"initial.density={rho!r}",
+                                    *overrides])
 
 
-def _helix_scene(tmp_path, n=32, end=0.25, overrides=(), walls=False, rho=1.0):
-    path = tmp_path / f"helix{n}{'w' if walls else ''}.toml"
-    path.write_text(HELIX.format(w=2.0 / n, n=n, end=end, zper="false" if walls else "true",
-                                 rho=rho))
-    return scn.load(str(path), list(overrides))
+def _distorted_cube(n, periodic):
+    """The unit cube of n^3 cells with its vertices displaced sinusoidally by 5 % of the
+    period / 2 pi (smooth, periodic)."""
+    k = 2.0 * np.pi
+    X = mesh.box_vertices((n, n, n), (1.0, 1.0, 1.0))
+    x = [X[..., i].copy() for i in range(3)]
+    for i in range(3):
+        X[..., i] += 0.05 * np.sin(k * x[(i + 1) % 3]) * np.sin(k * x[(i + 2) % 3]) / k
+    return mesh.build(X, periodic, MPI.COMM_WORLD)
 
 
 def _box(cells, size, periodic=(True, True, True)):
@@ -129,11 +122,7 @@ def test_distorted_mesh_budget_and_gauge_hold_to_truncation_error():
     k = 2.0 * np.pi
     gauge, budget = [], []
     for n in (8, 16):
-        X = mesh.box_vertices((n, n, n), (1.0, 1.0, 1.0))
-        x = [X[..., i].copy() for i in range(3)]
-        for i in range(3):
-            X[..., i] += 0.05 * np.sin(k * x[(i + 1) % 3]) * np.sin(k * x[(i + 2) % 3]) / k
-        lm = mesh.build(X, (True, True, True), MPI.COMM_WORLD)
+        lm = _distorted_cube(n, (True, True, True))
         hel = Helicity(lm)
         xv = lm.vertex_coords[lm.dof_logical]
         av = np.column_stack([np.sin(k * xv[:, 2]) + np.cos(k * xv[:, 1]),
@@ -152,11 +141,11 @@ def test_distorted_mesh_budget_and_gauge_hold_to_truncation_error():
     assert gauge[1] < gauge[0] / 4 and budget[1] < budget[0] / 4, (gauge, budget)
 
 
-def _budget(tmp_path, transfer, steps=5, walls=False, rho=1.0):
+def _budget(transfer, steps=5, walls=False, rho=1.0):
     """Steps of the resistive helical field: per step Delta H and -2 eta dt (J . B) at the
     midpoint field (B^n + B^{n+1}) / 2 (without the walls' tangential J: the resistive E's
     share), from the grid field of the particles."""
-    sim = simulation.Simulation(_helix_scene(tmp_path, overrides=[
+    sim = simulation.Simulation(_helix_scene(overrides=[
         f"solver.field_transfer={transfer}"], walls=walls, rho=rho))
     hel = Helicity(sim.lm)
     eta, dt = sim.scene.physics.eta, sim.scene.time.dt
@@ -180,7 +169,7 @@ def _budget(tmp_path, transfer, steps=5, walls=False, rho=1.0):
 
 
 @pytest.mark.mpi
-def test_helicity_budget_closes(tmp_path):
+def test_helicity_budget_closes():
     """B = B0 (sin kz, cos kz, 0) at rest, eta = 1e-2, 2 x 2 x 32 cells, dt = 0.05, 5 steps:
     Delta H against -2 eta dt int J . B at the midpoint field (theta = 1/2). With the
     mass-matrix field transfer the particles' re-deposited field is the resistive step's
@@ -189,26 +178,26 @@ def test_helicity_budget_closes(tmp_path):
     field change, Delta H falls short by 0.97 % (3.8 / 0.97 / 0.24 % at 16 / 32 / 64 cells,
     order 2): within the issue's 2 %. H decays at 2 eta k^2 (measured -0.32 %), and starts
     1.3 % below B0^2 V / k (the particles' deposit). ~3 s."""
-    rows, h0, rate = _budget(tmp_path, "mass_matrix")
+    rows, h0, rate = _budget("mass_matrix")
     closure = rows[:, 0] / rows[:, 1] - 1.0
     assert np.all(rows[:, 1] < 0.0)
     assert np.abs(closure).max() < 1e-8, closure
     assert abs(h0) < 0.02, h0
     assert rate == pytest.approx(-2.0 * 1e-2 * (2 * np.pi) ** 2, rel=0.01)
-    rows, _, _ = _budget(tmp_path, "interpolate")
+    rows, _, _ = _budget("interpolate")
     closure = rows[:, 0].sum() / rows[:, 1].sum() - 1.0
     assert 1e-3 < abs(closure) < 0.02, closure    # the transfer's share, measured -0.97 %
 
 
 @pytest.mark.mpi
 @pytest.mark.parametrize("walls", [False, True])
-def test_run_writes_the_helicity_column(tmp_path, shared_tmp, walls):
+def test_run_writes_the_helicity_column(shared_tmp, walls):
     """A run of the helical field (2 x 2 x 8 cells, 2 steps; periodic, or between walls at
     z = 0, 1) writes the helicity of the particles' grid field to diagnostics.csv (periodic:
     18.8 % below B0^2 V / k at 8 cells per wavelength, the quadratic B-spline deposit),
     decreasing under resistivity; any 3D mesh (walls included: flipfem has no open
     boundaries) has the column, 2D none. 0.05-0.7 s each serially."""
-    s = _helix_scene(tmp_path, n=8, end=0.1, walls=walls)  # per rank: ranks writing one file race
+    s = _helix_scene(n=8, end=0.1, walls=walls)
     out = shared_tmp / f"run{int(walls)}"
     simulation.run(s, str(out), quiet=True)
     MPI.COMM_WORLD.Barrier()
@@ -232,13 +221,13 @@ def test_run_writes_the_helicity_column(tmp_path, shared_tmp, walls):
 
 
 @pytest.mark.mpi
-def test_run_writes_the_helicity_budget(tmp_path, shared_tmp):
+def test_run_writes_the_helicity_budget(shared_tmp):
     """diagnostics.csv of a resistive 3D run has helicity_resistive, the running sum of the
     steps' -2 dt int E . B: with the mass-matrix transfer (helix, 2 x 2 x 32, 5 steps) the
     helicity column's change equals it row by row (the discrete identity: measured 4e-14
     relative; bound 1e-8; with interpolation -0.95 %), and it is negative and grows in
     size; without resistivity the column is absent (runtime ~1 s)."""
-    s = _helix_scene(tmp_path, n=32, overrides=["solver.field_transfer='mass_matrix'"])
+    s = _helix_scene(n=32, overrides=["solver.field_transfer='mass_matrix'"])
     out = shared_tmp / "budget"
     simulation.run(s, str(out), quiet=True)
     MPI.COMM_WORLD.Barrier()
@@ -247,7 +236,7 @@ def test_run_writes_the_helicity_budget(tmp_path, shared_tmp):
     assert src.size == 6 and src[0] == 0.0 and np.all(np.diff(src) < 0.0)
     gap = (h - h[0]) - src
     assert np.abs(gap[1:] / src[1:]).max() < 1e-8, gap / np.where(src != 0, src, 1)
-    ideal = _helix_scene(tmp_path, n=8, overrides=['physics.terms=["hydro", "magnetic"]',
+    ideal = _helix_scene(n=8, overrides=['physics.terms=["hydro", "magnetic"]',
                                                    "physics.eta=0.0"])
     lm = mesh.from_scene(ideal, MPI.COMM_WORLD)
     assert "helicity" in diagnostics.field_columns(lm)
@@ -356,7 +345,7 @@ def test_helicity_between_walls_is_gauge_invariant_and_its_resistive_rate_is_exa
 
 
 @pytest.mark.mpi
-def test_helicity_budget_closes_between_walls(tmp_path):
+def test_helicity_budget_closes_between_walls():
     """The helical field of test_helicity_budget_closes between walls at z = 0, 1 (2 x 2 x 32
     cells, mass-matrix transfer, 5 steps): the resistive step's wall condition (n x E = 0)
     makes the field near the walls slightly non-force-free, and with density 1 the fluid
@@ -367,12 +356,12 @@ def test_helicity_budget_closes_between_walls(tmp_path):
     3e-12 (sum over the 5 steps) and per step below 1.1e-10. Bounds: 1e-9 per step at
     density 1e4, 1e-6 at density 1. The start is 1.26 % below B0^2 V / k (the deposit; -4.85 /
     -1.26 / -0.32 % at 16 / 32 / 64 cells). 0.2 s serially, 0.6 s on 2 ranks."""
-    rows, h0, _ = _budget(tmp_path, "mass_matrix", walls=True, rho=1e4)
+    rows, h0, _ = _budget("mass_matrix", walls=True, rho=1e4)
     closure = rows[:, 0] / rows[:, 1] - 1.0
     assert np.all(rows[:, 1] < 0.0)
     assert np.abs(closure).max() < 1e-9, closure
     assert abs(h0) < 0.02, h0
-    rows, _, _ = _budget(tmp_path, "mass_matrix", walls=True)
+    rows, _, _ = _budget("mass_matrix", walls=True)
     closure = rows[:, 0] / rows[:, 1] - 1.0
     assert np.abs(closure).max() < 1e-6, closure
 
@@ -390,11 +379,7 @@ def test_curved_walls_budget_and_gauge_hold_to_truncation_error():
     k = 2.0 * np.pi
     gauge, budget = [], []
     for n in (8, 16):
-        X = mesh.box_vertices((n, n, n), (1.0, 1.0, 1.0))
-        x = [X[..., i].copy() for i in range(3)]
-        for i in range(3):
-            X[..., i] += 0.05 * np.sin(k * x[(i + 1) % 3]) * np.sin(k * x[(i + 2) % 3]) / k
-        lm = mesh.build(X, (True, True, False), MPI.COMM_WORLD)
+        lm = _distorted_cube(n, (True, True, False))
         hel = Helicity(lm)
         assert hel.free_constants == ()
         xv = lm.vertex_coords[lm.dof_logical]
