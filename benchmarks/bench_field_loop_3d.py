@@ -13,7 +13,7 @@ solution has none; the deposit has exactly none), and the wall time.
 Usage::
 
     .venv/bin/python benchmarks/bench_field_loop_3d.py [--n 8,12,16] [--moments auto|field]
-        [--start-n 8,12,16,24] [--quick]
+        [--start-n 8,12,16,24] [--response-n 8,12,16,24] [--quick]
 """
 
 from __future__ import annotations
@@ -107,6 +107,37 @@ def start_study(ns) -> list[str]:
             *table(["profile", "moments", "n", "max B.a", "rms B.a", "order"], rows)]
 
 
+def response_study(ns) -> list[str]:
+    """The static loop's own dynamics (potential start, t = 1): the largest change of the
+    field across the axis, max_c |dB_perp|, and the axial field B . a it comes with."""
+    rows = []
+    for profile in ("smooth", "cone"):
+        for n in ns:
+            sim = simulation.Simulation(scn.load("field_loop_3d", [
+                f"mesh.cells=[{n}, {n}, {2 * n}]", f"initial.profile='{profile}'",
+                f"time.dt={0.4 / n!r}", "initial.velocity=[0.0, 0.0, 0.0]"]))
+            p = sim.scene.initial.params
+            a = initial.loop_axis(p["axis"], sim.scene.mesh.size, R)[0]
+            B0, _ = sim.transfer.magnetic_field(sim.store)
+            while sim.t < sim.scene.time.end * (1 - 1e-12):
+                sim.advance(dt_max=sim.scene.time.end - sim.t)
+            B1, _ = sim.transfer.magnetic_field(sim.store)
+            umax = float(np.abs(sim.store.velocity).max())
+            sim.destroy()
+            dB = B1 - B0
+            perp = dB - np.outer(dB @ a, a)
+            ratio = np.sqrt(np.mean((dB @ a) ** 2) / np.mean(np.sum(perp**2, axis=1)))
+            rows.append([profile, str(n), f"{np.linalg.norm(perp, axis=1).max() / A0:.2e}",
+                         f"{np.abs(B1 @ a).max() / A0:.2e}", f"{ratio:.3f}", f"{umax:.2e}"])
+            print(" | ".join(rows[-1]), flush=True)
+    return ["", "The static loop's own dynamics (A0 = 1e-3, beta = 2e6; potential start, t = 1, "
+            "serial, not timed): max_c |dB_perp| / A0 the change of the field across the axis, "
+            "max B . a / A0, rms(dB . a) / rms(|dB_perp|), and max |u| of the particles (the "
+            "exact response keeps B . a = 0: every field is independent of the position along "
+            "a).", "",
+            *table(["profile", "n", "max dB_perp", "max B.a", "rms ratio", "max u"], rows)]
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", default="8,12,16", help="cells across the box width (x, y)")
@@ -118,6 +149,8 @@ def main():
                          "B(x_p) V_p")
     ap.add_argument("--start-n", default="8,12,16,24",
                     help="resolutions of the t = 0 B . a study ('' to skip)")
+    ap.add_argument("--response-n", default="8,12,16,24",
+                    help="resolutions of the static loop's dynamics study ('' to skip)")
     a = ap.parse_args()
     extra = [f"particles.moments='{a.moments}'"]
     ns = [4] if a.quick else [int(x) for x in a.n.split(",")]
@@ -151,6 +184,8 @@ def main():
              *table(["n", "5x faster", "static"], gal)]
     if a.start_n:
         lines += start_study([int(x) for x in a.start_n.split(",")])
+    if a.response_n:
+        lines += response_study([int(x) for x in a.response_n.split(",")])
     write_section("field-loop-3d" if a.moments == "auto" else f"field-loop-3d-{a.moments}",
                   lines)
 

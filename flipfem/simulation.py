@@ -84,7 +84,8 @@ class Simulation:
         ctx = initial.context(scene, lm)
         if choice == "cell_centres":
             centres = self.transfer.x0.mean(axis=1)
-            B = ic.state(scene.initial.params, centres, ctx)["magnetic_field"]
+            state = ic.state(scene.initial.params, centres, ctx)
+            B = state.get("magnetic_field", np.zeros_like(centres))
             self.moments_start = self.transfer.moments_from_cell_field(self.store, B)
         elif choice != "field" and ic.potential is not None:
             A = ic.potential(scene.initial.params, lm.vertex_coords[lm.dof_logical], ctx)
