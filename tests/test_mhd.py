@@ -226,3 +226,34 @@ def test_magnetic_rayleigh_taylor_growth_and_stabilisation():
                 ref, rel=0.05)
         else:
             assert ref == 0.0 and a[-1] < a[0]
+
+
+def _kh_magnetic_history(boost):
+    sim = simulation.Simulation(scn.load("default", [
+        "mesh.cells=[16, 32]", "time.dt=0.03", "time.end=4.5", "initial.amplitude=1e-2",
+        f"initial.boost={boost}"]))
+    tr = sim.transfer
+    w = []
+    while True:
+        tr.to_grid(sim.store)
+        w.append(tr.magnetic_energy)
+        if sim.t >= sim.scene.time.end * (1 - 1e-12):
+            break
+        sim.advance(dt_max=sim.scene.time.end - sim.t)
+    sim.destroy()
+    return np.array(w) / w[0]
+
+
+def test_mhd_kelvin_helmholtz_nonlinear_peak_is_galilean_invariant():
+    """The default scene's layer (Alfven Mach 5) seeded at 1e-2 rolls up and winds its field:
+    the grid magnetic energy peaks at 1.363 W(0) near t = 3.4 and falls as the wound field
+    reconnects (16 x 32 cells, dt = 0.03, to t = 4.5; benchmarks/bench_kh_boost.py has 24 x 48
+    and 48 x 96). Boosted by 5 V0 along the layer (the boosted flow crosses 3.4 cells per
+    step) the peak changes by -8.5e-5 relative and the whole history by at most 2.2e-3 of the
+    peak's rise. Athena++ loses 7-14 % of the peak when boosted (the mission's bar). Bounds:
+    the peak rises above 1.3 W(0) (the nonlinear phase is reached), boosted peak within 1e-3,
+    history within 1 % of the rise (runtime about 16 s)."""
+    rest, boosted = _kh_magnetic_history(0.0), _kh_magnetic_history(5.0)
+    assert rest.max() > 1.3
+    assert boosted.max() == pytest.approx(rest.max(), rel=1e-3)
+    assert np.abs(boosted - rest).max() < 0.01 * (rest.max() - 1.0)
