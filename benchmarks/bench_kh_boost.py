@@ -78,7 +78,7 @@ def main():
             rows.append([f"{cells[0]} x {cells[1]}", f"{boost:g}", f"{dt:g}", f"{w[i]:.5f}",
                          f"{t[i]:.2f}", f"{w[-1]:.5f}", f"{drift:+.1e}", f"{wall:.0f}"])
             print(" | ".join(rows[-1]), flush=True)
-        (t0, w0), (_, w1) = res[0.0], res[a.boost]
+        w0, w1 = res[0.0][1], res[a.boost][1]
         peak0, peak1 = w0.max(), w1.max()
         rows[-1].append(f"{peak1 / peak0 - 1:+.2e}")
         rows[-1].append(f"{np.abs(w1 - w0).max() / (peak0 - 1.0):.2e}")
