@@ -16,7 +16,7 @@ run relative to the rest frame's peak growth; and a PNG of W(t)/W(0) for both fr
 Usage::
 
     .venv/bin/python benchmarks/bench_kh_boost.py [--cells 24x48,48x96] [--boost 5]
-        [--end 6] [--amplitude 1e-2]
+        [--end 6] [--amplitude 1e-2] [--set solver.field_transfer=mass_matrix --tag NAME]
 """
 
 from __future__ import annotations
@@ -35,10 +35,10 @@ from flipfem import scene as scn
 from flipfem import simulation
 
 
-def run(cells, boost, end, amplitude, dt):
+def run(cells, boost, end, amplitude, dt, extra=()):
     sim = simulation.Simulation(scn.load("default", [
         f"mesh.cells=[{cells[0]}, {cells[1]}]", f"initial.boost={boost!r}",
-        f"initial.amplitude={amplitude!r}", f"time.end={end!r}", f"time.dt={dt!r}"]))
+        f"initial.amplitude={amplitude!r}", f"time.end={end!r}", f"time.dt={dt!r}", *extra]))
     t0 = time.perf_counter()
     tr = sim.transfer
     tr.to_grid(sim.store)
@@ -62,6 +62,8 @@ def main():
     ap.add_argument("--amplitude", type=float, default=1e-2)
     ap.add_argument("--dt", type=float, default=0.02, help="at the first --cells; halved with h")
     ap.add_argument("--quick", action="store_true", help="24x48 to t = 1, print only")
+    ap.add_argument("--set", action="append", default=[], help="scene override (repeatable)")
+    ap.add_argument("--tag", default="", help="name of a separate RESULTS.md section")
     a = ap.parse_args()
     grids = [tuple(int(v) for v in c.split("x")) for c in a.cells.split(",")]
     if a.quick:
@@ -71,7 +73,7 @@ def main():
         dt = a.dt * grids[0][0] / cells[0]
         res = {}
         for boost in (0.0, a.boost):
-            t, w, drift, wall = run(cells, boost, a.end, a.amplitude, dt)
+            t, w, drift, wall = run(cells, boost, a.end, a.amplitude, dt, a.set)
             res[boost] = (t, w)
             curves[cells, boost] = (t, w)
             i = int(np.argmax(w))
@@ -96,19 +98,20 @@ def main():
     ax.set_ylabel("magnetic energy W(t) / W(0)")
     ax.legend()
     fig.tight_layout()
-    png = Path(__file__).parent / "kh_boost.png"
+    png = Path(__file__).parent / ("kh_boost.png" if not a.tag else f"kh_boost_{a.tag}.png")
     fig.savefig(png, dpi=120)
     lines = [*header("MHD Kelvin-Helmholtz, peak magnetic energy with a boosted frame "
                      "(bench_kh_boost.py)"), "",
              f"Default scene (Alfven Mach 5, sonic Mach 0.5), seed {a.amplitude:g}, to "
-             f"t = {a.end:g}, boost {a.boost:g} V0 along the layer; W: grid magnetic energy "
+             f"t = {a.end:g}, boost {a.boost:g} V0 along the layer, overrides {a.set}; W: grid "
+             "magnetic energy "
              "(projected field of the particles' moments). peak change: boosted peak over the "
              "rest frame's - 1; max dW: largest |W_boost(t) - W_rest(t)| / (peak - W(0)) "
              "over the run. Plot: benchmarks/kh_boost.png. Athena++ on these machines: 7-14 % "
              "loss of the peak when boosted.", "",
              *table(["cells", "boost", "dt", "peak W/W0", "t peak", "final W/W0",
                      "energy drift", "wall s", "peak change", "max dW"], rows)]
-    write_section("kh-boost", lines)
+    write_section("kh-boost" + (f" {a.tag}" if a.tag else ""), lines)
 
 
 if __name__ == "__main__":
