@@ -3,9 +3,9 @@ a = (1, 0, 2)/sqrt 5 is tilted out of every mesh plane, on hexahedra in the trip
 1 x 1 x 2 box, advected with v = (1, 1, 2) (and 5 v, and at rest) to t = 1.
 
 Coarse: 8 x 8 x 16 cells, 2^3 particles per cell, dt = 0.05 (20 steps; Courant number
-|v_z| dt / h = 0.8 for v, 4 for 5 v). Runtime of this file: about 30 s serial on a warm JIT
-cache (four 20-step runs); the first run on a fresh cache also compiles the 3D kernels and
-forms (about 2 min).
+|v_z| dt / h = 0.8 for v, 4 for 5 v). Runtime of this file: about 9 s serial on a warm JIT
+cache and a quiet machine (four 20-step runs); the first run on a fresh cache also compiles
+the 3D kernels and forms (about 2 min).
 
 Exact solution: a pure translation; B = curl(A a) = A0 a x e_r is perpendicular to the axis
 (B . a = 0). The scene starts the moments from the vector potential A(r_perp) a
