@@ -35,6 +35,15 @@ def _distorted_cube(n, periodic):
     return mesh.build(X, periodic, MPI.COMM_WORLD)
 
 
+def _rate_error(hel, B, E, j_dot_b):
+    """|dH/dt / (-2 J . B) - 1| for dB/dt = -K E (eta = 1), dH/dt by a central difference
+    (H is quadratic in B: exact up to round-off)."""
+    dB = -operators.cell_curl(hel.A, hel.V, E, hel.dofs)
+    eps = 1e-3
+    rate = (hel.helicity(B + eps * dB) - hel.helicity(B - eps * dB)) / (2 * eps)
+    return abs(rate / (-2.0 * j_dot_b) - 1.0)
+
+
 def _box(cells, size, periodic=(True, True, True)):
     return mesh.build(mesh.box_vertices(cells, size), periodic, MPI.COMM_WORLD)
 
@@ -132,10 +141,7 @@ def test_distorted_mesh_budget_and_gauge_hold_to_truncation_error():
         B = operators.cell_curl(hel.A, hel.V, a, lm.cell_dofs)
         H = hel.helicity(B)
         gauge.append(abs(hel.cell_dot(B, a) / H - 1.0))
-        dB = -operators.cell_curl(hel.A, hel.V, hel.current(B), lm.cell_dofs)
-        eps = 1e-3
-        rate = (hel.helicity(B + eps * dB) - hel.helicity(B - eps * dB)) / (2 * eps)
-        budget.append(abs(rate / (-2.0 * hel.j_dot_b(B)) - 1.0))
+        budget.append(_rate_error(hel, B, hel.current(B), hel.j_dot_b(B)))
         hel.destroy()
     assert max(gauge + budget) < 1e-6, (gauge, budget)
     assert gauge[1] < gauge[0] / 4 and budget[1] < budget[0] / 4, (gauge, budget)
@@ -396,10 +402,7 @@ def test_curved_walls_budget_and_gauge_hold_to_truncation_error():
         H = hel.helicity(B, A)
         gauge.append(abs(hel.cell_dot(B, a) / H - 1.0))
         E = hel._set_potential(hel.wall_mask(hel.current(B)[: hel.n]))
-        dB = -operators.cell_curl(hel.A, hel.V, E, lm.cell_dofs)
-        eps = 1e-3
-        rate = (hel.helicity(B + eps * dB) - hel.helicity(B - eps * dB)) / (2 * eps)
-        budget.append(abs(rate / (-2.0 * hel.conducting_j_dot_b(B)) - 1.0))
+        budget.append(_rate_error(hel, B, E, hel.conducting_j_dot_b(B)))
         hel.destroy()
     assert max(gauge + budget) < 1e-5, (gauge, budget)
     assert gauge[1] < gauge[0] / 4 and budget[1] < budget[0] / 4, (gauge, budget)
