@@ -217,7 +217,7 @@ class FieldDiagnostics:
 
     def row(self, store, B: np.ndarray) -> dict:
         """current_max, current_rms, vorticity_rms (and j_dot_b in 3D) for the diagnostics."""
-        from flipfem import transfer
+        from flipfem import operators, transfer
 
         comm = self.lm.comm
         J = self.current(B)
@@ -239,8 +239,8 @@ class FieldDiagnostics:
             w2 = np.sum(np.cross(self.A, uc).sum(axis=1) ** 2, axis=1) / self.V**2
         local = np.concatenate([sums, [np.sum(self.V * w2), np.sum(self.V)]])
         if self.d == 3:
-            Jc = J[self.lm.cell_dofs].mean(axis=1)
-            local = np.concatenate([local, [np.sum(self.V * np.sum(B * Jc, axis=1))]])
+            jb = operators.cell_vertex_dot(self.V, B, J, self.lm.cell_dofs)
+            local = np.concatenate([local, [jb]])
         g = np.empty_like(local)
         comm.Allreduce(local, g, op=MPI.SUM)
         out = {"current_max": np.sqrt(jmax), "current_rms": np.sqrt(g[0] / g[1]),

@@ -331,8 +331,8 @@ class Helicity:
 
     def cell_dot(self, B: np.ndarray, vertex_field: np.ndarray) -> float:
         """sum_c V_c B_c . (Pi f)_c, Pi the mean over the cell's vertices (global)."""
-        fc = vertex_field[self.dofs].mean(axis=1)
-        return self.comm.allreduce(float(np.sum(self.V * np.sum(B * fc, axis=1))), op=MPI.SUM)
+        return self.comm.allreduce(operators.cell_vertex_dot(self.V, B, vertex_field, self.dofs),
+                                   op=MPI.SUM)
 
     def helicity(self, B: np.ndarray, A: np.ndarray | None = None) -> float:
         """H = sum_c V_c B_c . (Pi A)_c, A the Coulomb potential of B unless given (global)."""

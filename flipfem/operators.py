@@ -294,6 +294,14 @@ def vertex_curl(A: np.ndarray, b: np.ndarray, cell_dofs: np.ndarray, out: np.nda
                                  minlength=out.shape[0])
 
 
+def cell_vertex_dot(V: np.ndarray, B: np.ndarray, f: np.ndarray, cell_dofs: np.ndarray) -> float:
+    """sum_c V_c B_c . (Pi f)_c over the local cells, Pi f the mean of the vertex field f over
+    the cell's 2^d vertices (the exact cell average of a trilinear field on a parallelepiped):
+    the pairing of a cell field with a vertex field used by int J . B, the helicity
+    int A . B and the resistive int E . B. Local: the caller sums over ranks."""
+    return float(np.sum(V * np.sum(B * f[cell_dofs].mean(axis=1), axis=1)))
+
+
 def cell_curl(A: np.ndarray, V: np.ndarray, E: np.ndarray, cell_dofs: np.ndarray) -> np.ndarray:
     """Cell average of the curl of a vertex field, (curl E)_c = (1/V_c) sum_v A_cv x E_v,
     shape (n_cells, d); E has 1 component (E_z) in 2D, 3 in 3D. Exact for linear E."""

@@ -181,12 +181,11 @@ class Resistive:
         self.heat = np.where(self.m > 0, cell_heat / np.where(self.m > 0, self.m, 1.0), 0.0)
         if self.d == 3:
             # the resistive change of the magnetic helicity, -2 dt int E . B at theta:
-            # -2 dt sum_c V_c B^theta_c . (Pi E^theta)_c (Pi the mean over the cell's vertices,
-            # as in flipfem.helicity, where it is the exact discrete change on uniform grids)
+            # -2 dt sum_c V_c B^theta_c . (Pi E^theta)_c (the pairing of flipfem.helicity,
+            # where it is the exact discrete change on uniform grids)
             Bt = th * B1 + (1.0 - th) * Bs
-            PiE = Et[self.lm.cell_dofs].mean(axis=1)
             self.helicity_source = -2.0 * dt * self.comm.allreduce(
-                float(np.sum(self.V1 * np.sum(Bt * PiE, axis=1))), op=MPI.SUM)
+                operators.cell_vertex_dot(self.V1, Bt, Et, self.lm.cell_dofs), op=MPI.SUM)
         self.magnetic_loss = self.comm.allreduce(
             0.5 * float(np.sum(self.V1 * (np.sum(Bs**2, axis=1) - np.sum(B1**2, axis=1)))),
             op=MPI.SUM)
