@@ -51,8 +51,7 @@ def run(n: int, periods: int, field_transfer: str, moments: str = "auto") -> dic
     seconds = time.perf_counter() - t0
     e1 = sim.totals()
     sim.destroy()
-    a = np.abs(m.coefficients)
-    at = [a[np.argmin(np.abs(m.times - k * period))] / a[0] for k in range(periods + 1)]
+    at = m.amplitude_at(period * np.arange(periods + 1)).tolist()
     wave0 = e0["kinetic"] + e0["magnetic"] - background
     return {"cpw": m.cells_per_wavelength, "amp": at, "fit_loss": m.loss_per_period,
             "kinetic": e1["kinetic"] / e0["kinetic"],

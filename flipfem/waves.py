@@ -78,6 +78,13 @@ class WaveMeasurement:
         """Relative phase-speed error omega_fit / omega - 1."""
         return self.speed / self.speed_exact - 1.0
 
+    def amplitude_at(self, times) -> np.ndarray:
+        """|a(t)| / |a(0)| at the recorded steps nearest to ``times`` (e.g. whole periods:
+        sampled there, a counter-propagating part of the wave shows as a slow beat)."""
+        a = np.abs(self.coefficients)
+        idx = [int(np.argmin(np.abs(self.times - t))) for t in np.atleast_1d(times)]
+        return a[idx] / a[0]
+
 
 def measure(sim, kind: str, t_end: float | None = None) -> WaveMeasurement:
     """Advance ``sim`` (a :class:`flipfem.simulation.Simulation` of a ``*_wave`` scene) to

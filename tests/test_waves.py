@@ -226,9 +226,7 @@ def _amplitude_at_periods(n, periods, moments):
         start = dict(sim.moments_start)
     finally:
         sim.destroy()
-    a = np.abs(m.coefficients)
-    at = np.array([a[np.argmin(np.abs(m.times - k * w.period))] for k in range(periods + 1)])
-    return at / a[0], start
+    return m.amplitude_at(w.period * np.arange(periods + 1)), start
 
 
 def test_alfven_wave_without_the_start_mismatch_does_not_beat():
