@@ -41,6 +41,25 @@ CASE = ["mesh.cells=[8, 8, 16]", "time.dt=0.05"]
 A0 = 1e-3
 
 
+def _deposit(sim) -> np.ndarray:
+    """The magnetization M_c = sum_p mu_p W_c / V_c of the particles' moments."""
+    tr = sim.transfer
+    return transfer.p2g_cell(tr.lm, sim.store, sim.store.extra["moment"],
+                             tr.shape) / tr.volume0[:, None]
+
+
+def _axis(sim) -> np.ndarray:
+    p = sim.scene.initial.params
+    return initial.loop_axis(p["axis"] or initial.LOOP_AXIS, sim.scene.mesh.size,
+                             p["radius"])[0]
+
+
+def _max_along(sim, field, a) -> float:
+    """max_c |field_c . a| over all ranks, in units of the loop strength A0."""
+    top = sim.lm.comm.allreduce(float(np.abs(field @ a).max()), op=MPI.MAX)
+    return top / sim.scene.initial.params["strength"]
+
+
 @functools.cache
 def loop_run(velocity, *extra):
     """Run the coarse loop to t = 1 (once per set-up and process: the tests share the
@@ -49,19 +68,13 @@ def loop_run(velocity, *extra):
     energy."""
     sim = simulation.Simulation(scn.load("field_loop_3d", [*CASE, f"initial.velocity={velocity}",
                                                            *extra]))
-    comm = sim.lm.comm
-    p = sim.scene.initial.params
-    a = initial.loop_axis(p["axis"] or initial.LOOP_AXIS, sim.scene.mesh.size, p["radius"])[0]
-    strength = p["strength"]
+    a = _axis(sim)
     tr = sim.transfer
 
     def axial():
-        B, _ = tr.magnetic_field(sim.store)
-        return comm.allreduce(float(np.abs(B @ a).max()), op=MPI.MAX) / strength
+        return _max_along(sim, tr.magnetic_field(sim.store)[0], a)
 
-    M = transfer.p2g_cell(tr.lm, sim.store, sim.store.extra["moment"], tr.shape)
-    M /= tr.volume0[:, None]
-    deposit = comm.allreduce(float(np.abs(M @ a).max()), op=MPI.MAX) / strength
+    deposit = _max_along(sim, _deposit(sim), a)
     ba = [axial()]
     w0 = tr.magnetic_energy
     divb = []
@@ -135,18 +148,17 @@ def test_translated_deposit_stays_solenoidal():
     """The start's deposit K A of the tilted loop, then every particle translated by one
     offset (0.37, 0.21, 0.55) h that is not a lattice vector: the deposit of the same moments
     stays discretely solenoidal (measured relative div 2.0e-12 - the CG tolerance - against
-    2.6e-2 when the moments are B(x_p) V_p; bound 1e-9) and perpendicular to a (runtime
-    about 3 s)."""
+    2.6e-2 when the moments are B(x_p) V_p; bound 1e-9; runtime about 3 s)."""
     from flipfem import particles, projection
 
     out = {}
     for moments in ("potential", "field"):
         sim = simulation.Simulation(scn.load("field_loop_3d", [
             *CASE, f"particles.moments='{moments}'"]))
-        lm, st, tr = sim.lm, sim.store, sim.transfer
+        lm, st = sim.lm, sim.store
         h = np.array(sim.scene.mesh.size) / np.array(sim.scene.mesh.cells)
         particles.relocate(lm, st, st.x + np.array([0.37, 0.21, 0.55]) * h)
-        M = transfer.p2g_cell(lm, st, st.extra["moment"], tr.shape) / tr.volume0[:, None]
+        M = _deposit(sim)
         pr = projection.Projection(lm)
         out[moments] = pr.relative_divergence(M)
         pr.destroy()
@@ -161,14 +173,9 @@ def test_field_loop_3d_field_start_has_a_projection_error():
     a mesh not aligned with a then has axial components: max_c |B_c . a| = 3.3e-3 A0 at
     t = 0 (bound > 1e-3: what the potential start removes; runtime 1 s)."""
     sim = simulation.Simulation(scn.load("field_loop_3d", [*CASE, "particles.moments='field'"]))
-    p = sim.scene.initial.params
-    a = initial.loop_axis(p["axis"], sim.scene.mesh.size, p["radius"])[0]
-    tr = sim.transfer
-    M = transfer.p2g_cell(tr.lm, sim.store, sim.store.extra["moment"], tr.shape)
-    M /= tr.volume0[:, None]
-    deposit = sim.lm.comm.allreduce(float(np.abs(M @ a).max()), op=MPI.MAX) / A0
-    B, _ = tr.magnetic_field(sim.store)
-    axial = sim.lm.comm.allreduce(float(np.abs(B @ a).max()), op=MPI.MAX) / A0
+    a = _axis(sim)
+    deposit = _max_along(sim, _deposit(sim), a)
+    axial = _max_along(sim, sim.transfer.magnetic_field(sim.store)[0], a)
     assert sim.moments_start == {}
     sim.destroy()
     assert deposit < 1e-12
