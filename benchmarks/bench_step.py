@@ -38,6 +38,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402
 from mpi4py import MPI  # noqa: E402
+from petsc4py import PETSc  # noqa: E402
 
 from flipfem import mesh, particles, simulation  # noqa: E402
 from flipfem import scene as scn  # noqa: E402
@@ -96,6 +97,20 @@ def copy_store(store):
 
 PARTS = ("transfer", "solve", "relocate")
 
+#: named variants: solver.preconditioner plus PETSc options (the inner solves of the
+#: assembled preconditioners, :mod:`flipfem.preconditioner`)
+VARIANTS = {
+    "schur_hypre_vcycle": ("schur_hypre", {"flipfem_step_schur_ksp_type": "preonly"}),
+    "schur_hypre_nosmooth": ("schur_hypre", {"flipfem_step_smooth_ksp_max_it": "0"}),
+    "schur_hypre_lu": ("schur_hypre", {"flipfem_step_schur_pc_type": "lu"}),
+    "vertex_lu": ("vertex_gamg", {"flipfem_step_vamg_pc_type": "lu"}),
+}
+
+
+def variant(name):
+    """solver.preconditioner and the PETSc options of a variant name."""
+    return VARIANTS.get(name, (name, {}))
+
 
 def instrument(sim, acc):
     """Wrap the step's parts so that their wall time adds up in ``acc``."""
@@ -119,7 +134,19 @@ def instrument(sim, acc):
     wrap(sim.transfer, "even_out", "relocate")
 
 
-def run_variant(lm, store0, args, cfl, pc):
+def run_variant(lm, store0, args, cfl, name):
+    pc, petsc_opts = variant(name)
+    opts = PETSc.Options()
+    for k, v in petsc_opts.items():
+        opts.setValue(k, v)
+    try:
+        return _run(lm, store0, args, cfl, pc)
+    finally:
+        for k in petsc_opts:
+            opts.delValue(k)
+
+
+def _run(lm, store0, args, cfl, pc):
     scene = load_scene(args, cfl, pc)
     sim = simulation.Simulation(scene, lm.comm, lm=lm, store=copy_store(store0))
     acc = dict.fromkeys(PARTS, 0.0)
@@ -127,12 +154,13 @@ def run_variant(lm, store0, args, cfl, pc):
     sim.advance()  # warm-up: numba, PETSc objects, first mass-matrix fill
     for k in acc:
         acc[k] = 0.0
-    infos, total = [], 0.0
+    infos, total, cpu = [], 0.0, 0.0
     for _ in range(args.steps):
         lm.comm.Barrier()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         info = sim.advance()
         total += time.perf_counter() - t0
+        cpu += time.process_time() - c0
         # linear solves of the (last) SNES solve that stopped short: ksp_max_it, breakdown
         info["ksp_failures"] = sim.step_solver.snes.getLinearSolveFailures()
         infos.append(info)
@@ -140,6 +168,7 @@ def run_variant(lm, store0, args, cfl, pc):
     n = args.steps
     out = {k: v / n for k, v in acc.items()}
     out["total"] = total / n
+    out["cpu"] = cpu / n
     out["other"] = out["total"] - sum(out[k] for k in PARTS)
     for key in ("dt", "snes_iterations", "krylov_iterations", "retries", "ksp_failures"):
         out[key] = float(np.mean([i[key] for i in infos]))
@@ -159,18 +188,18 @@ def report(args, results, n_particles, ncells):
               "(wall time, ms per step); `KSP stops` = linear solves per step that ended "
               "unconverged (at solver.ksp_max_it; SNES goes on with them)", ""]
     head = ["preconditioner", "CFL", "dt", "transfer", "solve", "relocate", "other",
-            "total ms/step", "SNES its/step", "Krylov its/step", "Krylov/Newton",
-            "KSP stops/step", "retries", "cost/step ratio", "cost/sim. time ratio"]
+            "total ms/step", "CPU ms/step", "SNES its/step", "Krylov its/step", "Krylov/Newton",
+            "KSP stops/step", "retries", "CPU/step ratio", "CPU/sim. time ratio"]
     body = []
     ref = results[0][2]
     for pc, cfl, r in results:
         body.append([pc, f"{cfl:g}", f"{r['dt']:.3g}",
-                     *(f"{1e3 * r[k]:.0f}" for k in (*PARTS, "other", "total")),
+                     *(f"{1e3 * r[k]:.0f}" for k in (*PARTS, "other", "total", "cpu")),
                      f"{r['snes_iterations']:.1f}", f"{r['krylov_iterations']:.1f}",
                      f"{r['krylov_per_newton']:.1f}", f"{r['ksp_failures']:.1f}",
                      f"{r['retries']:.1f}",
-                     f"{r['total'] / ref['total']:.2f}",
-                     f"{(r['total'] / r['dt']) / (ref['total'] / ref['dt']):.3f}"])
+                     f"{r['cpu'] / ref['cpu']:.2f}",
+                     f"{(r['cpu'] / r['dt']) / (ref['cpu'] / ref['dt']):.3f}"])
     lines += [*_report.table(head, body), ""]
     for pc in args.preconditioners:
         rs = [(cfl, r) for p, cfl, r in results if p == pc]
@@ -189,7 +218,7 @@ def report(args, results, n_particles, ncells):
 def main():
     args = parse_args()
     comm = MPI.COMM_WORLD
-    scene0 = load_scene(args, args.cfl[0], args.preconditioners[0])
+    scene0 = load_scene(args, args.cfl[0], variant(args.preconditioners[0])[0])
     lm = mesh.from_scene(scene0, comm)
     store0 = particles.seed(lm, scene0)
     n_particles = comm.allreduce(len(store0), op=MPI.SUM)

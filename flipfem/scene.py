@@ -116,8 +116,11 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                hi=1.0, hi_open=True),
         Option("ksp_max_it", "int", 200, "Krylov iterations per Newton step", lo=1),
         Option("preconditioner", "str", "block_jacobi",
-               "block_jacobi (d x d per vertex), jacobi, or none",
-               choices=("block_jacobi", "jacobi", "none")),
+               "schur_hypre / schur_gamg (the lumped-mass wave operator inverted through its "
+               "cell Schur complement, one AMG V-cycle: large steps), block_jacobi (d x d per "
+               "vertex), jacobi, or none",
+               choices=("schur_hypre", "schur_gamg", "vertex_hypre", "vertex_gamg", "block_jacobi",
+                        "jacobi", "none")),
         Option("mass_matrix", "str", "consistent",
                "particle-weighted consistent mass matrix, or its lumped diagonal",
                choices=("consistent", "lumped")),

@@ -38,8 +38,12 @@ from petsc4py import PETSc
 from flipfem import operators
 from flipfem.physics import TERMS
 from flipfem.physics.hourglass import Hourglass
+from flipfem.preconditioner import SchurAMG, VertexAMG
 
 OPTIONS_PREFIX = "flipfem_step_"
+#: solver.preconditioner -> AMG of the Schur complement (:mod:`flipfem.preconditioner`)
+SCHUR_AMG = {"schur_hypre": "hypre", "schur_gamg": "gamg"}
+VERTEX_AMG = {"vertex_hypre": "hypre", "vertex_gamg": "gamg"}
 
 
 @dataclass
@@ -141,14 +145,22 @@ class LagrangianStep:
         snes.setJacobian(self._snes_jacobian, self.J, self.J)
         snes.setTolerances(rtol=s.snes_rtol, atol=s.snes_atol, max_it=s.snes_max_it)
         ksp = snes.getKSP()
-        ksp.setType(s.ksp_type)
+        # the Schur preconditioners solve S by CG to a tolerance: a preconditioner that varies
+        # from one application to the next needs the flexible GMRES
+        ksp.setType("fgmres" if s.preconditioner in SCHUR_AMG and s.ksp_type == "gmres"
+                    else s.ksp_type)
         # the finite-difference products carry round-off ~ sqrt(eps) |R|: an absolute floor
         # below the nonlinear one, and tolerance of a Krylov breakdown at that floor (the
         # Newton iteration then judges the step by the residual itself)
         ksp.setTolerances(rtol=s.ksp_rtol, atol=0.1 * s.snes_atol, max_it=s.ksp_max_it)
         snes.setMaxLinearSolveFailures(s.snes_max_it)
         pc = ksp.getPC()
-        self._pc = _BlockJacobi(self)
+        if s.preconditioner in SCHUR_AMG:
+            self._pc = SchurAMG(self, SCHUR_AMG[s.preconditioner])
+        elif s.preconditioner in VERTEX_AMG:
+            self._pc = VertexAMG(self, VERTEX_AMG[s.preconditioner])
+        else:
+            self._pc = _BlockJacobi(self)
         if s.preconditioner == "none":
             pc.setType("none")
         else:
@@ -160,6 +172,8 @@ class LagrangianStep:
     def destroy(self) -> None:
         for obj in (self.snes, self.J, self.x, self.r):
             obj.destroy()
+        if hasattr(self._pc, "free"):
+            self._pc.free()
         for term in self.terms:
             if hasattr(term, "destroy"):
                 term.destroy()
@@ -233,6 +247,8 @@ class LagrangianStep:
     def _snes_jacobian(self, snes, x, J, P) -> None:
         ctx = J.getPythonContext()
         ctx.set_base(x)
+        if hasattr(self._pc, "update"):  # an assembled preconditioner, at this iterate
+            self._pc.update(self.geo)
 
     # -- the step ---------------------------------------------------------------------------------
     def begin(self, grid: GridState) -> None:
@@ -257,7 +273,7 @@ class LagrangianStep:
     def solve(self, dt: float) -> StepResult:
         """Solve R(u^{n+1}) = 0 from the initial guess u^n (collective)."""
         self.dt = dt
-        self._pc.setup_blocks(dt)
+        self._pc.setup(dt)
         u0 = self.grid.u0[: self.n_owned]
         self.x.getArray()[:] = u0.ravel()
         self.snes.solve(None, self.x)
@@ -364,7 +380,7 @@ class _BlockJacobi:
     def __init__(self, step: LagrangianStep):
         self.step = step
 
-    def setup_blocks(self, dt: float) -> None:
+    def setup(self, dt: float) -> None:
         st = self.step
         d = st.d
         vec = la.vector(st._blocks_imap, d * d)

@@ -1,0 +1,84 @@
+"""The assembled preconditioners of the implicit step (:mod:`flipfem.preconditioner`).
+
+The Krylov iteration runs on the true (Jacobian-free) operator whatever the preconditioner, so
+every preconditioner must give the same step to the solver tolerance; the assembled
+approximation P = D + C^T W C (+ the hourglass viscosity) must be close to the Jacobian (an
+exact solve with it leaves a handful of Krylov iterations at any CFL), and the scalable
+(Schur complement + AMG) inverse must beat the vertex-local one where the step is large.
+"""
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from flipfem import scene as scn
+from flipfem import simulation
+
+SCENES = {
+    "kelvin_helmholtz": ["mesh.cells=[12, 16]", "particles.per_cell=[2, 2]"],
+    "default": ["mesh.cells=[12, 16]", "particles.per_cell=[2, 2]"],
+    "rayleigh_taylor": ["mesh.cells=[8, 16]", "particles.per_cell=[2, 2]"],
+    "field_loop": ["mesh.cells=[16, 8]", "particles.per_cell=[2, 2]"],
+    "field_loop_3d": ["mesh.cells=[4, 4, 8]", "particles.per_cell=[2, 2, 2]"],
+}
+
+
+def one_step(name, preconditioner, extra=(), steps=1):
+    """Run ``steps`` steps of a small version of a built-in scene with its time.dt replaced by
+    time.cfl; returns the particle velocities and the last step's info."""
+    raw_overrides = [*SCENES[name], f'solver.preconditioner="{preconditioner}"',
+                     "solver.snes_rtol=1e-10", "output.particles=false", *extra]
+    sim = simulation.Simulation(scn.load(name, raw_overrides))
+    for _ in range(steps):
+        info = sim.advance()
+    u = sim.store.velocity.copy()
+    sim.destroy()
+    return u, info
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("name", list(SCENES))
+def test_schur_preconditioner_gives_the_same_step(name):
+    """Walls, periodic faces, gravity, the field (2D and 3D): one step at CFL 4 with the Schur
+    preconditioner equals the block-Jacobi step to the Newton tolerance (snes_rtol 1e-10: the
+    velocities agree to 1e-6 of their scale, far below any physical change in a step)."""
+    extra = ["time.cfl=4.0"]
+    u_ref, info_ref = one_step(name, "block_jacobi", extra)
+    u, info = one_step(name, "schur_hypre", extra)
+    assert info["snes_iterations"] >= 1 and info_ref["snes_iterations"] >= 1
+    scale = MPI.COMM_WORLD.allreduce(float(np.abs(u_ref).max()), op=MPI.MAX)
+    diff = MPI.COMM_WORLD.allreduce(float(np.abs(u - u_ref).max()), op=MPI.MAX)
+    assert diff <= 1e-6 * scale, (diff, scale)
+
+
+@pytest.mark.mpi
+def test_schur_preconditioner_needs_fewer_krylov_iterations_at_large_steps():
+    """KH at CFL 16 on 16 x 16 cells: the Schur-complement AMG preconditioner needs at most half
+    the Krylov iterations of block Jacobi (measured 19.5 against 115.5 at CFL 8; block Jacobi's
+    count grows ~ CFL^0.8, the Schur one's ~ CFL^0.3)."""
+    extra = ["mesh.cells=[16, 16]", "time.cfl=16.0"]
+    _, bj = one_step("kelvin_helmholtz", "block_jacobi", extra)
+    _, sc = one_step("kelvin_helmholtz", "schur_hypre", extra)
+    assert sc["krylov_iterations"] <= 0.5 * bj["krylov_iterations"], (sc, bj)
+
+
+@pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="PETSc's own LU is serial")
+@pytest.mark.parametrize("name, limit", [("kelvin_helmholtz", 8), ("default", 12),
+                                         ("field_loop_3d", 3)])
+def test_assembled_jacobian_approximation_is_close(name, limit):
+    """An exact solve with the assembled P (pressure, Maxwell-stress and hourglass stiffness,
+    consistent mass, walls, periodic folds) leaves at most a few Krylov iterations per Newton
+    step at CFL 32, where block Jacobi needs hundreds: P is the Jacobian up to what the Krylov
+    iteration fixes cheaply. Measured (Krylov per Newton step, exact P / block Jacobi): KH
+    2.3 / 200, MHD KH 10.3 / 200 (17.3 without the Maxwell-stress rows), tilted 3D field loop
+    1 / 20 (1.5 without them). A wrong stiffness (a lost factor 2, the volume gradients of x^n
+    instead of the moved mesh: 2x-3x the count, the field's rows dropped) fails it."""
+    opts = PETSc.Options()
+    opts.setValue("flipfem_step_vamg_pc_type", "lu")
+    try:
+        _, info = one_step(name, "vertex_gamg", ["time.cfl=32.0"])
+    finally:
+        opts.delValue("flipfem_step_vamg_pc_type")
+    per_newton = info["krylov_iterations"] / max(info["snes_iterations"], 1)
+    assert per_newton <= limit, info
