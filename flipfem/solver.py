@@ -168,6 +168,9 @@ class LagrangianStep:
             pc.setPythonContext(self._pc)
         snes.setFromOptions()
         self.snes = snes
+        # -flipfem_step_pc_lag: build an assembled preconditioner once per step (at u^n), not
+        # at every Newton iterate
+        self._pc_lag = PETSc.Options().getBool(OPTIONS_PREFIX + "pc_lag", False)
 
     def destroy(self) -> None:
         for obj in (self.snes, self.J, self.x, self.r):
@@ -247,8 +250,9 @@ class LagrangianStep:
     def _snes_jacobian(self, snes, x, J, P) -> None:
         ctx = J.getPythonContext()
         ctx.set_base(x)
-        if hasattr(self._pc, "update"):  # an assembled preconditioner, at this iterate
-            self._pc.update(self.geo)
+        if hasattr(self._pc, "update") and (self._pc_fresh or not self._pc_lag):
+            self._pc.update(self.geo)     # an assembled preconditioner, at this iterate
+            self._pc_fresh = False
 
     # -- the step ---------------------------------------------------------------------------------
     def begin(self, grid: GridState) -> None:
@@ -274,6 +278,7 @@ class LagrangianStep:
         """Solve R(u^{n+1}) = 0 from the initial guess u^n (collective)."""
         self.dt = dt
         self._pc.setup(dt)
+        self._pc_fresh = True
         u0 = self.grid.u0[: self.n_owned]
         self.x.getArray()[:] = u0.ravel()
         self.snes.solve(None, self.x)
