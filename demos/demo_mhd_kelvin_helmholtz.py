@@ -19,7 +19,7 @@
 # is a particle variable (moments mu_p = B V_p), projected to a solenoidal B every step.
 #
 # Run: `python demos/demo_mhd_kelvin_helmholtz.py` (or under `mpirun -n 2 python -m mpi4py`).
-# With `CI` set the run stops at t = 1.0 instead of the scene's 2.5.
+# With `CI` set the run stops at t = 1.0 instead of 2.5.
 
 import os
 import sys
@@ -37,7 +37,8 @@ fit_start = 0.25
 out = Path(sys.argv[1] if len(sys.argv) > 1 else "runs/demo_mhd_kelvin_helmholtz")
 
 # ## Linear theory for the initialised profile, with the field and without it
-sim = simulation.Simulation(scn.load("default"))
+# (the linear phase only: the scene itself runs on to t = 8.5, through the roll-up)
+sim = simulation.Simulation(scn.load("default", ["time.end=2.5"]))
 t_end = 1.0 if CI else sim.scene.time.end
 params = sim.scene.initial.params
 ic = initial.get(sim.scene.initial.kind)

@@ -8,7 +8,12 @@ A run folder holds
   (in that order; columns that do not apply hold 0), extra columns after them;
 * ``fields.xdmf`` (+ ``fields.h5``): grid fields, readable by ParaView;
 * ``particles.h5``: particle dumps, one group ``step_<n>`` per dump (a single file written
-  collectively where h5py has MPI, else ``particles_r<rank>.h5`` per rank).
+  collectively where h5py has MPI, else ``particles_r<rank>.h5`` per rank);
+* with ``output.snapshots = n > 0``: ``snapshots.npz`` (:class:`Snapshots`: the cell density,
+  B and a particle sample at n times, a few MB) and the pictures ``snapshots.png`` and
+  ``energy.png`` (:mod:`flipfem.plot`; ``flipfem plot RUN_DIR`` redraws them);
+* ``growth.png`` and ``growth.json`` where the initial condition seeds a mode with a
+  linear-theory growth rate.
 """
 
 from __future__ import annotations
@@ -226,20 +231,34 @@ class Progress:
 
 
 def plot_growth(path: Path, t: np.ndarray, amplitude: np.ndarray, theory: float | None,
-                fitted: float | None = None, title: str = "") -> None:
-    """PNG of a mode amplitude against time (log scale) with the linear-theory slope
-    (call on one rank)."""
+                fitted: float | None = None, title: str = "", window=None) -> None:
+    """PNG of a mode amplitude against time (log scale) with the linear-theory slope, the fit
+    window shaded and the fit's relative error against theory in the legend (call on one rank).
+
+    Args:
+        window: (t0, t1) of the fit, or None.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    label = "flipfem" + (f" (fit {fitted:.4g})" if fitted is not None else "")
+    label = "flipfem"
+    if fitted is not None:
+        label += f": fitted rate {fitted:.4g}"
+        if theory:
+            label += f" ({fitted / theory - 1:+.2%} from theory)"
     ax.semilogy(t, amplitude, "o", ms=3, mfc="none", label=label)
+    if window is not None:
+        ax.axvspan(window[0], window[1], color="0.9", zorder=0,
+                   label=f"fit window [{window[0]:.3g}, {window[1]:.3g}]")
     if theory is not None:
-        ax.semilogy(t, amplitude[0] * np.exp(theory * (t - t[0])), "k--",
-                    label=f"linear theory {theory:.4g}")
+        # the theory line through the fit window's start, where the eigenmode has settled
+        i = int(np.argmin(np.abs(t - window[0]))) if window is not None else 0
+        line = amplitude[i] * np.exp(theory * (t - t[i]))
+        keep = line <= 3.0 * np.max(amplitude)
+        ax.semilogy(t[keep], line[keep], "k--", label=f"linear theory {theory:.4g}")
     ax.set_xlabel("t")
     ax.set_ylabel("mode amplitude |a_k|")
     ax.set_title(title)
@@ -247,3 +266,106 @@ def plot_growth(path: Path, t: np.ndarray, amplitude: np.ndarray, theory: float 
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+class Snapshots:
+    """Small records of the state at ``count`` evenly spaced times (t = 0 and the end
+    included), for pictures: ``snapshots.npz`` (collective; rank 0 writes).
+
+    Each record holds, in logical cell order (C order of the cell index (i, j[, k])), the cell
+    density rho_c = (sum_p m_p W_c(xi_p)) / V_c, shape (N,), the passive colour
+    (sum_p tau_p W_c) / (sum_p m_p W_c) of the particles' ``tracer`` tau_p (mass times 1 for
+    the fluid that started in the upper half), and in magnetic scenes the
+    projected cell field B_c, shape (N, 3); and a sample of at most ``max_particles``
+    particles (every particle when there are fewer): positions x_p (n, d) and the carried
+    arrays (velocity, energy, mass, moment, volume, tracer, ...) as float32. The file also
+    holds the vertex array X, shape (nx+1, ny+1[, nz+1], d), and the periodic flags.
+
+    Args:
+        path: the npz file.
+        sim: the :class:`flipfem.simulation.Simulation`.
+        count: number of records (>= 1; one record is taken at the end).
+        end: the run's end time.
+        times: explicit record times instead (the end is recorded too).
+    """
+
+    def __init__(self, path: Path, sim, count: int, end: float, max_particles: int = 200_000,
+                 times=()):
+        self.path, self.sim = Path(path), sim
+        if len(times):
+            self.times = np.unique(np.asarray(times, float))
+        else:
+            self.times = np.linspace(0.0, end, count) if count > 1 else np.array([end])
+        self.end = end
+        self.max_particles = max_particles
+        self.records: list[dict] = []
+        self._next = 0
+        self._rng = np.random.default_rng(1234 + sim.comm.rank)
+
+    def due(self, t: float) -> bool:
+        """Whether the next record's time has been reached at time t."""
+        return (self._next < len(self.times)
+                and t >= self.times[self._next] - 1e-9 * max(abs(self.end), 1.0))
+
+    def maybe_record(self, final: bool = False) -> None:
+        """Record the current state if a record time has been reached (or ``final``)."""
+        if not (self.due(self.sim.t) or (final and self._next < len(self.times))):
+            return
+        while self.due(self.sim.t):
+            self._next += 1
+        if final:
+            self._next = len(self.times)
+        self.records.append(self._record())
+
+    def _record(self) -> dict:
+        from flipfem import transfer
+
+        sim = self.sim
+        lm, st, comm = sim.lm, sim.store, sim.comm
+        n = lm.num_owned
+        cols = [st.mass] + ([st.extra["tracer"]] if "tracer" in st.extra else [])
+        q = transfer.p2g_cell(lm, st, np.column_stack(cols), sim.scene.particles.cell_shape)
+        cells = {"density": q[:, 0] / lm.cell_volumes[:n]}
+        if "tracer" in st.extra:  # the passive colour: cell tracer mass over cell mass
+            cells["tracer"] = q[:, 1] / np.where(q[:, 0] > 0, q[:, 0], 1.0)
+        if sim.transfer.magnetic:
+            B, _ = sim.transfer.magnetic_field(st)
+            cells["magnetic_field"] = np.asarray(B)
+        ids = comm.gather(lm.cell_logical, root=0)
+        vals = {k: comm.gather(v, root=0) for k, v in cells.items()}
+        n_global = comm.allreduce(len(st), op=MPI.SUM)
+        frac = min(1.0, self.max_particles / max(n_global, 1))
+        pick = (self._rng.random(len(st)) < frac) if frac < 1.0 else slice(None)
+        parts = {"x": st.x[pick]}
+        for k, v in st.arrays().items():
+            if k not in ("x", "cell", "xi"):
+                parts[k] = v[pick]
+        parts = {k: comm.gather(np.asarray(v, dtype=np.float32), root=0)
+                 for k, v in parts.items()}
+        if comm.rank != 0:
+            return {}
+        order = np.concatenate(ids)
+        out = {"time": sim.t, "step": sim.step}
+        for k, v in vals.items():
+            a = np.concatenate(v)
+            full = np.empty_like(a)
+            full[order] = a
+            out[f"cell_{k}"] = full
+        for k, v in parts.items():
+            out[f"particle_{k}"] = np.concatenate(v)
+        return out
+
+    def write(self) -> None:
+        """Write ``snapshots.npz`` (rank 0): arrays ``time`` (m,), ``X``, ``periodic`` and per
+        record r ``r<r>_cell_<name>`` and ``r<r>_particle_<name>``."""
+        if self.sim.comm.rank != 0:
+            return
+        lm = self.sim.lm
+        data = {"time": np.array([r["time"] for r in self.records]),
+                "step": np.array([r["step"] for r in self.records]),
+                "X": lm.X, "periodic": np.asarray(lm.periodic)}
+        for i, r in enumerate(self.records):
+            for k, v in r.items():
+                if k not in ("time", "step"):
+                    data[f"r{i}_{k}"] = v
+        np.savez_compressed(self.path, **data)

@@ -159,8 +159,10 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
     "time": (
         Option("dt", "float", None, "fixed time step (give dt or cfl, not both)", unit="time",
                lo=0.0, lo_open=True),
-        Option("cfl", "float", 0.5, "time step from the fast-wave Courant number (> 1 allowed: "
-               "the step is implicit)", lo=0.0, lo_open=True),
+        Option("cfl", "float", 0.5, "time step dt = cfl min_c h_c / (c_s + |u|): the Courant "
+               "number of the sound speed plus the flow speed; the Alfven and fast speeds are "
+               "not included, so give dt (or a smaller cfl) in strongly magnetized scenes "
+               "(> 1 allowed: the step is implicit)", lo=0.0, lo_open=True),
         Option("end", "float", 1.0, "end time", unit="time", lo=0.0, lo_open=True),
         Option("max_steps", "int", 100000, "stop after this many steps", lo=0),
     ),
@@ -174,6 +176,11 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
         Option("fields", "str_list", ("density", "velocity", "pressure"),
                "grid fields written to fields.xdmf", choices=FIELDS),
         Option("particles", "bool", True, "write particles.h5"),
+        Option("snapshots", "int", 0, "record the density, B and a particle sample at this "
+               "many evenly spaced times (snapshots.npz) and draw snapshots.png and "
+               "energy.png (0: none)", lo=0),
+        Option("snapshot_times", "float_list", (), "the snapshots' times instead of evenly "
+               "spaced ones (the end is always recorded)", unit="time", lo=0.0),
     ),
 }
 

@@ -1,10 +1,10 @@
 """Running a scene: mesh, particles, the FLIP cycle step after step, diagnostics and output.
 
-One step (design §2): P2G (:class:`flipfem.flip.Transfer`), the implicit Lagrangian grid
-solve (:class:`flipfem.solver.LagrangianStep`), G2P of the changes, move and relocate. A step
-whose nonlinear solve fails is retried with dt/2 (``solver.retries`` times); if it still fails,
-the particles are written to the run folder and :class:`SolverFailure` is raised (the CLI exits
-with status 3).
+One step (docs/method.md, "The FLIP cycle"): P2G (:class:`flipfem.flip.Transfer`), the
+implicit Lagrangian grid solve (:class:`flipfem.solver.LagrangianStep`), G2P of the changes,
+move and relocate. A step whose nonlinear solve fails is retried with dt/2 (``solver.retries``
+times); if it still fails, the particles are written to the run folder and
+:class:`SolverFailure` is raised (the CLI exits with status 3).
 """
 
 from __future__ import annotations
@@ -50,8 +50,8 @@ class Simulation:
         missing = [t for t in scene.physics.terms if t not in physics.TERMS]
         if missing:
             raise SceneError(scene.source, "physics.terms",
-                             f"{', '.join(missing)} not implemented yet (the MHD terms come "
-                             "with issue 5); implemented: " + ", ".join(physics.TERMS))
+                             f"{', '.join(missing)} not implemented; implemented: "
+                             + ", ".join(physics.TERMS))
         self.scene, self.comm = scene, comm
         self.lm = lm or mesh.from_scene(scene, comm)
         self.store = store if store is not None else particles.seed(self.lm, scene)
@@ -238,7 +238,17 @@ def grid_fields(sim, names) -> list:
 
 def run(scene, folder: str | None = None, quiet: bool = False,
         comm: MPI.Comm = MPI.COMM_WORLD) -> str:
-    """Run ``scene`` into a new run folder; returns a summary of what ran."""
+    """Run ``scene`` into a new run folder; returns a summary of what ran.
+
+    Unless ``quiet``, a run that has to compile numba kernels says so on stderr, with the time
+    it took (:class:`flipfem.jit.CompileWatch`)."""
+    from flipfem import jit
+
+    with jit.CompileWatch(None if quiet else jit.rank0_printer(comm)) as watch:
+        return _run(scene, folder, quiet, comm, watch)
+
+
+def _run(scene, folder, quiet, comm, watch) -> str:
     t0 = time.perf_counter()
     sim = Simulation(scene, comm)
     out = io.make_run_folder(scene, folder, comm)
@@ -268,6 +278,16 @@ def run(scene, folder: str | None = None, quiet: bool = False,
     fields = io.FieldWriter(out / "fields.xdmf", lm.msh, comm)
 
     dumped = {"fields": [], "particles": []}
+    snaps = None
+    if o.snapshots or o.snapshot_times:
+        # a passive colour: mass x 1 for the particles that start in the upper half of the box
+        # (the last coordinate), so tracer / mass shows where each side's fluid went
+        z = lm.X[..., -1]
+        sim.store.extra["tracer"] = sim.store.mass * (sim.store.x[:, -1] > 0.5 * (z.min()
+                                                                                 + z.max()))
+        snaps = io.Snapshots(out / "snapshots.npz", sim, o.snapshots, T.end,
+                             times=o.snapshot_times)
+        snaps.maybe_record()
 
     def dump(what=("fields", "particles")):
         """Write the fields and/or particles of this step, once per step."""
@@ -301,22 +321,36 @@ def run(scene, folder: str | None = None, quiet: bool = False,
                 dump(("fields",))
             if o.particles_every and sim.step % o.particles_every == 0:
                 dump(("particles",))
+            if snaps is not None:
+                snaps.maybe_record()
+            if sim.step == 1:
+                watch.report()
             progress.update(sim.step, sim.t)
     progress.close()
     dump()
+    if snaps is not None:
+        snaps.maybe_record(final=True)
+        snaps.write()
     fields.close()
     sim.destroy()
     if failure is not None:
         raise SolverFailure(f"{failure}; the state at t = {sim.t:.6g} is in {out}/")
     fit_text = ""
     if growth is not None and len(history) > 3:
+        from flipfem import plot
+
         t, a = np.array(history).T
-        fit = diagnostics.fit_growth(t, a, t[0] + 0.1 * (t[-1] - t[0]), t[-1])
+        fit = diagnostics.fit_growth(t, a, *plot.linear_window(t, a))
         fit_text = (f" Mode growth rate {fit.rate:.4g} (fit over [{fit.t0:.3g}, {fit.t1:.3g}]),"
                     f" linear theory {growth['rate']:.4g}; plot in growth.png.")
         if comm.rank == 0:
-            io.plot_growth(out / "growth.png", t, a, growth["rate"], fit.rate,
-                           f"{scene.name}: {scene.initial.kind}")
+            plot.write_growth(out, t, a, growth["rate"], fit, f"{scene.name}: "
+                              f"{scene.initial.kind}")
+    if snaps is not None and comm.rank == 0:
+        from flipfem import plot
+
+        plot.run_pictures(out)
+        fit_text += " Pictures: snapshots.png, energy.png."
     cells = "x".join(map(str, lm.ncells))
     return (f"flipfem: ran scene {scene.name!r} ({scene.dim}D {scene.mesh.kind} mesh {cells}, "
             f"{n_global} particles, {comm.size} rank(s), terms {', '.join(scene.physics.terms)}):"
