@@ -1,12 +1,21 @@
-"""Command line: ``flipfem run | check | scenes | docs``.
+"""Command line: ``flipfem run | check | plot | warmup | scenes | docs``.
 
 Exit status: 0 success, 2 bad input (one line naming the file and the key), 3 the solver failed
 (the state at the failure is written to the run folder first).
+
+PETSc options reach PETSc's options database before any solver is built: the arguments after
+``--`` (``flipfem run default -- -flipfem_step_snes_monitor``), single-dash arguments the CLI
+does not know (``-flipfem_step_ksp_type cg``) and, as always with PETSc, the environment
+variable ``PETSC_OPTIONS``. The prefixes: ``flipfem_step_`` (the implicit step's SNES and its
+KSP), ``flipfem_projection_`` (the projection's KSP), ``flipfem_mass_`` (the consistent mass
+matrix), ``flipfem_field_`` (the mass-matrix field transfer).
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
+import re
 import sys
 
 from flipfem import __version__
@@ -14,12 +23,60 @@ from flipfem import __version__
 EXIT_BAD_INPUT = 2
 EXIT_SOLVER_FAILED = 3
 
+EXIT_CODES = """exit status:
+  0  success
+  2  bad input: a scene key, a file or an option (one line naming it)
+  3  a step's nonlinear solve failed after its retries (the state is in the run folder)"""
+
+EXAMPLES = {
+    None: """examples:
+  flipfem run                                   # the default scene: MHD Kelvin-Helmholtz
+  flipfem run field_loop --set time.end=0.5     # a built-in scene, one key overridden
+  flipfem plot runs/default-20260101-120000     # redraw a run's pictures
+  flipfem scenes                                # list the built-in scenes
+  mpirun -n 2 python -m mpi4py -m flipfem run default --quiet""",
+    "run": """examples:
+  flipfem run                                   # the default scene into runs/default-<time>/
+  flipfem run my_scene.toml --out runs/try1 --set mesh.cells=[48,96] --set solver.theta=0.6
+  flipfem run default -- -flipfem_step_snes_monitor -flipfem_step_ksp_view
+  PETSC_OPTIONS="-flipfem_step_ksp_type cg" flipfem run default
+PETSc options: after "--", or any single-dash option flipfem does not know; prefixes
+flipfem_step_ (implicit step SNES/KSP), flipfem_projection_, flipfem_mass_, flipfem_field_.""",
+    "check": """examples:
+  flipfem check my_scene.toml
+  flipfem check default --set mesh.cells=[16,8]""",
+    "plot": """examples:
+  flipfem plot runs/default-20260101-120000                 # snapshots.png, energy.png, growth.png
+  flipfem plot RUN --field magnetic_field.x --colour speed --times 0,5,8.5
+  flipfem plot RUN --slice y=0.5 --out pictures/            # a 3D run through the plane y = 0.5
+  flipfem plot RUN --movie                                  # also movie.gif
+fields: density, tracer (passive colour), magnetic_field (|B|, or .x/.y/.z), and in runs
+without snapshots.npz every field of fields.h5; particle colours: tracer, speed, field
+(|mu_p|/V_p), energy, mass, velocity(.x/.y/.z), moment, volume.""",
+    "warmup": """examples:
+  flipfem warmup        # compile and cache the numba kernels and DOLFINx forms (make setup)""",
+    "scenes": """examples:
+  flipfem scenes""",
+    "docs": """examples:
+  flipfem docs > docs/scenes.md""",
+}
+
+
+def _epilog(name):
+    return EXAMPLES[name] + "\n\n" + EXIT_CODES
+
 
 def _parser() -> argparse.ArgumentParser:
+    fmt = argparse.RawDescriptionHelpFormatter
     p = argparse.ArgumentParser(prog="flipfem", description="FLIP MHD particle-in-cell "
-                                "magnetohydrodynamics on DOLFINx hexahedral meshes")
+                                "magnetohydrodynamics on DOLFINx hexahedral meshes",
+                                epilog=_epilog(None), formatter_class=fmt)
     p.add_argument("--version", action="version", version=f"flipfem {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
+
+    def add(name, help_text):
+        return sub.add_parser(name, help=help_text, description=help_text,
+                              epilog=_epilog(name), formatter_class=fmt)
 
     def scene_args(sp, optional=False):
         sp.add_argument("scene", nargs="?" if optional else None,
@@ -29,15 +86,68 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="SECTION.KEY=VALUE", help="override a scene key (repeatable)")
 
-    run = sub.add_parser("run", help="run a scene and write its output folder")
+    run = add("run", "run a scene and write its output folder")
     scene_args(run, optional=True)
     run.add_argument("--out", help="output folder (default: output.folder, or runs/<name>-<time>)")
     run.add_argument("--quiet", action="store_true", help="no progress display or summary")
-    check = sub.add_parser("check", help="parse and validate a scene, then stop")
+    check = add("check", "parse and validate a scene, then stop")
     scene_args(check)
-    sub.add_parser("scenes", help="list the built-in scenes")
-    sub.add_parser("docs", help="print the scene-file reference (docs/scenes.md)")
+    plot = add("plot", "draw the pictures of a run folder")
+    plot.add_argument("folder", metavar="RUN_DIR", help="a run folder")
+    plot.add_argument("--field", default=None, help="cell field of the upper row (default: "
+                      "tracer where recorded, else density)")
+    plot.add_argument("--colour", default="tracer", help="particle colour (default: tracer, "
+                      "the side the fluid started on)")
+    plot.add_argument("--times", default=None, help="comma-separated times (the nearest "
+                      "recorded frames; default: up to --count evenly spread)")
+    plot.add_argument("--count", type=int, default=6, help="frames drawn (default 6)")
+    plot.add_argument("--slice", default=None, metavar="AXIS=VALUE",
+                      help="3D runs: the plane drawn (default: y through the middle)")
+    plot.add_argument("--movie", action="store_true", help="also write movie.gif (pillow)")
+    plot.add_argument("--out", default=None, help="folder for the pictures (default: RUN_DIR)")
+    add("warmup", "compile the numba kernels and DOLFINx forms once (a tiny run)")
+    add("scenes", "list the built-in scenes")
+    add("docs", "print the scene-file reference (docs/scenes.md)")
     return p
+
+
+#: a PETSc option: one dash, then a letter (a negative number is a value, not an option)
+_PETSC_OPTION = re.compile(r"^-[A-Za-z_]")
+
+
+def split_petsc_options(argv: list[str]) -> tuple[list[str], list[str]]:
+    """Split a command line into flipfem's arguments and PETSc's: everything after ``--``,
+    and every single-dash option flipfem does not know with the value that follows it (a
+    token that is not itself an option). Returns (flipfem argv, PETSc argv)."""
+    argv = list(argv)
+    petsc, tail = [], []
+    if "--" in argv:
+        i = argv.index("--")
+        argv, tail = argv[:i], argv[i + 1:]
+    known = {"-h"}
+    ours, i = [], 0
+    while i < len(argv):
+        a = argv[i]
+        if _PETSC_OPTION.match(a) and a not in known and not a.startswith("--"):
+            petsc.append(a)
+            if i + 1 < len(argv) and not argv[i + 1].startswith("-"):
+                # a value, unless it is the scene (the first positional of run/check)
+                petsc.append(argv[i + 1])
+                i += 1
+        else:
+            ours.append(a)
+        i += 1
+    return ours, petsc + tail
+
+
+def insert_petsc_options(petsc_argv: list[str]) -> None:
+    """Put ``-name [value]`` arguments into PETSc's global options database (before solvers
+    are built: every flipfem solver calls setFromOptions on its prefix)."""
+    if not petsc_argv:
+        return
+    from petsc4py import PETSc
+
+    PETSc.Options().insertString(" ".join(petsc_argv))
 
 
 def _say(text: str, stream=None) -> None:
@@ -48,9 +158,22 @@ def _say(text: str, stream=None) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    ours, petsc = split_petsc_options(argv)
+    args = _parser().parse_args(ours)
+    if petsc and args.command != "run":
+        _say(f"flipfem: PETSc options ({' '.join(petsc)}) are only taken by 'run'", sys.stderr)
+        return EXIT_BAD_INPUT
+    insert_petsc_options(petsc)
+    # FFCx's just-in-time builds log every compiler call at INFO level on the root logger
+    logging.getLogger().addFilter(lambda r: r.levelno >= logging.WARNING)
     from flipfem import scene as scn
     from flipfem.options import SceneError
+
+    if args.command == "plot":
+        return _plot(args)
+    if args.command == "warmup":
+        return _warmup()
 
     if args.command == "scenes":
         for name, path in scn.builtin_scenes().items():
@@ -96,3 +219,44 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def _plot(args) -> int:
+    from flipfem import plot
+
+    try:
+        times = [float(t) for t in args.times.split(",")] if args.times else None
+        files = plot.run_pictures(args.folder, args.field, args.colour, times, args.count,
+                                  args.slice, args.movie, args.out)
+    except (FileNotFoundError, KeyError, ValueError, RuntimeError) as e:
+        _say(f"flipfem: plot {args.folder}: {e}", sys.stderr)
+        return EXIT_BAD_INPUT
+    _say("flipfem: wrote " + ", ".join(str(f) for f in files))
+    return 0
+
+
+def _warmup() -> int:
+    """A tiny run of the default scene (and of a 3D scene) into a temporary folder: fills
+    numba's cache (``flipfem/__pycache__``) and FFCx's (``~/.cache/fenics``)."""
+    import tempfile
+    import time
+
+    from mpi4py import MPI
+
+    from flipfem import jit
+    from flipfem import scene as scn
+    from flipfem.simulation import run
+
+    t0 = time.perf_counter()
+    runs = [("default", ["mesh.cells=[8, 8]", "particles.per_cell=[2, 2]", "time.end=0.04",
+                         "output.snapshot_times=[]"]),
+            ("field_loop_3d", ["mesh.cells=[4, 4, 4]", "particles.per_cell=[2, 2, 2]",
+                               "time.end=0.02", "time.dt=0.01", "output.particles=false"])]
+    with jit.CompileWatch(jit.rank0_printer()) as watch:
+        for name, over in runs:
+            tmp = MPI.COMM_WORLD.bcast(tempfile.mkdtemp(prefix="flipfem-warmup-")
+                                       if MPI.COMM_WORLD.rank == 0 else None)
+            run(scn.load(name, over), folder=tmp + "/run", quiet=True)
+    _say(f"flipfem warmup: {watch.kernels} kernels compiled in {watch.seconds:.0f} s "
+         f"({time.perf_counter() - t0:.0f} s in all); later runs start at once")
+    return 0

@@ -293,7 +293,8 @@ class Snapshots:
                  times=()):
         self.path, self.sim = Path(path), sim
         if len(times):
-            self.times = np.unique(np.asarray(times, float))
+            t = np.asarray(times, float)
+            self.times = np.unique(np.append(t[t < end], end))
         else:
             self.times = np.linspace(0.0, end, count) if count > 1 else np.array([end])
         self.end = end

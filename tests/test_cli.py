@@ -60,5 +60,58 @@ def test_run_writes_the_run_folder(shared_tmp, comm, capsys):
     assert np.all(d["magnetic"] > 0) and np.all(d["divb"] < 1e-10)
     assert np.all(np.isfinite(d["mode_amplitude"]))
     assert (out / "growth.png").is_file() and (out / "fields.xdmf").is_file()
+    assert (out / "snapshots.png").is_file() and (out / "energy.png").is_file()
+    if comm.rank == 0:
+        info = json.loads((out / "growth.json").read_text())
+        assert info["theory_rate"] > 0 and 0.0 < info["t0"] < info["t1"] <= 0.2 + 1e-12
     # a second run into the same folder is refused, not overwritten
     assert cli.main(["run", "default", "--quiet", "--out", str(out)]) == 2
+
+
+def test_help_ends_with_examples_and_exit_codes(capsys):
+    for argv in ([], ["run"], ["check"], ["plot"], ["warmup"], ["scenes"], ["docs"]):
+        with pytest.raises(SystemExit) as e:
+            cli.main([*argv, "--help"])
+        assert e.value.code == 0
+        out = capsys.readouterr().out
+        assert "examples:" in out and out.rstrip().endswith(
+            "(the state is in the run folder)"), argv
+        assert out.index("examples:") > out.index("--help")
+
+
+def test_petsc_options_are_split_from_flipfem_arguments():
+    ours, petsc = cli.split_petsc_options(
+        ["run", "default", "--set", "time.end=1", "-flipfem_step_ksp_type", "cg",
+         "-flipfem_step_snes_monitor", "--quiet", "--", "-flipfem_step_ksp_view", "-x", "-1"])
+    assert ours == ["run", "default", "--set", "time.end=1", "--quiet"]
+    assert petsc == ["-flipfem_step_ksp_type", "cg", "-flipfem_step_snes_monitor",
+                     "-flipfem_step_ksp_view", "-x", "-1"]
+
+
+def test_petsc_option_from_the_command_line_reaches_the_step_ksp(capsys, comm):
+    """``-flipfem_step_ksp_type cg`` on the command line is the step's KSP type (the scene's
+    default is GMRES), and it is gone again once removed from the database."""
+    from petsc4py import PETSc
+
+    from flipfem import mesh, solver
+    from flipfem import scene as scn
+
+    s = scn.load("default", ["mesh.cells=[4, 8]"])
+    lm = mesh.from_scene(s)
+    opts = PETSc.Options()
+    try:
+        # only run takes PETSc options
+        assert cli.main(["check", "default", "-flipfem_step_ksp_type", "cg"]) == 2
+        if comm.rank == 0:
+            assert "only taken by 'run'" in capsys.readouterr().err
+        cli.insert_petsc_options(cli.split_petsc_options(
+            ["run", "default", "--", "-flipfem_step_ksp_type", "cg"])[1])
+        step = solver.LagrangianStep(lm, s)
+        assert step.snes.getKSP().getType() == "cg"
+        step.destroy()
+    finally:
+        opts.delValue("-flipfem_step_ksp_type")
+    step = solver.LagrangianStep(lm, s)
+    assert step.snes.getKSP().getType() == s.solver.ksp_type != "cg"
+    step.destroy()
+
