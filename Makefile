@@ -12,6 +12,7 @@ APT_PKGS := python3-dolfinx-real python3-dolfinx python3-petsc4py-real python3-m
 	python3-matplotlib openmpi-bin python3-venv python3-pip
 SCENE ?= default
 PYTEST_ARGS ?=
+RUN_ARGS ?=
 
 export OMPI_ALLOW_RUN_AS_ROOT := 1
 export OMPI_ALLOW_RUN_AS_ROOT_CONFIRM := 1
@@ -20,7 +21,7 @@ export OMPI_MCA_rmaps_base_oversubscribe := 1
 export OMPI_MCA_mpi_yield_when_idle := 1
 export NUMBA_NUM_THREADS ?= 1
 
-.PHONY: setup run test test-serial test-mpi bench docs lint clean
+.PHONY: setup warmup run test test-serial test-mpi bench docs lint clean
 
 setup: $(STAMP)
 
@@ -37,11 +38,17 @@ $(STAMP): pyproject.toml constraints.txt Makefile
 	@$(PY) -m pip install -q --disable-pip-version-check -c constraints.txt -e ".[test]"
 	@$(PY) -c "import dolfinx, numba, numpy, gmsh, h5py; \
 		assert numpy.__version__ == '1.24.2', 'pip replaced Debian numpy: ' + numpy.__version__"
+	@echo "flipfem setup: compiling the numba kernels and DOLFINx forms once (about a minute)"
+	@$(PY) -m flipfem warmup
 	@touch $@
 	@echo "flipfem setup: done ($(PY))"
 
+# compile again by hand (e.g. after editing a kernel; a run would do it too, and say so)
+warmup: setup
+	$(PY) -m flipfem warmup
+
 run: setup
-	$(PY) -m flipfem run $(SCENE)
+	$(PY) -m flipfem run $(SCENE) $(RUN_ARGS)
 
 # Serial suite, then the tests marked `mpi` on 2 ranks, and the particle/transfer layer (where
 # partitions and migration differ most with the rank count) on 3. `python -m mpi4py` aborts
