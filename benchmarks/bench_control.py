@@ -3,7 +3,7 @@
 The kelvin_helmholtz scene on 64 x 64 cells with 16 particles per cell; after a warm-up step,
 10 % of the cells are disturbed (5 % keep 4 of their 16 particles, 5 % get two jittered
 copies of each, 48) so that control has work to do, then one step and one pass
-(control(8, 16, 32)) are timed, the pass repeated on a fresh copy. The issue's bound: a pass
+(control(8, 16, 32)) are timed, the pass repeated on a fresh copy. The required bound: a pass
 at 16 per cell costs <= 10 % of a step (a pass runs every ``control.interval`` = 10 steps, so
 its amortised cost is a tenth of that).
 

@@ -1,4 +1,4 @@
-"""3D field loop (Gardiner & Stone 2008; issue 5 item (h)): retained magnetic energy, div B
+"""3D field loop (Gardiner & Stone 2008): retained magnetic energy, div B
 and the axial field B . a vs resolution, moving / 5x faster / static.
 
 The ``field_loop_3d`` scene: triply periodic 1 x 1 x 2 box, loop axis a = (1, 0, 2)/sqrt 5,

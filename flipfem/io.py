@@ -3,7 +3,9 @@
 A run folder holds
 
 * ``scene.toml``: the effective scene (defaults filled in, ``--set`` overrides applied);
-* ``versions.json``: flipfem, DOLFINx, PETSc, numpy, numba versions and the MPI size;
+* ``versions.json``: :func:`versions`: the software versions (flipfem, its git commit and
+  dirty flag, DOLFINx, basix, FFCx, UFL, PETSc, numpy, numba, h5py, gmsh, Python, MPI), the
+  MPI size, date, host name and command line;
 * ``diagnostics.csv``: one row per diagnostics step, leading columns :data:`DIAGNOSTIC_COLUMNS`
   (in that order; columns that do not apply hold 0), extra columns after them;
 * ``fields.xdmf`` (+ ``fields.h5``): grid fields, readable by ParaView;
@@ -64,23 +66,60 @@ def make_run_folder(scene, folder: str | None = None, comm: MPI.Comm = MPI.COMM_
     return path
 
 
+def _git(*args: str) -> str | None:
+    """Output of a git command in the source tree of this flipfem, or None (no git, no repo)."""
+    import subprocess
+
+    try:
+        r = subprocess.run(["git", *args], cwd=Path(__file__).resolve().parent,
+                           capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return r.stdout.strip() if r.returncode == 0 else None
+
+
+def _version_of(module: str) -> str:
+    try:
+        return str(__import__(module).__version__)
+    except Exception:  # a missing optional package is recorded, not fatal
+        return "not installed"
+
+
 def versions(comm: MPI.Comm = MPI.COMM_WORLD) -> dict[str, str]:
-    """Versions of the software a run used."""
+    """Provenance of a run: the software versions, the source commit, date, host and command.
+
+    ``git_commit`` is the commit of the flipfem source tree that ran and ``git_dirty`` whether
+    it had uncommitted changes to tracked files ("unknown" outside a git checkout).
+    """
+    import platform
+
     import dolfinx
     import numba
     from petsc4py import PETSc
 
     import flipfem
 
+    commit = _git("rev-parse", "HEAD")
+    status = _git("status", "--porcelain", "--untracked-files=no") if commit else None
     return {
         "flipfem": flipfem.__version__,
+        "git_commit": commit or "unknown",
+        "git_dirty": "unknown" if status is None else str(bool(status)).lower(),
         "dolfinx": dolfinx.__version__,
+        "basix": _version_of("basix"),
+        "ffcx": _version_of("ffcx"),
+        "ufl": _version_of("ufl"),
         "petsc": ".".join(map(str, PETSc.Sys.getVersion())),
         "numpy": np.__version__,
         "numba": numba.__version__,
+        "h5py": _version_of("h5py"),
+        "gmsh": _version_of("gmsh"),
         "python": sys.version.split()[0],
         "mpi_size": str(comm.size),
-        "mpi": MPI.Get_library_version().splitlines()[0].strip(),
+        "mpi": MPI.Get_library_version().rstrip("\x00").splitlines()[0].strip(),
+        "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+        "host": platform.node(),
+        "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]) if sys.argv else "",
     }
 
 

@@ -31,7 +31,7 @@ from petsc4py import PETSc
 from flipfem import operators, transfer
 
 #: a projected field is accepted when max |D B| / (|B|_max max_v sum_c |A_cv|) is below this
-#: (the issue's round-off target), even if the Krylov solve stopped at MAX_IT iterations
+#: (the round-off target), even if the Krylov solve stopped at MAX_IT iterations
 DIVB_TOL = 1e-10
 MAX_IT = 500
 

@@ -1,6 +1,7 @@
 """The command line: scenes, check, run --help, run (output folder contents)."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -49,6 +50,11 @@ def test_run_writes_the_run_folder(shared_tmp, comm, capsys):
     assert (out / "scene.toml").is_file()
     info = json.loads((out / "versions.json").read_text())
     assert info["mpi_size"] == str(comm.size) and info["dolfinx"].startswith("0.5")
+    assert re.fullmatch(r"[0-9a-f]{40}|unknown", info["git_commit"])
+    assert info["git_dirty"] in ("true", "false", "unknown")
+    for key in ("gmsh", "h5py", "basix", "ffcx", "date", "host", "command"):
+        assert info[key] and info[key] != "not installed", key
+    assert "\x00" not in info["mpi"] and info["mpi"].startswith("Open MPI")
     d = io.read_diagnostics(out / "diagnostics.csv")
     header = (out / "diagnostics.csv").read_text().splitlines()[0].split(",")
     assert tuple(header[: len(io.DIAGNOSTIC_COLUMNS)]) == io.DIAGNOSTIC_COLUMNS

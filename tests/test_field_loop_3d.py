@@ -1,4 +1,4 @@
-"""The 3D field loop (issue 5, validation item (h); Gardiner & Stone 2008): a loop whose axis
+"""The 3D field loop (Gardiner & Stone 2008): a loop whose axis
 a = (1, 0, 2)/sqrt 5 is tilted out of every mesh plane, on hexahedra in the triply periodic
 1 x 1 x 2 box, advected with v = (1, 1, 2) (and 5 v, and at rest) to t = 1.
 
@@ -13,7 +13,7 @@ Exact solution: a pure translation; B = curl(A a) = A0 a x e_r is perpendicular 
 perpendicular to a. Measured (this set-up, serial; under mpirun -n 2 the energies kept agree
 with serial to 15 digits):
 
-* relative div B of every step's projected field <= 1.3e-14 (bound: the issue's 1e-10);
+* relative div B of every step's projected field <= 1.3e-14 (bound: the required 1e-10);
 * grid magnetic energy kept from t = 0 to t = 1: 0.9999985 (moving), 0.9999983 (at rest);
   with A0 = 1e-5 (beta = 2e10, a kinematic loop) to 2e-15: what the A0 = 1e-3 loop loses
   is its own Lorentz force at work, not advection error;
@@ -95,7 +95,7 @@ def loops():
 
 
 def test_field_loop_3d_solenoidal_and_energy(loops):
-    """div B at round-off every step (the issue's 1e-10; measured <= 1.2e-14) and the moving
+    """div B at round-off every step (the required 1e-10; measured <= 1.2e-14) and the moving
     loop's magnetic energy kept to 1e-3 (measured 0.9999992 here; 8, 12 and 16 cells across
     the box width in benchmarks/RESULTS.md all keep > 0.99999: a uniform flow does not deform
     the cells, so the moments are carried unchanged up to the solver's tolerance)."""
@@ -107,7 +107,7 @@ def test_field_loop_3d_solenoidal_and_energy(loops):
 
 def test_field_loop_3d_galilean_invariance(loops):
     """Moving, 5x faster and static loops keep the same energy to 1e-4 relative (measured
-    differences ~1e-7; the 2D test's 1 % is the issue's bound, the 3D loop is held tighter
+    differences ~1e-7; the 2D test's 1 % is the required bound, the 3D loop is held tighter
     because nothing but the solver tolerance separates the three runs)."""
     ref = loops["[1.0, 1.0, 2.0]"]["kept"]
     for v in ("[5.0, 5.0, 10.0]", "[0.0, 0.0, 0.0]"):

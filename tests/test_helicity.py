@@ -182,7 +182,7 @@ def test_helicity_budget_closes():
     B^{n+1}, and the budget is the discrete identity of flipfem/helicity.py: measured 1e-13
     per step (serial and 2 ranks). With the default interpolated transfer, which smooths the
     field change, Delta H falls short by 0.97 % (3.8 / 0.97 / 0.24 % at 16 / 32 / 64 cells,
-    order 2): within the issue's 2 %. H decays at 2 eta k^2 (measured -0.32 %), and starts
+    order 2): within the required 2 %. H decays at 2 eta k^2 (measured -0.32 %), and starts
     1.3 % below B0^2 V / k (the particles' deposit). ~3 s."""
     rows, h0, rate = _budget("mass_matrix")
     closure = rows[:, 0] / rows[:, 1] - 1.0

@@ -70,7 +70,7 @@ def test_sound_wave_phase_speed_and_order():
     """Phase speed over one period at 16, 32, 64 cells per wavelength (dt = h / 4, so the
     time error converges with the space error). Measured: -8.8e-3, -2.2e-3, -5.6e-4."""
     errs = np.array([sound_speed_error(n) for n in (16, 32, 64)])
-    assert abs(errs[1]) < 0.01                      # the issue's bound at 32 cells
+    assert abs(errs[1]) < 0.01                      # the required bound at 32 cells
     order = np.log2(np.abs(errs[:-1] / errs[1:]))
     assert np.all(order > 1.8), (errs, order)       # a second-order scheme
 
@@ -102,7 +102,7 @@ def test_rayleigh_taylor_growth_rate():
     """16 x 48 cells (delta = 0.02 = 0.64 h), 16 per cell, dt = 0.05 (gamma dt = 0.03):
     measured -1.55 % with the defaults (-0.66 % with the cell density and no hourglass
     viscosity; 32 x 96 then: -0.07 %). Fit over t in [1, 4.5], where the interface
-    displacement stays below 0.05 wavelengths. Bound: the issue's 5 %."""
+    displacement stays below 0.05 wavelengths. Bound: the required 5 %."""
     ref = rt_eigenvalue()
     assert ref == pytest.approx(0.5843, abs=1e-4)   # validation.md
     fit = rt_rate()
@@ -207,7 +207,7 @@ def test_confined_eddy_keeps_kinetic_energy_10_turnovers():
     effective viscosity nu = -(1/4 pi^2) d ln E/dt = 1.6e-6). With the cell density the same
     run gains 12 % by t = 6; without the shifting it decays to 0.959 by t = 6. PIC with the
     lumped mass matrix keeps 0.52 after one turnover: the contrast that catches an accidental
-    PIC. Bounds: the issue's 0.99, and < 0.8."""
+    PIC. Bounds: the required 0.99, and < 0.8."""
     opts = ["solver.density=particle_volume", "particles.shift=0.3"]
     flip = eddy_kinetic_ratio(opts, 10.0)
     assert flip >= 0.99, flip

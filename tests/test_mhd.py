@@ -16,7 +16,7 @@ from flipfem import scene as scn
 @pytest.mark.parametrize("periodic", [(True, True), (False, True), (False, False)])
 def test_projection_is_solenoidal_to_round_off(periodic):
     """D(M - G phi) = 0 at every vertex (walls and periodic faces included), relative to
-    |B|/h: the issue's target is 1e-10; measured ~1e-14."""
+    |B|/h: the required target is 1e-10; measured ~1e-14."""
     s = scn.load("field_loop", ["mesh.cells=[24, 12]",
                                 f"mesh.periodic=[{str(periodic[0]).lower()}, "
                                 f"{str(periodic[1]).lower()}]"])
@@ -85,11 +85,11 @@ def field_loop_retained(overrides):
 
 
 def test_field_loop_is_galilean_invariant():
-    """Gardiner & Stone's loop, CI-sized at 64 x 32 (the 128 x 64 figures are in the issue
-    note and demos/demo_field_loop.py): advected with v = (2, 1) to t = 2, five times faster,
+    """Gardiner & Stone's loop, CI-sized at 64 x 32 (the 128 x 64 figures are in the README
+    and demos/demo_field_loop.py): advected with v = (2, 1) to t = 2, five times faster,
     and at rest, with the same dt = 0.02. A uniform flow does not deform the cells, so the
     particles' moments are carried unchanged and the magnetic energy is kept up to the
-    sampling of the deposit (measured 1.00000, 1.00000, 0.99999). Bounds: the issue's
+    sampling of the deposit (measured 1.00000, 1.00000, 0.99999). Bounds: the required
     >= 0.95 and 1 % agreement; div B at round-off (1e-10 target) throughout."""
     kept = {}
     for v in ("[2.0, 1.0]", "[10.0, 5.0]", "[0.0, 0.0]"):

@@ -80,7 +80,7 @@ def test_resistive_decay_of_a_sine_field_converges_at_second_order(tmp_path):
 def test_joule_heat_balances_the_field_energy_lost():
     """theta = 1/2, eta = 1e-2, a bent field (KH layer, B = 0.3, large seed): the grid step
     conserves kinetic + internal + magnetic energy to the solver tolerance, and the Joule heat
-    equals the field energy the resistive step removes (measured to 1e-13; the issue asks 1 %)."""
+    equals the field energy the resistive step removes (measured to 1e-13; 1 % required)."""
     sim = simulation.Simulation(scn.load("kelvin_helmholtz", [
         'physics.terms=["hydro", "magnetic", "resistive"]', "physics.eta=1e-2",
         "initial.field=0.3", "initial.amplitude=0.05", "initial.seed=simple",
@@ -120,7 +120,7 @@ def test_tearing_mode_grows_at_the_resistive_eigenvalue():
     [40, 100] (2.3 e-folds, after the start-up transient). Measured with a 1e-6 seed: +2.4 %
     (+2.4 % over [80, 100] as well: the local rate is flat); dt = 1: +1.4 %. A 1e-4 seed
     (island as wide as the layer) gave -5.5 % at dt = 1 and local rates falling through the
-    run; the interpolated field transfer -13.5 % (16 x 64). Bound: the issue's 10 %."""
+    run; the interpolated field transfer -13.5 % (16 x 64). Bound: the required 10 %."""
     from flipfem import diagnostics, initial
 
     s = scn.load("tearing", ["physics.eta=1e-2", "mesh.size=[12.566370614359172, 15.0]",
