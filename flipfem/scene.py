@@ -159,7 +159,7 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
     "time": (
         Option("dt", "float", None, "fixed time step (give dt or cfl, not both)", unit="time",
                lo=0.0, lo_open=True),
-        Option("cfl", "float", 0.5, "time step dt = cfl min_c h_c / (c_s + |u|): the Courant "
+        Option("cfl", "float", 0.5, "time step dt = cfl min_c h_c / (c_s + u_max): the Courant "
                "number of the sound speed plus the flow speed; the Alfven and fast speeds are "
                "not included, so give dt (or a smaller cfl) in strongly magnetized scenes "
                "(> 1 allowed: the step is implicit)", lo=0.0, lo_open=True),
