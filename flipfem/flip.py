@@ -403,8 +403,7 @@ class _CellMassOperator:
 
     def update(self, store, vp: np.ndarray) -> None:
         """Take the particles' current positions and volumes; recompute the diagonal."""
-        from dolfinx import la
-
+        from flipfem import compat
         from flipfem.shapes import get_shape
 
         lm = self.lm
@@ -413,10 +412,10 @@ class _CellMassOperator:
                                           lm.wall_hi[store.cell])
         nb = lm.neighbours[store.cell]
         hit = w != 0.0       # the deposit kernel's rule (also skips -1 behind walls)
-        halo = la.vector(lm.halo_map, 1)
+        halo = compat.vector(lm.halo_map, 1)
         halo.array[:] = np.bincount(nb[hit], weights=(self.vp[:, None] * w * w)[hit],
                                     minlength=halo.array.size)
-        halo.scatter_reverse(la.ScatterMode.add)
+        halo.scatter_reverse(compat.ADD)
         self.diag = halo.array[: lm.num_owned].copy()
         self.empty = self.diag == 0.0
 

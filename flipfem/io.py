@@ -182,9 +182,9 @@ class FieldWriter:
     """XDMF time series of DOLFINx functions (collective)."""
 
     def __init__(self, path: Path, msh, comm: MPI.Comm = MPI.COMM_WORLD):
-        from dolfinx import io as dio
+        from flipfem import compat
 
-        self._xdmf = dio.XDMFFile(comm, str(path), "w")
+        self._xdmf = compat.XDMFFile(comm, str(path), "w")
         self._xdmf.write_mesh(msh)
 
     def write(self, functions, t: float) -> None:

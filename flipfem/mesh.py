@@ -31,10 +31,11 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
-import ufl
-from dolfinx import cpp, fem, la
+from dolfinx import fem
 from dolfinx import mesh as dmesh
 from mpi4py import MPI
+
+from flipfem import compat
 
 # -- 1D spacings and structured vertex arrays --------------------------------------------------
 
@@ -151,7 +152,7 @@ class LogicalMesh:
     cell_logical: np.ndarray
     cell_ijk: np.ndarray
     owner: np.ndarray
-    halo_map: cpp.common.IndexMap
+    halo_map: object  # a DOLFINx IndexMap (compat.index_map)
     halo_logical: np.ndarray
     local_of_logical: np.ndarray
     neighbours: np.ndarray
@@ -215,12 +216,12 @@ class LogicalMesh:
     @cached_property
     def Q1(self) -> fem.FunctionSpace:
         """Scalar vertex space (phi, and the scalar mass-matrix pattern)."""
-        return fem.FunctionSpace(self.msh, ("Lagrange", 1))
+        return compat.function_space(self.msh, "Lagrange", 1)
 
     @cached_property
     def DG0(self) -> fem.FunctionSpace:
         """Scalar cell space (density, pressure, internal energy)."""
-        return fem.FunctionSpace(self.msh, ("DG", 0))
+        return compat.function_space(self.msh, "DG", 0)
 
     def halo_vector(self, m: int = 1):
         """A reusable DOLFINx vector on :attr:`halo_map` with ``m`` values per cell (one per
@@ -228,7 +229,7 @@ class LogicalMesh:
         Its contents are whatever the last user left: callers set what they read."""
         key = ("halo_vector", m)
         if key not in self._cache:
-            self._cache[key] = la.vector(self.halo_map, m)
+            self._cache[key] = compat.vector(self.halo_map, m)
         return self._cache[key]
 
     def vector_space(self, kind: str = "Q1", components: int | None = None):
@@ -236,14 +237,14 @@ class LogicalMesh:
         family = {"Q1": ("Lagrange", 1), "DG0": ("DG", 0)}[kind]
         key = ("vec", kind, components)
         if key not in self._cache:
-            self._cache[key] = fem.VectorFunctionSpace(self.msh, family, dim=components)
+            self._cache[key] = compat.vector_function_space(self.msh, *family, dim=components)
         return self._cache[key]
 
     @cached_property
     def cell_dofs(self) -> np.ndarray:
         """Q1 dofs (local, owned+ghost) of every owned cell in tensor order, (num_owned, 2^d)."""
         nv = 2**self.dim
-        return np.ascontiguousarray(self.Q1.dofmap.list.array.reshape(-1, nv)[: self.num_owned])
+        return np.ascontiguousarray(compat.cell_dofs(self.Q1.dofmap, nv)[: self.num_owned])
 
     @cached_property
     def dof_logical(self) -> np.ndarray:
@@ -257,7 +258,7 @@ class LogicalMesh:
         """Complete per-cell contributions accumulated in the local array of ``f`` (block size
         ``bs``): ghost sums to their owners, periodic slaves onto masters (and back), owners to
         ghosts. Returns ``f.x.array`` (collective)."""
-        f.x.scatter_reverse(la.ScatterMode.add)
+        f.x.scatter_reverse(compat.ADD)
         self.periodic_fold.fold(f.x.array, bs)
         f.x.scatter_forward()
         return f.x.array
@@ -350,24 +351,23 @@ def build(X: np.ndarray, periodic=None, comm: MPI.Comm = MPI.COMM_WORLD) -> Logi
     vdims = tuple(n + 1 for n in ncells)
 
     cell_kind = {2: dmesh.CellType.quadrilateral, 3: dmesh.CellType.hexahedron}[d]
-    domain = ufl.Mesh(ufl.VectorElement("Lagrange", cell_kind.name, 1))
     if comm.rank == 0:
         ijk = np.indices(ncells).reshape(d, -1).T
         cells = _linear(ijk[:, None, :] + _offsets(d)[None], vdims)
         pts = X.reshape(-1, d)
     else:
         cells, pts = np.empty((0, 2**d), np.int64), np.empty((0, d))
-    msh = dmesh.create_mesh(comm, cells, pts, domain, ghost_mode=dmesh.GhostMode.none)
+    msh = compat.create_mesh(comm, cells, pts, cell_kind.name)
 
     tdim = msh.topology.dim
     cmap = msh.topology.index_map(tdim)
     n_owned = cmap.size_local
-    cell_logical = np.asarray(msh.topology.original_cell_index, dtype=np.int64)[:n_owned]
+    cell_logical = compat.original_cell_index(msh)[:n_owned]
     cell_ijk = np.stack(np.unravel_index(cell_logical, ncells), axis=-1).astype(np.int32)
 
     # DOLFINx keeps the input vertex order of a cell: check it (tensor order is assumed below)
     inode = np.asarray(msh.geometry.input_global_indices, dtype=np.int64)
-    gdm = msh.geometry.dofmap.array.reshape(-1, 2**d)[:n_owned]
+    gdm = compat.geometry_dofs(msh, 2**d)[:n_owned]
     expect = _linear(cell_ijk[:, None, :].astype(np.int64) + _offsets(d)[None], vdims)
     if not np.array_equal(inode[gdm], expect):
         raise RuntimeError("DOLFINx reordered the vertices of a cell: tensor order lost")
@@ -391,8 +391,8 @@ def build(X: np.ndarray, periodic=None, comm: MPI.Comm = MPI.COMM_WORLD) -> Logi
     ghost_global = dolfinx_index[ghosts]
     order = np.argsort(ghost_global)
     ghosts, ghost_global = ghosts[order], ghost_global[order]
-    halo_map = cpp.common.IndexMap(comm, n_owned, ghost_global.astype(np.int64),
-                                   owner[ghosts].astype(np.int32))
+    halo_map = compat.index_map(comm, n_owned, ghost_global.astype(np.int64),
+                                 owner[ghosts].astype(np.int32))
     halo_logical = np.concatenate([cell_logical, ghosts])
     local_of_logical = np.full(N, -1, dtype=np.int32)
     local_of_logical[halo_logical] = np.arange(halo_logical.size, dtype=np.int32)
@@ -456,7 +456,7 @@ class PeriodicFold:
         local = (self.masters_global >= start) & (self.masters_global < start + n_owned)
         remote, first = np.unique(self.masters_global[~local], return_index=True)
         remote_owner = downer[master_lv[is_slave][~local][first]]
-        self.fold_map = cpp.common.IndexMap(comm, n_owned, remote, remote_owner)
+        self.fold_map = compat.index_map(comm, n_owned, remote, remote_owner)
         self.master_index = np.where(local, self.masters_global - start,
                                      n_owned + np.searchsorted(remote, self.masters_global))
         self.master_index = self.master_index.astype(np.int32)
@@ -467,7 +467,7 @@ class PeriodicFold:
         """The work vector on :attr:`fold_map` of block size ``bs`` (created once: creating
         one costs more than the fold itself)."""
         if bs not in self._vectors:
-            self._vectors[bs] = la.vector(self.fold_map, bs)
+            self._vectors[bs] = compat.vector(self.fold_map, bs)
         return self._vectors[bs]
 
     def fold(self, values: np.ndarray, bs: int = 1) -> None:
@@ -487,7 +487,7 @@ class PeriodicFold:
         vs = v[self.slaves]
         for j in range(bs):
             wa[:, j] = np.bincount(self.master_index, weights=vs[:, j], minlength=wa.shape[0])
-        w.scatter_reverse(la.ScatterMode.add)
+        w.scatter_reverse(compat.ADD)
         v[: self.n_owned] += wa[: self.n_owned]
         wa[: self.n_owned] = v[: self.n_owned]
         w.scatter_forward()

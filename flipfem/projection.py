@@ -24,11 +24,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from dolfinx import fem, la
+from dolfinx import fem
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from flipfem import operators, transfer
+from flipfem import compat, operators, transfer
 
 #: a projected field is accepted when max |D B| / (|B|_max max_v sum_c |A_cv|) is below this
 #: (the round-off target), even if the Krylov solve stopped at MAX_IT iterations
@@ -107,7 +107,7 @@ class Projection:
         f = self.rhs
         f.x.array[:] = 0.0
         operators.vertex_divergence(self.A, b, self.lm.cell_dofs, f.x.array)
-        f.x.scatter_reverse(la.ScatterMode.add)
+        f.x.scatter_reverse(compat.ADD)
         self.lm.periodic_fold.fold(f.x.array)
         return f.x.array[: self.lm.periodic_fold.n_owned].copy()
 

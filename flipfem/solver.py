@@ -31,11 +31,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from dolfinx import fem, la
+from dolfinx import fem
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from flipfem import operators
+from flipfem import compat, operators
 from flipfem.physics import TERMS
 from flipfem.physics.hourglass import Hourglass
 
@@ -193,7 +193,7 @@ class LagrangianStep:
         for term in self.terms:
             if hasattr(term, "cell_force"):
                 term.cell_force(geo, th, fa)
-        self._f.x.scatter_reverse(la.ScatterMode.add)
+        self._f.x.scatter_reverse(compat.ADD)
         self._pf.fold(self._f.x.array, d)
         force = fa[: self.n_owned].copy()
         for term in self.terms:
@@ -367,12 +367,12 @@ class _BlockJacobi:
     def setup_blocks(self, dt: float) -> None:
         st = self.step
         d = st.d
-        vec = la.vector(st._blocks_imap, d * d)
+        vec = compat.vector(st._blocks_imap, d * d)
         b = vec.array.reshape(-1, d, d)
         b[:] = 0.0
         for term in st.terms:
             term.pc_blocks(st.grid.a0, dt, st.theta, b)
-        vec.scatter_reverse(la.ScatterMode.add)
+        vec.scatter_reverse(compat.ADD)
         st._pf.fold(vec.array, d * d)
         blocks = b[: st.n_owned].copy()
         M = st.grid.mass_matrix

@@ -19,10 +19,11 @@ scatter. The kernels are scalar numba loops over particles, the weights computed
 from __future__ import annotations
 
 import numpy as np
-from dolfinx import fem, la
+from dolfinx import fem
 from numba import njit
 from petsc4py import PETSc
 
+from flipfem import compat
 from flipfem.shapes import _factor, get_shape
 
 # -- kernels ---------------------------------------------------------------------------------
@@ -283,7 +284,7 @@ def p2g_cell(lm, store, values: np.ndarray, shape: str = "quadratic_bspline") ->
     acc = halo.array.reshape(-1, m)
     acc[:] = 0.0
     _p2g_cell(_kind(shape), store.cell, store.xi, q, lm.neighbours, lm.wall_lo, lm.wall_hi, acc)
-    halo.scatter_reverse(la.ScatterMode.add)
+    halo.scatter_reverse(compat.ADD)
     return acc[: lm.num_owned].copy()
 
 

@@ -14,8 +14,9 @@ f: :meth:`adjoint` applies L^T.
 from __future__ import annotations
 
 import numpy as np
-from dolfinx import la
 from numba import njit
+
+from flipfem import compat
 
 
 @njit(cache=True)
@@ -97,5 +98,5 @@ class GridScaleFilter:
         vec, arr = self._vector(r)
         n = r.shape[0]
         self.adjoint_halo(r.reshape(n, -1), arr)
-        vec.scatter_reverse(la.ScatterMode.add)
+        vec.scatter_reverse(compat.ADD)
         return arr[:n].reshape(r.shape).copy()

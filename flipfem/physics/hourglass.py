@@ -43,9 +43,9 @@ damps the resolved shear: Kelvin-Helmholtz -9.1 % at kappa = 1.
 from __future__ import annotations
 
 import numpy as np
-from dolfinx import la
 from numba import njit
 
+from flipfem import compat
 from flipfem.physics.gridscale import GridScaleFilter
 
 
@@ -145,7 +145,7 @@ class Hourglass:
         vec.scatter_forward()
         lq = self.filter.apply_halo(arr)                      # (L q)_c, (n, nk d)
         self.filter.adjoint_halo(self.C[:, None] * lq, arr)   # L^T C L q, halo cells too
-        vec.scatter_reverse(la.ScatterMode.add)
+        vec.scatter_reverse(compat.ADD)
         _force(self.g, self.cell_dofs, arr, out)
         self._lq, self._dt = lq, geo.dt
 
