@@ -49,7 +49,7 @@ flipfem_step_ (implicit step SNES/KSP), flipfem_projection_, flipfem_mass_, flip
   flipfem plot runs/default-20260101-120000                 # snapshots.png, energy.png, growth.png
   flipfem plot RUN --field magnetic_field.x --colour speed --times 0,5,8.5
   flipfem plot RUN --slice y=0.5 --out pictures/            # a 3D run through the plane y = 0.5
-  flipfem plot RUN --movie                                  # also movie.gif
+  flipfem plot RUN --movie --source fields                  # also movie.gif, every field frame
 fields: density, tracer (passive colour), magnetic_field (|B|, or .x/.y/.z), and in runs
 without snapshots.npz every field of fields.h5; particle colours: tracer, speed, field
 (|mu_p|/V_p), energy, mass, velocity(.x/.y/.z), moment, volume.""",
@@ -103,7 +103,11 @@ def _parser() -> argparse.ArgumentParser:
     plot.add_argument("--count", type=int, default=6, help="frames drawn (default 6)")
     plot.add_argument("--slice", default=None, metavar="AXIS=VALUE",
                       help="3D runs: the plane drawn (default: y through the middle)")
-    plot.add_argument("--movie", action="store_true", help="also write movie.gif (pillow)")
+    plot.add_argument("--movie", action="store_true", help="also write movie.gif (pillow) of "
+                      "every frame of the source")
+    plot.add_argument("--source", choices=("auto", "snapshots", "fields"), default="auto",
+                      help="snapshots.npz (auto: where it exists) or fields.h5 + particles.h5 "
+                      "(every fields_every steps: more frames for a movie)")
     plot.add_argument("--out", default=None, help="folder for the pictures (default: RUN_DIR)")
     add("warmup", "compile the numba kernels and DOLFINx forms once (a tiny run)")
     add("scenes", "list the built-in scenes")
@@ -227,7 +231,7 @@ def _plot(args) -> int:
     try:
         times = [float(t) for t in args.times.split(",")] if args.times else None
         files = plot.run_pictures(args.folder, args.field, args.colour, times, args.count,
-                                  args.slice, args.movie, args.out)
+                                  args.slice, args.movie, args.out, args.source)
     except (FileNotFoundError, KeyError, ValueError, RuntimeError) as e:
         _say(f"flipfem: plot {args.folder}: {e}", sys.stderr)
         return EXIT_BAD_INPUT

@@ -94,10 +94,15 @@ class Frames:
         return sorted({round(i) for i in np.linspace(0, m - 1, count)})
 
 
-def load(folder: Path) -> Frames:
-    """The recorded states of a run folder (snapshots.npz, else fields.h5 + particles.h5)."""
+def load(folder: Path, source: str = "auto") -> Frames:
+    """The recorded states of a run folder: ``source`` "snapshots" (snapshots.npz), "fields"
+    (fields.h5 + particles.h5) or "auto" (snapshots.npz where it exists)."""
     folder = Path(folder)
-    if (folder / "snapshots.npz").is_file():
+    if source not in ("auto", "snapshots", "fields"):
+        raise ValueError(f"source {source!r}: expected auto, snapshots or fields")
+    if source == "fields":
+        return _load_fields(folder)
+    if (folder / "snapshots.npz").is_file() or source == "snapshots":
         return _load_snapshots(folder / "snapshots.npz")
     if (folder / "fields.h5").is_file():
         return _load_fields(folder)
@@ -493,7 +498,8 @@ def _title(folder: Path) -> str:
 
 def run_pictures(folder: Path, field_name: str | None = None, colour: str = "tracer",
                  times=None, count: int = 6, slice_text: str | None = None,
-                 with_movie: bool = False, out: Path | None = None) -> list[Path]:
+                 with_movie: bool = False, out: Path | None = None,
+                 source: str = "auto") -> list[Path]:
     """Draw the pictures of a run folder into ``out`` (default: the folder): snapshots.png,
     energy.png, growth.png (where the run seeded a mode) and with ``with_movie`` movie.gif.
     Returns the files written."""
@@ -504,7 +510,7 @@ def run_pictures(folder: Path, field_name: str | None = None, colour: str = "tra
     out.mkdir(parents=True, exist_ok=True)
     written = []
     name = _title(folder)
-    fr = load(folder)
+    fr = load(folder, source)
     if field_name is None:
         field_name = "tracer" if "tracer" in fr.cells[0] else "density"
     plane = parse_slice(slice_text, fr.X) if fr.dim == 3 else (1, 0.0)

@@ -86,6 +86,12 @@ def test_plot_redraws_from_snapshots_and_from_fields(small_run, tmp_path, capsys
                        snap.cells[-1]["magnetic_field"], rtol=1e-10, atol=1e-14)
     plot.plot_snapshots(fr, out / "from_fields.png", "density")
     assert _nontrivial(_image(out / "from_fields.png"))
+    assert cli.main(["plot", str(small_run), "--out", str(out / "movie"), "--movie",
+                     "--source", "fields"]) == 0
+    from PIL import Image
+
+    with Image.open(out / "movie" / "movie.gif") as gif:
+        assert gif.n_frames == 3
     assert cli.main(["plot", str(small_run), "--field", "no_such_field",
                      "--out", str(out)]) == 2
     assert "no_such_field" in capsys.readouterr().err
