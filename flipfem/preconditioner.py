@@ -39,9 +39,10 @@ stiffness p dA/dx, the viscosity's off-diagonal coupling).
 from __future__ import annotations
 
 import numpy as np
-from dolfinx import la
 from mpi4py import MPI
 from petsc4py import PETSc
+
+from flipfem import compat
 
 
 class StepOperators:
@@ -59,7 +60,7 @@ class StepOperators:
         self.n_owned = step.n_owned
         n_local = step.n_local
         # global velocity-block index of every local dof, periodic slaves -> their masters
-        gv = la.vector(imap, 1)
+        gv = compat.vector(imap, 1)
         ga = gv.array
         ga[: self.n_owned] = imap.local_range[0] + np.arange(self.n_owned)
         pf = step._pf
@@ -68,7 +69,7 @@ class StepOperators:
         gv.scatter_forward()
         self.gdof = np.rint(ga[:n_local]).astype(np.int64)
         # wall tangent projectors Pi_v = I - Q_v of every local dof (ghosts included)
-        qv = la.vector(imap, d * d)
+        qv = compat.vector(imap, d * d)
         qa = qv.array.reshape(-1, d, d)
         qa[:] = 0.0
         w, Q = step.wall_dofs, step.wall_q
@@ -128,12 +129,12 @@ class StepOperators:
         D = st.grid.lumped_mass[: self.n_owned].copy()
         hg = [t for t in st.terms if t.name == "hourglass" and with_hourglass]
         if hg:
-            vec = la.vector(st.V.dofmap.index_map, self.d * self.d)
+            vec = compat.vector(st.V.dofmap.index_map, self.d * self.d)
             b = vec.array.reshape(-1, self.d, self.d)
             b[:] = 0.0
             for t in hg:
                 t.pc_blocks(st.grid.a0, dt, st.theta, b)
-            vec.scatter_reverse(la.ScatterMode.add)
+            vec.scatter_reverse(compat.ADD)
             st._pf.fold(vec.array, self.d * self.d)
             D += b[: self.n_owned, 0, 0]
         return D
