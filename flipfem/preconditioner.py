@@ -269,6 +269,8 @@ class SchurAMG(_Reduced):
     AMG KSP on S), ``flipfem_step_smooth_`` (the smoother).
     """
 
+    assembled = True
+
     def __init__(self, step, amg: str = "hypre", smooth: bool = True):
         super().__init__(step)
         self.amg = amg
@@ -419,12 +421,11 @@ class SchurAMG(_Reduced):
         return self.step.comm
 
     def _amg_ksp(self) -> PETSc.KSP:
-        """CG on S to a loose relative tolerance (1e-3), preconditioned by one AMG V-cycle: a
-        V-cycle alone leaves 5-7x more outer iterations at CFL 32 (the S of sheared or
-        non-square cells has positive off-diagonals, which AMG treats as weak)."""
+        """One AMG V-cycle on S (``-flipfem_step_schur_ksp_type cg`` with a tolerance solves S
+        more accurately: 10-25 % fewer outer iterations at CFL 32, but dearer per step)."""
         ksp = PETSc.KSP().create(self.comm)
         ksp.setOptionsPrefix("flipfem_step_schur_")
-        ksp.setType("cg")
+        ksp.setType("preonly")
         ksp.setTolerances(rtol=1e-3, max_it=50)
         pc = ksp.getPC()
         if self.amg == "hypre":
@@ -540,3 +541,54 @@ class VertexAMG(SchurAMG):
         self.ksp.solve(self._w, self._v)
         t = self._v.getArray(readonly=True).reshape(-1, self.d).copy()
         y.getArray()[:] = self.expand(t, r).ravel()
+
+
+class Auto:
+    """Block Jacobi for small steps, the Schur-complement AMG preconditioner for large ones.
+
+    The choice is made per step from the fast-wave CFL number of the step, max over cells of
+    dt c_f / V^(1/d), c_f^2 = gamma p / rho + |B|^2 / rho: below ``threshold`` the mass matrix
+    dominates the Jacobian and the vertex blocks invert it in a few iterations at no set-up
+    cost; above it the Schur preconditioner's set-up (a few residual evaluations' worth) and
+    its dearer application pay for themselves (benchmarks/RESULTS.md, bench_step
+    "preconditioners": 64^2 KH, block Jacobi cheaper per step at CFL 0.5-2, the Schur
+    preconditioner at CFL 8 and above)."""
+
+    def __init__(self, step, local, schur, threshold: float = 4.0):
+        self.step, self.local, self.schur = step, local, schur
+        self.threshold = threshold
+        self.active = local
+        self.cfl = 0.0
+
+    @property
+    def assembled(self) -> bool:
+        return self.active is self.schur
+
+    def step_cfl(self, dt: float) -> float:
+        """The fast-wave CFL number of the step (collective)."""
+        st = self.step
+        g = st.grid
+        rho = np.maximum(g.cell_mass, 1e-300) / g.volume0
+        c2 = np.zeros_like(rho)
+        for term in st.terms:
+            if term.name == "hydro":
+                c2 = c2 + term.sound_speed() ** 2
+        if g.magnetic_field is not None:
+            c2 = c2 + np.sum(g.magnetic_field**2, axis=1) / rho
+        local = float(np.max(dt * np.sqrt(c2) / g.volume0 ** (1.0 / st.d))) if rho.size else 0.0
+        return st.comm.allreduce(local, op=MPI.MAX)
+
+    def setup(self, dt: float) -> None:
+        self.cfl = self.step_cfl(dt)
+        self.active = self.schur if self.cfl >= self.threshold else self.local
+        self.active.setup(dt)
+
+    def update(self, geo) -> None:
+        if self.active is self.schur:
+            self.schur.update(geo)
+
+    def apply(self, pc, x, y) -> None:
+        self.active.apply(pc, x, y)
+
+    def free(self) -> None:
+        self.schur.free()

@@ -12,9 +12,11 @@ zero normal velocity at walls (R_v <- (I - Q_v) R_v + Q_v u_v, Q_v the projector
 wall normals) and u_s = u_master at periodic slave vertices.
 
 Newton-Krylov: the Jacobian is never formed. J v = (R(u + h v) - R(u)) / h (the paper's
-"numerical differentiation, matrix-free"), GMRES or CR, preconditioned by the inverse of d x d
-vertex blocks: the mass matrix diagonal plus the acoustic stiffness of the pressure term
-(block Jacobi).
+"numerical differentiation, matrix-free"; PETSc's MatMFFD, ``-snes_mf_operator``), GMRES or CR,
+preconditioned by ``solver.preconditioner``: the inverse of d x d vertex blocks (the mass
+matrix diagonal plus the acoustic stiffness of the pressure term: block Jacobi), or an
+assembled approximation of the Jacobian inverted by algebraic multigrid
+(:mod:`flipfem.preconditioner`).
 
 Hourglass viscosity (``solver.hourglass``, :mod:`flipfem.physics.hourglass`): a force on the
 grid-scale hourglass patterns of the vertex velocity, whose work goes into the cells' internal
@@ -38,7 +40,7 @@ from petsc4py import PETSc
 from flipfem import compat, operators
 from flipfem.physics import TERMS
 from flipfem.physics.hourglass import Hourglass
-from flipfem.preconditioner import SchurAMG, VertexAMG
+from flipfem.preconditioner import Auto, SchurAMG, VertexAMG
 
 OPTIONS_PREFIX = "flipfem_step_"
 #: solver.preconditioner -> AMG of the Schur complement (:mod:`flipfem.preconditioner`)
@@ -136,26 +138,33 @@ class LagrangianStep:
         n = self.n_owned * self.d
         self.x = PETSc.Vec().createMPI((n, None), bsize=self.d, comm=self.comm)
         self.r = self.x.duplicate()
-        self.J = PETSc.Mat().createPython(((n, None), (n, None)), _FDJacobian(self),
-                                          comm=self.comm)
-        self.J.setUp()
         snes = PETSc.SNES().create(self.comm)
         snes.setOptionsPrefix(OPTIONS_PREFIX)
         snes.setFunction(self._snes_residual, self.r)
+        # J v by PETSc's MatMFFD (-snes_mf_operator: the preconditioner keeps its own matrix);
+        # -flipfem_step_jacobian_mffd 0 selects the hand-written _FDJacobian, kept for
+        # comparison: the same Krylov counts (KH 32^2, CFL 0.5 / 8 / 32: 16 / 114.5 / 800
+        # against 15.5 / 112.5 / 800 with block Jacobi) and cost (benchmarks/RESULTS.md)
+        self._mffd = PETSc.Options().getBool(OPTIONS_PREFIX + "jacobian_mffd", True)
+        self.J = PETSc.Mat().createPython(((n, None), (n, None)), _FDJacobian(self),
+                                          comm=self.comm)
+        self.J.setUp()
         snes.setJacobian(self._snes_jacobian, self.J, self.J)
         snes.setTolerances(rtol=s.snes_rtol, atol=s.snes_atol, max_it=s.snes_max_it)
         ksp = snes.getKSP()
-        # the Schur preconditioners solve S by CG to a tolerance: a preconditioner that varies
-        # from one application to the next needs the flexible GMRES
-        ksp.setType("fgmres" if s.preconditioner in SCHUR_AMG and s.ksp_type == "gmres"
-                    else s.ksp_type)
+        # the assembled preconditioners may be set to solve S by CG to a tolerance: a
+        # preconditioner that varies from one application to the next needs flexible GMRES
+        ksp.setType("fgmres" if s.preconditioner in (*SCHUR_AMG, "auto")
+                    and s.ksp_type == "gmres" else s.ksp_type)
         # the finite-difference products carry round-off ~ sqrt(eps) |R|: an absolute floor
         # below the nonlinear one, and tolerance of a Krylov breakdown at that floor (the
         # Newton iteration then judges the step by the residual itself)
         ksp.setTolerances(rtol=s.ksp_rtol, atol=0.1 * s.snes_atol, max_it=s.ksp_max_it)
         snes.setMaxLinearSolveFailures(s.snes_max_it)
         pc = ksp.getPC()
-        if s.preconditioner in SCHUR_AMG:
+        if s.preconditioner == "auto":
+            self._pc = Auto(self, _BlockJacobi(self), SchurAMG(self, "hypre"))
+        elif s.preconditioner in SCHUR_AMG:
             self._pc = SchurAMG(self, SCHUR_AMG[s.preconditioner])
         elif s.preconditioner in VERTEX_AMG:
             self._pc = VertexAMG(self, VERTEX_AMG[s.preconditioner])
@@ -166,7 +175,13 @@ class LagrangianStep:
         else:
             pc.setType(PETSc.PC.Type.PYTHON)
             pc.setPythonContext(self._pc)
+        opts, mf_key = PETSc.Options(), OPTIONS_PREFIX + "snes_mf_operator"
+        own_mf = self._mffd and not opts.hasName(mf_key)
+        if own_mf:       # SNES replaces the operator by MatMFFD, keeps self.J as the Pmat
+            opts.setValue(mf_key, True)
         snes.setFromOptions()
+        if own_mf:
+            opts.delValue(mf_key)
         self.snes = snes
         # -flipfem_step_pc_lag: build an assembled preconditioner once per step (at u^n), not
         # at every Newton iterate
@@ -248,9 +263,14 @@ class LagrangianStep:
         f.getArray()[:] = R.ravel()
 
     def _snes_jacobian(self, snes, x, J, P) -> None:
-        ctx = J.getPythonContext()
-        ctx.set_base(x)
-        if hasattr(self._pc, "update") and (self._pc_fresh or not self._pc_lag):
+        rebuild = getattr(self._pc, "assembled", False) and (self._pc_fresh or not self._pc_lag)
+        if self._mffd:                    # MatMFFD takes its base (x, F(x)) from the SNES
+            J.assemble()
+            if rebuild:                   # the terms' state at x, for the preconditioner
+                self.residual(x.getArray(readonly=True).reshape(-1, self.d))
+        else:
+            J.getPythonContext().set_base(x)
+        if rebuild:
             self._pc.update(self.geo)     # an assembled preconditioner, at this iterate
             self._pc_fresh = False
 
