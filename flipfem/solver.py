@@ -152,10 +152,7 @@ class LagrangianStep:
         snes.setJacobian(self._snes_jacobian, self.J, self.J)
         snes.setTolerances(rtol=s.snes_rtol, atol=s.snes_atol, max_it=s.snes_max_it)
         ksp = snes.getKSP()
-        # the assembled preconditioners may be set to solve S by CG to a tolerance: a
-        # preconditioner that varies from one application to the next needs flexible GMRES
-        ksp.setType("fgmres" if s.preconditioner in (*SCHUR_AMG, "auto")
-                    and s.ksp_type == "gmres" else s.ksp_type)
+        ksp.setType(s.ksp_type)
         # the finite-difference products carry round-off ~ sqrt(eps) |R|: an absolute floor
         # below the nonlinear one, and tolerance of a Krylov breakdown at that floor (the
         # Newton iteration then judges the step by the residual itself)
@@ -299,6 +296,7 @@ class LagrangianStep:
         self.dt = dt
         self._pc.setup(dt)
         self._pc_fresh = True
+        self._krylov_type()
         u0 = self.grid.u0[: self.n_owned]
         self.x.getArray()[:] = u0.ravel()
         self.snes.solve(None, self.x)
@@ -327,6 +325,20 @@ class LagrangianStep:
                           volume1=self.geo.v1,
                           magnetic_field=None if mag is None else mag.B1,
                           gradient_map=None if mag is None else mag.gradient_map())
+
+    def _krylov_type(self) -> None:
+        """GMRES becomes flexible GMRES under an assembled preconditioner: right
+        preconditioning stops on the true residual (KH 64^2 at CFL 8 / 32: 10 / 73 Krylov
+        iterations per step against 19 / 85.5 left-preconditioned), and the preconditioner
+        may vary between applications (-flipfem_step_schur_ksp_type cg). A Krylov type given
+        on the command line is kept."""
+        s = self.scene.solver
+        if PETSc.Options().hasName(OPTIONS_PREFIX + "ksp_type") or s.ksp_type != "gmres":
+            return
+        want = "fgmres" if getattr(self._pc, "assembled", False) else "gmres"
+        ksp = self.snes.getKSP()
+        if ksp.getType() != want:
+            ksp.setType(want)
 
     def _restore_momentum(self, u1: np.ndarray) -> np.ndarray:
         """Shift u^{n+1} uniformly along wall-free directions so that the grid momentum change

@@ -64,16 +64,18 @@ def test_schur_preconditioner_needs_fewer_krylov_iterations_at_large_steps():
 
 
 @pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="PETSc's own LU is serial")
-@pytest.mark.parametrize("name, limit", [("kelvin_helmholtz", 8), ("default", 12),
+@pytest.mark.parametrize("name, limit", [("kelvin_helmholtz", 10), ("default", 11),
                                          ("field_loop_3d", 3)])
 def test_assembled_jacobian_approximation_is_close(name, limit):
     """An exact solve with the assembled P (pressure, Maxwell-stress and hourglass stiffness,
     consistent mass, walls, periodic folds) leaves at most a few Krylov iterations per Newton
     step at CFL 32, where block Jacobi needs hundreds: P is the Jacobian up to what the Krylov
-    iteration fixes cheaply. Measured (Krylov per Newton step, exact P / block Jacobi): KH
-    2.3 / 200, MHD KH 10.3 / 200 (17.3 without the Maxwell-stress rows), tilted 3D field loop
-    1 / 20 (1.5 without them). A wrong stiffness (a lost factor 2, the volume gradients of x^n
-    instead of the moved mesh: 2x-3x the count, the field's rows dropped) fails it."""
+    iteration fixes cheaply. Measured (Krylov iterations per Newton step, flexible GMRES, i.e.
+    the true residual down by ksp_rtol = 1e-6): KH 8.7, MHD KH 9.7, tilted 3D field loop 1.5,
+    against block Jacobi's 184 / 182 / 19.5. Each limit sits below the nearest wrong model:
+    the hourglass rows without their grid-scale filter 12.3 / 12.0 / 7.0, the Maxwell-stress
+    rows dropped 8.7 / 14.0 / 1.5, the volume gradients of x^n instead of the moved mesh
+    200 / 200 / 1.5."""
     opts = PETSc.Options()
     opts.setValue("flipfem_step_vamg_pc_type", "lu")
     try:
@@ -82,3 +84,17 @@ def test_assembled_jacobian_approximation_is_close(name, limit):
         opts.delValue("flipfem_step_vamg_pc_type")
     per_newton = info["krylov_iterations"] / max(info["snes_iterations"], 1)
     assert per_newton <= limit, info
+
+
+@pytest.mark.mpi
+def test_auto_preconditioner_switches_on_the_step_cfl():
+    """The default ("auto") is block Jacobi at a small step (the same iterations, to the count)
+    and the Schur preconditioner at a large one (the same iterations as schur_hypre)."""
+    small, large = ["mesh.cells=[16, 16]", "time.cfl=1.0"], ["mesh.cells=[16, 16]", "time.cfl=16.0"]
+    counts = {}
+    for pc in ("auto", "block_jacobi", "schur_hypre"):
+        for tag, extra in (("small", small), ("large", large)):
+            counts[pc, tag] = one_step("kelvin_helmholtz", pc, extra)[1]["krylov_iterations"]
+    assert counts["auto", "small"] == counts["block_jacobi", "small"], counts
+    assert counts["auto", "large"] == counts["schur_hypre", "large"], counts
+    assert counts["auto", "large"] < counts["block_jacobi", "large"], counts
