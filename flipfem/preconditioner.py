@@ -275,7 +275,9 @@ class SchurAMG(_Reduced):
         super().__init__(step)
         self.amg = amg
         # -flipfem_step_smooth_ksp_max_it 0 turns the smoother off
-        self.smooth = smooth and PETSc.Options().getInt("flipfem_step_smooth_ksp_max_it", 2) > 0
+        opts = PETSc.Options()
+        self.smooth = smooth and opts.getInt("flipfem_step_smooth_ksp_max_it", 2) > 0
+        self.presmooth = opts.getBool("flipfem_step_smooth_pre", True)
         self.ksp = self.ksp_smooth = self._P = self._mpi = self._L = self._Khg = None
         self.exact_hourglass = False
         self._own_mpi = False
@@ -476,8 +478,11 @@ class SchurAMG(_Reduced):
         r = x.getArray(readonly=True).reshape(-1, self.d)
         rr = self.reduce(r)
         if self.smooth:
-            t = self._smooth(rr)
-            t = t + self.coarse(self._residual(rr, t))
+            if self.presmooth:
+                t = self._smooth(rr)
+                t = t + self.coarse(self._residual(rr, t))
+            else:
+                t = self.coarse(rr)
             t = t + self._smooth(self._residual(rr, t))
         else:
             t = self.coarse(rr)
