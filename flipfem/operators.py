@@ -159,8 +159,125 @@ def _step_geometry2(x0, ut, cell_dofs, dt, dx, v1, abar):
         abar[c, 1, 1] = -0.5 * d1x
 
 
+@njit(cache=True, inline="always")
+def _cross_add(a, b, w, out):
+    """out += w (a x b) for 3-vectors."""
+    out[0] += w * (a[1] * b[2] - a[2] * b[1])
+    out[1] += w * (a[2] * b[0] - a[0] * b[2])
+    out[2] += w * (a[0] * b[1] - a[1] * b[0])
+
+
+@njit(cache=True, inline="always")
+def _hex_moments(x, m):
+    """The coefficients of the trilinear map x(s, t, r) = a + B s + C t + D r + E s t + F t r
+    + G r s + H s t r on [-1, 1]^3 that the volume depends on: m[k] = (1/8) sum_v P_kv x_v,
+    P = (s_v, t_v, r_v, s_v t_v, t_v r_v, r_v s_v) the vertices' sign patterns, (6, 3)."""
+    for k in range(6):
+        for i in range(3):
+            m[k, i] = 0.0
+    for v in range(8):
+        s = 1.0 if v & 1 else -1.0
+        t = 1.0 if v & 2 else -1.0
+        r = 1.0 if v & 4 else -1.0
+        for i in range(3):
+            xi = 0.125 * x[v, i]
+            m[0, i] += s * xi
+            m[1, i] += t * xi
+            m[2, i] += r * xi
+            m[3, i] += s * t * xi
+            m[4, i] += t * r * xi
+            m[5, i] += r * s * xi
+
+
+@njit(cache=True, inline="always")
+def _triple(a, b, c):
+    """a . (b x c) for 3-vectors."""
+    return (a[0] * (b[1] * c[2] - b[2] * c[1]) + a[1] * (b[2] * c[0] - b[0] * c[2])
+            + a[2] * (b[0] * c[1] - b[1] * c[0]))
+
+
+@njit(cache=True, inline="always")
+def _hex_volume(m):
+    """V = 8 B.(C x D) + (8/3) [B.(E x G) + C.(F x E) + D.(G x F)] of moments ``m``."""
+    B, C, D, E, F, G = m[0], m[1], m[2], m[3], m[4], m[5]
+    return 8.0 * _triple(B, C, D) + (8.0 / 3.0) * (_triple(B, E, G) + _triple(C, F, E)
+                                                   + _triple(D, G, F))
+
+
+@njit(cache=True, inline="always")
+def _hex_gradient_terms(m, w, q):
+    """q += w dV/dm / 8 (the quadratic part of A_cv per moment), q (6, 3):
+    dV/dB / 8 = C x D + E x G / 3, dV/dC / 8 = D x B + F x E / 3, dV/dD / 8 = B x C + G x F / 3,
+    dV/dE / 8 = (G x B + C x F) / 3, dV/dF / 8 = (E x C + D x G) / 3,
+    dV/dG / 8 = (B x E + F x D) / 3."""
+    B, C, D, E, F, G = m[0], m[1], m[2], m[3], m[4], m[5]
+    w3 = w / 3.0
+    _cross_add(C, D, w, q[0])
+    _cross_add(E, G, w3, q[0])
+    _cross_add(D, B, w, q[1])
+    _cross_add(F, E, w3, q[1])
+    _cross_add(B, C, w, q[2])
+    _cross_add(G, F, w3, q[2])
+    _cross_add(G, B, w3, q[3])
+    _cross_add(C, F, w3, q[3])
+    _cross_add(E, C, w3, q[4])
+    _cross_add(D, G, w3, q[4])
+    _cross_add(B, E, w3, q[5])
+    _cross_add(F, D, w3, q[5])
+
+
+@njit(cache=True, inline="always")
+def _hex_assemble(q, A):
+    """A_v = sum_k P_kv q_k (8, 3) from the per-moment terms ``q`` (6, 3)."""
+    for v in range(8):
+        s = 1.0 if v & 1 else -1.0
+        t = 1.0 if v & 2 else -1.0
+        r = 1.0 if v & 4 else -1.0
+        for i in range(3):
+            A[v, i] = (s * q[0, i] + t * q[1, i] + r * q[2, i] + s * t * q[3, i]
+                       + t * r * q[4, i] + r * s * q[5, i])
+
+
+@njit(cache=True, inline="always")
+def hex_step(x0c, dxc, mh, dm, q, abar):
+    """V(x0 + dx) and the step-averaged Abar of one hexahedron, closed form; returns V1.
+
+    V is cubic and A = dV/dx quadratic in the moments m (linear in x), so along
+    m(s) = m0 + s dm the exact average int_0^1 A ds (= Simpson's rule) is
+    A(m_h) + A_2(dm) / 12, m_h = m0 + dm / 2, A_2 the quadratic form alone. Scratch arrays:
+    mh, dm, q (6, 3); abar (8, 3) is written.
+    """
+    _hex_moments(dxc, dm)
+    _hex_moments(x0c, mh)
+    for k in range(6):
+        for i in range(3):
+            mh[k, i] += 0.5 * dm[k, i]
+            q[k, i] = 0.0
+    _hex_gradient_terms(mh, 1.0, q)
+    _hex_gradient_terms(dm, 1.0 / 12.0, q)
+    _hex_assemble(q, abar)
+    for k in range(6):  # m1 = m_h + dm / 2
+        for i in range(3):
+            mh[k, i] += 0.5 * dm[k, i]
+    return _hex_volume(mh)
+
+
 @njit(cache=True)
-def _step_geometry3(x0, a0, ut, cell_dofs, dt, dx, v1, abar):
+def _step_geometry3(x0, ut, cell_dofs, dt, dx, v1, abar):
+    n = x0.shape[0]
+    mh = np.empty((6, 3))
+    dm = np.empty((6, 3))
+    q = np.empty((6, 3))
+    for c in range(n):
+        for v in range(8):
+            dof = cell_dofs[c, v]
+            for i in range(3):
+                dx[c, v, i] = dt * ut[dof, i]
+        v1[c] = hex_step(x0[c], dx[c], mh, dm, q, abar[c])
+
+
+@njit(cache=True)
+def _step_geometry3_quadrature(x0, a0, ut, cell_dofs, dt, dx, v1, abar):
     n, nv, d = x0.shape
     xh = np.empty_like(x0)
     x1 = np.empty_like(x0)
@@ -192,8 +309,11 @@ def step_geometry(x0: np.ndarray, a0: np.ndarray, ut: np.ndarray, cell_dofs: np.
 
     In 2D V_c is quadratic in the vertex positions, V = (d1 x d2) / 2 with the cell's
     diagonals d1 = x_3 - x_0, d2 = x_2 - x_1 (vertex order a + 2 b), so A_cv is linear in
-    them and Abar = A(x0 + dx / 2) exactly: both come in closed form. In 3D the Gauss-rule
-    kernels of :func:`volume_gradients` run on x0 + dx / 2 and x0 + dx.
+    them and Abar = A(x0 + dx / 2) exactly: both come in closed form. In 3D too
+    (:func:`hex_step`): with the moments B, C, D (linear), E, F, G (bilinear) of the trilinear
+    map on [-1, 1]^3, V = 8 B.(C x D) + (8/3) [B.(E x G) + C.(F x E) + D.(G x F)] (the
+    s t r moment does not enter), A_cv its gradient, about a fifth of the work of the
+    Gauss rule (:func:`step_geometry_quadrature`, which ``a0`` is not needed for here).
 
     Returns:
         dx (n_cells, 2^d, d), V1 (n_cells,), Abar (n_cells, 2^d, d).
@@ -206,8 +326,24 @@ def step_geometry(x0: np.ndarray, a0: np.ndarray, ut: np.ndarray, cell_dofs: np.
     if x0.shape[2] == 2:
         _step_geometry2(x0, ut, cell_dofs, float(dt), dx, v1, abar)
     else:
-        _step_geometry3(x0, np.ascontiguousarray(a0, dtype=np.float64), ut, cell_dofs,
-                        float(dt), dx, v1, abar)
+        _step_geometry3(x0, ut, cell_dofs, float(dt), dx, v1, abar)
+    return dx, v1, abar
+
+
+def step_geometry_quadrature(x0: np.ndarray, a0: np.ndarray, ut: np.ndarray,
+                             cell_dofs: np.ndarray, dt: float):
+    """:func:`step_geometry` with the 3D Abar from the Gauss-rule kernels of
+    :func:`volume_gradients` at x0 + dx / 2 and x0 + dx and ``a0`` (Simpson): the previous
+    implementation, kept as the reference of the closed form (2D: the same closed form)."""
+    x0 = np.ascontiguousarray(x0, dtype=np.float64)
+    ut = np.ascontiguousarray(ut, dtype=np.float64)
+    if x0.shape[2] == 2:
+        return step_geometry(x0, a0, ut, cell_dofs, dt)
+    dx = np.empty_like(x0)
+    v1 = np.empty(x0.shape[0])
+    abar = np.empty_like(x0)
+    _step_geometry3_quadrature(x0, np.ascontiguousarray(a0, dtype=np.float64), ut, cell_dofs,
+                               float(dt), dx, v1, abar)
     return dx, v1, abar
 
 

@@ -74,15 +74,42 @@ class GridState:
     grad_phi: np.ndarray | None = None         # G phi of the projection B = M - G phi
 
 
-@dataclass
 class Geometry:
-    """The moved mesh of one residual evaluation."""
+    """The moved mesh of one residual evaluation.
 
-    dx: np.ndarray     # vertex displacements of the owned cells, (num_owned, 2^d, d)
-    v1: np.ndarray     # cell volumes at x^{n+1}
-    abar: np.ndarray   # step-averaged A_cv
-    dt: float = 0.0    # the step (u^theta = dx / dt)
-    utheta: np.ndarray | None = None  # u^theta, local vertex array (n_local_dofs, d)
+    Attributes:
+        dx: vertex displacements of the owned cells dt u^theta, (num_owned, 2^d, d).
+        v1: cell volumes at x^{n+1}, (num_owned,).
+        abar: step-averaged A_cv, (num_owned, 2^d, d).
+        dt: the step (u^theta = dx / dt).
+        utheta: u^theta, local vertex array (n_local_dofs, d).
+
+    The compiled residual (:mod:`flipfem.physics.fused`) forms neither dx nor Abar: given x0,
+    a0 and cell_dofs instead, they are computed from utheta on first use (read them before the
+    next evaluation, which reuses utheta's array).
+    """
+
+    def __init__(self, dx=None, v1=None, abar=None, dt: float = 0.0, utheta=None, x0=None,
+                 a0=None, cell_dofs=None):
+        self._dx, self.v1, self._abar = dx, v1, abar
+        self.dt, self.utheta = dt, utheta
+        self._x0, self._a0, self._cell_dofs = x0, a0, cell_dofs
+
+    def _fill(self) -> None:
+        self._dx, _, self._abar = operators.step_geometry(self._x0, self._a0, self.utheta,
+                                                          self._cell_dofs, self.dt)
+
+    @property
+    def dx(self) -> np.ndarray:
+        if self._dx is None:
+            self._fill()
+        return self._dx
+
+    @property
+    def abar(self) -> np.ndarray:
+        if self._abar is None:
+            self._fill()
+        return self._abar
 
 
 @dataclass
@@ -182,27 +209,21 @@ class LagrangianStep:
         return Geometry(dx=dx, v1=v1, abar=abar, dt=dt, utheta=utheta_local)
 
     def residual(self, u_owned: np.ndarray) -> np.ndarray:
-        """R(u) on the owned dofs, shape (n_owned, d); NaN where the mesh would tangle."""
-        d, th, dt = self.d, self.theta, self.dt
-        ua = self._local_velocity(u_owned)
-        ut = th * ua + (1.0 - th) * self.grid.u0
-        geo = self.geometry(ut, dt)
-        self.tangled = bool(self.comm.allreduce(int(np.any(geo.v1 <= 0.0)), op=MPI.MAX))
-        fa = self._f.x.array.reshape(-1, d)
-        fa[:] = 0.0
-        for term in self.terms:
-            if hasattr(term, "cell_force"):
-                term.cell_force(geo, th, fa)
-        self._f.x.scatter_reverse(la.ScatterMode.add)
-        self._pf.fold(self._f.x.array, d)
-        force = fa[: self.n_owned].copy()
-        for term in self.terms:
-            if hasattr(term, "nodal_force"):
-                term.nodal_force(force)
-        du = u_owned - self.grid.u0[: self.n_owned]
-        R = self._mass_times(du) - dt * force
-        R = self._constrain(R, u_owned)
-        self.geo = geo
+        """R(u) on the owned dofs, shape (n_owned, d); NaN where the mesh would tangle.
+
+        The compiled residual (:mod:`flipfem.physics.fused`) when every term is one it fuses
+        (created at the first evaluation: collective), else the terms' own methods
+        (:func:`flipfem.physics.reference.residual`)."""
+        fused = getattr(self, "_fused", None)
+        if fused is None:
+            from flipfem.physics import fused as fz
+
+            fused = self._fused = fz.FusedResidual(self) if fz.supported(self.terms) else False
+        if fused is False:
+            from flipfem.physics import reference
+
+            return reference.residual(self, u_owned)
+        R, self.geo = fused.residual(u_owned)
         return R
 
     def _mass_times(self, du: np.ndarray) -> np.ndarray:

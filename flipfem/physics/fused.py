@@ -1,0 +1,390 @@
+"""The compiled residual of the implicit Lagrangian step: the physics terms fused into a few
+numba passes.
+
+One evaluation of R(u) = M (u - u^n) - dt F(u^theta) (:mod:`flipfem.solver`) is
+
+1. a vertex pass, u^theta = theta u + (1 - theta) u^n over the local dofs;
+2. one pass over the owned cells: x^{n+1} = x^n + dt u^theta, V^{n+1} and the step-averaged
+   Abar in closed form (:func:`flipfem.operators.step_geometry`), then per cell
+
+       p*_c   (:mod:`flipfem.physics.pressure`),   F_v += p*_c Abar_cv,
+       e_c^{n+1} = e_c^n - p*_c (V_c^{n+1} - V_c^n) / m_c,
+       F_v += (V^n / V^{n+1}) [ |B^n|^2 / 2 Abar_cv - (F_c^{n+1/2} B^n) (A_cv^n . B^n) ],
+       B_c^{n+1} = (V^n / V^{n+1}) F_c B^n     (:mod:`flipfem.physics.magnetic`),
+       q_c = G_c u^theta                        (the hourglass content),
+
+   with F_c(s) B^n = B^n + (s / V^n) sum_v dx_v (A_cv^n . B^n): no d x d matrices formed;
+3. the hourglass viscosity F_v -= sum_c gamma_cv (L^T C L q)_c (:mod:`flipfem.physics.hourglass`):
+   L q and L^T over the cell faces (forward / reverse scatter of the cell halo between them,
+   skipped when no rank has halo cells), then G^T;
+4. the vertex forces completed over ranks and periodic images, the nodal terms (gravity), and
+   the rows of R: mass times Delta u (PETSc, or the lumped diagonal) minus dt F, the wall rows
+   (I - Q) R + Q u and the periodic slave rows u_s - u_master.
+
+The arithmetic is that of the terms' own ``cell_force`` methods (the generic path, kept as the
+reference: :func:`flipfem.physics.reference.residual`), in another order: the two agree to
+round-off (tests/test_residual.py). The terms' step state is set as their ``cell_force`` sets
+it (Pressure ``p_star``, ``e1``; Magnetic ``B1``, ``geo``; Hourglass ``heat``), in arrays
+allocated once per step; scratch arrays live as long as the step object.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from dolfinx import la
+from mpi4py import MPI
+from numba import njit
+
+from flipfem.operators import hex_step
+
+#: the terms this module knows how to fuse (by ``name``); others leave the generic path on
+FUSED_TERMS = ("hydro", "magnetic", "hourglass", "gravity", "resistive")
+
+
+@njit(cache=True, inline="always")
+def _quad_step(x0c, dxc, abar):
+    """V(x0 + dx) and Abar = A(x0 + dx / 2) of one bilinear quadrilateral (closed form, see
+    :func:`flipfem.operators.step_geometry`); abar (4, 2) is written, V1 returned."""
+    h3x = x0c[3, 0] + 0.5 * dxc[3, 0]
+    h3y = x0c[3, 1] + 0.5 * dxc[3, 1]
+    h0x = x0c[0, 0] + 0.5 * dxc[0, 0]
+    h0y = x0c[0, 1] + 0.5 * dxc[0, 1]
+    h2x = x0c[2, 0] + 0.5 * dxc[2, 0]
+    h2y = x0c[2, 1] + 0.5 * dxc[2, 1]
+    h1x = x0c[1, 0] + 0.5 * dxc[1, 0]
+    h1y = x0c[1, 1] + 0.5 * dxc[1, 1]
+    d1x, d1y = h3x - h0x, h3y - h0y
+    d2x, d2y = h2x - h1x, h2y - h1y
+    abar[3, 0] = 0.5 * d2y
+    abar[3, 1] = -0.5 * d2x
+    abar[0, 0] = -0.5 * d2y
+    abar[0, 1] = 0.5 * d2x
+    abar[2, 0] = -0.5 * d1y
+    abar[2, 1] = 0.5 * d1x
+    abar[1, 0] = 0.5 * d1y
+    abar[1, 1] = -0.5 * d1x
+    e1x = (x0c[3, 0] + dxc[3, 0]) - (x0c[0, 0] + dxc[0, 0])
+    e1y = (x0c[3, 1] + dxc[3, 1]) - (x0c[0, 1] + dxc[0, 1])
+    e2x = (x0c[2, 0] + dxc[2, 0]) - (x0c[1, 0] + dxc[1, 0])
+    e2y = (x0c[2, 1] + dxc[2, 1]) - (x0c[1, 1] + dxc[1, 1])
+    return 0.5 * (e1x * e2y - e1y * e2x)
+
+
+@njit(cache=True, error_model="numpy")
+def _cells(u, u0, th, dt, cell_dofs, x0, a0, v0,
+           pres, m, e0, p0, r, g1,
+           mag, B0, bb,
+           hg, gam, q,
+           ut, force, v1, e1, pstar, B1):
+    """Passes 1 and 2 (module docstring). Writes ut (n_local, d) = u^theta, force (n_local, d)
+    (zeroed first, then the cell forces of the owned cells on the local dofs), v1, e1, pstar
+    (n_cells,), B1 (n_cells, d), and the hourglass content q[c, k d + i] (owned rows of the
+    halo array). Arrays of absent terms may be empty. Returns min_c V_c^{n+1}."""
+    nl, d = u.shape
+    for k in range(nl):
+        for i in range(d):
+            ut[k, i] = th * u[k, i] + (1.0 - th) * u0[k, i]
+            force[k, i] = 0.0
+    n, nv = cell_dofs.shape
+    dxc = np.empty((nv, d))
+    ab = np.empty((nv, d))
+    fc = np.empty((nv, d))
+    ab0 = np.empty(nv)
+    s = np.empty(d)
+    mh = np.empty((6, 3))
+    dm = np.empty((6, 3))
+    qq = np.empty((6, 3))
+    nk = gam.shape[1] if hg else 0
+    vmin = np.inf
+    for c in range(n):
+        for v in range(nv):
+            dof = cell_dofs[c, v]
+            for i in range(d):
+                dxc[v, i] = dt * ut[dof, i]
+                fc[v, i] = 0.0
+        if d == 2:
+            vol = _quad_step(x0[c], dxc, ab)
+        else:
+            vol = hex_step(x0[c], dxc, mh, dm, qq, ab)
+        v1[c] = vol
+        vmin = min(vmin, vol)
+        dv = vol - v0[c]
+        if pres:
+            rv1 = r[c] * vol
+            num = (1.0 - th) * p0[c] + th * g1 * m[c] * e0[c] / rv1
+            ps = num / (1.0 + th * g1 * dv / rv1)
+            pstar[c] = ps
+            e1[c] = e0[c] - ps * dv / m[c]
+            for v in range(nv):
+                for i in range(d):
+                    fc[v, i] += ps * ab[v, i]
+        if mag:
+            ratio = v0[c] / vol
+            for i in range(d):
+                s[i] = 0.0
+            for v in range(nv):
+                t = 0.0
+                for i in range(d):
+                    t += a0[c, v, i] * B0[c, i]
+                ab0[v] = t
+                for i in range(d):
+                    s[i] += dxc[v, i] * t
+            for i in range(d):
+                B1[c, i] = ratio * (B0[c, i] + s[i] / v0[c])
+            for v in range(nv):
+                for i in range(d):
+                    fc[v, i] += ratio * (bb[c] * ab[v, i]
+                                         - (B0[c, i] + 0.5 * s[i] / v0[c]) * ab0[v])
+        for v in range(nv):
+            dof = cell_dofs[c, v]
+            for i in range(d):
+                force[dof, i] += fc[v, i]
+        for k in range(nk):
+            for i in range(d):
+                t = 0.0
+                for v in range(nv):
+                    t += gam[c, k, v] * ut[cell_dofs[c, v], i]
+                q[c, k * d + i] = t
+    return vmin
+
+
+@njit(cache=True, error_model="numpy")
+def _filter(qh, faces, count, C, lq, out):
+    """lq = L q on the owned cells, then out = L^T (C lq) on the halo-space cells (overwritten;
+    the halo rows to be reverse-scattered). qh (n_halo_space, m) forward-scattered."""
+    n, nf = faces.shape
+    mm = qh.shape[1]
+    for c in range(n):
+        for j in range(mm):
+            t = 0.0
+            for a in range(nf):
+                nb = faces[c, a]
+                if nb >= 0:
+                    t += qh[nb, j]
+            lq[c, j] = 0.5 * (qh[c, j] - t / count[c])
+    out[:, :] = 0.0
+    for c in range(n):
+        for j in range(mm):
+            w = -0.5 * C[c] * lq[c, j] / count[c]
+            for a in range(nf):
+                nb = faces[c, a]
+                if nb >= 0:
+                    out[nb, j] += w
+    for c in range(n):
+        for j in range(mm):
+            out[c, j] += 0.5 * C[c] * lq[c, j]
+
+
+@njit(cache=True, error_model="numpy")
+def _hourglass_force(gam, cell_dofs, rh, force):
+    """force[dof(c, v), i] -= sum_k gamma[c, k, v] rh[c, k d + i] (F = -G^T L^T C L q)."""
+    n, nk, nv = gam.shape
+    d = force.shape[1]
+    for c in range(n):
+        for v in range(nv):
+            dof = cell_dofs[c, v]
+            for i in range(d):
+                t = 0.0
+                for k in range(nk):
+                    t += gam[c, k, v] * rh[c, k * d + i]
+                force[dof, i] -= t
+
+
+@njit(cache=True, error_model="numpy")
+def _fold_local(f, slaves, master_index):
+    """The periodic fold when every master is owned by the slave's rank: masters += the sums
+    of their slaves (in slave order), then slaves = masters."""
+    d = f.shape[1]
+    acc = np.zeros((slaves.size, d))
+    for k in range(slaves.size):
+        for i in range(d):
+            acc[k, i] = f[slaves[k], i]
+    for k in range(slaves.size):
+        mk = master_index[k]
+        for i in range(d):
+            f[mk, i] += acc[k, i]
+    for k in range(slaves.size):
+        for i in range(d):
+            f[slaves[k], i] = f[master_index[k], i]
+
+
+@njit(cache=True, error_model="numpy")
+def _rows(mdu, lumped, u, u0, force, dt, wall, Q, slaves, ua, R):
+    """R = M du - dt F on the owned rows (mdu = M du, or lumped m_v du when ``lumped`` is
+    non-empty), then the wall rows (I - Q) R + Q u and the slave rows u_s - ua_s (ua_s: the
+    master values set by the velocity pass)."""
+    n, d = R.shape
+    if lumped.size:
+        for k in range(n):
+            for i in range(d):
+                R[k, i] = lumped[k] * (u[k, i] - u0[k, i]) - dt * force[k, i]
+    else:
+        for k in range(n):
+            for i in range(d):
+                R[k, i] = mdu[k, i] - dt * force[k, i]
+    rw = np.empty(d)
+    for w in range(wall.size):
+        k = wall[w]
+        for i in range(d):
+            rw[i] = R[k, i]
+        for i in range(d):
+            t = rw[i]
+            for j in range(d):
+                t += Q[w, i, j] * (u[k, j] - rw[j])
+            R[k, i] = t
+    for a in range(slaves.size):
+        k = slaves[a]
+        for i in range(d):
+            R[k, i] = u[k, i] - ua[k, i]
+
+
+@njit(cache=True, error_model="numpy")
+def _slaves_local(ua, slaves, master_index):
+    """ua[slaves] = ua[masters] when every master is owned locally."""
+    d = ua.shape[1]
+    for k in range(slaves.size):
+        for i in range(d):
+            ua[slaves[k], i] = ua[master_index[k], i]
+
+
+_E1, _E2, _E3 = np.empty(0), np.empty((0, 0)), np.empty((0, 0, 0))
+_I1, _I3 = np.empty(0, np.int32), np.empty((0, 0, 0))
+
+
+def supported(terms) -> bool:
+    """Whether every term of a step is one this module fuses."""
+    return all(t.name in FUSED_TERMS for t in terms)
+
+
+class FusedResidual:
+    """The compiled residual of one :class:`~flipfem.solver.LagrangianStep` (collective
+    construction: it checks which halo exchanges any rank needs)."""
+
+    def __init__(self, step):
+        self.step = step
+        lm, comm = step.lm, step.comm
+        self.lm = lm
+        self.cell_dofs = lm.cell_dofs
+        by = {t.name: t for t in step.terms}
+        self.pressure = by.get("hydro")
+        self.magnetic = by.get("magnetic")
+        self.hourglass = by.get("hourglass")
+        self.nodal = [t for t in step.terms if hasattr(t, "nodal_force")]
+        imap = step.V.dofmap.index_map
+        pf = step._pf
+        self.pf = pf
+        # which exchanges some rank needs (the others are skipped on every rank)
+        self.q1_ghosts = comm.allreduce(imap.num_ghosts, op=MPI.SUM) > 0
+        self.fold_remote = pf.active and comm.allreduce(pf.fold_map.num_ghosts,
+                                                        op=MPI.SUM) > 0
+        self.halo_ghosts = comm.allreduce(lm.halo_map.num_ghosts, op=MPI.SUM) > 0
+        self.parallel = comm.size > 1
+        self.slaves = pf.slaves if pf.active else _I1
+        self.master_index = pf.master_index if pf.active else _I1
+        n, d = lm.num_owned, step.d
+        self.ut = np.empty((step.n_local, d))
+        self._grid = None
+        if self.hourglass is not None:
+            nk = self.hourglass.g.shape[1] if hasattr(self.hourglass, "g") else 2**d - d - 1
+            self.hvec = lm.halo_vector(nk * d)
+        self._n = n
+
+    def _new_step(self, grid) -> None:
+        """Per-step outputs (fresh arrays, so that a step's results are not overwritten by the
+        next step's evaluations)."""
+        n, d = self._n, self.step.d
+        self.v1 = np.empty(n)
+        self.e1 = np.empty(n)
+        self.pstar = np.empty(n)
+        self.B1 = np.empty((n, d)) if self.magnetic is not None else _E2
+        if self.hourglass is not None:
+            nk = self.hourglass.g.shape[1]
+            self.lq = np.empty((n, nk * d))
+        self._grid = grid
+
+    def local_velocity(self, u_owned: np.ndarray) -> np.ndarray:
+        """Owned values -> the local array of the step's velocity function, slaves set to
+        their masters, ghosts forward-scattered (only the exchanges some rank needs)."""
+        st = self.step
+        ua = st._u.x.array.reshape(-1, st.d)
+        ua[: st.n_owned] = u_owned
+        if self.pf.active:
+            if self.fold_remote:
+                ua[self.slaves] = self.pf.master_values(st._u.x.array, st.d)
+            else:
+                _slaves_local(ua, self.slaves, self.master_index)
+        if self.q1_ghosts:
+            st._u.x.scatter_forward()
+        return ua
+
+    def residual(self, u_owned: np.ndarray):
+        """R(u) on the owned dofs (n_owned, d), and the Geometry of the evaluation."""
+        from flipfem.solver import Geometry
+
+        st = self.step
+        grid = st.grid
+        if grid is not self._grid:
+            self._new_step(grid)
+        d, th, dt = st.d, float(st.theta), float(st.dt)
+        u = np.ascontiguousarray(u_owned, dtype=np.float64)
+        ua = self.local_velocity(u)
+        fa = st._f.x.array.reshape(-1, d)
+        P, B, H = self.pressure, self.magnetic, self.hourglass
+        if P is not None:
+            r = P.r
+            if not isinstance(r, np.ndarray):
+                r = np.full(self._n, float(r))
+            pargs = (True, P.m, P.e0, P.p0, r, P.gamma - 1.0)
+        else:
+            pargs = (False, _E1, _E1, _E1, _E1, 0.0)
+        bargs = (True, B.B0, B.bb) if B is not None else (False, _E2, _E1)
+        if H is not None:
+            harr = self.hvec.array.reshape(-1, H.g.shape[1] * d)
+            hargs = (True, H.g, harr)
+        else:
+            hargs = (False, _I3, _E2)
+        vmin = _cells(ua, grid.u0, th, dt, self.cell_dofs, grid.x0, grid.a0, grid.volume0,
+                      *pargs, *bargs, *hargs, self.ut, fa, self.v1, self.e1, self.pstar,
+                      self.B1)
+        if H is not None:
+            if self.halo_ghosts:
+                self.hvec.scatter_forward()
+            _filter(harr, H.filter.faces, H.filter.count, H.C, self.lq, harr)
+            if self.halo_ghosts:
+                self.hvec.scatter_reverse(la.ScatterMode.add)
+            _hourglass_force(H.g, self.cell_dofs, harr, fa)
+            H._lq, H._dt = self.lq, dt
+        if self.parallel:
+            st.tangled = bool(st.comm.allreduce(int(vmin <= 0.0), op=MPI.MAX))
+        else:
+            st.tangled = bool(vmin <= 0.0)
+        if self.q1_ghosts:
+            st._f.x.scatter_reverse(la.ScatterMode.add)
+        if self.pf.active:
+            if self.fold_remote:
+                self.pf.fold(st._f.x.array, d)
+            else:
+                _fold_local(fa, self.slaves, self.master_index)
+        n = st.n_owned
+        force = fa[:n]
+        for t in self.nodal:
+            t.nodal_force(force)
+        geo = Geometry(v1=self.v1, dt=dt, utheta=self.ut, x0=grid.x0, a0=grid.a0,
+                       cell_dofs=self.cell_dofs)
+        if P is not None:
+            P.p_star, P.e1 = self.pstar, self.e1
+        if B is not None:
+            B.B1, B.geo = self.B1, geo
+        M = grid.mass_matrix
+        R = np.empty((n, d))
+        u0 = grid.u0
+        if M is None:
+            _rows(_E2, grid.lumped_mass, u, u0, force, dt, st.wall_dofs, st.wall_q,
+                  self.slaves, ua, R)
+        else:
+            mx = st._mx.array.reshape(-1, d)
+            np.subtract(u, u0[:n], out=mx)
+            M.mult(st._mx, st._my)
+            _rows(st._my.array.reshape(-1, d), _E1, u, u0, force, dt, st.wall_dofs,
+                  st.wall_q, self.slaves, ua, R)
+        return R, geo

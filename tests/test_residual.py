@@ -1,0 +1,111 @@
+"""The compiled residual of the implicit step (flipfem.physics.fused) against the terms' own
+numpy methods (flipfem.physics.reference): the same equations, equal to round-off, on small
+distorted meshes with walls and periodic directions, hydro and MHD, hourglass viscosity on."""
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from flipfem import operators, simulation
+from flipfem import scene as scn
+from flipfem.physics import reference
+from flipfem.physics.fused import FusedResidual
+
+CASES = {
+    # 2D: periodic x, walls in z, graded; hydro; MHD (field along x) with gravity, lumped mass
+    "hydro_2d": ("kelvin_helmholtz", ["mesh.cells=[8,12]"]),
+    "mhd_2d": ("default", ["mesh.cells=[8,12]"]),
+    "mhd_gravity_lumped_2d": ("rayleigh_taylor", [
+        "mesh.cells=[8,12]", 'physics.terms=["hydro", "gravity", "magnetic"]',
+        "initial.field=0.3", "solver.mass_matrix=\"lumped\""]),
+    # 3D: triply periodic MHD; graded box with walls in x and z, hydro
+    "mhd_3d": ("field_loop_3d", ["mesh.cells=[4,4,6]", "particles.per_cell=[2,2,2]"]),
+    "hydro_walls_3d": ("graded_box_3d", ["mesh.cells=[6,4,4]"]),
+}
+
+
+def _distorted_step(name, overrides, seed=3):
+    """A LagrangianStep after begin() on a grid whose interior vertices are displaced by up to
+    ~15 % of a cell, with a random velocity about u^n."""
+    s = scn.load(name, [*overrides, "output.particles=false"])
+    sim = simulation.Simulation(s, MPI.COMM_WORLD)
+    grid = sim.transfer.to_grid(sim.store)
+    lm = sim.lm
+    d = lm.dim
+    rng = np.random.default_rng(seed)  # the same on every rank: keyed by logical vertex
+    X = lm.vertex_coords.copy()
+    vdims = tuple(n + 1 for n in lm.ncells)
+    ijk = np.stack(np.unravel_index(np.arange(X.shape[0]), vdims), axis=-1)
+    inner = np.all((ijk > 0) & (ijk < np.asarray(lm.ncells)), axis=1)
+    h = np.min([np.diff(np.unique(X[:, a])).min() for a in range(d)])
+    X[inner] += 0.15 * h * rng.uniform(-1, 1, (inner.sum(), d))
+    grid.x0 = X[lm.cell_vertices]
+    grid.volume0, grid.a0 = operators.volume_gradients(grid.x0)
+    st = sim.step_solver
+    st.begin(grid)
+    st.dt = 0.05 * h
+    du = rng.standard_normal((X.shape[0], d))[lm.dof_logical[: st.n_owned]]
+    u = grid.u0[: st.n_owned] + 0.3 * du
+    return sim, st, u
+
+
+def _states(st):
+    """The terms' step state after an evaluation."""
+    out = {"v1": st.geo.v1.copy()}
+    for t in st.terms:
+        if t.name == "hydro":
+            out["e1"], out["p_star"] = t.e1.copy(), t.p_star.copy()
+        elif t.name == "magnetic":
+            out["B1"] = t.B1.copy()
+        elif t.name == "hourglass":
+            out["heat"] = t.heat.copy()
+    return out
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_compiled_residual_equals_reference(case, comm):
+    sim, st, u = _distorted_step(*CASES[case])
+    try:
+        R = st.residual(u)
+        assert isinstance(st._fused, FusedResidual)
+        got = _states(st)
+        dx, abar = st.geo.dx.copy(), st.geo.abar.copy()
+        Rref = reference.residual(st, u)
+        ref = _states(st)
+        scale = comm.allreduce(float(np.abs(Rref).max()), op=MPI.MAX)
+        err = comm.allreduce(float(np.abs(R - Rref).max()), op=MPI.MAX)
+        assert scale > 0
+        assert err <= 1e-12 * scale, (case, err / scale)
+        # the residual is not dominated by u - u^n: the forces are tested too
+        force = comm.allreduce(float(np.abs(Rref - reference.mass_times(
+            st, u - st.grid.u0[: st.n_owned])).max()), op=MPI.MAX)
+        assert force > 1e-3 * scale
+        for key in ref:
+            a, b = got[key], ref[key]
+            tol = 1e-12 * comm.allreduce(float(np.abs(b).max()), op=MPI.MAX)
+            assert tol > 0, key
+            assert np.abs(a - b).max(initial=0.0) <= tol, (case, key)
+        for a, b in ((dx, st.geo.dx), (abar, st.geo.abar)):
+            assert np.abs(a - b).max(initial=0.0) <= 1e-12 * np.abs(b).max(initial=1.0)
+        assert set(ref) >= {"v1", "heat"} and (("B1" in ref) == ("mhd" in case))
+    finally:
+        sim.destroy()
+
+
+def test_step_geometry_closed_form_3d():
+    """The closed-form hexahedron volume and Simpson-averaged A against the Gauss rule, on
+    strongly distorted cells: V1 - V0 = sum_v Abar . dx to round-off in both."""
+    rng = np.random.default_rng(0)
+    n = 200
+    v = np.arange(8)
+    corners = np.stack([(v >> a) & 1 for a in range(3)], axis=1).astype(float)
+    x0 = corners[None] + 0.2 * rng.standard_normal((n, 8, 3))
+    V0, A0 = operators.volume_gradients(x0)
+    dofs = np.arange(8 * n, dtype=np.int32).reshape(n, 8)
+    ut = 0.5 * rng.standard_normal((8 * n, 3))
+    new = operators.step_geometry(x0, A0, ut, dofs, 0.4)
+    old = operators.step_geometry_quadrature(x0, A0, ut, dofs, 0.4)
+    for a, b in zip(new, old, strict=True):
+        assert np.abs(a - b).max() <= 1e-14 * np.abs(b).max()
+    dx, v1, abar = new
+    assert np.abs(np.einsum("cvi,cvi->c", abar, dx) - (v1 - V0)).max() < 1e-14
