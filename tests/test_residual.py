@@ -11,6 +11,8 @@ from flipfem import scene as scn
 from flipfem.physics import reference
 from flipfem.physics.fused import FusedResidual
 
+pytestmark = pytest.mark.mpi
+
 CASES = {
     # 2D: periodic x, walls in z, graded; hydro; MHD (field along x) with gravity, lumped mass
     "hydro_2d": ("kelvin_helmholtz", ["mesh.cells=[8,12]"]),

@@ -1,0 +1,234 @@
+"""Cost of one residual evaluation R(u) of the implicit Lagrangian step: compiled against numpy.
+
+Every Krylov iteration of the Jacobian-free Newton solve is one call of
+``LagrangianStep.residual`` (flipfem/solver.py). This script times it on real grid states — a
+Simulation of the scene takes one step (warm-up: numba compilation, PETSc objects), then the
+next step's grid is deposited and ``begin`` run — for
+
+- 2D hydro Kelvin-Helmholtz (built-in ``kelvin_helmholtz``) and 2D MHD Kelvin-Helmholtz
+  (``default``) on 64^2, 128^2, 256^2 cells,
+- 3D MHD field loop (``field_loop_3d``) on 16^3 and 32^3 cells,
+
+all with the scenes' hourglass viscosity (kappa = 3) and consistent mass matrix, comparing the
+compiled residual (flipfem/physics/fused.py, what the solver runs) with the reference, the
+terms' numpy methods as the solver evaluated them before (flipfem/physics/reference.py), in the
+same process on the same state. Reported per case: evaluations per second and process CPU
+microseconds per (owned) vertex of both, the CPU-time ratio reference / compiled, and the
+largest difference of the two residuals relative to max |R|.
+
+Then whole steps of the default scene (its own 24 x 48 mesh, 3 x 3 particles per cell,
+dt 0.02): ``Simulation.advance`` from the same seeded particles with the compiled residual and
+with the reference patched in, wall and CPU time per step.
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_residual.py            # writes its section of RESULTS.md
+    .venv/bin/python benchmarks/bench_residual.py --quick    # 64^2 and 16^3 only, prints only
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import _report
+
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
+from mpi4py import MPI  # noqa: E402
+
+from flipfem import particles, simulation  # noqa: E402
+from flipfem import scene as scn  # noqa: E402
+from flipfem.physics import reference  # noqa: E402
+
+#: (label, scene, cells per direction, dimension, target CPU us per vertex)
+CASES = [("2D hydro KH", "kelvin_helmholtz", n, 2, 0.25) for n in (64, 128, 256)] + \
+        [("2D MHD KH", "default", n, 2, 0.4) for n in (64, 128, 256)] + \
+        [("3D MHD field loop", "field_loop_3d", n, 3, 1.0) for n in (16, 32)]
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--per-cell", type=int, default=2,
+                   help="particles per cell per direction (default 2; the residual's cost "
+                        "does not depend on it)")
+    p.add_argument("--seconds", type=float, default=0.3,
+                   help="minimum time of one timed batch of evaluations (default 0.3)")
+    p.add_argument("--repeats", type=int, default=5, help="timed batches (default 5)")
+    p.add_argument("--steps", type=int, default=10,
+                   help="timed whole steps of the default scene per variant (default 10)")
+    p.add_argument("--quick", action="store_true", help="64^2 and 16^3, 3 steps; prints only")
+    p.add_argument("--results", default=None,
+                   help=f"markdown file for the section (default {_report.RESULTS}; not "
+                        "written with --quick)")
+    p.add_argument("--no-write", action="store_true", help="print only")
+    a = p.parse_args(argv)
+    if a.quick:
+        a.steps = 3
+    return a
+
+
+def case_state(scene_name, n, d, per_cell, comm):
+    """A Simulation after one step, with the next step's grid deposited and begun; dt set to
+    the step the scene would take; u = u^n plus a perturbation (a Krylov iterate's size)."""
+    cells = ",".join([str(n)] * d)
+    if scene_name == "field_loop_3d":
+        cells = f"{n},{n},{n}"
+    s = scn.load(scene_name, [f"mesh.cells=[{cells}]",
+                              f"particles.per_cell=[{','.join([str(per_cell)] * d)}]",
+                              "output.particles=false"])
+    sim = simulation.Simulation(s, comm)
+    sim.advance()
+    grid = sim.transfer.to_grid(sim.store)
+    st = sim.step_solver
+    st.begin(grid)
+    st.dt = s.time.dt if s.time.dt is not None else sim.cfl_dt(grid)
+    rng = np.random.default_rng(1 + comm.rank)
+    u0 = grid.u0[: st.n_owned]
+    scale = max(float(np.abs(u0).max()), 1e-3)
+    u = u0 + 1e-3 * scale * rng.standard_normal(u0.shape)
+    return sim, st, u
+
+
+def time_evaluations(fn, seconds, repeats, comm):
+    """CPU and wall seconds per call of fn (batches of k calls, k for >= ``seconds``)."""
+    fn()
+    t0 = time.perf_counter()
+    fn()
+    one = max(time.perf_counter() - t0, 1e-6)
+    k = comm.allreduce(max(1, int(seconds / one)), op=MPI.MAX)
+
+    def batch():
+        for _ in range(k):
+            fn()
+
+    t = _report.timeit(batch, repeats, warmup=0)
+    return t.best_cpu / k, t.best / k, k
+
+
+def run_case(label, scene_name, n, d, target, args, comm):
+    sim, st, u = case_state(scene_name, n, d, args.per_cell, comm)
+    try:
+        R = st.residual(u).copy()
+        Rref = reference.residual(st, u)
+        scale = comm.allreduce(float(np.abs(Rref).max()), op=MPI.MAX)
+        diff = comm.allreduce(float(np.abs(R - Rref).max()), op=MPI.MAX) / scale
+        cpu_new, wall_new, k_new = time_evaluations(lambda: st.residual(u), args.seconds,
+                                                    args.repeats, comm)
+        cpu_ref, wall_ref, k_ref = time_evaluations(lambda: reference.residual(st, u),
+                                                    args.seconds, args.repeats, comm)
+        nv = comm.allreduce(st.n_owned, op=MPI.SUM)
+        ncell = comm.allreduce(sim.lm.num_owned, op=MPI.SUM)
+    finally:
+        sim.destroy()
+    return {"label": label, "cells": "x".join([str(n)] * d), "vertices": nv, "ncell": ncell,
+            "target": target, "diff": diff, "cpu_new": cpu_new, "wall_new": wall_new,
+            "cpu_ref": cpu_ref, "wall_ref": wall_ref, "k": (k_new, k_ref)}
+
+
+def copy_store(store):
+    return particles.ParticleStore(**{k: v.copy() if isinstance(v, np.ndarray) else
+                                      {n: a.copy() for n, a in v.items()}
+                                      for k, v in vars(store).items()})
+
+
+def whole_steps(steps, comm):
+    """Simulation.advance of the default scene, compiled residual and reference, from the same
+    seeded particles: (wall, cpu) seconds per step and SNES / Krylov iterations per step."""
+    s = scn.load("default", ["output.particles=false"])
+    sim0 = simulation.Simulation(s, comm)
+    store0 = copy_store(sim0.store)
+    lm = sim0.lm
+    sim0.destroy()
+    out = {}
+    for variant in ("compiled", "reference"):
+        sim = simulation.Simulation(s, comm, lm=lm, store=copy_store(store0))
+        st = sim.step_solver
+        if variant == "reference":
+            st.residual = lambda u, st=st: reference.residual(st, u)
+        sim.advance()  # warm-up
+        wall = cpu = 0.0
+        its = []
+        for _ in range(steps):
+            comm.Barrier()
+            c0, t0 = time.process_time(), time.perf_counter()
+            info = sim.advance()
+            wall += time.perf_counter() - t0
+            cpu += time.process_time() - c0
+            its.append((info["snes_iterations"], info["krylov_iterations"]))
+        e = sim.totals()
+        sim.destroy()
+        out[variant] = {"wall": wall / steps, "cpu": cpu / steps,
+                        "its": np.mean(its, axis=0), "total": e["total"]}
+    return out, "x".join(map(str, lm.ncells))
+
+
+def report(args, rows, steps, mesh, comm):
+    lines = _report.header("Residual evaluation of the implicit step (bench_residual.py)")
+    lines += [f"- ranks: {comm.size}; per case: a Simulation at {args.per_cell} particles per "
+              "cell per direction takes one step, then the next step's grid is deposited and "
+              "`begin` run; u = u^n + 1e-3 max|u^n| noise; hourglass kappa = 3, consistent mass "
+              "matrix (the scenes' defaults)",
+              f"- timing: best of {args.repeats} batches (each >= {args.seconds:g} s) of "
+              "evaluations; CPU = `time.process_time` of the process, per evaluation, divided "
+              "by the owned vertices; `compiled` = `LagrangianStep.residual` "
+              "(flipfem/physics/fused.py), `reference` = the terms' numpy methods "
+              "(flipfem/physics/reference.py, the previous implementation), same process and "
+              "state; `max |dR| / max |R|` between the two", ""]
+    head = ["case", "cells", "vertices", "compiled evals/s", "compiled CPU us/vertex",
+            "compiled wall us/vertex", "reference evals/s", "reference CPU us/vertex",
+            "CPU ratio ref/compiled", "target us/vertex", "max |dR| / max |R|"]
+    body = []
+    for r in rows:
+        nv = r["vertices"]
+        body.append([r["label"], r["cells"], f"{nv:,}", f"{1.0 / r['wall_new']:.0f}",
+                     f"{1e6 * r['cpu_new'] / nv:.3f}", f"{1e6 * r['wall_new'] / nv:.3f}",
+                     f"{1.0 / r['wall_ref']:.0f}", f"{1e6 * r['cpu_ref'] / nv:.3f}",
+                     f"{r['cpu_ref'] / r['cpu_new']:.2f}", f"{r['target']:g}",
+                     f"{r['diff']:.1e}"])
+    lines += [*_report.table(head, body), ""]
+    if steps is not None:
+        c, ref = steps["compiled"], steps["reference"]
+        lines += [f"Whole steps of the `default` scene ({mesh} cells, its own settings), "
+                  f"mean of {args.steps} after one warm-up step, from the same particles:", ""]
+        head = ["residual", "wall ms/step", "CPU ms/step", "SNES its/step", "Krylov its/step",
+                "total energy after"]
+        body = [[k, f"{1e3 * v['wall']:.1f}", f"{1e3 * v['cpu']:.1f}", f"{v['its'][0]:.1f}",
+                 f"{v['its'][1]:.1f}", f"{v['total']:.12g}"] for k, v in steps.items()]
+        lines += [*_report.table(head, body),
+                  "", f"- step CPU ratio reference / compiled: {ref['cpu'] / c['cpu']:.2f}"]
+    lines += [f"- load average at end: {_report.load_average()}", ""]
+    return lines
+
+
+def main():
+    args = parse_args()
+    comm = MPI.COMM_WORLD
+    cases = [c for c in CASES if not args.quick or c[2] in (64, 16)]
+    rows = []
+    for label, name, n, d, target in cases:
+        r = run_case(label, name, n, d, target, args, comm)
+        rows.append(r)
+        if comm.rank == 0:
+            nv = r["vertices"]
+            print(f"{label} {r['cells']}: compiled {1e6 * r['cpu_new'] / nv:.3f} us/vertex "
+                  f"CPU, reference {1e6 * r['cpu_ref'] / nv:.3f} (x{r['cpu_ref'] / r['cpu_new']:.2f})"
+                  f", |dR|/|R| {r['diff']:.1e}", flush=True)
+    steps, mesh = whole_steps(args.steps, comm) if args.steps > 0 else (None, "")
+    if comm.rank == 0:
+        lines = report(args, rows, steps, mesh, comm)
+        print("\n".join(lines))
+        if not args.no_write and (args.results is not None or not args.quick):
+            path = _report.Path(args.results) if args.results else _report.RESULTS
+            _report.write_section("bench_residual" + (f" {comm.size} ranks"
+                                                      if comm.size > 1 else ""), lines, path)
+            print(f"written to {path}")
+
+
+if __name__ == "__main__":
+    main()
