@@ -70,22 +70,22 @@ def _quad_step(x0c, dxc, abar):
     return 0.5 * (e1x * e2y - e1y * e2x)
 
 
-@njit(cache=True, error_model="numpy")
-def _cells(u, u0, th, dt, cell_dofs, x0, a0, v0,
-           pres, m, e0, p0, r, g1,
-           mag, B0, bb,
-           hg, gam, q,
-           ut, force, v1, e1, pstar, B1):
+@njit(cache=True, error_model="numpy", inline="always")
+def _cells_body(d, nv, u, u0, th, dt, cell_dofs, x0, a0, v0,
+                pres, m, e0, p0, r, g1,
+                mag, B0, bb,
+                hg, gam, q,
+                ut, force, v1, e1, pstar, B1):
     """Passes 1 and 2 (module docstring). Writes ut (n_local, d) = u^theta, force (n_local, d)
     (zeroed first, then the cell forces of the owned cells on the local dofs), v1, e1, pstar
     (n_cells,), B1 (n_cells, d), and the hourglass content q[c, k d + i] (owned rows of the
     halo array). Arrays of absent terms may be empty. Returns min_c V_c^{n+1}."""
-    nl, d = u.shape
+    nl = u.shape[0]
     for k in range(nl):
         for i in range(d):
             ut[k, i] = th * u[k, i] + (1.0 - th) * u0[k, i]
             force[k, i] = 0.0
-    n, nv = cell_dofs.shape
+    n = cell_dofs.shape[0]
     dxc = np.empty((nv, d))
     ab = np.empty((nv, d))
     fc = np.empty((nv, d))
@@ -102,7 +102,7 @@ def _cells(u, u0, th, dt, cell_dofs, x0, a0, v0,
             for i in range(d):
                 dxc[v, i] = dt * ut[dof, i]
                 fc[v, i] = 0.0
-        if d == 2:
+        if nv == 4:
             vol = _quad_step(x0[c], dxc, ab)
         else:
             vol = hex_step(x0[c], dxc, mh, dm, qq, ab)
@@ -147,6 +147,21 @@ def _cells(u, u0, th, dt, cell_dofs, x0, a0, v0,
                 q[c, k * d + i] = t
     return vmin
 
+@njit(cache=True, error_model="numpy")
+def _cells2(u, u0, th, dt, cell_dofs, x0, a0, v0, pres, m, e0, p0, r, g1, mag, B0, bb, hg, gam, q,
+           ut, force, v1, e1, pstar, B1):
+    """:func:`_cells_body` for quadrilaterals (d = 2 a compile-time constant)."""
+    return _cells_body(2, 4, u, u0, th, dt, cell_dofs, x0, a0, v0, pres, m, e0, p0, r, g1,
+                       mag, B0, bb, hg, gam, q, ut, force, v1, e1, pstar, B1)
+
+
+@njit(cache=True, error_model="numpy")
+def _cells3(u, u0, th, dt, cell_dofs, x0, a0, v0, pres, m, e0, p0, r, g1, mag, B0, bb, hg, gam, q,
+           ut, force, v1, e1, pstar, B1):
+    """:func:`_cells_body` for hexahedra (d = 3 a compile-time constant)."""
+    return _cells_body(3, 8, u, u0, th, dt, cell_dofs, x0, a0, v0, pres, m, e0, p0, r, g1,
+                       mag, B0, bb, hg, gam, q, ut, force, v1, e1, pstar, B1)
+
 
 @njit(cache=True, error_model="numpy")
 def _filter(qh, faces, count, C, lq, out):
@@ -173,6 +188,56 @@ def _filter(qh, faces, count, C, lq, out):
     for c in range(n):
         for j in range(mm):
             out[c, j] += 0.5 * C[c] * lq[c, j]
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _hourglass_local_body(d, nk, nv, qh, faces, count, C, gam, cell_dofs, lq, cl, force):
+    """Pass 3 when no rank has halo cells, in gather form: lq = L q, then per owned cell
+    (L^T C L q)_c = C_c (L q)_c / 2 - sum_{faces nb of c} C_nb (L q)_nb / (2 count_nb) (the
+    face relation is symmetric: walls on both sides, periodic wrap both ways) and
+    force[dof(c, v), i] -= sum_k gamma[c, k, v] (L^T C L q)_c[k d + i], without the halo
+    array's scatter. cl (n, nk d) scratch."""
+    n, nf = faces.shape
+    mm = nk * d
+    for c in range(n):
+        w = C[c] / count[c]
+        for j in range(mm):
+            t = 0.0
+            for a in range(nf):
+                nb = faces[c, a]
+                if nb >= 0:
+                    t += qh[nb, j]
+            lqc = 0.5 * (qh[c, j] - t / count[c])
+            lq[c, j] = lqc
+            cl[c, j] = w * lqc
+    rc = np.empty(mm)
+    for c in range(n):
+        for j in range(mm):
+            t = 0.0
+            for a in range(nf):
+                nb = faces[c, a]
+                if nb >= 0:
+                    t += cl[nb, j]
+            rc[j] = 0.5 * (C[c] * lq[c, j] - t)
+        for v in range(nv):
+            dof = cell_dofs[c, v]
+            for i in range(d):
+                t = 0.0
+                for k in range(nk):
+                    t += gam[c, k, v] * rc[k * d + i]
+                force[dof, i] -= t
+
+
+@njit(cache=True, error_model="numpy")
+def _hourglass_local2(qh, faces, count, C, gam, cell_dofs, lq, cl, force):
+    """:func:`_hourglass_local_body` for quadrilaterals (one hourglass mode)."""
+    _hourglass_local_body(2, 1, 4, qh, faces, count, C, gam, cell_dofs, lq, cl, force)
+
+
+@njit(cache=True, error_model="numpy")
+def _hourglass_local3(qh, faces, count, C, gam, cell_dofs, lq, cl, force):
+    """:func:`_hourglass_local_body` for hexahedra (four hourglass modes)."""
+    _hourglass_local_body(3, 4, 8, qh, faces, count, C, gam, cell_dofs, lq, cl, force)
 
 
 @njit(cache=True, error_model="numpy")
@@ -300,6 +365,7 @@ class FusedResidual:
         if self.hourglass is not None:
             nk = self.hourglass.g.shape[1]
             self.lq = np.empty((n, nk * d))
+            self.cl = np.empty((n, nk * d))
         self._grid = grid
 
     def local_velocity(self, u_owned: np.ndarray) -> np.ndarray:
@@ -343,16 +409,20 @@ class FusedResidual:
             hargs = (True, H.g, harr)
         else:
             hargs = (False, _I3, _E2)
-        vmin = _cells(ua, grid.u0, th, dt, self.cell_dofs, grid.x0, grid.a0, grid.volume0,
+        cells = _cells2 if d == 2 else _cells3
+        vmin = cells(ua, grid.u0, th, dt, self.cell_dofs, grid.x0, grid.a0, grid.volume0,
                       *pargs, *bargs, *hargs, self.ut, fa, self.v1, self.e1, self.pstar,
                       self.B1)
         if H is not None:
+            flt = H.filter
             if self.halo_ghosts:
                 self.hvec.scatter_forward()
-            _filter(harr, H.filter.faces, H.filter.count, H.C, self.lq, harr)
-            if self.halo_ghosts:
+                _filter(harr, flt.faces, flt.count, H.C, self.lq, harr)
                 self.hvec.scatter_reverse(la.ScatterMode.add)
-            _hourglass_force(H.g, self.cell_dofs, harr, fa)
+                _hourglass_force(H.g, self.cell_dofs, harr, fa)
+            else:
+                local = _hourglass_local2 if d == 2 else _hourglass_local3
+                local(harr, flt.faces, flt.count, H.C, H.g, self.cell_dofs, self.lq, self.cl, fa)
             H._lq, H._dt = self.lq, dt
         if self.parallel:
             st.tangled = bool(st.comm.allreduce(int(vmin <= 0.0), op=MPI.MAX))
