@@ -26,11 +26,11 @@ CASES = {
 }
 
 
-def _distorted_step(name, overrides, seed=3):
+def _distorted_step(name, overrides, seed=3, comm=MPI.COMM_WORLD):
     """A LagrangianStep after begin() on a grid whose interior vertices are displaced by up to
     ~15 % of a cell, with a random velocity about u^n."""
     s = scn.load(name, [*overrides, "output.particles=false"])
-    sim = simulation.Simulation(s, MPI.COMM_WORLD)
+    sim = simulation.Simulation(s, comm)
     grid = sim.transfer.to_grid(sim.store)
     lm = sim.lm
     d = lm.dim
@@ -111,3 +111,26 @@ def test_step_geometry_closed_form_3d():
         assert np.abs(a - b).max() <= 1e-14 * np.abs(b).max()
     dx, v1, abar = new
     assert np.abs(np.einsum("cvi,cvi->c", abar, dx) - (v1 - V0)).max() < 1e-14
+
+
+@pytest.mark.parametrize("case", ["mhd_2d", "mhd_3d"])
+def test_parallel_residual_equals_serial(case, comm):
+    """Under mpirun: the distributed compiled residual (halo scatters, remote periodic
+    masters) equals the one of the whole mesh on each rank alone (COMM_SELF)."""
+    if comm.size == 1:
+        pytest.skip("needs mpirun")
+    name, overrides = CASES[case]
+    results = []
+    for c in (comm, MPI.COMM_SELF):
+        sim, st, u = _distorted_step(name, overrides, comm=c)
+        try:
+            R = st.residual(u)
+            lm = sim.lm
+            full = np.zeros((np.prod([n + 1 for n in lm.ncells]), lm.dim))
+            full[lm.dof_logical[: st.n_owned]] = R
+            results.append(c.allreduce(full, op=MPI.SUM))
+        finally:
+            sim.destroy()
+    par, ser = results
+    assert np.abs(ser).max() > 0
+    assert np.abs(par - ser).max() <= 1e-11 * np.abs(ser).max()

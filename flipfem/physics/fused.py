@@ -274,6 +274,45 @@ def _fold_local(f, slaves, master_index):
 
 
 @njit(cache=True, error_model="numpy")
+def _fold_gather(f, slaves, master_index, wa):
+    """Remote fold, first half: wa = 0, then wa[master_index] += f[slaves] in slave order."""
+    d = f.shape[1]
+    wa[:, :] = 0.0
+    for k in range(slaves.size):
+        mk = master_index[k]
+        for i in range(d):
+            wa[mk, i] += f[slaves[k], i]
+
+
+@njit(cache=True, error_model="numpy")
+def _fold_add(f, wa, n):
+    """Remote fold, after the reverse scatter: owned f += wa, then wa = f (to send)."""
+    d = f.shape[1]
+    for k in range(n):
+        for i in range(d):
+            f[k, i] += wa[k, i]
+            wa[k, i] = f[k, i]
+
+
+@njit(cache=True, error_model="numpy")
+def _fold_back(f, slaves, master_index, wa):
+    """f[slaves] = wa[master_index] (after the forward scatter of the masters)."""
+    d = f.shape[1]
+    for k in range(slaves.size):
+        for i in range(d):
+            f[slaves[k], i] = wa[master_index[k], i]
+
+
+@njit(cache=True, error_model="numpy")
+def _copy_owned(f, wa, n):
+    """wa[:n] = f[:n]."""
+    d = f.shape[1]
+    for k in range(n):
+        for i in range(d):
+            wa[k, i] = f[k, i]
+
+
+@njit(cache=True, error_model="numpy")
 def _rows(mdu, lumped, u, u0, force, dt, wall, Q, slaves, ua, R):
     """R = M du - dt F on the owned rows (mdu = M du, or lumped m_v du when ``lumped`` is
     non-empty), then the wall rows (I - Q) R + Q u and the slave rows u_s - ua_s (ua_s: the
@@ -345,6 +384,8 @@ class FusedResidual:
         self.halo_ghosts = comm.allreduce(lm.halo_map.num_ghosts, op=MPI.SUM) > 0
         self.parallel = comm.size > 1
         self.slaves = pf.slaves if pf.active else _I1
+        if self.fold_remote:  # the periodic fold's own exchange, with compiled local parts
+            self.fold_vec = la.vector(pf.fold_map, step.d)
         self.master_index = pf.master_index if pf.active else _I1
         n, d = lm.num_owned, step.d
         self.ut = np.empty((step.n_local, d))
@@ -376,7 +417,10 @@ class FusedResidual:
         ua[: st.n_owned] = u_owned
         if self.pf.active:
             if self.fold_remote:
-                ua[self.slaves] = self.pf.master_values(st._u.x.array, st.d)
+                wa = self.fold_vec.array.reshape(-1, st.d)
+                _copy_owned(ua, wa, st.n_owned)
+                self.fold_vec.scatter_forward()
+                _fold_back(ua, self.slaves, self.master_index, wa)
             else:
                 _slaves_local(ua, self.slaves, self.master_index)
         if self.q1_ghosts:
@@ -432,7 +476,12 @@ class FusedResidual:
             st._f.x.scatter_reverse(la.ScatterMode.add)
         if self.pf.active:
             if self.fold_remote:
-                self.pf.fold(st._f.x.array, d)
+                wa = self.fold_vec.array.reshape(-1, d)
+                _fold_gather(fa, self.slaves, self.master_index, wa)
+                self.fold_vec.scatter_reverse(la.ScatterMode.add)
+                _fold_add(fa, wa, st.n_owned)
+                self.fold_vec.scatter_forward()
+                _fold_back(fa, self.slaves, self.master_index, wa)
             else:
                 _fold_local(fa, self.slaves, self.master_index)
         n = st.n_owned
