@@ -179,10 +179,11 @@ def report(args, rows, steps, mesh, comm):
               "by the owned vertices; `compiled` = `LagrangianStep.residual` "
               "(flipfem/physics/fused.py), `reference` = the terms' numpy methods "
               "(flipfem/physics/reference.py, the previous implementation), same process and "
-              "state; `max |dR| / max |R|` between the two", ""]
+              "state; `max dR / max R`: the largest difference of the two "
+              "residuals relative to the largest residual entry (absolute values)", ""]
     head = ["case", "cells", "vertices", "compiled evals/s", "compiled CPU us/vertex",
             "compiled wall us/vertex", "reference evals/s", "reference CPU us/vertex",
-            "CPU ratio ref/compiled", "target us/vertex", "max |dR| / max |R|"]
+            "CPU ratio ref/compiled", "target us/vertex", "max dR / max R"]
     body = []
     for r in rows:
         nv = r["vertices"]
@@ -217,8 +218,8 @@ def main():
         if comm.rank == 0:
             nv = r["vertices"]
             print(f"{label} {r['cells']}: compiled {1e6 * r['cpu_new'] / nv:.3f} us/vertex "
-                  f"CPU, reference {1e6 * r['cpu_ref'] / nv:.3f} (x{r['cpu_ref'] / r['cpu_new']:.2f})"
-                  f", |dR|/|R| {r['diff']:.1e}", flush=True)
+                  f"CPU, reference {1e6 * r['cpu_ref'] / nv:.3f} "
+                  f"(x{r['cpu_ref'] / r['cpu_new']:.2f}), |dR|/|R| {r['diff']:.1e}", flush=True)
     steps, mesh = whole_steps(args.steps, comm) if args.steps > 0 else (None, "")
     if comm.rank == 0:
         lines = report(args, rows, steps, mesh, comm)

@@ -262,6 +262,38 @@ def hex_step(x0c, dxc, mh, dm, q, abar):
     return _hex_volume(mh)
 
 
+@njit(cache=True, inline="always")
+def hex_step_moments(m0c, dxc, mh, dm, q, abar):
+    """:func:`hex_step` from the moments m0c (6, 3) of x0 (:func:`hex_moments`)."""
+    _hex_moments(dxc, dm)
+    for k in range(6):
+        for i in range(3):
+            mh[k, i] = m0c[k, i] + 0.5 * dm[k, i]
+            q[k, i] = 0.0
+    _hex_gradient_terms(mh, 1.0, q)
+    _hex_gradient_terms(dm, 1.0 / 12.0, q)
+    _hex_assemble(q, abar)
+    for k in range(6):
+        for i in range(3):
+            mh[k, i] += 0.5 * dm[k, i]
+    return _hex_volume(mh)
+
+
+@njit(cache=True)
+def _hex_moments_all(xc, m):
+    for c in range(xc.shape[0]):
+        _hex_moments(xc[c], m[c])
+
+
+def hex_moments(xc: np.ndarray) -> np.ndarray:
+    """The moments B, C, D, E, F, G of hexahedra ``xc`` (n, 8, 3) that their volume depends
+    on (:func:`hex_step`), shape (n, 6, 3)."""
+    xc = np.ascontiguousarray(xc, dtype=np.float64)
+    m = np.empty((xc.shape[0], 6, 3))
+    _hex_moments_all(xc, m)
+    return m
+
+
 @njit(cache=True)
 def _step_geometry3(x0, ut, cell_dofs, dt, dx, v1, abar):
     n = x0.shape[0]

@@ -35,7 +35,7 @@ from dolfinx import la
 from mpi4py import MPI
 from numba import njit
 
-from flipfem.operators import hex_step
+from flipfem.operators import hex_moments, hex_step_moments
 
 #: the terms this module knows how to fuse (by ``name``); others leave the generic path on
 FUSED_TERMS = ("hydro", "magnetic", "hourglass", "gravity", "resistive")
@@ -71,7 +71,7 @@ def _quad_step(x0c, dxc, abar):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _cells_body(d, nv, u, u0, th, dt, cell_dofs, x0, a0, v0,
+def _cells_body(d, nv, u, u0, th, dt, cell_dofs, x0, m0, a0, v0,
                 pres, m, e0, p0, r, g1,
                 mag, B0, bb,
                 hg, gam, q,
@@ -105,7 +105,7 @@ def _cells_body(d, nv, u, u0, th, dt, cell_dofs, x0, a0, v0,
         if nv == 4:
             vol = _quad_step(x0[c], dxc, ab)
         else:
-            vol = hex_step(x0[c], dxc, mh, dm, qq, ab)
+            vol = hex_step_moments(m0[c], dxc, mh, dm, qq, ab)
         v1[c] = vol
         vmin = min(vmin, vol)
         dv = vol - v0[c]
@@ -148,18 +148,18 @@ def _cells_body(d, nv, u, u0, th, dt, cell_dofs, x0, a0, v0,
     return vmin
 
 @njit(cache=True, error_model="numpy")
-def _cells2(u, u0, th, dt, cell_dofs, x0, a0, v0, pres, m, e0, p0, r, g1, mag, B0, bb, hg, gam, q,
-           ut, force, v1, e1, pstar, B1):
+def _cells2(u, u0, th, dt, cell_dofs, x0, m0, a0, v0, pres, m, e0, p0, r, g1, mag, B0, bb,
+            hg, gam, q, ut, force, v1, e1, pstar, B1):
     """:func:`_cells_body` for quadrilaterals (d = 2 a compile-time constant)."""
-    return _cells_body(2, 4, u, u0, th, dt, cell_dofs, x0, a0, v0, pres, m, e0, p0, r, g1,
+    return _cells_body(2, 4, u, u0, th, dt, cell_dofs, x0, m0, a0, v0, pres, m, e0, p0, r, g1,
                        mag, B0, bb, hg, gam, q, ut, force, v1, e1, pstar, B1)
 
 
 @njit(cache=True, error_model="numpy")
-def _cells3(u, u0, th, dt, cell_dofs, x0, a0, v0, pres, m, e0, p0, r, g1, mag, B0, bb, hg, gam, q,
-           ut, force, v1, e1, pstar, B1):
+def _cells3(u, u0, th, dt, cell_dofs, x0, m0, a0, v0, pres, m, e0, p0, r, g1, mag, B0, bb,
+            hg, gam, q, ut, force, v1, e1, pstar, B1):
     """:func:`_cells_body` for hexahedra (d = 3 a compile-time constant)."""
-    return _cells_body(3, 8, u, u0, th, dt, cell_dofs, x0, a0, v0, pres, m, e0, p0, r, g1,
+    return _cells_body(3, 8, u, u0, th, dt, cell_dofs, x0, m0, a0, v0, pres, m, e0, p0, r, g1,
                        mag, B0, bb, hg, gam, q, ut, force, v1, e1, pstar, B1)
 
 
@@ -390,6 +390,7 @@ class FusedResidual:
         n, d = lm.num_owned, step.d
         self.ut = np.empty((step.n_local, d))
         self._grid = None
+        self._x0 = None
         if self.hourglass is not None:
             nk = self.hourglass.g.shape[1] if hasattr(self.hourglass, "g") else 2**d - d - 1
             self.hvec = lm.halo_vector(nk * d)
@@ -454,9 +455,12 @@ class FusedResidual:
         else:
             hargs = (False, _I3, _E2)
         cells = _cells2 if d == 2 else _cells3
-        vmin = cells(ua, grid.u0, th, dt, self.cell_dofs, grid.x0, grid.a0, grid.volume0,
-                      *pargs, *bargs, *hargs, self.ut, fa, self.v1, self.e1, self.pstar,
-                      self.B1)
+        if grid.x0 is not self._x0:  # the moments of the step-start mesh (3D)
+            self.m0 = hex_moments(grid.x0) if d == 3 else _E3
+            self._x0 = grid.x0
+        vmin = cells(ua, grid.u0, th, dt, self.cell_dofs, grid.x0, self.m0, grid.a0,
+                     grid.volume0, *pargs, *bargs, *hargs, self.ut, fa, self.v1, self.e1,
+                     self.pstar, self.B1)
         if H is not None:
             flt = H.filter
             if self.halo_ghosts:
