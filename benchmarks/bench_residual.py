@@ -20,10 +20,17 @@ Then whole steps of the default scene (its own 24 x 48 mesh, 3 x 3 particles per
 dt 0.02): ``Simulation.advance`` from the same seeded particles with the compiled residual and
 with the reference patched in, wall and CPU time per step.
 
+With ``--exchanges`` (meant for mpirun) it times instead, on the 2D MHD case at 128^2, each
+halo exchange a residual evaluation makes — the velocity's forward scatter, the periodic
+masters' forward scatter, the hourglass content's cell-halo forward and the L^T contributions'
+reverse scatter, the force's reverse scatter, the periodic fold (reverse + forward), the mass
+matrix product (with its own scatter) and the tangling allreduce — against whole evaluations.
+
 Usage::
 
     .venv/bin/python benchmarks/bench_residual.py            # writes its section of RESULTS.md
     .venv/bin/python benchmarks/bench_residual.py --quick    # 64^2 and 16^3 only, prints only
+    mpirun -n 2 .venv/bin/python benchmarks/bench_residual.py --exchanges
 """
 
 from __future__ import annotations
@@ -63,6 +70,8 @@ def parse_args(argv=None):
     p.add_argument("--steps", type=int, default=10,
                    help="timed whole steps of the default scene per variant (default 10)")
     p.add_argument("--quick", action="store_true", help="64^2 and 16^3, 3 steps; prints only")
+    p.add_argument("--exchanges", action="store_true",
+                   help="time the halo exchanges of one evaluation instead (2D MHD 128^2)")
     p.add_argument("--results", default=None,
                    help=f"markdown file for the section (default {_report.RESULTS}; not "
                         "written with --quick)")
@@ -207,9 +216,71 @@ def report(args, rows, steps, mesh, comm):
     return lines
 
 
+def exchanges(args, comm):
+    """Wall and CPU microseconds (rank 0) per call of each exchange of an evaluation."""
+    from dolfinx import la
+
+    sim, st, u = case_state("default", 128, 2, args.per_cell, comm)
+    try:
+        st.residual(u)
+        fz = st._fused
+        fold = fz.fold_vec if fz.fold_remote else None
+
+        def run(fn, k):
+            fn()
+            comm.Barrier()
+            c0, t0 = time.process_time(), time.perf_counter()
+            for _ in range(k):
+                fn()
+            comm.Barrier()
+            return 1e6 * (time.perf_counter() - t0) / k, 1e6 * (time.process_time() - c0) / k
+
+        rows = [("residual, compiled", run(lambda: st.residual(u), 50)),
+                ("residual, reference", run(lambda: reference.residual(st, u), 20)),
+                ("velocity forward (Q1 ghosts)", run(st._u.x.scatter_forward, 500)),
+                ("force reverse (Q1 ghosts)",
+                 run(lambda: st._f.x.scatter_reverse(la.ScatterMode.add), 500)),
+                ("hourglass q forward (cell halo)", run(fz.hvec.scatter_forward, 500)),
+                ("hourglass L^T reverse (cell halo)",
+                 run(lambda: fz.hvec.scatter_reverse(la.ScatterMode.add), 500)),
+                ("mass matrix product (PETSc)",
+                 run(lambda: st.grid.mass_matrix.mult(st._mx, st._my), 200)),
+                ("tangling allreduce", run(lambda: comm.allreduce(0, op=MPI.MAX), 500))]
+        if fold is not None:
+            rows[4:4] = [("periodic masters forward", run(fold.scatter_forward, 500)),
+                         ("periodic fold reverse + forward",
+                          run(lambda: (fold.scatter_reverse(la.ScatterMode.add),
+                                       fold.scatter_forward()), 500))]
+        info = {"vertices": comm.allreduce(st.n_owned, op=MPI.SUM),
+                "halo": comm.allreduce(sim.lm.halo_map.num_ghosts, op=MPI.SUM),
+                "fold": fz.fold_remote}
+    finally:
+        sim.destroy()
+    lines = _report.header("Halo exchanges of one residual evaluation (bench_residual.py "
+                           f"--exchanges, {comm.size} rank(s))")
+    lines += [f"- 2D MHD KH (`default`) at 128 x 128, {info['vertices']:,} vertices, "
+              f"{info['halo']} halo cells in all, periodic masters on other ranks: "
+              f"{info['fold']}; mean over repeated calls between barriers, rank 0's wall and "
+              "process CPU time", ""]
+    body = [[name, f"{w:.1f}", f"{c:.1f}"] for name, (w, c) in rows]
+    lines += [*_report.table(["operation", "wall us/call", "CPU us/call"], body), "",
+              f"- load average at end: {_report.load_average()}", ""]
+    return lines
+
+
 def main():
     args = parse_args()
     comm = MPI.COMM_WORLD
+    if args.exchanges:
+        lines = exchanges(args, comm)
+        if comm.rank == 0:
+            print("\n".join(lines))
+            if not args.no_write:
+                path = _report.Path(args.results) if args.results else _report.RESULTS
+                _report.write_section(f"bench_residual exchanges {comm.size} ranks", lines,
+                                      path)
+                print(f"written to {path}")
+        return
     cases = [c for c in CASES if not args.quick or c[2] in (64, 16)]
     rows = []
     for label, name, n, d, target in cases:

@@ -6,6 +6,13 @@ folded) or directly at vertices (``nodal_force``, added to the assembled owned f
 (optionally) a diagonal block to the preconditioner; it may also update cell quantities over
 the step (the pressure term updates the internal energy). The solver is generic: it builds the
 terms that the scene lists (``physics.terms``) from :data:`TERMS`, and runs only those.
+
+What the solver evaluates in every Krylov iteration is the compiled residual of
+:mod:`flipfem.physics.fused`: the cell work of the pressure, magnetic and hourglass terms in
+one numba pass over the cells (the same equations as their ``cell_force`` methods, to
+round-off). The terms' methods stay the generic path (:mod:`flipfem.physics.reference`), which
+a step with a term the fused path does not know runs instead, and the reference the compiled
+residual is tested against (tests/test_residual.py).
 """
 
 from flipfem.physics.gravity import Gravity

@@ -104,7 +104,9 @@ class Hourglass:
     residual (every Krylov iteration): numba kernels apply G (the gamma_ckv of the owned cells,
     computed once per mesh geometry x^n, which is fixed), the filter L and L^T
     (:class:`~flipfem.physics.gridscale.GridScaleFilter`) and G^T, with one forward halo
-    scatter (q to the halo cells) and one reverse (L^T's contributions to them).
+    scatter (q to the halo cells) and one reverse (L^T's contributions to them). The solver's
+    compiled residual (:mod:`flipfem.physics.fused`) does the same with q formed in its cell
+    pass, and without either scatter when no rank has halo cells.
     """
 
     name = "hourglass"

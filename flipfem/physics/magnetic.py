@@ -15,6 +15,10 @@ so that sum_v F_v . dt u^theta = -(W^{n+1} - W^n) exactly: |F Phi|^2 is quadrati
 midpoint rule is exact) and V^{n+1} - V^n = Abar . dx (Simpson). So kinetic + internal +
 magnetic energy is conserved to the solver tolerance at theta = 1/2, and sum_v F_v = 0
 (momentum).
+
+:meth:`Magnetic.cell_force` is the numpy form (the generic path); the solver's compiled
+residual (:mod:`flipfem.physics.fused`) evaluates the same force and B^{n+1} per cell without
+forming F_c: F_c(s) B^n = B^n + (s / V^n) sum_v dx_v (A_cv^n . B^n).
 """
 
 from __future__ import annotations
