@@ -17,7 +17,8 @@ microseconds per (owned) vertex of both, the CPU-time ratio reference / compiled
 largest difference of the two residuals relative to max |R|.
 
 Then whole steps of the default scene (its own 24 x 48 mesh, 3 x 3 particles per cell,
-dt 0.02): ``Simulation.advance`` from the same seeded particles with the compiled residual and
+dt 0.02) and of the 3D field loop (16 x 16 x 32, 2 x 2 x 2 per cell, CFL 1; a third as many
+steps): ``Simulation.advance`` from the same seeded particles with the compiled residual and
 with the reference patched in, wall and CPU time per step.
 
 With ``--exchanges`` (meant for mpirun) it times instead, on the 2D MHD case at 128^2, each
@@ -146,10 +147,11 @@ def copy_store(store):
                                       for k, v in vars(store).items()})
 
 
-def whole_steps(steps, comm):
-    """Simulation.advance of the default scene, compiled residual and reference, from the same
-    seeded particles: (wall, cpu) seconds per step and SNES / Krylov iterations per step."""
-    s = scn.load("default", ["output.particles=false"])
+def whole_steps(scene_name, steps, comm):
+    """Simulation.advance of a scene at its own settings, compiled residual and reference, from
+    the same seeded particles: (wall, cpu) seconds per step and SNES / Krylov iterations per
+    step."""
+    s = scn.load(scene_name, ["output.particles=false"])
     sim0 = simulation.Simulation(s, comm)
     store0 = copy_store(sim0.store)
     lm = sim0.lm
@@ -177,8 +179,11 @@ def whole_steps(steps, comm):
     return out, "x".join(map(str, lm.ncells))
 
 
-def report(args, rows, steps, mesh, comm):
-    lines = _report.header("Residual evaluation of the implicit step (bench_residual.py)")
+def report(args, rows, step_runs, comm):
+    lines = [f"- load average (1, 5, 15 min) at start: {args.load_start}"
+             if line.startswith("- load average") else line
+             for line in _report.header("Residual evaluation of the implicit step "
+                                        "(bench_residual.py)")]
     lines += [f"- ranks: {comm.size}; per case: a Simulation at {args.per_cell} particles per "
               "cell per direction takes one step, then the next step's grid is deposited and "
               "`begin` run; u = u^n + 1e-3 max|u^n| noise; hourglass kappa = 3, consistent mass "
@@ -202,16 +207,16 @@ def report(args, rows, steps, mesh, comm):
                      f"{r['cpu_ref'] / r['cpu_new']:.2f}", f"{r['target']:g}",
                      f"{r['diff']:.1e}"])
     lines += [*_report.table(head, body), ""]
-    if steps is not None:
+    for name, nsteps, (steps, mesh) in step_runs:
         c, ref = steps["compiled"], steps["reference"]
-        lines += [f"Whole steps of the `default` scene ({mesh} cells, its own settings), "
-                  f"mean of {args.steps} after one warm-up step, from the same particles:", ""]
+        lines += [f"Whole steps of the `{name}` scene ({mesh} cells, its own settings), "
+                  f"mean of {nsteps} after one warm-up step, from the same particles:", ""]
         head = ["residual", "wall ms/step", "CPU ms/step", "SNES its/step", "Krylov its/step",
                 "total energy after"]
         body = [[k, f"{1e3 * v['wall']:.1f}", f"{1e3 * v['cpu']:.1f}", f"{v['its'][0]:.1f}",
                  f"{v['its'][1]:.1f}", f"{v['total']:.12g}"] for k, v in steps.items()]
         lines += [*_report.table(head, body),
-                  "", f"- step CPU ratio reference / compiled: {ref['cpu'] / c['cpu']:.2f}"]
+                  "", f"- step CPU ratio reference / compiled: {ref['cpu'] / c['cpu']:.2f}", ""]
     lines += [f"- load average at end: {_report.load_average()}", ""]
     return lines
 
@@ -270,6 +275,7 @@ def exchanges(args, comm):
 
 def main():
     args = parse_args()
+    args.load_start = _report.load_average()
     comm = MPI.COMM_WORLD
     if args.exchanges:
         lines = exchanges(args, comm)
@@ -291,9 +297,14 @@ def main():
             print(f"{label} {r['cells']}: compiled {1e6 * r['cpu_new'] / nv:.3f} us/vertex "
                   f"CPU, reference {1e6 * r['cpu_ref'] / nv:.3f} "
                   f"(x{r['cpu_ref'] / r['cpu_new']:.2f}), |dR|/|R| {r['diff']:.1e}", flush=True)
-    steps, mesh = whole_steps(args.steps, comm) if args.steps > 0 else (None, "")
+    step_runs = []
+    if args.steps > 0:
+        step_runs.append(("default", args.steps, whole_steps("default", args.steps, comm)))
+        if not args.quick:
+            n3 = max(1, args.steps // 3)
+            step_runs.append(("field_loop_3d", n3, whole_steps("field_loop_3d", n3, comm)))
     if comm.rank == 0:
-        lines = report(args, rows, steps, mesh, comm)
+        lines = report(args, rows, step_runs, comm)
         print("\n".join(lines))
         if not args.no_write and (args.results is not None or not args.quick):
             path = _report.Path(args.results) if args.results else _report.RESULTS

@@ -391,6 +391,7 @@ class FusedResidual:
         self.ut = np.empty((step.n_local, d))
         self._grid = None
         self._x0 = None
+        self._r = _E1
         if self.hourglass is not None:
             nk = self.hourglass.g.shape[1] if hasattr(self.hourglass, "g") else 2**d - d - 1
             self.hvec = lm.halo_vector(nk * d)
@@ -443,8 +444,10 @@ class FusedResidual:
         P, B, H = self.pressure, self.magnetic, self.hourglass
         if P is not None:
             r = P.r
-            if not isinstance(r, np.ndarray):
-                r = np.full(self._n, float(r))
+            if not isinstance(r, np.ndarray):  # solver.density = "cell": r = 1
+                if self._r.size != self._n or self._r[0] != r:
+                    self._r = np.full(self._n, float(r))
+                r = self._r
             pargs = (True, P.m, P.e0, P.p0, r, P.gamma - 1.0)
         else:
             pargs = (False, _E1, _E1, _E1, _E1, 0.0)
