@@ -15,11 +15,13 @@ pytestmark = pytest.mark.mpi
 
 CASES = {
     # 2D: periodic x, walls in z, graded; hydro; MHD (field along x) with gravity, lumped mass
+    # and the cell density (r = 1)
     "hydro_2d": ("kelvin_helmholtz", ["mesh.cells=[8,12]"]),
     "mhd_2d": ("default", ["mesh.cells=[8,12]"]),
     "mhd_gravity_lumped_2d": ("rayleigh_taylor", [
         "mesh.cells=[8,12]", 'physics.terms=["hydro", "gravity", "magnetic"]',
-        "initial.field=0.3", "solver.mass_matrix=\"lumped\""]),
+        "initial.field=0.3", "solver.mass_matrix=\"lumped\"", "solver.density=\"cell\"",
+        "particles.shift=0.0"]),
     # 3D: triply periodic MHD; graded box with walls in x and z, hydro
     "mhd_3d": ("field_loop_3d", ["mesh.cells=[4,4,6]", "particles.per_cell=[2,2,2]"]),
     "hydro_walls_3d": ("graded_box_3d", ["mesh.cells=[6,4,4]"]),
@@ -68,6 +70,9 @@ def _states(st):
 def test_compiled_residual_equals_reference(case, comm):
     sim, st, u = _distorted_step(*CASES[case])
     try:
+        if "lumped" in case:  # the lumped mass and r = 1 paths are the ones taken
+            hydro = next(t for t in st.terms if t.name == "hydro")
+            assert st.grid.mass_matrix is None and not isinstance(hydro.r, np.ndarray)
         R = st.residual(u)
         assert isinstance(st._fused, FusedResidual)
         got = _states(st)
