@@ -225,6 +225,8 @@ def exchanges(args, comm):
     """Wall and CPU microseconds (rank 0) per call of each exchange of an evaluation."""
     from dolfinx import la
 
+    lines = _report.header("Halo exchanges of one residual evaluation (bench_residual.py "
+                           f"--exchanges, {comm.size} rank(s))")
     sim, st, u = case_state("default", 128, 2, args.per_cell, comm)
     try:
         st.residual(u)
@@ -261,8 +263,6 @@ def exchanges(args, comm):
                 "fold": fz.fold_remote}
     finally:
         sim.destroy()
-    lines = _report.header("Halo exchanges of one residual evaluation (bench_residual.py "
-                           f"--exchanges, {comm.size} rank(s))")
     lines += [f"- 2D MHD KH (`default`) at 128 x 128, {info['vertices']:,} vertices, "
               f"{info['halo']} halo cells in all, periodic masters on other ranks: "
               f"{info['fold']}; mean over repeated calls between barriers, rank 0's wall and "
