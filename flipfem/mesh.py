@@ -186,6 +186,42 @@ class LogicalMesh:
         """Logical ids of the 3^d neighbours of every cell (-1 behind walls), (N, 3^d), int32."""
         return _neighbour_ids(self.global_cell_ijk, self.ncells, self.periodic).astype(np.int32)
 
+    @cached_property
+    def box_axes(self) -> tuple[np.ndarray, ...] | None:
+        """The 1D coordinate maps of a box mesh, or None.
+
+        A box mesh (``mesh.kind = "box"``, uniform or separably graded, or any mesh whose
+        vertices happen to form such a lattice) has ``X[i, j(, k)] = (X^0_i, X^1_j(, X^2_k))``
+        exactly, with increasing ``X^a`` and axis-aligned periods; then its cell maps separate
+        per direction (see :func:`flipfem.locate.box_locate`). Detected from the vertex array.
+
+        Returns:
+            per direction a, float64 (n_a + 1,) vertex coordinates X^a; None if the mesh is
+            not such a lattice.
+        """
+        d = self.dim
+        axes = []
+        for a in range(d):
+            ax = self.X[(0,) * a + (slice(None),) + (0,) * (d - a - 1) + (a,)]
+            shape = [1] * d
+            shape[a] = -1
+            if not (np.all(np.diff(ax) > 0)
+                    and np.array_equal(self.X[..., a], np.broadcast_to(ax.reshape(shape),
+                                                                      self.X.shape[:-1]))):
+                return None
+            axes.append(np.ascontiguousarray(ax))
+        if np.any(self.period != np.diag(np.diag(self.period))):
+            return None
+        return tuple(axes)
+
+    @cached_property
+    def map_coefficients(self) -> np.ndarray:
+        """Polynomial coefficients of the cell maps of every logical cell, (N, d 2^d) (see
+        :func:`flipfem.locate.map_coefficients`; 64 B per cell in 2D, 192 B in 3D)."""
+        from flipfem.locate import map_coefficients
+
+        return map_coefficients(self.vertex_coords, self.global_cell_vertices)
+
     # -- local (owned) cell tables --------------------------------------------------------------
     @cached_property
     def wall_lo(self) -> np.ndarray:

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from mpi4py import MPI
+from numba import njit
 
 #: Per-particle arrays every store has, with their trailing shape ("d": mesh dimension).
 CORE_FIELDS = {"x": "d", "cell": None, "xi": "d", "mass": None, "velocity": "d",
@@ -140,19 +141,76 @@ def seed(lm, scene) -> ParticleStore:
 
 # -- relocation ------------------------------------------------------------------------------
 FOUND, LEFT_CELLS, FAILED = 0, 1, 2
+METHODS = ("auto", "box", "track", "walk")
+
+
+def _locator(lm, method: str):
+    """The locate kernel of ``method``, ``fn(cells, xi, x, out=None, local=False)`` ->
+    ``(cells, xi, x, status)`` with logical cell ids out (see walk_locate); the first-guess
+    ``cells`` are logical ids, or owned local ids with ``local``; ``xi`` their natural
+    coordinates (Newton's start for "track"), ``out`` arrays to write (may alias the inputs).
+
+    ``"box"``: :func:`flipfem.locate.box_locate` (box meshes only); ``"track"``:
+    :func:`flipfem.locate.track_locate`; ``"walk"``: the reference walk
+    :func:`flipfem.natural.walk_locate` (Newton from the cell centre, ``xi`` unused);
+    ``"auto"``: box where the mesh is a box lattice (:attr:`LogicalMesh.box_axes`), else track.
+    """
+    from flipfem import locate, natural
+
+    if method not in METHODS:
+        raise ValueError(f"unknown locate method {method!r}; allowed: {', '.join(METHODS)}")
+    if method == "auto":
+        method = "box" if lm.box_axes is not None else "track"
+    if method == "box" and lm.box_axes is None:
+        raise ValueError("locate method 'box' needs a box mesh (lm.box_axes is None)")
+    key = "cell_logical_int32"
+    if key not in lm._cache:
+        lm._cache[key] = np.ascontiguousarray(lm.cell_logical, dtype=np.int32)
+    logical = lm._cache[key]
+
+    def find(cells, xi, x, out=None, local=False):
+        if method == "box":
+            return locate.box_locate(lm.box_axes, lm.periodic, lm.period, cells, x,
+                                     cell_ijk=lm.cell_ijk if local else None, out=out)
+        args = (lm.vertex_coords, lm.global_cell_vertices, lm.global_neighbours,
+                lm.global_cell_ijk, np.asarray(lm.ncells, dtype=np.int64), lm.period)
+        if method == "track":
+            return locate.track_locate(*args, cells, xi, x, coefficients=lm.map_coefficients,
+                                       logical=logical if local else None, out=out)
+        res = natural.walk_locate(*args, np.take(logical, cells) if local else cells, x)
+        if out is None:
+            return res
+        for o, r in zip(out, res, strict=True):
+            o[...] = r
+        return out
+
+    return find
+
+
+def _writable(arr, shape, dtype):
+    """``arr`` if it can take a result of ``shape`` and ``dtype`` in place, else a new array."""
+    ok = (arr.shape == shape and arr.dtype == dtype and arr.flags.c_contiguous
+          and arr.flags.writeable)
+    return arr if ok else np.empty(shape, dtype)
 
 
 def relocate(lm, store: ParticleStore, x_new: np.ndarray, open_dirs=None,
-             max_reflections: int = 4) -> dict[str, int]:
+             max_reflections: int = 4, method: str = "auto") -> dict[str, int]:
     """Move particles to ``x_new`` and find their cells again (collective).
 
-    Each particle walks across the logical grid from its old cell (the whole mesh's structured
-    tables are replicated, so a walk may cross rank boundaries); a particle that crosses a
+    Each particle is located on the global logical grid starting from its old cell (the whole
+    mesh's structured tables are replicated, so the search may cross rank boundaries): on a box
+    mesh per direction from the 1D coordinate maps, else by a walk across logical neighbours
+    with Newton started from the old natural coordinates (``method``: see :func:`_locator`; all
+    give the same cells and natural coordinates to round-off). A particle that crosses a
     periodic face is wrapped; one that leaves through a wall is reflected (mirror image in the
     natural coordinates of the wall cell, velocity reflected about the face's tangent plane);
     one that leaves through an open face (``open_dirs[a]`` True) is removed and counted. The
     rare points the walk cannot place (a very long jump) are searched from the nearest cell
     centre. Particles whose new cell another rank owns are sent there with all their fields.
+    The new cells, natural coordinates and positions are written into the store's arrays in
+    place (``x_new`` may be ``store.x``; an array that held the old positions now holds the
+    new ones).
 
     Returns:
         Global counts: ``left`` (through open faces), ``reflected``, ``migrated``, ``searched``.
@@ -161,13 +219,12 @@ def relocate(lm, store: ParticleStore, x_new: np.ndarray, open_dirs=None,
 
     comm = lm.comm
     d = lm.dim
-    key = "cell_logical_int32"
-    if key not in lm._cache:
-        lm._cache[key] = np.ascontiguousarray(lm.cell_logical, dtype=np.int32)
-    start = np.take(lm._cache[key], store.cell)
-    args = (lm.vertex_coords, lm.global_cell_vertices, lm.global_neighbours,
-            lm.global_cell_ijk, np.asarray(lm.ncells, dtype=np.int64), lm.period)
-    cells, xi, x, status = natural.walk_locate(*args, start, x_new)
+    n = len(store)
+    find = _locator(lm, method)
+    # results in place of the old cells, xi, x (no fresh pages: ~1/3 of the time on a box)
+    out = (_writable(store.cell, (n,), np.int32), _writable(store.xi, (n, d), np.float64),
+           _writable(store.x, (n, d), np.float64), np.empty(n, np.int8))
+    cells, xi, x, status = find(store.cell, store.xi, x_new, out=out, local=True)
     reflected = searched = 0
     open_dirs = np.zeros(d, bool) if open_dirs is None else np.asarray(open_dirs, bool)
     gone = np.zeros(len(x), bool)
@@ -201,10 +258,10 @@ def relocate(lm, store: ParticleStore, x_new: np.ndarray, open_dirs=None,
         store.velocity[todo] = v
         xw = natural.push_forward(lm.vertex_coords, lm.global_cell_vertices, c, xr)
         reflected += todo.size
-        cells[todo], xi[todo], x[todo], status[todo] = natural.walk_locate(*args, c, xw)
+        cells[todo], xi[todo], x[todo], status[todo] = find(c, np.clip(xr, 0.0, 1.0), xw)
     failed = np.empty(0, np.intp) if all_found else np.flatnonzero(status != FOUND)
     if failed.size:
-        cells[failed], xi[failed], x[failed], status[failed] = _search(lm, args, x[failed])
+        cells[failed], xi[failed], x[failed], status[failed] = _search(lm, x[failed])
         searched = failed.size
         if np.any(status[failed] != FOUND):
             bad = x[failed][status[failed] != FOUND][0]
@@ -220,12 +277,14 @@ def relocate(lm, store: ParticleStore, x_new: np.ndarray, open_dirs=None,
                     strict=True))
 
 
-def _search(lm, args, x):
+def _search(lm, x):
     """Locate points from the nearest cell centre (fallback for long jumps)."""
     from scipy.spatial import cKDTree
 
     from flipfem import natural
 
+    args = (lm.vertex_coords, lm.global_cell_vertices, lm.global_neighbours,
+            lm.global_cell_ijk, np.asarray(lm.ncells, dtype=np.int64), lm.period)
     key = "centroid_tree"
     if key not in lm._cache:
         centres = lm.vertex_coords[lm.global_cell_vertices].mean(axis=1)
@@ -258,7 +317,20 @@ def _migrate(lm, store: ParticleStore) -> int:
             incoming[name] = recv
         store.keep(~leaving)
         store.append(incoming)
-    store.cell = np.take(lm.local_of_logical, store.cell).astype(np.int32, copy=False)
-    if store.cell.size and (store.cell.min() < 0 or store.cell.max() >= lm.num_owned):
+    cells = _writable(store.cell, store.cell.shape, np.int32)
+    if _to_local(lm.local_of_logical, store.cell, cells, lm.num_owned):
         raise RuntimeError("migration delivered a particle to a rank that does not own its cell")
+    store.cell = cells
     return n_leaving
+
+
+@njit(cache=True)
+def _to_local(local_of_logical, logical, out, num_owned):
+    """out[p] = local_of_logical[logical[p]] (``out`` may be ``logical``); True if one is not
+    an owned cell."""
+    bad = False
+    for p in range(logical.shape[0]):
+        c = local_of_logical[logical[p]]
+        bad |= c < 0 or c >= num_owned
+        out[p] = c
+    return bad
