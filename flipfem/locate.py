@@ -253,18 +253,37 @@ def map_coefficients(vertex_coords, cell_vertices):
     return _coefficients(vc, cv)
 
 
+@njit(cache=True, inline="always")
+def _advance(nd, ne, k, tol):
+    """Whether the correction ``e`` of the step ``d`` (sup norms ``nd``, ``ne``) is applied,
+    and whether Newton stops after it.
+
+    ``e`` is the next Newton step computed with the old J: its error is at most about
+    ``|J^-1| |dJ| |e|``, ``|dJ| <= S |d|`` (S bounds the map's second-order coefficients), and
+    the step after it ``~ |J^-1| S |e|^2``; with ``k = |J^-1| S`` the error left after
+    ``xi + d + e`` is ``~ k (nd + ne) ne``. ``e`` is applied while it converges (``ne < nd /
+    2``; the iteration is then third order); Newton stops when 10x that error, or ``nd``
+    without a correction, is below ``tol``. Returns ``(apply, stop, err)``, ``err`` the
+    expected next change (for the outside test).
+    """
+    if ne < 0.5 * nd:
+        return True, 10.0 * k * (nd + ne) * ne < tol, ne
+    return False, nd < tol, nd + ne
+
+
 @njit(cache=True, inline="always", error_model="numpy")
 def _newton2k(K, c, y0, y1, a, b, tol, max_iter, far):
     """Newton for ``x(xi) = y`` in quad ``c`` from ``(a, b)`` on the coefficients ``K``:
     returns ``(a, b, state)`` with the states and stops of natural._newton2.
 
     After each step ``dxi = J^-1 r`` the next residual is known exactly, ``r' = -D da db``
-    (the map is bilinear), and so, to second order, the next step ``J^-1 r'`` (with this
-    step's J): when it is below ``tol`` it is applied and Newton stops. On a parallelogram
-    (D = 0) one step is exact and is the only one.
+    (the map is bilinear), and so, to second order, the next Newton step ``e = J^-1 r'``
+    (with this step's J, reused): see _advance. On a parallelogram (D = 0) one step is exact
+    and is the only one.
     """
     t0, t1 = y0 - K[c, 0], y1 - K[c, 1]
     B0, B1, C0, C1, D0, D1 = K[c, 2], K[c, 3], K[c, 4], K[c, 5], K[c, 6], K[c, 7]
+    S = max(abs(D0), abs(D1))  # |dJ| <= S |dxi|
     for _ in range(max_iter):
         j00, j01 = B0 + D0 * b, C0 + D0 * a
         j10, j11 = B1 + D1 * b, C1 + D1 * a
@@ -273,16 +292,17 @@ def _newton2k(K, c, y0, y1, a, b, tol, max_iter, far):
         w = 1.0 / (j00 * j11 - j01 * j10)
         da = (j11 * r0 - j01 * r1) * w
         db = (j00 * r1 - j10 * r0) * w
-        a += da
-        b += db
-        if not (np.isfinite(a) and np.isfinite(b)):
-            return a, b, 0
-        q = da * db  # next step: J^-1 (-D da db)
+        if not (np.isfinite(da) and np.isfinite(db)):
+            return a + da, b + db, 0
+        q = da * db  # the exact next residual -D da db, its step with this J
         ea = -(j11 * D0 - j01 * D1) * q * w
         eb = -(j00 * D1 - j10 * D0) * q * w
-        if max(abs(ea), abs(eb)) < tol:
-            return a + ea, b + eb, _CONVERGED
-        err = max(abs(da), abs(db))
+        k = max(abs(j11) + abs(j01), abs(j10) + abs(j00)) * abs(w) * S
+        apply, stop, err = _advance(max(abs(da), abs(db)), max(abs(ea), abs(eb)), k, tol)
+        a += da + ea if apply else da
+        b += db + eb if apply else db
+        if stop:
+            return a, b, _CONVERGED
         out = max(-a, a - 1.0, -b, b - 1.0)
         if out > far:
             return a, b, 0
@@ -304,6 +324,9 @@ def _newton3k(K, c, y0, y1, y2, a, b, g, tol, max_iter, far):
     F0, F1, F2 = K[c, 15], K[c, 16], K[c, 17]
     G0, G1, G2 = K[c, 18], K[c, 19], K[c, 20]
     H0, H1, H2 = K[c, 21], K[c, 22], K[c, 23]
+    # |dJ| <= S |dxi| (for xi within about one cell of [0, 1]^3)
+    S = max(abs(D0) + abs(F0) + abs(G0), abs(D1) + abs(F1) + abs(G1),
+            abs(D2) + abs(F2) + abs(G2)) + 3.0 * max(abs(H0), abs(H1), abs(H2))
     for _ in range(max_iter):
         bg, ag, ab = b * g, a * g, a * b
         j00 = B0 + D0 * b + F0 * g + H0 * bg
@@ -334,15 +357,18 @@ def _newton3k(K, c, y0, y1, y2, a, b, g, tol, max_iter, far):
         q0 = D0 * pab + F0 * pag + G0 * pbg + H0 * h
         q1 = D1 * pab + F1 * pag + G1 * pbg + H1 * h
         q2 = D2 * pab + F2 * pag + G2 * pbg + H2 * h
-        a += da
-        b += db
-        g += dg
         ea = -(m00 * q0 + m01 * q1 + m02 * q2) * w
         eb = -(m10 * q0 + m11 * q1 + m12 * q2) * w
         eg = -(m20 * q0 + m21 * q1 + m22 * q2) * w
-        if max(abs(ea), abs(eb), abs(eg)) < tol:
-            return a + ea, b + eb, g + eg, _CONVERGED
-        err = max(abs(da), abs(db), abs(dg))
+        k = max(abs(m00) + abs(m01) + abs(m02), abs(m10) + abs(m11) + abs(m12),
+                abs(m20) + abs(m21) + abs(m22)) * abs(w) * S
+        apply, stop, err = _advance(max(abs(da), abs(db), abs(dg)),
+                                    max(abs(ea), abs(eb), abs(eg)), k, tol)
+        a += da + ea if apply else da
+        b += db + eb if apply else db
+        g += dg + eg if apply else dg
+        if stop:
+            return a, b, g, _CONVERGED
         out = max(-a, a - 1.0, -b, b - 1.0, -g, g - 1.0)
         if out > far:
             return a, b, g, 0
