@@ -404,3 +404,99 @@ def test_walk_locate_max_steps():
     assert status[0] == FAILED
     cells, _, _, status = walk(g, far, x)
     assert status[0] == FOUND and cells[0] == 0
+
+
+# --------------------------------------------------------------------------------------------
+# track_locate (flipfem.locate): the walk with Newton from the old xi, against walk_locate
+# --------------------------------------------------------------------------------------------
+def track(g, cells, xi_old, x, **kw):
+    from flipfem.locate import track_locate
+
+    keys = ("vertex_coords", "cell_vertices", "neighbours", "cell_ijk", "ncells", "period")
+    return track_locate(*(g[k] for k in keys), cells, xi_old, x, **kw)
+
+
+def assert_same_locate(a, b):
+    """Same status, cells and periodic shifts; natural coordinates of the points found to
+    1e-12 (the Newton tolerance; the fast path stops on an error estimate of tol / 10)."""
+    assert np.array_equal(a[3], b[3])
+    assert np.array_equal(a[0], b[0])
+    found = b[3] == FOUND
+    np.testing.assert_allclose(a[1][found], b[1][found], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(a[2], b[2], rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("d", DIMS)
+def test_track_locate_matches_walk(d):
+    """Jumps of up to 3 cells from the old cell, and vertices and face points reached from a
+    neighbouring cell (ties on faces: the first cell the walk meets), on a distorted, graded
+    grid periodic in x; xi_old random in [0, 1]^d (any start gives the same answer)."""
+    g = make_grid(GRIDS_BIG[d], amp=0.3 if d == 2 else 0.2, ratio=1.15, seed=3)
+    rng = np.random.default_rng(21)
+    vc, cv = g["vertex_coords"], g["cell_vertices"]
+    nc = len(cv)
+    n = 4000
+    start = rng.integers(0, nc, n).astype(np.int32)
+    x = push_forward(vc, cv, start, rng.uniform(-2.0, 3.0, (n, d)))
+    # vertices and face points of the neighbours of the start cell
+    fc = rng.integers(0, nc, n).astype(np.int32)
+    fxi = rng.uniform(0, 1, (n, d))
+    fxi[np.arange(n), rng.integers(0, d, n)] = rng.integers(0, 2, n)
+    fxi[: n // 4] = rng.integers(0, 2, (n // 4, d))  # corners
+    nb = g["neighbours"][fc, rng.integers(0, 3**d, n)]
+    ok = nb >= 0
+    x = np.concatenate([x, push_forward(vc, cv, fc, fxi)[ok]])
+    start = np.concatenate([start, nb[ok]]).astype(np.int32)
+    xi_old = rng.uniform(0, 1, (len(x), d))
+    ref = walk(g, start, x)
+    assert np.mean(ref[3] == FOUND) > 0.8  # the others beyond the walls in y
+    got = track(g, start, xi_old, x)
+    assert_same_locate([r[:n] for r in got], [r[:n] for r in ref])
+    assert_same_or_tied(g, got, ref)
+    # in place, with the outputs aliasing the inputs, and from xi = 1/2
+    out = (start.copy(), xi_old.copy(), x.copy(), np.empty(len(x), np.int8))
+    got2 = track(g, out[0], out[1], out[2], out=out)
+    assert all(o is r for o, r in zip(out, got2, strict=True))
+    assert_same_locate(got2, got)
+    assert_same_or_tied(g, track(g, start, np.full_like(xi_old, 0.5), x), ref)
+
+
+def assert_same_or_tied(g, a, b):
+    """As assert_same_locate, except that a point on a face or vertex shared by two cells may
+    land in either (which one depends on the round-off of Newton's iterates on the way):
+    then both cells hold it on their boundary, at logical distance at most 1."""
+    differ = a[0] != b[0]
+    assert np.mean(differ) < 0.05
+    keep = ~differ
+    assert_same_locate([r[keep] for r in a], [r[keep] for r in b])
+    assert_same_modulo_period(g, a[2][differ], b[2][differ])  # a tie across the periodic face
+    for cells, xi, x, status in (a, b):
+        assert np.all(status[differ] == FOUND)
+        on_face = np.any((xi[differ] < 1e-12) | (xi[differ] > 1.0 - 1e-12), axis=1)
+        assert np.all(on_face)
+        x_back = push_forward(g["vertex_coords"], g["cell_vertices"], cells[differ], xi[differ])
+        np.testing.assert_allclose(x_back, x[differ], rtol=0, atol=1e-12)
+    step = np.abs(g["cell_ijk"][a[0][differ]] - g["cell_ijk"][b[0][differ]])
+    step[:, 0] = np.minimum(step[:, 0], g["ncells"][0] - step[:, 0])  # periodic in x
+    assert np.all(step <= 1)
+
+
+@pytest.mark.parametrize("d", DIMS)
+def test_track_locate_beyond_wall_and_far(d):
+    """Points beyond a wall end next to it (LEFT_CELLS) as in walk_locate; a walk that runs
+    out of steps fails the same way."""
+    g = make_grid(GRIDS[d])
+    rng = np.random.default_rng(22)
+    n = 500
+    x = rng.uniform(0, 1, (n, d)) * g["lengths"]
+    x[: n // 2, 1] = g["lengths"][1] * (1.0 + rng.uniform(1e-6, 0.5, n // 2))
+    x[n // 2 :, 1] = -g["lengths"][1] * rng.uniform(1e-6, 0.5, n - n // 2)
+    start = rng.integers(0, len(g["cell_ijk"]), n).astype(np.int32)
+    xi_old = rng.uniform(0, 1, (n, d))
+    got, ref = track(g, start, xi_old, x), walk(g, start, x)
+    assert np.all(ref[3] == LEFT_CELLS)
+    assert np.array_equal(got[3], ref[3]) and np.array_equal(got[0], ref[0])
+    np.testing.assert_allclose(got[2], ref[2], rtol=0, atol=1e-14)
+    far = cell_at(g, np.array([[3, 5] + [0] * (d - 2)]))
+    x0 = push_forward(g["vertex_coords"], g["cell_vertices"], [0], [[0.5] * d])
+    assert track(g, far, [[0.5] * d], x0, max_steps=2)[3][0] == FAILED

@@ -1,6 +1,8 @@
 """Particles: seeding, relocation (walls, periodic wrap, open faces), MPI migration, and the
 time-reversal convergence test of the particle push. Rank-agnostic."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from dolfinx import fem
@@ -162,3 +164,105 @@ def test_time_reversal_converges_at_second_order():
     errs = [reversal_error(lm, dt, 0.8, size) for dt in dts]
     rates = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
     assert np.all(rates > 1.9), (errs, rates)
+
+
+# -- fast locate paths against the reference Newton walk ------------------------------------
+MESHES = Path(__file__).resolve().parents[1] / "meshes"
+
+
+def locate_case(kind, d):
+    """(lm, is_box) for the meshes of the fast-path tests: box lattices (uniform, geometric,
+    cluster), a smoothly distorted mesh, gmsh meshes."""
+    cells = (9, 7) if d == 2 else (5, 4, 6)
+    size = (2.0, 1.0, 1.5)[:d]
+    if kind == "uniform":
+        return mesh.build(mesh.box_vertices(cells, size), (True,) * d), True
+    if kind == "geometric":  # walls in y: reflections
+        X = mesh.box_vertices(cells, size, grading=("geometric",) * d, ratio=(3.0, 0.5, 2.0)[:d])
+        return mesh.build(X, (True, False, True)[:d]), True
+    if kind == "cluster":
+        X = mesh.box_vertices(cells, size, grading=("cluster", "uniform", "cluster")[:d],
+                              ratio=(3.0, 1.0, 2.0)[:d], centre=(0.7, 0.0, 0.5)[:d])
+        return mesh.build(X, (True,) * d), True
+    if kind == "sine":
+        return distorted(cells, size, (True,) * d), False
+    if kind == "gmsh":
+        from flipfem import gmshmesh
+
+        name = "curved_channel_16x8.msh" if d == 2 else "graded_box_8x4x4.msh"
+        X = gmshmesh.read_structured(MESHES / name, d)
+        return mesh.build(X, (True, False) if d == 2 else (False,) * 3), None
+    raise ValueError(kind)
+
+
+def targets(lm, st, rng):
+    """New positions: jumps of up to 1.5 cells (natural units) for a third; vertices of the
+    3^d neighbours of the particle's cell for a third; the same with one coordinate off the
+    vertex (on a box mesh: points exactly on a face) for the last third."""
+    n, d = st.x.shape
+    x = natural.push_forward(lm.vertex_coords, lm.cell_vertices, st.cell,
+                             st.xi + rng.uniform(-1.5, 1.5, st.xi.shape))
+    nb = lm.global_neighbours[lm.cell_logical[st.cell], rng.integers(0, 3**d, n)]
+    nb = np.where(nb >= 0, nb, lm.cell_logical[st.cell])
+    vert = lm.vertex_coords[lm.global_cell_vertices[nb, rng.integers(0, 2**d, n)]]
+    face = vert.copy()
+    a = rng.integers(0, d, n)
+    face[np.arange(n), a] = x[np.arange(n), a]
+    k = rng.integers(0, 3, n)
+    return np.where((k == 0)[:, None], x, np.where((k == 1)[:, None], vert, face))
+
+
+def gathered(lm, st):
+    """Every rank's (tag, logical cell, xi, x, velocity), sorted by tag."""
+    parts = lm.comm.allgather((st.extra["tag"], lm.cell_logical[st.cell], st.xi, st.x,
+                               st.velocity))
+    tag, cell, xi, x, v = (np.concatenate(p) for p in zip(*parts, strict=True))
+    o = np.argsort(tag)
+    return tag[o], cell[o], xi[o], x[o], v[o]
+
+
+@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("kind", ["uniform", "geometric", "cluster", "sine", "gmsh"])
+def test_fast_locate_matches_newton_walk(kind, d):
+    """The default locate (box kernel on box lattices, else the tracking walk) and, on boxes,
+    the tracking walk give the reference walk's cells (box: exactly, faces and corners
+    included; tracking: up to ties on a shared face), natural coordinates to 1e-12, the same
+    wrapped / reflected positions and velocities, and the same migration."""
+    lm, is_box = locate_case(kind, d)
+    if is_box is not None:
+        assert (lm.box_axes is not None) == is_box
+    st0 = fresh(lm, (2,) * d, "quasi_random")
+    st0.extra["tag"] = np.arange(len(st0), dtype=np.float64) + 1e6 * lm.comm.rank
+    x_new = targets(lm, st0, np.random.default_rng(30 + lm.comm.rank))
+    runs = {}
+    for method in ("walk", "auto", "track"):
+        st = particles.ParticleStore(**{k: v.copy() for k, v in st0.arrays().items()
+                                        if k != "tag"}, extra={"tag": st0.extra["tag"]})
+        stats = particles.relocate(lm, st, x_new.copy(), method=method)
+        check_located(lm, st)
+        runs[method] = (gathered(lm, st), stats)
+    (tag, cell, xi, x, v), stats = runs["walk"]
+    assert len(tag) == lm.comm.allreduce(len(st0), op=MPI.SUM)
+    assert stats["searched"] == 0
+    for method in ("auto", "track"):
+        (tag2, cell2, xi2, x2, v2), stats2 = runs[method]
+        assert np.array_equal(tag2, tag)
+        np.testing.assert_allclose(v2, v, rtol=0, atol=1e-12)
+        assert stats2["reflected"] == stats["reflected"]
+        same = cell2 == cell
+        if method == "auto" and lm.box_axes is not None:
+            assert np.all(same)
+            assert stats2 == stats
+        assert np.mean(same) > 0.95
+        np.testing.assert_allclose(xi2[same], xi[same], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(x2[same], x[same], rtol=0, atol=1e-12)
+        # ties: the point on the shared boundary of both cells, at the same place
+        for e in (xi2, xi):
+            on_face = np.any((e[~same] < 1e-12) | (e[~same] > 1 - 1e-12), axis=1)
+            assert np.all(on_face)
+        back = [natural.push_forward(lm.vertex_coords, lm.global_cell_vertices, c[~same],
+                                     e[~same]) for c, e in ((cell2, xi2), (cell, xi))]
+        np.testing.assert_allclose(back[0], x2[~same], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(back[1], x[~same], rtol=0, atol=1e-12)
+    if kind == "geometric":
+        assert stats["reflected"] > 0
