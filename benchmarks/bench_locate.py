@@ -285,7 +285,11 @@ def report(results, args):
               "+ G2P of a d-vector); `flipfem`: `particles.relocate` (default locate) + "
               "`transfer.p2g_vertex` + `transfer.g2p_vertex` of a d-vector; `walk`: the same "
               "with `relocate(method=\"walk\")`, the Newton walk that was the only locate "
-              "before; ratios = plain time / flipfem time (1 = as fast as the plain kernel)",
+              "before; ratios = plain time / flipfem time (1 = as fast as the plain kernel); "
+              "the total's plain time is the plain locate + the faster of the plain and "
+              "flipfem's (uniform box, same order) P2G and G2P (here the plain deposit, "
+              "decoding vertex ids from the cell id, is the slower), so the ratio measures "
+              "the locate's share",
               ""]
     for d, (nc, ppc, n, by_order) in results.items():
         lines += [f"### {d}D: {nc}^{d} cells x {ppc} particles per cell = {n:,} particles", ""]
@@ -295,7 +299,12 @@ def report(results, args):
                 "cpu total (auto)"]
         body = []
         for order, (plain, meshes) in by_order.items():
-            t_plain = sum(plain[k].best for k in ("plain_locate", "plain_p2g", "plain_g2p"))
+            # the reference: plain locate + the faster of the plain and flipfem (uniform box)
+            # P2G and G2P kernels, so that a slow plain deposit cannot flatter flipfem
+            u = meshes.get("uniform", (0, {}))[1]
+            t_plain = plain["plain_locate"].best + sum(
+                min(plain[f"plain_{k}"].best, u[k].best if k in u else np.inf)
+                for k in ("p2g", "g2p"))
             for kind, (moved, t) in meshes.items():
                 tr = t["p2g"].best + t["g2p"].best
                 auto, walk = t["relocate"].best, t["relocate_walk"].best
