@@ -402,9 +402,12 @@ def _slave_global(lm) -> np.ndarray:
 def _create_matrix(lm, bs: int) -> PETSc.Mat:
     """An empty AIJ matrix preallocated for the (periodically folded) Q1 element pattern.
 
-    The count covers the entries made from this rank's cells; rows also reached from other
-    ranks' cells get headroom, and PETSc may allocate more on the first fill (a refilled matrix
-    keeps its pattern, so that happens once).
+    The count covers the entries made from this rank's cells (+1: a slave row's diagonal); in
+    parallel, rows also reached from other ranks' cells get headroom, and PETSc may allocate
+    more on the first fill (a refilled matrix keeps its pattern, so that happens once). With
+    ``bs`` > 1 a scalar row holds the same count: :func:`mass_matrix` inserts M_vw I, no
+    cross-component entries (preallocating bs times as many held 84 % unused entries, 5 KB
+    per cell in 3D).
     """
     imap = lm.Q1.dofmap.index_map
     gd = _folded_global_dofs(lm)
@@ -416,10 +419,13 @@ def _create_matrix(lm, bs: int) -> PETSc.Mat:
     own_col = (pairs[:, 1] >= start) & (pairs[:, 1] < start + nloc)
     d_nnz = np.bincount(pairs[mine & own_col, 0] - start, minlength=nloc)
     o_nnz = np.bincount(pairs[mine & ~own_col, 0] - start, minlength=nloc)
-    d_nnz = np.minimum(2 * d_nnz + 1, nloc)
-    o_nnz = 2 * o_nnz + 3**lm.dim
-    d_rows = np.repeat(d_nnz * bs, bs).astype(PETSc.IntType)
-    o_rows = np.repeat(o_nnz * bs, bs).astype(PETSc.IntType)
+    if lm.comm.size > 1:
+        d_nnz = np.minimum(2 * d_nnz + 1, nloc)
+        o_nnz = 2 * o_nnz + 3**lm.dim
+    else:  # every cell is local: the count is exact
+        d_nnz = d_nnz + 1
+    d_rows = np.repeat(d_nnz, bs).astype(PETSc.IntType)
+    o_rows = np.repeat(o_nnz, bs).astype(PETSc.IntType)
     mat = PETSc.Mat().createAIJ(((nloc * bs, None), (nloc * bs, None)), bsize=bs,
                                 nnz=(np.minimum(d_rows, nloc * bs), o_rows), comm=lm.comm)
     mat.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, False)
