@@ -266,3 +266,57 @@ def test_fast_locate_matches_newton_walk(kind, d):
         np.testing.assert_allclose(back[1], x[~same], rtol=0, atol=1e-12)
     if kind == "geometric":
         assert stats["reflected"] > 0
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_box_locate_long_jumps(d):
+    """Jumps of up to 20 cells (the box kernel's binary search), onto vertices and faces too,
+    across the periodic faces and beyond the walls: the reference walk's statuses, cells and
+    shifts, natural coordinates to 1e-12, except that a point on a face shared by two cells
+    may land in either (far from its cell the walk steps by exact face planes, not by the eps
+    window, so its choice on a face depends on the path)."""
+    from flipfem import locate
+
+    cells = (24, 20, 22)[:d]
+    X = mesh.box_vertices(cells, (2.0, 1.0, 1.5)[:d], grading=("geometric", "cluster",
+                                                                "uniform")[:d],
+                          ratio=(3.0, 2.0, 1.0)[:d], centre=(0.0, 0.4, 0.0)[:d])
+    periodic = (True, False, True)[:d]
+    lm = mesh.build(X, periodic, MPI.COMM_SELF)
+    rng = np.random.default_rng(40)
+    n = 3000
+    start = rng.integers(0, lm.num_cells_global, n).astype(np.int32)
+    ijk = lm.global_cell_ijk[start] + rng.integers(-20, 21, (n, d))
+    xi = rng.uniform(0, 1, (n, d))
+    xi[: n // 3] = rng.integers(0, 2, (n // 3, d))                        # vertices
+    xi[n // 3: 2 * n // 3, 0] = rng.integers(0, 2, n - n // 3 - n // 3)  # faces
+    x = np.empty((n, d))
+    for a in range(d):  # exact lattice coordinates (periodic images beyond the box)
+        ax, na = lm.box_axes[a], cells[a]
+        wraps, i = np.divmod(ijk[:, a], na)
+        L = ax[-1] - ax[0] if periodic[a] else 0.0
+        i = i if periodic[a] else np.clip(ijk[:, a], -3, na + 2) % na
+        x[:, a] = ax[i] + xi[:, a] * (ax[i + 1] - ax[i]) + (wraps * L if periodic[a] else 0)
+        if not periodic[a]:  # some beyond the walls
+            out = rng.random(n) < 0.1
+            x[out, a] = np.where(rng.random(out.sum()) < 0.5, ax[0] - 0.3, ax[-1] + 0.2)
+    args = (lm.vertex_coords, lm.global_cell_vertices, lm.global_neighbours,
+            lm.global_cell_ijk, np.asarray(lm.ncells), lm.period)
+    ref = natural.walk_locate(*args, start, x)
+    got = locate.box_locate(lm.box_axes, periodic, lm.period, start, x)
+    assert np.mean(ref[3] == natural.FOUND) > 0.7 and np.any(ref[3] == natural.LEFT_CELLS)
+    assert np.array_equal(got[3], ref[3])
+    same = got[0] == ref[0]
+    assert np.mean(same) > 0.95
+    found = ref[3] == natural.FOUND
+    np.testing.assert_allclose(got[1][found & same], ref[1][found & same], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got[2][same], ref[2][same], rtol=0, atol=1e-12)
+    # ties: in each direction where the cells differ, the point is on the face between them
+    gi, ri = lm.global_cell_ijk[got[0][~same]], lm.global_cell_ijk[ref[0][~same]]
+    for a in range(d):
+        diff = gi[:, a] != ri[:, a]
+        step = np.abs(gi[diff, a] - ri[diff, a])
+        assert np.all((step == 1) | (periodic[a] & (step == cells[a] - 1)))
+        for res in (got, ref):
+            t = res[1][~same][diff, a]
+            assert np.all((np.abs(t) < 1e-12) | (np.abs(t - 1) < 1e-12))
