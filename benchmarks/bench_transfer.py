@@ -3,9 +3,10 @@
 For a uniform, fully periodic box, 2D 128^2 cells x 16 particles per cell and 3D 32^3 x 8
 (262,144 particles each), this measures particles per second of
 
-- locate: ``particles.relocate`` after a small random displacement (the whole call: the
-  ``natural.walk_locate`` kernel, the Python around it, the serial "migration"); the walk
-  kernel alone with 1 and 2 numba threads (it is a ``prange`` loop);
+- locate: ``particles.relocate`` after a small random displacement (the whole call: its
+  default locate, here the box kernel ``locate.box_locate``, the Python around it, the serial
+  "migration"); the reference ``natural.walk_locate`` kernel alone with 1 and 2 numba threads
+  (a ``prange`` loop); bench_locate.py compares the locate paths on other meshes;
 - P2G vertex (trilinear) of a scalar (the lumped mass) and a d-vector (the momentum);
 - P2G cell (quadratic b-spline) of 2 components (mass, mass * energy, as Transfer.to_grid);
 - the mass matrix: ``transfer.mass_matrix`` (element kernel, PETSc insertion, assembly; block
