@@ -101,7 +101,7 @@ PARTS = ("transfer", "solve", "relocate")
 #: assembled preconditioners, :mod:`flipfem.preconditioner`)
 VARIANTS = {
     "schur_hypre_vcycle": ("schur_hypre", {"flipfem_step_schur_ksp_type": "preonly"}),
-    "schur_hypre_nosmooth": ("schur_hypre", {"flipfem_step_smooth_ksp_max_it": "0"}),
+    "schur_hypre_smooth": ("schur_hypre", {"flipfem_step_smooth_ksp_max_it": "2"}),
     "schur_hypre_lu": ("schur_hypre", {"flipfem_step_schur_pc_type": "lu"}),
     "vertex_lu": ("vertex_gamg", {"flipfem_step_vamg_pc_type": "lu"}),
 }

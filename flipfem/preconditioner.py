@@ -26,14 +26,23 @@ Woodbury identity gives P^-1 exactly from a cell-centred SPD problem:
 
 (Chacon, Knoll & Finn 2002: eliminate the velocity, solve the pressure-like problem by
 multigrid, recover the velocity). S is a cell Laplacian scaled by theta^2 dt^2 c^2 plus the
-cell "mass" V / (rho c^2 ...): at small steps it is diagonal, at large steps the Laplacian
-dominates and one AMG V-cycle (hypre BoomerAMG, or PETSc GAMG) keeps the work per
-application independent of the mesh and of dt. The Jacobian-free Krylov iteration on the true
-J then only has to correct what P leaves out (consistent against lumped mass, the geometric
-stiffness p dA/dx, the viscosity's off-diagonal coupling).
+cell "mass" W^-1 ~ V / (theta^2 dt^2 gamma p): at small steps it is diagonal, at large steps
+the Laplacian dominates and an AMG V-cycle (hypre BoomerAMG, or PETSc GAMG) keeps the work per
+application independent of the mesh. The Jacobian-free Krylov iteration on the true J then
+only has to correct what P leaves out (consistent against lumped mass, the hourglass
+viscosity's off-diagonal coupling, the geometric stiffness p dA/dx). The rows are taken at the
+moved mesh of the Newton iterate: a step that shears a cell by a fraction of its width
+rotates its volume gradients (with the rows of x^n the Krylov count at CFL 32 is 20x larger).
+
+Measured (benchmarks/RESULTS.md, bench_step "preconditioners"): with an exact solve of the
+assembled P (:class:`VertexAMG` with ``-flipfem_step_vamg_pc_type lu``, which adds the
+hourglass rows with their filter L) the Krylov iterations per Newton step stay at 1-6 from
+CFL 0.5 to 32; the scalable inverse here reaches that at small steps and is limited at large
+ones by the hourglass viscosity, which D holds only by its diagonal.
 
 :class:`VertexAMG` is the alternative measured against it: P assembled on the vertices
-(d unknowns each) and given to GAMG with the rigid-body near-null space.
+(d unknowns each) and given to GAMG (or hypre) directly: the grad-div operator of large steps
+defeats plain AMG there (KH 32^2, CFL 32: 110-220 Krylov iterations per step).
 """
 
 from __future__ import annotations
@@ -254,16 +263,20 @@ def _block_diagonal(comm, blocks: np.ndarray) -> PETSc.Mat:
 
 class SchurAMG(_Reduced):
     """P^-1 through the Woodbury identity and one AMG V-cycle on S = W^-1 + C D^-1 C^T,
-    between two smoothing sweeps on the assembled vertex matrix.
+    optionally between two smoothing sweeps on the assembled vertex matrix.
 
-    The Woodbury part holds the wave terms (pressure, field). Two things it cannot hold are
-    left to a smoother on the assembled P (Chebyshev on its Jacobi-scaled form, symmetric
-    multiplicative: y = Sm r, y += B (r - P y), y += Sm (r - P y)): the consistent mass matrix
-    (D is its lumped diagonal: exact for smooth fields, off by up to 9x for the grid-scale
-    checkerboard) and the hourglass viscosity G^T C G, which acts on grid-scale patterns only
-    and whose cell-row Schur complement is a fourth-order operator (d_x^2 d_y^2 on the mode's
-    sign pattern) with a large null space, out of reach of AMG. Both are grid-scale, where a
-    smoother works.
+    The Woodbury part holds the wave terms (pressure, field) exactly; D is the lumped mass plus
+    the diagonal of the hourglass viscosity. Two parts of the Jacobian are then approximate:
+    the consistent mass matrix (D is its lumped diagonal: exact for smooth fields, off by up to
+    9x for the grid-scale checkerboard) and the hourglass viscosity G^T L^T C L G, which acts on
+    grid-scale patterns only and whose cell-row Schur complement is a fourth-order operator
+    (d_x^2 d_y^2 on the mode's sign pattern) with a large null space, out of reach of AMG. Both
+    are what the Krylov iteration on the true Jacobian corrects; their share grows with the
+    step (the viscosity's stiffness against the mass is ~ theta kappa CFL on the hourglass
+    mode). ``-flipfem_step_smooth_ksp_max_it N`` (N > 0) adds N Chebyshev sweeps on the
+    assembled P before and after the V-cycle (symmetric multiplicative): it halves the Krylov
+    count at CFL 8, but with the compiled residual each sweep costs more than the iterations it
+    saves (benchmarks/RESULTS.md).
 
     ``amg`` is "hypre" (BoomerAMG) or "gamg". Options prefixes: ``flipfem_step_schur_`` (the
     AMG KSP on S), ``flipfem_step_smooth_`` (the smoother).
@@ -312,7 +325,11 @@ class SchurAMG(_Reduced):
             CsT = Cs.copy()
             CsT.transpose()                     # in place
             self.S = Cs.matMult(CsT)
-            y.getArray()[:] = 1.0 / weights.ravel()
+            # W^-1; a row of zero weight (an empty cell: no pressure) gets a W^-1 that leaves
+            # its unknown decoupled
+            w = weights.ravel()
+            wmax = self.comm.allreduce(float(w.max()) if w.size else 0.0, op=MPI.MAX)
+            y.getArray()[:] = 1.0 / np.maximum(w, 1e-12 * wmax + 1e-300)
             self.S.setDiagonal(y, addv=PETSc.InsertMode.ADD_VALUES)
             for obj in (Cs, CsT):
                 obj.destroy()
@@ -547,53 +564,3 @@ class VertexAMG(SchurAMG):
         t = self._v.getArray(readonly=True).reshape(-1, self.d).copy()
         y.getArray()[:] = self.expand(t, r).ravel()
 
-
-class Auto:
-    """Block Jacobi for small steps, the Schur-complement AMG preconditioner for large ones.
-
-    The choice is made per step from the fast-wave CFL number of the step, max over cells of
-    dt c_f / V^(1/d), c_f^2 = gamma p / rho + |B|^2 / rho: below ``threshold`` the mass matrix
-    dominates the Jacobian and the vertex blocks invert it in a few iterations at no set-up
-    cost; above it the Schur preconditioner's set-up (a few residual evaluations' worth) and
-    its dearer application pay for themselves (benchmarks/RESULTS.md, bench_step
-    "preconditioners": 64^2 KH, block Jacobi cheaper per step at CFL 0.5-2, the Schur
-    preconditioner at CFL 8 and above)."""
-
-    def __init__(self, step, local, schur, threshold: float = 4.0):
-        self.step, self.local, self.schur = step, local, schur
-        self.threshold = threshold
-        self.active = local
-        self.cfl = 0.0
-
-    @property
-    def assembled(self) -> bool:
-        return self.active is self.schur
-
-    def step_cfl(self, dt: float) -> float:
-        """The fast-wave CFL number of the step (collective)."""
-        st = self.step
-        g = st.grid
-        rho = np.maximum(g.cell_mass, 1e-300) / g.volume0
-        c2 = np.zeros_like(rho)
-        for term in st.terms:
-            if term.name == "hydro":
-                c2 = c2 + term.sound_speed() ** 2
-        if g.magnetic_field is not None:
-            c2 = c2 + np.sum(g.magnetic_field**2, axis=1) / rho
-        local = float(np.max(dt * np.sqrt(c2) / g.volume0 ** (1.0 / st.d))) if rho.size else 0.0
-        return st.comm.allreduce(local, op=MPI.MAX)
-
-    def setup(self, dt: float) -> None:
-        self.cfl = self.step_cfl(dt)
-        self.active = self.schur if self.cfl >= self.threshold else self.local
-        self.active.setup(dt)
-
-    def update(self, geo) -> None:
-        if self.active is self.schur:
-            self.schur.update(geo)
-
-    def apply(self, pc, x, y) -> None:
-        self.active.apply(pc, x, y)
-
-    def free(self) -> None:
-        self.schur.free()

@@ -115,13 +115,13 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
         Option("ksp_rtol", "float", 1e-6, "Krylov relative tolerance", lo=0.0, lo_open=True,
                hi=1.0, hi_open=True),
         Option("ksp_max_it", "int", 200, "Krylov iterations per Newton step", lo=1),
-        Option("preconditioner", "str", "auto",
-               "auto (block_jacobi below fast-wave CFL 4, schur_hypre above), schur_hypre / "
-               "schur_gamg (the Jacobian's wave operator inverted through its cell Schur "
-               "complement by one AMG V-cycle, between smoothing sweeps: large steps), "
-               "vertex_hypre / vertex_gamg (AMG on the assembled vertex matrix), block_jacobi "
-               "(d x d per vertex), jacobi, or none",
-               choices=("auto", "schur_hypre", "schur_gamg", "vertex_hypre", "vertex_gamg",
+        Option("preconditioner", "str", "schur_hypre",
+               "schur_hypre / schur_gamg: the Jacobian's wave operator (pressure, Maxwell "
+               "stress, lumped mass and hourglass viscosity diagonal) inverted through its "
+               "cell Schur complement by one AMG V-cycle (Krylov iterations grow ~ CFL^0.5 "
+               "instead of CFL^0.8); vertex_hypre / vertex_gamg: AMG on the assembled vertex "
+               "matrix; block_jacobi (d x d per vertex), jacobi, or none",
+               choices=("schur_hypre", "schur_gamg", "vertex_hypre", "vertex_gamg",
                         "block_jacobi", "jacobi", "none")),
         Option("mass_matrix", "str", "consistent",
                "particle-weighted consistent mass matrix, or its lumped diagonal",

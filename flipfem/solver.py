@@ -40,7 +40,7 @@ from petsc4py import PETSc
 from flipfem import compat, operators
 from flipfem.physics import TERMS
 from flipfem.physics.hourglass import Hourglass
-from flipfem.preconditioner import Auto, SchurAMG, VertexAMG
+from flipfem.preconditioner import SchurAMG, VertexAMG
 
 OPTIONS_PREFIX = "flipfem_step_"
 #: solver.preconditioner -> AMG of the Schur complement (:mod:`flipfem.preconditioner`)
@@ -186,9 +186,7 @@ class LagrangianStep:
         ksp.setTolerances(rtol=s.ksp_rtol, atol=0.1 * s.snes_atol, max_it=s.ksp_max_it)
         snes.setMaxLinearSolveFailures(s.snes_max_it)
         pc = ksp.getPC()
-        if s.preconditioner == "auto":
-            self._pc = Auto(self, _BlockJacobi(self), SchurAMG(self, "hypre"))
-        elif s.preconditioner in SCHUR_AMG:
+        if s.preconditioner in SCHUR_AMG:
             self._pc = SchurAMG(self, SCHUR_AMG[s.preconditioner])
         elif s.preconditioner in VERTEX_AMG:
             self._pc = VertexAMG(self, VERTEX_AMG[s.preconditioner])

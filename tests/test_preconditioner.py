@@ -85,16 +85,3 @@ def test_assembled_jacobian_approximation_is_close(name, limit):
     per_newton = info["krylov_iterations"] / max(info["snes_iterations"], 1)
     assert per_newton <= limit, info
 
-
-@pytest.mark.mpi
-def test_auto_preconditioner_switches_on_the_step_cfl():
-    """The default ("auto") is block Jacobi at a small step (the same iterations, to the count)
-    and the Schur preconditioner at a large one (the same iterations as schur_hypre)."""
-    small, large = ["mesh.cells=[16, 16]", "time.cfl=1.0"], ["mesh.cells=[16, 16]", "time.cfl=16.0"]
-    counts = {}
-    for pc in ("auto", "block_jacobi", "schur_hypre"):
-        for tag, extra in (("small", small), ("large", large)):
-            counts[pc, tag] = one_step("kelvin_helmholtz", pc, extra)[1]["krylov_iterations"]
-    assert counts["auto", "small"] == counts["block_jacobi", "small"], counts
-    assert counts["auto", "large"] == counts["schur_hypre", "large"], counts
-    assert counts["auto", "large"] < counts["block_jacobi", "large"], counts
