@@ -91,6 +91,7 @@ class StepOperators:
         if pf.active:
             self.slave_mask[pf.slaves] = True
         self.nglob = self.comm.allreduce(self.n_owned, op=MPI.SUM) * d
+        self.tension = True     # the field's own rows (SchurAMG.setup decides)
 
     # -- rows of the stored energies --------------------------------------------------------
     def rows(self, dt: float, geo):
@@ -120,6 +121,14 @@ class StepOperators:
                 rows = (g[:, :, None, :, None] * np.eye(d)[None, None, :, None, :]
                         ).reshape(len(g), nk * d, g.shape[2], d)        # (c, k i, v, j)
                 out["hourglass"] = (rows, np.repeat((th * dt * term.C)[:, None], nk * d, axis=1))
+        if "magnetic" in out and "hydro" in out and not self.tension:
+            # the field's d rows folded into the pressure row: its compressive (magnetic
+            # pressure) stiffness |B|^2 (A . dx)^2 / V joins gamma p; the tension it leaves
+            # out is the Krylov iteration's to correct (below the mass at Alfven CFL < 1)
+            rows_h, wp = out["hydro"]
+            wb = 0.5 * th * dt * dt * np.sum(term_b1(st) ** 2, axis=1) / geo.v1
+            out["hydro"] = (rows_h, wp + wb[:, None])
+            del out["magnetic"]
         return out
 
     @staticmethod
@@ -247,6 +256,11 @@ class _Reduced:
         return du
 
 
+def term_b1(step) -> np.ndarray:
+    """B^{n+1} of the magnetic term at the last evaluated iterate."""
+    return next(t for t in step.terms if t.name == "magnetic").B1
+
+
 def _block_diagonal(comm, blocks: np.ndarray) -> PETSc.Mat:
     """An MPI AIJ matrix with the d x d ``blocks`` (n_owned, d, d) on its diagonal."""
     n, d, _ = blocks.shape
@@ -287,9 +301,9 @@ class SchurAMG(_Reduced):
     def __init__(self, step, amg: str = "hypre", smooth: bool = True):
         super().__init__(step)
         self.amg = amg
-        # -flipfem_step_smooth_ksp_max_it 0 turns the smoother off
+        # -flipfem_step_smooth_ksp_max_it N > 0 turns the smoother on (N sweeps each side)
         opts = PETSc.Options()
-        self.smooth = smooth and opts.getInt("flipfem_step_smooth_ksp_max_it", 2) > 0
+        self.smooth = smooth and opts.getInt("flipfem_step_smooth_ksp_max_it", 0) > 0
         self.presmooth = opts.getBool("flipfem_step_smooth_pre", True)
         self.ksp = self.ksp_smooth = self._P = self._mpi = self._L = self._Khg = None
         self.exact_hourglass = False
@@ -302,9 +316,16 @@ class SchurAMG(_Reduced):
         self._mpi, self._own_mpi = None, False
 
     def setup(self, dt: float) -> None:
-        """Step start: D, the lumped mass."""
+        """Step start: D, the lumped mass (and the hourglass diagonal); whether the field
+        has rows of its own."""
         self._new_step()
         self.dt = dt
+        # the field's rows only without a pressure term to fold them into: with them S has
+        # 1 + d unknowns per cell and AMG does worse on it (MHD KH 48 x 96, CFL 32: 99.5
+        # against 65 Krylov iterations per step, 3x the cost); -flipfem_step_schur_tension 1
+        # forces them
+        hydro = any(t.name == "hydro" for t in self.step.terms)
+        self.ops.tension = PETSc.Options().getBool("flipfem_step_schur_tension", not hydro)
         D = self.ops.diagonal(dt, with_hourglass=True)
         D[self.ops.slave_mask] = 1.0
         self.D = D
@@ -450,6 +471,14 @@ class SchurAMG(_Reduced):
         if self.amg == "hypre":
             pc.setType("hypre")
             pc.setHYPREType("boomeramg")
+            # HMIS coarsening with extended+i interpolation, at most 4 entries per row of P:
+            # the same outer iterations as PETSc's defaults for hypre (Falgout, classical),
+            # V-cycles 1.8-2.3x cheaper (KH 64^2; the MHD S of 3 rows per cell)
+            opts = PETSc.Options()
+            for key, val in (("coarsen_type", "HMIS"), ("interp_type", "ext+i"), ("P_max", "4")):
+                name = "flipfem_step_schur_pc_hypre_boomeramg_" + key
+                if not opts.hasName(name):
+                    opts.setValue(name, val)
         else:
             pc.setType("gamg")
         ksp.setFromOptions()
@@ -465,7 +494,6 @@ class SchurAMG(_Reduced):
         ksp.setType("chebyshev")
         ksp.getPC().setType("jacobi")
         ksp.setNormType(PETSc.KSP.NormType.NONE)
-        ksp.setTolerances(max_it=2)   # -flipfem_step_smooth_ksp_max_it
         ksp.setFromOptions()
         return ksp
 
