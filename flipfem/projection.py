@@ -135,9 +135,12 @@ class Projection:
         B = M - gphi
         divb = self.relative_divergence(B)
         # strongly stretched cells put the Krylov round-off floor near the requested
-        # tolerance: a solve that stalls there is accepted if B is solenoidal to DIVB_TOL
-        if reason <= 0 and not (reason == PETSc.KSP.ConvergedReason.DIVERGED_MAX_IT
-                                and divb < DIVB_TOL):
+        # tolerance: a solve that stalls there (out of iterations, or a CG breakdown at
+        # round-off: seen once in the Alfven-wave demo on 2 ranks, div B 2.9e-12) is accepted
+        # if B is solenoidal to DIVB_TOL
+        stalled = (PETSc.KSP.ConvergedReason.DIVERGED_MAX_IT,
+                   PETSc.KSP.ConvergedReason.DIVERGED_BREAKDOWN)
+        if reason <= 0 and not (reason in stalled and divb < DIVB_TOL):
             raise RuntimeError(f"projection solve failed: KSP reason {reason}, relative "
                                f"div B {divb:.2e}")
         return ProjectionResult(B=B, grad_phi=gphi, divb=divb,
