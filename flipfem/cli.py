@@ -1,7 +1,12 @@
 """Command line: ``flipfem run | check | plot | warmup | scenes | docs``.
 
-Exit status: 0 success, 2 bad input (one line naming the file and the key), 3 the solver failed
-(the state at the failure is written to the run folder first).
+Exit status: 0 success, 2 bad input (one line naming the file and the key; nothing is written),
+3 a step failed after its retries (a checkpoint of the state before it is written first),
+4 stopped by SIGTERM or SIGINT (after the current step, with a checkpoint).
+
+``flipfem run --restart RUN_DIR`` continues a run from its newest checkpoint (or from a given
+checkpoint file), in the same folder or into ``--out``; only :data:`RESTART_SAFE` keys may be
+changed with ``--set`` on a restart.
 
 PETSc options reach PETSc's options database before any solver is built: the arguments after
 ``--`` (``flipfem run default -- -flipfem_step_snes_monitor``), single-dash arguments the CLI
@@ -22,11 +27,26 @@ from flipfem import __version__
 
 EXIT_BAD_INPUT = 2
 EXIT_SOLVER_FAILED = 3
+EXIT_INTERRUPTED = 4
 
 EXIT_CODES = """exit status:
   0  success
-  2  bad input: a scene key, a file or an option (one line naming it)
-  3  a step's nonlinear solve failed after its retries (the state is in the run folder)"""
+  1  an unexpected error (a bug: a traceback; summary.json says so)
+  2  bad input: a scene key, a file, an option, an output folder that cannot be made, too
+     much memory, a non-positive initial density or pressure (one line; nothing written)
+  3  a step failed after its retries (a checkpoint and the particles are in the run folder)
+  4  stopped by SIGTERM/SIGINT after a step, with a checkpoint (the state is in the run folder)"""
+
+#: scene keys a restart may change (--set); anything else would not continue the same run
+RESTART_SAFE = frozenset({
+    "time.end", "time.max_steps",
+    "output.diagnostics_every", "output.fields_every", "output.particles_every",
+    "output.checkpoint_every", "output.checkpoint_seconds", "output.checkpoint_keep",
+    "output.folder",
+    "solver.snes_rtol", "solver.snes_atol", "solver.snes_max_it", "solver.ksp_rtol",
+    "solver.ksp_max_it", "solver.field_transfer_rtol", "solver.projection_rtol",
+    "solver.retries",
+})
 
 EXAMPLES = {
     None: """examples:
@@ -40,6 +60,8 @@ EXAMPLES = {
   flipfem run my_scene.toml --out runs/try1 --set mesh.cells=[48,96] --set solver.theta=0.6
   flipfem run default -- -flipfem_step_snes_monitor -flipfem_step_ksp_view
   PETSC_OPTIONS="-flipfem_step_ksp_type cg" flipfem run default
+  flipfem run default --set output.checkpoint_every=100    # checkpoints/ckpt_<step>.h5
+  flipfem run --restart runs/default-20260101-120000 --set time.end=20
 PETSc options: after "--", or any single-dash option flipfem does not know; prefixes
 flipfem_step_ (implicit step SNES/KSP), flipfem_projection_, flipfem_mass_, flipfem_field_.""",
     "check": """examples:
@@ -90,8 +112,15 @@ def _parser() -> argparse.ArgumentParser:
     scene_args(run, optional=True)
     run.add_argument("--out", help="output folder (default: output.folder, or runs/<name>-<time>)")
     run.add_argument("--quiet", action="store_true", help="no progress display or summary")
+    run.add_argument("--restart", metavar="RUN_DIR", default=None,
+                     help="continue the run in RUN_DIR from its newest checkpoint (or from a "
+                     "checkpoint file); in RUN_DIR itself unless --out is given; --set may "
+                     "change only " + ", ".join(sorted(RESTART_SAFE)))
+    run.add_argument("--force", action="store_true", help="run even if the memory estimate "
+                     "exceeds the machine's memory")
     check = add("check", "parse and validate a scene, then stop")
     scene_args(check)
+    check.add_argument("--out", help="also check that this output folder can be made")
     plot = add("plot", "draw the pictures of a run folder")
     plot.add_argument("folder", metavar="RUN_DIR", help="a run folder")
     plot.add_argument("--field", default=None, help="cell field of the upper row (default: "
@@ -192,8 +221,16 @@ def main(argv: list[str] | None = None) -> int:
         _say(scn.options_markdown())
         return 0
 
+    from flipfem.simulation import RunInterrupted, SolverFailure, preflight, run
+
+    restart = None
     try:
-        scene = scn.load(args.scene, args.overrides)
+        if args.command == "run" and args.restart:
+            scene, restart = _restart_scene(args)
+        else:
+            scene = scn.load(args.scene, args.overrides)
+        if args.command == "check":
+            preflight(scene, args.out)
     except SceneError as e:
         _say(f"flipfem: {e}", sys.stderr)
         return EXIT_BAD_INPUT
@@ -203,10 +240,9 @@ def main(argv: list[str] | None = None) -> int:
              f"terms {', '.join(scene.physics.terms)})")
         return 0
 
-    from flipfem.simulation import SolverFailure, run
-
     try:
-        summary = run(scene, folder=args.out, quiet=args.quiet)
+        summary = run(scene, folder=args.out, quiet=args.quiet, restart=restart,
+                      force=args.force)
     except SceneError as e:
         _say(f"flipfem: {e}", sys.stderr)
         return EXIT_BAD_INPUT
@@ -216,9 +252,50 @@ def main(argv: list[str] | None = None) -> int:
     except SolverFailure as e:
         _say(f"flipfem: {e}", sys.stderr)
         return EXIT_SOLVER_FAILED
+    except RunInterrupted as e:
+        _say(f"flipfem: {e}", sys.stderr)
+        return EXIT_INTERRUPTED
     if not args.quiet:
         _say(summary)
     return 0
+
+
+def _restart_scene(args):
+    """The scene of a checkpoint with the --set overrides (only :data:`RESTART_SAFE` keys),
+    and the checkpoint's data for :func:`flipfem.simulation.run`.
+
+    Raises:
+        SceneError: no checkpoint, another rank count, an unsafe key, a scene argument.
+    """
+    import tomllib
+    from pathlib import Path
+
+    from flipfem import checkpoint
+    from flipfem import scene as scn
+    from flipfem.options import SceneError
+
+    if args.scene not in (None, "default") and args.scene != args.restart:
+        raise SceneError("--restart", "scene", f"{args.scene!r} given with --restart: the "
+                         "scene comes from the checkpoint (change safe keys with --set)")
+    try:
+        path = checkpoint.latest(Path(args.restart))
+        data = checkpoint.read(path)
+    except checkpoint.CheckpointError as e:
+        raise SceneError("--restart", "checkpoint", str(e)) from None
+    text = data["attrs"]["scene"]
+    raw = tomllib.loads(text)
+    base = scn.validate(tomllib.loads(text), str(path), check_files=False)
+    if base.mesh.kind == "gmsh":   # the cells were read from the file: not a scene key
+        raw["mesh"].pop("cells", None)
+    origins = scn.apply_overrides(raw, args.overrides)
+    for key in origins:
+        if key not in RESTART_SAFE:
+            raise SceneError(origins[key], key, "cannot change on a restart (it would not "
+                             "continue the same run); allowed: " + ", ".join(sorted(RESTART_SAFE)))
+    scene = scn.validate(raw, str(path), origins=origins, default_name=base.name)
+    folder = path.parent.parent if path.parent.name == checkpoint.FOLDER else path.parent
+    data["from"], data["path"] = str(folder), str(path)
+    return scene, data
 
 
 if __name__ == "__main__":

@@ -106,6 +106,44 @@ def register(ic: InitialCondition) -> InitialCondition:
     return ic
 
 
+def inadmissible(state: Mapping, x: np.ndarray, gamma: float) -> str | None:
+    """Why a condition's state at points x cannot start a run, or None: the density rho and
+    the pressure p (so the specific internal energy e = p / ((gamma - 1) rho)) must be finite
+    and positive everywhere.
+
+    Args:
+        state: ``state(params, x, ctx)`` of the condition at x (n, d).
+    """
+    rho = np.asarray(state["density"], dtype=float) * np.ones(len(x))
+    p = np.asarray(state["pressure"], dtype=float) * np.ones(len(x))
+    e = p / ((gamma - 1.0) * np.where(rho != 0, rho, 1.0))
+    for name, v in (("density", rho), ("pressure", p), ("internal energy", e)):
+        bad = ~(np.isfinite(v) & (v > 0))
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            where = "(" + ", ".join(f"{c:.4g}" for c in x[i]) + ")"
+            return (f"the {name} is not positive at {bad.sum()} of {len(x)} points checked, "
+                    f"e.g. {v[i]:.4g} at x = {where}")
+    return None
+
+
+def check_box_state(scene, max_points: int = 64) -> str | None:
+    """:func:`inadmissible` on a cell-centred lattice of up to ``max_points`` points per
+    direction of a box scene (before any mesh exists: ``flipfem check`` and the run's
+    preflight); None for gmsh meshes (checked on the seeded particles instead)."""
+    m = scene.mesh
+    if m.kind != "box":
+        return None
+    lo = np.asarray(m.origin, float)
+    hi = lo + np.asarray(m.size, float)
+    n = [min(c * p, max_points) for c, p in zip(m.cells, scene.particles.per_cell, strict=True)]
+    axes = [lo[a] + (np.arange(k) + 0.5) / k * (hi[a] - lo[a]) for a, k in enumerate(n)]
+    x = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(n))
+    ctx = Context(physics=scene.physics, lo=lo, hi=hi)
+    state = get(scene.initial.kind).state(scene.initial.params, x, ctx)
+    return inadmissible(state, x, scene.physics.gamma)
+
+
 def get(name: str) -> InitialCondition:
     try:
         return INITIAL_CONDITIONS[name]

@@ -14,6 +14,10 @@ A run folder holds
 * with ``output.snapshots = n > 0``: ``snapshots.npz`` (:class:`Snapshots`: the cell density,
   B and a particle sample at n times, a few MB) and the pictures ``snapshots.png`` and
   ``energy.png`` (:mod:`flipfem.plot`; ``flipfem plot RUN_DIR`` redraws them);
+* ``run.log``: a time-stamped line per event (start, restart, checkpoint, failure, end);
+* ``summary.json``: ``status`` (running, finished, interrupted, failed, error), ``exit_status``,
+  ``steps``, ``time`` reached, ``wall_seconds``, ``exit_reason`` and the last ``checkpoint``;
+* ``checkpoints/ckpt_<step>.h5``: :mod:`flipfem.checkpoint` (``flipfem run --restart``);
 * ``growth.png`` and ``growth.json`` where the initial condition seeds a mode with a
   linear-theory growth rate.
 """
@@ -37,6 +41,16 @@ DIAGNOSTIC_COLUMNS = (
 )
 
 
+def default_folder(scene) -> Path:
+    """``runs/<scene name>-<YYYYmmdd-HHMMSS>`` (a numeric suffix if it exists)."""
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    base = Path("runs") / f"{scene.name}-{stamp}"
+    path, i = base, 1
+    while path.exists():
+        path, i = Path(f"{base}-{i}"), i + 1
+    return path
+
+
 def make_run_folder(scene, folder: str | None = None, comm: MPI.Comm = MPI.COMM_WORLD) -> Path:
     """Create the run folder (collective; the name is decided on rank 0).
 
@@ -53,13 +67,12 @@ def make_run_folder(scene, folder: str | None = None, comm: MPI.Comm = MPI.COMM_
             if (path / "diagnostics.csv").exists():
                 error = f"{path} already holds a run (diagnostics.csv); choose another folder"
         else:
-            stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-            base = Path("runs") / f"{scene.name}-{stamp}"
-            path, i = base, 1
-            while path.exists():
-                path, i = Path(f"{base}-{i}"), i + 1
+            path = default_folder(scene)
         if error is None:
-            path.mkdir(parents=True, exist_ok=True)
+            try:
+                path.mkdir(parents=True, exist_ok=True)
+            except OSError as e:
+                error = f"cannot make the run folder {path}: {e.strerror or e}"
     path, error = comm.bcast((path, error), root=0)
     if error:
         raise FileExistsError(error)
@@ -134,18 +147,26 @@ def write_provenance(folder: Path, scene, comm: MPI.Comm = MPI.COMM_WORLD) -> No
 class DiagnosticsWriter:
     """Appends rows to ``diagnostics.csv`` (rank 0 writes; values must already be reduced).
 
+    The file is line buffered: every row reaches the operating system when it is written, so
+    a killed run leaves complete rows.
+
     Args:
         path: the CSV file.
         extra: names of extra columns after :data:`DIAGNOSTIC_COLUMNS`.
+        append: continue an existing file (a restart; its header must be these columns).
     """
 
-    def __init__(self, path: Path, extra: tuple[str, ...] = (), comm=MPI.COMM_WORLD):
+    def __init__(self, path: Path, extra: tuple[str, ...] = (), comm=MPI.COMM_WORLD,
+                 append: bool = False):
         self.columns = DIAGNOSTIC_COLUMNS + tuple(c for c in extra if c not in DIAGNOSTIC_COLUMNS)
         self.comm = comm
         self._file = None
         if comm.rank == 0:
-            self._file = open(path, "w", buffering=1)
-            self._file.write(",".join(self.columns) + "\n")
+            if append:
+                self._file = open(path, "a", buffering=1)
+            else:
+                self._file = open(path, "w", buffering=1)
+                self._file.write(",".join(self.columns) + "\n")
 
     def write(self, row: dict) -> None:
         unknown = set(row) - set(self.columns)
@@ -179,20 +200,118 @@ def read_diagnostics(path: Path) -> dict[str, np.ndarray]:
 
 
 class FieldWriter:
-    """XDMF time series of DOLFINx functions (collective)."""
+    """XDMF time series of DOLFINx functions (collective).
 
-    def __init__(self, path: Path, msh, comm: MPI.Comm = MPI.COMM_WORLD):
+    The file is closed after every frame (and opened again in append mode for the next), so
+    that ``fields.h5`` is complete and readable up to the last frame whenever the run stops.
+
+    Args:
+        append: add frames to an existing file (a restart) instead of writing a new one.
+    """
+
+    def __init__(self, path: Path, msh, comm: MPI.Comm = MPI.COMM_WORLD, append: bool = False):
         from flipfem import compat
 
-        self._xdmf = compat.XDMFFile(comm, str(path), "w")
-        self._xdmf.write_mesh(msh)
+        self.path, self.comm = Path(path), comm
+        self._open = lambda mode: compat.XDMFFile(comm, str(self.path), mode)
+        if not append:
+            xdmf = self._open("w")
+            xdmf.write_mesh(msh)
+            xdmf.close()
 
     def write(self, functions, t: float) -> None:
+        xdmf = self._open("a")
         for f in functions:
-            self._xdmf.write_function(f, t)
+            xdmf.write_function(f, t)
+        xdmf.close()
 
     def close(self) -> None:
-        self._xdmf.close()
+        """Nothing to do: the file is closed after every frame."""
+
+
+def xdmf_times(path: Path) -> list[float]:
+    """The frame times of an XDMF file (empty if it is missing or unreadable)."""
+    import re
+
+    try:
+        text = Path(path).read_text()
+    except (OSError, UnicodeDecodeError):
+        return []
+    return [float(v) for v in re.findall(r'<Time Value="([^"]+)"', text)]
+
+
+def truncate_diagnostics(path: Path, step: int) -> int:
+    """Keep the header and the rows of steps <= ``step`` of a diagnostics.csv (a restart from
+    that step; a last line cut short by a kill is dropped too). Returns the rows kept."""
+    lines = Path(path).read_text().splitlines(keepends=True)
+    head, kept = lines[:1], []
+    width = len(head[0].split(",")) if head else 0
+    for line in lines[1:]:
+        cells = line.rstrip("\n").split(",")
+        if not line.endswith("\n") or len(cells) != width:
+            break
+        if int(cells[0]) > step:
+            break
+        kept.append(line)
+    Path(path).write_text("".join(head + kept))
+    return len(kept)
+
+
+def trim_particles(folder: Path, step: int) -> None:
+    """Delete the particle dumps (groups ``step_<n>``) after ``step`` from particles*.h5."""
+    import h5py
+
+    for path in sorted(Path(folder).glob("particles*.h5")):
+        with h5py.File(path, "a") as f:
+            for name in list(f):
+                if name.startswith("step_") and int(name[5:]) > step:
+                    del f[name]
+
+
+def check_output_path(folder: Path | str) -> str | None:
+    """Why a run folder cannot be made at ``folder``, or None: a part of the path is a file,
+    the nearest existing folder is not writable (probed with a temporary file that is removed
+    at once), or the folder already holds a run."""
+    import tempfile
+
+    p = Path(folder).absolute()
+    if p.exists() and not p.is_dir():
+        return f"{p} is a file, not a folder"
+    if (p / "diagnostics.csv").exists():
+        return f"{p} already holds a run (diagnostics.csv); choose another folder"
+    q = p
+    while not q.exists():
+        q = q.parent
+    if not q.is_dir():
+        return f"{q} is a file, so {p} cannot be made"
+    try:
+        with tempfile.TemporaryFile(dir=q):
+            pass
+    except OSError as e:
+        return f"{q} is not writable ({e.strerror or e})"
+    return None
+
+
+def write_summary(folder: Path, summary: dict, comm: MPI.Comm = MPI.COMM_WORLD) -> None:
+    """``summary.json`` (rank 0; written to a temporary name and renamed)."""
+    if comm.rank == 0:
+        tmp = Path(folder) / "summary.json.tmp"
+        tmp.write_text(json.dumps(summary, indent=2) + "\n")
+        os.replace(tmp, Path(folder) / "summary.json")
+
+
+class RunLog:
+    """``run.log``: one time-stamped line per event of the run (rank 0; appended, flushed)."""
+
+    def __init__(self, folder: Path, comm: MPI.Comm = MPI.COMM_WORLD):
+        self.path = Path(folder) / "run.log"
+        self.rank0 = comm.rank == 0
+
+    def __call__(self, text: str) -> None:
+        if self.rank0:
+            stamp = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
+            with open(self.path, "a") as f:
+                f.write(f"{stamp} {text}\n")
 
 
 def write_particles(path: Path, step: int, t: float, fields: dict[str, np.ndarray],

@@ -22,6 +22,7 @@ Example::
 from __future__ import annotations
 
 import dataclasses
+import re
 import tomllib
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -184,6 +185,13 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                "energy.png (0: none)", lo=0),
         Option("snapshot_times", "float_list", (), "the snapshots' times instead of evenly "
                "spaced ones (the end is always recorded)", unit="time", lo=0.0),
+        Option("checkpoint_every", "int", 0, "steps between checkpoints (checkpoints/ckpt_<step>"
+               ".h5, the whole state: flipfem run --restart RUN_DIR continues; 0: none; a "
+               "checkpoint is also written at the end, on SIGTERM/SIGINT and on a failed step)",
+               lo=0),
+        Option("checkpoint_seconds", "float", 0.0, "wall-clock seconds between checkpoints "
+               "(0: none; with checkpoint_every, whichever comes first)", unit="s", lo=0.0),
+        Option("checkpoint_keep", "int", 2, "checkpoints kept (the oldest are deleted)", lo=1),
     ),
 }
 
@@ -329,6 +337,11 @@ def apply_overrides(raw: dict, overrides: Iterable[str]) -> dict[str, str]:
     return origins
 
 
+#: a scene name: one path component (it names the folder runs/<name>-<time>)
+_SAFE_NAME = re.compile(r"[A-Za-z0-9._+-]{1,100}")
+#: cell widths a box may have (the cell volumes h^d stay normal floating-point numbers)
+CELL_WIDTH_RANGE = (1e-60, 1e60)
+
 #: pairs of keys of which a scene gives at most one
 _EXCLUSIVE = {("time", "dt"): ("time", "cfl"), ("time", "cfl"): ("time", "dt")}
 
@@ -448,6 +461,10 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
     output, _ = section_values("output", OPTIONS["output"], dim)
     scene, _ = section_values("scene", OPTIONS["scene"], dim)
     scene["name"] = scene["name"] or default_name
+    if not _SAFE_NAME.fullmatch(scene["name"]) or set(scene["name"]) == {"."}:
+        raise SceneError(at("scene", "name"), "scene.name",
+                         f"{scene['name']!r} names the run folder runs/<name>-<time>: use "
+                         "letters, digits, '.', '_', '-' (no path separators)")
 
     C = _SECTION_CLASSES
     return Scene(
@@ -471,6 +488,18 @@ def section_values_initial(table, ic, dim, at):
 
 
 def _check_grading(mesh, dim, at):
+    lo_h, hi_h = CELL_WIDTH_RANGE
+    for a in range(dim):
+        size, n, o = mesh["size"][a], mesh["cells"][a], mesh["origin"][a]
+        h = size / n
+        if not lo_h <= h <= hi_h:
+            raise SceneError(at("mesh", "size"), "mesh.size",
+                             f"cell width {h:.3g} in direction {a} (size {size:g} / {n} cells) "
+                             f"is outside [{lo_h:g}, {hi_h:g}]: rescale the problem's units")
+        if h < 1e-9 * max(abs(o), abs(o + size)):
+            raise SceneError(at("mesh", "origin"), "mesh.origin",
+                             f"cell width {h:.3g} in direction {a} is below the rounding of "
+                             f"coordinates near {o:g}: move the origin or rescale")
     ratio, centre = mesh["grading_ratio"], mesh["grading_centre"]
     for a, g in enumerate(mesh["grading"]):
         if g != "uniform" and ratio is None:

@@ -2,14 +2,22 @@
 
 One step (docs/method.md, "The FLIP cycle"): P2G (:class:`flipfem.flip.Transfer`), the
 implicit Lagrangian grid solve (:class:`flipfem.solver.LagrangianStep`), G2P of the changes,
-move and relocate. A step whose nonlinear solve fails is retried with dt/2 (``solver.retries``
-times); if it still fails, the particles are written to the run folder and
-:class:`SolverFailure` is raised (the CLI exits with status 3).
+move and relocate. A step that fails after P2G (the nonlinear solve does not converge, the mesh
+would tangle, the resistive or field-transfer solve fails, a particle is lost) is undone and
+retried with dt/2 (``solver.retries`` times); a failure of P2G itself (the mass-matrix solve
+with a vertex without particles, the projection) cannot be helped by a smaller step. Either
+way a checkpoint and the particles are written to the run folder and :class:`SolverFailure` is
+raised (the CLI exits with status 3). SIGTERM and SIGINT end the run after the current step
+with a checkpoint (:class:`RunInterrupted`, exit status 4); :mod:`flipfem.checkpoint` holds
+everything a continued run needs (``run(..., restart=...)``).
 """
 
 from __future__ import annotations
 
+import json
+import signal
 import time
+from pathlib import Path
 
 import numpy as np
 from mpi4py import MPI
@@ -20,6 +28,14 @@ from flipfem.options import SceneError
 
 class SolverFailure(RuntimeError):
     """A step failed even after its retries; the state was written before this is raised."""
+
+
+class RunInterrupted(RuntimeError):
+    """SIGTERM or SIGINT stopped the run after a step; a checkpoint was written."""
+
+
+#: failures inside a step that end the step (retried, then a clean exit), not bugs
+STEP_ERRORS = (RuntimeError, FloatingPointError, np.linalg.LinAlgError)
 
 
 def totals(store: particles.ParticleStore, comm: MPI.Comm = MPI.COMM_WORLD) -> dict:
@@ -55,6 +71,8 @@ class Simulation:
         self.scene, self.comm = scene, comm
         self.lm = lm or mesh.from_scene(scene, comm)
         self.store = store if store is not None else particles.seed(self.lm, scene)
+        if store is None:
+            self._check_seeded()
         self.transfer = flip.Transfer(self.lm, scene)
         #: figures of the moments' start from the vector potential (empty if not used)
         self.moments_start = {}
@@ -70,6 +88,57 @@ class Simulation:
         self.helicity_resistive = 0.0
         self.h = _cell_widths(self.lm)
         self._fields = None
+        self.last_dt = 0.0
+
+    def _check_seeded(self) -> None:
+        """Refuse an initial state with a density, pressure or energy that is not positive
+        (:func:`flipfem.initial.inadmissible` at the particles; collective)."""
+        st = self.store
+        V = st.extra.get("volume")
+        if V is None:
+            from flipfem import particles as _p
+
+            V = _p.place(self.lm, self.scene.particles.per_cell, self.scene.particles.seeding,
+                         self.scene.particles.seed)[3]
+        g = self.scene.physics.gamma
+        state = {"density": st.mass / V, "pressure": (g - 1.0) * st.mass / V * st.energy}
+        problem = initial.inadmissible(state, st.x, g)
+        problems = self.comm.allgather(problem)
+        problem = next((p for p in problems if p), None)
+        if problem:
+            raise SceneError(self.scene.source, f"initial ({self.scene.initial.kind})",
+                             problem)
+
+    # -- checkpoint state ---------------------------------------------------------------------
+    def state(self) -> tuple[dict, dict]:
+        """What a continued run needs besides the scene: (scalars, this rank's arrays).
+
+        Scalars: t, step, the last dt, the running resistive helicity change; arrays: the
+        resistive term's sustained current J0 (set at the first step) where it exists, and the
+        3D helicity diagnostic's vector potential (the initial guess of its next CG solve)."""
+        scalars = {"t": self.t, "step": self.step, "dt": self.last_dt,
+                   "helicity_resistive": self.helicity_resistive}
+        arrays = {}
+        res = self._resistive
+        if res is not None and res.J0 is not None:
+            arrays["J0"] = res.J0
+        scalars["J0"] = "J0" in arrays
+        hel = self._fields.helicity if self._fields is not None else None
+        if hel is not None:
+            arrays["helicity_potential"] = hel._x.getArray(readonly=True).copy()
+        return scalars, arrays
+
+    def restore(self, scalars: dict, arrays: dict) -> None:
+        """Set the state written by :meth:`state` (the store is given to the constructor)."""
+        self.t, self.step = float(scalars["t"]), int(scalars["step"])
+        self.last_dt = float(scalars["dt"])
+        self.helicity_resistive = float(scalars["helicity_resistive"])
+        if scalars.get("J0"):
+            self._resistive.J0 = np.array(arrays["J0"])
+        if "helicity_potential" in arrays:
+            if self._fields is None:
+                self._fields = diagnostics.FieldDiagnostics(self.lm)
+            self._fields.helicity._x.getArray()[:] = arrays["helicity_potential"]
 
     def _start_moments(self) -> None:
         """``particles.moments``: replace the seeded B(x_p) V_p by moments whose deposit is
@@ -101,49 +170,76 @@ class Simulation:
         return self.scene.time.cfl * self.comm.allreduce(local, op=MPI.MIN)
 
     def advance(self, dt_max: float | None = None) -> dict:
-        """One FLIP step, with retries at dt/2; returns the step's figures."""
-        grid = self.transfer.to_grid(self.store)
+        """One FLIP step, with retries at dt/2; returns the step's figures.
+
+        Raises:
+            SolverFailure: P2G failed, or every try of the step failed (the store is left as
+                it was before the step).
+        """
+        where = f"step {self.step + 1} at t = {self.t:.6g}"
+        try:
+            grid = self.transfer.to_grid(self.store)
+        except STEP_ERRORS as e:
+            raise SolverFailure(f"{where}: {_one_line(e)} (the particle state itself fails, "
+                                "so a smaller step cannot help)") from e
         dt = self.scene.time.dt if self.scene.time.dt is not None else self.cfl_dt(grid)
         if dt_max is not None:
             dt = min(dt, dt_max)
         s = self.step_solver
         s.begin(grid)
+        res = self._resistive
+        J0 = res.J0 if res is not None else None
         tries = []
         for _ in range(self.scene.solver.retries + 1):
-            result = s.solve(dt)
-            tries.append((dt, result.reason))
-            if result.converged:
-                break
+            saved = {k: v.copy() for k, v in self.store.arrays().items()}
+            try:
+                result = s.solve(dt)
+                if result.converged:
+                    out = self._finish_step(grid, result, dt)
+                    break
+                why = f"SNES reason {result.reason}"
+            except STEP_ERRORS as e:
+                why = _one_line(e)
+            tries.append((dt, why))
+            self.store = _restored(self.store, saved)
+            if res is not None:
+                res.J0 = J0
             dt *= 0.5
         else:
-            raise SolverFailure(f"step {self.step + 1} at t = {self.t:.6g}: the nonlinear solve "
-                                f"failed for dt = " + ", ".join(f"{d:.3g} (SNES reason {r})"
-                                                                for d, r in tries))
+            raise SolverFailure(f"{where}: the step failed for dt = "
+                                + ", ".join(f"{d:.3g} ({r})" for d, r in tries))
+        out["retries"] = len(tries)
+        return out
+
+    def _finish_step(self, grid, result, dt) -> dict:
+        """G2P, move, even out, time and step counters, particle control (after a converged
+        solve)."""
         res = self._resistive
-        if res is not None and self.lm.dim == 3:
-            self.helicity_resistive += res.helicity_source
         self.transfer.to_particles(self.store, grid, result)
         moved = self.transfer.move(self.store, result, dt)
         if self.scene.particles.shift > 0.0 and "volume" in self.store.extra:
             self.transfer.even_out(self.store, self.scene.particles.shift)
-        self.t += dt
-        self.step += 1
+        step = self.step + 1
         ctl = self.scene.control
         controlled = {}
-        if ctl.enabled and self.step % ctl.interval == 0:
+        if ctl.enabled and step % ctl.interval == 0:
             from flipfem.control import control
 
             c = control(self.lm, self.store, ctl.min_per_cell, ctl.target_per_cell,
                         ctl.max_per_cell, self.scene.particles.cell_shape)
             controlled = {"control_created": c["created"], "control_removed": c["removed"],
                           "control_skipped": c["skipped"], "control_seconds": c["seconds"]}
+        if res is not None and self.lm.dim == 3:
+            self.helicity_resistive += res.helicity_source
+        self.t += dt
+        self.step = step
+        self.last_dt = dt
         field = {}
         if self.transfer.magnetic and self.transfer.field_transfer == "mass_matrix":
             field = {"field_iterations": self.transfer.field_iterations,
                      "field_residual": self.transfer.field_residual}
         return {"dt": dt, "snes_iterations": result.snes_iterations,
-                "krylov_iterations": result.krylov_iterations, "retries": len(tries) - 1,
-                **moved, **controlled, **field}
+                "krylov_iterations": result.krylov_iterations, **moved, **controlled, **field}
 
     def totals(self) -> dict:
         """Particle totals, and for magnetic scenes the grid field's energy sum V |B|^2 / 2,
@@ -168,6 +264,18 @@ class Simulation:
         self.transfer.destroy()
         if self._fields is not None:
             self._fields.destroy()
+
+
+def _one_line(e: BaseException) -> str:
+    text = " ".join(str(e).split()) or type(e).__name__
+    return text if len(text) < 300 else text[:297] + "..."
+
+
+def _restored(store, saved: dict) -> particles.ParticleStore:
+    """A store holding the arrays ``saved`` (name -> array, as :meth:`arrays` gives)."""
+    core = {k: saved[k] for k in particles.CORE_FIELDS}
+    return particles.ParticleStore(**core, extra={k: v for k, v in saved.items()
+                                                  if k not in core})
 
 
 def _cell_widths(lm) -> np.ndarray:
@@ -236,23 +344,153 @@ def grid_fields(sim, names) -> list:
     return out
 
 
+#: exit statuses of a run (the CLI's): finished, failed step, stopped by a signal
+EXIT_OK, EXIT_FAILED, EXIT_INTERRUPTED = 0, 3, 4
+
+
+class _Signals:
+    """SIGTERM / SIGINT set a flag (the run stops after the current step, all ranks together:
+    :meth:`poll`); the previous handlers are restored on exit."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self):
+        self.received = 0
+        self._old = {}
+
+    def __enter__(self):
+        for s in self.SIGNALS:
+            try:
+                self._old[s] = signal.signal(s, self._handle)
+            except ValueError:  # not the main thread: no handlers, the run is not stoppable
+                pass
+        return self
+
+    def _handle(self, signum, frame):
+        self.received = signum
+
+    def __exit__(self, *exc):
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
 def run(scene, folder: str | None = None, quiet: bool = False,
-        comm: MPI.Comm = MPI.COMM_WORLD) -> str:
-    """Run ``scene`` into a new run folder; returns a summary of what ran.
+        comm: MPI.Comm = MPI.COMM_WORLD, restart: dict | None = None,
+        force: bool = False) -> str:
+    """Run ``scene`` into a run folder; returns a summary of what ran.
 
     Unless ``quiet``, a run that has to compile numba kernels says so on stderr, with the time
-    it took (:class:`flipfem.jit.CompileWatch`)."""
+    it took (:class:`flipfem.jit.CompileWatch`).
+
+    Args:
+        restart: continue from a checkpoint: :func:`flipfem.checkpoint.read`'s dict plus
+            ``"from"`` (the run folder it belongs to); ``folder`` None continues in that
+            folder, else the continued run goes to the new ``folder``.
+        force: run even where :func:`preflight` estimates more memory than the machine has.
+
+    Raises:
+        SceneError: input that cannot run (:func:`preflight`), before anything is written.
+        FileExistsError: the folder holds a run already.
+        SolverFailure: a step failed (checkpoint written; exit status 3).
+        RunInterrupted: SIGTERM/SIGINT (checkpoint written; exit status 4).
+    """
     from flipfem import jit
 
+    preflight(scene, folder, comm, force=force, state=restart is None,
+              check_folder=restart is None or folder is not None)
     with jit.CompileWatch(None if quiet else jit.rank0_printer(comm)) as watch:
-        return _run(scene, folder, quiet, comm, watch)
+        return _run(scene, folder, quiet, comm, watch, restart)
 
 
-def _run(scene, folder, quiet, comm, watch) -> str:
-    t0 = time.perf_counter()
-    sim = Simulation(scene, comm)
-    out = io.make_run_folder(scene, folder, comm)
-    io.write_provenance(out, scene, comm)
+def memory_estimate(scene, ranks: int = 1) -> float:
+    """Estimated peak resident memory of a run in bytes (all ranks together): a fixed
+    300 MB per rank (Python, DOLFINx, PETSc, numba) plus per particle and per cell costs of
+    about 2.5 times the measured peaks of two steps (serial, 2D default scene 128x128 with
+    4x4 and 64x64 with 12x12 per cell: ~240 B per particle, ~2.5 kB per cell; 3D field loop
+    8^3 and 16^3 with 2^3 and 5^3 per cell: ~300 B per particle, ~7 kB per cell); a guard
+    against runs that cannot fit, not a prediction."""
+    cells = float(np.prod(scene.mesh.cells))
+    n = cells * float(np.prod(scene.particles.per_cell))
+    per_particle, per_cell = MEMORY_PER_PARTICLE[scene.dim], MEMORY_PER_CELL[scene.dim]
+    return 300e6 * ranks + per_particle * n + per_cell * cells
+
+
+#: bytes per particle and per cell of :func:`memory_estimate` (2D, 3D)
+MEMORY_PER_PARTICLE = {2: 600.0, 3: 800.0}
+MEMORY_PER_CELL = {2: 6e3, 3: 18e3}
+
+
+def machine_memory() -> float:
+    """Physical memory of this machine in bytes (MemTotal; inf where unknown)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemTotal:"):
+                    return float(line.split()[1]) * 1024.0
+    except OSError:
+        pass
+    return float("inf")
+
+
+def preflight(scene, folder=None, comm: MPI.Comm = MPI.COMM_WORLD, force: bool = False,
+              state: bool = True, check_folder: bool = True) -> None:
+    """Refuse input that cannot run, before anything is written (``flipfem check`` and
+    ``flipfem run``): an output folder that cannot be made (a file in its path, not writable,
+    already a run), an estimated memory beyond the machine's (unless ``force``), an initial
+    state whose density, pressure or energy is not positive (``state``; box meshes, on a
+    lattice; every mesh is checked again on the seeded particles).
+
+    Raises:
+        SceneError: the one line for the user (exit status 2).
+    """
+    problem = None
+    if comm.rank == 0:
+        if check_folder:
+            target = folder or scene.output.folder or "runs"
+            why = io.check_output_path(target)
+            if why:
+                problem = ("--out" if folder else "output.folder", why)
+        need, have = memory_estimate(scene, comm.size), machine_memory()
+        if problem is None and need > have and not force:
+            n = float(np.prod(scene.mesh.cells)) * float(np.prod(scene.particles.per_cell))
+            problem = ("mesh.cells/particles.per_cell",
+                       f"{float(np.prod(scene.mesh.cells)):.3g} cells and {n:.3g} particles "
+                       f"need about {need / 1e9:.3g} GB, more than this machine's "
+                       f"{have / 1e9:.3g} GB (--force runs anyway)")
+        if problem is None and state:
+            why = initial.check_box_state(scene)
+            if why:
+                problem = (f"initial ({scene.initial.kind})", why)
+    problem = comm.bcast(problem, root=0)
+    if problem:
+        raise SceneError(scene.source, *problem)
+
+
+def _run(scene, folder, quiet, comm, watch, restart) -> str:
+    from flipfem import checkpoint
+
+    t_start = time.perf_counter()
+    wall_before = 0.0
+    if restart is None:
+        sim = Simulation(scene, comm)
+        out = io.make_run_folder(scene, folder, comm)
+        io.write_provenance(out, scene, comm)
+    else:
+        store = particles.ParticleStore(**{k: restart["particles"][k]
+                                           for k in particles.CORE_FIELDS},
+                                        extra={k: v for k, v in restart["particles"].items()
+                                               if k not in particles.CORE_FIELDS})
+        sim = Simulation(scene, comm, store=store)
+        st = restart["attrs"]["state"]
+        sim.restore(st["sim"], restart["arrays"])
+        wall_before = float(st["wall_seconds"])
+        if folder is None:
+            out = Path(restart["from"])
+        else:
+            out = io.make_run_folder(scene, folder, comm)
+            io.write_provenance(out, scene, comm)
+    t0 = time.perf_counter() - wall_before
+    log = io.RunLog(out, comm)
     lm, o, T = sim.lm, scene.output, scene.time
     n_global = comm.allreduce(len(sim.store), op=MPI.SUM)
     extra = ("particles", "retries", "reflected", "migrated")
@@ -267,6 +505,11 @@ def _run(scene, folder, quiet, comm, watch) -> str:
     history = []
     if growth is not None:
         extra += ("mode_amplitude",)
+    run_state = {"dumped": {"fields": [], "particles": []}, "fields_file": "fields.xdmf"}
+    if restart is not None:
+        run_state.update(restart["attrs"]["state"]["run"])
+        history = [tuple(r) for r in restart["run"].get("history", np.zeros((0, 2)))]
+    dumped = run_state["dumped"]
 
     def mode_row():
         if growth is None:
@@ -274,20 +517,53 @@ def _run(scene, folder, quiet, comm, watch) -> str:
         a = diagnostics.mode_amplitude(sim.store, growth, comm)
         history.append((sim.t, a))
         return {"mode_amplitude": a}
-    progress = io.Progress(T.end, quiet=quiet, comm=comm)
-    fields = io.FieldWriter(out / "fields.xdmf", lm.msh, comm)
 
-    dumped = {"fields": [], "particles": []}
+    # -- the output files, new or continued
+    append = False
+    if restart is not None:
+        step0, t_ck = sim.step, sim.t
+        if folder is None:       # continue in the same folder: drop what came after the step
+            if comm.rank == 0:
+                io.truncate_diagnostics(out / "diagnostics.csv", step0)
+                io.trim_particles(out, step0)
+            times = io.xdmf_times(out / run_state["fields_file"]) if comm.rank == 0 else []
+            times = comm.bcast(times, root=0)
+            if times and max(times) <= t_ck * (1 + 1e-12) + 1e-300:
+                append = True
+            else:                # frames after the checkpoint (or a broken file): a new file
+                run_state["fields_file"] = f"fields_from{step0}.xdmf"
+        else:                    # a new folder: the rows up to the checkpoint come along
+            src = Path(restart["from"]) / "diagnostics.csv"
+            if comm.rank == 0 and src.is_file():
+                (out / "diagnostics.csv").write_text(src.read_text())
+                io.truncate_diagnostics(out / "diagnostics.csv", step0)
+            dumped["fields"], dumped["particles"] = [], []
+            run_state["fields_file"] = "fields.xdmf"
+        comm.Barrier()
+        log(f"restarted from {restart['path']} at step {step0}, t = {t_ck:.6g}, "
+            f"{comm.size} rank(s)")
+    else:
+        log(f"started scene {scene.name!r} ({scene.source}) on {comm.size} rank(s)")
+    diag_append = restart is not None and (out / "diagnostics.csv").exists() \
+        if comm.rank == 0 else False
+    diag_append = comm.bcast(diag_append, root=0)
+    progress = io.Progress(T.end, quiet=quiet, comm=comm)
+    fields = io.FieldWriter(out / run_state["fields_file"], lm.msh, comm, append=append)
+
     snaps = None
     if o.snapshots or o.snapshot_times:
-        # a passive colour: mass x 1 for the particles that start in the upper half of the box
-        # (the last coordinate), so tracer / mass shows where each side's fluid went
-        z = lm.X[..., -1]
-        sim.store.extra["tracer"] = sim.store.mass * (sim.store.x[:, -1] > 0.5 * (z.min()
-                                                                                 + z.max()))
+        if "tracer" not in sim.store.extra:
+            # a passive colour: mass x 1 for the particles that start in the upper half of
+            # the box (the last coordinate), so tracer / mass shows where each side's fluid went
+            z = lm.X[..., -1]
+            sim.store.extra["tracer"] = sim.store.mass * (sim.store.x[:, -1]
+                                                          > 0.5 * (z.min() + z.max()))
         snaps = io.Snapshots(out / "snapshots.npz", sim, o.snapshots, T.end,
                              times=o.snapshot_times)
-        snaps.maybe_record()
+        if restart is None:
+            snaps.maybe_record()
+        else:
+            _restore_snapshots(snaps, restart, run_state)
 
     def dump(what=("fields", "particles")):
         """Write the fields and/or particles of this step, once per step."""
@@ -298,54 +574,137 @@ def _run(scene, folder, quiet, comm, watch) -> str:
             dumped["particles"].append(sim.step)
             io.write_particles(out / "particles.h5", sim.step, sim.t, sim.store.arrays(), comm)
 
-    failure = None
-    with io.DiagnosticsWriter(out / "diagnostics.csv", extra=extra, comm=comm) as diag:
-        diag.write({"step": 0, "time": 0.0, **sim.totals(), **mode_row(), "particles": n_global,
-                    "wall_seconds": time.perf_counter() - t0})
-        dump()
-        while sim.t < T.end * (1 - 1e-12) and sim.step < T.max_steps:
-            try:
-                info = sim.advance(dt_max=T.end - sim.t)
-            except SolverFailure as e:
-                failure = e
-                break
-            if sim.step % o.diagnostics_every == 0:
-                diag.write({"step": sim.step, "time": sim.t, **sim.totals(), **mode_row(),
-                            "particles": comm.allreduce(len(sim.store), op=MPI.SUM),
-                            "wall_seconds": time.perf_counter() - t0,
-                            **{k: info[k] for k in ("dt", "snes_iterations",
-                                                    "krylov_iterations", "retries",
-                                                    "reflected", "migrated", *control_columns)
-                               if k in info}})
-            if o.fields_every and sim.step % o.fields_every == 0:
-                dump(("fields",))
-            if o.particles_every and sim.step % o.particles_every == 0:
-                dump(("particles",))
+    last = {"checkpoint": None, "wall": time.perf_counter()}
+
+    def save(reason):
+        """A checkpoint of the current state (collective)."""
+        scalars, arrays = sim.state()
+        state = {"sim": scalars, "run": run_state, "wall_seconds": time.perf_counter() - t0}
+        per_rank = {"particles": sim.store.arrays(), "arrays": arrays}
+        run_arrays = {"history": np.array(history, dtype=float).reshape(-1, 2)}
+        if snaps is not None:
+            state["run"]["snapshots_next"] = snaps._next
+            per_rank["arrays"] = {**arrays, "snapshot_rng": np.frombuffer(
+                json.dumps(snaps._rng.bit_generator.state).encode(), dtype=np.uint8)}
+            for i, r in enumerate(snaps.records):
+                for k, v in r.items():
+                    run_arrays[f"snapshots/r{i}/{k}"] = np.asarray(v)
+        from flipfem import __version__
+
+        path, seconds, size = checkpoint.write(
+            out, sim.step, {"time": sim.t, "dt": sim.last_dt, "scene": scene.to_toml(),
+                            "reason": reason, "flipfem": __version__, "state": state},
+            per_rank, run_arrays, keep=o.checkpoint_keep, comm=comm)
+        last["checkpoint"], last["wall"] = str(path), time.perf_counter()
+        log(f"checkpoint {path.name} ({reason}): step {sim.step}, t = {sim.t:.6g}, "
+            f"{size / 1e6:.3g} MB in {seconds:.2f} s")
+        return path
+
+    def summary(status, code, reason):
+        io.write_summary(out, {"status": status, "exit_status": code, "steps": sim.step,
+                               "time": sim.t, "end_time": T.end,
+                               "wall_seconds": time.perf_counter() - t0,
+                               "exit_reason": reason, "checkpoint": last["checkpoint"],
+                               "ranks": comm.size}, comm)
+
+    failure = stopped = None
+    checkpointing = o.checkpoint_every > 0 or o.checkpoint_seconds > 0
+    summary("running", None, "")
+    try:
+        with _Signals() as signals, io.DiagnosticsWriter(out / "diagnostics.csv", extra=extra,
+                                                         comm=comm, append=diag_append) as diag:
+            if restart is None:
+                diag.write({"step": 0, "time": 0.0, **sim.totals(), **mode_row(),
+                            "particles": n_global, "wall_seconds": time.perf_counter() - t0})
+                dump()
+            while sim.t < T.end * (1 - 1e-12) and sim.step < T.max_steps:
+                try:
+                    info = sim.advance(dt_max=T.end - sim.t)
+                except SolverFailure as e:
+                    failure = e
+                    break
+                if sim.step % o.diagnostics_every == 0:
+                    diag.write({"step": sim.step, "time": sim.t, **sim.totals(), **mode_row(),
+                                "particles": comm.allreduce(len(sim.store), op=MPI.SUM),
+                                "wall_seconds": time.perf_counter() - t0,
+                                **{k: info[k] for k in ("dt", "snes_iterations",
+                                                        "krylov_iterations", "retries",
+                                                        "reflected", "migrated",
+                                                        *control_columns)
+                                   if k in info}})
+                if o.fields_every and sim.step % o.fields_every == 0:
+                    dump(("fields",))
+                if o.particles_every and sim.step % o.particles_every == 0:
+                    dump(("particles",))
+                if snaps is not None:
+                    snaps.maybe_record()
+                if sim.step == 1:
+                    watch.report()
+                progress.update(sim.step, sim.t)
+                # one small collective per step: a signal on any rank, a wall-clock checkpoint
+                flags = np.array([signals.received, int(
+                    o.checkpoint_seconds > 0
+                    and time.perf_counter() - last["wall"] >= o.checkpoint_seconds)])
+                comm.Allreduce(MPI.IN_PLACE, flags, op=MPI.MAX)
+                if flags[0]:
+                    stopped = signal.Signals(int(flags[0])).name
+                    break
+                if flags[1] or (o.checkpoint_every and sim.step % o.checkpoint_every == 0):
+                    save("scheduled")
+        progress.close()
+        if stopped is not None:
+            path = save(stopped)
             if snaps is not None:
-                snaps.maybe_record()
-            if sim.step == 1:
-                watch.report()
-            progress.update(sim.step, sim.t)
-    progress.close()
-    dump()
+                snaps.write()
+            log(f"stopped by {stopped} at step {sim.step}, t = {sim.t:.6g}")
+            summary("interrupted", EXIT_INTERRUPTED, f"{stopped} at step {sim.step}")
+            sim.destroy()
+            raise RunInterrupted(f"{stopped}: stopped at step {sim.step}, t = {sim.t:.6g}; "
+                                 f"continue with: flipfem run --restart {out}")
+        if failure is not None:
+            path = save("failure")
+            dump(("particles",))
+            if snaps is not None:
+                snaps.write()
+            log(f"failed: {failure}")
+            summary("failed", EXIT_FAILED, str(failure))
+            sim.destroy()
+            raise SolverFailure(f"{failure}; the state at t = {sim.t:.6g} is in {path} "
+                                f"(flipfem run --restart {out} --set ...)")
+        dump()
+        if checkpointing and last["checkpoint"] != str(checkpoint.path_for(out, sim.step)):
+            save("end")
+    except (SolverFailure, RunInterrupted):
+        raise
+    except BaseException as e:  # a bug or an I/O error: still say how the run ended
+        summary("error", 1, f"{type(e).__name__}: {_one_line(e)}")
+        log(f"error: {type(e).__name__}: {_one_line(e)}")
+        raise
     if snaps is not None:
         snaps.maybe_record(final=True)
         snaps.write()
     fields.close()
     sim.destroy()
-    if failure is not None:
-        raise SolverFailure(f"{failure}; the state at t = {sim.t:.6g} is in {out}/")
+    reason = "end time reached" if sim.t >= T.end * (1 - 1e-12) else "time.max_steps reached"
+    summary("finished", EXIT_OK, reason)
+    log(f"finished: {reason}, step {sim.step}, t = {sim.t:.6g}")
     fit_text = ""
     if growth is not None and len(history) > 3:
         from flipfem import plot
 
         t, a = np.array(history).T
-        fit = diagnostics.fit_growth(t, a, *plot.linear_window(t, a))
-        fit_text = (f" Mode growth rate {fit.rate:.4g} (fit over [{fit.t0:.3g}, {fit.t1:.3g}]),"
-                    f" linear theory {growth['rate']:.4g}; plot in growth.png.")
-        if comm.rank == 0:
-            plot.write_growth(out, t, a, growth["rate"], fit, f"{scene.name}: "
-                              f"{scene.initial.kind}")
+        try:
+            fit = diagnostics.fit_growth(t, a, *plot.linear_window(t, a))
+        except ValueError as e:   # too short a run for a fit window: say so, no traceback
+            fit = None
+            fit_text = f" No growth-rate fit: {e}."
+        if fit is not None:
+            fit_text = (f" Mode growth rate {fit.rate:.4g} (fit over [{fit.t0:.3g}, "
+                        f"{fit.t1:.3g}]), linear theory {growth['rate']:.4g}; plot in "
+                        "growth.png.")
+            if comm.rank == 0:
+                plot.write_growth(out, t, a, growth["rate"], fit, f"{scene.name}: "
+                                  f"{scene.initial.kind}")
     if snaps is not None and comm.rank == 0:
         from flipfem import plot
 
@@ -354,5 +713,25 @@ def _run(scene, folder, quiet, comm, watch) -> str:
     cells = "x".join(map(str, lm.ncells))
     return (f"flipfem: ran scene {scene.name!r} ({scene.dim}D {scene.mesh.kind} mesh {cells}, "
             f"{n_global} particles, {comm.size} rank(s), terms {', '.join(scene.physics.terms)}):"
-            f" {sim.step} steps to t = {sim.t:.6g} in {time.perf_counter() - t0:.1f} s; "
+            f" {sim.step} steps to t = {sim.t:.6g} in {time.perf_counter() - t_start:.1f} s; "
             f"output in {out}/.{fit_text}")
+
+
+def _restore_snapshots(snaps, restart: dict, run_state: dict) -> None:
+    """The snapshot records, schedule and sampling generator of a checkpoint."""
+    snaps._next = int(run_state.get("snapshots_next", 0))
+    rng = restart["arrays"].get("snapshot_rng")
+    if rng is not None:
+        snaps._rng.bit_generator.state = json.loads(bytes(np.asarray(rng)).decode())
+    records = {}
+    for key, v in restart["run"].items():
+        if key.startswith("snapshots/"):
+            _, r, name = key.split("/", 2)
+            records.setdefault(int(r[1:]), {})[name] = v
+    snaps.records = []
+    for i in sorted(records):
+        rec = records[i]
+        rec["time"], rec["step"] = float(rec["time"]), int(rec["step"])
+        snaps.records.append(rec)
+    if snaps.sim.comm.rank != 0:    # only rank 0 keeps records (io.Snapshots._record)
+        snaps.records = [{} for _ in snaps.records]

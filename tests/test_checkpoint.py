@@ -1,0 +1,121 @@
+"""Checkpoints and restart: a run stopped at step N and continued gives, at step 2N, the same
+particle arrays (bit for bit) and the same diagnostics rows as the run that was not stopped."""
+
+import json
+
+import numpy as np
+import pytest
+
+from flipfem import checkpoint, cli, io
+
+#: columns that measure the wall clock, not the state
+CLOCK_COLUMNS = ("wall_seconds", "control_seconds")
+
+SCENES = {
+    "hydro": ("kelvin_helmholtz", ["mesh.cells=[8, 8]", "particles.per_cell=[2, 2]"], 4),
+    # magnetic, resistive with the sustained current J0, particle control every 2 steps,
+    # the mass-matrix field transfer, snapshots (their records and sampling generator)
+    "magnetic": ("tearing", ["mesh.cells=[6, 10]", "particles.per_cell=[3, 3]",
+                             "control.enabled=true", "control.interval=2",
+                             "output.particles=true", "output.snapshots=3",
+                             "output.fields_every=2"], 3),
+    # 3D resistive: the running helicity change helicity_resistive
+    "magnetic_3d": ("field_helix", ["mesh.cells=[3, 3, 3]", "particles.per_cell=[2, 2, 2]"], 2),
+}
+
+
+def _run(args):
+    return cli.main(["run", *args, "--quiet"])
+
+
+def _rows(folder):
+    d = io.read_diagnostics(folder / "diagnostics.csv")
+    return {k: v for k, v in d.items() if k not in CLOCK_COLUMNS}
+
+
+def _final_particles(folder, step, comm):
+    ck = checkpoint.read(checkpoint.path_for(folder, step), comm)
+    assert ck["attrs"]["step"] == step
+    return ck
+
+
+def _same_state(a, b):
+    assert set(a["particles"]) == set(b["particles"])
+    for k in a["particles"]:
+        assert np.array_equal(a["particles"][k], b["particles"][k]), k
+    assert set(a["arrays"]) == set(b["arrays"])
+    for k in a["arrays"]:
+        assert np.array_equal(a["arrays"][k], b["arrays"][k]), k
+    assert a["attrs"]["time"] == b["attrs"]["time"]
+    assert a["attrs"]["state"]["sim"] == b["attrs"]["state"]["sim"]
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("case", sorted(SCENES))
+def test_restart_is_bit_identical(case, shared_tmp, comm):
+    name, sets, n = SCENES[case]
+    over = [a for s in sets for a in ("--set", s)]
+    whole, cut, moved = shared_tmp / "whole", shared_tmp / "cut", shared_tmp / "moved"
+    assert _run([name, "--out", str(whole), *over, "--set", f"time.max_steps={2 * n}",
+                 "--set", f"output.checkpoint_every={n}"]) == 0
+    assert _run([name, "--out", str(cut), *over, "--set", f"time.max_steps={n}",
+                 "--set", f"output.checkpoint_every={n}"]) == 0
+    comm.Barrier()
+    first = checkpoint.path_for(cut, n)
+    # into a new folder from the step-n checkpoint file, then in the same folder
+    assert _run(["--restart", str(first), "--out", str(moved),
+                 "--set", f"time.max_steps={2 * n}"]) == 0
+    assert _run(["--restart", str(cut), "--set", f"time.max_steps={2 * n}"]) == 0
+    comm.Barrier()
+    ref = _final_particles(whole, 2 * n, comm)
+    ref_rows = _rows(whole)
+    assert len(ref_rows["step"]) == 2 * n + 1
+    for folder in (cut, moved):
+        _same_state(ref, _final_particles(folder, 2 * n, comm))
+        rows = _rows(folder)
+        assert set(rows) == set(ref_rows)
+        for k in ref_rows:
+            assert np.array_equal(rows[k], ref_rows[k]), (folder.name, k)
+    if comm.rank == 0:
+        s = json.loads((cut / "summary.json").read_text())
+        assert s["status"] == "finished" and s["steps"] == 2 * n
+        assert "restarted from" in (cut / "run.log").read_text()
+    if case == "magnetic":
+        assert ref["attrs"]["state"]["sim"]["J0"]          # the sustained current is carried
+        if comm.rank == 0:
+            a, b = np.load(whole / "snapshots.npz"), np.load(cut / "snapshots.npz")
+            assert sorted(a.files) == sorted(b.files)
+            for k in a.files:
+                assert np.array_equal(a[k], b[k]), k
+    if case == "magnetic_3d":
+        assert ref["attrs"]["state"]["sim"]["helicity_resistive"] != 0.0
+    comm.Barrier()
+
+
+def test_restart_refuses_unsafe_keys(tmp_path, capsys, comm):
+    if comm.size > 1:
+        pytest.skip("serial")
+    out = tmp_path / "r"
+    assert _run(["kelvin_helmholtz", "--out", str(out), "--set", "mesh.cells=[4, 4]",
+                 "--set", "particles.per_cell=[2, 2]", "--set", "time.max_steps=1",
+                 "--set", "output.checkpoint_every=1"]) == 0
+    capsys.readouterr()
+    assert _run(["--restart", str(out), "--set", "mesh.cells=[8, 8]"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "mesh.cells" in err and "cannot change" in err
+    assert _run(["--restart", str(tmp_path / "none")]) == 2
+    assert "no such run folder" in capsys.readouterr().err
+
+
+def test_checkpoints_kept_and_complete(tmp_path, comm):
+    if comm.size > 1:
+        pytest.skip("serial")
+    out = tmp_path / "k"
+    assert _run(["kelvin_helmholtz", "--out", str(out), "--set", "mesh.cells=[4, 4]",
+                 "--set", "particles.per_cell=[2, 2]", "--set", "time.max_steps=5",
+                 "--set", "output.checkpoint_every=1", "--set", "output.checkpoint_keep=2"]) == 0
+    names = [p.name for p in (out / "checkpoints").iterdir()]
+    assert sorted(names) == ["ckpt_000000004.h5", "ckpt_000000005.h5"]   # no .tmp left
+    ck = checkpoint.read(out / "checkpoints" / "ckpt_000000005.h5")
+    assert set(ck["particles"]) >= {"x", "cell", "xi", "mass", "velocity", "energy"}
+    assert ck["particles"]["x"].shape == (4 * 4 * 4, 2)
