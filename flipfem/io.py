@@ -230,14 +230,14 @@ class FieldWriter:
 
 
 def xdmf_times(path: Path) -> list[float]:
-    """The frame times of an XDMF file (empty if it is missing or unreadable)."""
+    """The distinct frame times of an XDMF file, sorted (empty if it is missing or unreadable)."""
     import re
 
     try:
         text = Path(path).read_text()
     except (OSError, UnicodeDecodeError):
         return []
-    return [float(v) for v in re.findall(r'<Time Value="([^"]+)"', text)]
+    return sorted({float(v) for v in re.findall(r'<Time Value="([^"]+)"', text)})
 
 
 def truncate_diagnostics(path: Path, step: int) -> int:
