@@ -42,7 +42,6 @@ RESTART_SAFE = frozenset({
     "time.end", "time.max_steps",
     "output.diagnostics_every", "output.fields_every", "output.particles_every",
     "output.checkpoint_every", "output.checkpoint_seconds", "output.checkpoint_keep",
-    "output.folder",
     "solver.snes_rtol", "solver.snes_atol", "solver.snes_max_it", "solver.ksp_rtol",
     "solver.ksp_max_it", "solver.field_transfer_rtol", "solver.projection_rtol",
     "solver.retries",

@@ -107,13 +107,15 @@ def test_restart_refuses_unsafe_keys(tmp_path, capsys, comm):
     assert "no such run folder" in capsys.readouterr().err
 
 
-def test_checkpoints_kept_and_complete(tmp_path, comm):
+@pytest.mark.parametrize("cadence", ["output.checkpoint_every=1",
+                                     "output.checkpoint_seconds=1e-9"])
+def test_checkpoints_kept_and_complete(cadence, tmp_path, comm):
     if comm.size > 1:
         pytest.skip("serial")
     out = tmp_path / "k"
     assert _run(["kelvin_helmholtz", "--out", str(out), "--set", "mesh.cells=[4, 4]",
                  "--set", "particles.per_cell=[2, 2]", "--set", "time.max_steps=5",
-                 "--set", "output.checkpoint_every=1", "--set", "output.checkpoint_keep=2"]) == 0
+                 "--set", cadence, "--set", "output.checkpoint_keep=2"]) == 0
     names = [p.name for p in (out / "checkpoints").iterdir()]
     assert sorted(names) == ["ckpt_000000004.h5", "ckpt_000000005.h5"]   # no .tmp left
     ck = checkpoint.read(out / "checkpoints" / "ckpt_000000005.h5")

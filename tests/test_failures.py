@@ -157,7 +157,8 @@ def test_sigterm_checkpoints_and_restarts(tmp_path, serial):
 
 def test_kill_9_leaves_readable_output(tmp_path, serial):
     out = tmp_path / "kill"
-    p = _start(out, "--set", "time.end=100", "--set", "output.fields_every=2")
+    p = _start(out, "--set", "time.end=100", "--set", "output.fields_every=2",
+               "--set", "output.checkpoint_every=4")
     _wait_rows(out / "diagnostics.csv", 9, p)
     p.kill()
     p.communicate(timeout=60)
@@ -172,3 +173,12 @@ def test_kill_9_leaves_readable_output(tmp_path, serial):
             assert np.all(f["Function/density"][k][()] > 0)
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "running"            # what a killed run leaves
+    # the restart drops the rows after the newest checkpoint and writes frames to a new file
+    n = checkpoint.read(checkpoint.latest(out))["attrs"]["step"]
+    assert n >= 4 and n % 4 == 0
+    assert cli.main(["run", "--restart", str(out), "--quiet",
+                     "--set", f"time.max_steps={n + 2}"]) == 0
+    d = io.read_diagnostics(out / "diagnostics.csv")
+    assert np.array_equal(d["step"], np.arange(n + 3))
+    if max(times) > d["time"][n]:
+        assert io.xdmf_times(out / f"fields_from{n}.xdmf")[-1] == d["time"][-1]
