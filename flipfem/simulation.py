@@ -608,7 +608,7 @@ def _run(scene, folder, quiet, comm, watch, restart) -> str:
                                "ranks": comm.size}, comm)
 
     failure = stopped = None
-    checkpointing = o.checkpoint_every > 0 or o.checkpoint_seconds > 0
+    checkpointing = o.checkpoint_every > 0 or o.checkpoint_seconds > 0 or restart is not None
     summary("running", None, "")
     try:
         with _Signals() as signals, io.DiagnosticsWriter(out / "diagnostics.csv", extra=extra,
