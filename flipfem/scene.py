@@ -338,7 +338,7 @@ def apply_overrides(raw: dict, overrides: Iterable[str]) -> dict[str, str]:
 
 
 #: a scene name: one path component (it names the folder runs/<name>-<time>)
-_SAFE_NAME = re.compile(r"[A-Za-z0-9._+-]{1,100}")
+_SAFE_NAME = re.compile(r"[^/\\\x00-\x1f:]{1,100}")
 #: cell widths a box may have (the cell volumes h^d stay normal floating-point numbers)
 CELL_WIDTH_RANGE = (1e-60, 1e60)
 
@@ -463,8 +463,8 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
     scene["name"] = scene["name"] or default_name
     if not _SAFE_NAME.fullmatch(scene["name"]) or set(scene["name"]) == {"."}:
         raise SceneError(at("scene", "name"), "scene.name",
-                         f"{scene['name']!r} names the run folder runs/<name>-<time>: use "
-                         "letters, digits, '.', '_', '-' (no path separators)")
+                         f"{scene['name']!r} names the run folder runs/<name>-<time>: one "
+                         "folder name of at most 100 characters (no path separators)")
 
     C = _SECTION_CLASSES
     return Scene(

@@ -91,20 +91,20 @@ class Simulation:
         self.last_dt = 0.0
 
     def _check_seeded(self) -> None:
-        """Refuse an initial state with a density, pressure or energy that is not positive
-        (:func:`flipfem.initial.inadmissible` at the particles; collective)."""
+        """Refuse an initial state whose density, pressure or energy is not positive at a
+        particle: m_p = rho V_p > 0 and e_p = p / ((gamma - 1) rho) > 0 (collective)."""
         st = self.store
-        V = st.extra.get("volume")
-        if V is None:
-            from flipfem import particles as _p
-
-            V = _p.place(self.lm, self.scene.particles.per_cell, self.scene.particles.seeding,
-                         self.scene.particles.seed)[3]
-        g = self.scene.physics.gamma
-        state = {"density": st.mass / V, "pressure": (g - 1.0) * st.mass / V * st.energy}
-        problem = initial.inadmissible(state, st.x, g)
-        problems = self.comm.allgather(problem)
-        problem = next((p for p in problems if p), None)
+        problem = None
+        for what, v in (("density (particle mass)", st.mass),
+                        ("pressure (specific internal energy)", st.energy)):
+            bad = ~(np.isfinite(v) & (v > 0))
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                x = ", ".join(f"{c:.4g}" for c in st.x[i])
+                problem = (f"the {what} is not positive at {int(bad.sum())} particles, e.g. "
+                           f"{v[i]:.4g} at x = ({x})")
+                break
+        problem = next((p for p in self.comm.allgather(problem) if p), None)
         if problem:
             raise SceneError(self.scene.source, f"initial ({self.scene.initial.kind})",
                              problem)
@@ -444,19 +444,22 @@ def preflight(scene, folder=None, comm: MPI.Comm = MPI.COMM_WORLD, force: bool =
         SceneError: the one line for the user (exit status 2).
     """
     problem = None
+    node = comm.Split_type(MPI.COMM_TYPE_SHARED)      # the ranks of this machine
+    nodes = comm.allreduce(int(node.rank == 0), op=MPI.SUM)
+    node.Free()
     if comm.rank == 0:
         if check_folder:
             target = folder or scene.output.folder or "runs"
             why = io.check_output_path(target)
             if why:
                 problem = ("--out" if folder else "output.folder", why)
-        need, have = memory_estimate(scene, comm.size), machine_memory()
+        need, have = memory_estimate(scene, comm.size), machine_memory() * nodes
         if problem is None and need > have and not force:
             n = float(np.prod(scene.mesh.cells)) * float(np.prod(scene.particles.per_cell))
             problem = ("mesh.cells/particles.per_cell",
                        f"{float(np.prod(scene.mesh.cells)):.3g} cells and {n:.3g} particles "
-                       f"need about {need / 1e9:.3g} GB, more than this machine's "
-                       f"{have / 1e9:.3g} GB (--force runs anyway)")
+                       f"need about {need / 1e9:.3g} GB, more than the "
+                       f"{have / 1e9:.3g} GB of {nodes} machine(s) (--force runs anyway)")
         if problem is None and state:
             why = initial.check_box_state(scene)
             if why:
@@ -486,6 +489,8 @@ def _run(scene, folder, quiet, comm, watch, restart) -> str:
         wall_before = float(st["wall_seconds"])
         if folder is None:
             out = Path(restart["from"])
+            if comm.rank == 0:    # the continued run's effective scene (time.end, ...)
+                (out / "scene.toml").write_text(scene.to_toml())
         else:
             out = io.make_run_folder(scene, folder, comm)
             io.write_provenance(out, scene, comm)

@@ -61,6 +61,18 @@ def test_negative_initial_pressure_is_refused(tmp_path, monkeypatch, capsys, ser
     assert cli.main(["check", "rayleigh_taylor"]) == 0   # the default pressure is fine
 
 
+def test_seeded_state_is_checked_too(comm):
+    """The particles are checked where the preflight lattice is not used (gmsh meshes, or a
+    direct Simulation): a negative pressure stops the construction with the one line."""
+    from flipfem import scene, simulation
+    from flipfem.options import SceneError
+
+    s = scene.load("rayleigh_taylor", ["initial.density_heavy=1000", "mesh.cells=[4, 8]",
+                                       "particles.per_cell=[2, 2]"])
+    with pytest.raises(SceneError, match="pressure .specific internal energy. is not positive"):
+        simulation.Simulation(s, comm)
+
+
 def test_output_path_that_cannot_be_made_is_refused(tmp_path, capsys, serial):
     afile = tmp_path / "afile"
     afile.write_text("x")
