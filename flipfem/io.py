@@ -528,3 +528,75 @@ class Snapshots:
                 if k not in ("time", "step"):
                     data[f"r{i}_{k}"] = v
         np.savez_compressed(self.path, **data)
+
+
+class RunData:
+    """A run folder read back (:func:`flipfem.read`; serial, any process).
+
+    Attributes:
+        folder: the run folder.
+        summary: ``summary.json`` ({} for runs from before it existed).
+        diagnostics: ``diagnostics.csv`` as a structured array, one field per column
+            (``step`` int64, the others float64), one entry per row: ``d["time"]``,
+            ``d[d["step"] > 10]["kinetic"]``.
+    """
+
+    def __init__(self, folder):
+        self.folder = Path(folder)
+        if not (self.folder / "diagnostics.csv").is_file():
+            raise FileNotFoundError(f"{self.folder}: no diagnostics.csv (is it a run folder?)")
+        s = self.folder / "summary.json"
+        self.summary = json.loads(s.read_text()) if s.is_file() else {}
+        cols = read_diagnostics(self.folder / "diagnostics.csv")
+        self.diagnostics = np.rec.fromarrays(
+            [v.astype(np.int64) if k == "step" else v for k, v in cols.items()],
+            names=list(cols)).view(np.ndarray)
+
+    def fields(self):
+        """The field frames of ``fields.h5``: a :class:`flipfem.plot.Frames` with ``times``
+        (m,) and per frame ``cells[i][name]``, the cell values in logical C order (vertex
+        fields averaged to the cells), and the particle dump at that time where there is one."""
+        from flipfem import plot
+
+        return plot._load_fields(self.folder)
+
+    def particle_dumps(self) -> list[tuple[int, float]]:
+        """(step, time) of every particle dump, in order."""
+        import h5py
+
+        files = self._particle_files()
+        if not files:
+            return []
+        with h5py.File(files[0], "r") as f:
+            return sorted((int(g[5:]), float(f[g].attrs["time"])) for g in f
+                          if g.startswith("step_"))
+
+    def particles(self, step: int | None = None) -> dict[str, np.ndarray]:
+        """Every array of the particle dump at ``step`` (default: the last), all ranks'
+        particles concatenated in rank order: x (n, d), cell, xi, mass, velocity, energy and
+        the extras (moment, volume, tracer)."""
+        import h5py
+
+        dumps = self.particle_dumps()
+        if not dumps:
+            raise FileNotFoundError(f"{self.folder}: no particle dumps")
+        step = dumps[-1][0] if step is None else step
+        out = {}
+        for path in self._particle_files():
+            with h5py.File(path, "r") as f:
+                if f"step_{step}" not in f:
+                    raise KeyError(f"no particle dump at step {step}; dumps: "
+                                   + ", ".join(str(s) for s, _ in dumps))
+                g = f[f"step_{step}"]
+                for k in g:
+                    out.setdefault(k, []).append(g[k][()])
+        return {k: np.concatenate(v) for k, v in out.items()}
+
+    def _particle_files(self) -> list[Path]:
+        one = self.folder / "particles.h5"
+        return [one] if one.is_file() else sorted(self.folder.glob("particles_r*.h5"))
+
+
+def read_run(folder) -> RunData:
+    """Read a run folder back: :class:`RunData`."""
+    return RunData(folder)

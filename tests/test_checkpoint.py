@@ -121,3 +121,34 @@ def test_checkpoints_kept_and_complete(cadence, tmp_path, comm):
     ck = checkpoint.read(out / "checkpoints" / "ckpt_000000005.h5")
     assert set(ck["particles"]) >= {"x", "cell", "xi", "mass", "velocity", "energy"}
     assert ck["particles"]["x"].shape == (4 * 4 * 4, 2)
+
+
+def test_read_round_trip(tmp_path, comm):
+    """flipfem.read gives back what the run wrote: the diagnostics rows, a field frame per
+    fields_every steps, and particle dumps equal to the end checkpoint's arrays."""
+    import flipfem
+
+    if comm.size > 1:
+        pytest.skip("serial")
+    out = tmp_path / "rt"
+    assert _run(["field_loop", "--out", str(out), "--set", "mesh.cells=[6, 6]",
+                 "--set", "particles.per_cell=[2, 2]", "--set", "time.max_steps=4",
+                 "--set", "output.fields_every=2", "--set", "output.particles_every=2",
+                 "--set", "output.particles=true",
+                 "--set", "output.checkpoint_every=4"]) == 0
+    r = flipfem.read(out)
+    d = r.diagnostics
+    assert d.dtype.names[:2] == ("step", "time") and d["step"].dtype == np.int64
+    assert np.array_equal(d["step"], np.arange(5))
+    assert np.array_equal(d["kinetic"], io.read_diagnostics(out / "diagnostics.csv")["kinetic"])
+    assert [s for s, _ in r.particle_dumps()] == [0, 2, 4]
+    last = r.particles()
+    ck = checkpoint.read(checkpoint.path_for(out, 4))
+    assert set(last) == set(ck["particles"])
+    for k, v in ck["particles"].items():
+        assert np.array_equal(last[k], v), k
+    fr = r.fields()
+    assert np.allclose(fr.times, d["time"][[0, 2, 4]])
+    rho = fr.cells[-1]["density"]
+    assert rho.shape == (36,) and np.all(rho > 0)
+    assert r.summary["status"] == "finished"
