@@ -349,8 +349,9 @@ EXIT_OK, EXIT_FAILED, EXIT_INTERRUPTED = 0, 3, 4
 
 
 class _Signals:
-    """SIGTERM / SIGINT set a flag (the run stops after the current step, all ranks together:
-    :meth:`poll`); the previous handlers are restored on exit."""
+    """SIGTERM / SIGINT set a flag (the run stops after the current step, all ranks together,
+    with a checkpoint); a second signal stops at once (KeyboardInterrupt, no checkpoint). The
+    previous handlers are restored on exit."""
 
     SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
@@ -367,6 +368,8 @@ class _Signals:
         return self
 
     def _handle(self, signum, frame):
+        if self.received:
+            raise KeyboardInterrupt(f"second {signal.Signals(signum).name}")
         self.received = signum
 
     def __exit__(self, *exc):
@@ -596,10 +599,21 @@ def _run(scene, folder, quiet, comm, watch, restart) -> str:
                     run_arrays[f"snapshots/r{i}/{k}"] = np.asarray(v)
         from flipfem import __version__
 
-        path, seconds, size = checkpoint.write(
-            out, sim.step, {"time": sim.t, "dt": sim.last_dt, "scene": scene.to_toml(),
-                            "reason": reason, "flipfem": __version__, "state": state},
-            per_rank, run_arrays, keep=o.checkpoint_keep, comm=comm)
+        try:
+            path, seconds, size = checkpoint.write(
+                out, sim.step, {"time": sim.t, "dt": sim.last_dt, "scene": scene.to_toml(),
+                                "reason": reason, "flipfem": __version__, "state": state},
+                per_rank, run_arrays, keep=o.checkpoint_keep, comm=comm)
+        except OSError as e:
+            if reason != "scheduled":
+                raise
+            log(f"warning: {e}; the run goes on")   # a full disk need not end the run
+            if comm.rank == 0:
+                import sys
+
+                print(f"flipfem: warning: {e}; the run goes on", file=sys.stderr, flush=True)
+            last["wall"] = time.perf_counter()
+            return None
         last["checkpoint"], last["wall"] = str(path), time.perf_counter()
         log(f"checkpoint {path.name} ({reason}): step {sim.step}, t = {sim.t:.6g}, "
             f"{size / 1e6:.3g} MB in {seconds:.2f} s")
