@@ -7,7 +7,8 @@ A checkpoint ``RUN_DIR/checkpoints/ckpt_<step>.h5`` (``step`` zero-padded to 9 d
   scene as TOML), ``flipfem`` (the version), ``reason`` (why it was written) and ``state``
   (JSON: the run's scalars carried across steps, e.g. the running resistive helicity);
 * ``rank_<r>/particles/<name>``: every per-particle array of rank r's store (core arrays and
-  extras: moments, volumes, tracer), in the rank's order;
+  extras: moments, volumes, tracer), in the rank's order (the attribute ``order`` of each
+  group lists the names in the store's order);
 * ``rank_<r>/arrays/<name>``: other per-rank state (the resistive term's sustained current J0);
 * ``run/...``: what the run loop carries (rank 0): the growth-fit history, the snapshot
   records so far, the steps already written to fields/particles.
@@ -98,6 +99,7 @@ def write(folder: Path, step: int, attrs: dict, per_rank: dict[str, dict[str, np
                 for r, groups in enumerate(gathered):
                     for gname, arrays in groups.items():
                         g = f.create_group(f"rank_{r}/{gname}")
+                        g.attrs["order"] = json.dumps(list(arrays))  # HDF5 sorts names
                         for name, a in arrays.items():
                             g.create_dataset(name, data=np.asarray(a))
                 for name, a in (run_arrays or {}).items():
@@ -142,7 +144,9 @@ def read(path: Path, comm: MPI.Comm = MPI.COMM_WORLD) -> dict:
                 parts = []
                 for r in range(comm.size):
                     g = f[f"rank_{r}"]
-                    parts.append({name: {k: g[name][k][()] for k in g[name]} for name in g})
+                    parts.append({name: {k: g[name][k][()]
+                                          for k in json.loads(g[name].attrs["order"])}
+                                   for name in g})
                 run = {}
                 if "run" in f:
                     f["run"].visititems(lambda k, v: run.__setitem__(k, v[()])

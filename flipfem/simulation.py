@@ -412,7 +412,7 @@ def memory_estimate(scene, ranks: int = 1) -> float:
     4x4 and 64x64 with 12x12 per cell: ~240 B per particle, ~2.5 kB per cell; 3D field loop
     8^3 and 16^3 with 2^3 and 5^3 per cell: ~300 B per particle, ~7 kB per cell); a guard
     against runs that cannot fit, not a prediction."""
-    cells = float(np.prod(scene.mesh.cells))
+    cells = float(np.prod(scene.mesh.cells or (1,)))
     n = cells * float(np.prod(scene.particles.per_cell))
     per_particle, per_cell = MEMORY_PER_PARTICLE[scene.dim], MEMORY_PER_CELL[scene.dim]
     return 300e6 * ranks + per_particle * n + per_cell * cells
@@ -457,7 +457,7 @@ def preflight(scene, folder=None, comm: MPI.Comm = MPI.COMM_WORLD, force: bool =
             if why:
                 problem = ("--out" if folder else "output.folder", why)
         need, have = memory_estimate(scene, comm.size), machine_memory() * nodes
-        if problem is None and need > have and not force:
+        if problem is None and need > have and not force and scene.mesh.cells:
             n = float(np.prod(scene.mesh.cells)) * float(np.prod(scene.particles.per_cell))
             problem = ("mesh.cells/particles.per_cell",
                        f"{float(np.prod(scene.mesh.cells)):.3g} cells and {n:.3g} particles "

@@ -152,3 +152,23 @@ def test_read_round_trip(tmp_path, comm):
     rho = fr.cells[-1]["density"]
     assert rho.shape == (36,) and np.all(rho > 0)
     assert r.summary["status"] == "finished"
+
+
+@pytest.mark.mpi
+def test_checkpoint_refuses_another_rank_count(shared_tmp, comm):
+    from mpi4py import MPI
+
+    if comm.rank == 0:
+        checkpoint.write(shared_tmp, 7, {"time": 1.0, "state": {}},
+                         {"particles": {"mass": np.ones(3), "cell": np.arange(3)}},
+                         comm=MPI.COMM_SELF)
+    comm.Barrier()
+    path = checkpoint.path_for(shared_tmp, 7)
+    if comm.size == 1:
+        ck = checkpoint.read(path, comm)
+        assert list(ck["particles"]) == ["mass", "cell"]          # the store's order
+        assert ck["attrs"]["step"] == 7 and ck["particles"]["mass"].tolist() == [1, 1, 1]
+    else:
+        with pytest.raises(checkpoint.CheckpointError, match="same number"):
+            checkpoint.read(path, comm)
+    comm.Barrier()
