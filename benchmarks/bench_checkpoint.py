@@ -7,7 +7,8 @@ of the whole state, :func:`flipfem.checkpoint.read`, a particle dump
 file size per particle, the ratios checkpoint / step and checkpoint / dump, and the linear
 extrapolation of size and write time to 1e6 particles. It also times one XDMF field frame
 written the way runs do now (the file opened in append mode and closed per frame, so that a
-killed run leaves it readable) against frames into a file held open.
+killed run leaves it readable) against frames into a file held open, and the copy of the
+particle arrays each step makes so that a failed try can be undone (copy / step).
 
 Usage::
 
@@ -69,6 +70,8 @@ def case(cells, per, repeats, tmp):
 
     d = timed(dump, repeats)
     st = timed(sim.advance, 1)
+    # what every step now pays to be undone on a failure: a copy of the particle arrays
+    cp = timed(lambda: {k: v.copy() for k, v in sim.store.arrays().items()}, repeats)
     fields = grid_fields(sim, ("density", "velocity", "pressure"))
     fw = io.FieldWriter(folder / "f.xdmf", sim.lm.msh)
     t = [0.0]
@@ -90,7 +93,7 @@ def case(cells, per, repeats, tmp):
     x.close()
     sim.destroy()
     return dict(cells=f"{cells}^3", particles=n, size_mb=size / 1e6, bytes_pp=size / n,
-                write=w, read=r, dump=d, step=st, frame_reopen=fr, frame_held=fh)
+                write=w, read=r, dump=d, step=st, frame_reopen=fr, frame_held=fh, copy=cp)
 
 
 def main():
@@ -100,8 +103,8 @@ def main():
     a = ap.parse_args()
     print(f"load average {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f}")
     print("| cells | particles | size MB | B/particle | write s (CPU) | read s | dump s | "
-          "step s | write/step | write/dump | frame reopen s | frame held s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "step s | write/step | write/dump | frame reopen s | frame held s | copy/step |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for c in a.cases.split(","):
@@ -112,7 +115,8 @@ def main():
                   f"{r['bytes_pp']:.0f} | {r['write'][0]:.4f} ({r['write'][1]:.4f}) | "
                   f"{r['read'][0]:.4f} | {r['dump'][0]:.4f} | {r['step'][0]:.3f} | "
                   f"{r['write'][0] / r['step'][0]:.3f} | {r['write'][0] / r['dump'][0]:.2f} | "
-                  f"{r['frame_reopen'][0]:.4f} | {r['frame_held'][0]:.4f} |", flush=True)
+                  f"{r['frame_reopen'][0]:.4f} | {r['frame_held'][0]:.4f} | "
+                  f"{r['copy'][0] / r['step'][0]:.4f} |", flush=True)
     big = max(rows, key=lambda r: r["particles"])
     rate = big["write"][0] / big["particles"]
     print(f"1e6 particles (from {big['cells']}, {big['particles']}): about "
