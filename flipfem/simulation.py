@@ -201,7 +201,7 @@ class Simulation:
             except STEP_ERRORS as e:
                 why = _one_line(e)
             tries.append((dt, why))
-            self.store = _restored(self.store, saved)
+            _restore_into(self.store, saved)
             if res is not None:
                 res.J0 = J0
             dt *= 0.5
@@ -271,11 +271,12 @@ def _one_line(e: BaseException) -> str:
     return text if len(text) < 300 else text[:297] + "..."
 
 
-def _restored(store, saved: dict) -> particles.ParticleStore:
-    """A store holding the arrays ``saved`` (name -> array, as :meth:`arrays` gives)."""
-    core = {k: saved[k] for k in particles.CORE_FIELDS}
-    return particles.ParticleStore(**core, extra={k: v for k, v in saved.items()
-                                                  if k not in core})
+def _restore_into(store, saved: dict) -> None:
+    """Put the arrays ``saved`` (name -> array, as ``store.arrays()`` gave them) back into
+    ``store`` (the same object: references to it stay valid)."""
+    for k in particles.CORE_FIELDS:
+        setattr(store, k, saved[k])
+    store.extra = {k: v for k, v in saved.items() if k not in particles.CORE_FIELDS}
 
 
 def _cell_widths(lm) -> np.ndarray:

@@ -194,3 +194,36 @@ def test_kill_9_leaves_readable_output(tmp_path, serial):
     assert np.array_equal(d["step"], np.arange(n + 3))
     if max(times) > d["time"][n]:
         assert io.xdmf_times(out / f"fields_from{n}.xdmf")[-1] == d["time"][-1]
+
+
+@pytest.mark.mpi
+def test_a_failed_try_is_undone(comm):
+    """A failure after the solve (here: the particle move, after G2P changed the store) undoes
+    the try: the retry at dt/2 gives bit for bit the step of a run with dt/2 from the start,
+    the resistive term's sustained current J0 (set by the failed try) included."""
+    from flipfem import scene, simulation
+
+    over = ["mesh.cells=[6, 10]", "particles.per_cell=[3, 3]"]
+    sims = [simulation.Simulation(scene.load("tearing", [*over, f"time.dt={dt}"]), comm)
+            for dt in (1.5, 0.75)]
+    failing, reference = sims
+    move = failing.transfer.move
+    calls = []
+
+    def broken_move(store, result, dt):
+        calls.append(dt)
+        if len(calls) == 1:
+            raise RuntimeError("particle lost (injected)")
+        return move(store, result, dt)
+
+    failing.transfer.move = broken_move
+    info = failing.advance()
+    assert calls == [1.5, 0.75] and info["retries"] == 1 and info["dt"] == 0.75
+    reference.advance()
+    a, b = failing.store.arrays(), reference.store.arrays()
+    assert list(a) == list(b)
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+    assert np.array_equal(failing._resistive.J0, reference._resistive.J0)
+    for s in sims:
+        s.destroy()
