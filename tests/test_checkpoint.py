@@ -1,0 +1,174 @@
+"""Checkpoints and restart: a run stopped at step N and continued gives, at step 2N, the same
+particle arrays (bit for bit) and the same diagnostics rows as the run that was not stopped."""
+
+import json
+
+import numpy as np
+import pytest
+
+from flipfem import checkpoint, cli, io
+
+#: columns that measure the wall clock, not the state
+CLOCK_COLUMNS = ("wall_seconds", "control_seconds")
+
+SCENES = {
+    "hydro": ("kelvin_helmholtz", ["mesh.cells=[8, 8]", "particles.per_cell=[2, 2]"], 4),
+    # magnetic, resistive with the sustained current J0, particle control every 2 steps,
+    # the mass-matrix field transfer, snapshots (their records and sampling generator)
+    "magnetic": ("tearing", ["mesh.cells=[6, 10]", "particles.per_cell=[3, 3]",
+                             "control.enabled=true", "control.interval=2",
+                             "output.particles=true", "output.snapshots=3",
+                             "output.fields_every=2"], 3),
+    # 3D resistive: the running helicity change helicity_resistive
+    "magnetic_3d": ("field_helix", ["mesh.cells=[3, 3, 3]", "particles.per_cell=[2, 2, 2]"], 2),
+}
+
+
+def _run(args):
+    return cli.main(["run", *args, "--quiet"])
+
+
+def _rows(folder):
+    d = io.read_diagnostics(folder / "diagnostics.csv")
+    return {k: v for k, v in d.items() if k not in CLOCK_COLUMNS}
+
+
+def _final_particles(folder, step, comm):
+    ck = checkpoint.read(checkpoint.path_for(folder, step), comm)
+    assert ck["attrs"]["step"] == step
+    return ck
+
+
+def _same_state(a, b):
+    assert set(a["particles"]) == set(b["particles"])
+    for k in a["particles"]:
+        assert np.array_equal(a["particles"][k], b["particles"][k]), k
+    assert set(a["arrays"]) == set(b["arrays"])
+    for k in a["arrays"]:
+        assert np.array_equal(a["arrays"][k], b["arrays"][k]), k
+    assert a["attrs"]["time"] == b["attrs"]["time"]
+    assert a["attrs"]["state"]["sim"] == b["attrs"]["state"]["sim"]
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("case", sorted(SCENES))
+def test_restart_is_bit_identical(case, shared_tmp, comm):
+    name, sets, n = SCENES[case]
+    over = [a for s in sets for a in ("--set", s)]
+    whole, cut, moved = shared_tmp / "whole", shared_tmp / "cut", shared_tmp / "moved"
+    assert _run([name, "--out", str(whole), *over, "--set", f"time.max_steps={2 * n}",
+                 "--set", f"output.checkpoint_every={n}"]) == 0
+    assert _run([name, "--out", str(cut), *over, "--set", f"time.max_steps={n}",
+                 "--set", f"output.checkpoint_every={n}"]) == 0
+    comm.Barrier()
+    first = checkpoint.path_for(cut, n)
+    # into a new folder from the step-n checkpoint file, then in the same folder
+    assert _run(["--restart", str(first), "--out", str(moved),
+                 "--set", f"time.max_steps={2 * n}"]) == 0
+    assert _run(["--restart", str(cut), "--set", f"time.max_steps={2 * n}"]) == 0
+    comm.Barrier()
+    ref = _final_particles(whole, 2 * n, comm)
+    ref_rows = _rows(whole)
+    assert len(ref_rows["step"]) == 2 * n + 1
+    for folder in (cut, moved):
+        _same_state(ref, _final_particles(folder, 2 * n, comm))
+        rows = _rows(folder)
+        assert set(rows) == set(ref_rows)
+        for k in ref_rows:
+            assert np.array_equal(rows[k], ref_rows[k]), (folder.name, k)
+    if comm.rank == 0:
+        s = json.loads((cut / "summary.json").read_text())
+        assert s["status"] == "finished" and s["steps"] == 2 * n
+        assert "restarted from" in (cut / "run.log").read_text()
+    if case == "magnetic":
+        assert ref["attrs"]["state"]["sim"]["J0"]          # the sustained current is carried
+        if comm.rank == 0:
+            a, b = np.load(whole / "snapshots.npz"), np.load(cut / "snapshots.npz")
+            assert sorted(a.files) == sorted(b.files)
+            for k in a.files:
+                assert np.array_equal(a[k], b[k]), k
+    if case == "magnetic_3d":
+        assert ref["attrs"]["state"]["sim"]["helicity_resistive"] != 0.0
+    comm.Barrier()
+
+
+def test_restart_refuses_unsafe_keys(tmp_path, capsys, comm):
+    if comm.size > 1:
+        pytest.skip("serial")
+    out = tmp_path / "r"
+    assert _run(["kelvin_helmholtz", "--out", str(out), "--set", "mesh.cells=[4, 4]",
+                 "--set", "particles.per_cell=[2, 2]", "--set", "time.max_steps=1",
+                 "--set", "output.checkpoint_every=1"]) == 0
+    capsys.readouterr()
+    assert _run(["--restart", str(out), "--set", "mesh.cells=[8, 8]"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "mesh.cells" in err and "cannot change" in err
+    assert _run(["--restart", str(tmp_path / "none")]) == 2
+    assert "no such run folder" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("cadence", ["output.checkpoint_every=1",
+                                     "output.checkpoint_seconds=1e-9"])
+def test_checkpoints_kept_and_complete(cadence, tmp_path, comm):
+    if comm.size > 1:
+        pytest.skip("serial")
+    out = tmp_path / "k"
+    assert _run(["kelvin_helmholtz", "--out", str(out), "--set", "mesh.cells=[4, 4]",
+                 "--set", "particles.per_cell=[2, 2]", "--set", "time.max_steps=5",
+                 "--set", cadence, "--set", "output.checkpoint_keep=2"]) == 0
+    names = [p.name for p in (out / "checkpoints").iterdir()]
+    assert sorted(names) == ["ckpt_000000004.h5", "ckpt_000000005.h5"]   # no .tmp left
+    ck = checkpoint.read(out / "checkpoints" / "ckpt_000000005.h5")
+    assert set(ck["particles"]) >= {"x", "cell", "xi", "mass", "velocity", "energy"}
+    assert ck["particles"]["x"].shape == (4 * 4 * 4, 2)
+
+
+def test_read_round_trip(tmp_path, comm):
+    """flipfem.read gives back what the run wrote: the diagnostics rows, a field frame per
+    fields_every steps, and particle dumps equal to the end checkpoint's arrays."""
+    import flipfem
+
+    if comm.size > 1:
+        pytest.skip("serial")
+    out = tmp_path / "rt"
+    assert _run(["field_loop", "--out", str(out), "--set", "mesh.cells=[6, 6]",
+                 "--set", "particles.per_cell=[2, 2]", "--set", "time.max_steps=4",
+                 "--set", "output.fields_every=2", "--set", "output.particles_every=2",
+                 "--set", "output.particles=true",
+                 "--set", "output.checkpoint_every=4"]) == 0
+    r = flipfem.read(out)
+    d = r.diagnostics
+    assert d.dtype.names[:2] == ("step", "time") and d["step"].dtype == np.int64
+    assert np.array_equal(d["step"], np.arange(5))
+    assert np.array_equal(d["kinetic"], io.read_diagnostics(out / "diagnostics.csv")["kinetic"])
+    assert [s for s, _ in r.particle_dumps()] == [0, 2, 4]
+    last = r.particles()
+    ck = checkpoint.read(checkpoint.path_for(out, 4))
+    assert set(last) == set(ck["particles"])
+    for k, v in ck["particles"].items():
+        assert np.array_equal(last[k], v), k
+    fr = r.fields()
+    assert np.allclose(fr.times, d["time"][[0, 2, 4]])
+    rho = fr.cells[-1]["density"]
+    assert rho.shape == (36,) and np.all(rho > 0)
+    assert r.summary["status"] == "finished"
+
+
+@pytest.mark.mpi
+def test_checkpoint_refuses_another_rank_count(shared_tmp, comm):
+    from mpi4py import MPI
+
+    if comm.rank == 0:
+        checkpoint.write(shared_tmp, 7, {"time": 1.0, "state": {}},
+                         {"particles": {"mass": np.ones(3), "cell": np.arange(3)}},
+                         comm=MPI.COMM_SELF)
+    comm.Barrier()
+    path = checkpoint.path_for(shared_tmp, 7)
+    if comm.size == 1:
+        ck = checkpoint.read(path, comm)
+        assert list(ck["particles"]) == ["mass", "cell"]          # the store's order
+        assert ck["attrs"]["step"] == 7 and ck["particles"]["mass"].tolist() == [1, 1, 1]
+    else:
+        with pytest.raises(checkpoint.CheckpointError, match="same number"):
+            checkpoint.read(path, comm)
+    comm.Barrier()
