@@ -220,6 +220,16 @@ class FieldWriter:
             xdmf.close()
 
     def write(self, functions, t: float) -> None:
+        # DOLFINx rewrites the whole XML index when the file closes: a kill in that moment
+        # leaves it cut short. The index as it was before this frame is kept, written
+        # atomically, as fields.xdmf.bak (the frames it lists are complete in fields.h5);
+        # xdmf_times and the readers fall back to it
+        if self.comm.rank == 0 and self.path.exists():
+            bak = self.path.with_name(self.path.name + ".bak")
+            tmp = bak.with_name(bak.name + ".tmp")
+            tmp.write_bytes(self.path.read_bytes())
+            os.replace(tmp, bak)
+        self.comm.Barrier()
         xdmf = self._open("a")
         for f in functions:
             xdmf.write_function(f, t)
@@ -229,12 +239,26 @@ class FieldWriter:
         """Nothing to do: the file is closed after every frame."""
 
 
+def xdmf_index(path: Path) -> Path:
+    """The XDMF file to read: ``path`` itself, or its ``.bak`` copy (the index before the last
+    frame) when ``path`` was cut short by a kill while DOLFINx rewrote it."""
+    path = Path(path)
+    try:
+        if "</Xdmf>" in path.read_text():
+            return path
+    except (OSError, UnicodeDecodeError):
+        pass
+    bak = path.with_name(path.name + ".bak")
+    return bak if bak.exists() else path
+
+
 def xdmf_times(path: Path) -> list[float]:
-    """The distinct frame times of an XDMF file, sorted (empty if it is missing or unreadable)."""
+    """The distinct frame times of an XDMF file, sorted (empty if it is missing or unreadable;
+    from its ``.bak`` copy if it was cut short: :func:`xdmf_index`)."""
     import re
 
     try:
-        text = Path(path).read_text()
+        text = xdmf_index(path).read_text()
     except (OSError, UnicodeDecodeError):
         return []
     return sorted({float(v) for v in re.findall(r'<Time Value="([^"]+)"', text)})

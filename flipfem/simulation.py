@@ -539,6 +539,9 @@ def _run(scene, folder, quiet, comm, watch, restart) -> str:
             times = comm.bcast(times, root=0)
             if times and max(times) <= t_ck * (1 + 1e-12) + 1e-300:
                 append = True
+                fields = out / run_state["fields_file"]
+                if comm.rank == 0 and io.xdmf_index(fields) != fields:   # cut short by a kill
+                    fields.write_bytes(io.xdmf_index(fields).read_bytes())
             else:                # frames after the checkpoint (or a broken file): a new file
                 run_state["fields_file"] = f"fields_from{step0}.xdmf"
         else:                    # a new folder: the rows up to the checkpoint come along

@@ -57,3 +57,27 @@ def test_particle_dump_holds_every_particle(shared_tmp, comm):
             assert h["step_0"].attrs["time"] == 0.25
     assert got == total
     assert path.exists()
+
+
+def test_field_index_cut_short_by_a_kill_falls_back_to_the_previous_one(shared_tmp, comm):
+    """DOLFINx rewrites the XDMF index at every frame; a kill in that moment leaves it cut
+    short. The index before the frame is kept as fields.xdmf.bak, and the readers use it."""
+    from dolfinx import fem, mesh
+
+    from flipfem import compat
+
+    msh = mesh.create_unit_square(comm, 2, 2)
+    f = fem.Function(compat.function_space(msh, "DG", 0))
+    f.name = "density"
+    path = shared_tmp / "fields.xdmf"
+    w = io.FieldWriter(path, msh, comm)
+    for t in (0.0, 0.5, 1.0):
+        f.x.array[:] = 1.0 + t
+        w.write([f], t)
+    assert io.xdmf_times(path) == [0.0, 0.5, 1.0]
+    if comm.rank == 0:
+        text = path.read_text()
+        path.write_text(text[: len(text) // 2])        # what a kill mid-rewrite leaves
+    comm.Barrier()
+    assert io.xdmf_index(path).name == "fields.xdmf.bak"
+    assert io.xdmf_times(path) == [0.0, 0.5]
