@@ -138,3 +138,10 @@ def index_map(comm, n_owned: int, ghosts: np.ndarray, owners: np.ndarray):
 def vector(imap, bs: int = 1):
     """A DOLFINx vector on ``imap`` with block size ``bs``."""
     return la.vector(imap, bs)
+
+
+def petsc_vec(f):
+    """The PETSc vector of a Function's values (``f.vector`` in 0.5, ``f.x.petsc_vec`` since
+    0.9; 0.7-0.8 have both)."""
+    vec = getattr(f, "vector", None)
+    return vec if vec is not None else f.x.petsc_vec

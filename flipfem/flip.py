@@ -27,7 +27,7 @@ from dolfinx import fem
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from flipfem import operators, particles, transfer
+from flipfem import compat, operators, particles, transfer
 from flipfem.solver import GridState, StepResult
 
 
@@ -113,7 +113,7 @@ class Transfer:
             ksp.setFromOptions()
             self._ksp = ksp
         self._ksp.setOperators(self._mat)
-        self._ksp.solve(rhs.vector, out.vector)
+        self._ksp.solve(compat.petsc_vec(rhs), compat.petsc_vec(out))
         if self._ksp.getConvergedReason() <= 0:
             raise RuntimeError(f"mass-matrix solve failed (KSP reason "
                                f"{self._ksp.getConvergedReason()}): a vertex without particles?")

@@ -118,7 +118,7 @@ class Projection:
         pf = lm.periodic_fold
         if pf.active:
             self.rhs.x.array[pf.slaves] = 0.0   # slave rows: phi_s = 0 (then overwritten)
-        self.nullspace.remove(self.rhs.vector)
+        self.nullspace.remove(compat.petsc_vec(self.rhs))
         # absolute floor: rtol times the divergence scale |M| sum_c |A_cv| (a nearly
         # solenoidal M, e.g. a uniform field, has a nearly zero right-hand side)
         mmax = self.comm.allreduce(float(np.abs(M).max()) if M.size else 0.0, op=MPI.MAX)
@@ -126,7 +126,7 @@ class Projection:
                                     op=MPI.MAX)
         self.ksp.setTolerances(rtol=self.rtol, atol=self.rtol * max(mmax * scale, 1e-300))
         self.phi.x.array[:] = 0.0
-        self.ksp.solve(self.rhs.vector, self.phi.vector)
+        self.ksp.solve(compat.petsc_vec(self.rhs), compat.petsc_vec(self.phi))
         reason = self.ksp.getConvergedReason()
         if pf.active:
             self.phi.x.array[pf.slaves] = pf.master_values(self.phi.x.array)[:, 0]

@@ -19,7 +19,7 @@ CHANGED = [r"\bFunctionSpace\(", r"\bVectorFunctionSpace\b", r"\bfunctionspace\(
            r"(?<!compat\.)\bcreate_mesh\(", r"\bScatterMode\b", r"\bla\.InsertMode\b",
            r"\bIndexMap\(", r"\bVectorElement\b", r"basix\.ufl\.element", r"dofmap\.list\b",
            r"geometry\.dofmap\b", r"topology\.original_cell_index",
-           r"(?<!compat\.)\bXDMFFile\b", r"\bla\.vector\("]
+           r"(?<!compat\.)\bXDMFFile\b", r"\bla\.vector\(", r"\.vector\b(?!\s*\()"]
 
 
 def test_no_other_module_uses_the_changed_names():
