@@ -1,0 +1,138 @@
+"""Strong and weak scaling of whole FLIP steps on 1 and 2 ranks (the machine has 2 cores).
+
+For each rank count the script starts itself under ``mpirun`` (``--worker``), builds the scene,
+takes one warm-up step and then ``--steps`` timed steps. Per step it records the wall time
+(the slowest rank's), the CPU time of each rank (``time.process_time``: a rank that waits in a
+collective on a busy machine shows wall >> CPU), the Newton and Krylov iterations (identical
+on any rank count when the numerics are right) and the load average before and after.
+
+- strong scaling: the same mesh on 1 and 2 ranks; efficiency = T1 / (2 T2);
+- weak scaling (``--weak``): the mesh's first direction doubled on 2 ranks (twice the cells
+  and particles); efficiency = T1 / T2.
+
+Efficiencies mean something only on an otherwise idle machine: the load average is printed
+beside every figure.
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_mpi.py                          # KH 128^2, strong + weak
+    .venv/bin/python benchmarks/bench_mpi.py --scene field_loop_3d --cells 32,32,32 \\
+        --per-cell 2,2,2 --tag "3D MHD 32^3"
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import _report
+
+HERE = Path(__file__).resolve().parent
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scene", default="kelvin_helmholtz")
+    p.add_argument("--cells", default="128,128")
+    p.add_argument("--per-cell", default="4,4")
+    p.add_argument("--steps", type=int, default=5)
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    p.add_argument("--no-weak", action="store_true", help="strong scaling only")
+    p.add_argument("--tag", default="", help="RESULTS.md section name suffix")
+    p.add_argument("--no-write", action="store_true")
+    p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    return p.parse_args(argv)
+
+
+def worker(args) -> None:
+    os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+    from mpi4py import MPI
+
+    from flipfem import scene as scn
+    from flipfem import simulation
+
+    comm = MPI.COMM_WORLD
+    over = [f"mesh.cells=[{args.cells}]", f"particles.per_cell=[{args.per_cell}]",
+            "output.particles=false", *args.set]
+    sim = simulation.Simulation(scn.load(args.scene, over), comm)
+    sim.advance()
+    walls, cpus, infos = [], [], []
+    for _ in range(args.steps):
+        comm.Barrier()
+        t0, c0 = time.perf_counter(), time.process_time()
+        info = sim.advance()
+        wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
+        cpu = comm.allgather(time.process_time() - c0)
+        walls.append(wall)
+        cpus.append(cpu)
+        infos.append(info)
+    n = comm.allreduce(len(sim.store), op=MPI.SUM)
+    sim.destroy()
+    if comm.rank == 0:
+        print("RESULT " + json.dumps({
+            "ranks": comm.size, "cells": args.cells, "particles": n,
+            "wall": sum(walls) / len(walls),
+            "cpu": [sum(c[r] for c in cpus) / len(cpus) for r in range(comm.size)],
+            "snes": sum(i["snes_iterations"] for i in infos) / len(infos),
+            "krylov": sum(i["krylov_iterations"] for i in infos) / len(infos)}), flush=True)
+
+
+def launch(args, ranks: int, cells: str) -> dict:
+    cmd = [sys.executable, "-m", "mpi4py", str(Path(__file__).resolve()), "--worker",
+           "--scene", args.scene, "--cells", cells, "--per-cell", args.per_cell,
+           "--steps", str(args.steps)]
+    for s in args.set:
+        cmd += ["--set", s]
+    if ranks > 1:
+        cmd = ["mpirun", "--allow-run-as-root", "--oversubscribe", "-n", str(ranks), *cmd]
+    env = dict(os.environ, OMPI_MCA_mpi_yield_when_idle="1", NUMBA_NUM_THREADS="1")
+    load0 = _report.load_average()
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=HERE.parent)
+    if r.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed:\n{r.stderr[-3000:]}")
+    line = next(x for x in r.stdout.splitlines() if x.startswith("RESULT "))
+    out = json.loads(line[len("RESULT "):])
+    out["load"] = f"{load0} -> {_report.load_average()}"
+    return out
+
+
+def main():
+    args = parse_args()
+    if args.worker:
+        worker(args)
+        return
+    cells = [int(c) for c in args.cells.split(",")]
+    weak_cells = ",".join(map(str, [2 * cells[0], *cells[1:]]))
+    runs = [("1 rank", launch(args, 1, args.cells)), ("2 ranks, same mesh",
+                                                      launch(args, 2, args.cells))]
+    if not args.no_weak:
+        runs.append(("2 ranks, twice the mesh", launch(args, 2, weak_cells)))
+    t1 = runs[0][1]["wall"]
+    head = ["run", "cells", "particles", "wall ms/step", "CPU ms/step per rank", "SNES/step",
+            "Krylov/step", "efficiency", "load average (1, 5, 15 min) before -> after"]
+    body = []
+    for name, r in runs:
+        eff = "1" if r["ranks"] == 1 else (f"{t1 / (2 * r['wall']):.2f} (strong)"
+                                          if r["cells"] == args.cells
+                                          else f"{t1 / r['wall']:.2f} (weak)")
+        body.append([name, r["cells"].replace(",", "x"), f"{r['particles']:,}",
+                     f"{1e3 * r['wall']:.0f}", " / ".join(f"{1e3 * c:.0f}" for c in r["cpu"]),
+                     f"{r['snes']:.1f}", f"{r['krylov']:.1f}", eff, r["load"]])
+    title = "Strong and weak scaling, 1 -> 2 ranks (bench_mpi.py)"
+    lines = _report.header(title + (f", {args.tag}" if args.tag else ""))
+    lines += [f"- scene `{args.scene}`, {args.per_cell.replace(',', ' x ')} particles per cell, "
+              f"{args.steps} timed steps after one warm-up; overrides: "
+              f"{', '.join(args.set) or 'none'}", "", *_report.table(head, body), ""]
+    print("\n".join(lines))
+    if not args.no_write:
+        _report.write_section("bench_mpi" + (f" {args.tag}" if args.tag else ""), lines)
+
+
+if __name__ == "__main__":
+    main()
