@@ -95,12 +95,90 @@ def box_vertices(cells, size, origin=None, grading=None, ratio=None, centre=None
     return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
 
 
+def distort(X: np.ndarray, amplitude: float, size, cells, origin=None,
+            periodic=None) -> np.ndarray:
+    """A box's vertices moved by a smooth sine, zero on every face (walls and periodic faces,
+    so the periodic translation still matches):
+
+        x_a += amplitude (L_a / n_a) prod_b sin(m_b pi (x_b - o_b) / L_b),   a = 1..d,
+
+    the displacement in units of the mean cell width of each direction, m_b = 1 across walls
+    (the largest skew in the middle of the box) and 2 along periodic directions (one period,
+    smooth across the periodic faces). A test of cells that are not parallelograms
+    (parallelepipeds) on an otherwise regular mesh.
+
+    Args:
+        X: box vertices (nx+1, ny+1[, nz+1], d) (not modified).
+        amplitude: displacement over mean cell width; 0 returns ``X``.
+        size, cells, origin: the box (origin default 0).
+        periodic: per direction (default none).
+
+    Returns:
+        the moved vertex array, same shape.
+    """
+    if amplitude == 0.0:
+        return X
+    d = X.shape[-1]
+    L = np.asarray(size, dtype=np.float64)
+    o = np.zeros(d) if origin is None else np.asarray(origin, dtype=np.float64)
+    m = np.where(np.asarray(periodic or (False,) * d), 2.0, 1.0)
+    s = np.prod(np.sin(m * np.pi * (X - o) / L), axis=-1)
+    for a in range(d):  # exact zeros on the faces (sin(2 pi) is 2.4e-16, not 0)
+        idx = [slice(None)] * d
+        for end in (0, -1):
+            idx[a] = end
+            s[tuple(idx)] = 0.0
+    return X + amplitude * (L / np.asarray(cells))[None] * s[..., None]
+
+
+def corner_jacobians(X: np.ndarray) -> np.ndarray:
+    """Determinants of the edge vectors at every cell corner, shape (n_cells, 2^d): all
+    positive for an untangled mesh."""
+    d = X.shape[-1]
+    cells = tuple(int(n) - 1 for n in X.shape[:-1])
+    xc = X.reshape(-1, d)[_cell_vertex_ids(cells)]           # (n, 2^d, d)
+    offs = _offsets(d)
+    dets = []
+    for v, o in enumerate(offs):
+        edges = []
+        for a in range(d):  # the edge from v along direction a, oriented to +a
+            w = v ^ (1 << a)
+            sign = 1.0 if o[a] == 0 else -1.0
+            edges.append(sign * (xc[:, w] - xc[:, v]))
+        dets.append(np.linalg.det(np.stack(edges, axis=-1)))
+    return np.stack(dets, axis=1)
+
+
+def max_skew_degrees(X: np.ndarray) -> float:
+    """Largest deviation from 90 degrees of the angle between two edges at a cell corner."""
+    d = X.shape[-1]
+    cells = tuple(int(n) - 1 for n in X.shape[:-1])
+    xc = X.reshape(-1, d)[_cell_vertex_ids(cells)]
+    worst = 0.0
+    for v in range(2**d):
+        edges = [xc[:, v ^ (1 << a)] - xc[:, v] for a in range(d)]
+        for a in range(d):
+            for b in range(a + 1, d):
+                c = np.sum(edges[a] * edges[b], axis=1) / (
+                    np.linalg.norm(edges[a], axis=1) * np.linalg.norm(edges[b], axis=1))
+                worst = max(worst, float(np.degrees(np.abs(np.arcsin(np.clip(c, -1, 1)))).max()))
+    return worst
+
+
+def _cell_vertex_ids(cells) -> np.ndarray:
+    """Logical vertex ids of every cell in tensor order, (N, 2^d)."""
+    d = len(cells)
+    ijk = np.indices(cells).reshape(d, -1).T
+    return _linear(ijk[:, None, :] + _offsets(d)[None], tuple(n + 1 for n in cells))
+
+
 def vertices_from_scene(scene) -> np.ndarray:
     """The structured vertex array that a scene's ``[mesh]`` describes (rank-local, no MPI)."""
     m = scene.mesh
     if m.kind == "box":
-        return box_vertices(m.cells, m.size, m.origin, m.grading, m.grading_ratio,
-                            m.grading_centre)
+        X = box_vertices(m.cells, m.size, m.origin, m.grading, m.grading_ratio,
+                         m.grading_centre)
+        return distort(X, m.distortion or 0.0, m.size, m.cells, m.origin, m.periodic)
     from flipfem import gmshmesh
 
     return gmshmesh.read_structured(m.file, m.dim)

@@ -28,6 +28,8 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+import numpy as np
+
 from flipfem import initial as _initial
 from flipfem.options import Option, SceneError, toml_value
 
@@ -63,6 +65,11 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                "cluster: coordinate where the smallest cells sit (default: the middle)",
                unit="length",
                length="dim"),
+        Option("distortion", "float", 0.0,
+               "box: interior vertices moved by distortion x (size/cells) x prod_a sin(m pi "
+               "(x_a - origin_a)/size_a) in every direction, m = 1 across walls, 2 along "
+               "periodic directions (smooth non-affine cells, zero on every face; a test of "
+               "the discretisation on distorted meshes)", lo=0.0),
         Option("periodic", "bool_list", None, "periodic directions (default none)", length="dim"),
         Option("file", "str", None, "gmsh .msh file (quadrilateral/hexahedral, faces tagged "
                "xmin..zmax); relative to the scene file"),
@@ -394,6 +401,8 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
         mesh["grading"] = mesh["grading"] or ("uniform",) * dim
         _check_grading(mesh, dim, at)
     else:
+        if mesh["distortion"]:
+            raise SceneError(at("mesh", "distortion"), "mesh.distortion", "only for kind = 'box'")
         for key in ("cells", "size", "origin", "grading", "grading_ratio", "grading_centre"):
             if mesh[key] is not None:
                 raise SceneError(at("mesh", key), f"mesh.{key}",
@@ -402,6 +411,8 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
             raise SceneError(where, "mesh.file", "required for kind = 'gmsh'")
         mesh["file"] = str(_find_mesh_file(mesh["file"], base_dir, at("mesh", "file")))
     mesh["periodic"] = mesh["periodic"] or (False,) * dim
+    if kind == "box":
+        _check_distortion(mesh, at)
     if kind == "gmsh" and check_files:
         mesh["cells"] = _check_gmsh_file(mesh, dim, at("mesh", "file"))
 
@@ -484,6 +495,21 @@ def _check_grading(mesh, dim, at):
             if not lo < centre[a] < hi:
                 raise SceneError(at("mesh", "grading_centre"), "mesh.grading_centre",
                                  f"entry {a} = {centre[a]:g} is outside the box ({lo:g}, {hi:g})")
+
+
+def _check_distortion(mesh, at):
+    if not mesh["distortion"]:
+        return
+    from flipfem import mesh as fmesh
+
+    X = fmesh.box_vertices(mesh["cells"], mesh["size"], mesh["origin"], mesh["grading"],
+                           mesh["grading_ratio"], mesh["grading_centre"])
+    X = fmesh.distort(X, mesh["distortion"], mesh["size"], mesh["cells"], mesh["origin"],
+                      mesh["periodic"])
+    if np.any(fmesh.corner_jacobians(X) <= 0.0):
+        raise SceneError(at("mesh", "distortion"), "mesh.distortion",
+                         f"{mesh['distortion']:g} tangles cells of this mesh (a corner angle "
+                         "reaches 180 degrees); use a smaller value")
 
 
 def _check_physics(physics, at):
