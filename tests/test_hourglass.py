@@ -15,8 +15,8 @@ from flipfem.physics.hourglass import orthogonal_bases
 @pytest.mark.parametrize("periodic", [(True, True), (False, True)])
 def test_filter_is_adjoint_and_passes_only_the_grid_scale(periodic):
     """<L f, r> = <f, L^T r> to round-off (collective, so also across ranks); a cell
-    checkerboard passes unchanged away from walls, a constant gives zero, and a smooth mode
-    passes at (1 - cos kh) / 4."""
+    checkerboard passes unchanged away from walls (two cells away with two passes), a
+    constant gives zero, and a smooth mode passes at ((1 - cos kh) / 4)^passes."""
     comm = MPI.COMM_WORLD
     n = 8
     lm = mesh.build(mesh.box_vertices((n, n), (1.0, 1.0)), periodic=periodic, comm=comm)
@@ -29,13 +29,14 @@ def test_filter_is_adjoint_and_passes_only_the_grid_scale(periodic):
     assert lhs == pytest.approx(rhs, rel=1e-13)
     assert np.allclose(flt.apply(np.ones(len(xc))), 0.0, atol=1e-15)
     ij = np.floor(xc * n).astype(int)
-    interior = np.all(flt.valid, axis=1)
+    interior = np.all(((ij >= 2) & (ij <= n - 3)) | np.asarray(periodic), axis=1)
     board = (-1.0) ** ij.sum(axis=1)
     assert np.allclose(flt.apply(board)[interior], board[interior], rtol=1e-14)
     if periodic[0]:
         k = 2 * np.pi / 1.0
         mode = np.cos(k * xc[:, 0])
-        assert np.allclose(flt.apply(mode), (1 - np.cos(k / n)) / 4 * mode, atol=1e-14)
+        passes = ((1 - np.cos(k / n)) / 4) ** flt.passes
+        assert np.allclose(flt.apply(mode), passes * mode, atol=1e-14)
 
 
 @pytest.mark.parametrize("d", [2, 3])
@@ -61,8 +62,8 @@ def test_orthogonal_bases_annihilate_linear_fields_on_distorted_cells(d):
                          [((6, 5), (True, False)), ((3, 4, 3), (False, True, True))])
 def test_force_and_heat_match_the_cellwise_formula(cells, periodic):
     """The sparse-operator force of :class:`Hourglass` (G, the filter matrix, halo scatters)
-    equals F_v = -sum_c gamma_kv (L^T C L q)_ck, q_ck = sum_v gamma_kv u_v, evaluated cell by
-    cell on the whole logical mesh (the neighbours from the cells' logical indices), after the
+    equals F_v = -sum_c gamma_kv (L^T C L q)_ck, q_ck = sum_v gamma_kv u_v, L = L1^passes,
+    evaluated cell by cell on the whole logical mesh (the neighbours from the cells' logical indices), after the
     solver's reverse scatter and periodic fold; its heat is dt C |L q|^2 / m. Distorted cells,
     walls and periodic wraps, serial and across ranks (about 0.3 s)."""
     from dolfinx import fem, la
@@ -106,14 +107,24 @@ def test_force_and_heat_match_the_cellwise_formula(cells, periodic):
                 elif not 0 <= j[a] < cells[a]:
                     continue
                 nbrs[c].append(int(np.ravel_multi_index(tuple(j), cells)))
-    Lq = np.stack([0.5 * (q[c] - np.mean(q[nbrs[c]], axis=0)) for c in range(N)])
+    def L1(f):
+        return np.stack([0.5 * (f[c] - np.mean(f[nbrs[c]], axis=0)) for c in range(N)])
+
+    def L1T(w):
+        r = 0.5 * w
+        for c in range(N):
+            for nb in nbrs[c]:
+                r[nb] -= 0.5 * w[c] / len(nbrs[c])
+        return r
+
+    Lq, passes = q, GridScaleFilter(lm).passes
+    for _ in range(passes):
+        Lq = L1(Lq)
     C = 1.0 + 0.5 * np.sin(3.0 * np.arange(N))
     mass = 1.0 + 0.1 * np.arange(N)
-    w = C[:, None, None] * Lq
-    r = 0.5 * w
-    for c in range(N):
-        for nb in nbrs[c]:
-            r[nb] -= 0.5 * w[c] / len(nbrs[c])
+    r = C[:, None, None] * Lq
+    for _ in range(passes):
+        r = L1T(r)
     contrib = -np.einsum("ckv,cki->cvi", gg, r)
     F = np.stack([np.bincount(gcv.ravel(), weights=contrib[:, :, i].ravel(), minlength=len(U))
                   for i in range(d)], axis=1)

@@ -15,8 +15,9 @@ One evaluation of R(u) = M (u - u^n) - dt F(u^theta) (:mod:`flipfem.solver`) is
 
    with F_c(s) B^n = B^n + (s / V^n) sum_v dx_v (A_cv^n . B^n): no d x d matrices formed;
 3. the hourglass viscosity F_v -= sum_c gamma_cv (L^T C L q)_c (:mod:`flipfem.physics.hourglass`):
-   L q and L^T over the cell faces (forward / reverse scatter of the cell halo between them,
-   skipped when no rank has halo cells), then G^T;
+   the passes of L q and L^T over the cell faces (the filter's own collective passes, with
+   their halo scatters, when some rank has halo cells; compiled gather passes otherwise),
+   then G^T;
 4. the vertex forces completed over ranks and periodic images, the nodal terms (gravity), and
    the rows of R: mass times Delta u (PETSc, or the lumped diagonal) minus dt F, the wall rows
    (I - Q) R + Q u and the periodic slave rows u_s - u_master.
@@ -163,81 +164,84 @@ def _cells3(u, u0, th, dt, cell_dofs, x0, m0, a0, v0, pres, m, e0, p0, r, g1, ma
                        mag, B0, bb, hg, gam, q, ut, force, v1, e1, pstar, B1)
 
 
-@njit(cache=True, error_model="numpy")
-def _filter(qh, faces, count, C, lq, out):
-    """lq = L q on the owned cells, then out = L^T (C lq) on the halo-space cells (overwritten;
-    the halo rows to be reverse-scattered). qh (n_halo_space, m) forward-scattered."""
+@njit(cache=True, error_model="numpy", inline="always")
+def _pass_L(src, faces, count, dst):
+    """dst_c = (src_c - sum_{faces nb of c} src_nb / count_c) / 2 (one filter pass, owned
+    cells; no rank has halo cells)."""
     n, nf = faces.shape
-    mm = qh.shape[1]
+    mm = src.shape[1]
     for c in range(n):
         for j in range(mm):
             t = 0.0
             for a in range(nf):
                 nb = faces[c, a]
                 if nb >= 0:
-                    t += qh[nb, j]
-            lq[c, j] = 0.5 * (qh[c, j] - t / count[c])
-    out[:, :] = 0.0
-    for c in range(n):
-        for j in range(mm):
-            w = -0.5 * C[c] * lq[c, j] / count[c]
-            for a in range(nf):
-                nb = faces[c, a]
-                if nb >= 0:
-                    out[nb, j] += w
-    for c in range(n):
-        for j in range(mm):
-            out[c, j] += 0.5 * C[c] * lq[c, j]
+                    t += src[nb, j]
+            dst[c, j] = 0.5 * (src[c, j] - t / count[c])
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _hourglass_local_body(d, nk, nv, qh, faces, count, C, gam, cell_dofs, lq, cl, force):
-    """Pass 3 when no rank has halo cells, in gather form: lq = L q, then per owned cell
-    (L^T C L q)_c = C_c (L q)_c / 2 - sum_{faces nb of c} C_nb (L q)_nb / (2 count_nb) (the
-    face relation is symmetric: walls on both sides, periodic wrap both ways) and
-    force[dof(c, v), i] -= sum_k gamma[c, k, v] (L^T C L q)_c[k d + i], without the halo
-    array's scatter. cl (n, nk d) scratch."""
+def _pass_LT(src, faces, count, dst):
+    """dst = L1^T src in gather form: dst_c = src_c / 2 - sum_{faces nb of c} src_nb /
+    (2 count_nb) (the face relation is symmetric: walls on both sides, periodic wrap both
+    ways)."""
     n, nf = faces.shape
+    mm = src.shape[1]
+    for c in range(n):
+        for j in range(mm):
+            t = 0.0
+            for a in range(nf):
+                nb = faces[c, a]
+                if nb >= 0:
+                    t += src[nb, j] / count[nb]
+            dst[c, j] = 0.5 * (src[c, j] - t)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _hourglass_local_body(d, nk, nv, passes, qh, faces, count, C, gam, cell_dofs, lq, cl,
+                          force):
+    """Pass 3 when no rank has halo cells, in gather form: lq = L q (``passes`` passes of the
+    face filter), cl = L^T (C lq), then force[dof(c, v), i] -= sum_k gamma[c, k, v]
+    cl[c, k d + i], without the halo array's scatters. cl (n, nk d) scratch."""
+    n = faces.shape[0]
     mm = nk * d
-    for c in range(n):
-        w = C[c] / count[c]
-        for j in range(mm):
-            t = 0.0
-            for a in range(nf):
-                nb = faces[c, a]
-                if nb >= 0:
-                    t += qh[nb, j]
-            lqc = 0.5 * (qh[c, j] - t / count[c])
-            lq[c, j] = lqc
-            cl[c, j] = w * lqc
-    rc = np.empty(mm)
+    if passes == 1:
+        _pass_L(qh, faces, count, lq)
+    else:
+        _pass_L(qh, faces, count, cl)
+        _pass_L(cl, faces, count, lq)
+    w = np.empty((n, mm))
     for c in range(n):
         for j in range(mm):
-            t = 0.0
-            for a in range(nf):
-                nb = faces[c, a]
-                if nb >= 0:
-                    t += cl[nb, j]
-            rc[j] = 0.5 * (C[c] * lq[c, j] - t)
+            w[c, j] = C[c] * lq[c, j]
+    if passes == 1:
+        _pass_LT(w, faces, count, cl)
+    else:
+        _pass_LT(w, faces, count, cl)
+        _pass_LT(cl, faces, count, w)
+        for c in range(n):
+            for j in range(mm):
+                cl[c, j] = w[c, j]
+    for c in range(n):
         for v in range(nv):
             dof = cell_dofs[c, v]
             for i in range(d):
                 t = 0.0
                 for k in range(nk):
-                    t += gam[c, k, v] * rc[k * d + i]
+                    t += gam[c, k, v] * cl[c, k * d + i]
                 force[dof, i] -= t
 
 
 @njit(cache=True, error_model="numpy")
-def _hourglass_local2(qh, faces, count, C, gam, cell_dofs, lq, cl, force):
+def _hourglass_local2(passes, qh, faces, count, C, gam, cell_dofs, lq, cl, force):
     """:func:`_hourglass_local_body` for quadrilaterals (one hourglass mode)."""
-    _hourglass_local_body(2, 1, 4, qh, faces, count, C, gam, cell_dofs, lq, cl, force)
+    _hourglass_local_body(2, 1, 4, passes, qh, faces, count, C, gam, cell_dofs, lq, cl, force)
 
 
 @njit(cache=True, error_model="numpy")
-def _hourglass_local3(qh, faces, count, C, gam, cell_dofs, lq, cl, force):
+def _hourglass_local3(passes, qh, faces, count, C, gam, cell_dofs, lq, cl, force):
     """:func:`_hourglass_local_body` for hexahedra (four hourglass modes)."""
-    _hourglass_local_body(3, 4, 8, qh, faces, count, C, gam, cell_dofs, lq, cl, force)
+    _hourglass_local_body(3, 4, 8, passes, qh, faces, count, C, gam, cell_dofs, lq, cl, force)
 
 
 @njit(cache=True, error_model="numpy")
@@ -466,14 +470,14 @@ class FusedResidual:
                      self.pstar, self.B1)
         if H is not None:
             flt = H.filter
-            if self.halo_ghosts:
-                self.hvec.scatter_forward()
-                _filter(harr, flt.faces, flt.count, H.C, self.lq, harr)
-                self.hvec.scatter_reverse(compat.ADD)
-                _hourglass_force(H.g, self.cell_dofs, harr, fa)
+            if self.halo_ghosts:  # the filter's collective passes (halo scatters)
+                self.lq = flt.apply(harr[: self._n])
+                rh = flt.adjoint(H.C[:, None] * self.lq)
+                _hourglass_force(H.g, self.cell_dofs, rh, fa)
             else:
                 local = _hourglass_local2 if d == 2 else _hourglass_local3
-                local(harr, flt.faces, flt.count, H.C, H.g, self.cell_dofs, self.lq, self.cl, fa)
+                local(flt.passes, harr, flt.faces, flt.count, H.C, H.g, self.cell_dofs,
+                      self.lq, self.cl, fa)
             H._lq, H._dt = self.lq, dt
         if self.parallel:
             st.tangled = bool(st.comm.allreduce(int(vmin <= 0.0), op=MPI.MAX))

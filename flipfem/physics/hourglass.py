@@ -45,7 +45,6 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from flipfem import compat
 from flipfem.physics.gridscale import GridScaleFilter
 
 
@@ -103,10 +102,10 @@ class Hourglass:
     The force is linear in u^theta, F = -G^T L^T C L G u^theta, and evaluated in every
     residual (every Krylov iteration): numba kernels apply G (the gamma_ckv of the owned cells,
     computed once per mesh geometry x^n, which is fixed), the filter L and L^T
-    (:class:`~flipfem.physics.gridscale.GridScaleFilter`) and G^T, with one forward halo
-    scatter (q to the halo cells) and one reverse (L^T's contributions to them). The solver's
-    compiled residual (:mod:`flipfem.physics.fused`) does the same with q formed in its cell
-    pass, and without either scatter when no rank has halo cells.
+    (:class:`~flipfem.physics.gridscale.GridScaleFilter`, two passes of the face-neighbour
+    filter: a forward halo scatter per pass of L, a reverse one per pass of L^T) and G^T. The
+    solver's compiled residual (:mod:`flipfem.physics.fused`) does the same with q formed in
+    its cell pass, and without the scatters when no rank has halo cells.
     """
 
     name = "hourglass"
@@ -141,14 +140,11 @@ class Hourglass:
         """Add F_v = -sum_c gamma_kv (L^T C L q)_ck (q = G u^theta) to ``out`` (collective);
         the work of the step goes to :attr:`heat`."""
         nk, d = self.g.shape[1], self.d
-        vec = self.lm.halo_vector(nk * d)
-        arr = vec.array.reshape(-1, nk * d)
-        _content(self.g, self.cell_dofs, geo.utheta, arr)    # q_(c k) i, owned rows
-        vec.scatter_forward()
-        lq = self.filter.apply_halo(arr)                      # (L q)_c, (n, nk d)
-        self.filter.adjoint_halo(self.C[:, None] * lq, arr)   # L^T C L q, halo cells too
-        vec.scatter_reverse(compat.ADD)
-        _force(self.g, self.cell_dofs, arr, out)
+        q = np.empty((self.g.shape[0], nk * d))
+        _content(self.g, self.cell_dofs, geo.utheta, q)       # q_(c k) i, owned cells
+        lq = self.filter.apply(q)                             # (L q)_c, (n, nk d)
+        r = self.filter.adjoint(self.C[:, None] * lq)         # L^T C L q, owned cells
+        _force(self.g, self.cell_dofs, r, out)
         self._lq, self._dt = lq, geo.dt
 
     @property
@@ -161,9 +157,10 @@ class Hourglass:
                         0.0)
 
     def pc_blocks(self, a0, dt, theta, out) -> None:
-        """theta dt C_c sum_k gamma_kv^2 / 4 (the diagonal of L^T L is about 1/4) on the
-        diagonal of the vertex blocks."""
-        w = 0.25 * theta * dt * self.C[:, None] * np.sum(self.g**2, axis=1)   # (n, 2^d)
+        """theta dt C_c sum_k gamma_kv^2 l (l = the filter's rough diagonal of L^T L,
+        :attr:`~flipfem.physics.gridscale.GridScaleFilter.diagonal`) on the diagonal of the
+        vertex blocks."""
+        w = (self.filter.diagonal * theta * dt) * self.C[:, None] * np.sum(self.g**2, axis=1)
         diag = np.bincount(self.cell_dofs.ravel(), weights=w.ravel(), minlength=out.shape[0])
         for i in range(self.d):
             out[:, i, i] += diag
