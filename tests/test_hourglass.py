@@ -63,9 +63,10 @@ def test_orthogonal_bases_annihilate_linear_fields_on_distorted_cells(d):
 def test_force_and_heat_match_the_cellwise_formula(cells, periodic):
     """The sparse-operator force of :class:`Hourglass` (G, the filter matrix, halo scatters)
     equals F_v = -sum_c gamma_kv (L^T C L q)_ck, q_ck = sum_v gamma_kv u_v, L = L1^passes,
-    evaluated cell by cell on the whole logical mesh (the neighbours from the cells' logical indices), after the
-    solver's reverse scatter and periodic fold; its heat is dt C |L q|^2 / m. Distorted cells,
-    walls and periodic wraps, serial and across ranks (about 0.3 s)."""
+    evaluated cell by cell on the whole logical mesh (the neighbours from the cells' logical
+    indices), after the solver's reverse scatter and periodic fold; its heat is
+    dt C |L q|^2 / m. Distorted cells, walls and periodic wraps, serial and across ranks
+    (about 0.3 s)."""
     from dolfinx import fem, la
 
     from flipfem.physics.hourglass import Hourglass
