@@ -10,7 +10,7 @@ through too much of a resolved flow's own hourglass content (its second derivati
 cell edges): on a skewed mesh that content includes the steep across-layer derivatives of a
 shear layer's perturbation, which one pass filters at only (k h)^2 / 8 for a layer 2-4 cells
 wide (Kelvin-Helmholtz 16 x 32 on a sine-distorted mesh, 8.5 degrees of skew: growth rate
--2.40 % with one pass, -0.38 % with two, -0.03 % without any hourglass viscosity; on the box
+-2.37 % with one pass, -0.36 % with two, -0.02 % without any hourglass viscosity; on the box
 -0.76 % and -0.01 %; benchmarks/bench_distorted.py). Walls: the mean is over the neighbours
 that exist; periodic directions wrap. Neighbours on other ranks come through the cell halo of
 the logical mesh (:attr:`flipfem.mesh.LogicalMesh.halo_map`), so :meth:`apply` and
@@ -61,6 +61,11 @@ def _adjoint(r, faces, count, out):
             out[c, j] += 0.5 * r[c, j]
 
 
+#: passes of a filter built without ``passes`` (the hourglass viscosity's; benchmarks/
+#: bench_distorted.py sets 1 to measure the one-pass filter)
+DEFAULT_PASSES = 2
+
+
 class GridScaleFilter:
     """The filter L = L1^p and its adjoint on the owned cells of a logical mesh (numba kernels
     over the face neighbours; one halo scatter per pass).
@@ -74,7 +79,8 @@ class GridScaleFilter:
             mesh is 0.165).
     """
 
-    def __init__(self, lm, passes: int = 2):
+    def __init__(self, lm, passes: int | None = None):
+        passes = DEFAULT_PASSES if passes is None else passes
         if passes not in (1, 2):
             raise ValueError(f"passes must be 1 or 2, got {passes}")
         self.lm = lm

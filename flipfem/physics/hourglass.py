@@ -21,22 +21,37 @@ hourglass content q_ck = sum_v gamma_kv u^theta_v is resisted, through the dissi
     Phi = sum_c C_c |(L q)_c|^2,   C_c = kappa m_c c_c / (4^d h_c),   h_c = V_c^(1/d),
 
 c_c the cell's sound speed (fast magnetosonic in magnetic scenes) and L the grid-scale filter of
-:mod:`flipfem.physics.gridscale`: a smooth flow's hourglass content h^2 d^2u/dxdy varies
-smoothly from cell to cell and is filtered out at O((k h)^2), the spurious modes (q alternating
+:mod:`flipfem.physics.gridscale` (two passes of the face-neighbour 2h filter): a smooth flow's
+hourglass content (its second derivatives along the cell edges, h^2 d^2u/dxdy on a box) varies
+smoothly from cell to cell and is filtered out at O((k h)^4), the spurious modes (q alternating
 in sign from cell to cell) pass. The force is F_v = -dPhi/du_v = -sum_c gamma_kv (L^T C L q)_ck;
 on a uniform mesh a checkerboard decays at the rate kappa c / h. The work of the force goes into
 the cells' internal energy, e_c^{n+1} += dt C_c |(L q)_c|^2 / m_c, so kinetic + internal
 (+ magnetic) energy stays conserved to the solver tolerance at theta = 1/2. Geometry of the step
 start (x^n): the force is dissipative, so it needs no step averaging.
 
-Measured with the cell density (solver.density = "cell"; the particle-volume pressure, the
-default, removes most of the drive by itself: 0.88 x the seed at kappa = 0, CFL 1)
-(benchmarks/bench_ringing.py, 16^2 x 4 per cell, 2000 steps, seed 1e-6 c_s): with
-kappa = 3 (the default) the ringing run stays within 6 x its seed at theta = 1/2, CFL 1 and 4
-and at theta = 1, CFL 4; kappa = 1 holds at CFL 1 only (at CFL 4 the run grows to 3e9 x its seed
-at theta = 1/2, 9e8 x at theta = 1); kappa = 0 grows at every theta. The cost at kappa = 3:
-Kelvin-Helmholtz growth -1.18 % from the eigenvalue (-0.30 % without), Rayleigh-Taylor -1.50 %
-(-0.62 % without), at the 16-cell resolutions of the tests. Without the filter the force also
+Distorted cells. In 2D the functional gamma is the only one (up to scale) that annihilates the
+linear fields a + B x of a cell's four vertex values, so no other per-cell definition exists:
+measured with the unorthogonalised Gamma (zero on fields linear in the natural coordinates
+instead), the Kelvin-Helmholtz rate on a sine-distorted mesh moved by 0.01 %. A distorted
+mesh at rest, in uniform motion or in any linear flow feels no force (tests/test_distorted.py).
+What a skewed mesh changes is the content of a smooth flow: along skewed edges it includes a
+shear layer's steep across-layer second derivatives, which one pass of the filter lets through
+at (k h)^2 / 8 for a layer a few cells wide: Kelvin-Helmholtz 16 x 32 (sine distortion 0.45,
+8.5 degrees of skew) -2.37 % from the eigenvalue with one pass, -0.36 % with two, -0.02 %
+without hourglass viscosity (benchmarks/bench_distorted.py; the response to the seed, see
+there).
+
+Measured with the one-pass filter and the cell density (solver.density = "cell"; the
+particle-volume pressure, the default, removes most of the drive by itself: 0.88 x the seed at
+kappa = 0, CFL 1) (benchmarks/bench_ringing.py, 16^2 x 4 per cell, 2000 steps, seed 1e-6 c_s):
+with kappa = 3 (the default) the ringing run stays within 6 x its seed at theta = 1/2, CFL 1 and
+4 and at theta = 1, CFL 4; kappa = 1 holds at CFL 1 only (at CFL 4 the run grows to 3e9 x its
+seed at theta = 1/2, 9e8 x at theta = 1); kappa = 0 grows at every theta. With two passes
+(theta = 1/2, CFL 4, cell density) it ends at 1.9 x its seed, with the defaults at 0.72 x (CFL
+1) and 0.66 x (CFL 4). The cost at kappa = 3 with two passes, at the 16-cell resolutions of the
+tests: Kelvin-Helmholtz -0.01 % from the eigenvalue (one pass -0.76 %, none +0.16 %),
+Rayleigh-Taylor -0.85 % (one pass -1.55 %, none -0.67 %). Without the filter the force also
 damps the resolved shear: Kelvin-Helmholtz -9.1 % at kappa = 1.
 """
 
