@@ -173,8 +173,8 @@ class StepOperators:
 
 
 def filter_matrix(lm, flt, m: int) -> PETSc.Mat:
-    """The grid-scale filter L of :mod:`flipfem.physics.gridscale` on m values per cell, as an
-    MPI AIJ matrix (L (x) I_m): rows and columns cell-major, c m + j (collective)."""
+    """The grid-scale filter L of :mod:`flipfem.physics.gridscale` (L1^passes) on m values per
+    cell, as an MPI AIJ matrix (L (x) I_m): rows and columns cell-major, c m + j (collective)."""
     n = flt.faces.shape[0]
     comm = lm.comm
     start = comm.scan(n) - n
@@ -202,6 +202,10 @@ def filter_matrix(lm, flt, m: int) -> PETSc.Mat:
     L = PETSc.Mat().createAIJ(((n * m, None), (n * m, None)), csr=(indptr, indices, data),
                               comm=comm)
     L.assemble()
+    if getattr(flt, "passes", 1) == 2:  # the filter L1^2 of the hourglass viscosity
+        L2 = L.matMult(L)
+        L.destroy()
+        return L2
     return L
 
 
