@@ -64,8 +64,9 @@ def main(argv=None):
     ref = eigenvalue()
     lines = [*header("Kelvin-Helmholtz on distorted meshes (bench_distorted.py)"), "",
              "KH n x 2n, dt = 0.02, 4 x 4 per cell; mesh.distortion = 0.45 n / 16. Rate errors "
-             f"against the eigenvalue {ref:.5f}: of |a_k| (seeded) and of |a_seeded - "
-             "a_unseeded| (response); unseeded |a_k| at t = 0.5 (seed: |a_k(0)| = 1.5e-5).", ""]
+             f"against the eigenvalue {ref:.5f}: of abs(a_k) (seeded) and of abs(a_seeded - "
+             "a_unseeded) (response); unseeded abs(a_k) at t = 0.5 (seed: abs(a_k(0)) = "
+             "1.5e-5).", ""]
     rows = []
     for n in (int(c) for c in a.cells.split(",")):
         amp = 0.45 * n / 16
@@ -95,7 +96,7 @@ def main(argv=None):
                 rows.append(row)
     gridscale.DEFAULT_PASSES = 2
     lines += table(["cells", "mesh", "hourglass", "rate err (seeded)", "rate err (response)",
-                    "kinetic_y / |a_k|^2 (t=0.5)", "unseeded |a_k| (t=0.5)", "wall", "CPU"],
+                    "kinetic_y / a_k^2 (t=0.5)", "unseeded a_k (t=0.5)", "wall", "CPU"],
                    rows)
     write_section("kh-distorted", lines)
 

@@ -99,6 +99,23 @@ def test_free_stream_is_preserved_on_a_distorted_mesh(over):
     assert err <= 1e-12 * speed, err / speed
 
 
+@pytest.mark.xfail(strict=True, reason="the cell density does not preserve a free stream on "
+                   "a distorted mesh: measured 9.2e-3 of U at t = 0.5 (not converging)")
+def test_free_stream_with_the_cell_density_on_a_distorted_mesh():
+    """The same check with solver.density = "cell": a uniform flow along x (U = 1, Mach 0.5)
+    on the distorted KH mesh, 25 steps. Fails: max |u - U| = 9.2e-3 U (7.8e-3 and 1.0e-2 at
+    32x64 and 64x128 on the same map; 4.1e-3, 1.6e-3, 6.5e-4 on the graded box)."""
+    sim = simulation.Simulation(scn.load("kelvin_helmholtz", [
+        KH_DISTORTION, "solver.density=cell", "initial.amplitude=0", "initial.shear_speed=0",
+        "initial.boost=1"]))
+    u0 = sim.store.velocity.copy()
+    for _ in range(25):
+        sim.advance()
+    err = float(np.abs(sim.store.velocity - u0).max())
+    sim.destroy()
+    assert err <= 1e-12, err
+
+
 def kh_history(overrides):
     sim = simulation.Simulation(scn.load("kelvin_helmholtz", overrides))
     k = np.array([2 * np.pi / sim.scene.mesh.size[0], 0.0])
