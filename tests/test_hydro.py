@@ -100,7 +100,7 @@ def rt_eigenvalue():
 
 def test_rayleigh_taylor_growth_rate():
     """16 x 48 cells (delta = 0.02 = 0.64 h), 16 per cell, dt = 0.05 (gamma dt = 0.03):
-    measured -1.55 % with the defaults (-0.66 % with the cell density and no hourglass
+    measured -0.85 % with the defaults (-1.55 % with the one-pass hourglass filter) (-0.66 % with the cell density and no hourglass
     viscosity; 32 x 96 then: -0.07 %). Fit over t in [1, 4.5], where the interface
     displacement stays below 0.05 wavelengths. Bound: the required 5 %."""
     ref = rt_eigenvalue()
@@ -120,8 +120,8 @@ def kh_rate(boost):
 
 
 def test_kelvin_helmholtz_growth_and_galilean_invariance():
-    """16 x 32 cells clustered at the layer, 16 per cell: measured -0.58 % from the
-    eigenvalue with the defaults (-0.30 % with the cell density and no hourglass viscosity);
+    """16 x 32 cells clustered at the layer, 16 per cell: measured -0.01 % from the
+    eigenvalue with the defaults (-0.76 % with the one-pass hourglass filter) (-0.30 % with the cell density and no hourglass viscosity);
     boosting the frame by 1 and 5 shear speeds (the fluid then crosses the periodic box 3.5
     and 18 times) changed the rate by < 1e-4. Bounds: 5 % and 2 %."""
     a = 0.05
