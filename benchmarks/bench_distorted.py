@@ -4,12 +4,13 @@ The ``kelvin_helmholtz`` scene (tanh layer, sonic Mach 0.5, cells clustered at t
 4 x 4 particles per cell, dt = 0.02 at every resolution) at n x 2n cells, on the box and with
 ``mesh.distortion`` = 0.45 n / 16 (the same smooth map at every resolution: the maximum skew
 angle stays ~8.5 degrees; half a sine wave across the walls, one period along x, so the skew
-is largest at the layer), for the hourglass viscosity with the two-pass grid-scale filter (the
-default), the one-pass filter, and off. For each run: the growth rate of |a_k| (v_y, k = the
-seeded mode) fitted over t in [0.25, 2.5] against the eigenvalue (flipfem.eigenmode); on the
-distorted mesh also the rate of |a_seeded - a_unseeded| (the response to the seed: an
-unseeded run grows a k-mode of its own, the shear flow not being a discrete equilibrium on
-non-affine cells), kinetic_y / |a_k|^2 at t = 0.5 and the unseeded run's |a_k| at t = 0.5.
+is largest at the layer), for the hourglass viscosity with the order-2 grid-scale filter
+3 L1^2 - 2 L1^3 (the default), the one-pass filter L1, and off. For each run: the growth
+rate of |a_k| (v_y, k = the seeded mode) fitted over t in [0.25, 2.5] against the
+eigenvalue (flipfem.eigenmode); on the distorted mesh also the rate of
+|a_seeded - a_unseeded| (the response to the seed: an unseeded run grows a k-mode of its
+own, the shear flow not being a discrete equilibrium on non-affine cells),
+kinetic_y / |a_k|^2 at t = 0.5 and the unseeded run's |a_k| at t = 0.5.
 
 Usage::
 
@@ -31,7 +32,7 @@ from flipfem import diagnostics, eigenmode, mesh, simulation
 from flipfem import scene as scn
 from flipfem.physics import gridscale
 
-VARIANTS = {"2-pass": (2, 3.0), "1-pass": (1, 3.0), "off": (2, 0.0)}
+VARIANTS = {"order 2": (2, 3.0), "order 1": (1, 3.0), "off": (2, 0.0)}
 
 
 def eigenvalue():
@@ -75,8 +76,8 @@ def main(argv=None):
         skew = mesh.max_skew_degrees(mesh.vertices_from_scene(scn.load("kelvin_helmholtz",
                                                                        dist)))
         for name in a.variants.split(","):
-            passes, kappa = VARIANTS[name]
-            gridscale.DEFAULT_PASSES = passes
+            order, kappa = VARIANTS[name]
+            gridscale.DEFAULT_ORDER = order
             hg = [f"solver.hourglass={kappa}"]
             for label, over in (("box", base), (f"distorted {skew:.1f} deg", dist)):
                 c0, w0 = time.process_time(), time.perf_counter()
@@ -94,7 +95,7 @@ def main(argv=None):
                        f"{cpu:.0f} s"]
                 print(" | ".join(row), flush=True)
                 rows.append(row)
-    gridscale.DEFAULT_PASSES = 2
+    gridscale.DEFAULT_ORDER = 2
     lines += table(["cells", "mesh", "hourglass", "rate err (seeded)", "rate err (response)",
                     "kinetic_y / a_k^2 (t=0.5)", "unseeded a_k (t=0.5)", "wall", "CPU"],
                    rows)

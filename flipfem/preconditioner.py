@@ -173,8 +173,9 @@ class StepOperators:
 
 
 def filter_matrix(lm, flt, m: int) -> PETSc.Mat:
-    """The grid-scale filter L of :mod:`flipfem.physics.gridscale` (L1^passes) on m values per
-    cell, as an MPI AIJ matrix (L (x) I_m): rows and columns cell-major, c m + j (collective)."""
+    """The grid-scale filter L of :mod:`flipfem.physics.gridscale` (a polynomial of L1) on m
+    values per cell, as an MPI AIJ matrix (L (x) I_m): rows and columns cell-major, c m + j
+    (collective)."""
     n = flt.faces.shape[0]
     comm = lm.comm
     start = comm.scan(n) - n
@@ -202,10 +203,14 @@ def filter_matrix(lm, flt, m: int) -> PETSc.Mat:
     L = PETSc.Mat().createAIJ(((n * m, None), (n * m, None)), csr=(indptr, indices, data),
                               comm=comm)
     L.assemble()
-    if getattr(flt, "passes", 1) == 2:  # the filter L1^2 of the hourglass viscosity
+    if getattr(flt, "order", 1) == 2:  # the hourglass viscosity's 3 L1^2 - 2 L1^3
         L2 = L.matMult(L)
-        L.destroy()
-        return L2
+        L3 = L2.matMult(L)
+        L3.scale(-2.0)
+        L3.axpy(3.0, L2, structure=PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+        for obj in (L, L2):
+            obj.destroy()
+        return L3
     return L
 
 

@@ -144,8 +144,9 @@ def test_kelvin_helmholtz_growth_of_the_seeded_response_on_a_distorted_mesh():
     U(y) changes their volumes), and the sine's period along x is the seeded mode's, so an
     unseeded run grows a k-mode of its own (at t = 0.5 as large as the seeded run's). The
     response to the seed, a_seeded(t) - a_unseeded(t) (complex), grows at the eigenvalue:
-    measured -0.36 % (two-pass hourglass filter; -2.37 % with one pass, -0.02 % without any
-    hourglass viscosity; the box -0.01 %). Bound: the box test's 5 %."""
+    measured -1.37 % (order-2 hourglass filter; -2.37 % with one pass, -0.36 % with the plain
+    square L1^2, -0.02 % without any hourglass viscosity; the box -0.33 %). Bound: the box
+    test's 5 %."""
     t, a = kh_history([KH_DISTORTION])
     _, a0 = kh_history([KH_DISTORTION, "initial.amplitude=0"])
     fit = diagnostics.fit_growth(t, np.abs(a - a0), 0.25, 2.5)
@@ -154,10 +155,10 @@ def test_kelvin_helmholtz_growth_of_the_seeded_response_on_a_distorted_mesh():
 
 
 @pytest.mark.xfail(strict=True, reason="the shear layer's equilibrium error on non-affine "
-                   "cells drives the seeded k-mode itself: measured +33.2 % (seed 1e-4)")
+                   "cells drives the seeded k-mode itself: measured +40.0 % (seed 1e-4)")
 def test_kelvin_helmholtz_seeded_growth_on_a_distorted_mesh():
     """The user's view of the run above: the fit of |a_seeded| itself, with the box test's 5 %.
-    Fails: measured +33.2 % (the unseeded run's own k-mode adds to the seed's)."""
+    Fails: measured +40.0 % (the unseeded run's own k-mode adds to the seed's)."""
     t, a = kh_history([KH_DISTORTION])
     fit = diagnostics.fit_growth(t, np.abs(a), 0.25, 2.5)
     assert fit.rate == pytest.approx(kh_eigenvalue(), rel=0.05)

@@ -15,8 +15,9 @@ from flipfem.physics.hourglass import orthogonal_bases
 @pytest.mark.parametrize("periodic", [(True, True), (False, True)])
 def test_filter_is_adjoint_and_passes_only_the_grid_scale(periodic):
     """<L f, r> = <f, L^T r> to round-off (collective, so also across ranks); a cell
-    checkerboard passes unchanged away from walls (two cells away with two passes), a
-    constant gives zero, and a smooth mode passes at ((1 - cos kh) / 4)^passes."""
+    checkerboard passes unchanged away from walls (three cells away at order 2), a constant
+    gives zero, and a smooth mode passes at p((1 - cos kh) / 4), p(l) = l (order 1) or
+    3 l^2 - 2 l^3 (order 2)."""
     comm = MPI.COMM_WORLD
     n = 8
     lm = mesh.build(mesh.box_vertices((n, n), (1.0, 1.0)), periodic=periodic, comm=comm)
@@ -29,14 +30,15 @@ def test_filter_is_adjoint_and_passes_only_the_grid_scale(periodic):
     assert lhs == pytest.approx(rhs, rel=1e-13)
     assert np.allclose(flt.apply(np.ones(len(xc))), 0.0, atol=1e-15)
     ij = np.floor(xc * n).astype(int)
-    interior = np.all(((ij >= 2) & (ij <= n - 3)) | np.asarray(periodic), axis=1)
+    interior = np.all(((ij >= 3) & (ij <= n - 4)) | np.asarray(periodic), axis=1)
     board = (-1.0) ** ij.sum(axis=1)
     assert np.allclose(flt.apply(board)[interior], board[interior], rtol=1e-14)
     if periodic[0]:
         k = 2 * np.pi / 1.0
         mode = np.cos(k * xc[:, 0])
-        passes = ((1 - np.cos(k / n)) / 4) ** flt.passes
-        assert np.allclose(flt.apply(mode), passes * mode, atol=1e-14)
+        lam = (1 - np.cos(k / n)) / 4
+        gain = lam if flt.order == 1 else 3 * lam**2 - 2 * lam**3
+        assert np.allclose(flt.apply(mode), gain * mode, atol=1e-14)
 
 
 @pytest.mark.parametrize("d", [2, 3])
@@ -62,7 +64,7 @@ def test_orthogonal_bases_annihilate_linear_fields_on_distorted_cells(d):
                          [((6, 5), (True, False)), ((3, 4, 3), (False, True, True))])
 def test_force_and_heat_match_the_cellwise_formula(cells, periodic):
     """The sparse-operator force of :class:`Hourglass` (G, the filter matrix, halo scatters)
-    equals F_v = -sum_c gamma_kv (L^T C L q)_ck, q_ck = sum_v gamma_kv u_v, L = L1^passes,
+    equals F_v = -sum_c gamma_kv (L^T C L q)_ck, q_ck = sum_v gamma_kv u_v, L = p(L1),
     evaluated cell by cell on the whole logical mesh (the neighbours from the cells' logical
     indices), after the solver's reverse scatter and periodic fold; its heat is
     dt C |L q|^2 / m. Distorted cells, walls and periodic wraps, serial and across ranks
@@ -118,14 +120,16 @@ def test_force_and_heat_match_the_cellwise_formula(cells, periodic):
                 r[nb] -= 0.5 * w[c] / len(nbrs[c])
         return r
 
-    Lq, passes = q, GridScaleFilter(lm).passes
-    for _ in range(passes):
-        Lq = L1(Lq)
+    def poly(op, f):  # L1 (order 1) or 3 L1^2 - 2 L1^3 (order 2)
+        if GridScaleFilter(lm).order == 1:
+            return op(f)
+        a2 = op(op(f))
+        return 3 * a2 - 2 * op(a2)
+
+    Lq = poly(L1, q)
     C = 1.0 + 0.5 * np.sin(3.0 * np.arange(N))
     mass = 1.0 + 0.1 * np.arange(N)
-    r = C[:, None, None] * Lq
-    for _ in range(passes):
-        r = L1T(r)
+    r = poly(L1T, C[:, None, None] * Lq)
     contrib = -np.einsum("ckv,cki->cvi", gg, r)
     F = np.stack([np.bincount(gcv.ravel(), weights=contrib[:, :, i].ravel(), minlength=len(U))
                   for i in range(d)], axis=1)

@@ -100,9 +100,10 @@ def rt_eigenvalue():
 
 def test_rayleigh_taylor_growth_rate():
     """16 x 48 cells (delta = 0.02 = 0.64 h), 16 per cell, dt = 0.05 (gamma dt = 0.03):
-    measured -0.85 % with the defaults (-1.55 % with the one-pass hourglass filter) (-0.66 % with the cell density and no hourglass
-    viscosity; 32 x 96 then: -0.07 %). Fit over t in [1, 4.5], where the interface
-    displacement stays below 0.05 wavelengths. Bound: the required 5 %."""
+    measured -1.19 % with the defaults (-1.55 % with the one-pass hourglass filter; -0.66 %
+    with the cell density and no hourglass viscosity; 32 x 96 then: -0.07 %). Fit over t in
+    [1, 4.5], where the interface displacement stays below 0.05 wavelengths. Bound: the
+    required 5 %."""
     ref = rt_eigenvalue()
     assert ref == pytest.approx(0.5843, abs=1e-4)   # validation.md
     fit = rt_rate()
@@ -121,9 +122,10 @@ def kh_rate(boost):
 
 def test_kelvin_helmholtz_growth_and_galilean_invariance():
     """16 x 32 cells clustered at the layer, 16 per cell: measured -0.01 % from the
-    eigenvalue with the defaults (-0.76 % with the one-pass hourglass filter) (-0.30 % with the cell density and no hourglass viscosity);
-    boosting the frame by 1 and 5 shear speeds (the fluid then crosses the periodic box 3.5
-    and 18 times) changed the rate by < 1e-4. Bounds: 5 % and 2 %."""
+    eigenvalue with the defaults (-0.33 %; -0.76 % with the one-pass hourglass filter; -0.30 % with
+    the cell density and no hourglass viscosity); boosting the frame by 1 and 5 shear speeds
+    (the fluid then crosses the periodic box 3.5 and 18 times) changed the rate by < 1e-4.
+    Bounds: 5 % and 2 %."""
     a = 0.05
     k = 2 * np.pi / 0.706611033196
     m = eigenmode.fastest(k, 0.5, lambda z: 1 + 0 * z, lambda z: 0.5 * np.tanh(z / a),

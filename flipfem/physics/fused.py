@@ -15,9 +15,9 @@ One evaluation of R(u) = M (u - u^n) - dt F(u^theta) (:mod:`flipfem.solver`) is
 
    with F_c(s) B^n = B^n + (s / V^n) sum_v dx_v (A_cv^n . B^n): no d x d matrices formed;
 3. the hourglass viscosity F_v -= sum_c gamma_cv (L^T C L q)_c (:mod:`flipfem.physics.hourglass`):
-   the passes of L q and L^T over the cell faces (the filter's own collective passes, with
-   their halo scatters, when some rank has halo cells; compiled gather passes otherwise),
-   then G^T;
+   L q and L^T (polynomials of the face filter L1) over the cell faces (the filter's own
+   collective passes, with their halo scatters, when some rank has halo cells; compiled
+   gather passes otherwise), then G^T;
 4. the vertex forces completed over ranks and periodic images, the nodal terms (gravity), and
    the rows of R: mass times Delta u (PETSc, or the lumped diagonal) minus dt F, the wall rows
    (I - Q) R + Q u and the periodic slave rows u_s - u_master.
@@ -198,30 +198,37 @@ def _pass_LT(src, faces, count, dst):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _hourglass_local_body(d, nk, nv, passes, qh, faces, count, C, gam, cell_dofs, lq, cl,
+def _hourglass_local_body(d, nk, nv, order, qh, faces, count, C, gam, cell_dofs, lq, cl,
                           force):
-    """Pass 3 when no rank has halo cells, in gather form: lq = L q (``passes`` passes of the
-    face filter), cl = L^T (C lq), then force[dof(c, v), i] -= sum_k gamma[c, k, v]
-    cl[c, k d + i], without the halo array's scatters. cl (n, nk d) scratch."""
+    """Pass 3 when no rank has halo cells, in gather form: lq = L q (order 1: L1 q; order 2:
+    3 L1^2 q - 2 L1^3 q), cl = L^T (C lq) (the same polynomial of L1^T), then
+    force[dof(c, v), i] -= sum_k gamma[c, k, v] cl[c, k d + i], without the halo array's
+    scatters. cl (n, nk d) scratch."""
     n = faces.shape[0]
     mm = nk * d
-    if passes == 1:
+    w = np.empty((n, mm))
+    if order == 1:
         _pass_L(qh, faces, count, lq)
     else:
+        a2 = np.empty((n, mm))
         _pass_L(qh, faces, count, cl)
-        _pass_L(cl, faces, count, lq)
-    w = np.empty((n, mm))
+        _pass_L(cl, faces, count, a2)
+        _pass_L(a2, faces, count, cl)
+        for c in range(n):
+            for j in range(mm):
+                lq[c, j] = 3.0 * a2[c, j] - 2.0 * cl[c, j]
     for c in range(n):
         for j in range(mm):
             w[c, j] = C[c] * lq[c, j]
-    if passes == 1:
+    if order == 1:
         _pass_LT(w, faces, count, cl)
     else:
         _pass_LT(w, faces, count, cl)
-        _pass_LT(cl, faces, count, w)
+        _pass_LT(cl, faces, count, a2)
+        _pass_LT(a2, faces, count, cl)
         for c in range(n):
             for j in range(mm):
-                cl[c, j] = w[c, j]
+                cl[c, j] = 3.0 * a2[c, j] - 2.0 * cl[c, j]
     for c in range(n):
         for v in range(nv):
             dof = cell_dofs[c, v]
@@ -233,15 +240,15 @@ def _hourglass_local_body(d, nk, nv, passes, qh, faces, count, C, gam, cell_dofs
 
 
 @njit(cache=True, error_model="numpy")
-def _hourglass_local2(passes, qh, faces, count, C, gam, cell_dofs, lq, cl, force):
+def _hourglass_local2(order, qh, faces, count, C, gam, cell_dofs, lq, cl, force):
     """:func:`_hourglass_local_body` for quadrilaterals (one hourglass mode)."""
-    _hourglass_local_body(2, 1, 4, passes, qh, faces, count, C, gam, cell_dofs, lq, cl, force)
+    _hourglass_local_body(2, 1, 4, order, qh, faces, count, C, gam, cell_dofs, lq, cl, force)
 
 
 @njit(cache=True, error_model="numpy")
-def _hourglass_local3(passes, qh, faces, count, C, gam, cell_dofs, lq, cl, force):
+def _hourglass_local3(order, qh, faces, count, C, gam, cell_dofs, lq, cl, force):
     """:func:`_hourglass_local_body` for hexahedra (four hourglass modes)."""
-    _hourglass_local_body(3, 4, 8, passes, qh, faces, count, C, gam, cell_dofs, lq, cl, force)
+    _hourglass_local_body(3, 4, 8, order, qh, faces, count, C, gam, cell_dofs, lq, cl, force)
 
 
 @njit(cache=True, error_model="numpy")
@@ -476,7 +483,7 @@ class FusedResidual:
                 _hourglass_force(H.g, self.cell_dofs, rh, fa)
             else:
                 local = _hourglass_local2 if d == 2 else _hourglass_local3
-                local(flt.passes, harr, flt.faces, flt.count, H.C, H.g, self.cell_dofs,
+                local(flt.order, harr, flt.faces, flt.count, H.C, H.g, self.cell_dofs,
                       self.lq, self.cl, fa)
             H._lq, H._dt = self.lq, dt
         if self.parallel:

@@ -21,14 +21,15 @@ hourglass content q_ck = sum_v gamma_kv u^theta_v is resisted, through the dissi
     Phi = sum_c C_c |(L q)_c|^2,   C_c = kappa m_c c_c / (4^d h_c),   h_c = V_c^(1/d),
 
 c_c the cell's sound speed (fast magnetosonic in magnetic scenes) and L the grid-scale filter of
-:mod:`flipfem.physics.gridscale` (two passes of the face-neighbour 2h filter): a smooth flow's
-hourglass content (its second derivatives along the cell edges, h^2 d^2u/dxdy on a box) varies
-smoothly from cell to cell and is filtered out at O((k h)^4), the spurious modes (q alternating
-in sign from cell to cell) pass. The force is F_v = -dPhi/du_v = -sum_c gamma_kv (L^T C L q)_ck;
-on a uniform mesh a checkerboard decays at the rate kappa c / h. The work of the force goes into
-the cells' internal energy, e_c^{n+1} += dt C_c |(L q)_c|^2 / m_c, so kinetic + internal
-(+ magnetic) energy stays conserved to the solver tolerance at theta = 1/2. Geometry of the step
-start (x^n): the force is dissipative, so it needs no step averaging.
+:mod:`flipfem.physics.gridscale` (order 2: L = 3 L1^2 - 2 L1^3 of the face-neighbour 2h filter
+L1): a smooth flow's hourglass content (its second derivatives along the cell edges,
+h^2 d^2u/dxdy on a box) varies smoothly from cell to cell and is filtered out at O((k h)^4),
+the spurious modes (q alternating in sign from cell to cell) pass, none damped less than by
+L1. The force is F_v = -dPhi/du_v = -sum_c gamma_kv (L^T C L q)_ck; on a uniform mesh a
+checkerboard decays at the rate kappa c / h. The work of the force goes into the cells'
+internal energy, e_c^{n+1} += dt C_c |(L q)_c|^2 / m_c, so kinetic + internal (+ magnetic)
+energy stays conserved to the solver tolerance at theta = 1/2. Geometry of the step start
+(x^n): the force is dissipative, so it needs no step averaging.
 
 Distorted cells. In 2D the functional gamma is the only one (up to scale) that annihilates the
 linear fields a + B x of a cell's four vertex values, so no other per-cell definition exists:
@@ -38,21 +39,23 @@ mesh at rest, in uniform motion or in any linear flow feels no force (tests/test
 What a skewed mesh changes is the content of a smooth flow: along skewed edges it includes a
 shear layer's steep across-layer second derivatives, which one pass of the filter lets through
 at (k h)^2 / 8 for a layer a few cells wide: Kelvin-Helmholtz 16 x 32 (sine distortion 0.45,
-8.5 degrees of skew) -2.37 % from the eigenvalue with one pass, -0.36 % with two, -0.02 %
+8.5 degrees of skew) -2.37 % from the eigenvalue with one pass, -1.37 % at order 2, -0.02 %
 without hourglass viscosity (benchmarks/bench_distorted.py; the response to the seed, see
-there).
+there); at 32 x 64 and 64 x 128 all three agree to 0.1 %.
 
 Measured with the one-pass filter and the cell density (solver.density = "cell"; the
 particle-volume pressure, the default, removes most of the drive by itself: 0.88 x the seed at
 kappa = 0, CFL 1) (benchmarks/bench_ringing.py, 16^2 x 4 per cell, 2000 steps, seed 1e-6 c_s):
 with kappa = 3 (the default) the ringing run stays within 6 x its seed at theta = 1/2, CFL 1 and
 4 and at theta = 1, CFL 4; kappa = 1 holds at CFL 1 only (at CFL 4 the run grows to 3e9 x its
-seed at theta = 1/2, 9e8 x at theta = 1); kappa = 0 grows at every theta. With two passes
-(theta = 1/2, CFL 4, cell density) it ends at 1.9 x its seed, with the defaults at 0.72 x (CFL
-1) and 0.66 x (CFL 4). The cost at kappa = 3 with two passes, at the 16-cell resolutions of the
-tests: Kelvin-Helmholtz -0.01 % from the eigenvalue (one pass -0.76 %, none +0.16 %),
-Rayleigh-Taylor -0.85 % (one pass -1.55 %, none -0.67 %). Without the filter the force also
-damps the resolved shear: Kelvin-Helmholtz -9.1 % at kappa = 1.
+seed at theta = 1/2, 9e8 x at theta = 1); kappa = 0 grows at every theta. At order 2 (theta =
+1/2, CFL 4, cell density) the run ends at 0.87 x its seed, with the defaults at 0.73 x (CFL 1)
+and 0.67 x (CFL 4), on the 0.4-distorted mesh at 0.67 x (CFL 4), in 3D (8^3, CFL 4, 400
+steps) at 0.87 x (cell density) and 0.84 x (defaults, 0.3-distorted). The cost at kappa = 3,
+order 2, at the 16-cell resolutions of the tests: Kelvin-Helmholtz -0.33 % from the eigenvalue
+(one pass -0.76 %, none +0.16 %), Rayleigh-Taylor -1.19 % (one pass -1.55 %, none -0.67 %).
+Without the filter the force also damps the resolved shear: Kelvin-Helmholtz -9.1 % at
+kappa = 1.
 """
 
 from __future__ import annotations
@@ -117,8 +120,8 @@ class Hourglass:
     The force is linear in u^theta, F = -G^T L^T C L G u^theta, and evaluated in every
     residual (every Krylov iteration): numba kernels apply G (the gamma_ckv of the owned cells,
     computed once per mesh geometry x^n, which is fixed), the filter L and L^T
-    (:class:`~flipfem.physics.gridscale.GridScaleFilter`, two passes of the face-neighbour
-    filter: a forward halo scatter per pass of L, a reverse one per pass of L^T) and G^T. The
+    (:class:`~flipfem.physics.gridscale.GridScaleFilter`, a polynomial of the face-neighbour
+    filter: a forward halo scatter per pass of L1, a reverse one per pass of L1^T) and G^T. The
     solver's compiled residual (:mod:`flipfem.physics.fused`) does the same with q formed in
     its cell pass, and without the scatters when no rank has halo cells.
     """
