@@ -122,8 +122,9 @@ def kh_rate(boost):
 
 def test_kelvin_helmholtz_growth_and_galilean_invariance():
     """16 x 32 cells clustered at the layer, 16 per cell: measured -0.01 % from the
-    eigenvalue with the defaults (-0.33 %; -0.76 % with the one-pass hourglass filter; -0.30 % with
-    the cell density and no hourglass viscosity); boosting the frame by 1 and 5 shear speeds
+    eigenvalue with the defaults (the seeded-minus-unseeded fit of tests/test_distorted.py:
+    -0.33 %, and -0.76 % with the one-pass hourglass filter; -0.30 % with the cell density and
+    no hourglass viscosity); boosting the frame by 1 and 5 shear speeds
     (the fluid then crosses the periodic box 3.5 and 18 times) changed the rate by < 1e-4.
     Bounds: 5 % and 2 %."""
     a = 0.05

@@ -26,15 +26,23 @@ SCENES = {
 
 def one_step(name, preconditioner, extra=(), steps=1):
     """Run ``steps`` steps of a small version of a built-in scene with its time.dt replaced by
-    time.cfl; returns the particle velocities and the last step's info."""
+    time.cfl; returns the grid velocity u^{n+1} of the last step, ordered by logical vertex
+    (the same on any rank count and partition, unlike the particle arrays), and the last
+    step's info."""
     raw_overrides = [*SCENES[name], f'solver.preconditioner="{preconditioner}"',
                      "solver.snes_rtol=1e-10", "output.particles=false", *extra]
     sim = simulation.Simulation(scn.load(name, raw_overrides))
     for _ in range(steps):
         info = sim.advance()
-    u = sim.store.velocity.copy()
+    st = sim.step_solver
+    u = st.x.getArray(readonly=True).reshape(-1, st.d)
+    ids = sim.lm.dof_logical[: st.n_owned]
+    # by logical vertex: the dof layout depends on the mesh partition, made anew per run
+    pairs = MPI.COMM_WORLD.allgather((ids.copy(), u.copy()))
+    ids_all = np.concatenate([p[0] for p in pairs])
+    u_all = np.concatenate([p[1] for p in pairs])[np.argsort(ids_all, kind="stable")]
     sim.destroy()
-    return u, info
+    return u_all, info
 
 
 @pytest.mark.mpi
@@ -42,13 +50,13 @@ def one_step(name, preconditioner, extra=(), steps=1):
 def test_schur_preconditioner_gives_the_same_step(name):
     """Walls, periodic faces, gravity, the field (2D and 3D): one step at CFL 4 with the Schur
     preconditioner equals the block-Jacobi step to the Newton tolerance (snes_rtol 1e-10: the
-    velocities agree to 1e-6 of their scale, far below any physical change in a step)."""
+    grid velocities agree to 1e-6 of their scale, far below any physical change in a step)."""
     extra = ["time.cfl=4.0"]
     u_ref, info_ref = one_step(name, "block_jacobi", extra)
     u, info = one_step(name, "schur_hypre", extra)
     assert info["snes_iterations"] >= 1 and info_ref["snes_iterations"] >= 1
-    scale = MPI.COMM_WORLD.allreduce(float(np.abs(u_ref).max()), op=MPI.MAX)
-    diff = MPI.COMM_WORLD.allreduce(float(np.abs(u - u_ref).max()), op=MPI.MAX)
+    scale = float(np.abs(u_ref).max())
+    diff = float(np.abs(u - u_ref).max())
     assert diff <= 1e-6 * scale, (diff, scale)
 
 
