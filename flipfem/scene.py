@@ -472,6 +472,10 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
     if "dt" in ttab:
         time["cfl"] = None
     output, _ = section_values("output", OPTIONS["output"], dim)
+    dup = sorted({f for f in output["fields"] if list(output["fields"]).count(f) > 1})
+    if dup:
+        raise SceneError(at("output", "fields"), "output.fields",
+                         f"{', '.join(dup)} listed twice (each field is written once)")
     scene, _ = section_values("scene", OPTIONS["scene"], dim)
     scene["name"] = scene["name"] or default_name
     if not _SAFE_NAME.fullmatch(scene["name"]) or set(scene["name"]) == {"."}:
@@ -533,9 +537,11 @@ def _check_distortion(mesh, at):
 
     X = fmesh.box_vertices(mesh["cells"], mesh["size"], mesh["origin"], mesh["grading"],
                            mesh["grading_ratio"], mesh["grading_centre"])
-    X = fmesh.distort(X, mesh["distortion"], mesh["size"], mesh["cells"], mesh["origin"],
-                      mesh["periodic"])
-    if np.any(fmesh.corner_jacobians(X) <= 0.0):
+    with np.errstate(over="ignore", invalid="ignore"):   # an absurd value: no finite mesh
+        X = fmesh.distort(X, mesh["distortion"], mesh["size"], mesh["cells"], mesh["origin"],
+                          mesh["periodic"])
+        jac = fmesh.corner_jacobians(X) if np.all(np.isfinite(X)) else np.zeros(1)
+    if not np.all(np.isfinite(jac)) or np.any(jac <= 0.0):
         raise SceneError(at("mesh", "distortion"), "mesh.distortion",
                          f"{mesh['distortion']:g} tangles cells of this mesh (a corner angle "
                          "reaches 180 degrees); use a smaller value")
