@@ -7,8 +7,9 @@ collective on a busy machine shows wall >> CPU), the Newton and Krylov iteration
 on any rank count when the numerics are right) and the load average before and after.
 
 - strong scaling: the same mesh on 1 and 2 ranks; efficiency = T1 / (2 T2);
-- weak scaling (``--weak``): the mesh's first direction doubled on 2 ranks (twice the cells
-  and particles); efficiency = T1 / T2.
+- weak scaling (unless ``--no-weak``): the box and its cells doubled along the first direction
+  on 2 ranks (twice the cells and particles, the same cell size and step); efficiency =
+  T1 / T2.
 
 Efficiencies mean something only on an otherwise idle machine: the load average is printed
 beside every figure.
@@ -83,11 +84,11 @@ def worker(args) -> None:
             "krylov": sum(i["krylov_iterations"] for i in infos) / len(infos)}), flush=True)
 
 
-def launch(args, ranks: int, cells: str) -> dict:
+def launch(args, ranks: int, cells: str, extra=()) -> dict:
     cmd = [sys.executable, "-m", "mpi4py", str(Path(__file__).resolve()), "--worker",
            "--scene", args.scene, "--cells", cells, "--per-cell", args.per_cell,
            "--steps", str(args.steps)]
-    for s in args.set:
+    for s in [*args.set, *extra]:
         cmd += ["--set", s]
     if ranks > 1:
         cmd = ["mpirun", "--allow-run-as-root", "--oversubscribe", "-n", str(ranks), *cmd]
@@ -107,12 +108,18 @@ def main():
     if args.worker:
         worker(args)
         return
+    from flipfem import scene as scn
+
     cells = [int(c) for c in args.cells.split(",")]
     weak_cells = ",".join(map(str, [2 * cells[0], *cells[1:]]))
+    # weak scaling keeps the cells' size (and so dt): the box is doubled along the first
+    # direction too (a periodic direction holds two wavelengths then)
+    size = list(scn.load(args.scene, [f"mesh.cells=[{args.cells}]", *args.set]).mesh.size)
+    weak_size = "mesh.size=[" + ", ".join(map(repr, [2 * size[0], *size[1:]])) + "]"
     runs = [("1 rank", launch(args, 1, args.cells)), ("2 ranks, same mesh",
                                                       launch(args, 2, args.cells))]
     if not args.no_weak:
-        runs.append(("2 ranks, twice the mesh", launch(args, 2, weak_cells)))
+        runs.append(("2 ranks, twice the mesh", launch(args, 2, weak_cells, [weak_size])))
     t1 = runs[0][1]["wall"]
     head = ["run", "cells", "particles", "wall ms/step", "CPU ms/step per rank", "SNES/step",
             "Krylov/step", "efficiency", "load average (1, 5, 15 min) before -> after"]
