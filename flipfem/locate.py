@@ -45,10 +45,12 @@ from flipfem.natural import (
     FAILED,
     FOUND,
     LEFT_CELLS,
+    _carry2,
+    _carry3,
     _geom,
+    _next_cell,
     _offset,
     _points,
-    _shift_scalar,
     _walk_one,
 )
 
@@ -399,18 +401,10 @@ def _track2(K, nb, ijk, ncells, period, c, y0, y1, a, b, h, max_steps, eps, tol,
         if not (state > 0 and moved and abs(a - 0.5) <= 0.5 + _FAR
                 and abs(b - 0.5) <= 0.5 + _FAR):
             break  # far: the face-plane steps of the reference walk
-        nxt = nb[c, (o0 + 1) + 3 * (o1 + 1)]
+        nxt = _next_cell(nb, c, (o0 + 1) + 3 * (o1 + 1), h)
         if nxt < 0:
             break
-        cycle = False
-        for i in range(_HISTORY):
-            cycle |= h[i] == nxt
-        if cycle:
-            break
-        y0 = _shift_scalar(ijk, ncells, period, c, 0, o0, y0, 0)
-        y1 = _shift_scalar(ijk, ncells, period, c, 0, o0, y1, 1)
-        y0 = _shift_scalar(ijk, ncells, period, c, 1, o1, y0, 0)
-        y1 = _shift_scalar(ijk, ncells, period, c, 1, o1, y1, 1)
+        y0, y1 = _carry2(ijk, ncells, period, c, o0, o1, y0, y1)
         a, b = _guess(a, o0), _guess(b, o1)
         h[k % _HISTORY] = c
         c = nxt
@@ -434,23 +428,10 @@ def _track3(K, nb, ijk, ncells, period, c, y0, y1, y2, a, b, g, h, max_steps, ep
         if not (state > 0 and moved and abs(a - 0.5) <= 0.5 + _FAR
                 and abs(b - 0.5) <= 0.5 + _FAR and abs(g - 0.5) <= 0.5 + _FAR):
             break
-        nxt = nb[c, (o0 + 1) + 3 * (o1 + 1) + 9 * (o2 + 1)]
+        nxt = _next_cell(nb, c, (o0 + 1) + 3 * (o1 + 1) + 9 * (o2 + 1), h)
         if nxt < 0:
             break
-        cycle = False
-        for i in range(_HISTORY):
-            cycle |= h[i] == nxt
-        if cycle:
-            break
-        y0 = _shift_scalar(ijk, ncells, period, c, 0, o0, y0, 0)
-        y1 = _shift_scalar(ijk, ncells, period, c, 0, o0, y1, 1)
-        y2 = _shift_scalar(ijk, ncells, period, c, 0, o0, y2, 2)
-        y0 = _shift_scalar(ijk, ncells, period, c, 1, o1, y0, 0)
-        y1 = _shift_scalar(ijk, ncells, period, c, 1, o1, y1, 1)
-        y2 = _shift_scalar(ijk, ncells, period, c, 1, o1, y2, 2)
-        y0 = _shift_scalar(ijk, ncells, period, c, 2, o2, y0, 0)
-        y1 = _shift_scalar(ijk, ncells, period, c, 2, o2, y1, 1)
-        y2 = _shift_scalar(ijk, ncells, period, c, 2, o2, y2, 2)
+        y0, y1, y2 = _carry3(ijk, ncells, period, c, o0, o1, o2, y0, y1, y2)
         a, b, g = _guess(a, o0), _guess(b, o1), _guess(g, o2)
         h[k % _HISTORY] = c
         c = nxt

@@ -553,6 +553,42 @@ def _shift_scalar(ijk, ncells, period, c, a, oa, y, i):
     return y
 
 
+@njit(cache=True, inline="always")
+def _next_cell(nb, c, key, h):
+    """The neighbour of cell ``c`` at walk offset ``key``, or -1: none (a wall), or one of the
+    last _HISTORY cells of the walk (a cycle)."""
+    nxt = nb[c, key]
+    if nxt < 0:
+        return -1
+    for i in range(_HISTORY):
+        if h[i] == nxt:
+            return -1
+    return nxt
+
+
+@njit(cache=True, inline="always")
+def _carry2(ijk, ncells, period, c, o0, o1, y0, y1):
+    """The target point carried across the periodic faces that a step by (o0, o1) from ``c``
+    crosses (_shift on scalars: direction 0, then 1)."""
+    y0 = _shift_scalar(ijk, ncells, period, c, 0, o0, y0, 0)
+    y1 = _shift_scalar(ijk, ncells, period, c, 0, o0, y1, 1)
+    y0 = _shift_scalar(ijk, ncells, period, c, 1, o1, y0, 0)
+    y1 = _shift_scalar(ijk, ncells, period, c, 1, o1, y1, 1)
+    return y0, y1
+
+
+@njit(cache=True, inline="always")
+def _carry3(ijk, ncells, period, c, o0, o1, o2, y0, y1, y2):
+    """_carry2 in 3D."""
+    y0, y1 = _carry2(ijk, ncells, period, c, o0, o1, y0, y1)
+    y2 = _shift_scalar(ijk, ncells, period, c, 0, o0, y2, 2)
+    y2 = _shift_scalar(ijk, ncells, period, c, 1, o1, y2, 2)
+    y0 = _shift_scalar(ijk, ncells, period, c, 2, o2, y0, 0)
+    y1 = _shift_scalar(ijk, ncells, period, c, 2, o2, y1, 1)
+    y2 = _shift_scalar(ijk, ncells, period, c, 2, o2, y2, 2)
+    return y0, y1, y2
+
+
 @njit(cache=True, inline="always", error_model="numpy")
 def _fast2(vc, cv, tab, nb, ijk, ncells, period, c, y0, y1, ys, m, o, h, max_steps, eps, tol,
            max_iter):
@@ -577,19 +613,10 @@ def _fast2(vc, cv, tab, nb, ijk, ncells, period, c, y0, y1, ys, m, o, h, max_ste
             ys[0], ys[1] = y0, y1
             _face_offsets(vc, cv, c, ys, m, o)
             o0, o1 = o[0], o[1]
-        nxt = nb[c, (o0 + 1) + 3 * (o1 + 1)]
+        nxt = _next_cell(nb, c, (o0 + 1) + 3 * (o1 + 1), h)
         if nxt < 0:
             break
-        cycle = False
-        for i in range(_HISTORY):
-            cycle |= h[i] == nxt
-        if cycle:
-            break
-        # _shift: direction 0 then 1, each on both components
-        y0 = _shift_scalar(ijk, ncells, period, c, 0, o0, y0, 0)
-        y1 = _shift_scalar(ijk, ncells, period, c, 0, o0, y1, 1)
-        y0 = _shift_scalar(ijk, ncells, period, c, 1, o1, y0, 0)
-        y1 = _shift_scalar(ijk, ncells, period, c, 1, o1, y1, 1)
+        y0, y1 = _carry2(ijk, ncells, period, c, o0, o1, y0, y1)
         h[k % _HISTORY] = c
         c = nxt
     return False, c, 0.0, 0.0, y0, y1
@@ -623,23 +650,10 @@ def _fast3(vc, cv, tab, nb, ijk, ncells, period, c, y0, y1, y2, ys, m, o, h, max
             ys[0], ys[1], ys[2] = y0, y1, y2
             _face_offsets(vc, cv, c, ys, m, o)
             o0, o1, o2 = o[0], o[1], o[2]
-        nxt = nb[c, (o0 + 1) + 3 * (o1 + 1) + 9 * (o2 + 1)]
+        nxt = _next_cell(nb, c, (o0 + 1) + 3 * (o1 + 1) + 9 * (o2 + 1), h)
         if nxt < 0:
             break
-        cycle = False
-        for i in range(_HISTORY):
-            cycle |= h[i] == nxt
-        if cycle:
-            break
-        y0 = _shift_scalar(ijk, ncells, period, c, 0, o0, y0, 0)
-        y1 = _shift_scalar(ijk, ncells, period, c, 0, o0, y1, 1)
-        y2 = _shift_scalar(ijk, ncells, period, c, 0, o0, y2, 2)
-        y0 = _shift_scalar(ijk, ncells, period, c, 1, o1, y0, 0)
-        y1 = _shift_scalar(ijk, ncells, period, c, 1, o1, y1, 1)
-        y2 = _shift_scalar(ijk, ncells, period, c, 1, o1, y2, 2)
-        y0 = _shift_scalar(ijk, ncells, period, c, 2, o2, y0, 0)
-        y1 = _shift_scalar(ijk, ncells, period, c, 2, o2, y1, 1)
-        y2 = _shift_scalar(ijk, ncells, period, c, 2, o2, y2, 2)
+        y0, y1, y2 = _carry3(ijk, ncells, period, c, o0, o1, o2, y0, y1, y2)
         h[k % _HISTORY] = c
         c = nxt
     return False, c, 0.0, 0.0, 0.0, y0, y1, y2
