@@ -35,7 +35,7 @@ os.environ["PETSC_OPTIONS"] = (os.environ.get("PETSC_OPTIONS", "") + (
 import numpy as np
 from _report import header, table, write_section
 
-from flipfem import initial, simulation
+from flipfem import conditions, simulation
 from flipfem import scene as scn
 
 VELOCITIES = {"moving": "[1.0, 1.0, 2.0]", "5x faster": "[5.0, 5.0, 10.0]",
@@ -49,7 +49,7 @@ def run(n, velocity, extra=()):
         f"mesh.cells=[{n}, {n}, {2 * n}]", f"time.dt={0.4 / n!r}",
         f"initial.velocity={velocity}", *extra]))
     p = sim.scene.initial.params
-    a = initial.loop_axis(p["axis"] or initial.LOOP_AXIS, sim.scene.mesh.size, R)[0]
+    a = conditions.loop_axis(p["axis"] or conditions.LOOP_AXIS, sim.scene.mesh.size, R)[0]
     tr = sim.transfer
     ax = []
     project = tr.magnetic_field
@@ -87,7 +87,7 @@ def start_study(ns) -> list[str]:
                     f"mesh.cells=[{n}, {n}, {2 * n}]", f"initial.profile='{profile}'",
                     f"particles.moments='{moments}'"]))
                 p = sim.scene.initial.params
-                a = initial.loop_axis(p["axis"], sim.scene.mesh.size, R)[0]
+                a = conditions.loop_axis(p["axis"], sim.scene.mesh.size, R)[0]
                 B, _ = sim.transfer.magnetic_field(sim.store)
                 V = sim.transfer.volume0
                 ba = B @ a
@@ -117,7 +117,7 @@ def response_study(ns) -> list[str]:
                 f"mesh.cells=[{n}, {n}, {2 * n}]", f"initial.profile='{profile}'",
                 f"time.dt={0.4 / n!r}", "initial.velocity=[0.0, 0.0, 0.0]"]))
             p = sim.scene.initial.params
-            a = initial.loop_axis(p["axis"], sim.scene.mesh.size, R)[0]
+            a = conditions.loop_axis(p["axis"], sim.scene.mesh.size, R)[0]
             B0, _ = sim.transfer.magnetic_field(sim.store)
             while sim.t < sim.scene.time.end * (1 - 1e-12):
                 sim.advance(dt_max=sim.scene.time.end - sim.t)

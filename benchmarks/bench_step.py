@@ -40,7 +40,7 @@ import numpy as np  # noqa: E402
 from mpi4py import MPI  # noqa: E402
 from petsc4py import PETSc  # noqa: E402
 
-from flipfem import mesh, particles, simulation  # noqa: E402
+from flipfem import conditions, mesh, particles, simulation  # noqa: E402
 from flipfem import scene as scn  # noqa: E402
 
 
@@ -220,7 +220,7 @@ def main():
     comm = MPI.COMM_WORLD
     scene0 = load_scene(args, args.cfl[0], variant(args.preconditioners[0])[0])
     lm = mesh.from_scene(scene0, comm)
-    store0 = particles.seed(lm, scene0)
+    store0 = conditions.seed(lm, scene0)
     n_particles = comm.allreduce(len(store0), op=MPI.SUM)
     ncells = "x".join(map(str, lm.ncells))
     results = []

@@ -32,14 +32,14 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 import numpy as np
 from _report import header, table, write_section
 
-from flipfem import diagnostics, initial, simulation
+from flipfem import conditions, diagnostics, simulation
 from flipfem import scene as scn
 
 
 def run(S, overrides, efolds, window, dt_efold):
     s = scn.load("tearing", [f"physics.eta={1.0 / S}", *overrides])
     sim = simulation.Simulation(s)
-    g = initial.get("tearing").growth(s.initial.params, initial.context(s, sim.lm))
+    g = conditions.get("tearing").growth(s.initial.params, conditions.context(s, sim.lm))
     end = efolds / g["rate"]
     dt = min(s.time.dt or np.inf, dt_efold / g["rate"])
     t, a = [0.0], [diagnostics.mode_amplitude(sim.store, g)]

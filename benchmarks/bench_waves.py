@@ -36,7 +36,7 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 import numpy as np
 from _report import header, table, write_section
 
-from flipfem import initial, simulation, waves
+from flipfem import conditions, simulation, waves
 from flipfem import scene as scn
 
 CASES = [("alfven", "2.5d", "right"), ("alfven", "2.5d", "left"), ("fast", "2d", "right"),
@@ -47,7 +47,7 @@ def periods_steps(kind, n, geometry, courant):
     """Steps per period for a fast-wave Courant number: T c_fast / (courant h)."""
     d3 = geometry != "2d"
     B = np.array([1.0, np.sqrt(2.0), 0.5 if d3 else 0.0])[:3 if d3 else 2]
-    s = initial.wave_speeds(1.0, 0.6, B, 5.0 / 3.0)
+    s = conditions.wave_speeds(1.0, 0.6, B, 5.0 / 3.0)
     lam, h = (1.0, 1.5 / n) if geometry == "3d" else (2.0 / np.sqrt(5.0), 1.0 / n)
     return max(8, round(lam / s[kind] * s["fast"] / (courant * h)))
 
@@ -110,7 +110,7 @@ def main(argv=None):
             m, wall = run(kind, geometry, "right", steps_n, s)
             d3 = geometry != "2d"
             B = np.array([1.0, np.sqrt(2.0), 0.5 if d3 else 0.0])[:3 if d3 else 2]
-            c_fast = initial.wave_speeds(1.0, 0.6, B, 5.0 / 3.0)["fast"]
+            c_fast = conditions.wave_speeds(1.0, 0.6, B, 5.0 / 3.0)["fast"]
             courant = c_fast * (m.times[1] - m.times[0]) * steps_n   # h = 1/n
             steps_rows.append([f"{kind} {geometry}", f"{m.cells_per_wavelength:.1f}", str(s),
                                f"{courant:.2f}", f"{m.speed_error:+.3e}",

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from flipfem import initial, simulation, waves
+from flipfem import conditions, simulation, waves
 from flipfem import scene as scn
 
 # ## Parameters
@@ -49,7 +49,7 @@ for direction in ("right", "left"):
     sc = scn.load("alfven_wave", [*waves.box("alfven", n, "2.5d", steps_per_period),
                                   f"initial.direction={direction}"])
     sim = simulation.Simulation(sc)
-    wave = initial.linear_wave("alfven", sc.initial.params, initial.context(sc, sim.lm))
+    wave = conditions.linear_wave("alfven", sc.initial.params, conditions.context(sc, sim.lm))
     runs[direction] = (wave, waves.measure(sim, "alfven", t_end=periods * wave.period))
     sim.destroy()
 

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from flipfem import diagnostics, initial, simulation
+from flipfem import conditions, diagnostics, simulation
 from flipfem import scene as scn
 
 # ## Parameters
@@ -41,8 +41,8 @@ out = Path(sys.argv[1] if len(sys.argv) > 1 else "runs/demo_mhd_kelvin_helmholtz
 sim = simulation.Simulation(scn.load("default", ["time.end=2.5"]))
 t_end = 1.0 if CI else sim.scene.time.end
 params = sim.scene.initial.params
-ic = initial.get(sim.scene.initial.kind)
-ctx = initial.context(sim.scene, sim.lm)
+ic = conditions.get(sim.scene.initial.kind)
+ctx = conditions.context(sim.scene, sim.lm)
 mode = ic.growth(params, ctx)
 sigma = mode["rate"]
 sigma_hydro = ic.growth({**params, "field": 0.0}, ctx)["rate"]

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from flipfem import diagnostics, initial, simulation
+from flipfem import conditions, diagnostics, simulation
 from flipfem import scene as scn
 
 # ## Parameters
@@ -42,7 +42,7 @@ scene = scn.load("tearing", overrides)
 
 # ## Linear theory for the initialised sheet
 sim = simulation.Simulation(scene)
-mode = initial.get("tearing").growth(scene.initial.params, initial.context(scene, sim.lm))
+mode = conditions.get("tearing").growth(scene.initial.params, conditions.context(scene, sim.lm))
 sigma = mode["rate"]
 t_end = scene.time.end
 fit_start = 0.5 * t_end     # after the start-up transient (about 1.5 e-folds)

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from flipfem import diagnostics, initial, io, mesh, particles
+from flipfem import conditions, diagnostics, io, mesh, particles
 from flipfem.options import SceneError
 
 
@@ -70,7 +70,7 @@ class Simulation:
                              + ", ".join(physics.TERMS))
         self.scene, self.comm = scene, comm
         self.lm = lm or mesh.from_scene(scene, comm)
-        self.store = store if store is not None else particles.seed(self.lm, scene)
+        self.store = store if store is not None else conditions.seed(self.lm, scene)
         if store is None:
             self._check_seeded()
         self.transfer = flip.Transfer(self.lm, scene)
@@ -145,12 +145,10 @@ class Simulation:
         the discrete curl of the condition's vector potential ("potential", and "auto" when
         the condition gives one) or the condition's field at the cell centres
         ("cell_centres")."""
-        from flipfem import initial
-
         scene, lm = self.scene, self.lm
-        ic = initial.get(scene.initial.kind)
+        ic = conditions.get(scene.initial.kind)
         choice = scene.particles.moments
-        ctx = initial.context(scene, lm)
+        ctx = conditions.context(scene, lm)
         if choice == "cell_centres":
             centres = self.transfer.x0.mean(axis=1)
             state = ic.state(scene.initial.params, centres, ctx)
@@ -465,7 +463,7 @@ def preflight(scene, folder=None, comm: MPI.Comm = MPI.COMM_WORLD, force: bool =
                        f"need about {need / 1e9:.3g} GB, more than the "
                        f"{have / 1e9:.3g} GB of {nodes} machine(s) (--force runs anyway)")
         if problem is None and state:
-            why = initial.check_box_state(scene)
+            why = conditions.check_box_state(scene)
             if why:
                 problem = (f"initial ({scene.initial.kind})", why)
     problem = comm.bcast(problem, root=0)
@@ -509,8 +507,8 @@ def _run(scene, folder, quiet, comm, watch, restart) -> str:
         extra += control_columns
     if sim.transfer.magnetic:
         extra += diagnostics.field_columns(lm, resistive=sim._resistive is not None)
-    ic = initial.get(scene.initial.kind)
-    growth = ic.growth(scene.initial.params, initial.context(scene, lm)) if ic.growth else None
+    ic = conditions.get(scene.initial.kind)
+    growth = ic.growth(scene.initial.params, conditions.context(scene, lm)) if ic.growth else None
     history = []
     if growth is not None:
         extra += ("mode_amplitude",)

@@ -1,7 +1,7 @@
 """Linear MHD waves: the standard boxes and the phase-speed / damping measurement.
 
 The ``alfven_wave``, ``fast_wave`` and ``slow_wave`` initial conditions
-(:func:`flipfem.initial.linear_wave`) seed one exact eigenmode of ideal MHD,
+(:func:`flipfem.conditions.linear_wave`) seed one exact eigenmode of ideal MHD,
 u = A r_u cos(k.x - omega t). The measured quantity is the projected Fourier coefficient of the
 velocity along the eigenvector (:func:`flipfem.diagnostics.wave_coefficient`),
 
@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 from mpi4py import MPI
 
-from flipfem import diagnostics, initial
+from flipfem import conditions, diagnostics
 
 GEOMETRIES = ("2d", "2.5d", "3d")
 
@@ -48,7 +48,7 @@ def box(kind: str, n: int, geometry: str, steps_per_period: int) -> list[str]:
     d = len(cells)
     lam = 1.0 / np.linalg.norm(np.asarray(modes) / np.asarray(size))
     B = np.array([1.0, np.sqrt(2.0), perp2])[:3 if d == 3 else 2]
-    c = initial.wave_speeds(1.0, 0.6, B, 5.0 / 3.0)[kind]
+    c = conditions.wave_speeds(1.0, 0.6, B, 5.0 / 3.0)[kind]
     T = lam / c
     per = [2, 2, 1] if geometry == "2.5d" else [2] * d   # 2.5D: nothing varies along z
     return [f"mesh.cells={cells}", f"mesh.size={size}",
@@ -90,7 +90,7 @@ def measure(sim, kind: str, t_end: float | None = None) -> WaveMeasurement:
     """Advance ``sim`` (a :class:`flipfem.simulation.Simulation` of a ``*_wave`` scene) to
     ``t_end`` (default the scene's end time), recording a(t) every step (collective)."""
     sc = sim.scene
-    w = initial.linear_wave(kind, sc.initial.params, initial.context(sc, sim.lm))
+    w = conditions.linear_wave(kind, sc.initial.params, conditions.context(sc, sim.lm))
     t_end = sc.time.end if t_end is None else t_end
     times = [sim.t]
     coef = [diagnostics.wave_coefficient(sim.store, w.k, w.du, sim.comm)]

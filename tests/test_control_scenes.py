@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from flipfem import diagnostics, initial, simulation, transfer
+from flipfem import conditions, diagnostics, simulation, transfer
 from flipfem import scene as scn
 
 CONTACT = """
@@ -75,7 +75,7 @@ def test_rayleigh_taylor_density_ratio_100_with_control():
                                      "time.end=3.0"])
     sim = simulation.Simulation(s)
     t, a = diagnostics.mode_history(sim, np.array([4 * np.pi, 0.0]), 1, s.time.end)
-    ref = initial.get("rayleigh_taylor").growth(s.initial.params, initial.context(s, sim.lm))
+    ref = conditions.get("rayleigh_taylor").growth(s.initial.params, conditions.context(s, sim.lm))
     fit = diagnostics.fit_growth(t, a, 0.5, s.time.end)
     assert fit.rate == pytest.approx(ref["rate"], rel=0.10)
     counts = np.bincount(sim.store.cell, minlength=sim.lm.num_owned)

@@ -34,7 +34,7 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from flipfem import initial, simulation, transfer
+from flipfem import conditions, simulation, transfer
 from flipfem import scene as scn
 
 CASE = ["mesh.cells=[8, 8, 16]", "time.dt=0.05"]
@@ -50,7 +50,7 @@ def _deposit(sim) -> np.ndarray:
 
 def _axis(sim) -> np.ndarray:
     p = sim.scene.initial.params
-    return initial.loop_axis(p["axis"] or initial.LOOP_AXIS, sim.scene.mesh.size,
+    return conditions.loop_axis(p["axis"] or conditions.LOOP_AXIS, sim.scene.mesh.size,
                              p["radius"])[0]
 
 
@@ -223,13 +223,13 @@ def test_field_loop_potential_is_the_field_s(profile, dim):
     peak |B| is A0 at r = R / sqrt 7 and B . a = 0 (runtime < 1 s)."""
     s = scn.load("field_loop_3d" if dim == 3 else "field_loop", [f"initial.profile='{profile}'"])
     p = s.initial.params
-    ic = initial.get("field_loop")
+    ic = conditions.get("field_loop")
     lo = np.array(s.mesh.origin)
-    ctx = initial.Context(physics=s.physics, lo=lo, hi=lo + np.array(s.mesh.size))
+    ctx = conditions.Context(physics=s.physics, lo=lo, hi=lo + np.array(s.mesh.size))
     x = np.random.default_rng(7).random((3000, dim)) * ctx.size + ctx.lo
     B = ic.state(p, x, ctx)["magnetic_field"]
     if dim == 3:
-        a, _, r = initial._loop_offset_3d(p, x, ctx)
+        a, _, r = conditions.fields._loop_offset_3d(p, x, ctx)
         assert np.abs(B @ a).max() < 1e-18
     else:
         r = np.linalg.norm(x - 0.5 * (ctx.lo + ctx.hi), axis=1)
@@ -249,7 +249,7 @@ def test_field_loop_potential_is_the_field_s(profile, dim):
                                 g[0, :, 1] - g[1, :, 0]])
     assert np.abs(curl - B)[keep].max() < 1e-7 * A0
     if profile == "smooth":
-        peak = initial.loop_field_magnitude(p, np.array([p["radius"] / np.sqrt(7.0)]))[0]
+        peak = conditions.loop_field_magnitude(p, np.array([p["radius"] / np.sqrt(7.0)]))[0]
         assert peak == pytest.approx(A0, rel=1e-14)
         assert np.linalg.norm(B, axis=1).max() <= A0 * (1 + 1e-14)
 
@@ -260,8 +260,8 @@ def test_field_loop_3d_initial_condition():
     fraction pi R^2 |m L| / V; bad axes and radii are scene errors (runtime < 1 s)."""
     s = scn.load("field_loop_3d")
     p = s.initial.params
-    ic = initial.get("field_loop")
-    ctx = initial.Context(physics=s.physics, lo=np.array([-0.5, -0.5, -1.0]),
+    ic = conditions.get("field_loop")
+    ctx = conditions.Context(physics=s.physics, lo=np.array([-0.5, -0.5, -1.0]),
                           hi=np.array([0.5, 0.5, 1.0]))
     x = np.random.default_rng(5).random((40000, 3)) * ctx.size + ctx.lo
     B = ic.state(p, x, ctx)["magnetic_field"]

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from flipfem import diagnostics, eigenmode, mesh, particles, projection, simulation, transfer
+from flipfem import conditions, diagnostics, eigenmode, mesh, projection, simulation, transfer
 from flipfem import scene as scn
 
 
@@ -23,7 +23,7 @@ def test_projection_is_solenoidal_to_round_off(periodic):
     X = mesh.box_vertices(s.mesh.cells, s.mesh.size, s.mesh.origin,
                           ("geometric", "cluster"), (2.0, 2.0))
     lm = mesh.build(X, s.mesh.periodic)
-    st = particles.seed(lm, s)
+    st = conditions.seed(lm, s)
     V = lm.cell_volumes[: lm.num_owned]
     M = transfer.p2g_cell(lm, st, st.extra["moment"]) / V[:, None]
     pr = projection.Projection(lm)
@@ -43,13 +43,13 @@ def test_orszag_tang_state_and_solenoidal_deposit():
     div 9e-16; the field loop's deposit has > 1e-3) and the projection leaves it
     (runtime 1.7 s on a loaded machine).
     """
-    from flipfem import initial
+
 
     s = scn.load("orszag_tang", ["mesh.cells=[16, 16]"])
-    ic = initial.get("orszag_tang")
+    ic = conditions.get("orszag_tang")
     assert ic.dims == (2,) and "magnetic" in ic.needs
     x = np.random.default_rng(3).random((50, 2))
-    ctx = initial.Context(physics=s.physics, lo=np.zeros(2), hi=np.ones(2))
+    ctx = conditions.Context(physics=s.physics, lo=np.zeros(2), hi=np.ones(2))
     st = ic.state(s.initial.params, x, ctx)
     sx, sy = np.sin(2 * np.pi * x[:, 0]), np.sin(2 * np.pi * x[:, 1])
     assert np.allclose(st["velocity"], np.column_stack([-sy, sx]), rtol=0, atol=1e-14)
@@ -61,7 +61,7 @@ def test_orszag_tang_state_and_solenoidal_deposit():
                                                                          5 / (12 * np.pi))
     X = mesh.box_vertices(s.mesh.cells, s.mesh.size, s.mesh.origin)
     lm = mesh.build(X, s.mesh.periodic)
-    store = particles.seed(lm, s)
+    store = conditions.seed(lm, s)
     M = transfer.p2g_cell(lm, store, store.extra["moment"]) / lm.cell_volumes[: lm.num_owned,
                                                                               None]
     pr = projection.Projection(lm)
@@ -123,11 +123,11 @@ def test_moments_from_the_vector_potential():
         B, _ = tr.magnetic_field(st)
         if moments == "potential":
             assert sim.moments_start["deposit_error"] < 1e-8
-            from flipfem import initial
+            from flipfem import conditions
 
-            ic = initial.get("field_loop")
+            ic = conditions.get("field_loop")
             A = ic.potential(sim.scene.initial.params, lm.vertex_coords[lm.dof_logical],
-                             initial.context(sim.scene, lm))
+                             conditions.context(sim.scene, lm))
             KA = operators.cell_curl(tr.a0, tr.volume0, A[:, None], lm.cell_dofs)
             scale = lm.comm.allreduce(float(np.abs(KA).max()), op=MPI.MAX)
             assert lm.comm.allreduce(float(np.abs(B - KA).max()), op=MPI.MAX) < 1e-8 * scale
@@ -210,7 +210,7 @@ def test_magnetic_rayleigh_taylor_growth_and_stabilisation():
     B_c = sqrt(g (rho_h - rho_l) / (2 k)). At 0.5 B_c the rate is within 5 % of the profile's
     eigenvalue (measured +0.64 % of 0.4842); at 1.2 B_c the seeded mode does not grow
     (measured: amplitude x 0.42 by t = 4.5)."""
-    from flipfem import initial
+
 
     Bc = np.sqrt(0.1 * (2.0 - 1.0) / (2 * 4 * np.pi))
     for f in (0.5, 1.2):
@@ -218,8 +218,8 @@ def test_magnetic_rayleigh_taylor_growth_and_stabilisation():
                                          f"initial.field={f * Bc}"])
         sim = simulation.Simulation(s)
         t, a = diagnostics.mode_history(sim, np.array([4 * np.pi, 0.0]), 1, s.time.end)
-        ref = initial.get("rayleigh_taylor").growth(s.initial.params,
-                                                    initial.context(s, sim.lm))["rate"]
+        ref = conditions.get("rayleigh_taylor").growth(s.initial.params,
+                                                    conditions.context(s, sim.lm))["rate"]
         sim.destroy()
         if f < 1:
             assert diagnostics.fit_growth(t, a, 1.0, s.time.end).rate == pytest.approx(

@@ -1,6 +1,6 @@
 """Linear MHD waves (validation.md "Linear MHD waves", the Athena++ linear-wave test).
 
-Each run seeds one exact ideal-MHD eigenmode (:func:`flipfem.initial.linear_wave`) with k
+Each run seeds one exact ideal-MHD eigenmode (:func:`flipfem.conditions.linear_wave`) with k
 oblique to the mesh on a quiet (lattice) start, amplitude |du| = 1e-4, and fits the phase and
 log-modulus of the projected Fourier coefficient a(t) of the velocity along the eigenvector
 (:mod:`flipfem.waves`), every step over the run. Default solver settings (theta = 1/2).
@@ -20,7 +20,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from flipfem import initial, simulation, waves
+from flipfem import conditions, simulation, waves
 from flipfem import scene as scn
 from flipfem.options import SceneError
 
@@ -33,7 +33,7 @@ def run(kind, n, geometry, steps_per_period, periods=0.5, extra=()):
     sc = scn.load(f"{kind}_wave", [*over, *extra])
     sim = simulation.Simulation(sc)
     try:
-        w = initial.linear_wave(kind, sc.initial.params, initial.context(sc, sim.lm))
+        w = conditions.linear_wave(kind, sc.initial.params, conditions.context(sc, sim.lm))
         m = waves.measure(sim, kind, t_end=periods * w.period)
     finally:
         sim.destroy()
@@ -71,11 +71,11 @@ def test_eigenvectors_solve_linearised_ideal_mhd(kind, modes, perp2, speed, dire
     c^2 = 2 -+ sqrt 3."""
     d = len(modes)
     gamma = 5.0 / 3.0
-    ctx = initial.Context(physics=SimpleNamespace(gamma=gamma), lo=np.zeros(d),
+    ctx = conditions.Context(physics=SimpleNamespace(gamma=gamma), lo=np.zeros(d),
                           hi=np.array([3.0, 1.5, 1.5][:d]))
     p = {"density": 1.0, "pressure": None, "field_parallel": 1.0, "field_perp1": np.sqrt(2.0),
          "field_perp2": perp2, "modes": modes, "amplitude": 1e-4, "direction": direction}
-    w = initial.linear_wave(kind, p, ctx)
+    w = conditions.linear_wave(kind, p, ctx)
     sign = 1.0 if direction == "right" else -1.0
     assert w.speed == pytest.approx(sign * speed, rel=1e-14)
     F = np.eye(3)
@@ -98,15 +98,15 @@ def _params(**kw):
 def test_invalid_wave_set_ups_are_rejected():
     """2D has no out-of-plane field and no Alfven mode; with B along k the magnetosonic mode at
     c = b_par is transverse (degenerate with the Alfven wave); a scene asks for 3D Alfven."""
-    ctx2 = initial.Context(physics=SimpleNamespace(gamma=5 / 3), lo=np.zeros(2),
+    ctx2 = conditions.Context(physics=SimpleNamespace(gamma=5 / 3), lo=np.zeros(2),
                            hi=np.array([2.0, 1.0]))
     with pytest.raises(ValueError, match="in-plane"):
-        initial.linear_wave("fast", _params(field_perp2=0.5), ctx2)
+        conditions.linear_wave("fast", _params(field_perp2=0.5), ctx2)
     with pytest.raises(ValueError, match="3D mesh"):
-        initial.linear_wave("alfven", _params(), ctx2)
+        conditions.linear_wave("alfven", _params(), ctx2)
     with pytest.raises(ValueError, match="transverse"):   # c_fast = b_par = 2 > a = 1
-        initial.linear_wave("fast", _params(field_parallel=2.0, field_perp1=0.0), ctx2)
-    w = initial.linear_wave("slow", _params(field_parallel=2.0, field_perp1=0.0), ctx2)
+        conditions.linear_wave("fast", _params(field_parallel=2.0, field_perp1=0.0), ctx2)
+    w = conditions.linear_wave("slow", _params(field_parallel=2.0, field_perp1=0.0), ctx2)
     assert w.speed == pytest.approx(1.0) and w.dB == pytest.approx([0.0, 0.0])  # sound wave
     with pytest.raises(SceneError, match="not 2D"):
         scn.load("alfven_wave", ["mesh.cells=[8, 4]", "mesh.size=[2.0, 1.0]",
@@ -221,7 +221,7 @@ def _amplitude_at_periods(n, periods, moments):
                                   f"particles.moments='{moments}'"])
     sim = simulation.Simulation(sc)
     try:
-        w = initial.linear_wave("alfven", sc.initial.params, initial.context(sc, sim.lm))
+        w = conditions.linear_wave("alfven", sc.initial.params, conditions.context(sc, sim.lm))
         m = waves.measure(sim, "alfven", t_end=periods * w.period)
         start = dict(sim.moments_start)
     finally:
