@@ -12,11 +12,14 @@ perfectly conducting wall) and across periodic faces (slave rows folded onto mas
 L is symmetric positive semi-definite; its null space holds the constants (and, on uniform
 grids, the checkerboard of phi, which G does not see); D M is orthogonal to it, and B does not
 depend on which solution phi is found. L depends only on the fixed mesh: it is assembled
-once. Solved by GMRES (the paper's choice) preconditioned by hypre BoomerAMG, options prefix
-``flipfem_projection_``. In 3D the AMG uses HMIS coarsening with ext+i interpolation (hypre's
-advice for 3D; the default Falgout / classical set-up took 5-9 s per projection of a
-12 x 12 x 24 periodic box, HMIS 1.2 s, benchmarks/RESULTS.md "Field loop 3D") unless the
-options database sets them.
+once. Solved by GMRES (the paper's choice), options prefix ``flipfem_projection_``,
+preconditioned in 2D by hypre BoomerAMG and in 3D by PETSc's smoothed-aggregation GAMG. In 3D
+L is not an M-matrix (on a cube, edge neighbours couple with weight +h/4, face diagonals -h/4,
+body diagonals -3h/4), which classical coarsening handles badly: on the periodic field-loop box
+(24 x 24 x 48, one projection after a step) BoomerAMG with HMIS / ext+i took 63 iterations and
+2.4 s, with its interpolation truncated (P_max 4) 50 and 0.44 s, GAMG 34 and 0.15 s
+(benchmarks/RESULTS.md "Projection solve in 3D"). ``-flipfem_projection_pc_type hypre`` gets
+BoomerAMG with HMIS, ext+i and P_max 4 unless the options database sets them.
 """
 
 from __future__ import annotations
@@ -59,12 +62,13 @@ class Projection:
         ksp.setOptionsPrefix("flipfem_projection_")
         ksp.setOperators(self.L)
         ksp.setType("gmres")
-        ksp.getPC().setType("hypre")
+        ksp.getPC().setType("hypre" if lm.dim == 2 else "gamg")
         self.rtol = rtol
         ksp.setTolerances(rtol=rtol, atol=1e-50, max_it=MAX_IT)
         opts, added = PETSc.Options(), []
-        if lm.dim == 3:
-            for key, value in (("coarsen_type", "HMIS"), ("interp_type", "ext+i")):
+        if lm.dim == 3:     # hypre's 3D advice, for a user who selects -pc_type hypre
+            for key, value in (("coarsen_type", "HMIS"), ("interp_type", "ext+i"),
+                               ("P_max", "4")):
                 name = f"flipfem_projection_pc_hypre_boomeramg_{key}"
                 if not opts.hasName(name):
                     opts[name] = value
