@@ -403,20 +403,8 @@ class _CellMassOperator:
 
     def update(self, store, vp: np.ndarray) -> None:
         """Take the particles' current positions and volumes; recompute the diagonal."""
-        from flipfem import compat
-        from flipfem.shapes import get_shape
-
-        lm = self.lm
         self.store, self.vp = store, np.ascontiguousarray(vp, dtype=float)
-        w = get_shape(self.shape).weights(store.xi, lm.wall_lo[store.cell],
-                                          lm.wall_hi[store.cell])
-        nb = lm.neighbours[store.cell]
-        hit = w != 0.0       # the deposit kernel's rule (also skips -1 behind walls)
-        halo = compat.vector(lm.halo_map, 1)
-        halo.array[:] = np.bincount(nb[hit], weights=(self.vp[:, None] * w * w)[hit],
-                                    minlength=halo.array.size)
-        halo.scatter_reverse(compat.ADD)
-        self.diag = halo.array[: lm.num_owned].copy()
+        self.diag = transfer.p2g_cell_squared(self.lm, store, self.vp, self.shape)
         self.empty = self.diag == 0.0
 
     def mult(self, mat, x, y) -> None:

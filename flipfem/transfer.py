@@ -168,6 +168,25 @@ def _p2g_cell(kind, cells, xi, q, neighbours, wall_lo, wall_hi, out):
         _p2g_cell_dm(kind, cells, xi, q, neighbours, wall_lo, wall_hi, out, d, m)
 
 
+@njit(cache=True)
+def _p2g_cell_squared(kind, cells, xi, q, neighbours, wall_lo, wall_hi, out):
+    """out[nb] += q_p W_nb(xi_p)^2 over the 3^d neighbours of the particle's cell."""
+    d = xi.shape[1]
+    n2 = 3 if d == 3 else 1
+    for p in range(cells.shape[0]):
+        c = cells[p]
+        fx = _cell_factors(kind, xi[p, 0], wall_lo[c, 0], wall_hi[c, 0])
+        fy = _cell_factors(kind, xi[p, 1], wall_lo[c, 1], wall_hi[c, 1])
+        fz = _cell_factors(kind, xi[p, 2], wall_lo[c, 2], wall_hi[c, 2]) if d == 3 \
+            else (1.0, 1.0, 1.0)
+        for i2 in range(n2):
+            for i1 in range(3):
+                for i0 in range(3):
+                    w = fx[i0] * fy[i1] * fz[i2]
+                    if w != 0.0:
+                        out[neighbours[c, i0 + 3 * i1 + 9 * i2]] += w * w * q[p]
+
+
 @njit(cache=True, inline="always")
 def _g2p_cell_dm(kind, cells, xi, g, neighbours, wall_lo, wall_hi, out, d, m):
     n2 = 3 if d == 3 else 1
@@ -284,6 +303,28 @@ def p2g_cell(lm, store, values: np.ndarray, shape: str = "quadratic_bspline") ->
     acc = halo.array.reshape(-1, m)
     acc[:] = 0.0
     _p2g_cell(_kind(shape), store.cell, store.xi, q, lm.neighbours, lm.wall_lo, lm.wall_hi, acc)
+    halo.scatter_reverse(compat.ADD)
+    return acc[: lm.num_owned].copy()
+
+
+def p2g_cell_squared(lm, store, values: np.ndarray,
+                     shape: str = "quadratic_bspline") -> np.ndarray:
+    """Deposit with squared weights: Q_c = sum_p q_p W_c(xi_p)^2 (collective), the diagonal of
+    the particle-weighted cell mass matrix for q_p = V_p. No (n, 3^d) temporaries (the
+    weights, neighbour ids and masks of a vectorised version took ~800 B per particle in 3D).
+
+    Args:
+        values: (n,) one scalar per particle.
+
+    Returns:
+        The sums on the owned cells, shape (num_owned,).
+    """
+    halo = lm.halo_vector(1)
+    acc = halo.array
+    acc[:] = 0.0
+    q = np.ascontiguousarray(values, dtype=np.float64)
+    _p2g_cell_squared(_kind(shape), store.cell, store.xi, q, lm.neighbours, lm.wall_lo,
+                      lm.wall_hi, acc)
     halo.scatter_reverse(compat.ADD)
     return acc[: lm.num_owned].copy()
 
