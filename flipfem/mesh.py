@@ -104,8 +104,10 @@ def distort(X: np.ndarray, amplitude: float, size, cells, origin=None,
 
     the displacement in units of the mean cell width of each direction, m_b = 1 across walls
     (the largest skew in the middle of the box) and 2 along periodic directions (one period,
-    smooth across the periodic faces). A test of cells that are not parallelograms
-    (parallelepipeds) on an otherwise regular mesh.
+    smooth across the periodic faces). A direction one cell thick (a 2.5D box) is left out of
+    the product and not displaced (its two vertex layers move alike in the other
+    directions). A test of cells that are not parallelograms (parallelepipeds) on an
+    otherwise regular mesh.
 
     Args:
         X: box vertices (nx+1, ny+1[, nz+1], d) (not modified).
@@ -122,13 +124,75 @@ def distort(X: np.ndarray, amplitude: float, size, cells, origin=None,
     L = np.asarray(size, dtype=np.float64)
     o = np.zeros(d) if origin is None else np.asarray(origin, dtype=np.float64)
     m = np.where(np.asarray(periodic or (False,) * d), 2.0, 1.0)
-    s = np.prod(np.sin(m * np.pi * (X - o) / L), axis=-1)
-    for a in range(d):  # exact zeros on the faces (sin(2 pi) is 2.4e-16, not 0)
-        idx = [slice(None)] * d
-        for end in (0, -1):
-            idx[a] = end
-            s[tuple(idx)] = 0.0
-    return X + amplitude * (L / np.asarray(cells))[None] * s[..., None]
+    thick = np.asarray(cells) > 1
+    s = np.prod(np.where(thick, np.sin(m * np.pi * (X - o) / L), 1.0), axis=-1)
+    s *= _interior(X.shape[:-1], thick)   # exact zeros on the faces (sin(2 pi) is 2.4e-16)
+    return X + amplitude * (np.where(thick, L / np.asarray(cells), 0.0))[None] * s[..., None]
+
+
+def jitter(X: np.ndarray, amplitude: float, seed: int = 0) -> np.ndarray:
+    """A box's interior vertices moved at random, independently per vertex and coordinate:
+
+        x_a += amplitude h_a U(-1, 1),   h_a = the shorter of the vertex's two edges along a,
+
+    zero on every face (walls stay flat, periodic faces match) and along a direction one cell
+    thick (2.5D: both vertex layers move alike). Non-smooth cells: the mesh converges to no
+    smooth map, so a scheme's order is not expected to survive it, its free-stream and
+    equilibrium properties are. Deterministic for a given ``seed`` (every MPI rank builds the
+    same mesh). ``amplitude`` < 1/4 cannot tangle a box.
+
+    Args:
+        X: box vertices (nx+1, ny+1[, nz+1], d) (not modified).
+        amplitude: displacement over the local cell width; 0 returns ``X``.
+        seed: of numpy's default generator.
+
+    Returns:
+        the moved vertex array, same shape.
+    """
+    if amplitude == 0.0:
+        return X
+    d = X.shape[-1]
+    shape = X.shape[:-1]
+    thick = np.asarray(shape) > 2
+    rng = np.random.default_rng(seed)
+    flat = tuple(n if t else 1 for n, t in zip(shape, thick, strict=True))
+    r = rng.uniform(-1.0, 1.0, (*flat, d))
+    Y = X.copy()
+    inner = _interior(shape, thick)
+    for a in range(d):
+        if not thick[a]:
+            continue
+        e = np.diff(X[..., a], axis=a)
+        sl = [slice(None)] * d
+        pad = np.concatenate([np.take(e, [0], axis=a), e, np.take(e, [-1], axis=a)], axis=a)
+        sl[a] = slice(0, -1)
+        lo = pad[tuple(sl)]
+        sl[a] = slice(1, None)
+        hi = pad[tuple(sl)]
+        h = np.minimum(np.abs(lo), np.abs(hi))
+        Y[..., a] += amplitude * h * np.broadcast_to(r[..., a], shape) * inner
+    return Y
+
+
+def _interior(shape, thick) -> np.ndarray:
+    """1 at vertices off every face of the directions more than one cell thick, else 0."""
+    w = np.ones(shape)
+    for a, t in enumerate(thick):
+        if t:
+            idx = [slice(None)] * len(shape)
+            for end in (0, -1):
+                idx[a] = end
+                w[tuple(idx)] = 0.0
+    return w
+
+
+def perturbed(X: np.ndarray, m) -> np.ndarray:
+    """A box's vertices with the scene's ``mesh.distortion`` and ``mesh.jitter`` applied
+    (``m``: the ``[mesh]`` table, as attributes or a dict)."""
+    get = m.get if isinstance(m, dict) else lambda k: getattr(m, k)
+    X = distort(X, get("distortion") or 0.0, get("size"), get("cells"), get("origin"),
+                get("periodic"))
+    return jitter(X, get("jitter") or 0.0)
 
 
 def corner_jacobians(X: np.ndarray) -> np.ndarray:
@@ -178,7 +242,7 @@ def vertices_from_scene(scene) -> np.ndarray:
     if m.kind == "box":
         X = box_vertices(m.cells, m.size, m.origin, m.grading, m.grading_ratio,
                          m.grading_centre)
-        return distort(X, m.distortion or 0.0, m.size, m.cells, m.origin, m.periodic)
+        return perturbed(X, m)
     from flipfem import gmshmesh
 
     return gmshmesh.read_structured(m.file, m.dim)

@@ -13,10 +13,12 @@ L is symmetric positive semi-definite; its null space holds the constants (and, 
 grids, the checkerboard of phi, which G does not see); D M is orthogonal to it, and B does not
 depend on which solution phi is found. L depends only on the fixed mesh: it is assembled
 once. Solved by GMRES (the paper's choice) preconditioned by hypre BoomerAMG, options prefix
-``flipfem_projection_``. In 3D the AMG uses HMIS coarsening with ext+i interpolation (hypre's
-advice for 3D; the default Falgout / classical set-up took 5-9 s per projection of a
-12 x 12 x 24 periodic box, HMIS 1.2 s, benchmarks/RESULTS.md "Field loop 3D") unless the
-options database sets them.
+``flipfem_projection_``, with modified Gram-Schmidt orthogonalisation (with PETSc's default
+classical Gram-Schmidt the solve broke down (KSP reason -5, div B 6.8e-9) in the field loop
+64 x 32 on a sine-distorted mesh, mesh.distortion = 0.45; modified: 5 iterations). In 3D
+the AMG uses HMIS coarsening with ext+i interpolation (hypre's advice for 3D; the default
+Falgout / classical set-up took 5-9 s per projection of a 12 x 12 x 24 periodic box, HMIS
+1.2 s, benchmarks/RESULTS.md "Field loop 3D") unless the options database sets them.
 """
 
 from __future__ import annotations
@@ -63,12 +65,15 @@ class Projection:
         self.rtol = rtol
         ksp.setTolerances(rtol=rtol, atol=1e-50, max_it=MAX_IT)
         opts, added = PETSc.Options(), []
+        defaults = [("ksp_gmres_modifiedgramschmidt", None)]
         if lm.dim == 3:
-            for key, value in (("coarsen_type", "HMIS"), ("interp_type", "ext+i")):
-                name = f"flipfem_projection_pc_hypre_boomeramg_{key}"
-                if not opts.hasName(name):
-                    opts[name] = value
-                    added.append(name)
+            defaults += [(f"pc_hypre_boomeramg_{key}", value)
+                         for key, value in (("coarsen_type", "HMIS"), ("interp_type", "ext+i"))]
+        for key, value in defaults:
+            name = f"flipfem_projection_{key}"
+            if not opts.hasName(name):
+                opts[name] = value
+                added.append(name)
         ksp.setFromOptions()
         for name in added:      # a default for this KSP only, not for later (2D) ones
             del opts[name]

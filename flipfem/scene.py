@@ -71,6 +71,10 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                "(x_a - origin_a)/size_a) in every direction, m = 1 across walls, 2 along "
                "periodic directions (smooth non-affine cells, zero on every face; a test of "
                "the discretisation on distorted meshes)", lo=0.0),
+        Option("jitter", "float", 0.0,
+               "box: interior vertices moved at random by up to jitter x the shorter adjacent "
+               "edge, per coordinate (fixed seed; zero on every face; below 1/4 no cell "
+               "tangles; combines with distortion)", lo=0.0),
         Option("periodic", "bool_list", None, "periodic directions (default none)", length="dim"),
         Option("file", "str", None, "gmsh .msh file (quadrilateral/hexahedral, faces tagged "
                "xmin..zmax); relative to the scene file"),
@@ -414,8 +418,9 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
         mesh["grading"] = mesh["grading"] or ("uniform",) * dim
         _check_grading(mesh, dim, at)
     else:
-        if mesh["distortion"]:
-            raise SceneError(at("mesh", "distortion"), "mesh.distortion", "only for kind = 'box'")
+        for key in ("distortion", "jitter"):
+            if mesh[key]:
+                raise SceneError(at("mesh", key), f"mesh.{key}", "only for kind = 'box'")
         for key in ("cells", "size", "origin", "grading", "grading_ratio", "grading_centre"):
             if mesh[key] is not None:
                 raise SceneError(at("mesh", key), f"mesh.{key}",
@@ -531,19 +536,19 @@ def _check_grading(mesh, dim, at):
 
 
 def _check_distortion(mesh, at):
-    if not mesh["distortion"]:
+    if not (mesh["distortion"] or mesh["jitter"]):
         return
     from flipfem import mesh as fmesh
 
     X = fmesh.box_vertices(mesh["cells"], mesh["size"], mesh["origin"], mesh["grading"],
                            mesh["grading_ratio"], mesh["grading_centre"])
     with np.errstate(over="ignore", invalid="ignore"):   # an absurd value: no finite mesh
-        X = fmesh.distort(X, mesh["distortion"], mesh["size"], mesh["cells"], mesh["origin"],
-                          mesh["periodic"])
+        X = fmesh.perturbed(X, mesh)
         jac = fmesh.corner_jacobians(X) if np.all(np.isfinite(X)) else np.zeros(1)
     if not np.all(np.isfinite(jac)) or np.any(jac <= 0.0):
-        raise SceneError(at("mesh", "distortion"), "mesh.distortion",
-                         f"{mesh['distortion']:g} tangles cells of this mesh (a corner angle "
+        key = "distortion" if mesh["distortion"] else "jitter"
+        raise SceneError(at("mesh", key), f"mesh.{key}",
+                         f"{mesh[key]:g} tangles cells of this mesh (a corner angle "
                          "reaches 180 degrees); use a smaller value")
 
 

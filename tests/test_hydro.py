@@ -49,10 +49,12 @@ def test_conservation_periodic_box_200_steps(density, shift):
 
 
 # -- (b) sound wave --------------------------------------------------------------------------------
-def sound_speed_error(n):
+def sound_speed_error(n, extra=()):
+    """Phase-speed error of the sound wave at n cells per wavelength (``extra``: further
+    scene overrides, e.g. another mesh)."""
     gamma = 1.4
     sim = run_scene("sound_wave", [f"mesh.cells=[{n}, 2]", f"mesh.size=[1.0, {2 / n}]",
-                                   f"time.dt={0.25 / n}"])
+                                   f"time.dt={0.25 / n}", *extra])
     k = np.array([2 * np.pi, 0.0])
     period = 1.0 / np.sqrt(gamma)
     a = [diagnostics.mode_coefficient(sim.store, k, 0)]

@@ -121,18 +121,25 @@ def test_tearing_mode_grows_at_the_resistive_eigenvalue():
     (+2.4 % over [80, 100] as well: the local rate is flat); dt = 1: +1.4 %. A 1e-4 seed
     (island as wide as the layer) gave -5.5 % at dt = 1 and local rates falling through the
     run; the interpolated field transfer -13.5 % (16 x 64). Bound: the required 10 %."""
+    fit, g = tearing_fit()
+    assert g["quantity"] == "field" and g["rate"] == pytest.approx(0.03825, rel=1e-3)
+    assert fit.rate == pytest.approx(g["rate"], rel=0.10), fit
+
+
+def tearing_fit(extra=()):
+    """The tearing test's run (``extra``: further scene overrides, e.g. another mesh): the
+    fit of the seeded B_z coefficient over t in [40, 100] and the condition's growth()."""
     from flipfem import diagnostics, initial
 
     s = scn.load("tearing", ["physics.eta=1e-2", "mesh.size=[12.566370614359172, 15.0]",
                              "mesh.origin=[0.0, -7.5]", "mesh.cells=[24, 48]",
-                             "mesh.grading_ratio=[1.0, 6.0]", "time.dt=2.0", "time.end=100"])
+                             "mesh.grading_ratio=[1.0, 6.0]", "time.dt=2.0", "time.end=100",
+                             *extra])
     sim = simulation.Simulation(s)
     g = initial.get("tearing").growth(s.initial.params, initial.context(s, sim.lm))
-    assert g["quantity"] == "field" and g["rate"] == pytest.approx(0.03825, rel=1e-3)
     t, a = diagnostics.mode_history(sim, g["k"], g["component"], s.time.end, quantity="field")
     sim.destroy()
-    fit = diagnostics.fit_growth(t, a, 40.0, 100.0)
-    assert fit.rate == pytest.approx(g["rate"], rel=0.10), fit
+    return diagnostics.fit_growth(t, a, 40.0, 100.0), g
 
 
 @pytest.mark.mpi
