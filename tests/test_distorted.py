@@ -1,20 +1,32 @@
 """Hexahedra "of arbitrary size and shape": the scene's sine distortion (mesh.distortion),
 free-stream preservation, the hourglass viscosity's null space and the Kelvin-Helmholtz growth
-on distorted cells."""
+on distorted cells; the distorted-mesh twins of the validation tests (each calls the box
+test's own helper with the box test's tolerance; a twin that misses it is a strict xfail with
+the measured figure)."""
 
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import test_hydro
+import test_mhd
+import test_resistive
+import test_waves
 from dolfinx import fem, la
 from mpi4py import MPI
 
-from flipfem import diagnostics, mesh, operators, simulation
+from flipfem import diagnostics, mesh, operators, simulation, waves
 from flipfem import scene as scn
 from flipfem.options import SceneError
 from flipfem.physics.hourglass import Hourglass
 
 KH_DISTORTION = "mesh.distortion=0.45"   # KH 16 x 32: 8.5 degrees of maximum skew
+SINE = "mesh.distortion=0.45"             # the twins' smooth distortion
+JITTER = "mesh.jitter=0.1"                # the twins' random perturbation
+
+
+def xfail(reason):
+    return pytest.mark.xfail(strict=True, reason=reason)
 
 
 @pytest.mark.parametrize("name, over", [
@@ -80,16 +92,18 @@ def test_hourglass_force_vanishes_for_linear_motion_of_a_distorted_mesh(d):
 
 
 @pytest.mark.parametrize("over", [
-    [],
+    ["mesh.distortion=0.4"],
+    ["mesh.jitter=0.2"],
     ["mesh.cells=[6, 6, 6]", "mesh.periodic=[true, true, true]", "particles.per_cell=[2, 2, 2]",
-     "initial.elevation=20.0"]])
+     "initial.elevation=20.0", "mesh.distortion=0.4"],
+    ["mesh.cells=[6, 6, 6]", "mesh.periodic=[true, true, true]", "particles.per_cell=[2, 2, 2]",
+     "initial.elevation=20.0", "mesh.jitter=0.2"]])
 def test_free_stream_is_preserved_on_a_distorted_mesh(over):
-    """A uniform flow at Mach 0.5, oblique to the mesh, on a sine-distorted periodic mesh stays
-    uniform to round-off over 40 steps at CFL 1 (the defaults: particle-volume pressure,
-    particle shifting, hourglass viscosity)."""
+    """A uniform flow at Mach 0.5, oblique to the mesh, on a sine-distorted or randomly
+    perturbed periodic mesh stays uniform to round-off over 40 steps at CFL 1 (the defaults:
+    particle-volume pressure, particle shifting, hourglass viscosity)."""
     sim = simulation.Simulation(scn.load("ringing", [
-        *over, "initial.noise=0.0", "initial.mach=0.5", "mesh.distortion=0.4",
-        "time.max_steps=40"]))
+        *over, "initial.noise=0.0", "initial.mach=0.5", "time.max_steps=40"]))
     u0 = sim.store.velocity.copy()
     speed = np.abs(u0).max()
     for _ in range(40):
@@ -162,3 +176,115 @@ def test_kelvin_helmholtz_seeded_growth_on_a_distorted_mesh():
     t, a = kh_history([KH_DISTORTION])
     fit = diagnostics.fit_growth(t, np.abs(a), 0.25, 2.5)
     assert fit.rate == pytest.approx(kh_eigenvalue(), rel=0.05)
+
+
+# -- the validation tests' twins -------------------------------------------------------------
+@pytest.mark.parametrize("over", [
+    pytest.param([SINE], id="sine", marks=xfail(
+        "the hydrostatic layer is not a discrete equilibrium on non-affine cells: measured "
+        "+4.90 %, fit residual 0.054 (bound 0.01)")),
+    pytest.param([JITTER], id="jitter")])
+def test_rayleigh_taylor_growth_rate_on_a_distorted_mesh(over):
+    """test_hydro's Rayleigh-Taylor run (16 x 48, box: -1.19 %) on a distorted mesh, the box
+    test's bounds: residual < 0.01, 5 %. Measured: jitter 0.1 -2.85 % (residual 0.0049);
+    sine 0.45 (11.8 degrees) +4.90 % with residual 0.054 (the fit's bound fails)."""
+    fit = test_hydro.rt_rate(over)
+    assert fit.residual < 0.01, fit
+    assert fit.rate == pytest.approx(test_hydro.rt_eigenvalue(), rel=0.05)
+
+
+def test_sound_wave_phase_speed_and_order_on_a_distorted_mesh():
+    """test_hydro's sound wave at 16, 32, 64 cells per wavelength on n x n/2 cells (the box
+    test's n x 2: a sine along y needs more than two cells) sine-distorted by the same map at
+    every resolution (mesh.distortion = 0.45 n / 16, skew constant), the box test's bounds:
+    error below 1 % at 32 cells and order > 1.8. Measured -1.44e-2 / -3.61e-3 / -9.03e-4
+    (orders 1.99, 2.00; the box -8.8e-3 / -2.2e-3 / -5.6e-4)."""
+    errs = np.array([test_hydro.sound_speed_error(n, [
+        f"mesh.cells=[{n}, {n // 2}]", "mesh.size=[1.0, 0.5]",
+        f"mesh.distortion={0.45 * n / 16}"]) for n in (16, 32, 64)])
+    print("sound wave, distorted:", errs)
+    assert abs(errs[1]) < 0.01
+    order = np.log2(np.abs(errs[:-1] / errs[1:]))
+    assert np.all(order > 1.8), (errs, order)
+
+
+def test_confined_eddy_keeps_kinetic_energy_on_a_distorted_mesh():
+    """test_hydro's confined eddy (32^2, 10 turnovers, box: 0.99924) on the sine-distorted
+    box, the box test's bound 0.99 (the PIC contrast is the box test's). Measured 0.99934."""
+    flip = test_hydro.eddy_kinetic_ratio(["solver.density=particle_volume",
+                                          "particles.shift=0.3", SINE], 10.0)
+    assert flip >= 0.99, flip
+
+
+@pytest.mark.xfail(strict=True, reason="div B of the projected field: measured 1.0e-9 on the "
+                   "sine-distorted mesh (bound 1e-10; energy kept 0.999989)")
+def test_field_loop_on_a_distorted_mesh():
+    """test_mhd's field loop (64 x 32, v = (2, 1), 5x faster and at rest, t = 2) on the
+    sine-distorted box, the box test's bounds: kept >= 0.95, the three within 1 %, div B
+    below 1e-10 throughout. Measured with v = (2, 1): kept 0.999989, max div B 1.0e-9 (the
+    GMRES projection's left-preconditioned residual meets its tolerance, the true one does not
+    on these nearly parallelogram cells: L's checkerboard mode is nearly singular)."""
+    kept = {}
+    for v in ("[2.0, 1.0]", "[10.0, 5.0]", "[0.0, 0.0]"):
+        kept[v], divb = test_mhd.field_loop_retained(["mesh.cells=[64, 32]", "time.dt=0.02",
+                                                      f"initial.velocity={v}", SINE])
+        print(f"field loop, distorted, v = {v}: kept {kept[v]:.6f}, max div B {divb:.2e}")
+        assert divb < 1e-10, divb
+    assert kept["[2.0, 1.0]"] >= 0.95
+    for v in ("[10.0, 5.0]", "[0.0, 0.0]"):
+        assert kept[v] == pytest.approx(kept["[2.0, 1.0]"], rel=0.01)
+
+
+def test_alfven_wave_oblique_on_a_distorted_mesh():
+    """test_waves' 2.5D Alfven wave (72 x 36 x 1, 32 steps per period, half a period; box:
+    -0.59 %, loss 0.22 %) on the sine-distorted box (in x and y; the one-cell z direction is
+    left alone), the box test's bounds: speed within 1 %, loss in [0, 1 %), phase residual
+    below 1e-2. Measured -0.62 %, loss 0.22 %, residual 5.0e-4."""
+    m = test_waves.run("alfven", 36, "2.5d", 32, extra=(SINE,))
+    assert m.cells_per_wavelength > 32.0
+    assert abs(m.speed_error) < 0.01
+    assert 0.0 <= m.loss_per_period < 0.01
+    assert m.phase_residual < 1e-2
+
+
+def test_tearing_mode_on_a_distorted_mesh():
+    """test_resistive's tearing mode (S = 100, 24 x 48 clustered; box: +2.4 %) on the
+    sine-distorted box, the box test's bound 10 %. Measured -9.18 % (fit residual 0.046)."""
+    fit, g = test_resistive.tearing_fit([SINE])
+    assert fit.rate == pytest.approx(g["rate"], rel=0.10), fit
+
+
+@pytest.mark.parametrize("over", [
+    pytest.param([], id="box"),
+    pytest.param([SINE], id="sine", marks=xfail(
+        "a uniform field on non-affine cells is not kept: measured max |u - U| 3.2e-2 U, "
+        "|dB| 3.4e-2 B0 after 40 steps; the start's deposit of mu_p = B0 V_p is already "
+        "4.1e-2 B0 off uniform")),
+    pytest.param([JITTER], id="jitter", marks=xfail(
+        "measured max |u - U| 0.31 U, |dB| 5.9e-2 B0, start 9.9e-2 B0 off uniform"))])
+def test_uniform_field_free_stream_on_a_distorted_mesh(over):
+    """MHD free stream: a uniform field B0 oblique to the mesh (the fast-wave scene with
+    amplitude 0, 16 x 8) in a uniform flow (0.6, -0.35) for 40 steps: the velocity and the
+    projected cell field stay uniform to round-off. The box: to 1e-14 (measured 0 and 6.8e-15).
+    On distorted cells the deposit M_c = sum_p mu_p W_c / V_c of mu_p = B0 V_p is B0 V*_c / V_c
+    (V*_c the deposit of the particle volumes, not V_c on a non-affine cell) and the projection
+    turns that into a non-uniform B; moments whose start deposit is B0 exactly
+    (particles.moments = "cell_centres": 1.4e-10) still drift, 1.8e-2 B0 after 40 steps, as the
+    particles cross the cells (measured; not fixed)."""
+    sim = simulation.Simulation(scn.load("fast_wave", [
+        *waves.box("fast", 8, "2d", 16), "initial.amplitude=0", "time.dt=0.05", *over]))
+    sim.store.velocity[:] = np.array([0.6, -0.35])
+    u0 = sim.store.velocity.copy()
+    B0 = sim.transfer.to_grid(sim.store).magnetic_field.copy()
+    for _ in range(40):
+        sim.advance()
+    B1 = sim.transfer.to_grid(sim.store).magnetic_field
+    du = sim.comm.allreduce(float(np.abs(sim.store.velocity - u0).max()), op=MPI.MAX)
+    dB = sim.comm.allreduce(float(np.abs(B1 - B0).max()), op=MPI.MAX)
+    b0 = sim.comm.allreduce(float(np.abs(B0).max()), op=MPI.MAX)
+    spread = sim.comm.allreduce(float(np.abs(B0 - B0[:1]).max()) if B0.size else 0.0,
+                                op=MPI.MAX)
+    sim.destroy()
+    print(f"uniform field free stream {over}: du/U {du / 0.6946:.2e}, dB/B {dB / b0:.2e}, "
+          f"initial spread {spread / b0:.2e}")
+    assert du <= 1e-12 and dB <= 1e-12 * b0 and spread <= 1e-12 * b0, (du, dB, spread)
