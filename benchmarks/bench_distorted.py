@@ -100,12 +100,12 @@ def sound_error(n, mesh_over):
 
 
 def alfven(n, mesh_over):
-    from flipfem import initial, waves
+    from flipfem import conditions, waves
 
     sc = scn.load("alfven_wave", [*waves.box("alfven", n, "2.5d", 4 * n), *mesh_over])
     sim = simulation.Simulation(sc)
     try:
-        w = initial.linear_wave("alfven", sc.initial.params, initial.context(sc, sim.lm))
+        w = conditions.linear_wave("alfven", sc.initial.params, conditions.context(sc, sim.lm))
         return waves.measure(sim, "alfven", t_end=w.period)
     finally:
         sim.destroy()

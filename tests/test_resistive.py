@@ -129,14 +129,14 @@ def test_tearing_mode_grows_at_the_resistive_eigenvalue():
 def tearing_fit(extra=()):
     """The tearing test's run (``extra``: further scene overrides, e.g. another mesh): the
     fit of the seeded B_z coefficient over t in [40, 100] and the condition's growth()."""
-    from flipfem import diagnostics, initial
+    from flipfem import conditions, diagnostics
 
     s = scn.load("tearing", ["physics.eta=1e-2", "mesh.size=[12.566370614359172, 15.0]",
                              "mesh.origin=[0.0, -7.5]", "mesh.cells=[24, 48]",
                              "mesh.grading_ratio=[1.0, 6.0]", "time.dt=2.0", "time.end=100",
                              *extra])
     sim = simulation.Simulation(s)
-    g = initial.get("tearing").growth(s.initial.params, initial.context(s, sim.lm))
+    g = conditions.get("tearing").growth(s.initial.params, conditions.context(s, sim.lm))
     t, a = diagnostics.mode_history(sim, g["k"], g["component"], s.time.end, quantity="field")
     sim.destroy()
     return diagnostics.fit_growth(t, a, 40.0, 100.0), g
