@@ -216,18 +216,23 @@ def test_confined_eddy_keeps_kinetic_energy_on_a_distorted_mesh():
     assert flip >= 0.99, flip
 
 
-@pytest.mark.xfail(strict=True, reason="div B of the projected field: measured 1.0e-9 on the "
-                   "sine-distorted mesh (bound 1e-10; energy kept 0.999989)")
-def test_field_loop_on_a_distorted_mesh():
-    """test_mhd's field loop (64 x 32, v = (2, 1), 5x faster and at rest, t = 2) on the
-    sine-distorted box, the box test's bounds: kept >= 0.95, the three within 1 %, div B
-    below 1e-10 throughout. Measured with v = (2, 1): kept 0.999989, max div B 1.0e-9 (the
-    GMRES projection's left-preconditioned residual meets its tolerance, the true one does not
-    on these nearly parallelogram cells: L's checkerboard mode is nearly singular)."""
+@pytest.mark.parametrize("over", [
+    pytest.param([SINE], id="sine", marks=xfail(
+        "div B of the projected field: measured 1.0e-9 on the sine-distorted mesh (bound "
+        "1e-10; energy kept 0.999989)")),
+    pytest.param([JITTER], id="jitter")])
+def test_field_loop_on_a_distorted_mesh(over):
+    """test_mhd's field loop (64 x 32, v = (2, 1), 5x faster and at rest, t = 2) on a
+    distorted box, the box test's bounds: kept >= 0.95, the three within 1 %, div B below
+    1e-10 throughout. Measured with v = (2, 1): jitter 0.1 kept 1.00064, div B 1.0e-13; sine
+    0.45 kept 0.999989, div B 1.0e-9 (the GMRES projection's left-preconditioned residual
+    meets its tolerance, the true one does not on these nearly parallelogram cells, where the
+    checkerboard of phi is nearly in L's null space; right preconditioning runs out of
+    iterations at 2.9e-8)."""
     kept = {}
     for v in ("[2.0, 1.0]", "[10.0, 5.0]", "[0.0, 0.0]"):
         kept[v], divb = test_mhd.field_loop_retained(["mesh.cells=[64, 32]", "time.dt=0.02",
-                                                      f"initial.velocity={v}", SINE])
+                                                      f"initial.velocity={v}", *over])
         print(f"field loop, distorted, v = {v}: kept {kept[v]:.6f}, max div B {divb:.2e}")
         assert divb < 1e-10, divb
     assert kept["[2.0, 1.0]"] >= 0.95
