@@ -13,7 +13,10 @@ L is symmetric positive semi-definite; its null space holds the constants (and, 
 grids, the checkerboard of phi, which G does not see); D M is orthogonal to it, and B does not
 depend on which solution phi is found. L depends only on the fixed mesh: it is assembled
 once. Solved by GMRES (the paper's choice), options prefix ``flipfem_projection_``,
-preconditioned in 2D by hypre BoomerAMG and in 3D by PETSc's smoothed-aggregation GAMG. In 3D
+preconditioned in 2D by hypre BoomerAMG and in 3D by PETSc's smoothed-aggregation GAMG, with
+modified Gram-Schmidt orthogonalisation (with PETSc's default classical Gram-Schmidt the solve
+broke down, KSP reason -5 at div B 6.8e-9, in the 2D field loop 64 x 32 on a sine-distorted
+mesh, mesh.distortion = 0.45; modified: 5 iterations). In 3D
 L is not an M-matrix (on a cube, edge neighbours couple with weight +h/4, face diagonals -h/4,
 body diagonals -3h/4), which classical coarsening handles badly: on the periodic field-loop box
 (24 x 24 x 48, one projection after a step) BoomerAMG with HMIS / ext+i took 63 iterations and
@@ -66,13 +69,16 @@ class Projection:
         self.rtol = rtol
         ksp.setTolerances(rtol=rtol, atol=1e-50, max_it=MAX_IT)
         opts, added = PETSc.Options(), []
+        defaults = [("ksp_gmres_modifiedgramschmidt", None)]
         if lm.dim == 3:     # hypre's 3D advice, for a user who selects -pc_type hypre
-            for key, value in (("coarsen_type", "HMIS"), ("interp_type", "ext+i"),
-                               ("P_max", "4")):
-                name = f"flipfem_projection_pc_hypre_boomeramg_{key}"
-                if not opts.hasName(name):
-                    opts[name] = value
-                    added.append(name)
+            defaults += [(f"pc_hypre_boomeramg_{key}", value)
+                         for key, value in (("coarsen_type", "HMIS"), ("interp_type", "ext+i"),
+                                            ("P_max", "4"))]
+        for key, value in defaults:
+            name = f"flipfem_projection_{key}"
+            if not opts.hasName(name):
+                opts[name] = value
+                added.append(name)
         ksp.setFromOptions()
         for name in added:      # a default for this KSP only, not for later (2D) ones
             del opts[name]
