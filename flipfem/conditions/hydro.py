@@ -104,3 +104,85 @@ register(InitialCondition(
                    unit="length/time", length="dim")),
     state=_contact_state,
 ))
+
+
+# -- shock_tube (the strong-shock test) ----------------------------------------------------------
+def _shock_tube_state(p, x, ctx):
+    n, d = x.shape
+    s = (x[:, 0] - ctx.lo[0]) / ctx.size[0]
+    left = s < p["position"]
+    u = np.zeros((n, d))
+    u[:, 0] = np.where(left, p["velocity_left"], p["velocity_right"])
+    return {"density": np.where(left, p["density_left"], p["density_right"]),
+            "pressure": np.where(left, p["pressure_left"], p["pressure_right"]), "velocity": u}
+
+
+register(InitialCondition(
+    name="shock_tube",
+    help="Riemann problem along x: two uniform states meeting at a plane (a shock tube; a "
+         "strong driver makes a strong shock; the exact solution: riemann_exact)",
+    params=(_density(1.0, "density_left", "density left of the plane"),
+            _pressure(1.0, "pressure_left", "pressure left of the plane"),
+            Option("velocity_left", "float", 0.0, "velocity along x left of the plane",
+                   unit="length/time"),
+            _density(0.125, "density_right", "density right of the plane"),
+            _pressure(0.1, "pressure_right", "pressure right of the plane"),
+            Option("velocity_right", "float", 0.0, "velocity along x right of the plane",
+                   unit="length/time"),
+            Option("position", "float", 0.5, "the plane, as a fraction of the box along x",
+                   lo=0.0, hi=1.0, lo_open=True, hi_open=True)),
+    state=_shock_tube_state,
+))
+
+
+def riemann_exact(left, right, gamma: float) -> dict:
+    """The exact solution of a 1D Riemann problem of an ideal gas (Toro, ch. 4): Newton on
+    f_L(p*) + f_R(p*) + u_R - u_L = 0, with f_K the shock (p* > p_K) or rarefaction branch.
+
+    Args:
+        left, right: (density, velocity, pressure) of each state.
+
+    Returns:
+        p_star, u_star, and per side the density next to the contact (rho_star_left/right),
+        whether the wave is a shock (shock_left/right), and its speed (the shock speed, or for
+        a rarefaction its head's): speed_left/right.
+    """
+    g = gamma
+
+    def f(p, rho, pk):
+        c = np.sqrt(g * pk / rho)
+        if p > pk:
+            a, b = 2.0 / ((g + 1.0) * rho), (g - 1.0) / (g + 1.0) * pk
+            q = np.sqrt(a / (p + b))
+            return (p - pk) * q, q * (1.0 - 0.5 * (p - pk) / (p + b))
+        r = (p / pk) ** ((g - 1.0) / (2.0 * g))
+        return (2.0 * c / (g - 1.0) * (r - 1.0),
+                (p / pk) ** (-(g + 1.0) / (2.0 * g)) / (rho * c))
+
+    (rl, ul, pl), (rr, ur, pr) = left, right
+    p = 0.5 * (pl + pr)
+    for _ in range(100):
+        fl, dl = f(p, rl, pl)
+        fr, dr = f(p, rr, pr)
+        step = (fl + fr + ur - ul) / (dl + dr)
+        p = max(p - step, 1e-6 * p)
+        if abs(step) < 1e-14 * p:
+            break
+    fl, _ = f(p, rl, pl)
+    fr, _ = f(p, rr, pr)
+    u = 0.5 * (ul + ur) + 0.5 * (fr - fl)
+    out = {"p_star": p, "u_star": u}
+    for side, (rho, uk, pk), sign in (("left", left, -1.0), ("right", right, 1.0)):
+        c = np.sqrt(g * pk / rho)
+        shock = p > pk
+        if shock:
+            ratio = (p / pk + (g - 1.0) / (g + 1.0)) / ((g - 1.0) / (g + 1.0) * p / pk + 1.0)
+            speed = uk + sign * c * np.sqrt((g + 1.0) / (2.0 * g) * p / pk
+                                            + (g - 1.0) / (2.0 * g))
+        else:
+            ratio = (p / pk) ** (1.0 / g)
+            speed = uk + sign * c
+        out[f"rho_star_{side}"] = rho * ratio
+        out[f"shock_{side}"] = bool(shock)
+        out[f"speed_{side}"] = float(speed)
+    return out

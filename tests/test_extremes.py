@@ -1,0 +1,546 @@
+"""Stability at the extremes: each case pushes one parameter far past the validated range and
+checks a criterion that can fail (CI-sized; benchmarks/bench_extremes.py runs the longer
+versions and writes their figures to benchmarks/RESULTS.md, "Stability at the extremes").
+
+The measurement functions here are shared with the benchmark, which calls them with larger
+sizes. Figures quoted in the docstrings were measured at the CI sizes below.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from flipfem import conditions, diagnostics, simulation, transfer, waves
+from flipfem import scene as scn
+from flipfem.conditions.hydro import riemann_exact
+
+
+@dataclass
+class Result:
+    """What one extreme run measured: named figures, and the run's cost."""
+
+    figures: dict = field(default_factory=dict)
+    steps: int = 0
+    cpu: float = 0.0
+    failure: str = ""           # a SolverFailure's message, if the run stopped
+
+
+def _min_energy(sim) -> tuple[float, float]:
+    """Smallest particle mass and specific internal energy over all ranks."""
+    st = sim.store
+    m = float(st.mass.min()) if len(st) else np.inf
+    e = float(st.energy.min()) if len(st) else np.inf
+    return sim.comm.allreduce(m, op=MPI.MIN), sim.comm.allreduce(e, op=MPI.MIN)
+
+
+def _cell_density(sim) -> np.ndarray:
+    """Cell density m_c / V_c of the owned cells (the quadratic B-spline deposit)."""
+    rho = transfer.p2g_cell(sim.lm, sim.store, sim.store.mass)[:, 0]
+    return rho / sim.lm.cell_volumes[: sim.lm.num_owned]
+
+
+# -- uniform flow at very low Mach, and at 1 particle per cell --------------------------------
+def uniform_flow(mach=1e-3, cells=8, steps=5000, per_cell=2, cfl=1.0, every=50) -> Result:
+    """The ``ringing`` scene (uniform flow at 30 degrees, doubly periodic, velocity noise 1e-6
+    c_s) at ``mach``: the fluctuation (grid-scale) energy 1/2 sum m |u - U|^2 over the run,
+    relative to its seed; its rate fitted over the second half."""
+    c0 = time.process_time()
+    sim = simulation.Simulation(scn.load("ringing", [
+        f"mesh.cells=[{cells}, {cells}]", f"time.max_steps={steps}", f"initial.mach={mach}",
+        f"particles.per_cell=[{per_cell}, {per_cell}]", f"time.cfl={cfl}"]))
+    t, e = [0.0], [diagnostics.fluctuation_energy(sim.store, sim.comm)]
+    flow = sim.totals()["kinetic"]
+    while sim.step < steps:
+        sim.advance()
+        if sim.step % every == 0:
+            t.append(sim.t)
+            e.append(diagnostics.fluctuation_energy(sim.store, sim.comm))
+    flow_end = sim.totals()["kinetic"]
+    sim.destroy()
+    t, e = np.array(t), np.array(e)
+    fit = diagnostics.fit_growth(t, e, t[len(t) // 2], t[-1])
+    return Result({"max_over_seed": e.max() / e[0], "end_over_seed": e[-1] / e[0],
+                   "rate": fit.rate, "t_end": t[-1], "seed_over_flow": e[0] / flow,
+                   "flow_kept": flow_end / flow}, steps, time.process_time() - c0)
+
+
+def test_uniform_flow_at_mach_0_001_stays_quiet():
+    """Uniform flow at Mach 1e-3 (ten times below the ringing scene's 1e-2; the seed noise
+    1e-6 c_s is then 1e-3 of the flow speed), 8^2 cells x 4, CFL 1, 2000 steps (t = 250;
+    benchmarks: 16^2 and 5000 steps). Bound as the ringing test: the grid-scale energy never
+    exceeds 10 x its seed, and it does not grow over the second half (rate < 0.02 / time,
+    5 x below the 0.1-0.3 / time of the unremedied instability)."""
+    r = uniform_flow(mach=1e-3, cells=8, steps=2000)
+    print(r)
+    assert r.figures["max_over_seed"] < 10.0, r.figures
+    assert r.figures["rate"] < 0.02, r.figures
+
+
+def test_uniform_flow_one_particle_per_cell_stays_quiet():
+    """The ringing scene (Mach 1e-2, 16^2 cells) with 1 particle per cell instead of 4,
+    2000 steps at CFL 1: the same bounds (10 x the seed; rate < 0.02 / time)."""
+    r = uniform_flow(mach=1e-2, cells=16, steps=2000, per_cell=1)
+    print(r)
+    assert r.figures["max_over_seed"] < 10.0, r.figures
+    assert r.figures["rate"] < 0.02, r.figures
+
+
+# -- Kelvin-Helmholtz at 1 particle per cell ----------------------------------------------------
+def kh_growth(per_cell=1, cells=(16, 32)) -> Result:
+    """The ``kelvin_helmholtz`` scene at ``per_cell``^2 particles per cell: the seeded mode's
+    growth rate (fit over [0.25, 2.5]) against the profile's eigenvalue, the fit residual
+    (the noise on ln a), and the total-energy drift."""
+    c0 = time.process_time()
+    s = scn.load("kelvin_helmholtz", [f"particles.per_cell=[{per_cell}, {per_cell}]",
+                                      f"mesh.cells=[{cells[0]}, {cells[1]}]"])
+    sim = simulation.Simulation(s)
+    ref = conditions.get("kelvin_helmholtz").growth(s.initial.params,
+                                                    conditions.context(s, sim.lm))
+    e0 = sim.totals()["total"]
+    t, a = diagnostics.mode_history(sim, ref["k"], ref["component"], s.time.end)
+    e1 = sim.totals()["total"]
+    _, en = _min_energy(sim)
+    steps = sim.step
+    sim.destroy()
+    fit = diagnostics.fit_growth(t, a, 0.25, 2.5)
+    return Result({"rate": fit.rate, "theory": ref["rate"], "error": fit.rate / ref["rate"] - 1,
+                   "residual": fit.residual, "energy_drift": (e1 - e0) / e0,
+                   "min_energy": en}, steps, time.process_time() - c0)
+
+
+def test_kelvin_helmholtz_one_particle_per_cell():
+    """The KH scene (16 x 32 clustered cells, seed 1e-4) with 1 particle per cell instead of
+    16: the mode still grows at the eigenvalue within the required 5 %, ln a stays smooth
+    (fit residual < 0.05: the noise of 1 particle per cell does not swamp a 1e-4 seed), the
+    total energy is kept to 1e-4."""
+    r = kh_growth(per_cell=1)
+    print(r)
+    assert abs(r.figures["error"]) < 0.05, r.figures
+    assert r.figures["residual"] < 0.05, r.figures
+    assert abs(r.figures["energy_drift"]) < 1e-4, r.figures
+
+
+# -- Rayleigh-Taylor at density ratio 1000 with particle control ------------------------------
+def rt_density_ratio(ratio=1000.0, cells=(16, 48), end=3.0, pressure=200.0) -> Result:
+    """The ``rayleigh_taylor`` scene with rho_heavy / rho_light = ``ratio`` (Atwood
+    (r - 1)/(r + 1)), particle control on: the seeded mode's growth rate (fit over
+    [0.5, end]) against the profile's eigenvalue (flipfem.linmhd) and against the sharp
+    interface's sqrt(A k g); the smallest particle mass and energy and cell density over the
+    run; the fewest particles in a cell at the end."""
+    c0 = time.process_time()
+    s = scn.load("rayleigh_taylor", [f"initial.density_heavy={ratio}",
+                                     "initial.density_light=1.0", f"initial.pressure={pressure}",
+                                     "control.enabled=true", f"time.end={end}",
+                                     f"mesh.cells=[{cells[0]}, {cells[1]}]"])
+    sim = simulation.Simulation(s)
+    ref = conditions.get("rayleigh_taylor").growth(s.initial.params,
+                                                   conditions.context(s, sim.lm))
+    mode = {"k": ref["k"], "component": ref["component"]}
+    t, a = [0.0], [diagnostics.mode_amplitude(sim.store, mode, sim.comm)]
+    lows = [min(*_min_energy(sim), sim.comm.allreduce(float(_cell_density(sim).min()),
+                                                      op=MPI.MIN))]
+    while sim.t < end * (1 - 1e-12):
+        sim.advance(dt_max=end - sim.t)
+        t.append(sim.t)
+        a.append(diagnostics.mode_amplitude(sim.store, mode, sim.comm))
+        lows.append(min(*_min_energy(sim), sim.comm.allreduce(
+            float(_cell_density(sim).min()), op=MPI.MIN)))
+    counts = np.bincount(sim.store.cell, minlength=sim.lm.num_owned)
+    fewest = sim.comm.allreduce(int(counts.min()), op=MPI.MIN)
+    steps = sim.step
+    sim.destroy()
+    fit = diagnostics.fit_growth(np.array(t), np.array(a), 0.5, end)
+    atwood = (ratio - 1.0) / (ratio + 1.0)
+    sharp = np.sqrt(atwood * ref["k"][0] * abs(s.physics.gravity[-1]))
+    return Result({"rate": fit.rate, "theory": ref["rate"], "sharp": sharp,
+                   "error": fit.rate / ref["rate"] - 1, "residual": fit.residual,
+                   "lowest": min(lows), "fewest_per_cell": fewest,
+                   "min_per_cell": s.control.min_per_cell}, steps, time.process_time() - c0)
+
+
+def test_rayleigh_taylor_density_ratio_1000_with_control():
+    """Density ratio 1000 (Atwood 0.998; p = 200 at the interface, 125 at the top), control
+    on, 16 x 48 cells, dt = 0.05 to t = 3: no negative particle mass, energy or cell density
+    at any step, no cell below min_per_cell, and the growth rate within 10 % of the profile's
+    eigenvalue (sqrt(A k g) corrected for the tanh profile of width 0.02)."""
+    r = rt_density_ratio()
+    print(r)
+    assert r.figures["lowest"] > 0.0, r.figures
+    assert r.figures["fewest_per_cell"] >= r.figures["min_per_cell"], r.figures
+    assert abs(r.figures["error"]) < 0.10, r.figures
+
+
+# -- the confined eddy at CFL 32 and 128 --------------------------------------------------------
+def eddy_large_cfl(cfl=32.0, cells=(32, 32), per_cell=(4, 4), end=2.0) -> Result:
+    """The ``confined_eddy`` scene (Mach 0.077) at acoustic Courant number ``cfl`` (dt = cfl
+    h_min / (c_s + U), fixed): every step converges without a retry; the kinetic energy each
+    step (its largest rise over a step and its end value, relative to the start); the noise:
+    the mass-weighted rms deviation of the particle velocities from the exact steady field at
+    their positions, relative to the rms speed."""
+    c0 = time.process_time()
+    gamma, p0, U = 5.0 / 3.0, 100.0, 1.0
+    h = min(1.0 / cells[0], 1.0 / cells[1])
+    dt = cfl * h / (np.sqrt(gamma * p0) + U)
+    s = scn.load("confined_eddy", [f"time.dt={dt!r}", f"time.end={end}",
+                                   f"mesh.cells=[{cells[0]}, {cells[1]}]",
+                                   f"particles.per_cell=[{per_cell[0]}, {per_cell[1]}]"])
+    sim = simulation.Simulation(s)
+    ic = conditions.get("confined_eddy")
+    ctx = conditions.context(s, sim.lm)
+
+    def noise():
+        st = sim.store
+        exact = ic.state(s.initial.params, st.x, ctx)["velocity"]
+        local = np.array([np.sum(st.mass[:, None] * (st.velocity - exact) ** 2),
+                          np.sum(st.mass[:, None] * exact**2)])
+        tot = sim.comm.allreduce(local, op=MPI.SUM)
+        return float(np.sqrt(tot[0] / tot[1]))
+
+    ke = [sim.totals()["kinetic"]]
+    noises = [noise()]
+    retries, failure = 0, ""
+    try:
+        while sim.t < end * (1 - 1e-12):
+            out = sim.advance(dt_max=end - sim.t)
+            retries += out["retries"]
+            ke.append(sim.totals()["kinetic"])
+            noises.append(noise())
+    except simulation.SolverFailure as e:
+        failure = str(e)
+    steps = sim.step
+    sim.destroy()
+    ke = np.array(ke)
+    return Result({"dt": dt, "retries": retries, "kinetic_end": ke[-1] / ke[0],
+                   "largest_rise": float(np.max(np.diff(ke)) / ke[0]) if len(ke) > 1 else 0.0,
+                   "noise_start": noises[0], "noise_max": max(noises), "t": sim.t},
+                  steps, time.process_time() - c0, failure)
+
+
+@pytest.mark.parametrize("cfl", [32.0, 128.0])
+def test_confined_eddy_at_large_courant_number(cfl):
+    """The eddy (32^2 x 16, Mach 0.077) for one rotation period (t = 2) at acoustic CFL 32
+    (dt = 0.072, 28 steps) and 128 (dt = 0.29, 7 steps; the flow crosses 9 cells a step):
+    every step converges at its dt (no retry); the kinetic energy never rises over a step
+    (by more than 1e-6 of itself: energy monotone) and keeps >= 0.99 (validation.md's
+    bound for the eddy); no ringing: the particle velocities stay within 5 % rms of the
+    exact steady field."""
+    r = eddy_large_cfl(cfl)
+    print(r)
+    assert not r.failure, r.failure
+    assert r.figures["retries"] == 0, r.figures
+    assert r.figures["largest_rise"] <= 1e-6, r.figures
+    assert r.figures["kinetic_end"] >= 0.99, r.figures
+    assert r.figures["noise_max"] < 0.05, r.figures
+
+
+# -- cells of aspect ratio 50 -----------------------------------------------------------------
+def sound_wave_aspect(aspect=50.0, n=32, along="long", oblique=False) -> Result:
+    """A sound wave at ``n`` cells per wavelength on cells h_x = ``aspect`` h_y, dt = T / 64,
+    one period T: the phase-speed error and the amplitude kept.
+
+    ``oblique=False``: the wave runs along x, two cells in y; ``along="long"`` puts the cells'
+    long side along the wave (h_y = h_x / aspect), ``"short"`` across it (h_y = aspect h_x).
+    ``oblique=True``: an n x n box of the 50 : 1 cells (1 x 1/aspect) with one wavelength per
+    edge, k = 2 pi (1, aspect): the phase changes by 2 pi / n across every cell in both
+    directions (``aspect=1``: the 45-degree wave on square cells, the same in index space)."""
+    c0 = time.process_time()
+    gamma = 1.4
+    if oblique:
+        cells, size, modes = [n, n], [1.0, 1.0 / aspect], [1, 1]
+    else:
+        hy = (1.0 / n) / aspect if along == "long" else aspect / n
+        cells, size, modes = [n, 2], [1.0, 2 * hy], [1, 0]
+    k = 2 * np.pi * np.array(modes) / np.array(size)
+    period = 2 * np.pi / np.linalg.norm(k) / np.sqrt(gamma)
+    sim = simulation.Simulation(scn.load("sound_wave", [
+        f"mesh.cells={cells}", f"mesh.size={size!r}", f"initial.modes={modes}",
+        f"time.dt={period / 64!r}"]))
+    comp = int(np.argmax(np.abs(k)))
+    a, t = [diagnostics.mode_coefficient(sim.store, k, comp)], [0.0]
+    while sim.t < period * (1 - 1e-12):
+        sim.advance(dt_max=period - sim.t)
+        t.append(sim.t)
+        a.append(diagnostics.mode_coefficient(sim.store, k, comp))
+    steps = sim.step
+    sim.destroy()
+    omega = -np.polyfit(t, np.unwrap(np.angle(a)), 1)[0]
+    return Result({"speed_error": omega / np.linalg.norm(k) / np.sqrt(gamma) - 1.0,
+                   "amplitude_kept": abs(a[-1]) / abs(a[0])}, steps, time.process_time() - c0)
+
+
+@pytest.mark.parametrize("along", ["long", "short"])
+def test_sound_wave_along_cells_of_aspect_ratio_50(along):
+    """32 cells per wavelength along x, cells 50 : 1 along and across the wave: the phase
+    speed and amplitude equal those of square cells (the wave does not vary along y, so the
+    aspect ratio must change nothing: to 1e-6), and the phase speed is within 1 %."""
+    r = sound_wave_aspect(50.0, 32, along)
+    square = sound_wave_aspect(1.0, 32, along)
+    print(r, square)
+    assert abs(r.figures["speed_error"]) < 0.01, r.figures
+    for key in ("speed_error", "amplitude_kept"):
+        assert r.figures[key] == pytest.approx(square.figures[key], abs=1e-6), (r, square)
+
+
+def test_oblique_sound_wave_on_cells_of_aspect_ratio_50():
+    """32 x 32 cells of 50 : 1 (box 1 x 0.02), k = 2 pi (1, 50): the phase crosses every cell
+    by 2 pi / 32 in both directions. The phase speed within 1 % and within 2 x the error of
+    the same wave in index space on square cells (45 degrees, 32 x 32, box 1 x 1), and the
+    amplitude kept within 1 % over the period."""
+    r = sound_wave_aspect(50.0, 32, oblique=True)
+    square = sound_wave_aspect(1.0, 32, oblique=True)
+    print(r, square)
+    assert abs(r.figures["speed_error"]) < 0.01, (r, square)
+    assert abs(r.figures["speed_error"]) < 2 * abs(square.figures["speed_error"]), (r, square)
+    assert abs(r.figures["amplitude_kept"] - 1.0) < 0.01, (r, square)
+
+
+def test_confined_eddy_on_cells_of_aspect_ratio_50():
+    """The eddy on 4 x 200 cells (h_x = 50 h_y) x 2 x 2 particles, dt 0.02 (acoustic CFL 52
+    on the short side), one rotation period: converges every step, kinetic energy monotone
+    and kept >= 0.99, velocities within 5 % rms of the exact field (as at CFL 32 above)."""
+    r = eddy_large_cfl(cfl=0.02 * (np.sqrt(5 / 3 * 100) + 1) * 200, cells=(4, 200),
+                       per_cell=(2, 2))
+    print(r)
+    assert not r.failure, r.failure
+    assert r.figures["retries"] == 0, r.figures
+    assert r.figures["largest_rise"] <= 1e-6, r.figures
+    assert r.figures["kinetic_end"] >= 0.99, r.figures
+    assert r.figures["noise_max"] < 0.05, r.figures
+
+
+# -- plasma beta 1e-4 ----------------------------------------------------------------------------
+def alfven_low_beta(beta=1e-4, n=16, steps_per_period=32, periods=0.5) -> Result:
+    """The 2.5D oblique Alfven wave (|B|^2 = 3.25) at plasma beta 2 p / |B|^2 = ``beta``: phase
+    speed error, loss per period, the largest relative div B, the smallest particle energy."""
+    c0 = time.process_time()
+    p = 0.5 * beta * 3.25
+    over = [*waves.box("alfven", n, "2.5d", steps_per_period), f"initial.pressure={p!r}"]
+    sc = scn.load("alfven_wave", over)
+    sim = simulation.Simulation(sc)
+    w = conditions.linear_wave("alfven", sc.initial.params, conditions.context(sc, sim.lm))
+    divb = []
+    advance = sim.advance
+
+    def tracked(*args, **kw):
+        out = advance(*args, **kw)
+        divb.append(sim.transfer.divb)
+        return out
+
+    sim.advance = tracked
+    m = waves.measure(sim, "alfven", t_end=periods * w.period)
+    _, en = _min_energy(sim)
+    e_start = 0.5 * beta * 3.25 / (sc.physics.gamma - 1.0)
+    steps = sim.step
+    sim.destroy()
+    return Result({"speed_error": m.speed_error, "loss_per_period": m.loss_per_period,
+                   "divb_max": max(divb), "min_energy_over_start": en / e_start},
+                  steps, time.process_time() - c0)
+
+
+def test_alfven_wave_at_beta_0_0001():
+    """The oblique Alfven wave at beta 1e-4 (p = 1.6e-4), 16 cells per wavelength, half a
+    period: phase speed within 2 % (beta 0.6 measures -1.39 % at 16 cells), loss below 2 %
+    per period (beta 0.6: 1.07 %), div B at round-off (< 1e-10), and no particle's internal
+    energy below half its start (the wave moves no pressure)."""
+    r = alfven_low_beta()
+    print(r)
+    assert abs(r.figures["speed_error"]) < 0.02, r.figures
+    assert 0.0 <= r.figures["loss_per_period"] < 0.02, r.figures
+    assert r.figures["divb_max"] < 1e-10, r.figures
+    assert r.figures["min_energy_over_start"] > 0.5, r.figures
+
+
+def field_loop_low_beta(beta=1e-4, cells=(64, 32), dt=0.02, end=2.0) -> Result:
+    """Gardiner & Stone's loop (A0 = 1e-3, v = (2, 1)) at beta 2 p / A0^2 = ``beta`` inside
+    the loop: magnetic energy kept, its largest value over the run, div B, the smallest
+    particle energy (relative to the start)."""
+    c0 = time.process_time()
+    p = 0.5 * beta * 1e-6
+    sim = simulation.Simulation(scn.load("field_loop", [
+        f"mesh.cells=[{cells[0]}, {cells[1]}]", f"time.dt={dt}", f"time.end={end}",
+        f"initial.pressure={p!r}"]))
+    w = [sim.totals()["magnetic"]]
+    divb = []
+    while sim.t < end * (1 - 1e-12):
+        sim.advance(dt_max=end - sim.t)
+        row = sim.totals()
+        w.append(row["magnetic"])
+        divb.append(row["divb"])
+    _, en = _min_energy(sim)
+    steps = sim.step
+    sim.destroy()
+    return Result({"kept": w[-1] / w[0], "max": max(w) / w[0], "divb_max": max(divb),
+                   "min_energy_over_start": en / (p / (2.0 / 3.0))}, steps,
+                  time.process_time() - c0)
+
+
+def test_field_loop_at_beta_0_0001():
+    """The advected field loop (64 x 32, v = (2, 1), t = 2) at beta 1e-4 inside the loop
+    (p = 5e-11 against the standard 1): the field energy kept within the standard test's
+    bounds (>= 0.95, never above 1.01 of its start), div B at round-off, no particle energy
+    below half its start."""
+    r = field_loop_low_beta()
+    print(r)
+    assert r.figures["kept"] >= 0.95, r.figures
+    assert r.figures["max"] <= 1.01, r.figures
+    assert r.figures["divb_max"] < 1e-10, r.figures
+    assert r.figures["min_energy_over_start"] > 0.5, r.figures
+
+
+# -- resistivity: eta -> 0 and eta large --------------------------------------------------------
+def tearing_ideal(cells=(32, 96), dt=3.0, end=600.0, lundquist=None) -> Result:
+    """The ``tearing`` scene's Harris sheet with the resistive term off (``lundquist`` None:
+    ideal MHD, a simple seed) or at S = ``lundquist``: the fitted growth rate of the B_z mode
+    over the second half of the run, and the resistive eigenvalue at S = 1e5 (flipfem.linmhd)
+    that a numerical resistivity below 1e-5 must stay under."""
+    c0 = time.process_time()
+    common = [f"mesh.cells=[{cells[0]}, {cells[1]}]", f"time.dt={dt}", f"time.end={end}"]
+    ref = scn.load("tearing", [*common, "physics.eta=1e-5"])
+    if lundquist is None:
+        over = [*common, 'physics.terms=["hydro", "magnetic"]', "physics.eta=0.0",
+                "physics.sustain_current=false", 'initial.seed="simple"']
+    else:
+        over = [*common, f"physics.eta={1.0 / lundquist!r}"]
+    s = scn.load("tearing", over)
+    sim = simulation.Simulation(s)
+    g5 = conditions.get("tearing").growth(ref.initial.params, conditions.context(ref, sim.lm))
+    g = conditions.get("tearing").growth(s.initial.params, conditions.context(s, sim.lm))
+    t, a = diagnostics.mode_history(sim, g["k"], g["component"], end, quantity="field")
+    steps = sim.step
+    sim.destroy()
+    fit = diagnostics.fit_growth(t, a, 0.5 * end, end)
+    return Result({"rate": fit.rate, "residual": fit.residual, "rate_S1e5": g5["rate"],
+                   "theory": g["rate"], "growth": a[-1] / a[0]}, steps,
+                  time.process_time() - c0)
+
+
+def test_ideal_harris_sheet_does_not_tear_faster_than_s_1e5():
+    """The Harris sheet of the tearing scene with no resistivity (ideal MHD: stable; its
+    tearing rate tends to 0 as eta -> 0), 16 x 48 cells clustered at the sheet, dt = 6 to
+    t = 600: the B_z mode's rate over [300, 600] stays below the S = 1e5 eigenvalue
+    (9.68e-4): the numerical resistivity is below eta = 1e-5 (no numerical floor above
+    S = 1e5)."""
+    r = tearing_ideal(cells=(16, 48), dt=6.0, end=600.0)
+    print(r)
+    assert r.figures["rate"] < r.figures["rate_S1e5"], r.figures
+
+
+def sine_decay_large_eta(eta=1.0, n=32, dt=1e-3, end=0.05, transfer_kind="mass_matrix"):
+    """B_x = B0 sin(2 pi z) (``field_sine``) at large eta (S = B0 / eta = 1e-2): the fitted
+    decay rate of the field energy against 2 eta k^2, the largest rise of W over a step,
+    div B."""
+    c0 = time.process_time()
+    sim = simulation.Simulation(scn.load(_benchmark_scene("field_sine_decay.toml"), [
+        f"mesh.cells=[4, {n}]", f"mesh.size=[{4.0 / n!r}, 1.0]", f"physics.eta={eta}",
+        f"time.dt={dt!r}", f"time.end={end}", f'solver.field_transfer="{transfer_kind}"']))
+    first = sim.totals()
+    t, w, divb = [0.0], [first["magnetic"]], []
+    while sim.t < end * (1 - 1e-12):
+        sim.advance(dt_max=end - sim.t)
+        row = sim.totals()
+        t.append(sim.t)
+        w.append(row["magnetic"])
+        divb.append(row["divb"])
+    steps = sim.step
+    sim.destroy()
+    w = np.array(w)
+    rate = -np.polyfit(t, np.log(w), 1)[0]
+    exact = 2.0 * eta * (2 * np.pi) ** 2
+    return Result({"rate_error": rate / exact - 1.0,
+                   "largest_rise": float(np.max(np.diff(w) / w[:-1])),
+                   "divb_max": max(divb), "decayed": w[-1] / w[0],
+                   "diffusion_number": eta * dt * n**2}, steps, time.process_time() - c0)
+
+
+def _benchmark_scene(name: str) -> str:
+    """Path of a scene file kept in benchmarks/."""
+    return str(Path(__file__).resolve().parents[1] / "benchmarks" / name)
+
+
+def test_sine_field_decays_at_the_exact_rate_at_large_eta():
+    """eta = 1 (S = 1e-2), 32 cells, dt = 1e-3 (diffusion number eta dt / h^2 = 1), 50 steps
+    (the energy falls by e^-3.9): the decay rate within 1 % of 2 eta k^2 (the mass-matrix
+    transfer measures -0.32 % at eta = 1e-2), the field energy falls at every step (no
+    growth), div B at round-off."""
+    r = sine_decay_large_eta()
+    print(r)
+    assert abs(r.figures["rate_error"]) < 0.01, r.figures
+    assert r.figures["largest_rise"] < 0.0, r.figures
+    assert r.figures["divb_max"] < 1e-12, r.figures
+
+
+# -- a strong shock ---------------------------------------------------------------------------
+SHOCK = dict(left=(5.18, 0.0, 518.0), right=(1.0, 0.0, 1.0), gamma=5.0 / 3.0, position=0.3)
+
+
+def strong_shock(cells=100, per_cell=4, cfl=0.5, travel=0.5) -> Result:
+    """A shock tube (``shock_tube``): a hot driver (rho 5.18, p 518) against gas at rest
+    (rho 1, p 1, c 1.29) drives a Mach 10.0 shock (exact: speed 12.92, density jump 3.88;
+    the driver pushes as a piston at 9.59), walls at x = 0, 1, the plane at 0.3, to the time
+    the shock has run ``travel``: shock position, the post-shock density plateau (mean over
+    the middle half of contact..shock), its largest deviation, the smallest particle energy."""
+    c0 = time.process_time()
+    rr, pr = SHOCK["right"][0], SHOCK["right"][2]
+    ex = riemann_exact(SHOCK["left"], SHOCK["right"], SHOCK["gamma"])
+    end = travel / ex["speed_right"]
+    sim = simulation.Simulation(scn.load(_benchmark_scene("shock_tube.toml"), [
+        f"mesh.cells=[{cells}, 2]", f"mesh.size=[1.0, {2.0 / cells!r}]",
+        f"particles.per_cell=[{per_cell}, {per_cell}]", f"time.cfl={cfl}",
+        f"time.end={end!r}"]))
+    failure = ""
+    lows = []
+    try:
+        while sim.t < end * (1 - 1e-12):
+            sim.advance(dt_max=end - sim.t)
+            lows.append(_min_energy(sim)[1])
+    except simulation.SolverFailure as e:
+        failure = str(e)
+    lm = sim.lm
+    rho = _cell_density(sim)
+    i = lm.cell_ijk[:, 0]
+    prof = lm.comm.allreduce(np.bincount(i, weights=rho, minlength=cells), op=MPI.SUM)
+    prof /= lm.comm.allreduce(np.bincount(i, minlength=cells), op=MPI.SUM)
+    t = sim.t
+    steps = sim.step
+    sim.destroy()
+    xc = (np.arange(cells) + 0.5) / cells
+    x0 = SHOCK["position"]
+    xs_exact, xc_exact = x0 + ex["speed_right"] * t, x0 + ex["u_star"] * t
+    # shock: the last cell (from the right) above the mid density between rho_R and rho*
+    mid = 0.5 * (rr + ex["rho_star_right"])
+    above = np.flatnonzero(prof > mid)
+    xs = xc[above[-1]] if above.size else np.nan
+    plateau = (xc > xc_exact + 0.25 * (xs_exact - xc_exact)) & \
+              (xc < xc_exact + 0.75 * (xs_exact - xc_exact))
+    pl_rho = prof[plateau] if plateau.any() else np.array([np.nan])
+    return Result({"t": t, "t_end": end, "shock_error_cells": (xs - xs_exact) * cells,
+                   "plateau": float(np.mean(pl_rho)) / ex["rho_star_right"] - 1.0,
+                   "plateau_dev": float(np.max(np.abs(pl_rho / ex["rho_star_right"] - 1.0))),
+                   "min_energy": min(lows) if lows else np.nan, "mach": ex["speed_right"]
+                   / np.sqrt(SHOCK["gamma"] * pr / rr)}, steps, time.process_time() - c0,
+                  failure)
+
+
+def test_mach_10_shock():
+    """The Mach 10 shock tube on 100 cells x 4 (CFL 0.5, until the shock has run 0.5):
+    the run completes, every particle's internal energy stays positive, the shock sits
+    within 2 cells of the exact position, and the post-shock density plateau is within 5 %
+    of the exact jump 3.88 at every cell of its middle half."""
+    r = strong_shock()
+    print(r)
+    assert not r.failure, r.failure
+    assert r.figures["min_energy"] > 0.0, r.figures
+    assert abs(r.figures["shock_error_cells"]) <= 2.0, r.figures
+    assert r.figures["plateau_dev"] < 0.05, r.figures
+
+
+if __name__ == "__main__":
+    import sys
+
+    print(globals()[sys.argv[1]](*[eval(a) for a in sys.argv[2:]]))
