@@ -24,9 +24,9 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-import numpy as np  # noqa: E402
-import test_extremes as te  # noqa: E402
-from _report import header, load_average, table, write_section  # noqa: E402
+import numpy as np
+import test_extremes as te
+from _report import header, load_average, table, write_section
 
 EDDY_ASPECT_CFL = 0.02 * (np.sqrt(5.0 / 3.0 * 100.0) + 1.0) * 200   # dt = 0.02 on 4 x 200
 
@@ -70,35 +70,36 @@ CASES = {
         "confined eddy 32^2 x 16, Mach 0.077, acoustic CFL 32",
         lambda: te.eddy_large_cfl(32.0),
         lambda: te.eddy_large_cfl(32.0, end=20.0),
-        "every step converges (no retry); kinetic energy never rises over a step (> 1e-6); "
-        "kept >= 0.99; velocities within 5 % rms of the exact field",
-        lambda f: f["retries"] == 0 and f["largest_rise"] <= 1e-6 and f["kinetic_end"] >= 0.99
+        "every step converges (no retry); kinetic energy never above its start and kept "
+        ">= 0.99; velocities within 5 % rms of the exact field",
+        lambda f: f["retries"] == 0 and f["kinetic_max"] <= 1.0 and f["kinetic_end"] >= 0.99
         and f["noise_max"] < 0.05),
     "eddy_cfl128": (
         "confined eddy 32^2 x 16, Mach 0.077, acoustic CFL 128",
-        lambda: te.eddy_large_cfl(128.0),
-        lambda: te.eddy_large_cfl(128.0, end=20.0),
-        "as CFL 32",
-        lambda f: f["retries"] == 0 and f["largest_rise"] <= 1e-6 and f["kinetic_end"] >= 0.99
+        lambda: te.eddy_large_cfl(128.0, extra=["solver.retries=0"]),
+        lambda: te.eddy_large_cfl(128.0, end=4.0),
+        "as CFL 32 (the benchmark keeps the default retries, to t = 4, to show what they do)",
+        lambda f: f["retries"] == 0 and f["kinetic_max"] <= 1.0 and f["kinetic_end"] >= 0.99
         and f["noise_max"] < 0.05),
     "sound_aspect50": (
-        "sound wave, 32 x 32 cells of 50 : 1, k = 2 pi (1, 50) (every cell crossed by 2 pi / 32"
-        " in both directions), one period",
-        lambda: te.sound_wave_aspect(50.0, 32, oblique=True),
-        lambda: te.sound_wave_aspect(50.0, 64, oblique=True),
-        "phase speed within 1 %; amplitude kept within 1 %",
-        lambda f: abs(f["speed_error"]) < 0.01 and abs(f["amplitude_kept"] - 1) < 0.01),
+        "sound wave on n x n cells of 50 : 1 (box 1 x 0.02), k = 2 pi (1, 50) (every cell "
+        "crossed by 2 pi / n in both directions), one period, against its twin in index space "
+        "(45 degrees on n x n square cells); CI n = 32, benchmark n = 64",
+        lambda: te.sound_wave_aspect_twin(32),
+        lambda: te.sound_wave_aspect_twin(64),
+        "phase-speed error within 1e-3 (relative) of the twin's; amplitude kept within 1 %",
+        lambda f: abs(f["relative_difference"]) < 1e-3 and abs(f["amplitude_kept"] - 1) < 0.01),
     "eddy_aspect50": (
         "confined eddy on 4 x 200 cells (h_x = 50 h_y), dt 0.02, one rotation period",
         lambda: te.eddy_large_cfl(EDDY_ASPECT_CFL, cells=(4, 200), per_cell=(2, 2)),
         lambda: te.eddy_large_cfl(EDDY_ASPECT_CFL, cells=(4, 200), per_cell=(4, 4)),
         "as the eddy at CFL 32",
-        lambda f: f["retries"] == 0 and f["largest_rise"] <= 1e-6 and f["kinetic_end"] >= 0.99
+        lambda f: f["retries"] == 0 and f["kinetic_max"] <= 1.0 and f["kinetic_end"] >= 0.99
         and f["noise_max"] < 0.05),
     "alfven_beta1e-4": (
         "oblique Alfven wave (2.5D) at beta 1e-4",
         lambda: te.alfven_low_beta(1e-4, n=16),
-        lambda: te.alfven_low_beta(1e-4, n=32, steps_per_period=64, periods=1.0),
+        lambda: te.alfven_low_beta(1e-4, n=32),
         "phase speed within 2 %; loss < 2 % per period; div B < 1e-10; energies > half start",
         lambda f: abs(f["speed_error"]) < 0.02 and 0 <= f["loss_per_period"] < 0.02
         and f["divb_max"] < 1e-10 and f["min_energy_over_start"] > 0.5),
