@@ -33,7 +33,7 @@ EDDY_ASPECT_CFL = 0.02 * (np.sqrt(5.0 / 3.0 * 100.0) + 1.0) * 200   # dt = 0.02 
 
 def _fmt(v):
     if isinstance(v, float):
-        return f"{v:.4g}"
+        return f"{v:.7g}"
     return str(v)
 
 
@@ -51,6 +51,20 @@ CASES = {
         lambda: te.uniform_flow(1e-2, cells=16, steps=5000, per_cell=1),
         "runs; fluctuation energy < 10 x seed; rate < 0.02 / time",
         lambda f: f["max_over_seed"] < 10 and f["rate"] < 0.02),
+    "uniform_1ppc_lumped": (
+        "uniform flow, Mach 1e-2, 16^2 cells, 1 particle per cell, lumped mass matrix, CFL 1",
+        lambda: te.uniform_flow(1e-2, cells=16, steps=2000, per_cell=1,
+                                extra=['solver.mass_matrix="lumped"']),
+        lambda: te.uniform_flow(1e-2, cells=16, steps=5000, per_cell=1,
+                                extra=['solver.mass_matrix="lumped"']),
+        "runs; fluctuation energy < 10 x seed; rate < 0.02 / time",
+        lambda f: f["max_over_seed"] < 10 and f["rate"] < 0.02),
+    "kh_1ppc_lumped": (
+        "hydro KH scene, 1 particle per cell, lumped mass matrix",
+        lambda: te.kh_growth(1, extra=['solver.mass_matrix="lumped"']),
+        lambda: te.kh_growth(1, cells=(32, 64), extra=['solver.mass_matrix="lumped"']),
+        "runs; fit residual < 0.05; energy drift < 1e-4 (the rate is reported)",
+        lambda f: f["residual"] < 0.05 and abs(f["energy_drift"]) < 1e-4),
     "kh_1ppc": (
         "hydro KH scene, 1 particle per cell",
         lambda: te.kh_growth(1),
@@ -98,8 +112,8 @@ CASES = {
         and f["noise_max"] < 0.05),
     "alfven_beta1e-4": (
         "oblique Alfven wave (2.5D) at beta 1e-4",
-        lambda: te.alfven_low_beta(1e-4, n=16),
         lambda: te.alfven_low_beta(1e-4, n=32),
+        lambda: te.alfven_low_beta(1e-4, n=64, steps_per_period=64, periods=1.0),
         "phase speed within 2 %; loss < 2 % per period; div B < 1e-10; energies > half start",
         lambda f: abs(f["speed_error"]) < 0.02 and 0 <= f["loss_per_period"] < 0.02
         and f["divb_max"] < 1e-10 and f["min_energy_over_start"] > 0.5),
