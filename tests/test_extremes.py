@@ -647,11 +647,12 @@ def strong_shock(cells=100, per_cell=4, cfl=0.5, travel=0.5) -> Result:
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "no shock capturing: at 100 cells the shock sits 0.5 cells from the exact position but "
-    "particle internal energies go negative (lowest -26 against the driver's 150 and the "
-    "shocked gas's 9.6e1) and the post-shock plateau is 7.3 % low on average, 19 % off at "
-    "worst; at 400 cells (benchmarks) the same lowest energy, plateau -11.6 % (15 % at worst), "
-    "shock 5.5 cells ahead"))
+    "no shock capturing: at 100 cells the shock sits 0.5 cells from its exact position, but "
+    "8 particles' internal energies go negative (lowest -26; the driver starts at 150, the "
+    "shocked gas is at 48), all at the contact (x = 0.674, exact 0.671): the particles that "
+    "started at the diaphragm; the post-shock plateau is 7.3 % low on average and 19 % off at "
+    "worst; at 400 cells (benchmarks) the same lowest energy, plateau -11.6 % (15 % at "
+    "worst), shock 5.5 cells ahead"))
 def test_mach_10_shock():
     """The Mach 10 shock tube on 100 cells x 4 (CFL 0.5, until the shock has run 0.5):
     the run completes, every particle's internal energy stays positive, the shock sits
