@@ -646,6 +646,22 @@ def strong_shock(cells=100, per_cell=4, cfl=0.5, travel=0.5) -> Result:
                   steps, time.process_time() - c0, failure)
 
 
+def test_exact_riemann_solution():
+    """The exact solver against Toro's test 1 (Sod: p* = 0.30313, u* = 0.92745, rho*_L =
+    0.42632, rho*_R = 0.26557, shock speed 1.75216; Toro, table 4.3) and the Mach 10 set-up
+    (the strong-shock limit: density jump below (gamma + 1)/(gamma - 1) = 4)."""
+    sod = riemann_exact((1.0, 0.0, 1.0), (0.125, 0.0, 0.1), 1.4)
+    assert sod["p_star"] == pytest.approx(0.30313, abs=1e-5)
+    assert sod["u_star"] == pytest.approx(0.92745, abs=1e-5)
+    assert sod["rho_star_left"] == pytest.approx(0.42632, abs=1e-5)
+    assert sod["rho_star_right"] == pytest.approx(0.26557, abs=1e-5)
+    assert sod["speed_right"] == pytest.approx(1.75216, abs=1e-5)
+    assert not sod["shock_left"] and sod["shock_right"]
+    ex = riemann_exact(SHOCK["left"], SHOCK["right"], SHOCK["gamma"])
+    assert ex["speed_right"] / np.sqrt(5.0 / 3.0) == pytest.approx(10.0, abs=0.01)
+    assert 3.8 < ex["rho_star_right"] < 4.0
+
+
 @pytest.mark.xfail(strict=True, reason=(
     "no shock capturing: at 100 cells the shock sits 0.5 cells from its exact position, but "
     "8 particles' internal energies go negative (lowest -26; the driver starts at 150, the "

@@ -7,7 +7,8 @@ they are validated, documented and overridable like every other scene key.
 The registry and the shared machinery live in :mod:`~flipfem.conditions.base`; each family of
 conditions is one module that registers its members on import:
 
-- :mod:`~flipfem.conditions.hydro`: ``uniform``, ``uniform_flow``, ``confined_eddy``, ``contact``;
+- :mod:`~flipfem.conditions.hydro`: ``uniform``, ``uniform_flow``, ``confined_eddy``, ``contact``,
+  ``shock_tube``;
 - :mod:`~flipfem.conditions.waves`: ``sound_wave``, ``alfven_wave``, ``fast_wave``, ``slow_wave``;
 - :mod:`~flipfem.conditions.instabilities`: ``rayleigh_taylor``, ``kelvin_helmholtz``,
   ``tearing``;

@@ -1,5 +1,6 @@
 """Hydrodynamic conditions: uniform gas, the uniform flow of the ringing test, the confined
-eddy, and the contact of the particle-number control test."""
+eddy, the contact of the particle-number control test, and the shock tube of the strong-shock
+test (with its exact solution, :func:`riemann_exact`)."""
 
 from __future__ import annotations
 
@@ -120,7 +121,8 @@ def _shock_tube_state(p, x, ctx):
 register(InitialCondition(
     name="shock_tube",
     help="Riemann problem along x: two uniform states meeting at a plane (a shock tube; a "
-         "strong driver makes a strong shock; the exact solution: riemann_exact)",
+         "strong driver makes a strong shock; exact solution: "
+         "flipfem.conditions.hydro.riemann_exact)",
     params=(_density(1.0, "density_left", "density left of the plane"),
             _pressure(1.0, "pressure_left", "pressure left of the plane"),
             Option("velocity_left", "float", 0.0, "velocity along x left of the plane",
