@@ -1,6 +1,8 @@
 """Stability at the extremes: each case pushes one parameter far past the validated range and
 checks a criterion that can fail (CI-sized; benchmarks/bench_extremes.py runs the longer
-versions and writes their figures to benchmarks/RESULTS.md, "Stability at the extremes").
+versions and writes their figures to benchmarks/RESULTS.md, "Extremes: <case>"; the README
+table "Stability at the extremes" sums them up). A case the code fails is a strict expected
+failure whose reason gives the measured figures.
 
 The measurement functions here are shared with the benchmark, which calls them with larger
 sizes. Figures quoted in the docstrings were measured at the CI sizes below.
@@ -79,10 +81,11 @@ def uniform_flow(mach=1e-3, cells=8, steps=5000, per_cell=2, cfl=1.0, every=50,
 
 def test_uniform_flow_at_mach_0_001_stays_quiet():
     """Uniform flow at Mach 1e-3 (ten times below the ringing scene's 1e-2; the seed noise
-    1e-6 c_s is then 1e-3 of the flow speed), 8^2 cells x 4, CFL 1, 2000 steps (t = 250;
+    1e-6 c_s is then 1e-3 of the flow speed), 8^2 cells x 4, CFL 1, 2000 steps (t = 193;
     benchmarks: 16^2 and 5000 steps). Bound as the ringing test: the grid-scale energy never
     exceeds 10 x its seed, and it does not grow over the second half (rate < 0.02 / time,
-    5 x below the 0.1-0.3 / time of the unremedied instability)."""
+    5 x below the 0.1-0.3 / time of the unremedied instability). Measured: never above the
+    seed, rate -4.0e-5 / time."""
     r = uniform_flow(mach=1e-3, cells=8, steps=2000)
     print(r)
     assert r.figures["max_over_seed"] < 10.0, r.figures
@@ -92,9 +95,10 @@ def test_uniform_flow_at_mach_0_001_stays_quiet():
 ONE_PER_CELL_FAILS = (
     "1 particle per cell with the consistent mass matrix: the solve of the particle-weighted "
     "mass matrix fails (KSP reason -3, 'a vertex without particles?'): uniform flow at step "
-    "203 (t = 9.7), KH at step 54 (t = 1.06). One particle per cell gives about one particle "
-    "per vertex; where they sit near the cell centres, the checkerboard of vertex values is "
-    "(nearly) in the null space of sum_p m_p S_i(x_p) S_j(x_p)")
+    "203 (t = 9.7), KH at step 54 (t = 1.06). A likely cause (not checked further): one "
+    "particle per cell is about one per vertex, so sum_p m_p S_i(x_p) S_j(x_p) is close to "
+    "singular (with the particles at the cell centres exactly: the checkerboard of vertex "
+    "values interpolates to zero at every particle)")
 
 
 @pytest.mark.xfail(strict=True, reason=ONE_PER_CELL_FAILS)
@@ -216,7 +220,8 @@ def test_rayleigh_taylor_density_ratio_1000_with_control():
     """Density ratio 1000 (Atwood 0.998; p = 200 at the interface, 125 at the top), control
     on, 16 x 48 cells, dt = 0.05 to t = 3: no negative particle mass, energy or cell density
     at any step, no cell below min_per_cell, and the growth rate within 10 % of the profile's
-    eigenvalue (sqrt(A k g) corrected for the tanh profile of width 0.02)."""
+    eigenvalue (sqrt(A k g) = 1.1199 corrected for the tanh profile of width 0.02: 1.1158).
+    Measured: -0.066 %, fewest 12 particles in a cell (min_per_cell 8)."""
     r = rt_density_ratio()
     print(r)
     assert r.figures["lowest"] > 0.0, r.figures
