@@ -111,11 +111,12 @@ CASES = {
         lambda f: f["retries"] == 0 and f["kinetic_end"] >= 0.99
         and f["noise_max"] < 0.05),
     "alfven_beta1e-4": (
-        "oblique Alfven wave (2.5D) at beta 1e-4",
+        "oblique Alfven wave (2.5D) at beta 1e-4 (p = 1.6e-4); CI 32 cells per wavelength, half "
+        "a period; benchmark 64 cells, one period, 64 steps",
         lambda: te.alfven_low_beta(1e-4, n=32),
         lambda: te.alfven_low_beta(1e-4, n=64, steps_per_period=64, periods=1.0),
-        "phase speed within 2 %; loss < 2 % per period; div B < 1e-10; energies > half start",
-        lambda f: abs(f["speed_error"]) < 0.02 and 0 <= f["loss_per_period"] < 0.02
+        "phase speed within 1 %; loss < 1 % per period; div B < 1e-10; energies > half start",
+        lambda f: abs(f["speed_error"]) < 0.01 and 0 <= f["loss_per_period"] < 0.01
         and f["divb_max"] < 1e-10 and f["min_energy_over_start"] > 0.5),
     "loop_beta1e-4": (
         "advected field loop, v = (2, 1), t = 2, beta 1e-4 inside the loop",
