@@ -126,11 +126,13 @@ CASES = {
         lambda f: f["kept"] >= 0.95 and f["max"] <= 1.01 and f["divb_max"] < 1e-10
         and f["min_energy_over_start"] > 0.5),
     "tearing_ideal": (
-        "Harris sheet (tearing scene), no resistivity",
+        "Harris sheet (tearing scene), no resistivity, simple seed 1e-7; CI 16 x 48, dt 12, "
+        "T = 600; benchmark 32 x 96, dt 3, T = 1033",
         lambda: te.tearing_ideal(cells=(16, 48), dt=6.0, end=600.0),
         lambda: te.tearing_ideal(cells=(32, 96), dt=3.0, end=1033.0),
-        "B_z rate over the second half below the S = 1e5 eigenvalue (9.68e-4)",
-        lambda f: f["rate"] < f["rate_S1e5"]),
+        "the envelope of the B_z mode (largest over [3T/4, T] / largest over [T/4, T/2]) grows "
+        "no more than the S = 1e5 eigenmode would over T/2 (rate 9.68e-4)",
+        lambda f: f["envelope_growth"] <= f["envelope_growth_S1e5"]),
     "sine_eta_large": (
         "resistive decay of a sine field at eta = 1 (S = 1e-2)",
         lambda: te.sine_decay_large_eta(),

@@ -528,24 +528,28 @@ def tearing_ideal(cells=(32, 96), dt=3.0, end=600.0, lundquist=None) -> Result:
     steps = sim.step
     sim.destroy()
     fit = diagnostics.fit_growth(t, a, 0.5 * end, end)
-    late = t >= 0.5 * end
+    # the ideal sheet's B_z oscillates (its stable modes): compare envelopes, the largest
+    # |b_k| over [T/4, T/2] and over [3T/4, T], half a run apart
+    early = a[(t >= 0.25 * end) & (t <= 0.5 * end)].max()
+    late = a[t >= 0.75 * end].max()
     return Result({"rate": fit.rate, "residual": fit.residual, "rate_S1e5": g5["rate"],
-                   "theory": g["rate"], "late_growth": float(a[late].max() / a[late][0]),
-                   "late_growth_S1e5": float(np.exp(g5["rate"] * (t[-1] - t[late][0]))),
+                   "theory": g["rate"], "envelope_growth": float(late / early),
+                   "envelope_growth_S1e5": float(np.exp(g5["rate"] * 0.5 * end)),
                    "growth": a[-1] / a[1]}, steps, time.process_time() - c0)
 
 
 def test_ideal_harris_sheet_does_not_tear_faster_than_s_1e5():
     """The Harris sheet of the tearing scene with no resistivity (ideal MHD: stable; the
     tearing rate tends to 0 as eta -> 0), seeded with the simple velocity mode (1e-7),
-    16 x 48 cells clustered at the sheet, dt = 12 to t = 600: over the second half the B_z
-    mode grows by no more than the S = 1e5 eigenmode would (rate 9.68e-4: a factor 1.34 over
-    t = 300), i.e. the numerical resistivity stays below eta = 1e-5: no numerical floor
-    above S = 1e5. (The resistive runs of benchmarks/bench_tearing.py at S = 1e5 grow
-    slower than linear theory, -39.6 % at 32 x 96 converging to -7.1 % at 32 x 256.)"""
+    16 x 48 cells clustered at the sheet, dt = 12 to T = 600. The B_z mode oscillates (the
+    sheet's stable ideal modes), so envelopes are compared: its largest value over
+    [3T/4, T] over that over [T/4, T/2] must not exceed the growth of the S = 1e5 eigenmode
+    over T/2 (rate 9.68e-4: 1.34 x): the numerical resistivity stays below eta = 1e-5, no
+    numerical floor above S = 1e5. (The resistive runs of benchmarks/bench_tearing.py at
+    S = 1e5 grow slower than linear theory: -39.6 % at 32 x 96, -7.1 % at 32 x 256.)"""
     r = tearing_ideal(cells=(16, 48), dt=12.0, end=600.0)
     print(r)
-    assert r.figures["late_growth"] <= r.figures["late_growth_S1e5"], r.figures
+    assert r.figures["envelope_growth"] <= r.figures["envelope_growth_S1e5"], r.figures
 
 
 def sine_decay_large_eta(eta=1.0, n=32, dt=1e-3, end=0.05, transfer_kind="mass_matrix"):
