@@ -322,7 +322,8 @@ def test_confined_eddy_kinetic_energy_monotone_at_courant_number_32():
     "CFL 128 (dt = 0.288): the first step's Newton-Krylov solve fails (SNES reason -3, the "
     "linear solve stops at solver.ksp_max_it = 200); with the default retries the step "
     "halves to CFL 64 (19 retries in 16 steps to t = 2, then kinetic energy 0.99919, noise "
-    "3.2 %)"))
+    "3.2 %); with ksp_max_it = 1000 it stops on SNES's residual-evaluation cap instead "
+    "(reason -2): the Jacobian-free solve needs thousands of residual evaluations"))
 def test_confined_eddy_at_courant_number_128():
     """The same at CFL 128 (dt = 0.29, 7 steps; the flow crosses 9 cells a step), retries
     off so that a step that does not converge at its dt fails at once: the same criteria."""
