@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from flipfem import conditions
+from flipfem import conditions, kinematic
 from flipfem.options import Option, SceneError, toml_value
 
 #: Physics terms a scene can switch on; only the listed ones are built and run.
@@ -90,6 +90,11 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
     "initial": (
         Option("kind", "str", "uniform", "registered initial condition (its parameters follow)",
                choices=None),
+    ),
+    "kinematic": (
+        Option("flow", "str", "", "a prescribed flow (kinematic mode: the particles and the "
+               "grid move with it, the momentum equation is not solved; its parameters "
+               "follow; empty: off)", choices=None),
     ),
     "particles": (
         Option("per_cell", "int_list", None, "particles per cell per direction (default 4 each)",
@@ -217,7 +222,8 @@ def _section_class(section: str, options: Iterable[Option]):
     return dataclasses.make_dataclass(name, fields, frozen=True)
 
 
-_SECTION_CLASSES = {s: _section_class(s, opts) for s, opts in OPTIONS.items() if s != "initial"}
+_SECTION_CLASSES = {s: _section_class(s, opts) for s, opts in OPTIONS.items()
+                    if s not in ("initial", "kinematic")}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -229,6 +235,18 @@ class InitialSection:
 
 
 @dataclasses.dataclass(frozen=True)
+class KinematicSection:
+    """``[kinematic]``: the prescribed flow (``flow`` empty: off) and its parameters."""
+
+    flow: str
+    params: Mapping[str, Any]
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.flow)
+
+
+@dataclasses.dataclass(frozen=True)
 class Scene:
     """A validated scene. Every attribute is immutable.
 
@@ -237,6 +255,7 @@ class Scene:
         dim: mesh dimension, 2 or 3.
         scene, mesh, physics, initial, particles, solver, control, time, output: the sections,
             with every key of :data:`OPTIONS` present (defaults filled in).
+        kinematic: the prescribed flow (:mod:`flipfem.kinematic`), off unless given.
     """
 
     source: str
@@ -250,6 +269,7 @@ class Scene:
     control: Any
     time: Any
     output: Any
+    kinematic: KinematicSection = KinematicSection("", MappingProxyType({}))
 
     @property
     def name(self) -> str:
@@ -264,6 +284,9 @@ class Scene:
         for section in OPTIONS:
             if section == "initial":
                 out[section] = {"kind": self.initial.kind, **self.initial.params}
+            elif section == "kinematic":
+                if self.kinematic.enabled:
+                    out[section] = {"flow": self.kinematic.flow, **self.kinematic.params}
             else:
                 out[section] = dataclasses.asdict(getattr(self, section))
         return out
@@ -451,6 +474,8 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
         raise SceneError(at("physics", "terms"), "physics.terms",
                          f"initial condition {ic_name!r} needs " + ", ".join(sorted(missing)))
 
+    kin = _kinematic_section(raw, mesh, physics, at)
+
     particles, ptab = section_values("particles", OPTIONS["particles"], dim)
     particles["per_cell"] = particles["per_cell"] or (4,) * dim
     if particles["moments"] == "potential" and ic.potential is None:
@@ -489,7 +514,41 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
         physics=C["physics"](**physics),
         initial=InitialSection(ic_name, MappingProxyType(params)),
         particles=C["particles"](**particles), solver=C["solver"](**solver),
-        control=C["control"](**control), time=C["time"](**time), output=C["output"](**output))
+        control=C["control"](**control), time=C["time"](**time), output=C["output"](**output),
+        kinematic=kin)
+
+
+def _kinematic_section(raw, mesh, physics, at) -> KinematicSection:
+    """``[kinematic]``: the flow (registered in :data:`flipfem.kinematic.FLOWS`) and its
+    parameters, checked against the mesh; empty flow: off (no other key allowed)."""
+    ktab = dict(raw.get("kinematic", {}))
+    name = ktab.pop("flow", "")
+    if name == "":
+        if ktab:
+            raise SceneError(at("kinematic", next(iter(ktab))), "kinematic.flow",
+                             "required with the flow's parameters; allowed: "
+                             + ", ".join(sorted(kinematic.FLOWS)))
+        return KinematicSection("", MappingProxyType({}))
+    if not isinstance(name, str) or name not in kinematic.FLOWS:
+        raise SceneError(at("kinematic", "flow"), "kinematic.flow",
+                         f"got {name!r}; allowed: " + ", ".join(sorted(kinematic.FLOWS))
+                         + " (or empty: off)")
+    flow = kinematic.get(name)
+    dim = mesh["dim"]
+    known = {o.key: o for o in flow.params}
+    for key in ktab:
+        if key not in known:
+            raise SceneError(at("kinematic", key), f"kinematic.{key}",
+                             f"unknown parameter of {name!r}; allowed: "
+                             + ", ".join(["flow", *known]))
+    params = {o.key: (o.check(ktab[o.key], at("kinematic", o.key), f"kinematic.{o.key}", dim)
+                      if o.key in ktab else o.default) for o in flow.params}
+    if dim not in flow.dims:
+        raise SceneError(at("kinematic", "flow"), "kinematic.flow",
+                         f"{name!r} supports {flow.dims}D meshes, not {dim}D")
+    for key, problem in (flow.check(params, mesh) if flow.check else []):
+        raise SceneError(at("kinematic", key), f"kinematic.{key}", problem)
+    return KinematicSection(name, MappingProxyType(params))
 
 
 def section_values_initial(table, ic, dim, at):
@@ -652,6 +711,14 @@ def options_markdown() -> str:
                 out += [f"### initial.kind = \"{name}\"", "",
                         f"{ic.help}. Dimensions: {', '.join(map(str, ic.dims))}.{needs}", ""]
                 out += (table(ic.params) if ic.params else ["(no parameters)"]) + [""]
+        elif section == "kinematic":
+            opts = (dataclasses.replace(options[0], choices=("", *sorted(kinematic.FLOWS))),)
+            out += [*table(opts), ""]
+            for name in sorted(kinematic.FLOWS):
+                flow = kinematic.FLOWS[name]
+                out += [f"### kinematic.flow = \"{name}\"", "",
+                        f"{flow.help}. Dimensions: {', '.join(map(str, flow.dims))}.", ""]
+                out += (table(flow.params) if flow.params else ["(no parameters)"]) + [""]
         else:
             out += [*table(options), ""]
     return "\n".join(out)

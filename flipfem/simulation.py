@@ -74,6 +74,14 @@ class Simulation:
         if store is None:
             self._check_seeded()
         self.transfer = flip.Transfer(self.lm, scene)
+        #: the prescribed flow of a kinematic scene (:mod:`flipfem.kinematic`), else None
+        self.kinematic = None
+        if scene.kinematic.enabled:
+            from flipfem.kinematic import Kinematic
+
+            self.kinematic = Kinematic(scene, self.lm)
+            if store is None:
+                self.kinematic.set_particles(self.store, 0.0)
         #: figures of the moments' start from the vector potential (empty if not used)
         self.moments_start = {}
         if store is None and self.transfer.magnetic:
@@ -180,6 +188,9 @@ class Simulation:
         except STEP_ERRORS as e:
             raise SolverFailure(f"{where}: {_one_line(e)} (the particle state itself fails, "
                                 "so a smaller step cannot help)") from e
+        kin = self.kinematic
+        if kin is not None:          # the grid starts with the flow, not the deposit
+            grid.u0[:] = kin.vertex_velocity(self.t)
         dt = self.scene.time.dt if self.scene.time.dt is not None else self.cfl_dt(grid)
         if dt_max is not None:
             dt = min(dt, dt_max)
@@ -191,7 +202,8 @@ class Simulation:
         for _ in range(self.scene.solver.retries + 1):
             saved = {k: v.copy() for k, v in self.store.arrays().items()}
             try:
-                result = s.solve(dt)
+                result = (s.solve(dt) if kin is None
+                          else s.prescribe(dt, kin.vertex_midpoint(self.t, dt)))
                 if result.converged:
                     out = self._finish_step(grid, result, dt)
                     break
@@ -229,6 +241,8 @@ class Simulation:
                           "control_skipped": c["skipped"], "control_seconds": c["seconds"]}
         if res is not None and self.lm.dim == 3:
             self.helicity_resistive += res.helicity_source
+        if self.kinematic is not None:
+            self.kinematic.set_particles(self.store, self.t + dt)
         self.t += dt
         self.step = step
         self.last_dt = dt

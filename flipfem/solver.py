@@ -143,7 +143,10 @@ class LagrangianStep:
         s = scene.solver
         self.theta = s.theta
         self.terms = [TERMS[t](scene, lm) for t in scene.physics.terms if t in TERMS]
-        if s.hourglass > 0.0:
+        #: kinematic mode (a prescribed flow, :mod:`flipfem.kinematic`): :meth:`prescribe`
+        #: replaces :meth:`solve`, and no hourglass force acts on a flow nothing accelerates
+        self.kinematic = scene.kinematic.enabled
+        if s.hourglass > 0.0 and not self.kinematic:
             self.terms.append(Hourglass(scene, lm, s.hourglass))
         self.V = lm.vector_space("Q1")
         imap = self.V.dofmap.index_map
@@ -324,6 +327,28 @@ class LagrangianStep:
         ok = reason > 0
         if ok:
             u1 = self._restore_momentum(u1)
+        return self._finish(u1, ok, reason, self.snes.getIterationNumber(),
+                            self.snes.getLinearSolveIterations())
+
+    def prescribe(self, dt: float, utheta: np.ndarray) -> StepResult:
+        """Kinematic mode: the mesh moves with a given u^theta, x^{n+1} = x^n + dt u^theta;
+        no momentum equation is solved (collective).
+
+        u^{n+1} = (u^theta - (1 - theta) u^n) / theta (u^n = grid.u0, the flow at the step's
+        start, set by the caller), so that the terms evaluated at it (one residual
+        evaluation: frozen-in flux B^{n+1}, e^{n+1} from the p dV work, resistivity) see
+        exactly this motion; their forces are not used.
+
+        Args:
+            utheta: the vertex velocity of the step at the local dofs, (n_local_dofs, d).
+        """
+        self.dt = dt
+        n, th = self.n_owned, self.theta
+        u1 = (utheta[:n] - (1.0 - th) * self.grid.u0[:n]) / th
+        return self._finish(u1, True, 0, 0, 0)
+
+    def _finish(self, u1, ok, reason, iterations, krylov) -> StepResult:
+        """The terms' state at u^{n+1} and the step's result (collective)."""
         R = self.residual(u1)  # final state of the terms (p*, e^{n+1}) at the solution
         for term in self.terms:  # updates made once per step, at the solution (resistivity)
             if hasattr(term, "finish"):
@@ -338,8 +363,7 @@ class LagrangianStep:
                     energy = energy + t.heat
         mag = next((t for t in self.terms if hasattr(t, "B1")), None)
         return StepResult(converged=ok and not self.tangled, reason=reason,
-                          snes_iterations=self.snes.getIterationNumber(),
-                          krylov_iterations=self.snes.getLinearSolveIterations(),
+                          snes_iterations=iterations, krylov_iterations=krylov,
                           u1=ua, utheta=ut, cell_energy=energy, residual_norm=rnorm,
                           volume1=self.geo.v1,
                           magnetic_field=None if mag is None else mag.B1,

@@ -12,13 +12,14 @@ conditions is one module that registers its members on import:
 - :mod:`~flipfem.conditions.instabilities`: ``rayleigh_taylor``, ``kelvin_helmholtz``,
   ``tearing``;
 - :mod:`~flipfem.conditions.fields`: ``field_loop``, ``orszag_tang``, ``field_sine``,
-  ``field_helix``.
+  ``field_helix``;
+- :mod:`~flipfem.conditions.rotation`: ``axial_field`` (the kinematic differential rotation).
 
 :func:`~flipfem.conditions.seeding.seed` turns a condition's state into particles (masses,
 velocities, internal energies, moments).
 """
 
-from flipfem.conditions import fields, hydro, instabilities, waves  # noqa: F401  (registration)
+from flipfem.conditions import fields, hydro, instabilities, rotation, waves  # noqa: F401
 from flipfem.conditions.base import (
     INITIAL_CONDITIONS,
     Context,
