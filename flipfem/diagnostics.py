@@ -174,6 +174,11 @@ class FieldDiagnostics:
     the walls (one warm-started CG solve per row). j_dot_b keeps the wall vertices' tangential
     J (the wall's surface current, which the resistive E = eta P J does not see; see
     :meth:`flipfem.helicity.Helicity.conducting_j_dot_b`).
+
+    Also in 3D: the rms of the parallel current, parallel_current_rms = sqrt(sum_c V_c
+    (B_c . (Pi J)_c)^2 / sum_c V_c) (gauge-free, and non-zero where int J . B vanishes by
+    symmetry: the differential rotation of :mod:`flipfem.kinematic`), and the parallel
+    vorticity b_dot_omega = int B . omega = sum_c V_c B_c . omega_c.
     """
 
     def __init__(self, lm):
@@ -216,7 +221,8 @@ class FieldDiagnostics:
         return j / self.vertex_volume[:, None]
 
     def row(self, store, B: np.ndarray) -> dict:
-        """current_max, current_rms, vorticity_rms (and j_dot_b in 3D) for the diagnostics."""
+        """current_max, current_rms, vorticity_rms (and in 3D j_dot_b, parallel_current_rms,
+        b_dot_omega, helicity) for the diagnostics."""
         from flipfem import operators, transfer
 
         comm = self.lm.comm
@@ -236,17 +242,22 @@ class FieldDiagnostics:
                 "cv,cv->c", self.A[:, :, 1], uc[:, :, 0])
             w2 = w**2 / self.V**2
         else:
-            w2 = np.sum(np.cross(self.A, uc).sum(axis=1) ** 2, axis=1) / self.V**2
+            omega = np.cross(self.A, uc).sum(axis=1) / self.V[:, None]
+            w2 = np.sum(omega**2, axis=1)
         local = np.concatenate([sums, [np.sum(self.V * w2), np.sum(self.V)]])
         if self.d == 3:
             jb = operators.cell_vertex_dot(self.V, B, J, self.lm.cell_dofs)
-            local = np.concatenate([local, [jb]])
+            jb_c = np.sum(B * J[self.lm.cell_dofs].mean(axis=1), axis=1)
+            local = np.concatenate([local, [jb, np.sum(self.V * jb_c**2),
+                                            np.sum(self.V * np.sum(B * omega, axis=1))]])
         g = np.empty_like(local)
         comm.Allreduce(local, g, op=MPI.SUM)
         out = {"current_max": np.sqrt(jmax), "current_rms": np.sqrt(g[0] / g[1]),
                "vorticity_rms": np.sqrt(g[2] / g[3])}
         if self.d == 3:
             out["j_dot_b"] = g[4]
+            out["parallel_current_rms"] = np.sqrt(g[5] / g[3])
+            out["b_dot_omega"] = g[6]
         if self.helicity is not None:
             out["helicity"] = self.helicity.helicity(B)
         return out
@@ -256,7 +267,8 @@ class FieldDiagnostics:
             self.helicity.destroy()
 
 
-FIELD_COLUMNS = ("current_max", "current_rms", "vorticity_rms", "j_dot_b")
+FIELD_COLUMNS = ("current_max", "current_rms", "vorticity_rms", "j_dot_b",
+                 "parallel_current_rms", "b_dot_omega")
 
 
 def has_helicity(lm) -> bool:
@@ -270,8 +282,9 @@ def field_columns(lm, resistive: bool = False) -> tuple[str, ...]:
     helicity on 3D meshes, and with resistivity helicity_resistive: the resistive change of
     the helicity since t = 0, sum over the steps of -2 dt int E . B
     (:class:`flipfem.physics.resistive.Resistive`), so that helicity(t) - helicity(0) -
-    helicity_resistive(t) is the change from everything else (the ideal step, the transfers)."""
-    cols = FIELD_COLUMNS[: 3 if lm.dim == 2 else 4]
+    helicity_resistive(t) is the change from everything else (the ideal step, the transfers);
+    and parallel_current_rms, b_dot_omega in 3D."""
+    cols = FIELD_COLUMNS[: 3 if lm.dim == 2 else 6]
     if not has_helicity(lm):
         return cols
     return cols + (("helicity", "helicity_resistive") if resistive else ("helicity",))

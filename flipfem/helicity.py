@@ -300,6 +300,16 @@ class Helicity:
         operators.vertex_curl(self.A, B, self.dofs, y)
         return self._complete(self._y)
 
+    def _curl_scale(self, B: np.ndarray) -> float:
+        """||sum_c |A_cv| |B_c| ||_2 over the owned vertices: the size of the terms of C B
+        (global)."""
+        s = self._s.x.array
+        s[:] = np.bincount(self.dofs.ravel(), weights=(np.linalg.norm(self.A, axis=2)
+                                                       * np.linalg.norm(B, axis=1)[:, None]
+                                                       ).ravel(), minlength=s.size)
+        v = self.lm.complete_vertex_sums(self._s, 1)[: self.n][self._once]
+        return float(np.sqrt(self.comm.allreduce(float(v @ v), op=MPI.SUM)))
+
     def vector_potential(self, B: np.ndarray) -> np.ndarray:
         """A of the owned cells' field B (num_owned, 3) in the Coulomb gauge with mean A = 0,
         at every local vertex (owned + ghost, periodic slaves = masters), shape (n_dofs, 3).
@@ -307,6 +317,10 @@ class Helicity:
         in :attr:`free_constants`."""
         self._b.getArray()[:] = self.wall_mask(self.curl_transpose(B)).ravel()
         self.nullspace.remove(self._b)
+        # an absolute floor at the round-off of C B: a field whose C B is round-off (a
+        # uniform field between walls: only wall-tangential surface currents, masked) has
+        # A = 0, not a CG iteration on noise (which ends in KSP_DIVERGED_DTOL)
+        self.ksp.setTolerances(atol=1e-14 * self._curl_scale(B))
         self.ksp.solve(self._b, self._x)
         reason = self.ksp.getConvergedReason()
         if reason <= 0:

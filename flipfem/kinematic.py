@@ -249,6 +249,9 @@ class Kinematic:
         self.ctx = conditions.context(scene, lm)
         #: coordinates of the local Q1 dofs (owned + ghost), (n_dofs, d)
         self.x_dofs = lm.vertex_coords[lm.dof_logical]
+        #: "midpoint" (u^theta at the time-centred position, second order) or "start"
+        #: (u(x_v, t^n), first order: kept for benchmarks/bench_kinematic.py's comparison)
+        self.centring = "midpoint"
 
     def velocity(self, x: np.ndarray, t: float) -> np.ndarray:
         return self.flow.velocity(self.params, x, t, self.ctx)
@@ -259,6 +262,8 @@ class Kinematic:
 
     def vertex_midpoint(self, t: float, dt: float) -> np.ndarray:
         """u^theta_v = u(x_v + dt/2 u(x_v, t), t + dt/2) at the local dofs, (n_dofs, d)."""
+        if self.centring == "start":
+            return self.vertex_velocity(t)
         return midpoint_velocity(self.flow, self.params, self.x_dofs, t, dt, self.ctx)
 
     def set_particles(self, store, t: float) -> None:
@@ -270,3 +275,74 @@ class Kinematic:
         if self.flow.exact is None:
             return None
         return self.flow.exact(self.params, self.scene.initial, x, t, self.ctx)
+
+    @property
+    def has_exact(self) -> bool:
+        return self.exact(self.x_dofs[:1], 0.0) is not None
+
+    def exact_row(self, B: np.ndarray, t: float) -> dict:
+        """The diagnostics columns of a flow with an exact solution (collective):
+
+            field_error = ||B - <B_ex>|| / ||<B_ex> - <B_ex(0)>||   (cell L2 norms),
+
+        <.> the cell average (3^3-point Gauss rule on the trilinear cell), i.e. the error
+        relative to the field the flow has made so far; and parallel_current_exact, the rms
+        of the exact J . B over the domain (the same rule), beside the measured
+        parallel_current_rms of :class:`flipfem.diagnostics.FieldDiagnostics`.
+
+        Args:
+            B: the grid field of the owned cells, (num_owned, 3).
+        """
+        from mpi4py import MPI
+
+        xq, wq = cell_quadrature(self.lm.vertex_coords[self.lm.cell_vertices])
+        n, q = wq.shape
+        pts = xq.reshape(-1, xq.shape[-1])
+        now = self.exact(pts, t)
+        start = self.exact(pts, 0.0)["magnetic_field"]
+        V = wq.sum(axis=1)
+
+        def average(f):
+            return np.einsum("cq,cq...->c...", wq, f.reshape(n, q, *f.shape[1:])) \
+                / V.reshape(-1, *([1] * (f.ndim - 1)))
+
+        Bex = average(now["magnetic_field"])
+        dB = Bex - average(start)
+        local = np.array([np.sum(V[:, None] * (B - Bex) ** 2), np.sum(V[:, None] * dB**2),
+                          np.sum(wq * now["j_dot_b"].reshape(n, q) ** 2), np.sum(V)])
+        g = self.lm.comm.allreduce(local, op=MPI.SUM)
+        return {"field_error": float(np.sqrt(g[0] / g[1])) if g[1] > 0 else 0.0,
+                "parallel_current_exact": float(np.sqrt(g[2] / g[3]))}
+
+
+#: the columns of :meth:`Kinematic.exact_row`
+EXACT_COLUMNS = ("field_error", "parallel_current_exact")
+
+
+def cell_quadrature(xc: np.ndarray, order: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Legendre points and weights (``order`` per direction) of trilinear 3D cells.
+
+    Args:
+        xc: the cells' vertices in tensor order (vertex v has logical offset bit a along
+            direction a), (n, 8, 3).
+
+    Returns:
+        points (n, order^3, 3) and weights (n, order^3): w = w_a w_b w_c det(dx/dxi), whose
+        sum is the cell's volume (exactly, for trilinear cells).
+    """
+    g, w = np.polynomial.legendre.leggauss(order)
+    g, w = 0.5 * (g + 1.0), 0.5 * w
+    xi = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
+    wxi = np.prod(np.stack(np.meshgrid(w, w, w, indexing="ij"), axis=-1).reshape(-1, 3),
+                  axis=1)
+    bits = np.array([[(v >> a) & 1 for a in range(3)] for v in range(8)], dtype=float)
+    # S_v(xi) = prod_a (bit ? xi_a : 1 - xi_a) and its derivatives, (q, 8) and (q, 8, 3)
+    f = np.where(bits[None], xi[:, None, :], 1.0 - xi[:, None, :])
+    S = np.prod(f, axis=2)
+    dS = np.empty(f.shape)
+    for a in range(3):
+        others = np.prod(np.delete(f, a, axis=2), axis=2)
+        dS[:, :, a] = np.where(bits[None, :, a] > 0, 1.0, -1.0) * others
+    pts = np.einsum("qv,cvi->cqi", S, xc)
+    jac = np.einsum("qva,cvi->cqia", dS, xc)
+    return pts, wxi[None] * np.linalg.det(jac)

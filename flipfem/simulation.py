@@ -267,6 +267,8 @@ class Simulation:
             if self._fields is None:
                 self._fields = diagnostics.FieldDiagnostics(self.lm)
             row.update(self._fields.row(self.store, B))
+            if self.kinematic is not None and self.kinematic.has_exact:
+                row.update(self.kinematic.exact_row(B, self.t))
             if self._resistive is not None and "helicity" in row:
                 row["helicity_resistive"] = self.helicity_resistive
         return row
@@ -521,6 +523,10 @@ def _run(scene, folder, quiet, comm, watch, restart) -> str:
         extra += control_columns
     if sim.transfer.magnetic:
         extra += diagnostics.field_columns(lm, resistive=sim._resistive is not None)
+    if sim.kinematic is not None and sim.kinematic.has_exact:
+        from flipfem.kinematic import EXACT_COLUMNS
+
+        extra += EXACT_COLUMNS
     ic = conditions.get(scene.initial.kind)
     growth = ic.growth(scene.initial.params, conditions.context(scene, lm)) if ic.growth else None
     history = []
