@@ -545,7 +545,8 @@ def _kinematic_section(raw, mesh, physics, at) -> KinematicSection:
                       if o.key in ktab else o.default) for o in flow.params}
     if dim not in flow.dims:
         raise SceneError(at("kinematic", "flow"), "kinematic.flow",
-                         f"{name!r} supports {flow.dims}D meshes, not {dim}D")
+                         f"{name!r} supports {', '.join(map(str, flow.dims))}D meshes, "
+                         f"not {dim}D")
     for key, problem in (flow.check(params, mesh) if flow.check else []):
         raise SceneError(at("kinematic", key), f"kinematic.{key}", problem)
     return KinematicSection(name, MappingProxyType(params))
