@@ -89,6 +89,8 @@ class Simulation:
         self.h = _cell_widths(self.lm)
         self._fields = None
         self.last_dt = 0.0
+        #: the projected cell field of the last totals() row (magnetic scenes), or None
+        self.last_field = None
 
     def _check_seeded(self) -> None:
         """Refuse an initial state whose density, pressure or energy is not positive at a
@@ -247,6 +249,7 @@ class Simulation:
         row = totals(self.store, self.comm)
         if self.transfer.magnetic:
             B, _ = self.transfer.magnetic_field(self.store)
+            self.last_field = B
             row["magnetic"] = self.transfer.magnetic_energy
             row["divb"] = self.transfer.divb
             row["total"] += row["magnetic"]
@@ -512,6 +515,11 @@ def _run(scene, folder, quiet, comm, watch, restart) -> str:
     history = []
     if growth is not None:
         extra += ("mode_amplitude",)
+    from flipfem import latitude
+
+    scene_rec = latitude.recorder(sim)     # scene-specific results (magnetopause), or None
+    if scene_rec is not None:
+        extra += latitude.COLUMNS
     run_state = {"dumped": {"fields": [], "particles": []}, "fields_file": "fields.xdmf"}
     if restart is not None:
         run_state.update(restart["attrs"]["state"]["run"])
@@ -524,6 +532,9 @@ def _run(scene, folder, quiet, comm, watch, restart) -> str:
         a = diagnostics.mode_amplitude(sim.store, growth, comm)
         history.append((sim.t, a))
         return {"mode_amplitude": a}
+
+    def scene_row():
+        return scene_rec.row() if scene_rec is not None else {}
 
     # -- the output files, new or continued
     append = False
@@ -635,7 +646,7 @@ def _run(scene, folder, quiet, comm, watch, restart) -> str:
         with _Signals() as signals, io.DiagnosticsWriter(out / "diagnostics.csv", extra=extra,
                                                          comm=comm, append=diag_append) as diag:
             if restart is None:
-                diag.write({"step": 0, "time": 0.0, **sim.totals(), **mode_row(),
+                diag.write({"step": 0, "time": 0.0, **sim.totals(), **mode_row(), **scene_row(),
                             "particles": n_global, "wall_seconds": time.perf_counter() - t0})
                 dump()
             while sim.t < T.end * (1 - 1e-12) and sim.step < T.max_steps:
@@ -646,6 +657,7 @@ def _run(scene, folder, quiet, comm, watch, restart) -> str:
                     break
                 if sim.step % o.diagnostics_every == 0:
                     diag.write({"step": sim.step, "time": sim.t, **sim.totals(), **mode_row(),
+                                **scene_row(),
                                 "particles": comm.allreduce(len(sim.store), op=MPI.SUM),
                                 "wall_seconds": time.perf_counter() - t0,
                                 **{k: info[k] for k in ("dt", "snes_iterations",
@@ -726,6 +738,11 @@ def _run(scene, folder, quiet, comm, watch, restart) -> str:
             if comm.rank == 0:
                 plot.write_growth(out, t, a, growth["rate"], fit, f"{scene.name}: "
                                   f"{scene.initial.kind}")
+    if scene_rec is not None:
+        res = scene_rec.write(out)
+        if "equatorial_fitted" in res:
+            fit_text += (f" Equatorial growth rate {res['equatorial_fitted']:.4g}, local theory "
+                         f"{res['equatorial_theory']:.4g}; latitude.png, slices.png.")
     if snaps is not None and comm.rank == 0:
         from flipfem import plot
 

@@ -11,6 +11,8 @@ conditions is one module that registers its members on import:
 - :mod:`~flipfem.conditions.waves`: ``sound_wave``, ``alfven_wave``, ``fast_wave``, ``slow_wave``;
 - :mod:`~flipfem.conditions.instabilities`: ``rayleigh_taylor``, ``kelvin_helmholtz``,
   ``tearing``;
+- :mod:`~flipfem.conditions.magnetopause`: ``magnetopause`` (3D shear layer across a field
+  along the vortex axis, drive falling off with latitude);
 - :mod:`~flipfem.conditions.fields`: ``field_loop``, ``orszag_tang``, ``field_sine``,
   ``field_helix``.
 
@@ -18,7 +20,7 @@ conditions is one module that registers its members on import:
 velocities, internal energies, moments).
 """
 
-from flipfem.conditions import fields, hydro, instabilities, waves  # noqa: F401  (registration)
+from flipfem.conditions import fields, hydro, instabilities, magnetopause, waves  # noqa: F401
 from flipfem.conditions.base import (
     INITIAL_CONDITIONS,
     Context,
