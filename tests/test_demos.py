@@ -14,7 +14,7 @@ from mpi4py import MPI
 DEMOS = Path(__file__).resolve().parent.parent / "demos"
 LISTED = ["demo_rayleigh_taylor.py", "demo_kelvin_helmholtz.py", "demo_field_loop.py",
           "demo_alfven_wave.py", "demo_orszag_tang.py", "demo_mhd_kelvin_helmholtz.py",
-          "demo_tearing.py"]
+          "demo_tearing.py", "demo_differential_rotation.py"]
 
 
 def test_every_demo_is_listed():
