@@ -205,14 +205,17 @@ class Recorder:
 
     # -- the files -------------------------------------------------------------------------
     def results(self) -> dict:
-        """Fitted growth rate per band beside local theory (collective-free; any rank)."""
+        """Fitted growth rate per band beside local theory (collective: rank 0 solves the
+        eigenvalue problems)."""
         from flipfem import diagnostics, plot
         from flipfem.conditions import magnetopause as mp
 
         t = np.array(self.times)
         a = np.abs(np.array([b["a"] for b in self.bands]))
         nb = len(self.centres)
-        theory = mp.local_rate(self.params, self.ctx, self.centres)
+        theory = mp.local_rate(self.params, self.ctx, self.centres) \
+            if self.comm.rank == 0 else None
+        theory = self.comm.bcast(theory, root=0)
         out = {"zeta": self.centres.tolist(), "theory": theory.tolist(),
                "drive": mp.drive(self.params, self.centres, self.ctx.size[mp.ALONG]).tolist(),
                "equatorial_theory": float(theory[nb // 2])}

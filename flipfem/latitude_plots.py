@@ -59,7 +59,7 @@ def latitude_png(path: Path, rec, res: dict) -> Path:
     ax0.set_ylabel("|a_j| of v_y at k e_x (latitude band j)")
     ax0.legend(fontsize=7, ncol=2)
     Lz = rec.ctx.size[mp.ALONG]
-    fine = np.linspace(-0.5 * Lz, 0.5 * Lz, 41)
+    fine = np.linspace(-0.5 * Lz, 0.5 * Lz, 17)    # 9 eigenvalue problems (symmetric)
     ax1.plot(fine, mp.local_rate(rec.params, rec.ctx, fine), "k-",
              label="local linear theory sigma(V0 f(zeta))")
     if "fitted" in res:
