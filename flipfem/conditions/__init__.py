@@ -12,6 +12,8 @@ conditions is one module that registers its members on import:
 - :mod:`~flipfem.conditions.waves`: ``sound_wave``, ``alfven_wave``, ``fast_wave``, ``slow_wave``;
 - :mod:`~flipfem.conditions.instabilities`: ``rayleigh_taylor``, ``kelvin_helmholtz``,
   ``tearing``;
+- :mod:`~flipfem.conditions.magnetopause`: ``magnetopause`` (3D shear layer across a field
+  along the vortex axis, drive falling off with latitude);
 - :mod:`~flipfem.conditions.fields`: ``field_loop``, ``orszag_tang``, ``field_sine``,
   ``field_helix``;
 - :mod:`~flipfem.conditions.rotation`: ``axial_field`` (the kinematic differential rotation).
@@ -20,7 +22,14 @@ conditions is one module that registers its members on import:
 velocities, internal energies, moments).
 """
 
-from flipfem.conditions import fields, hydro, instabilities, rotation, waves  # noqa: F401
+from flipfem.conditions import (  # noqa: F401
+    fields,
+    hydro,
+    instabilities,
+    magnetopause,
+    rotation,
+    waves,
+)
 from flipfem.conditions.base import (
     INITIAL_CONDITIONS,
     Context,
