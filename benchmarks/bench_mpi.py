@@ -51,18 +51,43 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
+#: the phases of a step timed on each rank: (label, object attribute path, method)
+PHASES = (("P2G (deposits, mass matrix + solve, projection)", "transfer", "to_grid"),
+          ("  of which projection (magnetic)", "transfer", "magnetic_field"),
+          ("implicit solve (SNES)", "step_solver", "solve"),
+          ("G2P", "transfer", "to_particles"),
+          ("move + relocate/migrate", "transfer", "move"),
+          ("even-out (particle shifting) + relocate", "transfer", "even_out"))
+
+
+def _timed(fn, acc: list) -> callable:
+    """fn, adding its wall and process CPU time of every call to acc[0], acc[1]."""
+    def wrapper(*a, **k):
+        t0, c0 = time.perf_counter(), time.process_time()
+        try:
+            return fn(*a, **k)
+        finally:
+            acc[0] += time.perf_counter() - t0
+            acc[1] += time.process_time() - c0
+    return wrapper
+
+
 def worker(args) -> None:
     os.environ.setdefault("NUMBA_NUM_THREADS", "1")
     from mpi4py import MPI
 
     from flipfem import scene as scn
-    from flipfem import simulation
+    from flipfem import simulation, syncs
 
     comm = MPI.COMM_WORLD
     over = [f"mesh.cells=[{args.cells}]", f"particles.per_cell=[{args.per_cell}]",
             "output.particles=false", *args.set]
     sim = simulation.Simulation(scn.load(args.scene, over), comm)
     sim.advance()
+    phase_acc = {label: [0.0, 0.0] for label, _, _ in PHASES}
+    for label, obj, meth in PHASES:
+        target = getattr(sim, obj)
+        setattr(target, meth, _timed(getattr(target, meth), phase_acc[label]))
     walls, cpus, infos = [], [], []
     for _ in range(args.steps):
         comm.Barrier()
@@ -73,6 +98,14 @@ def worker(args) -> None:
         walls.append(wall)
         cpus.append(cpu)
         infos.append(info)
+    phases = comm.gather({k: [v[0] / args.steps, v[1] / args.steps]
+                          for k, v in phase_acc.items()}, root=0)
+    # one more step with the synchronisations counted (slow: not timed)
+    with syncs.count() as c:
+        cinfo = sim.advance()
+    counted = comm.gather({"counts": dict(c), "calls": dict(c.calls),
+                           "krylov": cinfo["krylov_iterations"],
+                           "snes": cinfo["snes_iterations"]}, root=0)
     n = comm.allreduce(len(sim.store), op=MPI.SUM)
     sim.destroy()
     if comm.rank == 0:
@@ -81,7 +114,8 @@ def worker(args) -> None:
             "wall": sum(walls) / len(walls),
             "cpu": [sum(c[r] for c in cpus) / len(cpus) for r in range(comm.size)],
             "snes": sum(i["snes_iterations"] for i in infos) / len(infos),
-            "krylov": sum(i["krylov_iterations"] for i in infos) / len(infos)}), flush=True)
+            "krylov": sum(i["krylov_iterations"] for i in infos) / len(infos),
+            "phases": phases, "syncs": counted}), flush=True)
 
 
 def launch(args, ranks: int, cells: str, extra=()) -> dict:
@@ -136,9 +170,51 @@ def main():
     lines += [f"- scene `{args.scene}`, {args.per_cell.replace(',', ' x ')} particles per cell, "
               f"{args.steps} timed steps after one warm-up; overrides: "
               f"{', '.join(args.set) or 'none'}", "", *_report.table(head, body), ""]
+    lines += phase_table(runs) + sync_table(runs)
     print("\n".join(lines))
     if not args.no_write:
         _report.write_section("bench_mpi" + (f" {args.tag}" if args.tag else ""), lines)
+
+
+def phase_table(runs) -> list[str]:
+    """Wall and process CPU time per phase and rank, ms per step."""
+    head = ["phase"] + [f"{name}: wall / CPU ms per rank" for name, _ in runs]
+    body = []
+    for label, _, _ in PHASES:
+        row = [label]
+        for _, r in runs:
+            row.append(" ; ".join(f"{1e3 * p[label][0]:.0f} / {1e3 * p[label][1]:.0f}"
+                                  for p in r["phases"]))
+        body.append(row)
+    row = ["whole step"]
+    for _, r in runs:
+        row.append(" ; ".join(f"{1e3 * r['wall']:.0f} / {1e3 * c:.0f}" for c in r["cpu"]))
+    body.append(row)
+    return ["### Phases of one step (wall / process CPU ms per step, rank 0 ; rank 1)", "",
+            *_report.table(head, body, align="l" + "r" * len(runs)), ""]
+
+
+def sync_table(runs) -> list[str]:
+    """The synchronisations flipfem calls in one step (flipfem.syncs), rank 0's."""
+    head = ["run", "residuals", "Krylov", "halo exchanges / residual",
+            "reductions / residual", "all-to-all / residual", "PETSc mat-mults / residual",
+            "halo exchanges / step", "reductions / step", "all-to-all / step"]
+    body = []
+    for name, r in runs:
+        s = r["syncs"][0]
+        c, n = s["counts"], max(s["counts"].get("residuals", 0), 1)
+
+        def g(k, c=c):
+            return c.get(k, 0)
+        body.append([name, str(g("residuals")), str(s["krylov"]),
+                     f"{g('residual_halo') / n:.1f}", f"{g('residual_reduction') / n:.1f}",
+                     f"{g('residual_alltoall') / n:.1f}", f"{g('residual_petsc_mult') / n:.1f}",
+                     str(g("halo")), str(g("reduction")), str(g("alltoall"))])
+    calls = runs[-1][1]["syncs"][0]["calls"]
+    detail = ", ".join(f"`{k}` {v}" for k, v in sorted(calls.items()))
+    return ["### Synchronisations of one step (flipfem.syncs; PETSc's own inside SNES/KSP not "
+            "counted)", "", *_report.table(head, body), "",
+            f"- calls in the last run's counted step (rank 0): {detail}", ""]
 
 
 if __name__ == "__main__":

@@ -11,7 +11,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from mpi4py import MPI
 from numba import njit
 
 #: Per-particle arrays every store has, with their trailing shape ("d": mesh dimension).
@@ -217,7 +216,6 @@ def relocate(lm, store: ParticleStore, x_new: np.ndarray, open_dirs=None,
     """
     from flipfem import natural
 
-    comm = lm.comm
     d = lm.dim
     n = len(store)
     find = _locator(lm, method)
@@ -270,9 +268,9 @@ def relocate(lm, store: ParticleStore, x_new: np.ndarray, open_dirs=None,
     store.cell = cells  # logical ids until the migration below
     if gone.any():
         store.keep(~gone)
-    migrated = _migrate(lm, store)
-    counts = np.array([gone.sum(), reflected, migrated, searched], dtype=np.int64)
-    counts = comm.allreduce(counts, op=MPI.SUM)
+    # the global counts travel with the migration's own count exchange (no extra reduction)
+    local = np.array([gone.sum(), reflected, 0, searched], dtype=np.int64)
+    counts = _migrate(lm, store, local)
     return dict(zip(("left", "reflected", "migrated", "searched"), map(int, counts),
                     strict=True))
 
@@ -293,35 +291,60 @@ def _search(lm, x):
     return natural.walk_locate(*args, start.astype(np.int32), x)
 
 
-def _migrate(lm, store: ParticleStore) -> int:
-    """Send particles (``store.cell`` holding logical ids) to the ranks owning their cells;
-    afterwards ``store.cell`` holds local owned indices. Returns how many left this rank."""
+def _migrate(lm, store: ParticleStore, tally: np.ndarray) -> np.ndarray:
+    """Send the particles that leave this rank (``store.cell`` holding logical ids) to the
+    ranks owning their cells; afterwards ``store.cell`` holds local owned indices.
+
+    Two collectives whatever the number of fields: an all-to-all of the particle counts (which
+    also carries ``tally``, this rank's int64 counters, to every rank) and one Alltoallv of the
+    leaving particles, all their fields packed into one float64 record per particle (int32
+    and float64 fields only; a cell id is exact in a float64).
+
+    Args:
+        tally: this rank's counters, shape (k,); entry 2 is overwritten by the number of
+            particles that left this rank.
+
+    Returns:
+        ``tally`` summed over the ranks, shape (k,).
+    """
     comm = lm.comm
-    n_leaving = 0  # serial: this rank owns every cell
-    if comm.size > 1:
+    tally = np.array(tally, dtype=np.int64)
+    if comm.size == 1:  # serial: this rank owns every cell
+        tally[2] = 0
+    else:
         dest = lm.owner[store.cell]
         leaving = dest != comm.rank
-        n_leaving = int(leaving.sum())
+        tally[2] = int(leaving.sum())
         order = np.argsort(dest, kind="stable")
         counts = np.bincount(dest, minlength=comm.size)
         counts[comm.rank] = 0
         order = order[dest[order] != comm.rank]
-        recv_counts = np.asarray(comm.alltoall(counts.tolist()))
+        msgs = comm.alltoall([[int(c), *tally.tolist()] for c in counts])
+        recv_counts = np.array([m[0] for m in msgs], dtype=np.int64)
+        total = np.sum([m[1:] for m in msgs], axis=0, dtype=np.int64)
         arrays = store.arrays()
-        incoming = {}
-        for name, arr in arrays.items():
-            send = np.ascontiguousarray(arr[order])
-            width = int(np.prod(arr.shape[1:])) if arr.ndim > 1 else 1
-            recv = np.empty((int(recv_counts.sum()), *arr.shape[1:]), dtype=arr.dtype)
-            comm.Alltoallv([send, counts * width], [recv, recv_counts * width])
-            incoming[name] = recv
+        widths = {k: int(np.prod(a.shape[1:])) for k, a in arrays.items()}
+        width = sum(widths.values())
+        send = np.empty((order.size, width))
+        col = 0
+        for k, a in arrays.items():   # one record per leaving particle
+            send[:, col:col + widths[k]] = a[order].reshape(order.size, widths[k])
+            col += widths[k]
+        recv = np.empty((int(recv_counts.sum()), width))
+        comm.Alltoallv([send, counts * width], [recv, recv_counts * width])
+        incoming, col = {}, 0
+        for k, a in arrays.items():
+            incoming[k] = np.ascontiguousarray(recv[:, col:col + widths[k]].reshape(
+                -1, *a.shape[1:]), dtype=a.dtype)
+            col += widths[k]
         store.keep(~leaving)
         store.append(incoming)
+        tally = total
     cells = _writable(store.cell, store.cell.shape, np.int32)
     if _to_local(lm.local_of_logical, store.cell, cells, lm.num_owned):
         raise RuntimeError("migration delivered a particle to a rank that does not own its cell")
     store.cell = cells
-    return n_leaving
+    return tally
 
 
 @njit(cache=True)

@@ -274,8 +274,8 @@ class LagrangianStep:
     # -- SNES callbacks -------------------------------------------------------------------------
     def _snes_residual(self, snes, x, f) -> None:
         R = self.residual(x.getArray(readonly=True).reshape(-1, self.d))
-        if self.tangled:  # an inverted cell: SNES stops with DIVERGED_FNORM_NAN
-            R[:] = np.nan
+        if self.tangled_here:  # an inverted cell here: NaN rows, which PETSc's norms spread
+            R[:] = np.nan      # to every rank (SNES stops with DIVERGED_FNORM_NAN)
         f.getArray()[:] = R.ravel()
 
     def _snes_jacobian(self, snes, x, J, P) -> None:
@@ -328,7 +328,10 @@ class LagrangianStep:
         for term in self.terms:  # updates made once per step, at the solution (resistivity)
             if hasattr(term, "finish"):
                 term.finish(self.geo, self.terms)
-        rnorm = np.sqrt(self.comm.allreduce(float(np.sum(R * R)), op=MPI.SUM))
+        # the one reduction of the step's verdict: |R|^2 and whether any rank's mesh tangles
+        glob = self.comm.allreduce(np.array([float(np.sum(R * R)), float(self.tangled_here)]),
+                                   op=MPI.SUM)
+        rnorm, self.tangled = float(np.sqrt(glob[0])), bool(glob[1] > 0)
         ua = self._local_velocity(u1).copy()
         ut = self.theta * ua + (1.0 - self.theta) * self.grid.u0
         energy = next((t.e1 for t in self.terms if hasattr(t, "e1")), None)
@@ -371,8 +374,9 @@ class LagrangianStep:
         if self._pf.active:
             owned[self._pf.slaves] = False
         m = self.grid.lumped_mass[: self.n_owned]
-        rsum = self.comm.allreduce(R[owned].sum(axis=0), op=MPI.SUM)
-        mtot = self.comm.allreduce(float(m[owned].sum()), op=MPI.SUM)
+        sums = self.comm.allreduce(np.append(R[owned].sum(axis=0), m[owned].sum()),
+                                   op=MPI.SUM)
+        rsum, mtot = sums[: self.d], float(sums[self.d])
         shift = np.zeros(self.d)
         a = self.free_directions
         shift[a] = -rsum[a] / mtot

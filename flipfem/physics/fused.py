@@ -393,7 +393,6 @@ class FusedResidual:
         self.fold_remote = pf.active and comm.allreduce(pf.fold_map.num_ghosts,
                                                         op=MPI.SUM) > 0
         self.halo_ghosts = comm.allreduce(lm.halo_map.num_ghosts, op=MPI.SUM) > 0
-        self.parallel = comm.size > 1
         self.slaves = pf.slaves if pf.active else _I1
         if self.fold_remote:  # the periodic fold's own exchange, with compiled local parts
             self.fold_vec = compat.vector(pf.fold_map, step.d)
@@ -486,10 +485,10 @@ class FusedResidual:
                 local(flt.order, harr, flt.faces, flt.count, H.C, H.g, self.cell_dofs,
                       self.lq, self.cl, fa)
             H._lq, H._dt = self.lq, dt
-        if self.parallel:
-            st.tangled = bool(st.comm.allreduce(int(vmin <= 0.0), op=MPI.MAX))
-        else:
-            st.tangled = bool(vmin <= 0.0)
+        # this rank's cells only: no reduction per residual (the SNES callback turns a local
+        # tangle into NaN rows, which PETSc's own norms spread to every rank; the step's
+        # verdict is reduced once, in LagrangianStep.solve)
+        st.tangled_here = bool(vmin <= 0.0)
         if self.q1_ghosts:
             st._f.x.scatter_reverse(compat.ADD)
         if self.pf.active:

@@ -11,7 +11,6 @@ the Gauss-rule one (:func:`flipfem.operators.step_geometry_quadrature`).
 from __future__ import annotations
 
 import numpy as np
-from mpi4py import MPI
 
 from flipfem import compat, operators
 
@@ -51,7 +50,7 @@ def constrain(step, R: np.ndarray, u: np.ndarray) -> np.ndarray:
 
 def residual(step, u_owned: np.ndarray, geometry=operators.step_geometry_quadrature):
     """R(u) on the owned dofs, shape (n_owned, d), through the terms' methods; sets
-    ``step.tangled`` and ``step.geo`` (collective)."""
+    ``step.tangled_here`` (this rank's cells) and ``step.geo`` (collective)."""
     from flipfem.solver import Geometry
 
     d, th, dt = step.d, step.theta, step.dt
@@ -59,7 +58,7 @@ def residual(step, u_owned: np.ndarray, geometry=operators.step_geometry_quadrat
     ut = th * ua + (1.0 - th) * step.grid.u0
     dx, v1, abar = geometry(step.grid.x0, step.grid.a0, ut, step.lm.cell_dofs, dt)
     geo = Geometry(dx=dx, v1=v1, abar=abar, dt=dt, utheta=ut)
-    step.tangled = bool(step.comm.allreduce(int(np.any(geo.v1 <= 0.0)), op=MPI.MAX))
+    step.tangled_here = bool(np.any(geo.v1 <= 0.0))  # this rank's (see fused.FusedResidual)
     fa = step._f.x.array.reshape(-1, d)
     fa[:] = 0.0
     for term in step.terms:

@@ -1,0 +1,124 @@
+"""The synchronisations of one implicit step (flipfem.syncs): per residual evaluation no global
+reduction and no all-to-all from flipfem, at most the halo exchanges counted below; a mesh
+that tangles on one rank only still stops the solve on every rank; the particle migration
+sends only the particles that leave a rank, all their fields intact."""
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from flipfem import particles, simulation, syncs
+from flipfem import scene as scn
+
+pytestmark = pytest.mark.mpi
+
+#: scene, overrides, the halo exchanges one residual makes today on more than one rank (the
+#: bound the test holds; the velocity forward and force reverse scatters, the periodic fold's
+#: three when a master lives on another rank, the order-2 hourglass filter's 3 + 3)
+CASES = {
+    "kh_2d": ("kelvin_helmholtz", ["mesh.cells=[16,16]", "particles.per_cell=[2,2]"], 11),
+    "mhd_3d": ("field_loop_3d", ["mesh.cells=[6,6,6]", "particles.per_cell=[1,1,1]"], 11),
+    "walls_3d": ("graded_box_3d", ["mesh.cells=[6,4,4]", "particles.per_cell=[1,1,1]"], 11),
+}
+
+
+def test_counter_counts_collectives_scatters_and_residuals(comm):
+    sim = simulation.Simulation(scn.load("kelvin_helmholtz", [
+        "mesh.cells=[8,8]", "particles.per_cell=[2,2]", "output.particles=false"]), comm)
+    st = sim.step_solver
+    grid = sim.transfer.to_grid(sim.store)
+    st.begin(grid)
+    st.dt = 1e-3
+    st.residual(grid.u0[: st.n_owned])  # the first builds the compiled residual (collective)
+    with syncs.count() as c:
+        comm.allreduce(1, op=MPI.SUM)
+        st._u.x.scatter_forward()
+        st.residual(grid.u0[: st.n_owned])
+        st.residual(grid.u0[: st.n_owned])
+    sim.destroy()
+    assert c["residuals"] == 2
+    assert c["reduction"] >= 1 and c.calls["Intracomm.allreduce"] >= 1
+    assert c["halo"] >= 1
+    assert c["residual_reduction"] == 0        # the collective above was outside a residual
+    assert c["residual_petsc_mult"] == 2       # the consistent mass matrix product
+    with syncs.count() as c2:
+        pass
+    assert sum(c2.values()) == 0
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_synchronisations_of_one_step(case, comm):
+    name, over, halo_bound = CASES[case]
+    sim = simulation.Simulation(scn.load(name, [*over, "output.particles=false"]), comm)
+    sim.advance()
+    with syncs.count() as c:
+        info = sim.advance()
+    sim.destroy()
+    per = c.per("residuals")
+    assert c["residuals"] >= info["krylov_iterations"]
+    assert per["reduction"] == 0.0, c.calls
+    assert per["alltoall"] == 0.0, c.calls
+    assert per["petsc_mult"] <= 1.0, c.calls
+    if comm.size == 1:
+        assert per["halo"] == 0.0, c.calls  # serial: every exchange is skipped
+    else:
+        assert per["halo"] <= halo_bound, c.calls
+    # outside the residuals: a fixed number per step, independent of the Krylov count
+    outside = c["reduction"] - c["residual_reduction"]
+    assert outside <= 12, c.calls
+    assert c["alltoall"] <= 4, c.calls      # two relocations (move, even-out), two each
+
+
+def test_tangling_on_one_rank_stops_every_rank(comm):
+    """The residual's tangle check is this rank's only; the NaN rows it writes make PETSc's
+    global norm NaN everywhere, and the step's verdict (one reduction in solve) is global."""
+    sim = simulation.Simulation(scn.load("kelvin_helmholtz", [
+        "mesh.cells=[8,8]", "particles.per_cell=[2,2]", "output.particles=false"]), comm)
+    st = sim.step_solver
+    st.begin(sim.transfer.to_grid(sim.store))
+    st.dt = 1.0
+    u0 = st.grid.u0
+    if comm.rank == 0 and st.n_owned:          # one vertex of rank 0 sent far away
+        u0[0] += 1e3
+    st.x.getArray()[:] = u0[: st.n_owned].ravel()
+    st._snes_residual(st.snes, st.x, st.r)
+    assert comm.allreduce(int(st.tangled_here), op=MPI.SUM) >= 1
+    assert np.isnan(st.r.norm())                 # on every rank
+    res = st.solve(1.0)                          # from u^n itself: tangled at once
+    assert not res.converged and st.tangled
+    assert res.reason == -4                      # SNES_DIVERGED_FNORM_NAN, on every rank
+    sim.destroy()
+
+
+def test_migration_sends_only_leaving_particles(comm):
+    """Particles shifted by one cell: exactly those whose new cell another rank owns are
+    migrated (the global count), every field arrives bit for bit with its particle."""
+    sim = simulation.Simulation(scn.load("kelvin_helmholtz", [
+        "mesh.cells=[12,8]", "particles.per_cell=[2,2]", "output.particles=false"]), comm)
+    lm, st = sim.lm, sim.store
+    st.extra["tag"] = np.ascontiguousarray(st.x[:, 0] * 1e3 + st.x[:, 1])  # a float label
+    h = lm.vertex_coords[:, 0].ptp() / lm.ncells[0]
+    x_new = st.x.copy()
+    x_new[:, 0] += 1.01 * h                     # periodic in x: one cell to the right
+    before = {k: comm.allgather(v.copy()) for k, v in st.arrays().items()}
+    shift_x = x_new.copy()
+    n_total = comm.allreduce(len(st), op=MPI.SUM)
+    # the owner of each particle's new cell, found by the same locate serially
+    cells, _, _, _ = particles._locator(lm, "auto")(st.cell, st.xi, x_new, local=True)
+    expect = comm.allreduce(int(np.sum(lm.owner[cells] != comm.rank)), op=MPI.SUM)
+    counts = particles.relocate(lm, st, x_new)
+    assert counts["migrated"] == expect
+    assert comm.allreduce(len(st), op=MPI.SUM) == n_total
+    assert np.all(lm.owner[lm.cell_logical[st.cell]] == comm.rank)
+    old = {k: np.concatenate(v) for k, v in before.items()}
+    new = {k: np.concatenate(comm.allgather(v)) for k, v in st.arrays().items()}
+    i_old = np.argsort(old["tag"])
+    i_new = np.argsort(new["tag"])
+    for k in ("mass", "velocity", "energy", "tag", *[e for e in st.extra if e != "tag"]):
+        assert np.array_equal(old[k][i_old], new[k][i_new]), k
+    xs = np.concatenate(comm.allgather(shift_x))[i_old]
+    period = lm.vertex_coords[:, 0].ptp()
+    dxw = np.abs(new["x"][i_new] - xs)
+    dxw[:, 0] = np.minimum(dxw[:, 0], np.abs(dxw[:, 0] - period))
+    assert dxw.max() < 1e-12
+    sim.destroy()
