@@ -196,6 +196,9 @@ class Simulation:
         dt = self.scene.time.dt if self.scene.time.dt is not None else self.cfl_dt(grid)
         if dt_max is not None:
             dt = min(dt, dt_max)
+        if not (np.isfinite(dt) and dt > 0.0):
+            raise SolverFailure(f"{where}: the CFL time step is {dt:.3g} (a sound or flow speed "
+                                "that is not finite: check physics.gamma and the initial state)")
         s = self.step_solver
         s.begin(grid)
         res = self._resistive
@@ -753,7 +756,8 @@ def _run(scene, folder, quiet, comm, watch, restart) -> str:
             fit_text = f" No growth-rate fit: {e}."
         if fit is not None:
             fit_text = (f" Mode growth rate {fit.rate:.4g} (fit over [{fit.t0:.3g}, "
-                        f"{fit.t1:.3g}]), linear theory {growth['rate']:.4g}; plot in "
+                        f"{fit.t1:.3g}]), {growth.get('reference', 'linear theory')} "
+                        f"{growth['rate']:.4g}; plot in "
                         "growth.png.")
             if comm.rank == 0:
                 plot.write_growth(out, t, a, growth["rate"], fit, f"{scene.name}: "
@@ -768,6 +772,7 @@ def _run(scene, folder, quiet, comm, watch, restart) -> str:
 
         plot.run_pictures(out)
         fit_text += " Pictures: snapshots.png, energy.png."
+    comm.barrier()   # rank 0 writes the run's files: every rank returns once they exist
     cells = "x".join(map(str, lm.ncells))
     return (f"flipfem: ran scene {scene.name!r} ({scene.dim}D {scene.mesh.kind} mesh {cells}, "
             f"{n_global} particles, {comm.size} rank(s), terms {', '.join(scene.physics.terms)}):"

@@ -139,3 +139,29 @@ def test_ideal_grid_step_conserves_energy():
         sim.transfer.to_particles(sim.store, grid, res)
         sim.transfer.move(sim.store, res, 0.1)
     sim.destroy()
+
+
+@pytest.mark.mpi
+def test_resistive_grid_step_conserves_energy_and_heats_by_the_field_lost():
+    """theta = 1/2, eta = 1e-3, the mass-matrix field transfer: each grid step of the wound-up
+    layer conserves kinetic + internal + magnetic energy to 1e-10 of the kinetic energy, and
+    the Joule heat equals the magnetic energy the resistive term removes (1 % required; the
+    identity is discrete, measured to round-off)."""
+    from test_mhd import conserving_grid_steps
+
+    sim = simulation.Simulation(scn.load("magnetopause", [
+        *CI, "mesh.cells=[4, 8, 8]", "initial.amplitude=0.05",
+        'physics.terms=["hydro", "magnetic", "resistive"]', "physics.eta=1e-3",
+        "solver.field_transfer=mass_matrix", "solver.snes_rtol=1e-12",
+        "solver.snes_atol=1e-16"]))
+    heats = []
+
+    def joule_balance(step):
+        term = next(t for t in step.terms if t.name == "resistive")
+        assert term.joule > 0.0
+        assert term.joule == pytest.approx(term.magnetic_loss, rel=1e-2)
+        heats.append(term.joule)
+
+    conserving_grid_steps(sim, 2, 0.1, joule_balance)
+    assert len(heats) == 2
+    sim.destroy()

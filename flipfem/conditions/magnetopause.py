@@ -171,7 +171,9 @@ def _growth(p, ctx):
     k[FLOW] = 2.0 * np.pi * p["mode"] / ctx.size[FLOW]
     rate = equatorial_mode(p, ctx).sigma.real if p["seed"] == "eigenmode" else \
         local_rate(p, ctx, np.zeros(1))[0]
-    return {"k": k, "component": ACROSS, "quantity": "velocity", "rate": max(rate, 0.0)}
+    return {"k": k, "component": ACROSS, "quantity": "velocity", "rate": max(rate, 0.0),
+            "reference": "the equatorial layer's eigenvalue (the box's mode averages every "
+                         "latitude)"}
 
 
 def _check(p, mesh) -> list[tuple[str, str]]:
