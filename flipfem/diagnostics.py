@@ -188,6 +188,8 @@ class FieldDiagnostics:
 
         self.lm, self.d = lm, lm.dim
         self.nc = operators.curl_components(lm.dim)
+        #: messages for the run log (a helicity solve that failed); the run takes them
+        self.notes: list[str] = []
         xc = lm.vertex_coords[lm.cell_vertices]
         self.V, self.A = operators.volume_gradients(xc)
         self._j = fem.Function(lm.Q1 if self.nc == 1 else lm.vector_space("Q1", self.nc))
@@ -259,8 +261,21 @@ class FieldDiagnostics:
             out["parallel_current_rms"] = np.sqrt(g[5] / g[3])
             out["b_dot_omega"] = g[6]
         if self.helicity is not None:
-            out["helicity"] = self.helicity.helicity(B)
+            out["helicity"] = self.potential_dot(B, None)
         return out
+
+    def potential_dot(self, B: np.ndarray, weights) -> float:
+        """int A . B (``weights`` None) or the vector potential A itself (``weights`` =
+        "potential"); NaN (or None) with a note for the run log when the CG solve for A fails:
+        the helicity is a diagnostic and does not stop the run (collective: the KSP's verdict
+        is global)."""
+        try:
+            if weights == "potential":
+                return self.helicity.vector_potential(B)
+            return self.helicity.helicity(B)
+        except RuntimeError as e:
+            self.notes.append(f"warning: helicity diagnostic skipped ({e}); the run goes on")
+            return None if weights == "potential" else float("nan")
 
     def destroy(self) -> None:
         if self.helicity is not None:

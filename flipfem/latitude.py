@@ -146,10 +146,12 @@ class Recorder:
         Jc = J[lm.cell_dofs].mean(axis=1)
         w = self._vorticity()
         hel = fd.helicity
-        Ac = hel.vector_potential(B)[lm.cell_dofs].mean(axis=1) if hel is not None else None
+        apot = fd.potential_dot(B, "potential") if hel is not None else None
+        Ac = apot[lm.cell_dofs].mean(axis=1) if apot is not None else None
         jb = np.sum(B * Jc, axis=1) * self.V
         bw = np.sum(B * w, axis=1) * self.V
-        ab = np.sum(B * Ac, axis=1) * self.V if Ac is not None else np.zeros_like(jb)
+        ab = (np.sum(B * Ac, axis=1) * self.V if Ac is not None
+              else np.full_like(jb, np.nan if hel is not None else 0.0))  # NaN: A failed
         b2 = np.maximum(np.sum(B * B, axis=1), 1e-300)
         nb = len(self.centres)
         per_band = np.concatenate([np.bincount(self.cell_band, q, nb) for q in (jb, bw, ab)])

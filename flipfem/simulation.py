@@ -688,6 +688,10 @@ def _run(scene, folder, quiet, comm, watch, restart) -> str:
                                                         "reflected", "migrated",
                                                         *control_columns)
                                    if k in info}})
+                    if sim._fields is not None and sim._fields.notes:
+                        for note in dict.fromkeys(sim._fields.notes):
+                            log(note)
+                        sim._fields.notes.clear()
                 if o.fields_every and sim.step % o.fields_every == 0:
                     dump(("fields",))
                 if o.particles_every and sim.step % o.particles_every == 0:

@@ -227,3 +227,27 @@ def test_a_failed_try_is_undone(comm):
     assert np.array_equal(failing._resistive.J0, reference._resistive.J0)
     for s in sims:
         s.destroy()
+
+
+def test_a_failed_helicity_solve_is_a_nan_not_the_end_of_the_run(tmp_path, serial):
+    """The helicity is a diagnostic: when its CG solve for A fails (held here to one
+    iteration through its PETSc prefix), the run goes on, the column is NaN, and the run log
+    says why once per row."""
+    from petsc4py import PETSc
+
+    opts = PETSc.Options()
+    opts.setValue("flipfem_helicity_ksp_max_it", 1)
+    try:
+        out = tmp_path / "hel"
+        code = cli.main(["run", "field_loop_3d", "--quiet", "--out", str(out), "--set",
+                         "mesh.cells=[4, 4, 4]", "--set", "particles.per_cell=[1, 1, 1]",
+                         "--set", "time.max_steps=2", "--set", "output.particles=false"])
+    finally:
+        opts.delValue("flipfem_helicity_ksp_max_it")
+    assert code == 0
+    d = io.read_diagnostics(out / "diagnostics.csv")
+    assert len(d["step"]) == 3 and np.all(np.isnan(d["helicity"][1:]))
+    assert np.all(np.isfinite(d["magnetic"]))
+    log = (out / "run.log").read_text()
+    assert log.count("helicity diagnostic skipped") == 2, log
+    assert "finished" in log
