@@ -40,6 +40,13 @@ from flipfem import compat, operators, transfer
 #: (the round-off target), even if the Krylov solve stopped at MAX_IT iterations
 DIVB_TOL = 1e-10
 MAX_IT = 500
+#: a solve that stops at MAX_IT above DIVB_TOL goes on from its phi, up to this many rounds
+#: in all. Why: on cells of aspect ratio ~30 (the magnetopause scene's 16 x 32 x 16 box, dz
+#: = 0.5 against dy ~ 0.015) the wide-stencil Laplacian's near-checkerboard modes make AMG
+#: converge slowly (GAMG or BoomerAMG, with or without the exact checkerboard null vectors,
+#: left or right preconditioned): 500 GAMG iterations reached div B 8.9e-11 at t = 3 and
+#: 1.05e-10 at t = 3.1 (the run stopped there), 3000 reach 6e-13 (2.3 CPU-s)
+MAX_ROUNDS = 8
 
 
 @dataclass
@@ -122,28 +129,39 @@ class Projection:
         return f.x.array[: self.lm.periodic_fold.n_owned].copy()
 
     def project(self, M: np.ndarray) -> ProjectionResult:
-        """Solenoidal B from the magnetization M of the owned cells (collective)."""
+        """Solenoidal B from the magnetization M of the owned cells (collective).
+
+        L phi = D M by GMRES; a solve that stops at MAX_IT above DIVB_TOL is refined: L dphi
+        = D B (the residual D M - L phi, L = D G), phi += dphi, up to MAX_ROUNDS solves."""
         lm = self.lm
-        self.divergence(M)
         pf = lm.periodic_fold
-        if pf.active:
-            self.rhs.x.array[pf.slaves] = 0.0   # slave rows: phi_s = 0 (then overwritten)
-        self.nullspace.remove(compat.petsc_vec(self.rhs))
         # absolute floor: rtol times the divergence scale |M| sum_c |A_cv| (a nearly
         # solenoidal M, e.g. a uniform field, has a nearly zero right-hand side)
         mmax = self.comm.allreduce(float(np.abs(M).max()) if M.size else 0.0, op=MPI.MAX)
         scale = self.comm.allreduce(float(self._norm.max()) if self._norm.size else 0.0,
                                     op=MPI.MAX)
         self.ksp.setTolerances(rtol=self.rtol, atol=self.rtol * max(mmax * scale, 1e-300))
-        self.phi.x.array[:] = 0.0
-        self.ksp.solve(compat.petsc_vec(self.rhs), compat.petsc_vec(self.phi))
-        reason = self.ksp.getConvergedReason()
-        if pf.active:
-            self.phi.x.array[pf.slaves] = pf.master_values(self.phi.x.array)[:, 0]
-        self.phi.x.scatter_forward()
-        gphi = operators.cell_gradient(self.A, self.V, self.phi.x.array, lm.cell_dofs)
-        B = M - gphi
-        divb = self.relative_divergence(B)
+        phi = np.zeros_like(self.phi.x.array)
+        B, iterations = M, 0
+        for _ in range(MAX_ROUNDS):
+            self.divergence(B)                      # D M, then the residual D B
+            if pf.active:
+                self.rhs.x.array[pf.slaves] = 0.0   # slave rows: phi_s = 0 (then overwritten)
+            self.nullspace.remove(compat.petsc_vec(self.rhs))
+            self.phi.x.array[:] = 0.0
+            self.ksp.solve(compat.petsc_vec(self.rhs), compat.petsc_vec(self.phi))
+            reason = self.ksp.getConvergedReason()
+            iterations += self.ksp.getIterationNumber()
+            if pf.active:
+                self.phi.x.array[pf.slaves] = pf.master_values(self.phi.x.array)[:, 0]
+            self.phi.x.scatter_forward()
+            phi += self.phi.x.array
+            gphi = operators.cell_gradient(self.A, self.V, phi, lm.cell_dofs)
+            B = M - gphi
+            divb = self.relative_divergence(B)
+            if reason != PETSc.KSP.ConvergedReason.DIVERGED_MAX_IT or divb < DIVB_TOL:
+                break
+        self.phi.x.array[:] = phi
         # strongly stretched cells put the Krylov round-off floor near the requested
         # tolerance: a solve that stalls there (out of iterations, or a CG breakdown at
         # round-off: seen once in the Alfven-wave demo on 2 ranks, div B 2.9e-12) is accepted
@@ -153,8 +171,7 @@ class Projection:
         if reason <= 0 and not (reason in stalled and divb < DIVB_TOL):
             raise RuntimeError(f"projection solve failed: KSP reason {reason}, relative "
                                f"div B {divb:.2e}")
-        return ProjectionResult(B=B, grad_phi=gphi, divb=divb,
-                                iterations=self.ksp.getIterationNumber())
+        return ProjectionResult(B=B, grad_phi=gphi, divb=divb, iterations=iterations)
 
     def relative_divergence(self, B: np.ndarray) -> float:
         """max_v |(D B)_v| / (max |B| max_v sum_c |A_cv|): round-off for a projected field."""

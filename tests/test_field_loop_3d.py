@@ -291,3 +291,27 @@ def test_field_loop_3d_initial_condition():
         scn.load("field_loop", ["initial.axis=[0.0, 0.0, 1.0]"])
     # an axis along a box edge is periodic (m = (0, 0, 1))
     assert scn.load("field_loop_3d", ["initial.axis=[0.0, 0.0, 1.0]"]).initial.params["axis"]
+
+
+@pytest.mark.mpi
+def test_projection_that_stops_at_its_iteration_cap_goes_on_from_its_phi(monkeypatch):
+    """A projection whose Krylov solve stops at its iteration cap above the div B target
+    (here the cap held at 5 iterations) continues from its phi, round after round, until B
+    is solenoidal (or MAX_ROUNDS are spent): the deposit of a tilted loop's field moments
+    (relative div 2.6e-2) needs more than one round of 5 GAMG iterations."""
+    from flipfem import projection
+
+    sim = simulation.Simulation(scn.load("field_loop_3d", [
+        *CASE, "particles.moments='field'"]))
+    M = _deposit(sim)
+    monkeypatch.setattr(projection, "MAX_IT", 5)
+    monkeypatch.setattr(projection, "MAX_ROUNDS", 40)
+    pr = projection.Projection(sim.lm)
+    r = pr.project(M)
+    assert r.divb < projection.DIVB_TOL
+    assert r.iterations > 5          # more than one round
+    monkeypatch.setattr(projection, "MAX_ROUNDS", 1)
+    with pytest.raises(RuntimeError, match="KSP reason -3"):
+        pr.project(M)
+    pr.destroy()
+    sim.destroy()
