@@ -122,10 +122,13 @@ def knobs(problem: str) -> list[tuple[str, list[str]]]:
     out += [(f"hourglass {k:g}", [f"solver.hourglass={k}"]) for k in (0.0, 1.0, 10.0)]
     out += [(f"shift {s:g}", [f"particles.shift={s}"]) for s in (0.0, 1.0)]
     out += [(f"flip {a:g}", [f"solver.flip={a}"]) for a in (0.99, 0.9)]
-    n2 = P["ppc"] ** 2
-    out += [("control on", ["control.enabled=true"]),
-            ("control tight", ["control.enabled=true", f"control.min_per_cell={n2 - 2}",
-                               f"control.max_per_cell={n2 + 2 * P['ppc']}"]),
+    # control needs >= 9 particles per cell (the b-spline's moments): 3 x 3 where fewer
+    n = max(P["ppc"], 3)
+    more = [] if n == P["ppc"] else [ppc_override(n)]
+    tag = "" if n == P["ppc"] else f" ({n}x{n})"
+    out += [(f"control on{tag}", ["control.enabled=true", *more]),
+            (f"control tight{tag}", ["control.enabled=true", f"control.min_per_cell={n * n - 2}",
+                                     f"control.max_per_cell={n * n + 2 * n}", *more]),
             ("tolerances loose", ["solver.snes_rtol=1e-4", "solver.ksp_rtol=1e-3"]),
             ("tolerances tight", ["solver.snes_rtol=1e-11", "solver.ksp_rtol=1e-9"])]
     return out
@@ -310,19 +313,25 @@ def measure(problem: str, overrides: list[str]) -> dict:
     out["particles"] = int(sim.store.x.shape[0])
     out["cells"] = list(scene.mesh.cells)
     end = scene.time.end
-    steps = 0
+    steps = retries = 0
     try:
         if problem == "kh":
-            k = np.array([2 * np.pi / scene.mesh.size[0], 0.0])
-            t, a = diagnostics.mode_history(sim, k, 1, end)
+            # diagnostics.mode_history's loop, keeping each step's retries
+            mode = {"k": np.array([2 * np.pi / scene.mesh.size[0], 0.0]), "component": 1,
+                    "quantity": "velocity"}
+            t, a = [sim.t], [diagnostics.mode_amplitude(sim.store, mode, sim.comm)]
+            while sim.t < end * (1 - 1e-12):
+                retries += sim.advance(dt_max=end - sim.t)["retries"]
+                t.append(sim.t)
+                a.append(diagnostics.mode_amplitude(sim.store, mode, sim.comm))
             steps = sim.step
-            out["rate"] = diagnostics.fit_growth(t, a, 0.25, 2.5).rate
+            out["rate"] = diagnostics.fit_growth(np.array(t), np.array(a), 0.25, 2.5).rate
         elif problem == "loop":
             tr = sim.transfer
             tr.to_grid(sim.store)
             w = [tr.magnetic_energy]
             while sim.t < end * (1 - 1e-12):
-                sim.advance(dt_max=end - sim.t)
+                retries += sim.advance(dt_max=end - sim.t)["retries"]
                 tr.magnetic_field(sim.store)
                 w.append(tr.magnetic_energy)
             steps = sim.step
@@ -341,7 +350,7 @@ def measure(problem: str, overrides: list[str]) -> dict:
         else:
             k0 = sim.totals()["kinetic"]
             while sim.t < end * (1 - 1e-12):
-                sim.advance(dt_max=end - sim.t)
+                retries += sim.advance(dt_max=end - sim.t)["retries"]
             steps = sim.step
             out["kinetic"] = sim.totals()["kinetic"] / k0
     except simulation.SolverFailure as e:
@@ -353,6 +362,7 @@ def measure(problem: str, overrides: list[str]) -> dict:
     out["peak_mb"] = _memory_mb() if reset else None
     out["rss_start_mb"] = rss0
     out["steps"] = steps
+    out["retries"] = retries
     out["t_end"] = float(sim.t)
     return out
 
@@ -495,6 +505,10 @@ def plot_problem(problem: str, rows: list[dict], path: Path, second: str | None 
             col = RES_COLOUR.get(r["res"], "C2")
             ax.plot(r["cpu"], abs(r[field]), "^" if r[field] > 0 else "v", color=col,
                     ms=5, alpha=0.8)
+        for r in ok:
+            if r["knob"] == "defaults":
+                ax.plot(r["cpu"], abs(r[field]), "o", mfc="none", mec="k", ms=11)
+        ax.plot([], [], "o", mfc="none", mec="k", label="defaults")
         front = pareto_front(cost, err)
         fc = [cost[i] for i in front]
         fe = [abs(err[i]) for i in front]
@@ -586,6 +600,20 @@ def summary_lines(problem: str, results: dict) -> list[str]:
     return out
 
 
+def _steps(problem: str, r: dict) -> str:
+    """Steps taken, and how many were retried at dt/2 (solver not converged at dt)."""
+    n = r.get("steps", 0)
+    if r.get("retries"):
+        return f"{n} ({r['retries']} retried)"
+    if "retries" not in r and PROBLEMS[problem]["dt"][0] == "time.dt" and r.get("t_end"):
+        dt = next((float(o.split("=")[1]) for o in r["overrides"] if o.startswith("time.dt=")),
+                  PROBLEMS[problem]["dt"][1])
+        nominal = int(np.ceil(r["t_end"] / dt - 1e-6))
+        if n > nominal + 1:
+            return f"{n} (> {nominal}: retried)"
+    return str(n)
+
+
 def case_table(problem: str, rows: list[dict]) -> list[str]:
     front = {id(rows[i]) for i in pareto_front([r["cpu"] if r.get("error") is not None
                                                 else np.nan for r in rows],
@@ -598,7 +626,7 @@ def case_table(problem: str, rows: list[dict]) -> list[str]:
     out = []
     for r in rows:
         row = [_label(r), f"{r['cells'][0]}x{r['cells'][1]}" if "cells" in r else "?",
-               str(r.get("particles", "")), str(r.get("steps", "")),
+               str(r.get("particles", "")), _steps(problem, r),
                _pct(r.get("error")) if not r.get("failed") else f"failed at {r['failed'][:12]}"]
         if problem == "loop":
             row += [f"{100 * r['l1']:.3g} %" if "l1" in r else "",
