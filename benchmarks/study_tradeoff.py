@@ -23,7 +23,7 @@ the SNES/KSP tolerances; cells x 1/2, x 2, x 4 of A. Particle control: "control 
 scene's control with its default limits (a cell is split below half and merged above twice
 the seeded number), "control tight" acts on every cell that lost 2 particles or gained 2 n
 (n x n seeded). Then, per problem, the pairs of the (up to) three single changes that lowered
-the error at A most per CPU second, at A and B.
+the error at both A and B, most per CPU second, at A and B.
 
 Cost: process CPU seconds of the whole run (Simulation construction to the end, measured
 diagnostics included) and the process's peak resident memory during the case (VmHWM, reset
@@ -163,24 +163,29 @@ def cases_stage1(problem: str) -> list[dict]:
 
 
 def best_singles(problem: str, results: dict, n: int = 3) -> list[tuple[str, list[str]]]:
-    """The (up to) ``n`` single changes that lowered |error| at A below the defaults' the most
-    per CPU second spent (gain = log(|e_default| / |e|) / max(cost / cost_default, 0.25))."""
+    """The (up to) ``n`` single changes that lowered |error| below the defaults' at both A
+    and B (a gain at one resolution only is often a cancellation of errors of opposite
+    sign), ranked by the smaller of their gains per CPU second at A and B,
+    gain = log(|e_default| / |e|) / max(cost / cost_default, 0.25); one change per option."""
     P = PROBLEMS[problem]
-    cells = cells_override(P["cells"]["A"])
-    base = results.get(case_key(problem, [cells]))
-    if base is None or base.get("error") is None:
+    cells = {res: cells_override(P["cells"][res]) for res in ("A", "B")}
+    base = {res: results.get(case_key(problem, [c])) for res, c in cells.items()}
+    if any(b is None or b.get("error") is None for b in base.values()):
         return []
-    e0, c0 = abs(base["error"]), base["cpu"]
     scored = []
     for label, over in knobs(problem):
-        r = results.get(case_key(problem, [cells, *over]))
-        if r is None or r.get("error") is None or not np.isfinite(r["error"]):
-            continue
-        e = abs(r["error"])
-        if e < e0:
-            scored.append((np.log(e0 / max(e, 1e-300)) / max(r["cpu"] / c0, 0.25), label, over))
+        gains = []
+        for res, c in cells.items():
+            r = results.get(case_key(problem, [c, *over]))
+            if r is None or r.get("error") is None or not np.isfinite(r["error"]):
+                break
+            e, e0 = abs(r["error"]), abs(base[res]["error"])
+            if e >= e0:
+                break
+            gains.append(np.log(e0 / max(e, 1e-300)) / max(r["cpu"] / base[res]["cpu"], 0.25))
+        if len(gains) == 2:
+            scored.append((min(gains), label, over))
     scored.sort(key=lambda s: -s[0])
-    # one change per option (e.g. not two dt factors)
     picked, seen = [], set()
     for _, label, over in scored:
         opt = over[0].split("=")[0]
@@ -200,7 +205,7 @@ SKIP_COST = 4.0
 def skip_at_b(case: dict, results: dict) -> bool:
     """True for a one-at-a-time case at B whose run at A was dominated by the defaults at A
     (larger |error|, or failed) and cost more than SKIP_COST times them."""
-    if case["res"] != "B" or case["knob"] == "defaults":
+    if case["res"] != "B" or case["knob"] not in dict(knobs(case["problem"])):
         return False
     P = PROBLEMS[case["problem"]]
     over = case["overrides"][1:]
@@ -589,8 +594,8 @@ def summary_lines(problem: str, results: dict) -> list[str]:
                 ok = False
         if ok:
             worse.append(label)
-    out.append("- costs as much or more and is less accurate than the defaults at both "
-               "resolutions (or fails): " + (", ".join(worse) or "none"))
+    out.append("- costs as much (within 5 %) or more and is no more accurate than the defaults "
+               "at both resolutions (or fails): " + (", ".join(worse) or "none"))
     flips = []
     for label, ra, rb in pairs:
         if ra and rb and ra.get("error") is not None and rb.get("error") is not None:

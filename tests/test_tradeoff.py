@@ -44,21 +44,30 @@ def test_cache_runs_a_case_once_and_keys_ignore_override_order(tmp_path, monkeyp
     assert st.case_key("eddy", ["a=1"]) != st.case_key("kh", ["a=1"])
 
 
-def test_best_singles_picks_gainers_per_cpu_one_per_option():
+def test_best_singles_needs_a_gain_at_both_resolutions_ranked_per_cpu():
     P = st.PROBLEMS["eddy"]
-    cells = st.cells_override(P["cells"]["A"])
-    res = {st.case_key("eddy", [cells]): {"error": -0.01, "cpu": 10.0}}
+    cells = {r: st.cells_override(P["cells"][r]) for r in ("A", "B")}
+    res = {st.case_key("eddy", [cells["A"]]): {"error": -0.01, "cpu": 10.0},
+           st.case_key("eddy", [cells["B"]]): {"error": -0.004, "cpu": 40.0}}
     knobs = dict(st.knobs("eddy"))
-    fake = {"ppc 6x6": (-0.001, 40.0), "ppc 3x3": (-0.002, 10.0), "dt x0.5": (-0.005, 20.0),
-            "shift 0": (-0.02, 5.0), "hourglass 0": (0.0099, 9.0)}
-    for label, (e, c) in fake.items():
-        res[st.case_key("eddy", [cells, *knobs[label]])] = {"error": e, "cpu": c}
+    # (error, cpu) at A and at B
+    fake = {"ppc 6x6": ((-0.001, 40.0), (-0.001, 160.0)),
+            "ppc 3x3": ((-0.002, 10.0), (-0.002, 40.0)),
+            "dt x0.5": ((-0.005, 20.0), (-0.002, 80.0)),
+            "shift 0": ((-0.02, 5.0), (-0.003, 20.0)),       # worse at A
+            "hourglass 0": ((0.001, 9.0), (0.006, 36.0)),    # better at A only: cancellation
+            "hourglass 1": ((-0.0099, 9.0), (-0.0039, 36.0))}
+    for label, runs in fake.items():
+        for (e, c), r in zip(runs, ("A", "B"), strict=True):
+            res[st.case_key("eddy", [cells[r], *knobs[label]])] = {"error": e, "cpu": c}
     best = st.best_singles("eddy", res)
-    # ppc 3x3 gains log(5) per 1 x the cost (beats 6x6's log(10) / 4); one ppc only;
-    # shift 0 is worse than the defaults; dt x0.5 log 2 / 2 > hourglass 0 log(1.01) / 0.9
-    assert [b[0] for b in best] == ["ppc 3x3", "dt x0.5", "hourglass 0"]
+    # gains min over A, B: ppc 3x3 min(log 5, log 2) = 0.69 beats ppc 6x6's
+    # min(log 10, log 4) / 4 (one ppc only); dt x0.5 min(log 2 / 2, log 2 / 2) = 0.35;
+    # hourglass 1 min(log(1/0.99), log(4/3.9)) / 0.9 > 0; hourglass 0 and shift 0 are out
+    assert [b[0] for b in best] == ["ppc 3x3", "dt x0.5", "hourglass 1"]
     pairs = st.cases_pairs("eddy", res)
     assert len(pairs) == 6 and {p["res"] for p in pairs} == {"A", "B"}
+    assert pairs[0]["overrides"] == [cells["A"], *knobs["ppc 3x3"], *knobs["dt x0.5"]]
 
 
 def test_exact_loop_average_and_lattice_offset():
