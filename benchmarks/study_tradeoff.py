@@ -95,6 +95,7 @@ PROBLEMS = {
     "eddy": {"scene": "confined_eddy", "base": ["time.end=20.0", "time.dt=0.04"],
              "cells": {"A": (16, 16), "B": (32, 32)}, "ppc": 4, "dt": ("time.dt", 0.04),
              "magnetic": False, "title": "confined eddy, 10 turnovers",
+             "ladder": (0.5,),  # 64^2 would pass the per-run CPU cap
              "error": "E_k(t = 20) / E_k(0) - 1"},
 }
 
@@ -152,6 +153,8 @@ def cases_stage1(problem: str) -> list[dict]:
                         "overrides": [cells, *over]})
     a = P["cells"]["A"]
     for f, name in ((0.5, "cells x1/2"), (4, "cells x4")):
+        if f not in P.get("ladder", (0.5, 4)):
+            continue
         c = (int(a[0] * f), int(a[1] * f))
         out.append({"problem": problem, "res": f"{c[0]}x{c[1]}", "knob": name,
                     "overrides": [cells_override(c)]})
@@ -159,6 +162,9 @@ def cases_stage1(problem: str) -> list[dict]:
         for res in ("A", "B"):
             out.append({"problem": problem, "res": res, "knob": "end t = 1.98",
                         "overrides": [cells_override(P["cells"][res]), "time.end=1.98"]})
+            out.append({"problem": problem, "res": res, "knob": "end t = 1.98, cfl x16",
+                        "overrides": [cells_override(P["cells"][res]), "time.end=1.98",
+                                      f"time.cfl={16 * P['dt'][1]:g}"]})
     return out
 
 
@@ -196,6 +202,9 @@ def best_singles(problem: str, results: dict, n: int = 3) -> list[tuple[str, lis
             break
     return picked
 
+
+#: budget rule: a run is stopped after this many CPU seconds (recorded as failed: over budget)
+CASE_CPU_CAP = 180.0
 
 #: budget rule: a knob is not run at B when at A it cost more than this many times the
 #: defaults and was less accurate than them (listed as skipped in the report)
@@ -302,6 +311,17 @@ def _memory_mb(what: str = "VmHWM") -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+class OverBudget(RuntimeError):
+    """A run passed CASE_CPU_CAP."""
+
+
+def _advance(sim, end: float, c0: float) -> int:
+    """One step (dt capped at the end time); returns the step's retries; raises OverBudget."""
+    if time.process_time() - c0 > CASE_CPU_CAP:
+        raise OverBudget(f"stopped at t = {sim.t:.4g}: over the {CASE_CPU_CAP:g} CPU-s cap")
+    return sim.advance(dt_max=end - sim.t)["retries"]
+
+
 def measure(problem: str, overrides: list[str]) -> dict:
     """Run one case; returns its error(s), cost and run figures."""
     from flipfem import diagnostics, simulation
@@ -326,7 +346,7 @@ def measure(problem: str, overrides: list[str]) -> dict:
                     "quantity": "velocity"}
             t, a = [sim.t], [diagnostics.mode_amplitude(sim.store, mode, sim.comm)]
             while sim.t < end * (1 - 1e-12):
-                retries += sim.advance(dt_max=end - sim.t)["retries"]
+                retries += _advance(sim, end, c0)
                 t.append(sim.t)
                 a.append(diagnostics.mode_amplitude(sim.store, mode, sim.comm))
             steps = sim.step
@@ -336,7 +356,7 @@ def measure(problem: str, overrides: list[str]) -> dict:
             tr.to_grid(sim.store)
             w = [tr.magnetic_energy]
             while sim.t < end * (1 - 1e-12):
-                retries += sim.advance(dt_max=end - sim.t)["retries"]
+                retries += _advance(sim, end, c0)
                 tr.magnetic_field(sim.store)
                 w.append(tr.magnetic_energy)
             steps = sim.step
@@ -355,9 +375,11 @@ def measure(problem: str, overrides: list[str]) -> dict:
         else:
             k0 = sim.totals()["kinetic"]
             while sim.t < end * (1 - 1e-12):
-                retries += sim.advance(dt_max=end - sim.t)["retries"]
+                retries += _advance(sim, end, c0)
             steps = sim.step
             out["kinetic"] = sim.totals()["kinetic"] / k0
+    except OverBudget as e:
+        out["failed"] = str(e)
     except simulation.SolverFailure as e:
         out["failed"] = f"t = {sim.t:.4g}: {str(e)[:200]}"
         steps = sim.step
@@ -675,7 +697,7 @@ def study_totals(results: dict) -> dict:
     sessions = json.loads(path.read_text()) if path.exists() else []
     return {"cases": len(results), "case_cpu": float(np.sum(cpu)),
             "process_cpu": float(sum(s["cpu"] for s in sessions)),
-            "process_wall": float(sum(s["wall"] for s in sessions)),
+            "process_wall": float(sum(s["wall"] or 0.0 for s in sessions)),
             "sessions": len(sessions), "load": (min(loads), max(loads)) if loads else None,
             "first": dates[0] if dates else "?", "last": dates[-1] if dates else "?"}
 
