@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
-import study_tradeoff as st  # noqa: E402
+import study_tradeoff as st
 
 
 def test_pareto_front_keeps_only_runs_no_cheaper_run_beats():
