@@ -128,7 +128,8 @@ def _cell_factors(kind, s, lo, hi):
 
 # the 1D factors are tuples (registers), not a scratch array that the deposits might alias
 @njit(cache=True, inline="always")
-def _p2g_cell_dm(kind, cells, xi, q, neighbours, wall_lo, wall_hi, out, d, m):
+def _p2g_cell_dm(kind, cells, xi, q, neighbours, wall_lo, wall_hi, out, d, m, square=False):
+    """out[nb, :] += q_p W_nb(xi_p) (``square``: q_p W_nb(xi_p)^2)."""
     n2 = 3 if d == 3 else 1
     for p in range(cells.shape[0]):
         c = cells[p]
@@ -143,6 +144,8 @@ def _p2g_cell_dm(kind, cells, xi, q, neighbours, wall_lo, wall_hi, out, d, m):
                     if d == 3:
                         w *= fz[i2]
                     if w != 0.0:
+                        if square:
+                            w *= w
                         nb = neighbours[c, i0 + 3 * i1 + 9 * i2]
                         for j in range(m):
                             out[nb, j] += w * q[p, j]
@@ -171,20 +174,11 @@ def _p2g_cell(kind, cells, xi, q, neighbours, wall_lo, wall_hi, out):
 @njit(cache=True)
 def _p2g_cell_squared(kind, cells, xi, q, neighbours, wall_lo, wall_hi, out):
     """out[nb] += q_p W_nb(xi_p)^2 over the 3^d neighbours of the particle's cell."""
-    d = xi.shape[1]
-    n2 = 3 if d == 3 else 1
-    for p in range(cells.shape[0]):
-        c = cells[p]
-        fx = _cell_factors(kind, xi[p, 0], wall_lo[c, 0], wall_hi[c, 0])
-        fy = _cell_factors(kind, xi[p, 1], wall_lo[c, 1], wall_hi[c, 1])
-        fz = _cell_factors(kind, xi[p, 2], wall_lo[c, 2], wall_hi[c, 2]) if d == 3 \
-            else (1.0, 1.0, 1.0)
-        for i2 in range(n2):
-            for i1 in range(3):
-                for i0 in range(3):
-                    w = fx[i0] * fy[i1] * fz[i2]
-                    if w != 0.0:
-                        out[neighbours[c, i0 + 3 * i1 + 9 * i2]] += w * w * q[p]
+    q2, out2 = q.reshape((q.shape[0], 1)), out.reshape((out.shape[0], 1))
+    if xi.shape[1] == 2:
+        _p2g_cell_dm(kind, cells, xi, q2, neighbours, wall_lo, wall_hi, out2, 2, 1, True)
+    else:
+        _p2g_cell_dm(kind, cells, xi, q2, neighbours, wall_lo, wall_hi, out2, 3, 1, True)
 
 
 @njit(cache=True, inline="always")

@@ -165,3 +165,32 @@ def test_serial_and_parallel_deposits_agree():
     by_cell = np.empty(cs.size)
     by_cell[ls.cell_logical] = cs
     assert np.allclose(cq, by_cell[lm.cell_logical], rtol=1e-13)
+
+
+@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("shape", ["quadratic_bspline", "ngp"])
+def test_squared_cell_deposit_is_the_sum_of_squared_weights(d, shape):
+    """p2g_cell_squared gives sum_p q_p W_c(x_p)^2 (the cell mass operator's diagonal): the
+    deposit of q_p W_c(x_p) with every weight squared, here against the particle-by-neighbour
+    numpy evaluation of the same shape (walls folded, one direction periodic)."""
+    from flipfem.shapes import get_shape
+
+    cells = (6, 4) if d == 2 else (4, 3, 3)
+    lm = distorted(cells, (2.0, 1.0, 0.5)[:d], periodic=(True,) + (False,) * (d - 1))
+    st = store_for(lm, (2,) * d)
+    q = st.mass * (1.0 + st.energy)
+    got = transfer.p2g_cell_squared(lm, st, q, shape)
+    w = get_shape(shape).weights(st.xi, lm.wall_lo[st.cell], lm.wall_hi[st.cell])
+    nb = lm.neighbours[st.cell]
+    hit = w != 0.0
+    halo = transfer.compat.vector(lm.halo_map, 1)
+    halo.array[:] = np.bincount(nb[hit], weights=(q[:, None] * w * w)[hit],
+                                minlength=halo.array.size)
+    halo.scatter_reverse(transfer.compat.ADD)
+    want = halo.array[: lm.num_owned]
+    assert np.allclose(got, want, rtol=1e-13, atol=0.0)
+    plain = transfer.p2g_cell(lm, st, q, shape)[:, 0]
+    if shape == "ngp":      # weights 0 or 1: squared they are the same
+        assert np.allclose(got, plain, rtol=1e-13)
+    else:                   # 0 <= W < 1: the squares are smaller
+        assert np.all(got[want > 0] < plain[want > 0])
