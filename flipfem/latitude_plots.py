@@ -12,6 +12,16 @@ import numpy as np
 AXES = "xyz"
 
 
+def _hemispheres(a, t, d, key: str, label: str, box: str | None = None) -> None:
+    """int ``label`` over the northern and southern hemispheres (and the box) against t."""
+    a.plot(t, d[f"{key}_north"], label=f"int {label}, north")
+    a.plot(t, d[f"{key}_south"], label=f"int {label}, south")
+    if box is not None:
+        a.plot(t, d[box], "k:", label=f"int {label}, box")
+    a.set_ylabel(f"int {label.replace('.', ' . ')}")
+    a.legend(fontsize=8)
+
+
 def _plt():
     import matplotlib
 
@@ -89,28 +99,16 @@ def time_series_png(path: Path, d: dict) -> Path:
     a2.plot(t, d["normal_field_max"], "C1--", label="max |B_y| at y = 0")
     a2.set_ylabel("max |B_y|", color="C1")
     a.legend(fontsize=8, loc="upper left")
-    a = ax[0, 1]
-    a.plot(t, d["jdotb_north"], label="int J.B, north")
-    a.plot(t, d["jdotb_south"], label="int J.B, south")
-    a.plot(t, d["j_dot_b"], "k:", label="int J.B, box")
-    a.set_ylabel("int J . B")
-    a.legend(fontsize=8)
+    _hemispheres(ax[0, 1], t, d, "jdotb", "J.B", "j_dot_b")
     a = ax[1, 0]
-    a.plot(t, d["bomega_north"], label="int B.omega, north")
-    a.plot(t, d["bomega_south"], label="int B.omega, south")
-    a.set_ylabel("int B . omega")
+    _hemispheres(a, t, d, "bomega", "B.omega")
+    a.legend(fontsize=8, loc="upper left")
     a2 = a.twinx()
     a2.plot(t, d["jpar_rms"], "C2--", label="rms J_par")
     a2.plot(t, d["omegapar_rms"], "C3--", label="rms omega_par")
     a2.set_ylabel("rms J_par, omega_par")
-    a.legend(fontsize=8, loc="upper left")
     a2.legend(fontsize=8, loc="lower right")
-    a = ax[1, 1]
-    a.plot(t, d["helicity_north"], label="int A.B, north")
-    a.plot(t, d["helicity_south"], label="int A.B, south")
-    a.plot(t, d["helicity"], "k:", label="int A.B, box")
-    a.set_ylabel("int A . B")
-    a.legend(fontsize=8)
+    _hemispheres(ax[1, 1], t, d, "helicity", "A.B", "helicity")
     for x in ax.ravel():
         x.set_xlabel("t")
     fig.suptitle("differential rotation of the flux tubes: normal flux, parallel current and "
