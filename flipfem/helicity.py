@@ -124,6 +124,31 @@ potential there is not validated: the CG took 1114 iterations at 8^3 and did not
 5000 at 16^3 (a near-null discrete harmonic field, the continuum's grad u with u = 0 / 1 on the
 two walls, is the presumed cause; not investigated).
 
+Preconditioning (measured; the solve stays Jacobi-CG). The operator is also available
+assembled (:meth:`Helicity.assembled_operator`, AIJ with block size 3; its product equals the
+shell's to 4e-16). PETSc GAMG on it (CG on the shell, or on the matrix) did not beat Jacobi: on
+the magnetopause mesh (16 x 32 x 16, graded in y, walls in y) with the run's field at step 61,
+Jacobi-CG took 4466 iterations and 2.2 s CPU, GAMG-CG 2310 iterations and 5.0 to 6.0 s (0.13 s
+setup), 9.0 s with the assembled matrix as the operator; pc_gamg_threshold 0.01 ... 0.1,
+square_graph and agg_nsmooths 0 changed nothing; BoomerAMG took 810 iterations and 133 s.
+For random fields (benchmarks/bench_helicity_solve.py, RESULTS.md "Vector-potential solve")
+GAMG halves the iteration count but costs 2 to 5 times the CPU of Jacobi. The reason is the
+spectrum: the cell gradient averages over the cell's faces, so L = sum of products of
+one-dimensional second differences and [1/4, 1/2, 1/4] averages, which annihilate
+(-1)^i along their direction. Fields (-1)^(i+k) f(j) e_c with any f (and the other sign
+patterns (-1)^(i+j), (-1)^(j+k), (-1)^(i+j+k)) are null (126 eigenvalues below 5e-16 of the
+Jacobi-scaled matrix on this mesh), and the same patterns times a smooth envelope are
+near-null: the smallest non-zero scaled eigenvalues, 2.1e-6 (max 7.4), belong to A_y
+(-1)^(i+k) with the lowest envelope in x (Fourier mode 7 of 16 in x, 8 of 16 in z). Such modes
+are oscillatory, and aggregation with the constants does not represent them; giving GAMG the 15
+sign patterns (5 per component) as the near-null space made it worse (3060 iterations, or no
+convergence in 20000 with the shell operator; presumably its graph aggregates are too small to
+separate the patterns). A shifted Cholesky factorisation (M + 1e-8 diag M, nested-dissection
+ordering) as the PC had not finished its setup after 600 s CPU at 16 x 32 x 16 (the Jacobi
+solve: 2.2 s). What might work is a coarse space of the sign patterns times coarse hat
+functions on aggregates of the logical grid aligned to 2 x 2 x 2 blocks (a user-given
+interpolation for PCMG): not tried.
+
 In 2D B is in the plane, A = A_z e_z and A . B = 0 identically: nothing is computed,
 :class:`Helicity` raises ValueError.
 """
@@ -138,7 +163,7 @@ from mpi4py import MPI
 from numba import njit
 from petsc4py import PETSc
 
-from flipfem import operators
+from flipfem import operators, transfer
 
 
 class Helicity:
@@ -224,7 +249,12 @@ class Helicity:
         ksp.setType("cg")
         ksp.getPC().setType("jacobi")
         ksp.setInitialGuessNonzero(True)
-        ksp.setTolerances(rtol=rtol, atol=1e-300, max_it=5000)
+        # at most as many iterations as unknowns (where CG ends in exact arithmetic; 5000
+        # at least): the step-61 field of the magnetopause scene needs 4466 from zero on
+        # 16 x 32 x 16 cells (25344 unknowns) and a random field 7340, so a fixed 5000 failed
+        # a warm-started solve there; options (-flipfem_helicity_ksp_max_it) override it
+        unknowns = 3 * self.comm.allreduce(int(once.sum()), op=MPI.SUM)
+        ksp.setTolerances(rtol=rtol, atol=1e-300, max_it=max(5000, unknowns))
         ksp.setFromOptions()
         self.ksp = ksp
         self.iterations = 0
@@ -363,6 +393,61 @@ class Helicity:
         J = self._set_potential(self.wall_mask(self.current(B)[: self.n])).copy()
         return self.cell_dot(B, J)
 
+    def assembled_operator(self) -> PETSc.Mat:
+        """The operator of the solve, P (K^T W K + D^T W D) P + s (I - P), as an assembled AIJ
+        matrix of block size 3 (periodic slaves folded onto their masters, a slave row an
+        identity block; collective). Element blocks (v, w) of a cell: ((A_v . A_w) I + A_v
+        A_w^T - A_w A_v^T) / V_c, with Q_v, Q_w (the wall projectors, a slave taking its
+        master's) on either side. Its product equals :meth:`apply` to round-off (4e-16
+        relative on the magnetopause mesh); it is not used by the solve (module docstring,
+        "Preconditioning"). Serial only: on 2 ranks the assembly of the magnetopause mesh had
+        not finished after 10 min (not investigated)."""
+        if self.comm.size > 1:
+            raise NotImplementedError("assembled_operator is validated on one rank only")
+        lm, n = self.lm, self.n
+        Q = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+        Q[self._wall] = self._wall_Q
+        Qloc = np.empty((self._a.x.array.size // 3, 3, 3))
+        for j in range(3):
+            Qloc[:, :, j] = self._set_potential(Q[:, :, j])
+        start = lm.Q1.dofmap.index_map.local_range[0]
+        gd = transfer._folded_global_dofs(lm)
+        nv = gd.shape[1]
+        pairs = np.unique(np.stack([np.repeat(gd, nv, axis=1).ravel(),
+                                    np.tile(gd, (1, nv)).ravel()], axis=1), axis=0)
+        mine = (pairs[:, 0] >= start) & (pairs[:, 0] < start + n)
+        own_col = (pairs[:, 1] >= start) & (pairs[:, 1] < start + n)
+        d_nnz = np.bincount(pairs[mine & own_col, 0] - start, minlength=n)
+        o_nnz = np.bincount(pairs[mine & ~own_col, 0] - start, minlength=n)
+        if self.comm.size > 1:      # rows reached from other ranks' cells: headroom
+            d_nnz, o_nnz = np.minimum(2 * d_nnz + 1, n), 2 * o_nnz + 27
+        else:
+            d_nnz = d_nnz + 1
+        mat = PETSc.Mat().createAIJ(
+            ((3 * n, None), (3 * n, None)), bsize=3,
+            nnz=(np.repeat(3 * d_nnz, 3).astype(PETSc.IntType),
+                 np.repeat(3 * o_nnz, 3).astype(PETSc.IntType)), comm=self.comm)
+        mat.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, False)
+        mat.setUp()
+        g = gd.astype(PETSc.IntType)
+        chunk = 4096
+        for c0 in range(0, self.V.size, chunk):
+            sl = slice(c0, min(c0 + chunk, self.V.size))
+            out = np.empty((self.V[sl].size, 3 * nv, 3 * nv))
+            _element_blocks(self.A[sl], self.V[sl], Qloc[self.dofs[sl]], out)
+            mat.setValuesBlockedRCV(g[sl], g[sl], out.reshape(out.shape[0], -1),
+                                    addv=PETSc.InsertMode.ADD_VALUES)
+        slaves = transfer._slave_global(lm).astype(PETSc.IntType)[:, None]
+        if slaves.size:
+            mat.setValuesBlockedRCV(slaves, slaves, np.tile(np.eye(3).ravel(), (slaves.size, 1)),
+                                    addv=PETSc.InsertMode.ADD_VALUES)
+        if self._wall.size:
+            r = (start + self._wall).astype(PETSc.IntType)[:, None]
+            vals = self._wall_s[:, :, None] * (np.eye(3) - self._wall_Q)
+            mat.setValuesBlockedRCV(r, r, vals.reshape(-1, 9), addv=PETSc.InsertMode.ADD_VALUES)
+        mat.assemble()
+        return mat
+
     def destroy(self) -> None:
         self._finalizer()
 
@@ -397,6 +482,29 @@ def _vector_laplacian(A, V, a, cell_dofs, out):
             out[dof, 0] += -(g1 * c2 - g2 * c1) + g0 * dv
             out[dof, 1] += -(g2 * c0 - g0 * c2) + g1 * dv
             out[dof, 2] += -(g0 * c1 - g1 * c0) + g2 * dv
+
+
+@njit(cache=True)
+def _element_blocks(A, V, Qc, out):
+    # out[c, 3 v + i, 3 w + j] = (Q_v E_vw Q_w)_ij,
+    # E_vw = ((A_v . A_w) I + A_v A_w^T - A_w A_v^T) / V_c
+    n, nv, _ = A.shape
+    e = np.empty((3, 3))
+    for c in range(n):
+        for v in range(nv):
+            for w in range(nv):
+                d = A[c, v, 0] * A[c, w, 0] + A[c, v, 1] * A[c, w, 1] + A[c, v, 2] * A[c, w, 2]
+                for i in range(3):
+                    for j in range(3):
+                        e[i, j] = (A[c, v, i] * A[c, w, j] - A[c, v, j] * A[c, w, i]) / V[c]
+                    e[i, i] += d / V[c]
+                for i in range(3):
+                    for j in range(3):
+                        s = 0.0
+                        for k in range(3):
+                            for m in range(3):
+                                s += Qc[c, v, i, k] * e[k, m] * Qc[c, w, m, j]
+                        out[c, v * 3 + i, w * 3 + j] = s
 
 
 class _Laplacian:
