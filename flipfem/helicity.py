@@ -132,7 +132,10 @@ Jacobi-CG took 4466 iterations and 2.2 s CPU, GAMG-CG 2310 iterations and 5.0 to
 setup), 9.0 s with the assembled matrix as the operator; pc_gamg_threshold 0.01 ... 0.1,
 square_graph and agg_nsmooths 0 changed nothing; BoomerAMG took 810 iterations and 133 s.
 For random fields (benchmarks/bench_helicity_solve.py, RESULTS.md "Vector-potential solve")
-GAMG halves the iteration count but costs 2 to 5 times the CPU of Jacobi. The reason is the
+GAMG takes a third to a half of Jacobi's iterations at 2.3 to 3.3 times its solve CPU, and
+its count grows about 3x per halving of h (2489 / 7903 on the magnetopause mesh at 16 x 32 x 16
+/ 32 x 64 x 32, where Jacobi took 7340 / more than 20000; 103 / 298 against Jacobi's 228 / 833
+on the periodic 16 x 16 x 32 / 32 x 32 x 64 box): it is not mesh independent. The reason is the
 spectrum: the cell gradient averages over the cell's faces, so L = sum of products of
 one-dimensional second differences and [1/4, 1/2, 1/4] averages, which annihilate
 (-1)^i along their direction. Fields (-1)^(i+k) f(j) e_c with any f (and the other sign
