@@ -31,9 +31,11 @@
 # Run: `python demos/demo_differential_rotation.py [folder]` (or under
 # `mpirun -n 2 python -m mpi4py`). With `CI` set: 8 x 8 x 16 cells, a box long in z
 # (L_z = 16), to t = 2 (24 s of CPU on one core). Without it: the scene as shipped,
-# 16 x 32 x 16 cells, L_z = 8, to t = 4. Production: `--set mesh.cells=[64,64,64]` (a step
-# costs about 64 times the 16^3 step; docs/validation.md, "Magnetopause shear layer", gives
-# the measured costs and results on this machine).
+# 16 x 32 x 16 cells, L_z = 8, to t = 4 (203 CPU-s on one core). Measured at 32 x 64 x 32
+# cells, 524,288 particles: 3,671 CPU-s, 1.9 GB, the same equatorial rate to 0.1 %. The
+# production size 64^3 (`flipfem run magnetopause --set mesh.cells=[64,64,64]`) has 8 x those
+# cells: at least 8 CPU-hours, not run here (docs/validation.md, "Magnetopause shear layer",
+# gives the measured costs and results on this machine).
 
 import json
 import os
