@@ -94,25 +94,34 @@ class StepOperators:
         self.tension = True     # the field's own rows (SchurAMG.setup decides)
 
     # -- rows of the stored energies --------------------------------------------------------
-    def rows(self, dt: float, geo):
+    def rows(self, dt: float, geo, want=("hydro", "magnetic", "hourglass")):
         """Per-cell rows of C (n_cells, nr, 2^d, d) and their weights (n_cells, nr), at the
         moved mesh ``geo`` of the Newton iterate (:class:`flipfem.solver.Geometry`): a step
         that shears a cell by a fraction of its width rotates its volume gradients, and the
-        Jacobian with them."""
+        Jacobian with them. Only the parts named in ``want`` are formed (the hourglass rows,
+        (n_cells, (2^d - d - 1) d, 2^d, d), are 2.3 KB per cell in 3D)."""
         st, d, th = self.step, self.d, self.step.theta
         a0, abar = st.grid.a0, geo.abar
-        a1 = 2.0 * abar - a0            # A(x^{n+1}): exact in 2D (A is linear in x there)
+        names = {t.name for t in st.terms}
+        # the field's own rows, unless they are folded into the pressure row below (then
+        # they are not formed: (n_cells, d, 2^d, d) with its temporaries, 1.7 KB per cell in
+        # 3D)
+        field_rows = self.tension or "hydro" not in names
         out = {}
         for term in st.terms:
+            if term.name not in want:
+                continue
             if term.name == "hydro":
                 r = term.r if np.ndim(term.r) else np.full(len(term.v0), float(term.r))
                 wp = th * th * dt * dt * (term.p0 / geo.v1) * (1.0 + (term.gamma - 1.0) / r)
                 out["hydro"] = (abar[:, None], wp[:, None])
-            elif term.name == "magnetic":
+            elif term.name == "magnetic" and field_rows:
+                a1 = 2.0 * abar - a0        # A(x^{n+1}): exact in 2D (A is linear in x there)
                 b0 = np.einsum("cvi,ci->cv", a0, term.B0)               # A^n_cw . B^n
                 B1 = term.B1
                 rows = (b0[:, None, :, None] * np.eye(d)[None, :, None, :]
                         - B1[:, :, None, None] * a1[:, None, :, :])      # (c, i, w, j)
+                del a1
                 out["magnetic"] = (rows, np.repeat((0.5 * th * dt * dt / geo.v1)[:, None], d,
                                                    axis=1))
             elif term.name == "hourglass":
@@ -121,14 +130,13 @@ class StepOperators:
                 rows = (g[:, :, None, :, None] * np.eye(d)[None, None, :, None, :]
                         ).reshape(len(g), nk * d, g.shape[2], d)        # (c, k i, v, j)
                 out["hourglass"] = (rows, np.repeat((th * dt * term.C)[:, None], nk * d, axis=1))
-        if "magnetic" in out and "hydro" in out and not self.tension:
+        if "magnetic" in names and "magnetic" in want and "hydro" in out and not self.tension:
             # the field's d rows folded into the pressure row: its compressive (magnetic
             # pressure) stiffness |B|^2 (A . dx)^2 / V joins gamma p; the tension it leaves
             # out is the Krylov iteration's to correct (below the mass at Alfven CFL < 1)
             rows_h, wp = out["hydro"]
             wb = 0.5 * th * dt * dt * np.sum(term_b1(st) ** 2, axis=1) / geo.v1
             out["hydro"] = (rows_h, wp + wb[:, None])
-            del out["magnetic"]
         return out
 
     @staticmethod
@@ -339,21 +347,23 @@ class SchurAMG(_Reduced):
         D[self.ops.slave_mask] = 1.0
         self.D = D
         self.dinv = np.repeat(1.0 / D, self.d).reshape(-1, self.d)
+        self.dsqrt = np.sqrt(self.dinv)
 
     def update(self, geo) -> None:
         """Each Newton iterate: C, W, S (and P) at its moved mesh ``geo``; the AMG set-up."""
         ops = self.ops
-        parts = ops.rows(self.dt, geo)
+        want = ("hydro", "magnetic") + (("hourglass",) if self.smooth else ())
+        parts = ops.rows(self.dt, geo, want)
         self._destroy_mats()
         rows, weights = ops.stack(parts, ("hydro", "magnetic"))
         if rows is not None:
-            self.C = ops.matrix_C(rows)
-            x, y = self.C.createVecs()          # x: velocity layout, y: cell rows
-            x.getArray()[:] = np.sqrt(self.dinv).ravel()
-            Cs = self.C.copy()
+            # only the scaled C D^-1/2 is held (C itself is not kept: :meth:`coarse`)
+            Cs = self.C = ops.matrix_C(rows)
+            del rows, parts
+            x, y = Cs.createVecs()              # x: velocity layout, y: cell rows
+            x.getArray()[:] = self.dsqrt.ravel()
             Cs.diagonalScale(R=x)
-            CsT = Cs.copy()
-            CsT.transpose()                     # in place
+            CsT = Cs.transpose(PETSc.Mat())     # a new matrix (MAT_INITIAL_MATRIX)
             self.S = Cs.matMult(CsT)
             # W^-1; a row of zero weight (an empty cell: no pressure) gets a W^-1 that leaves
             # its unknown decoupled
@@ -361,8 +371,7 @@ class SchurAMG(_Reduced):
             wmax = self.comm.allreduce(float(w.max()) if w.size else 0.0, op=MPI.MAX)
             y.getArray()[:] = 1.0 / np.maximum(w, 1e-12 * wmax + 1e-300)
             self.S.setDiagonal(y, addv=PETSc.InsertMode.ADD_VALUES)
-            for obj in (Cs, CsT):
-                obj.destroy()
+            CsT.destroy()
             self._x, self._y, self._z = x, y, y.duplicate()
             if self.ksp is None:
                 self.ksp = self._amg_ksp()
@@ -507,15 +516,16 @@ class SchurAMG(_Reduced):
         return ksp
 
     def coarse(self, e: np.ndarray) -> np.ndarray:
-        """The Woodbury inverse of D + C^T W C on a reduced vector e (n_owned, d)."""
+        """The Woodbury inverse of D + C^T W C on a reduced vector e (n_owned, d), with the
+        held Cs = C D^-1/2: D^-1 e - D^-1/2 Cs^T S^-1 Cs D^-1/2 e."""
         d = self.d
         t = self.dinv * e
         if self.C is not None:
-            self._x.getArray()[:] = t.ravel()
+            self._x.getArray()[:] = (self.dsqrt * e).ravel()
             self.C.mult(self._x, self._y)
             self.ksp.solve(self._y, self._z)
             self.C.multTranspose(self._z, self._x)
-            t = t - self.dinv * self._x.getArray(readonly=True).reshape(-1, d)
+            t = t - self.dsqrt * self._x.getArray(readonly=True).reshape(-1, d)
         return t
 
     def _smooth(self, e: np.ndarray) -> np.ndarray:
