@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import numpy as np
 from mpi4py import MPI
+from numba import njit
 from petsc4py import PETSc
 
 from flipfem import compat
@@ -167,35 +168,65 @@ class StepOperators:
 
     def matrix_C(self, rows: np.ndarray) -> PETSc.Mat:
         """C as an MPI AIJ matrix: (cells x nr) rows, velocity columns (owned dofs x d)."""
-        st, d = self.step, self.d
-        n, nr, nv, _ = rows.shape
-        cd = st.lm.cell_dofs
-        # project every column block on its vertex's wall tangents: rows[c, k, v] Pi_v
-        proj = np.einsum("ckvj,cvjl->ckvl", rows, self.Pi[cd])
-        cols = (self.gdof[cd][:, :, None] * d + np.arange(d)[None, None, :])   # (c, v, j)
-        cols = np.broadcast_to(cols[:, None], (n, nr, nv, d)).reshape(n * nr, nv * d)
-        vals = proj.reshape(n * nr, nv * d)
-        # sorted, duplicate-free columns per row (two vertices of a cell can share a master)
-        order = np.argsort(cols, axis=1, kind="stable")
-        cols = np.take_along_axis(cols, order, axis=1)
-        vals = np.take_along_axis(vals, order, axis=1)
-        dup = np.zeros(cols.shape, bool)
-        dup[:, 1:] = cols[:, 1:] == cols[:, :-1]
-        if dup.any():
-            nglob = self.nglob
-            key = np.repeat(np.arange(n * nr, dtype=np.int64), nv * d) * nglob + cols.ravel()
-            ukey, inv = np.unique(key, return_inverse=True)
-            data = np.bincount(inv, weights=vals.ravel())
-            indices = (ukey % nglob).astype(PETSc.IntType)
-            indptr = np.searchsorted(ukey // nglob, np.arange(n * nr + 1)).astype(PETSc.IntType)
-        else:
-            indptr = (np.arange(n * nr + 1) * nv * d).astype(PETSc.IntType)
-            indices = cols.ravel().astype(PETSc.IntType)
-            data = vals.ravel()
-        C = PETSc.Mat().createAIJ(((n * nr, None), (self.n_owned * d, None)),
+        st = self.step
+        n, nr = rows.shape[:2]
+        nnz = n * nr * rows.shape[2] * rows.shape[3]
+        indptr = np.empty(n * nr + 1, PETSc.IntType)
+        indices = np.empty(nnz, PETSc.IntType)
+        data = np.empty(nnz)
+        pos = _rows_csr(np.ascontiguousarray(rows, dtype=np.float64), self.Pi,
+                        st.lm.cell_dofs, self.gdof, indptr, indices, data)
+        indices, data = indices[:pos], data[:pos]
+        C = PETSc.Mat().createAIJ(((n * nr, None), (self.n_owned * self.d, None)),
                                   csr=(indptr, indices, data), comm=self.comm)
         C.assemble()
         return C
+
+
+@njit(cache=True)
+def _rows_csr(rows, Pi, cell_dofs, gdof, indptr, indices, data):
+    """The CSR arrays of C from the per-cell rows (n, nr, nv, d): row c nr + k holds
+    rows[c, k, v] Pi_v (each column block projected on its vertex's wall tangents) at the
+    columns gdof_v d + j, sorted, duplicates summed (two vertices of a cell can share a
+    periodic master), in one pass: no (n, nr, nv, d) gathers, projections or sort keys.
+    Writes indptr (n nr + 1) and the first entries of indices and data; returns their
+    count."""
+    n, nr, nv, d = rows.shape
+    m = nv * d
+    cols = np.empty(m, np.int64)
+    vals = np.empty(m)
+    pos = 0
+    indptr[0] = 0
+    for c in range(n):
+        for k in range(nr):
+            for v in range(nv):
+                dof = cell_dofs[c, v]
+                for j in range(d):
+                    t = 0.0
+                    for i in range(d):
+                        t += rows[c, k, v, i] * Pi[dof, i, j]
+                    e = v * d + j
+                    cols[e] = gdof[dof] * d + j
+                    vals[e] = t
+            # stable insertion sort of the row's m entries by column
+            for a in range(1, m):
+                cc, vv = cols[a], vals[a]
+                b = a - 1
+                while b >= 0 and cols[b] > cc:
+                    cols[b + 1] = cols[b]
+                    vals[b + 1] = vals[b]
+                    b -= 1
+                cols[b + 1] = cc
+                vals[b + 1] = vv
+            for a in range(m):
+                if a > 0 and cols[a] == cols[a - 1]:
+                    data[pos - 1] += vals[a]
+                else:
+                    indices[pos] = cols[a]
+                    data[pos] = vals[a]
+                    pos += 1
+            indptr[c * nr + k + 1] = pos
+    return pos
 
 
 def filter_matrix(lm, flt, m: int) -> PETSc.Mat:
@@ -551,6 +582,16 @@ class SchurAMG(_Reduced):
         else:
             t = self.coarse(rr)
         y.getArray()[:] = self.expand(t, r).ravel()
+
+    def release(self) -> None:
+        """After a step's solve: destroy C, S and the AMG KSP with its hierarchy (collective).
+        Every Newton iterate's :meth:`update` makes them anew (the next step's first one
+        too), so they need not be held while the particles are updated (3D MHD: about
+        1 KB per cell with BoomerAMG's levels)."""
+        self._destroy_mats()
+        if self.ksp is not None:
+            self.ksp.destroy()
+            self.ksp = None
 
     def _destroy_mats(self) -> None:
         for name in ("C", "S"):

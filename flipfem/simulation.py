@@ -202,18 +202,24 @@ class Simulation:
         J0 = res.J0 if res is not None else None
         tries = []
         for _ in range(self.scene.solver.retries + 1):
-            saved = {k: v.copy() for k, v in self.store.arrays().items()}
+            # the grid solve does not touch the particles: their copy (to undo a step that
+            # fails in G2P, the field transfer or the relocate) is taken after it, so that it
+            # and the solve's preconditioner, Krylov vectors and temporaries are not held at
+            # the same time (3D, 2^3 per cell: 1 KB per cell)
+            saved = None
             try:
                 result = (s.solve(dt) if kin is None
                           else s.prescribe(dt, kin.vertex_midpoint(self.t, dt)))
                 if result.converged:
+                    saved = {k: v.copy() for k, v in self.store.arrays().items()}
                     out = self._finish_step(grid, result, dt)
                     break
                 why = f"SNES reason {result.reason}"
             except STEP_ERRORS as e:
                 why = _one_line(e)
             tries.append((dt, why))
-            _restore_into(self.store, saved)
+            if saved is not None:
+                _restore_into(self.store, saved)
             if res is not None:
                 res.J0 = J0
             dt *= 0.5

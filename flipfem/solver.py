@@ -322,6 +322,8 @@ class LagrangianStep:
         u0 = self.grid.u0[: self.n_owned]
         self.x.getArray()[:] = u0.ravel()
         self.snes.solve(None, self.x)
+        if hasattr(self._pc, "release"):  # rebuilt at the next step's first Newton iterate
+            self._pc.release()
         reason = self.snes.getConvergedReason()
         u1 = self.x.getArray(readonly=True).reshape(-1, self.d).copy()
         ok = reason > 0
