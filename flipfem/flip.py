@@ -60,7 +60,8 @@ class Transfer:
         if self.magnetic:
             from flipfem.projection import Projection
 
-            self.projection = Projection(lm, scene.solver.projection_rtol)
+            self.projection = Projection(lm, scene.solver.projection_rtol,
+                                         geometry=(self.volume0, self.a0))
 
     def to_grid(self, store: particles.ParticleStore) -> GridState:
         """P2G: the grid state at the start of a step (collective)."""
@@ -353,16 +354,17 @@ class Transfer:
         """
         lm, d = self.lm, self.d
         vstar = transfer.p2g_cell(lm, store, store.extra["volume"], self.shape)[:, 0]
-        if self._vertex_volume is None:    # V_v = sum_c V_c / 2^d, and H_c A_cv
+        if self._vertex_volume is None:    # V_v = sum_c V_c / 2^d, and H_c (d x d per cell)
             self._scalar.x.array[:] = np.bincount(
                 lm.cell_dofs.ravel(), weights=np.repeat(self.volume0 / 2**d, 2**d),
                 minlength=self._scalar.x.array.size)
             self._vertex_volume = lm.complete_vertex_sums(self._scalar, 1).copy()
             t = operators.edge_vectors(self.x0)
-            self._metric_a = np.einsum("cai,caj,cvj->cvi", t, t, self.a0)
+            self._metric = np.einsum("cai,caj->cij", t, t)
         w = self._work.x.array.reshape(-1, d)
         w[:] = 0.0
-        operators.cell_to_vertex(self._metric_a, vstar / self.volume0 - 1.0, lm.cell_dofs, w)
+        operators.metric_to_vertex(self._metric, self.a0, vstar / self.volume0 - 1.0,
+                                   lm.cell_dofs, w)
         lm.complete_vertex_sums(self._work, d)
         w *= (beta / self._vertex_volume)[:, None]
         wd, Q = lm.wall_constraints

@@ -134,7 +134,9 @@ def _step_geometry2(x0, ut, cell_dofs, dt, dx, v1, abar):
     # bilinear quadrilateral, vertices v = a + 2 b: V = (d1 x d2) / 2 with the diagonals
     # d1 = x3 - x0, d2 = x2 - x1, so A_3 = -A_0 = (d2_y, -d2_x) / 2, A_2 = -A_1 = (-d1_y, d1_x) / 2:
     # linear in x, hence Abar (Simpson) = A at the midpoint x0 + dx / 2
+    # dx, v1 of shape (0, ...) / (0,): not stored (only Abar wanted)
     n = x0.shape[0]
+    keep_dx, keep_v1 = dx.shape[0] > 0, v1.shape[0] > 0
     xh = np.empty((4, 2))
     x1 = np.empty((4, 2))
     for c in range(n):
@@ -142,11 +144,13 @@ def _step_geometry2(x0, ut, cell_dofs, dt, dx, v1, abar):
             dof = cell_dofs[c, v]
             for i in range(2):
                 dxi = dt * ut[dof, i]
-                dx[c, v, i] = dxi
+                if keep_dx:
+                    dx[c, v, i] = dxi
                 xh[v, i] = x0[c, v, i] + 0.5 * dxi
                 x1[v, i] = x0[c, v, i] + dxi
-        v1[c] = 0.5 * ((x1[3, 0] - x1[0, 0]) * (x1[2, 1] - x1[1, 1])
-                       - (x1[3, 1] - x1[0, 1]) * (x1[2, 0] - x1[1, 0]))
+        if keep_v1:
+            v1[c] = 0.5 * ((x1[3, 0] - x1[0, 0]) * (x1[2, 1] - x1[1, 1])
+                           - (x1[3, 1] - x1[0, 1]) * (x1[2, 0] - x1[1, 0]))
         d1x, d1y = xh[3, 0] - xh[0, 0], xh[3, 1] - xh[0, 1]
         d2x, d2y = xh[2, 0] - xh[1, 0], xh[2, 1] - xh[1, 1]
         abar[c, 3, 0] = 0.5 * d2y
@@ -296,16 +300,23 @@ def hex_moments(xc: np.ndarray) -> np.ndarray:
 
 @njit(cache=True)
 def _step_geometry3(x0, ut, cell_dofs, dt, dx, v1, abar):
+    # dx, v1 of shape (0, ...) / (0,): not stored (only Abar wanted)
     n = x0.shape[0]
+    keep_dx, keep_v1 = dx.shape[0] > 0, v1.shape[0] > 0
     mh = np.empty((6, 3))
     dm = np.empty((6, 3))
     q = np.empty((6, 3))
+    dxc = np.empty((8, 3))
     for c in range(n):
         for v in range(8):
             dof = cell_dofs[c, v]
             for i in range(3):
-                dx[c, v, i] = dt * ut[dof, i]
-        v1[c] = hex_step(x0[c], dx[c], mh, dm, q, abar[c])
+                dxc[v, i] = dt * ut[dof, i]
+                if keep_dx:
+                    dx[c, v, i] = dxc[v, i]
+        vol = hex_step(x0[c], dxc, mh, dm, q, abar[c])
+        if keep_v1:
+            v1[c] = vol
 
 
 @njit(cache=True)
@@ -330,6 +341,18 @@ def _step_geometry3_quadrature(x0, a0, ut, cell_dofs, dt, dx, v1, abar):
         for v in range(nv):
             for i in range(d):
                 abar[c, v, i] = (a0[c, v, i] + 4.0 * ah[c, v, i] + a1[c, v, i]) / 6.0
+
+
+def step_abar(x0: np.ndarray, ut: np.ndarray, cell_dofs: np.ndarray, dt: float,
+              out: np.ndarray) -> np.ndarray:
+    """The Abar of :func:`step_geometry` alone, written into ``out`` (n_cells, 2^d, d) (the
+    same arithmetic: bit-identical), without forming dx or V^{n+1}."""
+    x0 = np.ascontiguousarray(x0, dtype=np.float64)
+    ut = np.ascontiguousarray(ut, dtype=np.float64)
+    none = np.empty((0, *x0.shape[1:]))
+    kernel = _step_geometry2 if x0.shape[2] == 2 else _step_geometry3
+    kernel(x0, ut, cell_dofs, float(dt), none, np.empty(0), out)
+    return out
 
 
 def step_geometry(x0: np.ndarray, a0: np.ndarray, ut: np.ndarray, cell_dofs: np.ndarray,
@@ -415,6 +438,33 @@ def _cell_to_vertex(A, p, cell_dofs, out):
             dof = cell_dofs[c, v]
             for i in range(d):
                 acc[dof, i] += A[c, v, i] * p[c]
+    for k in range(out.shape[0]):
+        for i in range(d):
+            out[k, i] += acc[k, i]
+
+
+def metric_to_vertex(H: np.ndarray, A: np.ndarray, p: np.ndarray, cell_dofs: np.ndarray,
+                     out: np.ndarray) -> None:
+    """Accumulate sum_c p_c H_c A_cv into ``out`` (n_dofs, d), H (n_cells, d, d) a per-cell
+    matrix: :func:`cell_to_vertex` of the vectors H_c A_cv without holding them (an
+    (n_cells, 2^d, d) array). Ghost entries then need a reverse scatter."""
+    _metric_to_vertex(np.ascontiguousarray(H, dtype=np.float64),
+                      np.ascontiguousarray(A, dtype=np.float64),
+                      np.ascontiguousarray(p, dtype=np.float64), cell_dofs, out)
+
+
+@njit(cache=True)
+def _metric_to_vertex(H, A, p, cell_dofs, out):
+    n, nv, d = A.shape
+    acc = np.zeros((out.shape[0], d))
+    for c in range(n):
+        for v in range(nv):
+            dof = cell_dofs[c, v]
+            for i in range(d):
+                t = 0.0
+                for j in range(d):
+                    t += H[c, i, j] * A[c, v, j]
+                acc[dof, i] += t * p[c]
     for k in range(out.shape[0]):
         for i in range(d):
             out[k, i] += acc[k, i]

@@ -53,11 +53,15 @@ class ProjectionResult:
 class Projection:
     """B = M - G phi on a fixed mesh (collective construction)."""
 
-    def __init__(self, lm, rtol: float = 1e-12):
+    def __init__(self, lm, rtol: float = 1e-12, geometry=None):
+        """``geometry``: (V_c, A_cv) of the mesh's owned cells when the caller holds them
+        already (:class:`flipfem.flip.Transfer` does: shared, not computed and held twice);
+        computed from the mesh otherwise."""
         self.lm = lm
         self.comm = lm.comm
-        xc = lm.vertex_coords[lm.cell_vertices]
-        self.V, self.A = operators.volume_gradients(xc)
+        if geometry is None:
+            geometry = operators.volume_gradients(lm.vertex_coords[lm.cell_vertices])
+        self.V, self.A = geometry
         self.phi = fem.Function(lm.Q1)
         self.rhs = fem.Function(lm.Q1)
         self.L = self._assemble()

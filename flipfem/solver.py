@@ -91,31 +91,49 @@ class Geometry:
         utheta: u^theta, local vertex array (n_local_dofs, d).
 
     The compiled residual (:mod:`flipfem.physics.fused`) forms neither dx nor Abar: given x0,
-    a0 and cell_dofs instead, they are computed from utheta on first use (read them before the
-    next evaluation, which reuses utheta's array).
+    a0, cell_dofs and its :class:`GeometryWork` instead, Abar is computed from utheta into the
+    work's buffer on first use and dx = dt u^theta gathered on every use (a new array: the
+    step geometry is then held once, not per evaluation). Both are only valid until the next
+    evaluation, which reuses utheta's array and the buffer: reading them later raises.
     """
 
     def __init__(self, dx=None, v1=None, abar=None, dt: float = 0.0, utheta=None, x0=None,
-                 a0=None, cell_dofs=None):
+                 a0=None, cell_dofs=None, work=None):
         self._dx, self.v1, self._abar = dx, v1, abar
         self.dt, self.utheta = dt, utheta
         self._x0, self._a0, self._cell_dofs = x0, a0, cell_dofs
+        self._work = work
+        self._generation = None if work is None else work.generation
 
-    def _fill(self) -> None:
-        self._dx, _, self._abar = operators.step_geometry(self._x0, self._a0, self.utheta,
-                                                          self._cell_dofs, self.dt)
+    def _current(self) -> None:
+        if self._work is not None and self._work.generation != self._generation:
+            raise RuntimeError("the geometry of an earlier residual evaluation: its buffers "
+                               "hold a later one")
 
     @property
     def dx(self) -> np.ndarray:
-        if self._dx is None:
-            self._fill()
-        return self._dx
+        if self._dx is not None:
+            return self._dx
+        self._current()
+        return self.dt * self.utheta[self._cell_dofs]
 
     @property
     def abar(self) -> np.ndarray:
         if self._abar is None:
-            self._fill()
+            self._current()
+            self._abar = operators.step_abar(self._x0, self.utheta, self._cell_dofs, self.dt,
+                                             self._work.abar)
+        self._current()
         return self._abar
+
+
+class GeometryWork:
+    """The Abar buffer (n_cells, 2^d, d) that the lazy :class:`Geometry` of each residual
+    evaluation fills, and the evaluation count that marks which geometry it holds."""
+
+    def __init__(self, n_cells: int, d: int):
+        self.abar = np.empty((n_cells, 2**d, d))
+        self.generation = 0
 
 
 @dataclass

@@ -441,6 +441,51 @@ def _slave_global(lm) -> np.ndarray:
     return lm._cache["slave_global"]
 
 
+@njit(cache=True)
+def _pattern_counts(gd, start, d_nnz, o_nnz):
+    """The distinct columns of each owned row of the element pattern of ``gd`` (the global
+    dofs of each cell's vertices): d_nnz[r] those in the owned range [start, start + nloc),
+    o_nnz[r] the others. Row by row over a vertex -> cells table (no (cells, 2^d, 2^d)
+    pairs: their np.unique took 3.5 KB per cell in 3D)."""
+    n, nv = gd.shape
+    nloc = d_nnz.size
+    count = np.zeros(nloc + 1, np.int64)
+    for c in range(n):
+        for v in range(nv):
+            r = gd[c, v] - start
+            if 0 <= r < nloc:
+                count[r + 1] += 1
+    for r in range(nloc):
+        count[r + 1] += count[r]
+    cells = np.empty(count[nloc], np.int64)
+    fill = count[:nloc].copy()
+    for c in range(n):
+        for v in range(nv):
+            r = gd[c, v] - start
+            if 0 <= r < nloc:
+                cells[fill[r]] = c
+                fill[r] += 1
+    cols = np.empty(64 * nv, np.int64)
+    for r in range(nloc):
+        k = 0
+        for e in range(count[r], count[r + 1]):
+            c = cells[e]
+            for w in range(nv):
+                if k == cols.size:
+                    bigger = np.empty(2 * cols.size, np.int64)
+                    bigger[:k] = cols[:k]
+                    cols = bigger
+                cols[k] = gd[c, w]
+                k += 1
+        row = np.sort(cols[:k])
+        for a in range(k):
+            if a == 0 or row[a] != row[a - 1]:
+                if start <= row[a] < start + nloc:
+                    d_nnz[r] += 1
+                else:
+                    o_nnz[r] += 1
+
+
 def _create_matrix(lm, bs: int) -> PETSc.Mat:
     """An empty AIJ matrix preallocated for the (periodically folded) Q1 element pattern.
 
@@ -454,13 +499,9 @@ def _create_matrix(lm, bs: int) -> PETSc.Mat:
     imap = lm.Q1.dofmap.index_map
     gd = _folded_global_dofs(lm)
     nloc, start = imap.size_local, imap.local_range[0]
-    nv = gd.shape[1]
-    pairs = np.unique(np.stack([np.repeat(gd, nv, axis=1).ravel(),
-                                np.tile(gd, (1, nv)).ravel()], axis=1), axis=0)
-    mine = (pairs[:, 0] >= start) & (pairs[:, 0] < start + nloc)
-    own_col = (pairs[:, 1] >= start) & (pairs[:, 1] < start + nloc)
-    d_nnz = np.bincount(pairs[mine & own_col, 0] - start, minlength=nloc)
-    o_nnz = np.bincount(pairs[mine & ~own_col, 0] - start, minlength=nloc)
+    d_nnz = np.zeros(nloc, np.int64)
+    o_nnz = np.zeros(nloc, np.int64)
+    _pattern_counts(np.ascontiguousarray(gd, dtype=np.int64), start, d_nnz, o_nnz)
     if lm.comm.size > 1:
         d_nnz = np.minimum(2 * d_nnz + 1, nloc)
         o_nnz = 2 * o_nnz + 3**lm.dim

@@ -406,6 +406,7 @@ class FusedResidual:
             nk = self.hourglass.g.shape[1] if hasattr(self.hourglass, "g") else 2**d - d - 1
             self.hvec = lm.halo_vector(nk * d)
         self._n = n
+        self._geo_work = None
 
     def _new_step(self, grid) -> None:
         """Per-step outputs (fresh arrays, so that a step's results are not overwritten by the
@@ -441,12 +442,14 @@ class FusedResidual:
 
     def residual(self, u_owned: np.ndarray):
         """R(u) on the owned dofs (n_owned, d), and the Geometry of the evaluation."""
-        from flipfem.solver import Geometry
+        from flipfem.solver import Geometry, GeometryWork
 
         st = self.step
         grid = st.grid
         if grid is not self._grid:
             self._new_step(grid)
+        if self._geo_work is None:
+            self._geo_work = GeometryWork(self._n, st.d)
         d, th, dt = st.d, float(st.theta), float(st.dt)
         u = np.ascontiguousarray(u_owned, dtype=np.float64)
         ua = self.local_velocity(u)
@@ -505,8 +508,10 @@ class FusedResidual:
         force = fa[:n]
         for t in self.nodal:
             t.nodal_force(force)
+        work = self._geo_work
+        work.generation += 1
         geo = Geometry(v1=self.v1, dt=dt, utheta=self.ut, x0=grid.x0, a0=grid.a0,
-                       cell_dofs=self.cell_dofs)
+                       cell_dofs=self.cell_dofs, work=work)
         if P is not None:
             P.p_star, P.e1 = self.pstar, self.e1
         if B is not None:
