@@ -25,6 +25,7 @@ import weakref
 import numpy as np
 from dolfinx import fem
 from mpi4py import MPI
+from numba import njit
 from petsc4py import PETSc
 
 from flipfem import compat, operators, particles, transfer
@@ -138,8 +139,10 @@ class Transfer:
             w[:] = result.u1
             unew = transfer.g2p_vertex(lm, store, self._work)
             store.velocity = a * (store.velocity + du) + (1.0 - a) * unew
+            del unew
         else:
             store.velocity += du
+        del du   # (n, d) temporaries not held through the cell fields and the moments
         # one gather for all the cell fields (each column is interpolated on its own)
         cols = {}
         if result.cell_energy is not None:
@@ -188,11 +191,13 @@ class Transfer:
         rho0 = grid.cell_mass / grid.volume0
         rho1 = grid.cell_mass / result.volume1
         g = transfer.g2p_cell(lm, store, np.column_stack([dM, rho0, rho1]), self.shape)
-        vp = store.mass / g[:, -1]
-        store.extra["moment"] *= (g[:, -2] / g[:, -1])[:, None]
-        if self.field_transfer == "interpolate":
-            store.extra["moment"] += vp[:, None] * g[:, :-2]
-        else:
+        interpolate = self.field_transfer == "interpolate"
+        # mu_p *= rho1_p / rho0_p, then (interpolate) mu_p += V_p dM_p, V_p = m_p / rho1_p,
+        # per particle: no (n, d) products
+        _update_moments(store.extra["moment"], g, store.mass, interpolate)
+        if not interpolate:
+            vp = store.mass / g[:, -1]
+            del g
             store.extra["moment"] += self.field_increments(store, vp, dM)
 
     def moments_from_potential(self, store: particles.ParticleStore,
@@ -386,6 +391,22 @@ class Transfer:
             self._vmass.free()
         if self._mat is not None:
             self._mat.destroy()
+
+
+@njit(cache=True)
+def _update_moments(moment, g, mass, interpolate):
+    """moment_p *= g_p,-2 / g_p,-1; with ``interpolate`` then moment_p += (m_p / g_p,-1)
+    g_p,:d (the arithmetic of the array form, particle by particle)."""
+    n, d = moment.shape
+    m = g.shape[1]
+    for p in range(n):
+        r1 = g[p, m - 1]
+        fac = g[p, m - 2] / r1
+        vp = mass[p] / r1
+        for k in range(d):
+            moment[p, k] *= fac
+            if interpolate:
+                moment[p, k] += vp * g[p, k]
 
 
 def _destroy_all(*objects) -> None:
