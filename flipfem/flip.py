@@ -48,7 +48,7 @@ class Transfer:
         self._work = fem.Function(self.V)
         self._scalar = fem.Function(lm.Q1)
         self._vertex_volume = None
-        self._mat = self._vmass = None
+        self._mat = None
         self._ksp = None
         self.x0 = lm.vertex_coords[lm.cell_vertices]
         self.volume0, self.a0 = operators.volume_gradients(self.x0)
@@ -70,11 +70,8 @@ class Transfer:
         transfer.lumped_mass(lm, store, self._m)
         transfer.p2g_vertex(lm, store, store.mass[:, None] * store.velocity, self._mom)
         mv = self._m.x.array
-        if self.consistent:   # the scalar matrix, applied per component (VectorMass)
-            self._mat = transfer.mass_matrix(lm, store, bs=1, mat=self._mat)
-            if self._vmass is None:
-                self._vmass = transfer.VectorMass(self._mat, d)
-            self._vmass.refilled()
+        if self.consistent:
+            self._mat = transfer.mass_matrix(lm, store, bs=d, mat=self._mat)
             self._solve_mass(self._mom, self._u0)
         else:
             u = self._u0.x.array.reshape(-1, d)
@@ -90,7 +87,7 @@ class Transfer:
         B = gphi = None
         if self.magnetic:
             B, gphi = self.magnetic_field(store)
-        return GridState(mass_matrix=self._vmass.mat if self.consistent else None,
+        return GridState(mass_matrix=self._mat if self.consistent else None,
                          lumped_mass=mv.copy(), u0=self._u0.x.array.reshape(-1, d).copy(),
                          cell_mass=m_c, cell_energy=e_c, x0=self.x0, volume0=self.volume0,
                          a0=self.a0, particle_volume=vstar, magnetic_field=B, grad_phi=gphi)
@@ -117,7 +114,7 @@ class Transfer:
             ksp.setTolerances(rtol=1e-14, atol=1e-300, max_it=1000)
             ksp.setFromOptions()
             self._ksp = ksp
-        self._ksp.setOperators(self._vmass.mat)
+        self._ksp.setOperators(self._mat)
         self._ksp.solve(compat.petsc_vec(rhs), compat.petsc_vec(out))
         if self._ksp.getConvergedReason() <= 0:
             raise RuntimeError(f"mass-matrix solve failed (KSP reason "
@@ -387,8 +384,6 @@ class Transfer:
             self._ksp.destroy()
         if self._field_ksp is not None:
             self._field_finalizer()
-        if self._vmass is not None:
-            self._vmass.free()
         if self._mat is not None:
             self._mat.destroy()
 

@@ -494,19 +494,14 @@ class SchurAMG(_Reduced):
         if self._mpi is None:
             st, ops, d = self.step, self.ops, self.d
             M = st.grid.mass_matrix
-            own = M.getType() == PETSc.Mat.Type.PYTHON   # transfer.VectorMass: its entries
-            if own:
-                M = M.getPythonContext().assembled()
             if self.comm.allreduce(st.wall_dofs.size, op=MPI.SUM) == 0:
-                self._mpi, self._own_mpi = M, own
+                self._mpi = M
             else:
                 Pi = ops.Pi[: st.n_owned].copy()
                 Pi[ops.slave_mask] = np.eye(d)
                 Pm = _block_diagonal(self.comm, Pi)
                 self._mpi = M.PtAP(Pm)
                 Pm.destroy()
-                if own:
-                    M.destroy()
                 self._own_mpi = True
         return self._mpi
 

@@ -53,8 +53,7 @@ class GridState:
     """Grid quantities at the start of a step (from the particles, see :mod:`flipfem.flip`).
 
     Attributes:
-        mass_matrix: consistent mass matrix of the d-vectors (M (x) I_d, a
-            :class:`~flipfem.transfer.VectorMass` operator), or None when lumped.
+        mass_matrix: consistent mass matrix (bs = d), or None when lumped.
         lumped_mass: m_v, local Q1 array (owned + ghost), shape (n_local_dofs,).
         u0: vertex velocity u^n, local array, shape (n_local_dofs, d).
         cell_mass: m_c of the owned cells, shape (num_owned,).

@@ -18,8 +18,6 @@ scatter. The kernels are scalar numba loops over particles, the weights computed
 
 from __future__ import annotations
 
-import weakref
-
 import numpy as np
 from dolfinx import fem
 from numba import njit
@@ -405,77 +403,6 @@ def mass_matrix(lm, store, bs: int = 1, mat: PETSc.Mat | None = None) -> PETSc.M
         mat.setValuesRCV(r, r, np.ones((r.shape[0], 1)), addv=PETSc.InsertMode.ADD_VALUES)
     mat.assemble()
     return mat
-
-
-class VectorMass:
-    """M (x) I_bs, the consistent mass matrix of bs-component vertex vectors (interleaved,
-    vertex-major), as a PETSc Python matrix over the scalar AIJ matrix M (:func:`mass_matrix`
-    with bs = 1): a third of the memory of the bs = 3 AIJ matrix, which stores every M_vw
-    three times (3D: 1.03 -> 0.34 KB per cell). A product is bs scalar products, one per
-    component; with no cross-component entries the sums are the same, in the same order.
-
-    ``mat`` is the operator (mult, multTranspose, getDiagonal); :meth:`refilled` marks a new
-    state after the scalar matrix was refilled (so that a Jacobi preconditioner is rebuilt);
-    :meth:`assembled` makes the bs-block AIJ matrix for the preconditioners that need its
-    entries. Destroy with :meth:`free` (also run at exit; not ``destroy``: PETSc calls that
-    of a Python matrix's context).
-    """
-
-    def __init__(self, scalar: PETSc.Mat, bs: int):
-        self.M, self.bs = scalar, bs
-        (n, N), _ = scalar.getSizes()
-        self.mat = PETSc.Mat().createPython(((n * bs, N * bs), (n * bs, N * bs)), self,
-                                            comm=scalar.comm)
-        self.mat.setUp()
-        self._x, self._y = scalar.createVecs()
-        self._finalizer = weakref.finalize(self, _destroy_all, self.mat, self._x, self._y)
-
-    def refilled(self) -> None:
-        self.mat.assemble()
-
-    def mult(self, mat, x, y) -> None:
-        bs = self.bs
-        X = x.getArray(readonly=True).reshape(-1, bs)
-        Y = y.getArray().reshape(-1, bs)
-        for i in range(bs):
-            self._x.getArray()[:] = X[:, i]
-            self.M.mult(self._x, self._y)
-            Y[:, i] = self._y.getArray(readonly=True)
-
-    def multTranspose(self, mat, x, y) -> None:   # M is symmetric
-        self.mult(mat, x, y)
-
-    def getDiagonal(self, mat, diag) -> None:
-        self.M.getDiagonal(self._y)
-        diag.getArray().reshape(-1, self.bs)[:] = self._y.getArray(readonly=True)[:, None]
-
-    def assembled(self) -> PETSc.Mat:
-        """The bs-block AIJ matrix M (x) I_bs (a new matrix: the caller destroys it)."""
-        bs = self.bs
-        indptr, indices, vals = self.M.getValuesCSR()
-        n = indptr.size - 1
-        counts = np.diff(indptr)
-        rows = np.repeat(np.arange(n), counts)
-        # row v bs + i holds the columns w bs + i of row v
-        order = np.argsort(np.repeat(rows, bs) * bs + np.tile(np.arange(bs), rows.size),
-                           kind="stable")
-        cols = (indices[:, None] * bs + np.arange(bs)[None]).ravel()[order]
-        data = np.repeat(vals, bs)[order]
-        ptr = np.concatenate([[0], np.cumsum(np.repeat(counts, bs))])
-        (nl, N), _ = self.M.getSizes()
-        A = PETSc.Mat().createAIJ(((nl * bs, N * bs), (nl * bs, N * bs)), bsize=bs,
-                                  csr=(ptr.astype(PETSc.IntType), cols.astype(PETSc.IntType),
-                                       data), comm=self.M.comm)
-        A.assemble()
-        return A
-
-    def free(self) -> None:
-        self._finalizer()
-
-
-def _destroy_all(*objects) -> None:
-    for obj in objects:
-        obj.destroy()
 
 
 def lumped_mass(lm, store, out: fem.Function) -> fem.Function:
