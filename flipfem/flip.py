@@ -25,6 +25,7 @@ import weakref
 import numpy as np
 from dolfinx import fem
 from mpi4py import MPI
+from numba import njit
 from petsc4py import PETSc
 
 from flipfem import compat, operators, particles, transfer
@@ -60,7 +61,8 @@ class Transfer:
         if self.magnetic:
             from flipfem.projection import Projection
 
-            self.projection = Projection(lm, scene.solver.projection_rtol)
+            self.projection = Projection(lm, scene.solver.projection_rtol,
+                                         geometry=(self.volume0, self.a0))
 
     def to_grid(self, store: particles.ParticleStore) -> GridState:
         """P2G: the grid state at the start of a step (collective)."""
@@ -134,8 +136,10 @@ class Transfer:
             w[:] = result.u1
             unew = transfer.g2p_vertex(lm, store, self._work)
             store.velocity = a * (store.velocity + du) + (1.0 - a) * unew
+            del unew
         else:
             store.velocity += du
+        del du   # (n, d) temporaries not held through the cell fields and the moments
         # one gather for all the cell fields (each column is interpolated on its own)
         cols = {}
         if result.cell_energy is not None:
@@ -184,11 +188,13 @@ class Transfer:
         rho0 = grid.cell_mass / grid.volume0
         rho1 = grid.cell_mass / result.volume1
         g = transfer.g2p_cell(lm, store, np.column_stack([dM, rho0, rho1]), self.shape)
-        vp = store.mass / g[:, -1]
-        store.extra["moment"] *= (g[:, -2] / g[:, -1])[:, None]
-        if self.field_transfer == "interpolate":
-            store.extra["moment"] += vp[:, None] * g[:, :-2]
-        else:
+        interpolate = self.field_transfer == "interpolate"
+        # mu_p *= rho1_p / rho0_p, then (interpolate) mu_p += V_p dM_p, V_p = m_p / rho1_p,
+        # per particle: no (n, d) products
+        _update_moments(store.extra["moment"], g, store.mass, interpolate)
+        if not interpolate:
+            vp = store.mass / g[:, -1]
+            del g
             store.extra["moment"] += self.field_increments(store, vp, dM)
 
     def moments_from_potential(self, store: particles.ParticleStore,
@@ -353,16 +359,17 @@ class Transfer:
         """
         lm, d = self.lm, self.d
         vstar = transfer.p2g_cell(lm, store, store.extra["volume"], self.shape)[:, 0]
-        if self._vertex_volume is None:    # V_v = sum_c V_c / 2^d, and H_c A_cv
+        if self._vertex_volume is None:    # V_v = sum_c V_c / 2^d, and H_c (d x d per cell)
             self._scalar.x.array[:] = np.bincount(
                 lm.cell_dofs.ravel(), weights=np.repeat(self.volume0 / 2**d, 2**d),
                 minlength=self._scalar.x.array.size)
             self._vertex_volume = lm.complete_vertex_sums(self._scalar, 1).copy()
             t = operators.edge_vectors(self.x0)
-            self._metric_a = np.einsum("cai,caj,cvj->cvi", t, t, self.a0)
+            self._metric = np.einsum("cai,caj->cij", t, t)
         w = self._work.x.array.reshape(-1, d)
         w[:] = 0.0
-        operators.cell_to_vertex(self._metric_a, vstar / self.volume0 - 1.0, lm.cell_dofs, w)
+        operators.metric_to_vertex(self._metric, self.a0, vstar / self.volume0 - 1.0,
+                                   lm.cell_dofs, w)
         lm.complete_vertex_sums(self._work, d)
         w *= (beta / self._vertex_volume)[:, None]
         wd, Q = lm.wall_constraints
@@ -379,6 +386,22 @@ class Transfer:
             self._field_finalizer()
         if self._mat is not None:
             self._mat.destroy()
+
+
+@njit(cache=True)
+def _update_moments(moment, g, mass, interpolate):
+    """moment_p *= g_p,-2 / g_p,-1; with ``interpolate`` then moment_p += (m_p / g_p,-1)
+    g_p,:d (the arithmetic of the array form, particle by particle)."""
+    n, d = moment.shape
+    m = g.shape[1]
+    for p in range(n):
+        r1 = g[p, m - 1]
+        fac = g[p, m - 2] / r1
+        vp = mass[p] / r1
+        for k in range(d):
+            moment[p, k] *= fac
+            if interpolate:
+                moment[p, k] += vp * g[p, k]
 
 
 def _destroy_all(*objects) -> None:

@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import numpy as np
 from mpi4py import MPI
+from numba import njit
 from petsc4py import PETSc
 
 from flipfem import compat
@@ -94,25 +95,34 @@ class StepOperators:
         self.tension = True     # the field's own rows (SchurAMG.setup decides)
 
     # -- rows of the stored energies --------------------------------------------------------
-    def rows(self, dt: float, geo):
+    def rows(self, dt: float, geo, want=("hydro", "magnetic", "hourglass")):
         """Per-cell rows of C (n_cells, nr, 2^d, d) and their weights (n_cells, nr), at the
         moved mesh ``geo`` of the Newton iterate (:class:`flipfem.solver.Geometry`): a step
         that shears a cell by a fraction of its width rotates its volume gradients, and the
-        Jacobian with them."""
+        Jacobian with them. Only the parts named in ``want`` are formed (the hourglass rows,
+        (n_cells, (2^d - d - 1) d, 2^d, d), are 2.3 KB per cell in 3D)."""
         st, d, th = self.step, self.d, self.step.theta
         a0, abar = st.grid.a0, geo.abar
-        a1 = 2.0 * abar - a0            # A(x^{n+1}): exact in 2D (A is linear in x there)
+        names = {t.name for t in st.terms}
+        # the field's own rows, unless they are folded into the pressure row below (then
+        # they are not formed: (n_cells, d, 2^d, d) with its temporaries, 1.7 KB per cell in
+        # 3D)
+        field_rows = self.tension or "hydro" not in names
         out = {}
         for term in st.terms:
+            if term.name not in want:
+                continue
             if term.name == "hydro":
                 r = term.r if np.ndim(term.r) else np.full(len(term.v0), float(term.r))
                 wp = th * th * dt * dt * (term.p0 / geo.v1) * (1.0 + (term.gamma - 1.0) / r)
                 out["hydro"] = (abar[:, None], wp[:, None])
-            elif term.name == "magnetic":
+            elif term.name == "magnetic" and field_rows:
+                a1 = 2.0 * abar - a0        # A(x^{n+1}): exact in 2D (A is linear in x there)
                 b0 = np.einsum("cvi,ci->cv", a0, term.B0)               # A^n_cw . B^n
                 B1 = term.B1
                 rows = (b0[:, None, :, None] * np.eye(d)[None, :, None, :]
                         - B1[:, :, None, None] * a1[:, None, :, :])      # (c, i, w, j)
+                del a1
                 out["magnetic"] = (rows, np.repeat((0.5 * th * dt * dt / geo.v1)[:, None], d,
                                                    axis=1))
             elif term.name == "hourglass":
@@ -121,14 +131,13 @@ class StepOperators:
                 rows = (g[:, :, None, :, None] * np.eye(d)[None, None, :, None, :]
                         ).reshape(len(g), nk * d, g.shape[2], d)        # (c, k i, v, j)
                 out["hourglass"] = (rows, np.repeat((th * dt * term.C)[:, None], nk * d, axis=1))
-        if "magnetic" in out and "hydro" in out and not self.tension:
+        if "magnetic" in names and "magnetic" in want and "hydro" in out and not self.tension:
             # the field's d rows folded into the pressure row: its compressive (magnetic
             # pressure) stiffness |B|^2 (A . dx)^2 / V joins gamma p; the tension it leaves
             # out is the Krylov iteration's to correct (below the mass at Alfven CFL < 1)
             rows_h, wp = out["hydro"]
             wb = 0.5 * th * dt * dt * np.sum(term_b1(st) ** 2, axis=1) / geo.v1
             out["hydro"] = (rows_h, wp + wb[:, None])
-            del out["magnetic"]
         return out
 
     @staticmethod
@@ -159,35 +168,65 @@ class StepOperators:
 
     def matrix_C(self, rows: np.ndarray) -> PETSc.Mat:
         """C as an MPI AIJ matrix: (cells x nr) rows, velocity columns (owned dofs x d)."""
-        st, d = self.step, self.d
-        n, nr, nv, _ = rows.shape
-        cd = st.lm.cell_dofs
-        # project every column block on its vertex's wall tangents: rows[c, k, v] Pi_v
-        proj = np.einsum("ckvj,cvjl->ckvl", rows, self.Pi[cd])
-        cols = (self.gdof[cd][:, :, None] * d + np.arange(d)[None, None, :])   # (c, v, j)
-        cols = np.broadcast_to(cols[:, None], (n, nr, nv, d)).reshape(n * nr, nv * d)
-        vals = proj.reshape(n * nr, nv * d)
-        # sorted, duplicate-free columns per row (two vertices of a cell can share a master)
-        order = np.argsort(cols, axis=1, kind="stable")
-        cols = np.take_along_axis(cols, order, axis=1)
-        vals = np.take_along_axis(vals, order, axis=1)
-        dup = np.zeros(cols.shape, bool)
-        dup[:, 1:] = cols[:, 1:] == cols[:, :-1]
-        if dup.any():
-            nglob = self.nglob
-            key = np.repeat(np.arange(n * nr, dtype=np.int64), nv * d) * nglob + cols.ravel()
-            ukey, inv = np.unique(key, return_inverse=True)
-            data = np.bincount(inv, weights=vals.ravel())
-            indices = (ukey % nglob).astype(PETSc.IntType)
-            indptr = np.searchsorted(ukey // nglob, np.arange(n * nr + 1)).astype(PETSc.IntType)
-        else:
-            indptr = (np.arange(n * nr + 1) * nv * d).astype(PETSc.IntType)
-            indices = cols.ravel().astype(PETSc.IntType)
-            data = vals.ravel()
-        C = PETSc.Mat().createAIJ(((n * nr, None), (self.n_owned * d, None)),
+        st = self.step
+        n, nr = rows.shape[:2]
+        nnz = n * nr * rows.shape[2] * rows.shape[3]
+        indptr = np.empty(n * nr + 1, PETSc.IntType)
+        indices = np.empty(nnz, PETSc.IntType)
+        data = np.empty(nnz)
+        pos = _rows_csr(np.ascontiguousarray(rows, dtype=np.float64), self.Pi,
+                        st.lm.cell_dofs, self.gdof, indptr, indices, data)
+        indices, data = indices[:pos], data[:pos]
+        C = PETSc.Mat().createAIJ(((n * nr, None), (self.n_owned * self.d, None)),
                                   csr=(indptr, indices, data), comm=self.comm)
         C.assemble()
         return C
+
+
+@njit(cache=True)
+def _rows_csr(rows, Pi, cell_dofs, gdof, indptr, indices, data):
+    """The CSR arrays of C from the per-cell rows (n, nr, nv, d): row c nr + k holds
+    rows[c, k, v] Pi_v (each column block projected on its vertex's wall tangents) at the
+    columns gdof_v d + j, sorted, duplicates summed (two vertices of a cell can share a
+    periodic master), in one pass: no (n, nr, nv, d) gathers, projections or sort keys.
+    Writes indptr (n nr + 1) and the first entries of indices and data; returns their
+    count."""
+    n, nr, nv, d = rows.shape
+    m = nv * d
+    cols = np.empty(m, np.int64)
+    vals = np.empty(m)
+    pos = 0
+    indptr[0] = 0
+    for c in range(n):
+        for k in range(nr):
+            for v in range(nv):
+                dof = cell_dofs[c, v]
+                for j in range(d):
+                    t = 0.0
+                    for i in range(d):
+                        t += rows[c, k, v, i] * Pi[dof, i, j]
+                    e = v * d + j
+                    cols[e] = gdof[dof] * d + j
+                    vals[e] = t
+            # stable insertion sort of the row's m entries by column
+            for a in range(1, m):
+                cc, vv = cols[a], vals[a]
+                b = a - 1
+                while b >= 0 and cols[b] > cc:
+                    cols[b + 1] = cols[b]
+                    vals[b + 1] = vals[b]
+                    b -= 1
+                cols[b + 1] = cc
+                vals[b + 1] = vv
+            for a in range(m):
+                if a > 0 and cols[a] == cols[a - 1]:
+                    data[pos - 1] += vals[a]
+                else:
+                    indices[pos] = cols[a]
+                    data[pos] = vals[a]
+                    pos += 1
+            indptr[c * nr + k + 1] = pos
+    return pos
 
 
 def filter_matrix(lm, flt, m: int) -> PETSc.Mat:
@@ -339,21 +378,23 @@ class SchurAMG(_Reduced):
         D[self.ops.slave_mask] = 1.0
         self.D = D
         self.dinv = np.repeat(1.0 / D, self.d).reshape(-1, self.d)
+        self.dsqrt = np.sqrt(self.dinv)
 
     def update(self, geo) -> None:
         """Each Newton iterate: C, W, S (and P) at its moved mesh ``geo``; the AMG set-up."""
         ops = self.ops
-        parts = ops.rows(self.dt, geo)
+        want = ("hydro", "magnetic") + (("hourglass",) if self.smooth else ())
+        parts = ops.rows(self.dt, geo, want)
         self._destroy_mats()
         rows, weights = ops.stack(parts, ("hydro", "magnetic"))
         if rows is not None:
-            self.C = ops.matrix_C(rows)
-            x, y = self.C.createVecs()          # x: velocity layout, y: cell rows
-            x.getArray()[:] = np.sqrt(self.dinv).ravel()
-            Cs = self.C.copy()
+            # only the scaled C D^-1/2 is held (C itself is not kept: :meth:`coarse`)
+            Cs = self.C = ops.matrix_C(rows)
+            del rows, parts
+            x, y = Cs.createVecs()              # x: velocity layout, y: cell rows
+            x.getArray()[:] = self.dsqrt.ravel()
             Cs.diagonalScale(R=x)
-            CsT = Cs.copy()
-            CsT.transpose()                     # in place
+            CsT = Cs.transpose(PETSc.Mat())     # a new matrix (MAT_INITIAL_MATRIX)
             self.S = Cs.matMult(CsT)
             # W^-1; a row of zero weight (an empty cell: no pressure) gets a W^-1 that leaves
             # its unknown decoupled
@@ -361,8 +402,7 @@ class SchurAMG(_Reduced):
             wmax = self.comm.allreduce(float(w.max()) if w.size else 0.0, op=MPI.MAX)
             y.getArray()[:] = 1.0 / np.maximum(w, 1e-12 * wmax + 1e-300)
             self.S.setDiagonal(y, addv=PETSc.InsertMode.ADD_VALUES)
-            for obj in (Cs, CsT):
-                obj.destroy()
+            CsT.destroy()
             self._x, self._y, self._z = x, y, y.duplicate()
             if self.ksp is None:
                 self.ksp = self._amg_ksp()
@@ -507,15 +547,16 @@ class SchurAMG(_Reduced):
         return ksp
 
     def coarse(self, e: np.ndarray) -> np.ndarray:
-        """The Woodbury inverse of D + C^T W C on a reduced vector e (n_owned, d)."""
+        """The Woodbury inverse of D + C^T W C on a reduced vector e (n_owned, d), with the
+        held Cs = C D^-1/2: D^-1 e - D^-1/2 Cs^T S^-1 Cs D^-1/2 e."""
         d = self.d
         t = self.dinv * e
         if self.C is not None:
-            self._x.getArray()[:] = t.ravel()
+            self._x.getArray()[:] = (self.dsqrt * e).ravel()
             self.C.mult(self._x, self._y)
             self.ksp.solve(self._y, self._z)
             self.C.multTranspose(self._z, self._x)
-            t = t - self.dinv * self._x.getArray(readonly=True).reshape(-1, d)
+            t = t - self.dsqrt * self._x.getArray(readonly=True).reshape(-1, d)
         return t
 
     def _smooth(self, e: np.ndarray) -> np.ndarray:
@@ -541,6 +582,16 @@ class SchurAMG(_Reduced):
         else:
             t = self.coarse(rr)
         y.getArray()[:] = self.expand(t, r).ravel()
+
+    def release(self) -> None:
+        """After a step's solve: destroy C, S and the AMG KSP with its hierarchy (collective).
+        Every Newton iterate's :meth:`update` makes them anew (the next step's first one
+        too), so they need not be held while the particles are updated (3D MHD: about
+        1 KB per cell with BoomerAMG's levels)."""
+        self._destroy_mats()
+        if self.ksp is not None:
+            self.ksp.destroy()
+            self.ksp = None
 
     def _destroy_mats(self) -> None:
         for name in ("C", "S"):
