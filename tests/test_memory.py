@@ -73,7 +73,11 @@ def per_cell(m: dict) -> float:
 
 @pytest.fixture(scope="module")
 def plain():
-    """The measurement of the run as it is (shared by the two tests: one child run)."""
+    """The measurement of the run as it is (shared by the two tests), after one child run
+    that is not measured: on a fresh checkout (CI) the 12^3 run compiled and cached kernels
+    that the 4^3 warm-up does not reach, and the compiler's memory landed in its peak (both
+    tests failed there and passed on every later run)."""
+    measure()
     return measure()
 
 
