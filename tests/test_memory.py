@@ -29,7 +29,7 @@ MEASURED_KB_PER_CELL = 9.1
 MARGIN = 1.25
 
 CHILD = textwrap.dedent("""
-    import json, resource
+    import json
     from flipfem import scene as scn, simulation
 
     def run(cells, per_cell, steps):
@@ -46,7 +46,10 @@ CHILD = textwrap.dedent("""
         return n
 
     def peak_kb():
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        # VmHWM, not ru_maxrss: Linux carries ru_maxrss over fork and exec, so a child of a
+        # big pytest process starts with its parent's peak
+        with open("/proc/self/status") as f:
+            return next(int(x.split()[1]) for x in f if x.startswith("VmHWM:"))
 
     run(4, 2, 1)
     base = peak_kb()
@@ -74,9 +77,8 @@ def per_cell(m: dict) -> float:
 @pytest.fixture(scope="module")
 def plain():
     """The measurement of the run as it is (shared by the two tests), after one child run
-    that is not measured: on a fresh checkout (CI) the 12^3 run compiled and cached kernels
-    that the 4^3 warm-up does not reach, and the compiler's memory landed in its peak (both
-    tests failed there and passed on every later run)."""
+    that is not measured: on a checkout whose kernels are not compiled yet, the first
+    child compiles them and its warm-up's peak is the compiler's."""
     measure()
     return measure()
 
