@@ -9,7 +9,11 @@ on any rank count when the numerics are right) and the load average before and a
 - strong scaling: the same mesh on 1 and 2 ranks; efficiency = T1 / (2 T2);
 - weak scaling (unless ``--no-weak``): the box and its cells doubled along the first direction
   on 2 ranks (twice the cells and particles, the same cell size and step); efficiency =
-  T1 / T2.
+  T1 / T2;
+- the machine's own ceiling (unless ``--no-pair``): two independent serial runs at once, no
+  MPI; T1 / T1' is what two processes sharing the memory bus, the caches and the machine get
+  without any communication, the best a weak-scaling run can reach here. Weak efficiency
+  below it is the cost of the parallel algorithm (halo exchanges, waits, migration).
 
 Efficiencies mean something only on an otherwise idle machine: the load average is printed
 beside every figure.
@@ -45,6 +49,8 @@ def parse_args(argv=None):
     p.add_argument("--steps", type=int, default=5)
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     p.add_argument("--no-weak", action="store_true", help="strong scaling only")
+    p.add_argument("--no-pair", action="store_true",
+                   help="skip the reference of two serial runs at once")
     p.add_argument("--tag", default="", help="RESULTS.md section name suffix")
     p.add_argument("--no-write", action="store_true")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
@@ -118,7 +124,7 @@ def worker(args) -> None:
             "phases": phases, "syncs": counted}), flush=True)
 
 
-def launch(args, ranks: int, cells: str, extra=()) -> dict:
+def _command(args, ranks: int, cells: str, extra=()) -> list[str]:
     cmd = [sys.executable, "-m", "mpi4py", str(Path(__file__).resolve()), "--worker",
            "--scene", args.scene, "--cells", cells, "--per-cell", args.per_cell,
            "--steps", str(args.steps)]
@@ -126,13 +132,26 @@ def launch(args, ranks: int, cells: str, extra=()) -> dict:
         cmd += ["--set", s]
     if ranks > 1:
         cmd = ["mpirun", "--allow-run-as-root", "--oversubscribe", "-n", str(ranks), *cmd]
+    return cmd
+
+
+def launch(args, ranks: int, cells: str, extra=(), copies: int = 1) -> dict:
+    """Run the worker on ``ranks`` ranks; with ``copies`` > 1 that many independent runs at
+    once (the result is the slowest one's, the others' wall times in ``walls``)."""
+    cmds = [_command(args, ranks, cells, extra) for _ in range(copies)]
     env = dict(os.environ, OMPI_MCA_mpi_yield_when_idle="1", NUMBA_NUM_THREADS="1")
     load0 = _report.load_average()
-    r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=HERE.parent)
-    if r.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed:\n{r.stderr[-3000:]}")
-    line = next(x for x in r.stdout.splitlines() if x.startswith("RESULT "))
-    out = json.loads(line[len("RESULT "):])
+    procs = [subprocess.Popen(c, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              env=env, cwd=HERE.parent) for c in cmds]
+    outs = []
+    for cmd, pr in zip(cmds, procs, strict=True):
+        stdout, stderr = pr.communicate()
+        if pr.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed:\n{stderr[-3000:]}")
+        line = next(x for x in stdout.splitlines() if x.startswith("RESULT "))
+        outs.append(json.loads(line[len("RESULT "):]))
+    out = max(outs, key=lambda o: o["wall"])
+    out["walls"] = [o["wall"] for o in outs]
     out["load"] = f"{load0} -> {_report.load_average()}"
     return out
 
@@ -154,16 +173,21 @@ def main():
                                                       launch(args, 2, args.cells))]
     if not args.no_weak:
         runs.append(("2 ranks, twice the mesh", launch(args, 2, weak_cells, [weak_size])))
+    if not args.no_pair:
+        runs.append(("2 serial runs at once (no MPI)", launch(args, 1, args.cells, copies=2)))
     t1 = runs[0][1]["wall"]
     head = ["run", "cells", "particles", "wall ms/step", "CPU ms/step per rank", "SNES/step",
             "Krylov/step", "efficiency", "load average (1, 5, 15 min) before -> after"]
     body = []
     for name, r in runs:
-        eff = "1" if r["ranks"] == 1 else (f"{t1 / (2 * r['wall']):.2f} (strong)"
-                                          if r["cells"] == args.cells
-                                          else f"{t1 / r['wall']:.2f} (weak)")
+        if r["ranks"] > 1:
+            eff = (f"{t1 / (2 * r['wall']):.2f} (strong)" if r["cells"] == args.cells
+                   else f"{t1 / r['wall']:.2f} (weak)")
+        else:
+            eff = "1" if len(r["walls"]) == 1 else f"{t1 / r['wall']:.2f} (shared machine)"
+        walls = " / ".join(f"{1e3 * w:.0f}" for w in r["walls"])
         body.append([name, r["cells"].replace(",", "x"), f"{r['particles']:,}",
-                     f"{1e3 * r['wall']:.0f}", " / ".join(f"{1e3 * c:.0f}" for c in r["cpu"]),
+                     walls, " / ".join(f"{1e3 * c:.0f}" for c in r["cpu"]),
                      f"{r['snes']:.1f}", f"{r['krylov']:.1f}", eff, r["load"]])
     title = "Strong and weak scaling, 1 -> 2 ranks (bench_mpi.py)"
     lines = _report.header(title + (f", {args.tag}" if args.tag else ""))
@@ -200,6 +224,7 @@ def sync_table(runs) -> list[str]:
             "reductions / residual", "all-to-all / residual", "PETSc mat-mults / residual",
             "halo exchanges / step", "reductions / step", "all-to-all / step"]
     body = []
+    runs = [(name, r) for name, r in runs if len(r["walls"]) == 1]
     for name, r in runs:
         s = r["syncs"][0]
         c, n = s["counts"], max(s["counts"].get("residuals", 0), 1)
@@ -210,7 +235,7 @@ def sync_table(runs) -> list[str]:
                      f"{g('residual_halo') / n:.1f}", f"{g('residual_reduction') / n:.1f}",
                      f"{g('residual_alltoall') / n:.1f}", f"{g('residual_petsc_mult') / n:.1f}",
                      str(g("halo")), str(g("reduction")), str(g("alltoall"))])
-    calls = runs[-1][1]["syncs"][0]["calls"]
+    calls = runs[-1][1]["syncs"][0]["calls"]  # the last MPI run's
     detail = ", ".join(f"`{k}` {v}" for k, v in sorted(calls.items()))
     return ["### Synchronisations of one step (flipfem.syncs; PETSc's own inside SNES/KSP not "
             "counted)", "", *_report.table(head, body), "",

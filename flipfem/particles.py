@@ -61,6 +61,62 @@ class ParticleStore:
             setattr(self, k, np.concatenate([getattr(self, k), arrays[k]]))
         self.extra = {k: np.concatenate([v, arrays[k]]) for k, v in self.extra.items()}
 
+    def exchange(self, holes: np.ndarray, arrays: dict[str, np.ndarray]) -> None:
+        """Remove the particles at ``holes`` (ascending indices) and add ``arrays``, in place.
+
+        The incoming particles fill the holes first; holes left over are filled with the last
+        particles (the order of a few particles changes), incoming ones left over go to the
+        end. The work is proportional to the particles exchanged, not to the store: the
+        migration of a parallel step moves ~1 % of the particles, while :meth:`keep` +
+        :meth:`append` copy every field twice (6-7 ms per relocation at 262,144 2D particles,
+        measured; two relocations a step). A store array that must grow is reallocated with
+        10 % headroom that later exchanges reuse (the arrays are then prefix views of it).
+        The store's arrays are written in place: an array shared with another store changes
+        with it.
+        """
+        if set(arrays) != set(self.arrays()):
+            raise KeyError(f"particle fields differ: {sorted(arrays)} vs {sorted(self.arrays())}")
+        holes = np.asarray(holes, dtype=np.intp)
+        n, h = len(self), holes.size
+        k = next(iter(arrays.values())).shape[0] if arrays else 0
+        m = n - h + k
+        fill = min(h, k)
+        if h > k:  # the leftover holes below the new end take the last particles
+            rest = holes[k:]
+            dst = rest[rest < m]
+            src = np.setdiff1d(np.arange(m, n), rest[rest >= m], assume_unique=True)
+        for name, a in self.arrays().items():
+            new = arrays[name]
+            if not (a.flags.writeable and a.flags.c_contiguous):
+                a = np.ascontiguousarray(a).copy()
+            a[holes[:fill]] = new[:fill]
+            if h > k:
+                a[dst] = a[src]
+                a = a[:m]
+            elif k > h:
+                a = self._grown(name, a, m)
+                a[n:] = new[fill:]
+            self._set(name, a)
+
+    def _grown(self, name: str, a: np.ndarray, m: int) -> np.ndarray:
+        """``a`` (n rows) extended to m rows: a prefix view of this store's own spare buffer
+        when it has room, else a fresh buffer with 10 % headroom (the first n rows copied)."""
+        spare = self.__dict__.setdefault("_spare", {})
+        b = spare.get(name)
+        if (b is not None and a.base is b and a.ctypes.data == b.ctypes.data
+                and b.shape[0] >= m):
+            return b[:m]
+        b = np.empty((m + m // 10 + 16, *a.shape[1:]), a.dtype)
+        b[: a.shape[0]] = a
+        spare[name] = b
+        return b[:m]
+
+    def _set(self, name: str, a: np.ndarray) -> None:
+        if name in CORE_FIELDS:
+            setattr(self, name, a)
+        else:
+            self.extra[name] = a
+
 
 def lattice(per_cell, seeding: str = "regular", seed: int = 0) -> np.ndarray:
     """Natural coordinates of the particles of one cell, shape (prod(per_cell), d).
@@ -180,7 +236,8 @@ def relocate(lm, store: ParticleStore, x_new: np.ndarray, open_dirs=None,
     centre. Particles whose new cell another rank owns are sent there with all their fields.
     The new cells, natural coordinates and positions are written into the store's arrays in
     place (``x_new`` may be ``store.x``; an array that held the old positions now holds the
-    new ones).
+    new ones), and so is the migration (:meth:`ParticleStore.exchange`): copy an array
+    before relocating if its old values are needed.
 
     Returns:
         Global counts: ``left`` (through open faces), ``reflected``, ``migrated``, ``searched``.
@@ -283,13 +340,9 @@ def _migrate(lm, store: ParticleStore, tally: np.ndarray) -> np.ndarray:
     if comm.size == 1:  # serial: this rank owns every cell
         tally[2] = 0
     else:
-        dest = lm.owner[store.cell]
-        leaving = dest != comm.rank
-        tally[2] = int(leaving.sum())
-        order = np.argsort(dest, kind="stable")
-        counts = np.bincount(dest, minlength=comm.size)
-        counts[comm.rank] = 0
-        order = order[dest[order] != comm.rank]
+        counts = np.zeros(comm.size, dtype=np.int64)
+        order = _leaving_by_rank(lm.owner, store.cell, comm.rank, counts)
+        tally[2] = order.size
         msgs = comm.alltoall([[int(c), *tally.tolist()] for c in counts])
         recv_counts = np.array([m[0] for m in msgs], dtype=np.int64)
         total = np.sum([m[1:] for m in msgs], axis=0, dtype=np.int64)
@@ -308,14 +361,33 @@ def _migrate(lm, store: ParticleStore, tally: np.ndarray) -> np.ndarray:
             incoming[k] = np.ascontiguousarray(recv[:, col:col + widths[k]].reshape(
                 -1, *a.shape[1:]), dtype=a.dtype)
             col += widths[k]
-        store.keep(~leaving)
-        store.append(incoming)
+        store.exchange(np.sort(order), incoming)
         tally = total
     cells = _writable(store.cell, store.cell.shape, np.int32)
     if _to_local(lm.local_of_logical, store.cell, cells, lm.num_owned):
         raise RuntimeError("migration delivered a particle to a rank that does not own its cell")
     store.cell = cells
     return tally
+
+
+@njit(cache=True)
+def _leaving_by_rank(owner, logical, rank, counts):
+    """Indices of the particles whose cell (``logical`` ids) another rank owns, grouped by
+    that rank (ascending within a rank); ``counts[r]`` += how many go to rank r."""
+    for p in range(logical.shape[0]):
+        r = owner[logical[p]]
+        if r != rank:
+            counts[r] += 1
+    start = np.zeros(counts.shape[0] + 1, np.int64)
+    for r in range(counts.shape[0]):
+        start[r + 1] = start[r] + counts[r]
+    out = np.empty(start[-1], np.int64)
+    for p in range(logical.shape[0]):
+        r = owner[logical[p]]
+        if r != rank:
+            out[start[r]] = p
+            start[r] += 1
+    return out
 
 
 @njit(cache=True)

@@ -237,7 +237,7 @@ def test_fast_locate_matches_newton_walk(kind, d):
     runs = {}
     for method in ("walk", "auto", "track"):
         st = particles.ParticleStore(**{k: v.copy() for k, v in st0.arrays().items()
-                                        if k != "tag"}, extra={"tag": st0.extra["tag"]})
+                                        if k != "tag"}, extra={"tag": st0.extra["tag"].copy()})
         stats = particles.relocate(lm, st, x_new.copy(), method=method)
         check_located(lm, st)
         runs[method] = (gathered(lm, st), stats)
@@ -320,3 +320,45 @@ def test_box_locate_long_jumps(d):
         for res in (got, ref):
             t = res[1][~same][diff, a]
             assert np.all((np.abs(t) < 1e-12) | (np.abs(t - 1) < 1e-12))
+
+
+@pytest.mark.parametrize("n_in", [0, 5, 40, 120])
+def test_exchange_in_place_is_keep_then_append(n_in):
+    """The migration's in-place exchange leaves the same particles as keep + append (as a
+    set: the order of a few changes), whether fewer, as many or more arrive than leave, and
+    a second exchange after a growth reuses the spare rows."""
+    rng = np.random.default_rng(3)
+
+    def store(n, start):
+        r = np.random.default_rng(start)
+        ids = np.arange(start, start + n, dtype=np.float64)
+        return particles.ParticleStore(
+            x=np.stack([ids, -ids], axis=1), cell=(ids % 97).astype(np.int32),
+            xi=r.random((n, 2)), mass=ids.copy(), velocity=r.random((n, 2)),
+            energy=r.random(n), extra={"moment": r.random((n, 3))})
+
+    def rows(st):
+        a = st.arrays()
+        key = np.argsort(st.mass)
+        return {k: v[key] for k, v in a.items()}
+
+    for _ in range(2):  # twice: the second time into the spare rows of the first
+        a = store(500, 0)
+        ref = store(500, 0)
+        holes = np.sort(rng.choice(len(a), 60, replace=False))
+        incoming = store(n_in, 10_000).arrays()
+        mask = np.ones(len(ref), bool)
+        mask[holes] = False
+        ref.keep(mask)
+        ref.append({k: v.copy() for k, v in incoming.items()})
+        a.exchange(holes, incoming)
+        assert len(a) == len(ref) == 500 - 60 + n_in
+        got, want = rows(a), rows(ref)
+        for k in want:
+            np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+        assert np.all(a.x[:, 0] == a.mass)  # rows stay whole across fields
+    grown = store(100, 0)
+    grown.exchange(np.array([0]), store(3, 500).arrays())
+    base = grown.x.base
+    grown.exchange(np.array([1]), store(3, 600).arrays())
+    assert grown.x.base is base and len(grown) == 104
