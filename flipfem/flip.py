@@ -135,7 +135,12 @@ class Transfer:
         if a < 1.0:
             w[:] = result.u1
             unew = transfer.g2p_vertex(lm, store, self._work)
-            store.velocity = a * (store.velocity + du) + (1.0 - a) * unew
+            # a (u_p + du) + (1 - a) unew, into the store's own array (the migration keeps
+            # spare rows behind it: ParticleStore.exchange)
+            np.add(store.velocity, du, out=du)
+            du *= a
+            unew *= 1.0 - a
+            np.add(du, unew, out=store.velocity)
             del unew
         else:
             store.velocity += du
@@ -154,7 +159,7 @@ class Transfer:
             at = {k: g[:, j] for j, k in enumerate(cols)}
         if result.cell_energy is not None:
             if a < 1.0:
-                store.energy = a * (store.energy + at["de"]) + (1.0 - a) * at["enew"]
+                store.energy[:] = a * (store.energy + at["de"]) + (1.0 - a) * at["enew"]
             else:
                 store.energy += at["de"]
         if "volume" in store.extra:

@@ -617,15 +617,10 @@ class PeriodicFold:
         master_lv = _linear(master_ijk, vdims)
 
         # global dof index and owner of every logical vertex (replicated lookup)
+        from flipfem.halo import vertex_numbering
+
         comm = lm.comm
-        nv = int(np.prod(vdims))
-        counts = comm.allgather(n_owned)
-        all_lv = np.empty(int(np.sum(counts)), dtype=np.int64)
-        comm.Allgatherv(np.ascontiguousarray(lv), [all_lv, counts])
-        gdof = np.full(nv, -1, dtype=np.int64)
-        gdof[all_lv] = np.arange(all_lv.size, dtype=np.int64)  # owned ranges are contiguous
-        downer = np.full(nv, -1, dtype=np.int32)
-        downer[all_lv] = np.repeat(np.arange(comm.size, dtype=np.int32), counts)
+        gdof, downer = vertex_numbering(lm)
 
         self.slaves = np.flatnonzero(is_slave).astype(np.int32)
         self.masters_global = gdof[master_lv[is_slave]]

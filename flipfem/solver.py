@@ -174,6 +174,7 @@ class LagrangianStep:
         self._f = fem.Function(self.V)
         self._pf = lm.periodic_fold
         self.wall_dofs, self.wall_q = lm.wall_constraints
+        self._walls_anywhere = self.comm.allreduce(self.wall_dofs.size, op=MPI.SUM) > 0
         # momentum can be restored exactly along directions no wall constrains
         free = np.abs(self.wall_q).sum(axis=(0, 2)) if self.wall_q.size else np.zeros(self.d)
         free = self.comm.allreduce(free, op=MPI.SUM)
@@ -322,7 +323,7 @@ class LagrangianStep:
         self.grid = grid
         grid.u0_particles = grid.u0.copy()
         w, Q = self.wall_dofs, self.wall_q
-        if w.size:
+        if self._walls_anywhere:  # collective: a rank without wall vertices takes part too
             u0 = grid.u0[: self.n_owned]
             u0[w] -= np.einsum("nij,nj->ni", Q, u0[w])
             grid.u0[:] = self._local_velocity(u0)

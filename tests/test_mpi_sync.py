@@ -12,13 +12,14 @@ from flipfem import scene as scn
 
 pytestmark = pytest.mark.mpi
 
-#: scene, overrides, the halo exchanges one residual makes today on more than one rank (the
-#: bound the test holds; the velocity forward and force reverse scatters, the periodic fold's
-#: three when a master lives on another rank, the order-2 hourglass filter's 3 + 3)
+#: scene, overrides, the halo exchanges one residual makes on more than one rank (the bound the
+#: test holds; flipfem.halo: the velocity's forward exchange and the force's reverse one, both
+#: with the periodic masters, and the order-2 hourglass filter's two over the deep cell halo;
+#: 11 before the exchanges were fused)
 CASES = {
-    "kh_2d": ("kelvin_helmholtz", ["mesh.cells=[16,16]", "particles.per_cell=[2,2]"], 11),
-    "mhd_3d": ("field_loop_3d", ["mesh.cells=[6,6,6]", "particles.per_cell=[1,1,1]"], 11),
-    "walls_3d": ("graded_box_3d", ["mesh.cells=[6,4,4]", "particles.per_cell=[1,1,1]"], 11),
+    "kh_2d": ("kelvin_helmholtz", ["mesh.cells=[16,16]", "particles.per_cell=[2,2]"], 4),
+    "mhd_3d": ("field_loop_3d", ["mesh.cells=[6,6,6]", "particles.per_cell=[1,1,1]"], 4),
+    "walls_3d": ("graded_box_3d", ["mesh.cells=[6,4,4]", "particles.per_cell=[1,1,1]"], 4),
 }
 
 
@@ -122,3 +123,16 @@ def test_migration_sends_only_leaving_particles(comm):
     dxw[:, 0] = np.minimum(dxw[:, 0], np.abs(dxw[:, 0] - period))
     assert dxw.max() < 1e-12
     sim.destroy()
+
+
+def test_a_rank_without_walls_takes_part_in_the_step(comm):
+    """KH 8 x 12 on 3 ranks gives the middle rank no wall vertex; the step's start (the wall
+    constraint on u^n and its forward exchange) is collective all the same (it hung there)."""
+    sim = simulation.Simulation(scn.load("kelvin_helmholtz", [
+        "mesh.cells=[8,12]", "output.particles=false"]), comm)
+    walls = comm.allgather(sim.step_solver.wall_dofs.size)
+    if comm.size == 3:
+        assert min(walls) == 0 < max(walls)  # the case this test is for
+    info = sim.advance()
+    sim.destroy()
+    assert info["snes_iterations"] >= 1

@@ -15,12 +15,14 @@ One evaluation of R(u) = M (u - u^n) - dt F(u^theta) (:mod:`flipfem.solver`) is
 
    with F_c(s) B^n = B^n + (s / V^n) sum_v dx_v (A_cv^n . B^n): no d x d matrices formed;
 3. the hourglass viscosity F_v -= sum_c gamma_cv (L^T C L q)_c (:mod:`flipfem.physics.hourglass`):
-   L q and L^T (polynomials of the face filter L1) over the cell faces (the filter's own
-   collective passes, with their halo scatters, when some rank has halo cells; compiled
-   gather passes otherwise), then G^T;
-4. the vertex forces completed over ranks and periodic images, the nodal terms (gravity), and
-   the rows of R: mass times Delta u (PETSc, or the lumped diagonal) minus dt F, the wall rows
-   (I - Q) R + Q u and the periodic slave rows u_s - u_master.
+   L q and L^T (polynomials of the face filter L1) in gather passes over the cell faces; in
+   parallel over a cell halo as deep as the polynomial (:class:`flipfem.halo.DeepCellHalo`:
+   two exchanges, of q and of C L q), then G^T;
+4. the vertex forces completed over ranks and periodic images (in parallel one reverse
+   exchange, :class:`flipfem.halo.VertexHalo`, as the velocity of pass 1 takes one forward
+   exchange), the nodal terms (gravity), and the rows of R: mass times Delta u (PETSc, or the
+   lumped diagonal) minus dt F, the wall rows (I - Q) R + Q u and the periodic slave rows
+   u_s - u_master.
 
 The arithmetic is that of the terms' own ``cell_force`` methods (the generic path, kept as the
 reference: :func:`flipfem.physics.reference.residual`), in another order: the two agree to
@@ -35,7 +37,6 @@ import numpy as np
 from mpi4py import MPI
 from numba import njit
 
-from flipfem import compat
 from flipfem.operators import hex_moments, hex_step_moments
 
 #: the terms this module knows how to fuse (by ``name``); others leave the generic path on
@@ -252,6 +253,42 @@ def _hourglass_local3(order, qh, faces, count, C, gam, cell_dofs, lq, cl, force)
 
 
 @njit(cache=True, error_model="numpy")
+def _deep_L(order, q, faces, count, rows, a, b, C, lq):
+    """Pass 3 in parallel, first half: lq = L q on the owned cells from q on the deep halo
+    (order 2: a = L1 q on the cells within 2 hops, b = L1 a within 1, a = L1 b on the owned,
+    lq = 3 b - 2 a), then q's owned rows overwritten by C lq (to be sent for L^T)."""
+    n, mm = lq.shape
+    if order == 1:
+        _pass_L(q, faces[:n], count, lq)
+    else:
+        _pass_L(q, faces[: rows[2]], count, a)
+        _pass_L(a, faces[: rows[1]], count, b)
+        _pass_L(b, faces[:n], count, a)
+        for c in range(n):
+            for j in range(mm):
+                lq[c, j] = 3.0 * b[c, j] - 2.0 * a[c, j]
+    for c in range(n):
+        for j in range(mm):
+            q[c, j] = C[c] * lq[c, j]
+
+
+@njit(cache=True, error_model="numpy")
+def _deep_LT(order, w, faces, count, rows, a, b, out):
+    """Pass 3 in parallel, second half: out = L^T w on the owned cells from w = C L q on the
+    deep halo, in gather form (the same polynomial of L1^T as :func:`_deep_L`)."""
+    n, mm = out.shape
+    if order == 1:
+        _pass_LT(w, faces[:n], count, out)
+    else:
+        _pass_LT(w, faces[: rows[2]], count, a)
+        _pass_LT(a, faces[: rows[1]], count, b)
+        _pass_LT(b, faces[:n], count, a)
+        for c in range(n):
+            for j in range(mm):
+                out[c, j] = 3.0 * b[c, j] - 2.0 * a[c, j]
+
+
+@njit(cache=True, error_model="numpy")
 def _hourglass_force(gam, cell_dofs, rh, force):
     """force[dof(c, v), i] -= sum_k gamma[c, k, v] rh[c, k d + i] (F = -G^T L^T C L q)."""
     n, nk, nv = gam.shape
@@ -282,45 +319,6 @@ def _fold_local(f, slaves, master_index):
     for k in range(slaves.size):
         for i in range(d):
             f[slaves[k], i] = f[master_index[k], i]
-
-
-@njit(cache=True, error_model="numpy")
-def _fold_gather(f, slaves, master_index, wa):
-    """Remote fold, first half: wa = 0, then wa[master_index] += f[slaves] in slave order."""
-    d = f.shape[1]
-    wa[:, :] = 0.0
-    for k in range(slaves.size):
-        mk = master_index[k]
-        for i in range(d):
-            wa[mk, i] += f[slaves[k], i]
-
-
-@njit(cache=True, error_model="numpy")
-def _fold_add(f, wa, n):
-    """Remote fold, after the reverse scatter: owned f += wa, then wa = f (to send)."""
-    d = f.shape[1]
-    for k in range(n):
-        for i in range(d):
-            f[k, i] += wa[k, i]
-            wa[k, i] = f[k, i]
-
-
-@njit(cache=True, error_model="numpy")
-def _fold_back(f, slaves, master_index, wa):
-    """f[slaves] = wa[master_index] (after the forward scatter of the masters)."""
-    d = f.shape[1]
-    for k in range(slaves.size):
-        for i in range(d):
-            f[slaves[k], i] = wa[master_index[k], i]
-
-
-@njit(cache=True, error_model="numpy")
-def _copy_owned(f, wa, n):
-    """wa[:n] = f[:n]."""
-    d = f.shape[1]
-    for k in range(n):
-        for i in range(d):
-            wa[k, i] = f[k, i]
 
 
 @njit(cache=True, error_model="numpy")
@@ -394,17 +392,32 @@ class FusedResidual:
                                                         op=MPI.SUM) > 0
         self.halo_ghosts = comm.allreduce(lm.halo_map.num_ghosts, op=MPI.SUM) > 0
         self.slaves = pf.slaves if pf.active else _I1
-        if self.fold_remote:  # the periodic fold's own exchange, with compiled local parts
-            self.fold_vec = compat.vector(pf.fold_map, step.d)
         self.master_index = pf.master_index if pf.active else _I1
         n, d = lm.num_owned, step.d
         self.ut = np.empty((step.n_local, d))
         self._grid = None
         self._x0 = None
         self._r = _E1
+        # in parallel the fused exchanges (flipfem.halo): one forward and one reverse for the
+        # vertex fields, two forward for the hourglass filter
+        self.vhalo = None
+        if self.q1_ghosts or self.fold_remote:
+            from flipfem.halo import VertexHalo
+
+            self.vhalo = VertexHalo(lm, d)
+        self.deep = None
         if self.hourglass is not None:
             nk = self.hourglass.g.shape[1] if hasattr(self.hourglass, "g") else 2**d - d - 1
-            self.hvec = lm.halo_vector(nk * d)
+            if self.halo_ghosts:
+                from flipfem.halo import DeepCellHalo
+
+                order = self.hourglass.filter.order
+                self.deep = DeepCellHalo(lm, 1 if order == 1 else 3, nk * d)
+                rows = self.deep.rows
+                self._da = np.empty((rows[-2] if order == 2 else n, nk * d))
+                self._db = np.empty((rows[1] if order == 2 else 0, nk * d))
+            else:
+                self.hvec = lm.halo_vector(nk * d)
         self._n = n
         self._geo_work = None
 
@@ -428,16 +441,10 @@ class FusedResidual:
         st = self.step
         ua = st._u.x.array.reshape(-1, st.d)
         ua[: st.n_owned] = u_owned
-        if self.pf.active:
-            if self.fold_remote:
-                wa = self.fold_vec.array.reshape(-1, st.d)
-                _copy_owned(ua, wa, st.n_owned)
-                self.fold_vec.scatter_forward()
-                _fold_back(ua, self.slaves, self.master_index, wa)
-            else:
-                _slaves_local(ua, self.slaves, self.master_index)
-        if self.q1_ghosts:
-            st._u.x.scatter_forward()
+        if self.vhalo is not None:
+            self.vhalo.forward(ua)
+        elif self.pf.active:
+            _slaves_local(ua, self.slaves, self.master_index)
         return ua
 
     def residual(self, u_owned: np.ndarray):
@@ -466,7 +473,8 @@ class FusedResidual:
             pargs = (False, _E1, _E1, _E1, _E1, 0.0)
         bargs = (True, B.B0, B.bb) if B is not None else (False, _E2, _E1)
         if H is not None:
-            harr = self.hvec.array.reshape(-1, H.g.shape[1] * d)
+            harr = (self.deep.array if self.deep is not None
+                    else self.hvec.array.reshape(-1, H.g.shape[1] * d))
             hargs = (True, H.g, harr)
         else:
             hargs = (False, _I3, _E2)
@@ -479,10 +487,15 @@ class FusedResidual:
                      self.pstar, self.B1)
         if H is not None:
             flt = H.filter
-            if self.halo_ghosts:  # the filter's collective passes (halo scatters)
-                self.lq = flt.apply(harr[: self._n])
-                rh = flt.adjoint(H.C[:, None] * self.lq)
-                _hourglass_force(H.g, self.cell_dofs, rh, fa)
+            if self.deep is not None:  # q, then C L q, over the deep cell halo
+                dh = self.deep
+                dh.forward()
+                _deep_L(flt.order, harr, dh.faces, dh.count, dh.rows, self._da, self._db,
+                        H.C, self.lq)
+                dh.forward()
+                _deep_LT(flt.order, harr, dh.faces, dh.count, dh.rows, self._da, self._db,
+                         self.cl)
+                _hourglass_force(H.g, self.cell_dofs, self.cl, fa)
             else:
                 local = _hourglass_local2 if d == 2 else _hourglass_local3
                 local(flt.order, harr, flt.faces, flt.count, H.C, H.g, self.cell_dofs,
@@ -492,18 +505,10 @@ class FusedResidual:
         # tangle into NaN rows, which PETSc's own norms spread to every rank; the step's
         # verdict is reduced once, in LagrangianStep.solve)
         st.tangled_here = bool(vmin <= 0.0)
-        if self.q1_ghosts:
-            st._f.x.scatter_reverse(compat.ADD)
-        if self.pf.active:
-            if self.fold_remote:
-                wa = self.fold_vec.array.reshape(-1, d)
-                _fold_gather(fa, self.slaves, self.master_index, wa)
-                self.fold_vec.scatter_reverse(compat.ADD)
-                _fold_add(fa, wa, st.n_owned)
-                self.fold_vec.scatter_forward()
-                _fold_back(fa, self.slaves, self.master_index, wa)
-            else:
-                _fold_local(fa, self.slaves, self.master_index)
+        if self.vhalo is not None:  # owned slave rows end at 0: _rows sets the constraint
+            self.vhalo.reverse(fa)
+        elif self.pf.active:
+            _fold_local(fa, self.slaves, self.master_index)
         n = st.n_owned
         force = fa[:n]
         for t in self.nodal:
