@@ -50,9 +50,10 @@ warmup: setup
 run: setup
 	$(PY) -m flipfem run $(SCENE) $(RUN_ARGS)
 
-# Serial suite, then the tests marked `mpi` on 2 ranks, and the particle/transfer layer (where
-# partitions and migration differ most with the rank count) and the exchanges of the step on 3. `python -m mpi4py` aborts
-# every rank on an uncaught exception, and `timeout` turns a hang into a failure.
+# Serial suite, then the tests marked `mpi` on 2 ranks, and on 3 the particle/transfer layer
+# (where partitions and migration differ most with the rank count) and the step's exchanges.
+# `python -m mpi4py` aborts every rank on an uncaught exception, and `timeout` turns a hang
+# into a failure.
 MPI3_TESTS := tests/test_mesh.py tests/test_transfer.py tests/test_particles.py tests/test_control.py \
 	tests/test_halo.py tests/test_residual.py tests/test_mpi_sync.py
 test: setup
