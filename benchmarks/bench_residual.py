@@ -22,10 +22,11 @@ steps): ``Simulation.advance`` from the same seeded particles with the compiled 
 with the reference patched in, wall and CPU time per step.
 
 With ``--exchanges`` (meant for mpirun) it times instead, on the 2D MHD case at 128^2, each
-halo exchange a residual evaluation makes — the velocity's forward scatter, the periodic
-masters' forward scatter, the hourglass content's cell-halo forward and the L^T contributions'
-reverse scatter, the force's reverse scatter, the periodic fold (reverse + forward), the mass
-matrix product (with its own scatter) and the tangling allreduce — against whole evaluations.
+halo exchange a residual evaluation makes (flipfem/halo.py) — the velocity's forward exchange
+with the periodic masters, the hourglass filter's two forward exchanges over the 3-hop cell
+halo, the force's reverse exchange with the periodic fold, the mass matrix product (with its
+own scatter) — beside the Q1 forward scatter alone and one allreduce, against whole
+evaluations.
 
 Usage::
 
@@ -223,15 +224,14 @@ def report(args, rows, step_runs, comm):
 
 def exchanges(args, comm):
     """Wall and CPU microseconds (rank 0) per call of each exchange of an evaluation."""
-    from dolfinx import la
-
     lines = _report.header("Halo exchanges of one residual evaluation (bench_residual.py "
                            f"--exchanges, {comm.size} rank(s))")
     sim, st, u = case_state("default", 128, 2, args.per_cell, comm)
     try:
         st.residual(u)
         fz = st._fused
-        fold = fz.fold_vec if fz.fold_remote else None
+        ua = st._u.x.array.reshape(-1, st.d).copy()
+        fa = st._f.x.array.reshape(-1, st.d).copy()
 
         def run(fn, k):
             fn()
@@ -243,30 +243,33 @@ def exchanges(args, comm):
             return 1e6 * (time.perf_counter() - t0) / k, 1e6 * (time.process_time() - c0) / k
 
         rows = [("residual, compiled", run(lambda: st.residual(u), 50)),
-                ("residual, reference", run(lambda: reference.residual(st, u), 20)),
-                ("velocity forward (Q1 ghosts)", run(st._u.x.scatter_forward, 500)),
-                ("force reverse (Q1 ghosts)",
-                 run(lambda: st._f.x.scatter_reverse(la.ScatterMode.add), 500)),
-                ("hourglass q forward (cell halo)", run(fz.hvec.scatter_forward, 500)),
-                ("hourglass L^T reverse (cell halo)",
-                 run(lambda: fz.hvec.scatter_reverse(la.ScatterMode.add), 500)),
-                ("mass matrix product (PETSc)",
-                 run(lambda: st.grid.mass_matrix.mult(st._mx, st._my), 200)),
-                ("tangling allreduce", run(lambda: comm.allreduce(0, op=MPI.MAX), 500))]
-        if fold is not None:
-            rows[4:4] = [("periodic masters forward", run(fold.scatter_forward, 500)),
-                         ("periodic fold reverse + forward",
-                          run(lambda: (fold.scatter_reverse(la.ScatterMode.add),
-                                       fold.scatter_forward()), 500))]
+                ("residual, reference", run(lambda: reference.residual(st, u), 20))]
+        if fz.vhalo is not None:
+            rows += [("velocity forward, periodic masters included (VertexHalo)",
+                      run(lambda: fz.vhalo.forward(ua), 500)),
+                     ("force reverse, periodic fold included (VertexHalo)",
+                      run(lambda: fz.vhalo.reverse(fa), 500))]
+        if fz.deep is not None:
+            rows += [("hourglass q or C L q forward (3-hop cell halo), each of 2",
+                      run(fz.deep.forward, 500))]
+        rows += [("Q1 ghosts forward alone (for comparison)", run(st._u.x.scatter_forward, 500)),
+                 ("mass matrix product (PETSc)",
+                  run(lambda: st.grid.mass_matrix.mult(st._mx, st._my), 200)),
+                 ("one allreduce (for comparison)",
+                  run(lambda: comm.allreduce(0, op=MPI.MAX), 500))]
         info = {"vertices": comm.allreduce(st.n_owned, op=MPI.SUM),
                 "halo": comm.allreduce(sim.lm.halo_map.num_ghosts, op=MPI.SUM),
-                "fold": fz.fold_remote}
+                "fold": fz.fold_remote,
+                "deep": comm.allreduce(fz.deep.map.num_ghosts if fz.deep is not None else 0,
+                                       op=MPI.SUM)}
     finally:
         sim.destroy()
     lines += [f"- 2D MHD KH (`default`) at 128 x 128, {info['vertices']:,} vertices, "
-              f"{info['halo']} halo cells in all, periodic masters on other ranks: "
-              f"{info['fold']}; mean over repeated calls between barriers, rank 0's wall and "
-              "process CPU time", ""]
+              f"{info['halo']} cells in the one-cell halo in all, {info['deep']} in the "
+              f"3-hop halo, periodic masters on other ranks: {info['fold']}; one residual "
+              "makes the velocity forward, two 3-hop halo forwards, the force reverse and the "
+              "mass matrix product; mean over repeated calls between barriers, rank 0's wall "
+              "and process CPU time", ""]
     body = [[name, f"{w:.1f}", f"{c:.1f}"] for name, (w, c) in rows]
     lines += [*_report.table(["operation", "wall us/call", "CPU us/call"], body), "",
               f"- load average at end: {_report.load_average()}", ""]
