@@ -57,6 +57,11 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
+#: PETSc events whose time per step is reported (PETSc's log, inclusive times: KSPSolve holds
+#: PCApply and the Krylov method's MatMult; SNESFunctionEval is flipfem's residual)
+PETSC_EVENTS = ("SNESSolve", "SNESFunctionEval", "KSPSolve", "PCSetUp", "PCApply", "MatMult",
+                "VecMDot", "VecNorm", "MatAssemblyEnd", "MatMatMultSym", "MatTranspose")
+
 #: the phases of a step timed on each rank: (label, object attribute path, method)
 PHASES = (("P2G (deposits, mass matrix + solve, projection)", "transfer", "to_grid"),
           ("  of which projection (magnetic)", "transfer", "magnetic_field"),
@@ -81,15 +86,18 @@ def _timed(fn, acc: list) -> callable:
 def worker(args) -> None:
     os.environ.setdefault("NUMBA_NUM_THREADS", "1")
     from mpi4py import MPI
+    from petsc4py import PETSc
 
     from flipfem import scene as scn
     from flipfem import simulation, syncs
 
     comm = MPI.COMM_WORLD
+    PETSc.Log.begin()   # PETSc's own event times (PETSC_EVENTS), for the table of PETSc's part
     over = [f"mesh.cells=[{args.cells}]", f"particles.per_cell=[{args.per_cell}]",
             "output.particles=false", *args.set]
     sim = simulation.Simulation(scn.load(args.scene, over), comm)
     sim.advance()
+    events0 = {e: PETSc.Log.Event(e).getPerfInfo() for e in PETSC_EVENTS}
     phase_acc = {label: [0.0, 0.0] for label, _, _ in PHASES}
     for label, obj, meth in PHASES:
         target = getattr(sim, obj)
@@ -106,6 +114,12 @@ def worker(args) -> None:
         infos.append(info)
     phases = comm.gather({k: [v[0] / args.steps, v[1] / args.steps]
                           for k, v in phase_acc.items()}, root=0)
+    events = {}
+    for e in PETSC_EVENTS:
+        a, b = events0[e], PETSc.Log.Event(e).getPerfInfo()
+        events[e] = [(b["time"] - a["time"]) / args.steps, (b["count"] - a["count"]) / args.steps,
+                     (b["numReductions"] - a["numReductions"]) / args.steps]
+    events = comm.gather(events, root=0)
     # one more step with the synchronisations counted (slow: not timed)
     with syncs.count() as c:
         cinfo = sim.advance()
@@ -121,7 +135,7 @@ def worker(args) -> None:
             "cpu": [sum(c[r] for c in cpus) / len(cpus) for r in range(comm.size)],
             "snes": sum(i["snes_iterations"] for i in infos) / len(infos),
             "krylov": sum(i["krylov_iterations"] for i in infos) / len(infos),
-            "phases": phases, "syncs": counted}), flush=True)
+            "phases": phases, "events": events, "syncs": counted}), flush=True)
 
 
 def _command(args, ranks: int, cells: str, extra=()) -> list[str]:
@@ -194,7 +208,7 @@ def main():
     lines += [f"- scene `{args.scene}`, {args.per_cell.replace(',', ' x ')} particles per cell, "
               f"{args.steps} timed steps after one warm-up; overrides: "
               f"{', '.join(args.set) or 'none'}", "", *_report.table(head, body), ""]
-    lines += phase_table(runs) + sync_table(runs)
+    lines += phase_table(runs) + event_table(runs) + sync_table(runs)
     print("\n".join(lines))
     if not args.no_write:
         _report.write_section("bench_mpi" + (f" {args.tag}" if args.tag else ""), lines)
@@ -216,6 +230,20 @@ def phase_table(runs) -> list[str]:
     body.append(row)
     return ["### Phases of one step (wall / process CPU ms per step, rank 0 ; rank 1)", "",
             *_report.table(head, body, align="l" + "r" * len(runs)), ""]
+
+
+def event_table(runs) -> list[str]:
+    """PETSc's own events per step and rank: ms (calls)."""
+    head = ["PETSc event"] + [f"{name}: ms (calls) per rank" for name, _ in runs]
+    body = []
+    for e in PETSC_EVENTS:
+        row = [e]
+        for _, r in runs:
+            row.append(" ; ".join(f"{1e3 * ev[e][0]:.1f} ({ev[e][1]:.0f})"
+                                  for ev in r["events"]))
+        body.append(row)
+    return ["### PETSc's part of a step (its log: inclusive times, ms per step (calls), rank 0 "
+            "; rank 1)", "", *_report.table(head, body, align="l" + "r" * len(runs)), ""]
 
 
 def sync_table(runs) -> list[str]:
