@@ -71,7 +71,7 @@ class Transfer:
         transfer.p2g_vertex(lm, store, store.mass[:, None] * store.velocity, self._mom)
         mv = self._m.x.array
         if self.consistent:
-            self._mat = transfer.mass_matrix(lm, store, bs=d, mat=self._mat)
+            self._mat = transfer.mass_matrix(lm, store, bs=d, mat=self._mat, symmetric=True)
             self._solve_mass(self._mom, self._u0)
         else:
             u = self._u0.x.array.reshape(-1, d)
@@ -116,9 +116,11 @@ class Transfer:
             self._ksp = ksp
         self._ksp.setOperators(self._mat)
         self._ksp.solve(compat.petsc_vec(rhs), compat.petsc_vec(out))
-        if self._ksp.getConvergedReason() <= 0:
+        reason = self._ksp.getConvergedReason()
+        self._ksp.reset()   # its CG vectors are not held through the step (0.1 KB per cell)
+        if reason <= 0:
             raise RuntimeError(f"mass-matrix solve failed (KSP reason "
-                               f"{self._ksp.getConvergedReason()}): a vertex without particles?")
+                               f"{reason}): a vertex without particles?")
         pf = self.lm.periodic_fold
         arr = out.x.array.reshape(-1, self.d)
         if pf.active:
@@ -331,6 +333,7 @@ class Transfer:
         self.field_reason = ksp.getConvergedReason()
         bnorm = b.norm()
         self.field_residual = ksp.getResidualNorm() / bnorm if bnorm > 0 else 0.0
+        ksp.reset()   # its CG vectors are not held through the step (0.14 KB per cell)
         if self.field_reason < 0 and self.field_reason != PETSc.KSP.ConvergedReason.DIVERGED_MAX_IT:
             raise RuntimeError(f"field transfer solve failed (KSP reason {self.field_reason})")
         yc = y.array.reshape(n, d)

@@ -183,6 +183,16 @@ class StepOperators:
         return C
 
 
+def destroy_all(*objects) -> None:
+    """Destroy the PETSc objects given (None skipped). A petsc4py 3.18 object that Python
+    drops without ``destroy()`` is only queued for PETSc's collective garbage clean-up, which
+    nothing calls: its memory stays. The vectors made at every Newton iterate leaked so, 45 B
+    per cell and iterate in 3D MHD (a 1,000-step run: 45 KB per cell)."""
+    for obj in objects:
+        if obj is not None:
+            obj.destroy()
+
+
 @njit(cache=True)
 def _rows_csr(rows, Pi, cell_dofs, gdof, indptr, indices, data):
     """The CSR arrays of C from the per-cell rows (n, nr, nv, d): row c nr + k holds
@@ -354,6 +364,7 @@ class SchurAMG(_Reduced):
         self.smooth = smooth and opts.getInt("flipfem_step_smooth_ksp_max_it", 0) > 0
         self.presmooth = opts.getBool("flipfem_step_smooth_pre", True)
         self.ksp = self.ksp_smooth = self._P = self._mpi = self._L = self._Khg = None
+        self._x = self._y = self._z = self._v = self._w = self._e = None
         self.exact_hourglass = False
         self._own_mpi = False
         self.C = self.S = self.P = None
@@ -386,6 +397,8 @@ class SchurAMG(_Reduced):
         want = ("hydro", "magnetic") + (("hourglass",) if self.smooth else ())
         parts = ops.rows(self.dt, geo, want)
         self._destroy_mats()
+        if self.ksp is not None:    # the last iterate's hierarchy and hypre's copy of S go
+            self.ksp.reset()        # before the new C, C^T and S are made, not after
         rows, weights = ops.stack(parts, ("hydro", "magnetic"))
         if rows is not None:
             # only the scaled C D^-1/2 is held (C itself is not kept: :meth:`coarse`)
@@ -403,6 +416,9 @@ class SchurAMG(_Reduced):
             y.getArray()[:] = 1.0 / np.maximum(w, 1e-12 * wmax + 1e-300)
             self.S.setDiagonal(y, addv=PETSc.InsertMode.ADD_VALUES)
             CsT.destroy()
+            if self.amg == "hypre":     # hypre's matrix is the operator (in place: the AIJ S
+                self.S.convert("hypre")  # goes), not an AIJ S that PCHYPRE copies and keeps
+            destroy_all(self._x, self._y, self._z)
             self._x, self._y, self._z = x, y, y.duplicate()
             if self.ksp is None:
                 self.ksp = self._amg_ksp()
@@ -414,6 +430,7 @@ class SchurAMG(_Reduced):
                 self.ksp_smooth = self._smoother_ksp()
             self.ksp_smooth.setOperators(self.P)
             self.ksp_smooth.setUp()
+            destroy_all(self._v, self._w, self._e)
             self._v, self._w = self.P.createVecs()
             self._e = self._v.duplicate()
 
@@ -463,12 +480,12 @@ class SchurAMG(_Reduced):
             self._L = filter_matrix(st.lm, hg.filter, g_rows.shape[1])
         G = self.ops.matrix_C(g_rows)
         LG = self._L.matMult(G)
-        _, wv = LG.createVecs()
+        wr, wv = LG.createVecs()
         wv.getArray()[:] = g_w.ravel()
         WLG = LG.copy()
         WLG.diagonalScale(L=wv)
         K = LG.transposeMatMult(WLG)
-        for obj in (G, LG, WLG, wv):
+        for obj in (G, LG, WLG, wr, wv):
             obj.destroy()
         if self._Khg is not None:
             self._Khg.destroy()
@@ -494,14 +511,19 @@ class SchurAMG(_Reduced):
         if self._mpi is None:
             st, ops, d = self.step, self.ops, self.d
             M = st.grid.mass_matrix
+            full = M.getType() not in ("seqsbaij", "mpisbaij")
+            if not full:        # the symmetric storage: P's AIJ needs both triangles
+                M = M.convert("aij", PETSc.Mat())
             if self.comm.allreduce(st.wall_dofs.size, op=MPI.SUM) == 0:
-                self._mpi = M
+                self._mpi, self._own_mpi = M, not full
             else:
                 Pi = ops.Pi[: st.n_owned].copy()
                 Pi[ops.slave_mask] = np.eye(d)
                 Pm = _block_diagonal(self.comm, Pi)
                 self._mpi = M.PtAP(Pm)
                 Pm.destroy()
+                if not full:
+                    M.destroy()
                 self._own_mpi = True
         return self._mpi
 
@@ -589,9 +611,8 @@ class SchurAMG(_Reduced):
         too), so they need not be held while the particles are updated (3D MHD: about
         1 KB per cell with BoomerAMG's levels)."""
         self._destroy_mats()
-        if self.ksp is not None:
-            self.ksp.destroy()
-            self.ksp = None
+        destroy_all(self.ksp, self._x, self._y, self._z)
+        self.ksp = self._x = self._y = self._z = None
 
     def _destroy_mats(self) -> None:
         for name in ("C", "S"):
@@ -604,7 +625,8 @@ class SchurAMG(_Reduced):
         """Destroy the PETSc objects (not ``destroy``: PETSc calls that of a PC context)."""
         self._destroy_mats()
         self._new_step()
-        for name in ("ksp", "ksp_smooth", "_P", "_L", "_Khg"):
+        for name in ("ksp", "ksp_smooth", "_P", "_L", "_Khg", "_x", "_y", "_z", "_v", "_w",
+                     "_e"):
             obj = getattr(self, name)
             if obj is not None:
                 obj.destroy()
@@ -643,6 +665,7 @@ class VertexAMG(SchurAMG):
             self.ksp = ksp
         self.ksp.setOperators(self.P)
         self.ksp.setUp()
+        destroy_all(self._v, self._w)
         self._v, self._w = self.P.createVecs()
 
     def apply(self, pc, x, y) -> None:

@@ -343,6 +343,10 @@ class LagrangianStep:
         if hasattr(self._pc, "release"):  # rebuilt at the next step's first Newton iterate
             self._pc.release()
         reason = self.snes.getConvergedReason()
+        # the Krylov basis (flexible GMRES: two vectors per iteration) is not held through
+        # G2P and the next P2G: KSPSetUp makes it anew at the next Newton iterate (the SNES
+        # sets the operators at each one). 3D MHD, 2^3 particles per cell: 1.0 KB per cell
+        self.snes.getKSP().reset()
         u1 = self.x.getArray(readonly=True).reshape(-1, self.d).copy()
         ok = reason > 0
         if ok:
@@ -443,6 +447,8 @@ def grid_energies(step: LagrangianStep, grid: GridState, res: StepResult) -> np.
         M.mult(x, y)
         prod = (u[:n] * y.getArray().reshape(-1, step.d)).sum(axis=1)
         prod[pf.slaves] = 0.0
+        x.destroy()       # (see preconditioner.destroy_all)
+        y.destroy()
         return 0.5 * prod.sum()
 
     def w(B, V):
@@ -499,7 +505,9 @@ class _BlockJacobi:
         if M is None:
             mdiag = st.grid.lumped_mass[: st.n_owned]
         else:
-            mdiag = M.getDiagonal().getArray(readonly=True).reshape(-1, d)[:, 0].copy()
+            diag = M.getDiagonal()
+            mdiag = diag.getArray(readonly=True).reshape(-1, d)[:, 0].copy()
+            diag.destroy()      # (see preconditioner.destroy_all)
         blocks += mdiag[:, None, None] * np.eye(d)[None]
         if st.scene.solver.preconditioner == "jacobi":
             blocks = blocks * np.eye(d)[None]

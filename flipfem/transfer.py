@@ -364,7 +364,8 @@ def element_mass_matrices(lm, store) -> np.ndarray:
     return ae
 
 
-def mass_matrix(lm, store, bs: int = 1, mat: PETSc.Mat | None = None) -> PETSc.Mat:
+def mass_matrix(lm, store, bs: int = 1, mat: PETSc.Mat | None = None,
+                symmetric: bool = False) -> PETSc.Mat:
     """The particle-weighted consistent mass matrix M_vw = sum_p m_p S_v S_w (collective).
 
     Rows and columns of periodic slave vertices are folded onto their masters; a slave row holds
@@ -373,11 +374,15 @@ def mass_matrix(lm, store, bs: int = 1, mat: PETSc.Mat | None = None) -> PETSc.M
 
     Args:
         mat: a matrix from a previous call to refill (same sparsity); created when None.
+        symmetric: store M as PETSc SBAIJ (block size 1): only the upper triangle, w >= v,
+            14 of the 27 entries of a 3D row (M is symmetric): 3D, bs = 3, 0.50 KB per
+            vertex instead of 0.97; its product is one halo exchange as AIJ's, summed in
+            another order (round-off).
     """
     ae = element_mass_matrices(lm, store)
     gdofs = _folded_global_dofs(lm)
     if mat is None:
-        mat = _create_matrix(lm, bs)
+        mat = _create_matrix(lm, bs, symmetric)
     mat.zeroEntries()
     nv = ae.shape[1]
     if bs == 1:
@@ -436,11 +441,12 @@ def _slave_global(lm) -> np.ndarray:
 
 
 @njit(cache=True)
-def _pattern_counts(gd, start, d_nnz, o_nnz):
+def _pattern_counts(gd, start, d_nnz, o_nnz, upper=False):
     """The distinct columns of each owned row of the element pattern of ``gd`` (the global
     dofs of each cell's vertices): d_nnz[r] those in the owned range [start, start + nloc),
-    o_nnz[r] the others. Row by row over a vertex -> cells table (no (cells, 2^d, 2^d)
-    pairs: their np.unique took 3.5 KB per cell in 3D)."""
+    o_nnz[r] the others (with ``upper``, only the columns >= the row's own: the upper
+    triangle that SBAIJ stores). Row by row over a vertex -> cells table (no (cells, 2^d,
+    2^d) pairs: their np.unique took 3.5 KB per cell in 3D)."""
     n, nv = gd.shape
     nloc = d_nnz.size
     count = np.zeros(nloc + 1, np.int64)
@@ -473,6 +479,8 @@ def _pattern_counts(gd, start, d_nnz, o_nnz):
                 k += 1
         row = np.sort(cols[:k])
         for a in range(k):
+            if upper and row[a] < start + r:
+                continue
             if a == 0 or row[a] != row[a - 1]:
                 if start <= row[a] < start + nloc:
                     d_nnz[r] += 1
@@ -480,8 +488,10 @@ def _pattern_counts(gd, start, d_nnz, o_nnz):
                     o_nnz[r] += 1
 
 
-def _create_matrix(lm, bs: int) -> PETSc.Mat:
-    """An empty AIJ matrix preallocated for the (periodically folded) Q1 element pattern.
+def _create_matrix(lm, bs: int, symmetric: bool = False) -> PETSc.Mat:
+    """An empty AIJ matrix preallocated for the (periodically folded) Q1 element pattern
+    (``symmetric``: SBAIJ of block size 1, its upper triangle; the lower-triangle values
+    that :func:`mass_matrix` inserts are ignored).
 
     The count covers the entries made from this rank's cells (+1: a slave row's diagonal); in
     parallel, rows also reached from other ranks' cells get headroom, and PETSc may allocate
@@ -495,7 +505,7 @@ def _create_matrix(lm, bs: int) -> PETSc.Mat:
     nloc, start = imap.size_local, imap.local_range[0]
     d_nnz = np.zeros(nloc, np.int64)
     o_nnz = np.zeros(nloc, np.int64)
-    _pattern_counts(np.ascontiguousarray(gd, dtype=np.int64), start, d_nnz, o_nnz)
+    _pattern_counts(np.ascontiguousarray(gd, dtype=np.int64), start, d_nnz, o_nnz, symmetric)
     if lm.comm.size > 1:
         d_nnz = np.minimum(2 * d_nnz + 1, nloc)
         o_nnz = 2 * o_nnz + 3**lm.dim
@@ -503,8 +513,15 @@ def _create_matrix(lm, bs: int) -> PETSc.Mat:
         d_nnz = d_nnz + 1
     d_rows = np.repeat(d_nnz, bs).astype(PETSc.IntType)
     o_rows = np.repeat(o_nnz, bs).astype(PETSc.IntType)
-    mat = PETSc.Mat().createAIJ(((nloc * bs, None), (nloc * bs, None)), bsize=bs,
-                                nnz=(np.minimum(d_rows, nloc * bs), o_rows), comm=lm.comm)
+    sizes = ((nloc * bs, None), (nloc * bs, None))
+    nnz = (np.minimum(d_rows, nloc * bs), o_rows)
+    if symmetric:   # an upper-triangle row of the diagonal block ends at the block's end
+        nnz = (np.minimum(nnz[0], nloc * bs - np.arange(nloc * bs)).astype(PETSc.IntType),
+               o_rows)
+        mat = PETSc.Mat().createSBAIJ(sizes, 1, nnz=nnz, comm=lm.comm)
+        mat.setOption(PETSc.Mat.Option.IGNORE_LOWER_TRIANGULAR, True)
+    else:
+        mat = PETSc.Mat().createAIJ(sizes, bsize=bs, nnz=nnz, comm=lm.comm)
     mat.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, False)
     mat.setUp()
     return mat

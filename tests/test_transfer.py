@@ -109,6 +109,37 @@ def test_constant_cell_field_and_uniform_density(d):
 
 
 @pytest.mark.parametrize("d", [2, 3])
+def test_symmetric_mass_matrix_is_the_full_one_in_half_the_entries(d):
+    """The SBAIJ mass matrix (the upper triangle, as the step holds it) gives the AIJ one's
+    product to round-off, on a periodic distorted mesh (folded slave rows), and stores
+    (nnz + n) / 2 of its entries: 14 of 27 per 3D row."""
+    cells = (5, 4) if d == 2 else (4, 3, 3)
+    lm = distorted(cells, (1.0, 2.0, 1.0)[:d], periodic=(True,) + (False,) * (d - 1))
+    st = store_for(lm, (2,) * d)
+    full = transfer.mass_matrix(lm, st, bs=d)
+    sym = transfer.mass_matrix(lm, st, bs=d, symmetric=True)
+    assert sym.getType() in ("seqsbaij", "mpisbaij")
+    x, y = full.createVecs()
+    z = y.duplicate()
+    x.setArray(np.random.default_rng(lm.comm.rank).standard_normal(x.getLocalSize()))
+    full.mult(x, y)
+    sym.mult(x, z)
+    assert np.allclose(z.getArray(), y.getArray(), rtol=0, atol=1e-14 * y.norm(3))
+    assert z.getArray().std() > 0
+    info_full, info_sym = full.getInfo(), sym.getInfo()
+    n = full.getSize()[0]
+    if lm.comm.size == 1:
+        assert info_sym["nz_used"] == (info_full["nz_used"] + n) // 2
+        # the count's only headroom: one entry per row for a periodic slave's diagonal
+        assert info_sym["nz_used"] <= info_sym["nz_allocated"] <= info_sym["nz_used"] + n
+    sym2 = transfer.mass_matrix(lm, st, bs=d, mat=sym, symmetric=True)   # a refill
+    sym2.mult(x, z)
+    assert np.allclose(z.getArray(), y.getArray(), rtol=0, atol=1e-14 * y.norm(3))
+    for obj in (x, y, z, full, sym):
+        obj.destroy()
+
+
+@pytest.mark.parametrize("d", [2, 3])
 def test_mass_matrix_from_gauss_points_is_the_fe_mass_matrix(d):
     """With 2^d Gauss points per cell as particles, m_p = w_q |J|, the particle-weighted
     matrix equals the exactly integrated Q1 mass matrix."""
