@@ -362,17 +362,20 @@ class Transfer:
         """
         lm, d = self.lm, self.d
         vstar = transfer.p2g_cell(lm, store, store.extra["volume"], self.shape)[:, 0]
-        if self._vertex_volume is None:    # V_v = sum_c V_c / 2^d, and H_c (d x d per cell)
+        if self._vertex_volume is None:    # V_v = sum_c V_c / 2^d
             self._scalar.x.array[:] = np.bincount(
                 lm.cell_dofs.ravel(), weights=np.repeat(self.volume0 / 2**d, 2**d),
                 minlength=self._scalar.x.array.size)
             self._vertex_volume = lm.complete_vertex_sums(self._scalar, 1).copy()
-            t = operators.edge_vectors(self.x0)
-            self._metric = np.einsum("cai,caj->cij", t, t)
+        # H_c (d x d per cell) formed per call, not held through the step (72 B per cell in 3D)
+        t = operators.edge_vectors(self.x0)
+        metric = np.einsum("cai,caj->cij", t, t)
+        del t
         w = self._work.x.array.reshape(-1, d)
         w[:] = 0.0
-        operators.metric_to_vertex(self._metric, self.a0, vstar / self.volume0 - 1.0,
+        operators.metric_to_vertex(metric, self.a0, vstar / self.volume0 - 1.0,
                                    lm.cell_dofs, w)
+        del metric
         lm.complete_vertex_sums(self._work, d)
         w *= (beta / self._vertex_volume)[:, None]
         wd, Q = lm.wall_constraints

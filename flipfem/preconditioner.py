@@ -79,20 +79,27 @@ class StepOperators:
         gv.scatter_forward()
         self.gdof = np.rint(ga[:n_local]).astype(np.int64)
         # wall tangent projectors Pi_v = I - Q_v of every local dof (ghosts included)
-        qv = compat.vector(imap, d * d)
-        qa = qv.array.reshape(-1, d, d)
-        qa[:] = 0.0
-        w, Q = step.wall_dofs, step.wall_q
-        if w.size:
-            qa[w] = Q
-        qv.scatter_forward()
-        self.Q_local = qa[:n_local].copy()
         self.Pi = np.eye(d)[None] - self.Q_local
         self.slave_mask = np.zeros(self.n_owned, bool)
         if pf.active:
             self.slave_mask[pf.slaves] = True
         self.nglob = self.comm.allreduce(self.n_owned, op=MPI.SUM) * d
         self.tension = True     # the field's own rows (SchurAMG.setup decides)
+
+    @property
+    def Q_local(self) -> np.ndarray:
+        """The wall normal projectors Q_v of every local dof (ghosts included; zero off the
+        walls), (n_local, d, d); made when asked (collective: a forward scatter), not held:
+        only the assembled vertex matrix P uses them (84 B per vertex in 3D)."""
+        st, d = self.step, self.d
+        qv = compat.vector(st.V.dofmap.index_map, d * d)
+        qa = qv.array.reshape(-1, d, d)
+        qa[:] = 0.0
+        w, Q = st.wall_dofs, st.wall_q
+        if w.size:
+            qa[w] = Q
+        qv.scatter_forward()
+        return qa[: st.n_local].copy()
 
     # -- rows of the stored energies --------------------------------------------------------
     def rows(self, dt: float, geo, want=("hydro", "magnetic", "hourglass")):
@@ -415,9 +422,14 @@ class SchurAMG(_Reduced):
             wmax = self.comm.allreduce(float(w.max()) if w.size else 0.0, op=MPI.MAX)
             y.getArray()[:] = 1.0 / np.maximum(w, 1e-12 * wmax + 1e-300)
             self.S.setDiagonal(y, addv=PETSc.InsertMode.ADD_VALUES)
-            CsT.destroy()
-            if self.amg == "hypre":     # hypre's matrix is the operator (in place: the AIJ S
-                self.S.convert("hypre")  # goes), not an AIJ S that PCHYPRE copies and keeps
+            # the product S keeps C^T referenced (for a numeric re-multiplication we never
+            # do), so C^T would live as long as S: S is replaced by a copy that holds no
+            # product, for BoomerAMG a hypre matrix (the operator PCHYPRE would otherwise
+            # copy an AIJ S into and hold beside it). 3D MHD: C^T 0.39, S 0.35 KB per cell
+            S = self.S
+            self.S = (S.convert("hypre", PETSc.Mat()) if self.amg == "hypre"
+                      else S.duplicate(copy=True))
+            destroy_all(S, CsT)
             destroy_all(self._x, self._y, self._z)
             self._x, self._y, self._z = x, y, y.duplicate()
             if self.ksp is None:

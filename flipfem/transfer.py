@@ -410,7 +410,8 @@ def lumped_mass(lm, store, out: fem.Function) -> fem.Function:
 
 
 def _folded_global_dofs(lm) -> np.ndarray:
-    """Global Q1 dof of each owned cell's vertices, periodic slaves replaced by masters."""
+    """Global Q1 dof of each owned cell's vertices, periodic slaves replaced by masters,
+    (num_owned, 2^d) of PETSc's integer type."""
     key = "folded_global_dofs"
     if key not in lm._cache:
         imap = lm.Q1.dofmap.index_map
@@ -430,7 +431,8 @@ def _folded_global_dofs(lm) -> np.ndarray:
             pos = np.clip(np.searchsorted(keys, g), 0, keys.size - 1)
             hit = keys[pos] == g
             folded[hit] = vals[pos[hit]]
-        lm._cache[key] = folded[lm.cell_dofs]
+        # PETSc's index type (what the insertions take; int32 here: 32 B per 3D cell)
+        lm._cache[key] = folded[lm.cell_dofs].astype(PETSc.IntType)
         lm._cache["slave_global"] = g[pf.slaves]
     return lm._cache[key]
 
