@@ -189,14 +189,19 @@ class Transfer:
         dM = result.magnetic_field - grid.magnetic_field + carried - grid.grad_phi
         rho0 = grid.cell_mass / grid.volume0
         rho1 = grid.cell_mass / result.volume1
-        g = transfer.g2p_cell(lm, store, np.column_stack([dM, rho0, rho1]), self.shape)
+        cols = np.column_stack([dM, rho0, rho1])
+        del carried, rho0, rho1
         interpolate = self.field_transfer == "interpolate"
         # mu_p *= rho1_p / rho0_p, then (interpolate) mu_p += V_p dM_p, V_p = m_p / rho1_p,
-        # per particle: no (n, d) products
-        _update_moments(store.extra["moment"], g, store.mass, interpolate)
+        # gathered and applied particle by particle: no (n, d + 2) gather (3D: 0.3 KB per
+        # cell at 2^3 per cell) and no (n, d) products
+        vp = np.empty(len(store)) if not interpolate else np.empty(0)
+        halo = transfer.halo_cell_values(lm, cols)
+        del cols
+        _gather_update_moments(transfer._kind(self.shape), store.cell, store.xi, halo,
+                               lm.neighbours, lm.wall_lo, lm.wall_hi, store.extra["moment"],
+                               store.mass, interpolate, vp)
         if not interpolate:
-            vp = store.mass / g[:, -1]
-            del g
             store.extra["moment"] += self.field_increments(store, vp, dM)
 
     def moments_from_potential(self, store: particles.ParticleStore,
@@ -343,7 +348,9 @@ class Transfer:
         """x_p += dt sum_v S_v u^theta_v, then relocate (collective)."""
         w = self._work.x.array.reshape(-1, self.d)
         w[:] = result.utheta
-        x_new = store.x + dt * transfer.g2p_vertex(self.lm, store, self._work)
+        x_new = transfer.g2p_vertex(self.lm, store, self._work)
+        x_new *= dt          # x + dt g, in place: one (n, d) array, not three
+        x_new += store.x
         return particles.relocate(self.lm, store, x_new)
 
     def even_out(self, store: particles.ParticleStore, beta: float) -> dict:
@@ -382,8 +389,9 @@ class Transfer:
         if wd.size:
             w[wd] -= np.einsum("nij,nj->ni", Q, w[wd])
         self._work.x.scatter_forward()
-        dx = transfer.g2p_vertex(lm, store, self._work)
-        return particles.relocate(lm, store, store.x + dx)
+        x_new = transfer.g2p_vertex(lm, store, self._work)
+        x_new += store.x     # x + dx in place: one (n, d) array, not two
+        return particles.relocate(lm, store, x_new)
 
     def destroy(self) -> None:
         if self._ksp is not None:
@@ -395,19 +403,25 @@ class Transfer:
 
 
 @njit(cache=True)
-def _update_moments(moment, g, mass, interpolate):
-    """moment_p *= g_p,-2 / g_p,-1; with ``interpolate`` then moment_p += (m_p / g_p,-1)
-    g_p,:d (the arithmetic of the array form, particle by particle)."""
-    n, d = moment.shape
+def _gather_update_moments(kind, cells, xi, g, neighbours, wall_lo, wall_hi, moment, mass,
+                           interpolate, vp):
+    """moment_p *= rho1_p / rho0_p; with ``interpolate`` then moment_p += (m_p / rho1_p) dM_p
+    (else ``vp`` gets m_p / rho1_p), each particle's row (dM, rho0, rho1) of the cell gather
+    made where it is used (``g``: those columns with their halo): the arithmetic of the
+    array form, particle by particle, no (n, d + 2) gather."""
     m = g.shape[1]
-    for p in range(n):
-        r1 = g[p, m - 1]
-        fac = g[p, m - 2] / r1
-        vp = mass[p] / r1
-        for k in range(d):
+    row = np.empty(m)
+    for p in range(cells.shape[0]):
+        transfer.gather_cell_row(kind, cells, xi, g, neighbours, wall_lo, wall_hi, p, row)
+        r1 = row[m - 1]
+        fac = row[m - 2] / r1
+        v = mass[p] / r1
+        for k in range(moment.shape[1]):
             moment[p, k] *= fac
             if interpolate:
-                moment[p, k] += vp * g[p, k]
+                moment[p, k] += v * row[k]
+        if not interpolate:
+            vp[p] = v
 
 
 def _destroy_all(*objects) -> None:

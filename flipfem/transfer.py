@@ -355,6 +355,44 @@ def g2p_cell(lm, store, cell_values: np.ndarray, shape: str = "quadratic_bspline
     return out
 
 
+def halo_cell_values(lm, cell_values: np.ndarray) -> np.ndarray:
+    """Owned-cell values with their halo, (num_local, m): what the cell-shape gathers read
+    (collective: a forward scatter). The array is the mesh's reusable halo vector's."""
+    g = _as2d(cell_values)
+    m = g.shape[1]
+    halo = lm.halo_vector(m)
+    arr = halo.array.reshape(-1, m)
+    arr[: lm.num_owned] = g
+    halo.scatter_forward()
+    return arr
+
+
+@njit(cache=True, inline="always")
+def gather_cell_row(kind, cells, xi, g, neighbours, wall_lo, wall_hi, p, row):
+    """row = sum_nb W_nb(xi_p) g[nb, :] for particle p (the loop of :func:`_g2p_cell_dm`,
+    the same arithmetic): for kernels that use a particle's gathered values at once instead
+    of an (n, m) gather."""
+    d, m = xi.shape[1], g.shape[1]
+    n2 = 3 if d == 3 else 1
+    c = cells[p]
+    fx = _cell_factors(kind, xi[p, 0], wall_lo[c, 0], wall_hi[c, 0])
+    fy = _cell_factors(kind, xi[p, 1], wall_lo[c, 1], wall_hi[c, 1])
+    fz = _cell_factors(kind, xi[p, 2], wall_lo[c, 2], wall_hi[c, 2]) if d == 3 \
+        else (1.0, 1.0, 1.0)
+    for j in range(m):
+        row[j] = 0.0
+    for i2 in range(n2):
+        for i1 in range(3):
+            for i0 in range(3):
+                w = fx[i0] * fy[i1]
+                if d == 3:
+                    w *= fz[i2]
+                if w != 0.0:
+                    nb = neighbours[c, i0 + 3 * i1 + 9 * i2]
+                    for j in range(m):
+                        row[j] += w * g[nb, j]
+
+
 # -- mass matrix ---------------------------------------------------------------------------------
 def element_mass_matrices(lm, store) -> np.ndarray:
     """sum over the particles of each owned cell of m_p S S^T, shape (num_owned, 2^d, 2^d)."""
