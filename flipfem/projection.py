@@ -79,21 +79,8 @@ class Projection:
         ksp.getPC().setType("hypre" if lm.dim == 2 else "gamg")
         self.rtol = rtol
         ksp.setTolerances(rtol=rtol, atol=1e-50, max_it=MAX_IT)
-        opts, added = PETSc.Options(), []
-        defaults = [("ksp_gmres_modifiedgramschmidt", None)]
-        if lm.dim == 3:     # hypre's 3D advice, for a user who selects -pc_type hypre
-            defaults += [(f"pc_hypre_boomeramg_{key}", value)
-                         for key, value in (("coarsen_type", "HMIS"), ("interp_type", "ext+i"),
-                                            ("P_max", "4"))]
-        for key, value in defaults:
-            name = f"flipfem_projection_{key}"
-            if not opts.hasName(name):
-                opts[name] = value
-                added.append(name)
-        ksp.setFromOptions()
-        for name in added:      # a default for this KSP only, not for later (2D) ones
-            del opts[name]
         self.ksp = ksp
+        self._set_from_options()
         # the constants on the non-slave dofs (slave rows are identity rows)
         ones = self.L.createVecLeft()
         arr = ones.getArray()
@@ -108,6 +95,36 @@ class Projection:
         # scale for the relative div B: sum_c |A_cv| per vertex
         self._norm = np.zeros(self.phi.x.array.size)
         np.add.at(self._norm, lm.cell_dofs.ravel(), np.linalg.norm(self.A, axis=2).ravel())
+
+    def _set_from_options(self) -> None:
+        """The options database, with this KSP's defaults where it sets none."""
+        opts, added = PETSc.Options(), []
+        defaults = [("ksp_gmres_modifiedgramschmidt", None)]
+        if self.lm.dim == 3:     # hypre's 3D advice, for a user who selects -pc_type hypre
+            defaults += [(f"pc_hypre_boomeramg_{key}", value)
+                         for key, value in (("coarsen_type", "HMIS"), ("interp_type", "ext+i"),
+                                            ("P_max", "4"))]
+        for key, value in defaults:
+            name = f"flipfem_projection_{key}"
+            if not opts.hasName(name):
+                opts[name] = value
+                added.append(name)
+        self.ksp.setFromOptions()
+        for name in added:      # a default for this KSP only, not for later (2D) ones
+            del opts[name]
+
+    def _drop_krylov_basis(self) -> None:
+        """Free the Krylov basis (GMRES: up to restart + 3 vectors) but keep the AMG
+        hierarchy, whose set-up costs 3x the solve: the Krylov type is made anew (KSPSetType
+        destroys the old one's vectors; the PC is untouched and its operator unchanged, so
+        it is not set up again) with this KSP's options. The next solve starts from zero and
+        allocates the same vectors: the same arithmetic. Held between the once-per-step
+        projections it was 0.32 KB per cell (3D MHD, 33 iterations)."""
+        ksp = self.ksp
+        kind = ksp.getType()
+        ksp.setType("preonly" if kind != "preonly" else "richardson")
+        ksp.setType(kind)
+        self._set_from_options()
 
     def _assemble(self) -> PETSc.Mat:
         lm = self.lm
@@ -166,6 +183,7 @@ class Projection:
             if reason != PETSc.KSP.ConvergedReason.DIVERGED_MAX_IT or divb < DIVB_TOL:
                 break
         self.phi.x.array[:] = phi
+        self._drop_krylov_basis()
         # strongly stretched cells put the Krylov round-off floor near the requested
         # tolerance: a solve that stalls there (out of iterations, or a CG breakdown at
         # round-off: seen once in the Alfven-wave demo on 2 ranks, div B 2.9e-12) is accepted
