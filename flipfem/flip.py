@@ -133,15 +133,17 @@ class Transfer:
         lm, a = self.lm, self.alpha
         w = self._work.x.array.reshape(-1, self.d)
         w[:] = result.u1 - (grid.u0 if grid.u0_particles is None else grid.u0_particles)
-        du = transfer.g2p_vertex(lm, store, self._work)
         if a < 1.0:
+            du = transfer.g2p_vertex(lm, store, self._work)
             w[:] = result.u1
             unew = transfer.g2p_vertex(lm, store, self._work)
             store.velocity = a * (store.velocity + du) + (1.0 - a) * unew
-            del unew
-        else:
-            store.velocity += du
-        del du   # (n, d) temporaries not held through the cell fields and the moments
+            del du, unew   # (n, d) temporaries not held through the cell fields, moments
+        else:   # u_p += the gathered change, particle by particle: no (n, d) gather
+            vel = store.velocity
+            if not (vel.flags.c_contiguous and vel.flags.writeable and vel.dtype == np.float64):
+                vel = store.velocity = np.array(vel, dtype=np.float64)
+            transfer.g2p_vertex_add(lm, store, self._work, vel)
         # one gather for all the cell fields (each column is interpolated on its own)
         cols = {}
         if result.cell_energy is not None:
@@ -161,6 +163,8 @@ class Transfer:
                 store.energy += at["de"]
         if "volume" in store.extra:
             store.extra["volume"] *= 1.0 + at["ratio"]
+        if cols:     # the (n, columns) gather is not held through the moments' update
+            del g, at
         if result.magnetic_field is not None:
             self._moments_to_particles(store, grid, result)
 

@@ -91,6 +91,38 @@ def _g2p_vertex_dm(cells, xi, f, cell_dofs, out, d, m):
                 out[p, k] += w * f[dof, k]
 
 
+@njit(cache=True, inline="always")
+def _g2p_vertex_add_dm(cells, xi, f, cell_dofs, out, d, m):
+    """out[p, :] += (sum_v S_v(xi_p) f[dof_v, :]), the sum formed as in _g2p_vertex_dm."""
+    nv = 2**d
+    row = np.empty(m)
+    for p in range(cells.shape[0]):
+        c = cells[p]
+        for k in range(m):
+            row[k] = 0.0
+        for v in range(nv):
+            w = 1.0
+            for a in range(d):
+                w *= _lin(xi[p, a], (v >> a) & 1)
+            dof = cell_dofs[c, v]
+            for k in range(m):
+                row[k] += w * f[dof, k]
+        for k in range(m):
+            out[p, k] += row[k]
+
+
+@njit(cache=True)
+def _g2p_vertex_add(cells, xi, f, cell_dofs, out):
+    """out[p, :] += sum_v S_v(xi_p) f[dof_v, :] (bit for bit out + the gather)."""
+    d, m = xi.shape[1], f.shape[1]
+    if d == 2 and m == 2:
+        _g2p_vertex_add_dm(cells, xi, f, cell_dofs, out, 2, 2)
+    elif d == 3 and m == 3:
+        _g2p_vertex_add_dm(cells, xi, f, cell_dofs, out, 3, 3)
+    else:
+        _g2p_vertex_add_dm(cells, xi, f, cell_dofs, out, d, m)
+
+
 @njit(cache=True)
 def _g2p_vertex(cells, xi, f, cell_dofs, out):
     """out[p, :] = sum_v S_v(xi_p) f[dof_v, :]."""
@@ -333,6 +365,13 @@ def g2p_vertex(lm, store, f: fem.Function) -> np.ndarray:
     out = np.empty((len(store), bs))
     _g2p_vertex(store.cell, store.xi, f.x.array.reshape(-1, bs), lm.cell_dofs, out)
     return out
+
+
+def g2p_vertex_add(lm, store, f: fem.Function, out: np.ndarray) -> None:
+    """out += :func:`g2p_vertex` (store, f), in place, bit for bit, without the (n, bs)
+    gather (``out``: (n, bs) float64, C-contiguous, e.g. the particles' velocities)."""
+    bs = f.function_space.dofmap.index_map_bs
+    _g2p_vertex_add(store.cell, store.xi, f.x.array.reshape(-1, bs), lm.cell_dofs, out)
 
 
 def g2p_cell(lm, store, cell_values: np.ndarray, shape: str = "quadratic_bspline") -> np.ndarray:
