@@ -78,13 +78,22 @@ class StepOperators:
             ga[pf.slaves] = pf.masters_global
         gv.scatter_forward()
         self.gdof = np.rint(ga[:n_local]).astype(np.int64)
-        # wall tangent projectors Pi_v = I - Q_v of every local dof (ghosts included)
-        self.Pi = np.eye(d)[None] - self.Q_local
+        # wall tangent projectors Pi_v = I - Q_v of every local dof (ghosts included); without
+        # walls on any rank, the identity once (1, d, d), not per dof (84 B per 3D vertex)
+        self.n_local = n_local
+        walls = self.comm.allreduce(step.wall_dofs.size, op=MPI.SUM) > 0
+        self.Pi = np.eye(d)[None] - self.Q_local if walls else np.eye(d)[None]
         self.slave_mask = np.zeros(self.n_owned, bool)
         if pf.active:
             self.slave_mask[pf.slaves] = True
         self.nglob = self.comm.allreduce(self.n_owned, op=MPI.SUM) * d
         self.tension = True     # the field's own rows (SchurAMG.setup decides)
+
+    def pi(self, n: int) -> np.ndarray:
+        """Pi_v of the first ``n`` local dofs, (n, d, d), a new array."""
+        if self.Pi.shape[0] == 1:
+            return np.repeat(self.Pi, n, axis=0)
+        return self.Pi[:n].copy()
 
     @property
     def Q_local(self) -> np.ndarray:
@@ -218,10 +227,11 @@ def _rows_csr(rows, Pi, cell_dofs, gdof, indptr, indices, data):
         for k in range(nr):
             for v in range(nv):
                 dof = cell_dofs[c, v]
+                pv = dof if Pi.shape[0] > 1 else 0     # (1, d, d): the same Pi for all
                 for j in range(d):
                     t = 0.0
                     for i in range(d):
-                        t += rows[c, k, v, i] * Pi[dof, i, j]
+                        t += rows[c, k, v, i] * Pi[pv, i, j]
                     e = v * d + j
                     cols[e] = gdof[dof] * d + j
                     vals[e] = t
@@ -395,7 +405,8 @@ class SchurAMG(_Reduced):
         D = self.ops.diagonal(dt, with_hourglass=True)
         D[self.ops.slave_mask] = 1.0
         self.D = D
-        self.dinv = np.repeat(1.0 / D, self.d).reshape(-1, self.d)
+        # (n, 1): the same for the d components (broadcast), not held d times
+        self.dinv = (1.0 / D)[:, None]
         self.dsqrt = np.sqrt(self.dinv)
 
     def update(self, geo) -> None:
@@ -412,7 +423,7 @@ class SchurAMG(_Reduced):
             Cs = self.C = ops.matrix_C(rows)
             del rows, parts
             x, y = Cs.createVecs()              # x: velocity layout, y: cell rows
-            x.getArray()[:] = self.dsqrt.ravel()
+            x.getArray()[:] = np.repeat(self.dsqrt.ravel(), self.d)
             Cs.diagonalScale(R=x)
             CsT = Cs.transpose(PETSc.Mat())     # a new matrix (MAT_INITIAL_MATRIX)
             self.S = Cs.matMult(CsT)
@@ -465,12 +476,13 @@ class SchurAMG(_Reduced):
         P.zeroEntries()
         if rows is not None:
             nr = rows.shape[1]
-            proj = np.einsum("ckvj,cvjl->ckvl", rows, ops.Pi[cd]).reshape(n, nr, nv * d)
+            proj = np.einsum("ckvj,cvjl->ckvl", rows, ops.pi(ops.n_local)[cd])
+            proj = proj.reshape(n, nr, nv * d)
             Ke = np.einsum("crk,cr,crl->ckl", proj, weights, proj)
             P.setValuesRCV(gcols, gcols, Ke.reshape(n, -1), addv=PETSc.InsertMode.ADD_VALUES)
         blocks = ops.Q_local[:no].copy()
         if st.grid.mass_matrix is None:
-            Pi = ops.Pi[:no].copy()
+            Pi = ops.pi(no)
             Pi[ops.slave_mask] = np.eye(d)
             blocks += self.D[:, None, None] * Pi
         P.setValuesRCV(self._brows, self._brows, blocks.reshape(no, d * d),
@@ -529,7 +541,7 @@ class SchurAMG(_Reduced):
             if self.comm.allreduce(st.wall_dofs.size, op=MPI.SUM) == 0:
                 self._mpi, self._own_mpi = M, not full
             else:
-                Pi = ops.Pi[: st.n_owned].copy()
+                Pi = ops.pi(st.n_owned)
                 Pi[ops.slave_mask] = np.eye(d)
                 Pm = _block_diagonal(self.comm, Pi)
                 self._mpi = M.PtAP(Pm)
