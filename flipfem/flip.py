@@ -43,9 +43,11 @@ class Transfer:
         self.shape = scene.particles.cell_shape
         self.alpha = scene.solver.flip
         self._mom = fem.Function(self.V)
-        self._u0 = fem.Function(self.V)
         self._m = fem.Function(lm.Q1)
         self._work = fem.Function(self.V)
+        # P2G's u^n (copied into the GridState) and G2P's work vector are never in use at
+        # the same time: one vector Q1 function
+        self._u0 = self._work
         self._scalar = fem.Function(lm.Q1)
         self._vertex_volume = None
         self._mat = None

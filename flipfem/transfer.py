@@ -588,8 +588,8 @@ def _create_matrix(lm, bs: int, symmetric: bool = False) -> PETSc.Mat:
     if lm.comm.size > 1:
         d_nnz = np.minimum(2 * d_nnz + 1, nloc)
         o_nnz = 2 * o_nnz + 3**lm.dim
-    else:  # every cell is local: the count is exact
-        d_nnz = d_nnz + 1
+    else:  # every cell is local: the count is exact (+1: a periodic slave's diagonal; the
+        d_nnz[lm.periodic_fold.slaves] += 1   # folded pattern leaves slave rows empty)
     d_rows = np.repeat(d_nnz, bs).astype(PETSc.IntType)
     o_rows = np.repeat(o_nnz, bs).astype(PETSc.IntType)
     sizes = ((nloc * bs, None), (nloc * bs, None))

@@ -130,8 +130,8 @@ def test_symmetric_mass_matrix_is_the_full_one_in_half_the_entries(d):
     n = full.getSize()[0]
     if lm.comm.size == 1:
         assert info_sym["nz_used"] == (info_full["nz_used"] + n) // 2
-        # the count's only headroom: one entry per row for a periodic slave's diagonal
-        assert info_sym["nz_used"] <= info_sym["nz_allocated"] <= info_sym["nz_used"] + n
+        for info in (info_sym, info_full):      # serial: the count is exact
+            assert info["nz_allocated"] == info["nz_used"]
     sym2 = transfer.mass_matrix(lm, st, bs=d, mat=sym, symmetric=True)   # a refill
     sym2.mult(x, z)
     assert np.allclose(z.getArray(), y.getArray(), rtol=0, atol=1e-14 * y.norm(3))
