@@ -8,11 +8,13 @@ is the memory a run needs per cell: particle arrays, mesh tables, the mass matri
 preconditioner, the step's arrays and temporaries (benchmarks/bench_memory.py gives the
 breakdown at larger sizes, where the fixed costs that 12^3 still carries cancel).
 
-Measured 2026-12-24: 9.1 KB per cell (three runs, 9.12 each; the code before the memory work
-of that date: 14.5). The bound is that figure with a 1.25x margin: a regression of more than
-2.3 KB per cell fails it, e.g. sixteen full-length (cells, 8, 3) float arrays held through
-the steps (3 KB per cell, :func:`test_the_bound_fails_when_a_run_holds_more`), or the Schur
-preconditioner's rows of the field and the hourglass formed again at every Newton iterate.
+Measured 2026-12-24: 6.7 KB per cell (three runs: 6.70, 6.59, 6.70; 9.1 before the second
+memory work of that date, 14.5 before the first). The bound is that figure with a 1.25x
+margin: a regression of more than 1.7 KB per cell fails it, e.g. sixteen full-length
+(cells, 8, 3) float arrays held through the steps (3 KB per cell,
+:func:`test_the_bound_fails_when_a_run_holds_more`); smaller ones each stay within it (the
+step's Krylov basis held between the solves again: 1.0 KB per cell in 3D MHD; the d-block
+AIJ mass matrix instead of its symmetric half: 0.5).
 """
 import json
 import os
@@ -23,9 +25,9 @@ import textwrap
 import pytest
 from mpi4py import MPI
 
-#: measured peak growth of the 12^3 run over the warm-up, KB per cell: 9.1 on 2026-12-24
-#: (9.12 in each of three runs; see the module doc)
-MEASURED_KB_PER_CELL = 9.1
+#: measured peak growth of the 12^3 run over the warm-up, KB per cell: 6.7 on 2026-12-24
+#: (6.70, 6.59, 6.70 in three runs; see the module doc)
+MEASURED_KB_PER_CELL = 6.7
 MARGIN = 1.25
 
 CHILD = textwrap.dedent("""
@@ -101,7 +103,7 @@ INJECT = "import numpy as np; held = [np.ones((n_cells, 8, 3)) for _ in range(16
 
 @pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="a serial child process")
 def test_the_bound_fails_when_a_run_holds_more(plain):
-    """The same run holding 3 KB per cell more (above the margin's 2.3 KB) exceeds the
+    """The same run holding 3 KB per cell more (above the margin's 1.7 KB) exceeds the
     bound, and the measurement sees what was added."""
     m = measure(INJECT)
     kb_per_cell = per_cell(m)
