@@ -43,9 +43,11 @@ class Transfer:
         self.shape = scene.particles.cell_shape
         self.alpha = scene.solver.flip
         self._mom = fem.Function(self.V)
-        self._u0 = fem.Function(self.V)
         self._m = fem.Function(lm.Q1)
         self._work = fem.Function(self.V)
+        # P2G's u^n (copied into the GridState) and G2P's work vector are never in use at
+        # the same time: one vector Q1 function
+        self._u0 = self._work
         self._scalar = fem.Function(lm.Q1)
         self._vertex_volume = None
         self._mat = None
@@ -71,7 +73,7 @@ class Transfer:
         transfer.p2g_vertex(lm, store, store.mass[:, None] * store.velocity, self._mom)
         mv = self._m.x.array
         if self.consistent:
-            self._mat = transfer.mass_matrix(lm, store, bs=d, mat=self._mat)
+            self._mat = transfer.mass_matrix(lm, store, bs=d, mat=self._mat, symmetric=True)
             self._solve_mass(self._mom, self._u0)
         else:
             u = self._u0.x.array.reshape(-1, d)
@@ -116,9 +118,11 @@ class Transfer:
             self._ksp = ksp
         self._ksp.setOperators(self._mat)
         self._ksp.solve(compat.petsc_vec(rhs), compat.petsc_vec(out))
-        if self._ksp.getConvergedReason() <= 0:
+        reason = self._ksp.getConvergedReason()
+        self._ksp.reset()   # its CG vectors are not held through the step (0.1 KB per cell)
+        if reason <= 0:
             raise RuntimeError(f"mass-matrix solve failed (KSP reason "
-                               f"{self._ksp.getConvergedReason()}): a vertex without particles?")
+                               f"{reason}): a vertex without particles?")
         pf = self.lm.periodic_fold
         arr = out.x.array.reshape(-1, self.d)
         if pf.active:
@@ -131,8 +135,8 @@ class Transfer:
         lm, a = self.lm, self.alpha
         w = self._work.x.array.reshape(-1, self.d)
         w[:] = result.u1 - (grid.u0 if grid.u0_particles is None else grid.u0_particles)
-        du = transfer.g2p_vertex(lm, store, self._work)
         if a < 1.0:
+            du = transfer.g2p_vertex(lm, store, self._work)
             w[:] = result.u1
             unew = transfer.g2p_vertex(lm, store, self._work)
             # a (u_p + du) + (1 - a) unew, into the store's own array (the migration keeps
@@ -141,10 +145,12 @@ class Transfer:
             du *= a
             unew *= 1.0 - a
             np.add(du, unew, out=store.velocity)
-            del unew
-        else:
-            store.velocity += du
-        del du   # (n, d) temporaries not held through the cell fields and the moments
+            del du, unew   # (n, d) temporaries not held through the cell fields, moments
+        else:   # u_p += the gathered change, particle by particle: no (n, d) gather
+            vel = store.velocity
+            if not (vel.flags.c_contiguous and vel.flags.writeable and vel.dtype == np.float64):
+                vel = store.velocity = np.array(vel, dtype=np.float64)
+            transfer.g2p_vertex_add(lm, store, self._work, vel)
         # one gather for all the cell fields (each column is interpolated on its own)
         cols = {}
         if result.cell_energy is not None:
@@ -164,6 +170,8 @@ class Transfer:
                 store.energy += at["de"]
         if "volume" in store.extra:
             store.extra["volume"] *= 1.0 + at["ratio"]
+        if cols:     # the (n, columns) gather is not held through the moments' update
+            del g, at
         if result.magnetic_field is not None:
             self._moments_to_particles(store, grid, result)
 
@@ -192,14 +200,19 @@ class Transfer:
         dM = result.magnetic_field - grid.magnetic_field + carried - grid.grad_phi
         rho0 = grid.cell_mass / grid.volume0
         rho1 = grid.cell_mass / result.volume1
-        g = transfer.g2p_cell(lm, store, np.column_stack([dM, rho0, rho1]), self.shape)
+        cols = np.column_stack([dM, rho0, rho1])
+        del carried, rho0, rho1
         interpolate = self.field_transfer == "interpolate"
         # mu_p *= rho1_p / rho0_p, then (interpolate) mu_p += V_p dM_p, V_p = m_p / rho1_p,
-        # per particle: no (n, d) products
-        _update_moments(store.extra["moment"], g, store.mass, interpolate)
+        # gathered and applied particle by particle: no (n, d + 2) gather (3D: 0.3 KB per
+        # cell at 2^3 per cell) and no (n, d) products
+        vp = np.empty(len(store)) if not interpolate else np.empty(0)
+        halo = transfer.halo_cell_values(lm, cols)
+        del cols
+        _gather_update_moments(transfer._kind(self.shape), store.cell, store.xi, halo,
+                               lm.neighbours, lm.wall_lo, lm.wall_hi, store.extra["moment"],
+                               store.mass, interpolate, vp)
         if not interpolate:
-            vp = store.mass / g[:, -1]
-            del g
             store.extra["moment"] += self.field_increments(store, vp, dM)
 
     def moments_from_potential(self, store: particles.ParticleStore,
@@ -336,6 +349,7 @@ class Transfer:
         self.field_reason = ksp.getConvergedReason()
         bnorm = b.norm()
         self.field_residual = ksp.getResidualNorm() / bnorm if bnorm > 0 else 0.0
+        ksp.reset()   # its CG vectors are not held through the step (0.14 KB per cell)
         if self.field_reason < 0 and self.field_reason != PETSc.KSP.ConvergedReason.DIVERGED_MAX_IT:
             raise RuntimeError(f"field transfer solve failed (KSP reason {self.field_reason})")
         yc = y.array.reshape(n, d)
@@ -345,7 +359,9 @@ class Transfer:
         """x_p += dt sum_v S_v u^theta_v, then relocate (collective)."""
         w = self._work.x.array.reshape(-1, self.d)
         w[:] = result.utheta
-        x_new = store.x + dt * transfer.g2p_vertex(self.lm, store, self._work)
+        x_new = transfer.g2p_vertex(self.lm, store, self._work)
+        x_new *= dt          # x + dt g, in place: one (n, d) array, not three
+        x_new += store.x
         return particles.relocate(self.lm, store, x_new)
 
     def even_out(self, store: particles.ParticleStore, beta: float) -> dict:
@@ -364,25 +380,29 @@ class Transfer:
         """
         lm, d = self.lm, self.d
         vstar = transfer.p2g_cell(lm, store, store.extra["volume"], self.shape)[:, 0]
-        if self._vertex_volume is None:    # V_v = sum_c V_c / 2^d, and H_c (d x d per cell)
+        if self._vertex_volume is None:    # V_v = sum_c V_c / 2^d
             self._scalar.x.array[:] = np.bincount(
                 lm.cell_dofs.ravel(), weights=np.repeat(self.volume0 / 2**d, 2**d),
                 minlength=self._scalar.x.array.size)
             self._vertex_volume = lm.complete_vertex_sums(self._scalar, 1).copy()
-            t = operators.edge_vectors(self.x0)
-            self._metric = np.einsum("cai,caj->cij", t, t)
+        # H_c (d x d per cell) formed per call, not held through the step (72 B per cell in 3D)
+        t = operators.edge_vectors(self.x0)
+        metric = np.einsum("cai,caj->cij", t, t)
+        del t
         w = self._work.x.array.reshape(-1, d)
         w[:] = 0.0
-        operators.metric_to_vertex(self._metric, self.a0, vstar / self.volume0 - 1.0,
+        operators.metric_to_vertex(metric, self.a0, vstar / self.volume0 - 1.0,
                                    lm.cell_dofs, w)
+        del metric
         lm.complete_vertex_sums(self._work, d)
         w *= (beta / self._vertex_volume)[:, None]
         wd, Q = lm.wall_constraints
         if wd.size:
             w[wd] -= np.einsum("nij,nj->ni", Q, w[wd])
         self._work.x.scatter_forward()
-        dx = transfer.g2p_vertex(lm, store, self._work)
-        return particles.relocate(lm, store, store.x + dx)
+        x_new = transfer.g2p_vertex(lm, store, self._work)
+        x_new += store.x     # x + dx in place: one (n, d) array, not two
+        return particles.relocate(lm, store, x_new)
 
     def destroy(self) -> None:
         if self._ksp is not None:
@@ -394,19 +414,25 @@ class Transfer:
 
 
 @njit(cache=True)
-def _update_moments(moment, g, mass, interpolate):
-    """moment_p *= g_p,-2 / g_p,-1; with ``interpolate`` then moment_p += (m_p / g_p,-1)
-    g_p,:d (the arithmetic of the array form, particle by particle)."""
-    n, d = moment.shape
+def _gather_update_moments(kind, cells, xi, g, neighbours, wall_lo, wall_hi, moment, mass,
+                           interpolate, vp):
+    """moment_p *= rho1_p / rho0_p; with ``interpolate`` then moment_p += (m_p / rho1_p) dM_p
+    (else ``vp`` gets m_p / rho1_p), each particle's row (dM, rho0, rho1) of the cell gather
+    made where it is used (``g``: those columns with their halo): the arithmetic of the
+    array form, particle by particle, no (n, d + 2) gather."""
     m = g.shape[1]
-    for p in range(n):
-        r1 = g[p, m - 1]
-        fac = g[p, m - 2] / r1
-        vp = mass[p] / r1
-        for k in range(d):
+    row = np.empty(m)
+    for p in range(cells.shape[0]):
+        transfer.gather_cell_row(kind, cells, xi, g, neighbours, wall_lo, wall_hi, p, row)
+        r1 = row[m - 1]
+        fac = row[m - 2] / r1
+        v = mass[p] / r1
+        for k in range(moment.shape[1]):
             moment[p, k] *= fac
             if interpolate:
-                moment[p, k] += vp * g[p, k]
+                moment[p, k] += v * row[k]
+        if not interpolate:
+            vp[p] = v
 
 
 def _destroy_all(*objects) -> None:

@@ -78,21 +78,37 @@ class StepOperators:
             ga[pf.slaves] = pf.masters_global
         gv.scatter_forward()
         self.gdof = np.rint(ga[:n_local]).astype(np.int64)
-        # wall tangent projectors Pi_v = I - Q_v of every local dof (ghosts included)
-        qv = compat.vector(imap, d * d)
-        qa = qv.array.reshape(-1, d, d)
-        qa[:] = 0.0
-        w, Q = step.wall_dofs, step.wall_q
-        if w.size:
-            qa[w] = Q
-        qv.scatter_forward()
-        self.Q_local = qa[:n_local].copy()
-        self.Pi = np.eye(d)[None] - self.Q_local
+        # wall tangent projectors Pi_v = I - Q_v of every local dof (ghosts included); without
+        # walls on any rank, the identity once (1, d, d), not per dof (84 B per 3D vertex)
+        self.n_local = n_local
+        walls = self.comm.allreduce(step.wall_dofs.size, op=MPI.SUM) > 0
+        self.Pi = np.eye(d)[None] - self.Q_local if walls else np.eye(d)[None]
         self.slave_mask = np.zeros(self.n_owned, bool)
         if pf.active:
             self.slave_mask[pf.slaves] = True
         self.nglob = self.comm.allreduce(self.n_owned, op=MPI.SUM) * d
         self.tension = True     # the field's own rows (SchurAMG.setup decides)
+
+    def pi(self, n: int) -> np.ndarray:
+        """Pi_v of the first ``n`` local dofs, (n, d, d), a new array."""
+        if self.Pi.shape[0] == 1:
+            return np.repeat(self.Pi, n, axis=0)
+        return self.Pi[:n].copy()
+
+    @property
+    def Q_local(self) -> np.ndarray:
+        """The wall normal projectors Q_v of every local dof (ghosts included; zero off the
+        walls), (n_local, d, d); made when asked (collective: a forward scatter), not held:
+        only the assembled vertex matrix P uses them (84 B per vertex in 3D)."""
+        st, d = self.step, self.d
+        qv = compat.vector(st.V.dofmap.index_map, d * d)
+        qa = qv.array.reshape(-1, d, d)
+        qa[:] = 0.0
+        w, Q = st.wall_dofs, st.wall_q
+        if w.size:
+            qa[w] = Q
+        qv.scatter_forward()
+        return qa[: st.n_local].copy()
 
     # -- rows of the stored energies --------------------------------------------------------
     def rows(self, dt: float, geo, want=("hydro", "magnetic", "hourglass")):
@@ -183,6 +199,16 @@ class StepOperators:
         return C
 
 
+def destroy_all(*objects) -> None:
+    """Destroy the PETSc objects given (None skipped). A petsc4py 3.18 object that Python
+    drops without ``destroy()`` is only queued for PETSc's collective garbage clean-up, which
+    nothing calls: its memory stays. The vectors made at every Newton iterate leaked so, 45 B
+    per cell and iterate in 3D MHD (a 1,000-step run: 45 KB per cell)."""
+    for obj in objects:
+        if obj is not None:
+            obj.destroy()
+
+
 @njit(cache=True)
 def _rows_csr(rows, Pi, cell_dofs, gdof, indptr, indices, data):
     """The CSR arrays of C from the per-cell rows (n, nr, nv, d): row c nr + k holds
@@ -201,10 +227,11 @@ def _rows_csr(rows, Pi, cell_dofs, gdof, indptr, indices, data):
         for k in range(nr):
             for v in range(nv):
                 dof = cell_dofs[c, v]
+                pv = dof if Pi.shape[0] > 1 else 0     # (1, d, d): the same Pi for all
                 for j in range(d):
                     t = 0.0
                     for i in range(d):
-                        t += rows[c, k, v, i] * Pi[dof, i, j]
+                        t += rows[c, k, v, i] * Pi[pv, i, j]
                     e = v * d + j
                     cols[e] = gdof[dof] * d + j
                     vals[e] = t
@@ -354,6 +381,7 @@ class SchurAMG(_Reduced):
         self.smooth = smooth and opts.getInt("flipfem_step_smooth_ksp_max_it", 0) > 0
         self.presmooth = opts.getBool("flipfem_step_smooth_pre", True)
         self.ksp = self.ksp_smooth = self._P = self._mpi = self._L = self._Khg = None
+        self._x = self._y = self._z = self._v = self._w = self._e = None
         self.exact_hourglass = False
         self._own_mpi = False
         self.C = self.S = self.P = None
@@ -377,7 +405,8 @@ class SchurAMG(_Reduced):
         D = self.ops.diagonal(dt, with_hourglass=True)
         D[self.ops.slave_mask] = 1.0
         self.D = D
-        self.dinv = np.repeat(1.0 / D, self.d).reshape(-1, self.d)
+        # (n, 1): the same for the d components (broadcast), not held d times
+        self.dinv = (1.0 / D)[:, None]
         self.dsqrt = np.sqrt(self.dinv)
 
     def update(self, geo) -> None:
@@ -386,13 +415,15 @@ class SchurAMG(_Reduced):
         want = ("hydro", "magnetic") + (("hourglass",) if self.smooth else ())
         parts = ops.rows(self.dt, geo, want)
         self._destroy_mats()
+        if self.ksp is not None:    # the last iterate's hierarchy and hypre's copy of S go
+            self.ksp.reset()        # before the new C, C^T and S are made, not after
         rows, weights = ops.stack(parts, ("hydro", "magnetic"))
         if rows is not None:
             # only the scaled C D^-1/2 is held (C itself is not kept: :meth:`coarse`)
             Cs = self.C = ops.matrix_C(rows)
             del rows, parts
             x, y = Cs.createVecs()              # x: velocity layout, y: cell rows
-            x.getArray()[:] = self.dsqrt.ravel()
+            x.getArray()[:] = np.repeat(self.dsqrt.ravel(), self.d)
             Cs.diagonalScale(R=x)
             CsT = Cs.transpose(PETSc.Mat())     # a new matrix (MAT_INITIAL_MATRIX)
             self.S = Cs.matMult(CsT)
@@ -402,7 +433,15 @@ class SchurAMG(_Reduced):
             wmax = self.comm.allreduce(float(w.max()) if w.size else 0.0, op=MPI.MAX)
             y.getArray()[:] = 1.0 / np.maximum(w, 1e-12 * wmax + 1e-300)
             self.S.setDiagonal(y, addv=PETSc.InsertMode.ADD_VALUES)
-            CsT.destroy()
+            # the product S keeps C^T referenced (for a numeric re-multiplication we never
+            # do), so C^T would live as long as S: S is replaced by a copy that holds no
+            # product, for BoomerAMG a hypre matrix (the operator PCHYPRE would otherwise
+            # copy an AIJ S into and hold beside it). 3D MHD: C^T 0.39, S 0.35 KB per cell
+            S = self.S
+            self.S = (S.convert("hypre", PETSc.Mat()) if self.amg == "hypre"
+                      else S.duplicate(copy=True))
+            destroy_all(S, CsT)
+            destroy_all(self._x, self._y, self._z)
             self._x, self._y, self._z = x, y, y.duplicate()
             if self.ksp is None:
                 self.ksp = self._amg_ksp()
@@ -414,6 +453,7 @@ class SchurAMG(_Reduced):
                 self.ksp_smooth = self._smoother_ksp()
             self.ksp_smooth.setOperators(self.P)
             self.ksp_smooth.setUp()
+            destroy_all(self._v, self._w, self._e)
             self._v, self._w = self.P.createVecs()
             self._e = self._v.duplicate()
 
@@ -436,12 +476,13 @@ class SchurAMG(_Reduced):
         P.zeroEntries()
         if rows is not None:
             nr = rows.shape[1]
-            proj = np.einsum("ckvj,cvjl->ckvl", rows, ops.Pi[cd]).reshape(n, nr, nv * d)
+            proj = np.einsum("ckvj,cvjl->ckvl", rows, ops.pi(ops.n_local)[cd])
+            proj = proj.reshape(n, nr, nv * d)
             Ke = np.einsum("crk,cr,crl->ckl", proj, weights, proj)
             P.setValuesRCV(gcols, gcols, Ke.reshape(n, -1), addv=PETSc.InsertMode.ADD_VALUES)
         blocks = ops.Q_local[:no].copy()
         if st.grid.mass_matrix is None:
-            Pi = ops.Pi[:no].copy()
+            Pi = ops.pi(no)
             Pi[ops.slave_mask] = np.eye(d)
             blocks += self.D[:, None, None] * Pi
         P.setValuesRCV(self._brows, self._brows, blocks.reshape(no, d * d),
@@ -463,12 +504,12 @@ class SchurAMG(_Reduced):
             self._L = filter_matrix(st.lm, hg.filter, g_rows.shape[1])
         G = self.ops.matrix_C(g_rows)
         LG = self._L.matMult(G)
-        _, wv = LG.createVecs()
+        wr, wv = LG.createVecs()
         wv.getArray()[:] = g_w.ravel()
         WLG = LG.copy()
         WLG.diagonalScale(L=wv)
         K = LG.transposeMatMult(WLG)
-        for obj in (G, LG, WLG, wv):
+        for obj in (G, LG, WLG, wr, wv):
             obj.destroy()
         if self._Khg is not None:
             self._Khg.destroy()
@@ -494,14 +535,19 @@ class SchurAMG(_Reduced):
         if self._mpi is None:
             st, ops, d = self.step, self.ops, self.d
             M = st.grid.mass_matrix
+            full = M.getType() not in ("seqsbaij", "mpisbaij")
+            if not full:        # the symmetric storage: P's AIJ needs both triangles
+                M = M.convert("aij", PETSc.Mat())
             if self.comm.allreduce(st.wall_dofs.size, op=MPI.SUM) == 0:
-                self._mpi = M
+                self._mpi, self._own_mpi = M, not full
             else:
-                Pi = ops.Pi[: st.n_owned].copy()
+                Pi = ops.pi(st.n_owned)
                 Pi[ops.slave_mask] = np.eye(d)
                 Pm = _block_diagonal(self.comm, Pi)
                 self._mpi = M.PtAP(Pm)
                 Pm.destroy()
+                if not full:
+                    M.destroy()
                 self._own_mpi = True
         return self._mpi
 
@@ -589,9 +635,8 @@ class SchurAMG(_Reduced):
         too), so they need not be held while the particles are updated (3D MHD: about
         1 KB per cell with BoomerAMG's levels)."""
         self._destroy_mats()
-        if self.ksp is not None:
-            self.ksp.destroy()
-            self.ksp = None
+        destroy_all(self.ksp, self._x, self._y, self._z)
+        self.ksp = self._x = self._y = self._z = None
 
     def _destroy_mats(self) -> None:
         for name in ("C", "S"):
@@ -604,7 +649,8 @@ class SchurAMG(_Reduced):
         """Destroy the PETSc objects (not ``destroy``: PETSc calls that of a PC context)."""
         self._destroy_mats()
         self._new_step()
-        for name in ("ksp", "ksp_smooth", "_P", "_L", "_Khg"):
+        for name in ("ksp", "ksp_smooth", "_P", "_L", "_Khg", "_x", "_y", "_z", "_v", "_w",
+                     "_e"):
             obj = getattr(self, name)
             if obj is not None:
                 obj.destroy()
@@ -643,6 +689,7 @@ class VertexAMG(SchurAMG):
             self.ksp = ksp
         self.ksp.setOperators(self.P)
         self.ksp.setUp()
+        destroy_all(self._v, self._w)
         self._v, self._w = self.P.createVecs()
 
     def apply(self, pc, x, y) -> None:

@@ -91,6 +91,38 @@ def _g2p_vertex_dm(cells, xi, f, cell_dofs, out, d, m):
                 out[p, k] += w * f[dof, k]
 
 
+@njit(cache=True, inline="always")
+def _g2p_vertex_add_dm(cells, xi, f, cell_dofs, out, d, m):
+    """out[p, :] += (sum_v S_v(xi_p) f[dof_v, :]), the sum formed as in _g2p_vertex_dm."""
+    nv = 2**d
+    row = np.empty(m)
+    for p in range(cells.shape[0]):
+        c = cells[p]
+        for k in range(m):
+            row[k] = 0.0
+        for v in range(nv):
+            w = 1.0
+            for a in range(d):
+                w *= _lin(xi[p, a], (v >> a) & 1)
+            dof = cell_dofs[c, v]
+            for k in range(m):
+                row[k] += w * f[dof, k]
+        for k in range(m):
+            out[p, k] += row[k]
+
+
+@njit(cache=True)
+def _g2p_vertex_add(cells, xi, f, cell_dofs, out):
+    """out[p, :] += sum_v S_v(xi_p) f[dof_v, :] (bit for bit out + the gather)."""
+    d, m = xi.shape[1], f.shape[1]
+    if d == 2 and m == 2:
+        _g2p_vertex_add_dm(cells, xi, f, cell_dofs, out, 2, 2)
+    elif d == 3 and m == 3:
+        _g2p_vertex_add_dm(cells, xi, f, cell_dofs, out, 3, 3)
+    else:
+        _g2p_vertex_add_dm(cells, xi, f, cell_dofs, out, d, m)
+
+
 @njit(cache=True)
 def _g2p_vertex(cells, xi, f, cell_dofs, out):
     """out[p, :] = sum_v S_v(xi_p) f[dof_v, :]."""
@@ -335,6 +367,13 @@ def g2p_vertex(lm, store, f: fem.Function) -> np.ndarray:
     return out
 
 
+def g2p_vertex_add(lm, store, f: fem.Function, out: np.ndarray) -> None:
+    """out += :func:`g2p_vertex` (store, f), in place, bit for bit, without the (n, bs)
+    gather (``out``: (n, bs) float64, C-contiguous, e.g. the particles' velocities)."""
+    bs = f.function_space.dofmap.index_map_bs
+    _g2p_vertex_add(store.cell, store.xi, f.x.array.reshape(-1, bs), lm.cell_dofs, out)
+
+
 def g2p_cell(lm, store, cell_values: np.ndarray, shape: str = "quadratic_bspline") -> np.ndarray:
     """Gather owned-cell values at the particles: q_p = sum_c W_c(xi_p) Q_c (collective).
 
@@ -355,6 +394,44 @@ def g2p_cell(lm, store, cell_values: np.ndarray, shape: str = "quadratic_bspline
     return out
 
 
+def halo_cell_values(lm, cell_values: np.ndarray) -> np.ndarray:
+    """Owned-cell values with their halo, (num_local, m): what the cell-shape gathers read
+    (collective: a forward scatter). The array is the mesh's reusable halo vector's."""
+    g = _as2d(cell_values)
+    m = g.shape[1]
+    halo = lm.halo_vector(m)
+    arr = halo.array.reshape(-1, m)
+    arr[: lm.num_owned] = g
+    halo.scatter_forward()
+    return arr
+
+
+@njit(cache=True, inline="always")
+def gather_cell_row(kind, cells, xi, g, neighbours, wall_lo, wall_hi, p, row):
+    """row = sum_nb W_nb(xi_p) g[nb, :] for particle p (the loop of :func:`_g2p_cell_dm`,
+    the same arithmetic): for kernels that use a particle's gathered values at once instead
+    of an (n, m) gather."""
+    d, m = xi.shape[1], g.shape[1]
+    n2 = 3 if d == 3 else 1
+    c = cells[p]
+    fx = _cell_factors(kind, xi[p, 0], wall_lo[c, 0], wall_hi[c, 0])
+    fy = _cell_factors(kind, xi[p, 1], wall_lo[c, 1], wall_hi[c, 1])
+    fz = _cell_factors(kind, xi[p, 2], wall_lo[c, 2], wall_hi[c, 2]) if d == 3 \
+        else (1.0, 1.0, 1.0)
+    for j in range(m):
+        row[j] = 0.0
+    for i2 in range(n2):
+        for i1 in range(3):
+            for i0 in range(3):
+                w = fx[i0] * fy[i1]
+                if d == 3:
+                    w *= fz[i2]
+                if w != 0.0:
+                    nb = neighbours[c, i0 + 3 * i1 + 9 * i2]
+                    for j in range(m):
+                        row[j] += w * g[nb, j]
+
+
 # -- mass matrix ---------------------------------------------------------------------------------
 def element_mass_matrices(lm, store) -> np.ndarray:
     """sum over the particles of each owned cell of m_p S S^T, shape (num_owned, 2^d, 2^d)."""
@@ -364,7 +441,8 @@ def element_mass_matrices(lm, store) -> np.ndarray:
     return ae
 
 
-def mass_matrix(lm, store, bs: int = 1, mat: PETSc.Mat | None = None) -> PETSc.Mat:
+def mass_matrix(lm, store, bs: int = 1, mat: PETSc.Mat | None = None,
+                symmetric: bool = False) -> PETSc.Mat:
     """The particle-weighted consistent mass matrix M_vw = sum_p m_p S_v S_w (collective).
 
     Rows and columns of periodic slave vertices are folded onto their masters; a slave row holds
@@ -373,11 +451,15 @@ def mass_matrix(lm, store, bs: int = 1, mat: PETSc.Mat | None = None) -> PETSc.M
 
     Args:
         mat: a matrix from a previous call to refill (same sparsity); created when None.
+        symmetric: store M as PETSc SBAIJ (block size 1): only the upper triangle, w >= v,
+            14 of the 27 entries of a 3D row (M is symmetric): 3D, bs = 3, 0.50 KB per
+            vertex instead of 0.97; its product is one halo exchange as AIJ's, summed in
+            another order (round-off).
     """
     ae = element_mass_matrices(lm, store)
     gdofs = _folded_global_dofs(lm)
     if mat is None:
-        mat = _create_matrix(lm, bs)
+        mat = _create_matrix(lm, bs, symmetric)
     mat.zeroEntries()
     nv = ae.shape[1]
     if bs == 1:
@@ -405,7 +487,8 @@ def lumped_mass(lm, store, out: fem.Function) -> fem.Function:
 
 
 def _folded_global_dofs(lm) -> np.ndarray:
-    """Global Q1 dof of each owned cell's vertices, periodic slaves replaced by masters."""
+    """Global Q1 dof of each owned cell's vertices, periodic slaves replaced by masters,
+    (num_owned, 2^d) of PETSc's integer type."""
     key = "folded_global_dofs"
     if key not in lm._cache:
         imap = lm.Q1.dofmap.index_map
@@ -425,7 +508,8 @@ def _folded_global_dofs(lm) -> np.ndarray:
             pos = np.clip(np.searchsorted(keys, g), 0, keys.size - 1)
             hit = keys[pos] == g
             folded[hit] = vals[pos[hit]]
-        lm._cache[key] = folded[lm.cell_dofs]
+        # PETSc's index type (what the insertions take; int32 here: 32 B per 3D cell)
+        lm._cache[key] = folded[lm.cell_dofs].astype(PETSc.IntType)
         lm._cache["slave_global"] = g[pf.slaves]
     return lm._cache[key]
 
@@ -436,11 +520,12 @@ def _slave_global(lm) -> np.ndarray:
 
 
 @njit(cache=True)
-def _pattern_counts(gd, start, d_nnz, o_nnz):
+def _pattern_counts(gd, start, d_nnz, o_nnz, upper=False):
     """The distinct columns of each owned row of the element pattern of ``gd`` (the global
     dofs of each cell's vertices): d_nnz[r] those in the owned range [start, start + nloc),
-    o_nnz[r] the others. Row by row over a vertex -> cells table (no (cells, 2^d, 2^d)
-    pairs: their np.unique took 3.5 KB per cell in 3D)."""
+    o_nnz[r] the others (with ``upper``, only the columns >= the row's own: the upper
+    triangle that SBAIJ stores). Row by row over a vertex -> cells table (no (cells, 2^d,
+    2^d) pairs: their np.unique took 3.5 KB per cell in 3D)."""
     n, nv = gd.shape
     nloc = d_nnz.size
     count = np.zeros(nloc + 1, np.int64)
@@ -473,6 +558,8 @@ def _pattern_counts(gd, start, d_nnz, o_nnz):
                 k += 1
         row = np.sort(cols[:k])
         for a in range(k):
+            if upper and row[a] < start + r:
+                continue
             if a == 0 or row[a] != row[a - 1]:
                 if start <= row[a] < start + nloc:
                     d_nnz[r] += 1
@@ -480,8 +567,10 @@ def _pattern_counts(gd, start, d_nnz, o_nnz):
                     o_nnz[r] += 1
 
 
-def _create_matrix(lm, bs: int) -> PETSc.Mat:
-    """An empty AIJ matrix preallocated for the (periodically folded) Q1 element pattern.
+def _create_matrix(lm, bs: int, symmetric: bool = False) -> PETSc.Mat:
+    """An empty AIJ matrix preallocated for the (periodically folded) Q1 element pattern
+    (``symmetric``: SBAIJ of block size 1, its upper triangle; the lower-triangle values
+    that :func:`mass_matrix` inserts are ignored).
 
     The count covers the entries made from this rank's cells (+1: a slave row's diagonal); in
     parallel, rows also reached from other ranks' cells get headroom, and PETSc may allocate
@@ -495,16 +584,23 @@ def _create_matrix(lm, bs: int) -> PETSc.Mat:
     nloc, start = imap.size_local, imap.local_range[0]
     d_nnz = np.zeros(nloc, np.int64)
     o_nnz = np.zeros(nloc, np.int64)
-    _pattern_counts(np.ascontiguousarray(gd, dtype=np.int64), start, d_nnz, o_nnz)
+    _pattern_counts(np.ascontiguousarray(gd, dtype=np.int64), start, d_nnz, o_nnz, symmetric)
     if lm.comm.size > 1:
         d_nnz = np.minimum(2 * d_nnz + 1, nloc)
         o_nnz = 2 * o_nnz + 3**lm.dim
-    else:  # every cell is local: the count is exact
-        d_nnz = d_nnz + 1
+    else:  # every cell is local: the count is exact (+1: a periodic slave's diagonal; the
+        d_nnz[lm.periodic_fold.slaves] += 1   # folded pattern leaves slave rows empty)
     d_rows = np.repeat(d_nnz, bs).astype(PETSc.IntType)
     o_rows = np.repeat(o_nnz, bs).astype(PETSc.IntType)
-    mat = PETSc.Mat().createAIJ(((nloc * bs, None), (nloc * bs, None)), bsize=bs,
-                                nnz=(np.minimum(d_rows, nloc * bs), o_rows), comm=lm.comm)
+    sizes = ((nloc * bs, None), (nloc * bs, None))
+    nnz = (np.minimum(d_rows, nloc * bs), o_rows)
+    if symmetric:   # an upper-triangle row of the diagonal block ends at the block's end
+        nnz = (np.minimum(nnz[0], nloc * bs - np.arange(nloc * bs)).astype(PETSc.IntType),
+               o_rows)
+        mat = PETSc.Mat().createSBAIJ(sizes, 1, nnz=nnz, comm=lm.comm)
+        mat.setOption(PETSc.Mat.Option.IGNORE_LOWER_TRIANGULAR, True)
+    else:
+        mat = PETSc.Mat().createAIJ(sizes, bsize=bs, nnz=nnz, comm=lm.comm)
     mat.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, False)
     mat.setUp()
     return mat
