@@ -214,10 +214,12 @@ class Simulation:
                 result = (s.solve(dt) if kin is None
                           else s.prescribe(dt, kin.vertex_midpoint(self.t, dt)))
                 if result.converged:
-                    # the masses are not changed in place after the solve (G2P, the moves
-                    # and the particle control make new arrays where they change them): the
-                    # array itself is the undo state (3D, 2^3 per cell: 64 B per cell)
-                    saved = {k: v if k == "mass" else v.copy()
+                    # serially the masses are not changed in place after the solve (G2P, the
+                    # moves and the particle control make new arrays where they change them):
+                    # the array itself is the undo state (3D, 2^3 per cell: 64 B per cell); in
+                    # parallel the migration exchanges particles in place, masses included
+                    share = ("mass",) if self.comm.size == 1 else ()
+                    saved = {k: v if k in share else v.copy()
                              for k, v in self.store.arrays().items()}
                     out = self._finish_step(grid, result, dt)
                     break

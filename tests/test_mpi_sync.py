@@ -136,3 +136,35 @@ def test_a_rank_without_walls_takes_part_in_the_step(comm):
     info = sim.advance()
     sim.destroy()
     assert info["snes_iterations"] >= 1
+
+
+def test_a_step_failing_after_the_migration_leaves_the_particles_as_they_were(comm):
+    """The migration exchanges particles in place; a step that fails after it (here: the
+    particle shifting, every try) must still leave every particle array as before the step."""
+    sim = simulation.Simulation(scn.load("kelvin_helmholtz", [
+        "mesh.cells=[16,16]", "particles.per_cell=[2,2]", "output.particles=false",
+        "solver.retries=1"]), comm)
+    sim.advance()
+    before = {k: v.copy() for k, v in sim.store.arrays().items()}
+    migrated = []
+    move = sim.transfer.move
+
+    def counted_move(*a, **k):
+        out = move(*a, **k)
+        migrated.append(out["migrated"])
+        return out
+
+    def failing_even_out(*a, **k):
+        raise RuntimeError("injected failure after the move")
+
+    sim.transfer.move = counted_move
+    sim.transfer.even_out = failing_even_out
+    with pytest.raises(simulation.SolverFailure, match="injected"):
+        sim.advance()
+    after = sim.store.arrays()
+    sim.destroy()
+    assert set(after) == set(before)
+    for k in before:
+        assert np.array_equal(after[k], before[k]), k
+    if comm.size > 1:
+        assert max(migrated) > 0  # the case this test is for: particles did change rank
