@@ -149,9 +149,16 @@ def test_a_step_failing_after_the_migration_leaves_the_particles_as_they_were(co
     migrated = []
     move = sim.transfer.move
 
-    def counted_move(*a, **k):
-        out = move(*a, **k)
-        migrated.append(out["migrated"])
+    def counted_move(store, *a, **k):
+        # the step's move, then a third of the periodic box along x and mirrored across the
+        # walls in z: particles change rank, whichever way the mesh is partitioned
+        out = move(store, *a, **k)
+        x = store.x.copy()
+        x[:, 0] += sim.lm.period[0][0] / 3.0
+        zs = sim.lm.X[..., 1]
+        x[:, 1] = zs.min() + zs.max() - x[:, 1]
+        out2 = particles.relocate(sim.lm, store, x)
+        migrated.append(out["migrated"] + out2["migrated"])
         return out
 
     def failing_even_out(*a, **k):
