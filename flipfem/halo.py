@@ -15,7 +15,10 @@ ghost layouts are index maps, the exchanges ``scatter_forward`` / ``scatter_reve
 - the hourglass filter L = 3 L1^2 - 2 L1^3 and its adjoint: one exchange per pass of L1 over
   the one-cell halo (6); :class:`DeepCellHalo`: the content q on a halo three face-hops deep,
   the passes of L1 on the cells 2, 1 and 0 hops from the owned ones computed redundantly, and
-  the same for C L q and L^T (2).
+  the same for C L q and L^T (2). The repeated passes cost more than the exchanges saved when
+  the ghost cells are many per owned cell (3D MHD 32^3 on 2 ranks: 0.38 per owned cell, the
+  residual 20 % slower; KH 128^2: 0.09, 2-6 % faster): the residual uses it below
+  :attr:`flipfem.physics.fused.FusedResidual.deep_halo_max_redundant`.
 
 The sums come in another order than through the separate exchanges: parallel residuals agree
 with the serial ones to round-off, not bit for bit (serial runs do not use this module).

@@ -12,14 +12,15 @@ from flipfem import scene as scn
 
 pytestmark = pytest.mark.mpi
 
-#: scene, overrides, the halo exchanges one residual makes on more than one rank (the bound the
-#: test holds; flipfem.halo: the velocity's forward exchange and the force's reverse one, both
-#: with the periodic masters, and the order-2 hourglass filter's two over the deep cell halo;
-#: 11 before the exchanges were fused)
+#: scene, overrides; the halo exchanges one residual makes on more than one rank are 4 with the
+#: hourglass filter over the deep cell halo (flipfem.halo: the velocity's forward exchange and
+#: the force's reverse one, both with the periodic masters, and the filter's two), 8 with the
+#: filter's own collective passes (3 + 3; what these small meshes use by default: their ghost
+#: cells are many per owned cell); 11 before the exchanges were fused
 CASES = {
-    "kh_2d": ("kelvin_helmholtz", ["mesh.cells=[16,16]", "particles.per_cell=[2,2]"], 4),
-    "mhd_3d": ("field_loop_3d", ["mesh.cells=[6,6,6]", "particles.per_cell=[1,1,1]"], 4),
-    "walls_3d": ("graded_box_3d", ["mesh.cells=[6,4,4]", "particles.per_cell=[1,1,1]"], 4),
+    "kh_2d": ("kelvin_helmholtz", ["mesh.cells=[16,16]", "particles.per_cell=[2,2]"]),
+    "mhd_3d": ("field_loop_3d", ["mesh.cells=[6,6,6]", "particles.per_cell=[1,1,1]"]),
+    "walls_3d": ("graded_box_3d", ["mesh.cells=[6,4,4]", "particles.per_cell=[1,1,1]"]),
 }
 
 
@@ -47,11 +48,18 @@ def test_counter_counts_collectives_scatters_and_residuals(comm):
     assert sum(c2.values()) == 0
 
 
+@pytest.mark.parametrize("deep", [True, False])
 @pytest.mark.parametrize("case", CASES)
-def test_synchronisations_of_one_step(case, comm):
-    name, over, halo_bound = CASES[case]
+def test_synchronisations_of_one_step(case, deep, comm, monkeypatch):
+    from flipfem.physics.fused import FusedResidual
+
+    name, over = CASES[case]
+    halo_bound = 4 if deep else 8
+    monkeypatch.setattr(FusedResidual, "deep_halo_max_redundant", np.inf if deep else -1.0)
     sim = simulation.Simulation(scn.load(name, [*over, "output.particles=false"]), comm)
     sim.advance()
+    if comm.size > 1:
+        assert (sim.step_solver._fused.deep is not None) == deep
     with syncs.count() as c:
         info = sim.advance()
     sim.destroy()

@@ -66,8 +66,14 @@ def _states(st):
     return out
 
 
+@pytest.mark.parametrize("deep", [False, True])
 @pytest.mark.parametrize("case", CASES)
-def test_compiled_residual_equals_reference(case, comm):
+def test_compiled_residual_equals_reference(case, deep, comm, monkeypatch):
+    """In parallel with the hourglass filter over the deep cell halo or by its own collective
+    passes (serially both are the local gather passes)."""
+    if deep and comm.size == 1:
+        pytest.skip("the deep cell halo is a parallel path")
+    monkeypatch.setattr(FusedResidual, "deep_halo_max_redundant", np.inf if deep else -1.0)
     sim, st, u = _distorted_step(*CASES[case])
     try:
         if "lumped" in case:  # the lumped mass and r = 1 paths are the ones taken
@@ -75,6 +81,8 @@ def test_compiled_residual_equals_reference(case, comm):
             assert st.grid.mass_matrix is None and not isinstance(hydro.r, np.ndarray)
         R = st.residual(u)
         assert isinstance(st._fused, FusedResidual)
+        if comm.size > 1:
+            assert (st._fused.deep is not None) == deep
         got = _states(st)
         dx, abar = st.geo.dx.copy(), st.geo.abar.copy()
         Rref = reference.residual(st, u)

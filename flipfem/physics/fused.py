@@ -17,7 +17,9 @@ One evaluation of R(u) = M (u - u^n) - dt F(u^theta) (:mod:`flipfem.solver`) is
 3. the hourglass viscosity F_v -= sum_c gamma_cv (L^T C L q)_c (:mod:`flipfem.physics.hourglass`):
    L q and L^T (polynomials of the face filter L1) in gather passes over the cell faces; in
    parallel over a cell halo as deep as the polynomial (:class:`flipfem.halo.DeepCellHalo`:
-   two exchanges, of q and of C L q), then G^T;
+   two exchanges, of q and of C L q) where the passes it repeats on ghost cells are few
+   (:attr:`FusedResidual.deep_halo_max_redundant`), else the filter's own collective passes
+   (one exchange each, 6 for order 2), then G^T;
 4. the vertex forces completed over ranks and periodic images (in parallel one reverse
    exchange, :class:`flipfem.halo.VertexHalo`, as the velocity of pass 1 takes one forward
    exchange), the nodal terms (gravity), and the rows of R: mass times Delta u (PETSc, or the
@@ -373,6 +375,13 @@ class FusedResidual:
     """The compiled residual of one :class:`~flipfem.solver.LagrangianStep` (collective
     construction: it checks which halo exchanges any rank needs)."""
 
+    #: the order-2 filter runs over the 3-hop cell halo (2 exchanges instead of 6) when the
+    #: passes it repeats on ghost cells are at most this many per owned cell on every rank.
+    #: Measured on 2 ranks (benchmarks/bench_mpi.py, SNESFunctionEval): KH 128^2 (0.09
+    #: redundant) residual 2-6 % faster than with 6 exchanges; 3D MHD 32^3 (0.38, 12 values
+    #: per cell) 20 % slower.
+    deep_halo_max_redundant = 0.15
+
     def __init__(self, step):
         self.step = step
         lm, comm = step.lm, step.comm
@@ -412,11 +421,15 @@ class FusedResidual:
                 from flipfem.halo import DeepCellHalo
 
                 order = self.hourglass.filter.order
-                self.deep = DeepCellHalo(lm, 1 if order == 1 else 3, nk * d)
-                rows = self.deep.rows
-                self._da = np.empty((rows[-2] if order == 2 else n, nk * d))
-                self._db = np.empty((rows[1] if order == 2 else 0, nk * d))
-            else:
+                deep = DeepCellHalo(lm, 1 if order == 1 else 3, nk * d)
+                rows = deep.rows
+                # the filter rows computed redundantly on ghost cells, per owned cell
+                extra = (rows[2] + rows[1] - 2 * n) / max(n, 1) if order == 2 else 0.0
+                if comm.allreduce(extra, op=MPI.MAX) <= self.deep_halo_max_redundant:
+                    self.deep = deep
+                    self._da = np.empty((rows[-2] if order == 2 else n, nk * d))
+                    self._db = np.empty((rows[1] if order == 2 else 0, nk * d))
+            if self.deep is None:
                 self.hvec = lm.halo_vector(nk * d)
         self._n = n
         self._geo_work = None
@@ -496,6 +509,10 @@ class FusedResidual:
                 _deep_LT(flt.order, harr, dh.faces, dh.count, dh.rows, self._da, self._db,
                          self.cl)
                 _hourglass_force(H.g, self.cell_dofs, self.cl, fa)
+            elif self.halo_ghosts:  # the filter's collective passes: one exchange each
+                self.lq = flt.apply(harr[: self._n])
+                rh = flt.adjoint(H.C[:, None] * self.lq)
+                _hourglass_force(H.g, self.cell_dofs, rh, fa)
             else:
                 local = _hourglass_local2 if d == 2 else _hourglass_local3
                 local(flt.order, harr, flt.faces, flt.count, H.C, H.g, self.cell_dofs,
