@@ -254,37 +254,26 @@ def _hourglass_local3(order, qh, faces, count, C, gam, cell_dofs, lq, cl, force)
     _hourglass_local_body(3, 4, 8, order, qh, faces, count, C, gam, cell_dofs, lq, cl, force)
 
 
-@njit(cache=True, error_model="numpy")
-def _deep_L(order, q, faces, count, rows, a, b, C, lq):
-    """Pass 3 in parallel, first half: lq = L q on the owned cells from q on the deep halo
-    (order 2: a = L1 q on the cells within 2 hops, b = L1 a within 1, a = L1 b on the owned,
-    lq = 3 b - 2 a), then q's owned rows overwritten by C lq (to be sent for L^T)."""
-    n, mm = lq.shape
-    if order == 1:
-        _pass_L(q, faces[:n], count, lq)
+@njit(cache=True, error_model="numpy", inline="always")
+def _deep_pass(adjoint, src, faces, count, dst):
+    if adjoint:
+        _pass_LT(src, faces, count, dst)
     else:
-        _pass_L(q, faces[: rows[2]], count, a)
-        _pass_L(a, faces[: rows[1]], count, b)
-        _pass_L(b, faces[:n], count, a)
-        for c in range(n):
-            for j in range(mm):
-                lq[c, j] = 3.0 * b[c, j] - 2.0 * a[c, j]
-    for c in range(n):
-        for j in range(mm):
-            q[c, j] = C[c] * lq[c, j]
+        _pass_L(src, faces, count, dst)
 
 
 @njit(cache=True, error_model="numpy")
-def _deep_LT(order, w, faces, count, rows, a, b, out):
-    """Pass 3 in parallel, second half: out = L^T w on the owned cells from w = C L q on the
-    deep halo, in gather form (the same polynomial of L1^T as :func:`_deep_L`)."""
+def _deep_poly(adjoint, order, src, faces, count, rows, a, b, out):
+    """Pass 3 in parallel: out = L src (``adjoint``: L^T src, in gather form) on the owned
+    cells from src on the deep cell halo: order 1 one pass; order 2 a = L1 src on the cells
+    within 2 hops, b = L1 a within 1, a = L1 b on the owned ones, out = 3 b - 2 a."""
     n, mm = out.shape
     if order == 1:
-        _pass_LT(w, faces[:n], count, out)
+        _deep_pass(adjoint, src, faces[:n], count, out)
     else:
-        _pass_LT(w, faces[: rows[2]], count, a)
-        _pass_LT(a, faces[: rows[1]], count, b)
-        _pass_LT(b, faces[:n], count, a)
+        _deep_pass(adjoint, src, faces[: rows[2]], count, a)
+        _deep_pass(adjoint, a, faces[: rows[1]], count, b)
+        _deep_pass(adjoint, b, faces[:n], count, a)
         for c in range(n):
             for j in range(mm):
                 out[c, j] = 3.0 * b[c, j] - 2.0 * a[c, j]
@@ -503,11 +492,12 @@ class FusedResidual:
             if self.deep is not None:  # q, then C L q, over the deep cell halo
                 dh = self.deep
                 dh.forward()
-                _deep_L(flt.order, harr, dh.faces, dh.count, dh.rows, self._da, self._db,
-                        H.C, self.lq)
+                _deep_poly(False, flt.order, harr, dh.faces, dh.count, dh.rows, self._da,
+                           self._db, self.lq)
+                np.multiply(H.C[:, None], self.lq, out=harr[: self._n])
                 dh.forward()
-                _deep_LT(flt.order, harr, dh.faces, dh.count, dh.rows, self._da, self._db,
-                         self.cl)
+                _deep_poly(True, flt.order, harr, dh.faces, dh.count, dh.rows, self._da,
+                           self._db, self.cl)
                 _hourglass_force(H.g, self.cell_dofs, self.cl, fa)
             elif self.halo_ghosts:  # the filter's collective passes: one exchange each
                 self.lq = flt.apply(harr[: self._n])
