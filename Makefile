@@ -55,7 +55,8 @@ run: setup
 # `python -m mpi4py` aborts every rank on an uncaught exception, and `timeout` turns a hang
 # into a failure.
 MPI3_TESTS := tests/test_mesh.py tests/test_transfer.py tests/test_particles.py tests/test_control.py \
-	tests/test_halo.py tests/test_residual.py tests/test_mpi_sync.py
+	tests/test_halo.py tests/test_residual.py tests/test_mpi_sync.py tests/test_assembly.py \
+	tests/test_checkpoint.py
 test: setup
 	$(MAKE) --no-print-directory test-serial test-mpi
 

@@ -35,6 +35,7 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 from flipfem import compat, operators, transfer
+from flipfem.assembly import add_elements
 
 #: a projected field is accepted when max |D B| / (|B|_max max_v sum_c |A_cv|) is below this
 #: (the round-off target), even if the Krylov solve stopped at MAX_IT iterations
@@ -131,8 +132,7 @@ class Projection:
         ae = np.einsum("cvi,cwi->cvw", self.A, self.A) / self.V[:, None, None]
         mat = transfer._create_matrix(lm, 1)
         g = transfer._folded_global_dofs(lm).astype(PETSc.IntType)
-        nv = ae.shape[1]
-        mat.setValuesRCV(g, g, ae.reshape(-1, nv * nv), addv=PETSc.InsertMode.ADD_VALUES)
+        add_elements(mat, g, ae)       # in a fixed order on 3 or more ranks too
         slaves = transfer._slave_global(lm)
         if slaves.size:
             r = slaves.astype(PETSc.IntType)[:, None]

@@ -461,16 +461,10 @@ def mass_matrix(lm, store, bs: int = 1, mat: PETSc.Mat | None = None,
     if mat is None:
         mat = _create_matrix(lm, bs, symmetric)
     mat.zeroEntries()
-    nv = ae.shape[1]
-    if bs == 1:
-        mat.setValuesRCV(gdofs.astype(PETSc.IntType), gdofs.astype(PETSc.IntType),
-                         ae.reshape(-1, nv * nv), addv=PETSc.InsertMode.ADD_VALUES)
-    else:
-        # M_vw I: the same element matrix for each component, no zero cross-component entries
-        vals = ae.reshape(-1, nv * nv)
-        for i in range(bs):
-            rows = (gdofs * bs + i).astype(PETSc.IntType)
-            mat.setValuesRCV(rows, rows, vals, addv=PETSc.InsertMode.ADD_VALUES)
+    from flipfem.assembly import add_elements
+
+    # M_vw I: the same element matrix for each component, no zero cross-component entries
+    add_elements(mat, gdofs, ae, bs)
     slaves = _slave_global(lm)
     if bs > 1:
         slaves = (slaves[:, None] * bs + np.arange(bs)[None]).ravel()

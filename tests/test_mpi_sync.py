@@ -75,7 +75,9 @@ def test_synchronisations_of_one_step(case, deep, comm, monkeypatch):
     # outside the residuals: a fixed number per step, independent of the Krylov count
     outside = c["reduction"] - c["residual_reduction"]
     assert outside <= 12, c.calls
-    assert c["alltoall"] <= 4, c.calls      # two relocations (move, even-out), two each
+    # two relocations (move, even-out) and the mass matrix's rows of other ranks
+    # (flipfem.assembly), two each
+    assert c["alltoall"] <= 6, c.calls
 
 
 def test_tangling_on_one_rank_stops_every_rank(comm):
