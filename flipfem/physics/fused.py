@@ -40,6 +40,7 @@ from mpi4py import MPI
 from numba import njit
 
 from flipfem.operators import hex_moments, hex_step_moments
+from flipfem.physics.hourglass import _force as _hourglass_G_T
 
 #: the terms this module knows how to fuse (by ``name``); others leave the generic path on
 FUSED_TERMS = ("hydro", "magnetic", "hourglass", "gravity", "resistive")
@@ -232,14 +233,7 @@ def _hourglass_local_body(d, nk, nv, order, qh, faces, count, C, gam, cell_dofs,
         for c in range(n):
             for j in range(mm):
                 cl[c, j] = 3.0 * a2[c, j] - 2.0 * cl[c, j]
-    for c in range(n):
-        for v in range(nv):
-            dof = cell_dofs[c, v]
-            for i in range(d):
-                t = 0.0
-                for k in range(nk):
-                    t += gam[c, k, v] * cl[c, k * d + i]
-                force[dof, i] -= t
+    _hourglass_G_T(gam, cell_dofs, cl, force)
 
 
 @njit(cache=True, error_model="numpy")
@@ -277,21 +271,6 @@ def _deep_poly(adjoint, order, src, faces, count, rows, a, b, out):
         for c in range(n):
             for j in range(mm):
                 out[c, j] = 3.0 * b[c, j] - 2.0 * a[c, j]
-
-
-@njit(cache=True, error_model="numpy")
-def _hourglass_force(gam, cell_dofs, rh, force):
-    """force[dof(c, v), i] -= sum_k gamma[c, k, v] rh[c, k d + i] (F = -G^T L^T C L q)."""
-    n, nk, nv = gam.shape
-    d = force.shape[1]
-    for c in range(n):
-        for v in range(nv):
-            dof = cell_dofs[c, v]
-            for i in range(d):
-                t = 0.0
-                for k in range(nk):
-                    t += gam[c, k, v] * rh[c, k * d + i]
-                force[dof, i] -= t
 
 
 @njit(cache=True, error_model="numpy")
@@ -498,11 +477,11 @@ class FusedResidual:
                 dh.forward()
                 _deep_poly(True, flt.order, harr, dh.faces, dh.count, dh.rows, self._da,
                            self._db, self.cl)
-                _hourglass_force(H.g, self.cell_dofs, self.cl, fa)
+                _hourglass_G_T(H.g, self.cell_dofs, self.cl, fa)
             elif self.halo_ghosts:  # the filter's collective passes: one exchange each
                 self.lq = flt.apply(harr[: self._n])
                 rh = flt.adjoint(H.C[:, None] * self.lq)
-                _hourglass_force(H.g, self.cell_dofs, rh, fa)
+                _hourglass_G_T(H.g, self.cell_dofs, rh, fa)
             else:
                 local = _hourglass_local2 if d == 2 else _hourglass_local3
                 local(flt.order, harr, flt.faces, flt.count, H.C, H.g, self.cell_dofs,
