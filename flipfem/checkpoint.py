@@ -13,9 +13,13 @@ A checkpoint ``RUN_DIR/checkpoints/ckpt_<step>.h5`` (``step`` zero-padded to 9 d
 * ``run/...``: what the run loop carries (rank 0): the growth-fit history, the snapshot
   records so far, the steps already written to fields/particles.
 
-The particle order, the mesh partition and every carried array are restored exactly, so a
-continued run computes the same floating-point numbers as an uninterrupted one on the same
-number of ranks (a checkpoint refuses another rank count). Writing gathers everything to rank 0
+The particle order and every carried array are restored exactly, so a continued run computes
+the same floating-point numbers as an uninterrupted one on the same number of ranks (a
+checkpoint refuses another rank count) when DOLFINx partitions the mesh as before. Its graph
+partitioner need not (KH 32 x 32 on 2 ranks: three restarts out of three were cut otherwise):
+each rank's cells and vertices are recorded by logical id, and :func:`repartition` then moves
+the particles and vertex arrays to the ranks that own them now (the run continues to
+round-off; the run log says so). Writing gathers everything to rank 0
 (a collective call), which writes ``ckpt_<step>.h5.tmp`` and renames it: a checkpoint file is
 either complete or absent. The newest ``keep`` checkpoints are kept.
 """
@@ -164,3 +168,69 @@ def read(path: Path, comm: MPI.Comm = MPI.COMM_WORLD) -> dict:
     out["particles"] = mine.get("particles", {})
     out["arrays"] = mine.get("arrays", {})
     return out
+
+
+def repartition(lm, store, arrays: dict) -> tuple[bool, dict]:
+    """Fit a checkpoint's per-rank state to this run's mesh partition (collective).
+
+    DOLFINx's graph partitioner need not cut a mesh the same way in two runs (KH 32 x 32 on 2
+    ranks: three restarts out of three got another partition, their particles' cell indices
+    then pointed at other cells and the kinetic energy came out 16 % low). A checkpoint holds
+    each rank's owned cells and vertices by logical id (``cell_logical``, ``dof_logical``);
+    where any rank's differ from this run's, the particles are sent to the ranks owning their
+    cells (their cells, natural coordinates and positions are unchanged: the same logical
+    cell) and the vertex arrays (J0, the helicity potential) are taken by logical vertex. The
+    continued run is then the same computation in another summation order (round-off), not
+    bit for bit. A checkpoint without the ids (written before they were recorded) is checked
+    instead: each particle's cell and natural coordinates must give back its position.
+
+    Returns:
+        whether the partition differed, and the arrays fitted to this partition.
+
+    Raises:
+        CheckpointError: an old checkpoint whose partition differs from this run's.
+    """
+    from flipfem import natural, particles
+
+    comm = lm.comm
+    if "cell_logical" not in arrays:
+        x = natural.push_forward(lm.vertex_coords, lm.cell_vertices, store.cell, store.xi) \
+            if len(store) and int(store.cell.max()) < lm.num_owned else None
+        ok = x is not None and np.allclose(x, store.x, rtol=0.0, atol=1e-9 * lm.X.ptp()) \
+            if len(store) else True
+        if not comm.allreduce(bool(ok), op=MPI.LAND):
+            raise CheckpointError("the checkpoint was written on another mesh partition and "
+                                  "does not record its cells by logical id: it cannot be "
+                                  "continued on this one")
+        return False, arrays
+    same = np.array_equal(np.asarray(arrays["cell_logical"]), np.asarray(lm.cell_logical))
+    if comm.allreduce(same, op=MPI.LAND):
+        return False, arrays
+    old_cells = np.asarray(arrays["cell_logical"], dtype=np.int64)
+    store.cell = old_cells[store.cell]      # logical ids, as the migration expects them
+    particles._migrate(lm, store, np.zeros(4, dtype=np.int64))
+    old_dofs = np.asarray(arrays["dof_logical"], dtype=np.int64)
+    out = dict(arrays)
+    n_owned = lm.Q1.dofmap.index_map.size_local
+    if "J0" in arrays:            # local (owned, then ghost) vertex rows
+        a = np.asarray(arrays["J0"])
+        out["J0"] = _by_logical(comm, old_dofs, a[: old_dofs.size], lm.dof_logical).reshape(
+            (len(lm.dof_logical), *a.shape[1:]))
+    if "helicity_potential" in arrays:  # a blocked PETSc array: values per owned vertex
+        a = np.asarray(arrays["helicity_potential"])
+        out["helicity_potential"] = _by_logical(
+            comm, old_dofs, a.reshape(old_dofs.size, -1), lm.dof_logical[:n_owned]).ravel()
+    out["cell_logical"] = np.asarray(lm.cell_logical)
+    out["dof_logical"] = np.asarray(lm.dof_logical[:n_owned])
+    return True, out
+
+
+def _by_logical(comm, old_ids: np.ndarray, values: np.ndarray, new_ids: np.ndarray):
+    """values (rows keyed by ``old_ids`` on each rank) at ``new_ids``, through a replicated
+    table of all ranks' rows (collective; a restart's one-off cost)."""
+    v = np.asarray(values).reshape(len(old_ids), -1)
+    ids = np.concatenate(comm.allgather(np.asarray(old_ids, dtype=np.int64)))
+    vals = np.concatenate(comm.allgather(v))
+    table = np.full((int(ids.max()) + 1 if ids.size else 0, v.shape[1]), np.nan)
+    table[ids] = vals
+    return table[np.asarray(new_ids, dtype=np.int64)]

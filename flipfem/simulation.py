@@ -136,6 +136,12 @@ class Simulation:
         hel = self._fields.helicity if self._fields is not None else None
         if hel is not None:
             arrays["helicity_potential"] = hel._x.getArray(readonly=True).copy()
+        # this rank's part of the mesh by logical id: a restart on another partition is
+        # fitted to it (checkpoint.repartition)
+        lm = self.lm
+        arrays["cell_logical"] = np.asarray(lm.cell_logical, dtype=np.int64)
+        arrays["dof_logical"] = np.asarray(lm.dof_logical[: lm.Q1.dofmap.index_map.size_local],
+                                           dtype=np.int64)
         return scalars, arrays
 
     def restore(self, scalars: dict, arrays: dict) -> None:
@@ -519,9 +525,13 @@ def _run(scene, folder, quiet, comm, watch, restart) -> str:
                                            for k in particles.CORE_FIELDS},
                                         extra={k: v for k, v in restart["particles"].items()
                                                if k not in particles.CORE_FIELDS})
-        sim = Simulation(scene, comm, store=store)
+        from flipfem import mesh
+
+        lm = mesh.from_scene(scene, comm)
+        repartitioned, arrays = checkpoint.repartition(lm, store, restart["arrays"])
+        sim = Simulation(scene, comm, lm=lm, store=store)
         st = restart["attrs"]["state"]
-        sim.restore(st["sim"], restart["arrays"])
+        sim.restore(st["sim"], arrays)
         wall_before = float(st["wall_seconds"])
         if folder is None:
             out = Path(restart["from"])
@@ -597,7 +607,10 @@ def _run(scene, folder, quiet, comm, watch, restart) -> str:
             run_state["fields_file"] = "fields.xdmf"
         comm.Barrier()
         log(f"restarted from {restart['path']} at step {step0}, t = {t_ck:.6g}, "
-            f"{comm.size} rank(s)")
+            f"{comm.size} rank(s)" + ("; the mesh is partitioned otherwise than when the "
+                                      "checkpoint was written: particles and vertex arrays "
+                                      "redistributed, the run continues to round-off, not bit "
+                                      "for bit" if repartitioned else ""))
     else:
         log(f"started scene {scene.name!r} ({scene.source}) on {comm.size} rank(s)")
     diag_append = restart is not None and (out / "diagnostics.csv").exists() \

@@ -172,3 +172,77 @@ def test_checkpoint_refuses_another_rank_count(shared_tmp, comm):
         with pytest.raises(checkpoint.CheckpointError, match="same number"):
             checkpoint.read(path, comm)
     comm.Barrier()
+
+
+def _gathered(store, comm):
+    """All ranks' particles, sorted by (mass, x): the same set in any partition and order."""
+    a = {k: np.concatenate(comm.allgather(np.asarray(v).reshape(len(v), -1)))
+         for k, v in store.arrays().items() if k != "cell"}
+    key = np.lexsort((*a["x"].T[::-1], a["mass"][:, 0]))
+    return {k: v[key] for k, v in a.items()}
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("case", ["magnetic", "magnetic_3d"])
+def test_restart_on_another_partition_redistributes_the_state(case, comm):
+    """A checkpoint written on another mesh partition (here: each rank's state handed to the
+    mirror rank, size - 1 - r) is fitted to this one: the same particles, each in its
+    logical cell with the same natural coordinates, on the rank owning it, and the vertex
+    arrays (J0, the helicity potential) the same by logical vertex."""
+    from mpi4py import MPI
+
+    from flipfem import particles, simulation
+    from flipfem import scene as scn
+
+    name, sets, _ = SCENES[case]
+    sim = simulation.Simulation(scn.load(name, [*sets, "output.particles=false"]), comm)
+    sim.advance()
+    if sim._fields is None and sim.lm.dim == 3:
+        from flipfem import diagnostics
+        sim._fields = diagnostics.FieldDiagnostics(sim.lm)
+    _, arrays = sim.state()
+    ref = _gathered(sim.store, comm)
+    lm = sim.lm
+    mirror = comm.size - 1 - comm.rank
+    theirs = comm.sendrecv({"store": {k: v.copy() for k, v in sim.store.arrays().items()},
+                            "arrays": arrays}, dest=mirror, source=mirror)
+    st = theirs["store"]
+    store = particles.ParticleStore(**{k: st[k] for k in particles.CORE_FIELDS},
+                                    extra={k: v for k, v in st.items()
+                                           if k not in particles.CORE_FIELDS})
+    moved, fitted = checkpoint.repartition(lm, store, theirs["arrays"])
+    assert moved == (comm.size > 1 and comm.allreduce(
+        not np.array_equal(theirs["arrays"]["cell_logical"], lm.cell_logical), op=MPI.LOR))
+    got = _gathered(store, comm)
+    for k in ref:
+        assert np.array_equal(got[k], ref[k]), k
+    assert np.all(store.cell < lm.num_owned)
+    x = natural_x(lm, store)
+    np.testing.assert_allclose(x, store.x, rtol=0, atol=1e-12)
+    for k in ("J0", "helicity_potential"):
+        if k in arrays:
+            assert np.array_equal(np.asarray(fitted[k]), np.asarray(arrays[k])), k
+    assert ("J0" in arrays) == (case == "magnetic")
+    sim.destroy()
+
+
+def natural_x(lm, store):
+    from flipfem import natural
+    return natural.push_forward(lm.vertex_coords, lm.cell_vertices, store.cell, store.xi)
+
+
+def test_an_old_checkpoint_on_another_partition_is_refused(comm):
+    """Without the logical ids, a partition change shows as particles whose cell and natural
+    coordinates do not give back their position: refused, not continued on wrong cells."""
+    from flipfem import scene as scn
+    from flipfem import simulation
+
+    sim = simulation.Simulation(scn.load("kelvin_helmholtz", [
+        "mesh.cells=[8, 8]", "particles.per_cell=[2, 2]", "output.particles=false"]), comm)
+    _, arrays = sim.state()
+    old = {k: v for k, v in arrays.items() if k not in ("cell_logical", "dof_logical")}
+    assert checkpoint.repartition(sim.lm, sim.store, old)[0] is False   # the same cells
+    sim.store.cell = (sim.store.cell + 1) % sim.lm.num_owned            # other cells
+    with pytest.raises(checkpoint.CheckpointError, match="another mesh partition"):
+        checkpoint.repartition(sim.lm, sim.store, old)
+    sim.destroy()
