@@ -9,9 +9,10 @@ D and G adjoint), the discrete problem is
 so that D B = 0 to the Krylov tolerance: B is divergence-free in the conjugate sense, at
 every vertex including walls (D at a wall vertex includes the wall face: B . n = 0 there, a
 perfectly conducting wall) and across periodic faces (slave rows folded onto masters).
-L is symmetric positive semi-definite; its null space holds the constants (and, on uniform
-grids, the checkerboard of phi, which G does not see); D M is orthogonal to it, and B does not
-depend on which solution phi is found. L depends only on the fixed mesh: it is assembled
+L is symmetric positive semi-definite; its null space holds the constants and the
+checkerboards of phi that G does not see (in 2D on every quadrilateral mesh, see
+:meth:`Projection._null_vectors`); D M is orthogonal to it, and B does not depend on which
+solution phi is found. L depends only on the fixed mesh: it is assembled
 once. Solved by GMRES (the paper's choice), options prefix ``flipfem_projection_``,
 preconditioned in 2D by hypre BoomerAMG and in 3D by PETSc's smoothed-aggregation GAMG, with
 modified Gram-Schmidt orthogonalisation (with PETSc's default classical Gram-Schmidt the solve
@@ -41,8 +42,9 @@ from flipfem.assembly import add_elements
 #: (the round-off target), even if the Krylov solve stopped at MAX_IT iterations
 DIVB_TOL = 1e-10
 MAX_IT = 500
-#: a solve that stops at MAX_IT above DIVB_TOL goes on from its phi, up to this many rounds
-#: in all. Why: on cells of aspect ratio ~30 (the magnetopause scene's 16 x 32 x 16 box, dz
+#: a solve whose B misses DIVB_TOL (out of iterations, or converged in GMRES's preconditioned
+#: residual while the true D B is larger) goes on from its phi, up to this many rounds in all.
+#: Why: on cells of aspect ratio ~30 (the magnetopause scene's 16 x 32 x 16 box, dz
 #: = 0.5 against dy ~ 0.015) the wide-stencil Laplacian's near-checkerboard modes make AMG
 #: converge slowly (GAMG or BoomerAMG, with or without the exact checkerboard null vectors,
 #: left or right preconditioned): 500 GAMG iterations reached div B 8.9e-11 at t = 3 and
@@ -82,20 +84,59 @@ class Projection:
         ksp.setTolerances(rtol=rtol, atol=1e-50, max_it=MAX_IT)
         self.ksp = ksp
         self._set_from_options()
-        # the constants on the non-slave dofs (slave rows are identity rows)
-        ones = self.L.createVecLeft()
-        arr = ones.getArray()
-        arr[:] = 1.0
-        if lm.periodic_fold.active:
-            arr[lm.periodic_fold.slaves] = 0.0
-        ones.normalize()
-        ns = PETSc.NullSpace().create(vectors=[ones], comm=self.comm)
-        self._ones = ones
+        null = self._null_vectors()
+        ns = PETSc.NullSpace().create(vectors=null, comm=self.comm)
+        self._null = null
         self.L.setNullSpace(ns)
         self.nullspace = ns
         # scale for the relative div B: sum_c |A_cv| per vertex
         self._norm = np.zeros(self.phi.x.array.size)
         np.add.at(self._norm, lm.cell_dofs.ravel(), np.linalg.norm(self.A, axis=2).ravel())
+
+    def _null_vectors(self) -> list[PETSc.Vec]:
+        """An orthonormal basis of L's null space on the non-slave dofs (slave rows are
+        identity rows): the constants, and each vertex pattern c_v = (-1)^(m . ijk) with at
+        least two of the d entries of m equal to 1 that L maps to round-off. The Q1 gradient
+        of such a pattern integrates to zero over any cell whose faces are flat (it is the
+        hourglass mode xi eta or its 3D kin, linear along each edge with zero mean), so in
+        2D the checkerboard is null on every quadrilateral mesh, not only on boxes. Left out
+        of the null space, a Krylov solve filled phi with it (the 2D field loop on
+        mesh.distortion = 0.45: phi was the checkerboard to 1e-7 of its norm) and div B
+        stopped at 7.4e-10 on one CPU and 5.6e-13 on another. A pattern is left out where an
+        odd number of cells along a periodic axis makes it not periodic, or where L does not
+        map it to round-off (warped 3D faces)."""
+        lm, pf = self.lm, self.lm.periodic_fold
+        d = lm.dim
+        x = self.L.createVecLeft()
+        n = x.getLocalSize()
+        ijk = np.stack(np.unravel_index(lm.dof_logical[:n], tuple(c + 1 for c in lm.ncells)),
+                       axis=-1)
+        patterns = [np.ones(n)]
+        for m in np.ndindex(*(2,) * d):
+            m = np.array(m)
+            if m.sum() >= 2 and not any(m[i] and lm.periodic[i] and lm.ncells[i] % 2
+                                        for i in range(d)):
+                patterns.append(np.where((ijk @ m) % 2 == 0, 1.0, -1.0))
+        diag = self.L.getDiagonal()
+        lmax = diag.norm(PETSc.NormType.INFINITY)
+        diag.destroy()
+        y = x.duplicate()
+        basis = []
+        for j, c in enumerate(patterns):
+            if pf.active:
+                c[pf.slaves] = 0.0
+            x.getArray()[:] = c
+            if j > 0:
+                self.L.mult(x, y)
+                if y.norm() > 1e-12 * lmax * x.norm():
+                    continue
+            for b in basis:                     # Gram-Schmidt against the kept ones
+                x.axpy(-x.dot(b), b)
+            x.normalize()
+            basis.append(x.copy())
+        x.destroy()
+        y.destroy()
+        return basis
 
     def _set_from_options(self) -> None:
         """The options database, with this KSP's defaults where it sets none."""
@@ -152,8 +193,9 @@ class Projection:
     def project(self, M: np.ndarray) -> ProjectionResult:
         """Solenoidal B from the magnetization M of the owned cells (collective).
 
-        L phi = D M by GMRES; a solve that stops at MAX_IT above DIVB_TOL is refined: L dphi
-        = D B (the residual D M - L phi, L = D G), phi += dphi, up to MAX_ROUNDS solves."""
+        L phi = D M by GMRES. While the true relative div B of B = M - G phi is above
+        DIVB_TOL, the solve is refined: L dphi = D B (the residual D M - L phi, L = D G),
+        phi += dphi, up to MAX_ROUNDS solves."""
         lm = self.lm
         pf = lm.periodic_fold
         # absolute floor: rtol times the divergence scale |M| sum_c |A_cv| (a nearly
@@ -164,7 +206,7 @@ class Projection:
         self.ksp.setTolerances(rtol=self.rtol, atol=self.rtol * max(mmax * scale, 1e-300))
         phi = np.zeros_like(self.phi.x.array)
         B, iterations = M, 0
-        for _ in range(MAX_ROUNDS):
+        for round_ in range(MAX_ROUNDS):
             self.divergence(B)                      # D M, then the residual D B
             if pf.active:
                 self.rhs.x.array[pf.slaves] = 0.0   # slave rows: phi_s = 0 (then overwritten)
@@ -180,8 +222,13 @@ class Projection:
             gphi = operators.cell_gradient(self.A, self.V, phi, lm.cell_dofs)
             B = M - gphi
             divb = self.relative_divergence(B)
-            if reason != PETSc.KSP.ConvergedReason.DIVERGED_MAX_IT or divb < DIVB_TOL:
+            if divb < DIVB_TOL or (reason < 0 and reason != PETSc.KSP.ConvergedReason
+                                   .DIVERGED_MAX_IT):
                 break
+            if round_ == 0:
+                # the residual D B is below the first solve's absolute floor (that solve
+                # stopped there in GMRES's preconditioned norm): reduce it by rtol
+                self.ksp.setTolerances(rtol=self.rtol, atol=1e-300)
         self.phi.x.array[:] = phi
         self._drop_krylov_basis()
         # strongly stretched cells put the Krylov round-off floor near the requested

@@ -217,18 +217,15 @@ def test_confined_eddy_keeps_kinetic_energy_on_a_distorted_mesh():
 
 
 @pytest.mark.parametrize("over", [
-    pytest.param([SINE], id="sine", marks=xfail(
-        "div B of the projected field: measured 1.0e-9 on the sine-distorted mesh (bound "
-        "1e-10; energy kept 0.999989)")),
+    pytest.param([SINE], id="sine"),
     pytest.param([JITTER], id="jitter")])
 def test_field_loop_on_a_distorted_mesh(over):
     """test_mhd's field loop (64 x 32, v = (2, 1), 5x faster and at rest, t = 2) on a
     distorted box, the box test's bounds: kept >= 0.95, the three within 1 %, div B below
     1e-10 throughout. Measured with v = (2, 1): jitter 0.1 kept 1.00064, div B 1.0e-13; sine
-    0.45 kept 0.999989, div B 1.0e-9 (the GMRES projection's left-preconditioned residual
-    meets its tolerance, the true one does not on these nearly parallelogram cells, where the
-    checkerboard of phi is nearly in L's null space; right preconditioning runs out of
-    iterations at 2.9e-8)."""
+    0.45 kept 0.999989, div B 8.8e-14. (Before the checkerboard was in the projection's null
+    space, the sine run's div B stopped at 1.0e-9 on one CPU and 5.6e-13 on another: the
+    verdict depended on the processor.)"""
     kept = {}
     for v in ("[2.0, 1.0]", "[10.0, 5.0]", "[0.0, 0.0]"):
         kept[v], divb = test_mhd.field_loop_retained(["mesh.cells=[64, 32]", "time.dt=0.02",
