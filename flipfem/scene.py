@@ -293,6 +293,9 @@ class Scene:
                     out[section] = {"flow": self.kinematic.flow, **self.kinematic.params}
             else:
                 out[section] = dataclasses.asdict(getattr(self, section))
+        if self.mesh.kind != "box":   # the file fixes these: loading refuses them for gmsh
+            for key in BOX_ONLY:
+                out["mesh"].pop(key, None)
         return out
 
     def to_toml(self) -> str:
@@ -302,6 +305,12 @@ class Scene:
             lines.append(f"\n[{section}]")
             lines += [f"{k} = {toml_value(v)}" for k, v in values.items() if v is not None]
         return "\n".join(lines) + "\n"
+
+
+#: mesh keys of a box only (a gmsh file fixes the cells; mesh.cells of a gmsh scene is read
+#: from its file): refused in a gmsh scene and left out of its effective scene.toml
+BOX_ONLY = ("cells", "size", "origin", "grading", "grading_ratio", "grading_centre",
+            "distortion", "jitter")
 
 
 # -- loading ---------------------------------------------------------------------------------
@@ -444,7 +453,7 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
         for key in ("distortion", "jitter"):
             if mesh[key]:
                 raise SceneError(at("mesh", key), f"mesh.{key}", "only for kind = 'box'")
-        for key in ("cells", "size", "origin", "grading", "grading_ratio", "grading_centre"):
+        for key in BOX_ONLY[:6]:          # (distortion and jitter default to 0, not None)
             if mesh[key] is not None:
                 raise SceneError(at("mesh", key), f"mesh.{key}",
                                  "only for kind = 'box' (a gmsh file fixes the cells)")
