@@ -2,6 +2,8 @@
 field loop, and one tiny case end to end (runtime ~3 s)."""
 
 import json
+import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -10,6 +12,20 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 import study_tradeoff as st
+
+
+def test_importing_the_study_leaves_the_thread_environment_alone():
+    """A test imports this script at collection, after numba has read NUMBA_NUM_THREADS: if the
+    import set it, numba's next compile in the same process (any later test) raised "Cannot set
+    NUMBA_NUM_THREADS to a different value once the threads have been launched" whenever the
+    suite ran without the Makefile's environment."""
+    env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_NUM_THREADS",
+                                                             "OMP_NUM_THREADS")}
+    code = ("import os, sys; sys.path.insert(0, sys.argv[1]); import study_tradeoff; "
+            "print(sorted(k for k in ('NUMBA_NUM_THREADS', 'OMP_NUM_THREADS') if k in os.environ))")
+    out = subprocess.run([sys.executable, "-c", code, str(Path(st.__file__).parent)], env=env,
+                         capture_output=True, text=True, timeout=300, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
 
 
 def test_pareto_front_keeps_only_runs_no_cheaper_run_beats():
