@@ -1,11 +1,11 @@
 """Alfven wave over many periods with the two field transfers: where the wave's energy goes.
 
-The 2.5D Alfven wave of bench_waves.py (:func:`flipfem.waves.box`: k = 2 pi (1/2, 1, 0) in a
+The 2.5D Alfven wave of bench_waves.py (:func:`flipfem.run.waves.box`: k = 2 pi (1/2, 1, 0) in a
 2 x 1 x 1/n box of 2n x n x 1 cells, rho = 1, p = 1/gamma, B0 = (1, sqrt 2, 0.5) along
 (k, e_perp1, e_perp2), |du| = 1e-4, 2n steps per period, theta = 1/2) run for ``--periods``
 periods with ``solver.field_transfer`` = interpolate and mass_matrix. Per run:
 
-* |a(mT)| / |a(0)|: the velocity mode coefficient (:func:`flipfem.diagnostics.wave_coefficient`,
+* |a(mT)| / |a(0)|: the velocity mode coefficient (:func:`flipfem.run.diagnostics.wave_coefficient`,
   the particles' velocity projected on the eigenmode) sampled at whole periods m;
 * the wave's kinetic energy K(t) / K(0) and magnetic energy W'(t) / W'(0),
   W' = W - |B0|^2 V / 2 (the grid field's energy less the uniform background's);
@@ -33,7 +33,7 @@ import numpy as np
 from _report import header, table, write_section
 
 from flipfem import scene as scn
-from flipfem import simulation, waves
+from flipfem.run import simulation, waves
 
 B0_SQUARED = 1.0 + 2.0 + 0.25          # |B0|^2 of the wave's background field
 

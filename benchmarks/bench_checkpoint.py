@@ -1,9 +1,9 @@
 """Checkpoint cost: size, write and read time against one step and one particle dump.
 
 For 3D field-loop runs (magnetic: moments carried; ``--cases`` cells:per_cell) it runs two
-steps, then times (best of ``--repeats``, wall and process CPU) :func:`flipfem.checkpoint.write`
-of the whole state, :func:`flipfem.checkpoint.read`, a particle dump
-(:func:`flipfem.io.write_particles`) and one step (``Simulation.advance``), and reports the
+steps, then times (best of ``--repeats``, wall and process CPU) :func:`flipfem.run.checkpoint.write`
+of the whole state, :func:`flipfem.run.checkpoint.read`, a particle dump
+(:func:`flipfem.run.io.write_particles`) and one step (``Simulation.advance``), and reports the
 file size per particle, the ratios checkpoint / step and checkpoint / dump, and the linear
 extrapolation of size and write time to 1e6 particles. It also times one XDMF field frame
 written the way runs do now (the file opened in append mode and closed per frame, so that a
@@ -27,9 +27,10 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 import numpy as np
 
-from flipfem import checkpoint, compat, io
+from flipfem import compat
 from flipfem import scene as scn
-from flipfem.simulation import Simulation, grid_fields
+from flipfem.run import checkpoint, io
+from flipfem.run.simulation import Simulation, grid_fields
 
 
 def timed(fn, repeats):

@@ -23,9 +23,10 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 import numpy as np
 
-from flipfem import natural, simulation
 from flipfem import scene as scn
-from flipfem.control import control
+from flipfem.geometry import natural
+from flipfem.particles.control import control
+from flipfem.run import simulation
 
 
 def disturb(sim, rng):

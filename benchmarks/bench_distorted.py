@@ -7,7 +7,7 @@ angle stays ~8.5 degrees; half a sine wave across the walls, one period along x,
 is largest at the layer), for the hourglass viscosity with the order-2 grid-scale filter
 3 L1^2 - 2 L1^3 (the default), the one-pass filter L1, and off. For each run: the growth
 rate of |a_k| (v_y, k = the seeded mode) fitted over t in [0.25, 2.5] against the
-eigenvalue (flipfem.eigenmode); on the distorted mesh also the rate of
+eigenvalue (flipfem.theory.eigenmode); on the distorted mesh also the rate of
 |a_seeded - a_unseeded| (the response to the seed: an unseeded run grows a k-mode of its
 own, the shear flow not being a discrete equilibrium on non-affine cells),
 kinetic_y / |a_k|^2 at t = 0.5 and the unseeded run's |a_k| at t = 0.5, and the orders over
@@ -47,9 +47,11 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 import numpy as np
 from _report import header, table, write_section
 
-from flipfem import diagnostics, eigenmode, mesh, simulation
 from flipfem import scene as scn
-from flipfem.physics import gridscale
+from flipfem.geometry import mesh
+from flipfem.grid.physics import gridscale
+from flipfem.run import diagnostics, simulation
+from flipfem.theory import eigenmode
 
 VARIANTS = {"order 2": (2, 3.0), "order 1": (1, 3.0), "off": (2, 0.0)}
 
@@ -100,7 +102,8 @@ def sound_error(n, mesh_over):
 
 
 def alfven(n, mesh_over):
-    from flipfem import conditions, waves
+    from flipfem.problems import conditions
+    from flipfem.run import waves
 
     sc = scn.load("alfven_wave", [*waves.box("alfven", n, "2.5d", 4 * n), *mesh_over])
     sim = simulation.Simulation(sc)

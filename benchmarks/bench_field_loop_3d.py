@@ -35,8 +35,9 @@ os.environ["PETSC_OPTIONS"] = (os.environ.get("PETSC_OPTIONS", "") + (
 import numpy as np
 from _report import header, table, write_section
 
-from flipfem import conditions, simulation
 from flipfem import scene as scn
+from flipfem.problems import conditions
+from flipfem.run import simulation
 
 VELOCITIES = {"moving": "[1.0, 1.0, 2.0]", "5x faster": "[5.0, 5.0, 10.0]",
               "static": "[0.0, 0.0, 0.0]"}

@@ -38,7 +38,7 @@ import numpy as np
 from _report import header, load_average, table, write_section
 
 from flipfem import scene as scn
-from flipfem import simulation
+from flipfem.run import simulation
 
 HERE = Path(__file__).resolve().parent
 TRANSFERS = ("interpolate", "mass_matrix")

@@ -1,4 +1,4 @@
-"""The vector-potential solve of flipfem.helicity: Jacobi-CG (the shell operator, as used)
+"""The vector-potential solve of flipfem.field.helicity: Jacobi-CG (the shell operator, as used)
 against CG preconditioned by PETSc GAMG on the assembled operator (Helicity.assembled_operator,
 block size 3, default GAMG options), in the same process.
 
@@ -32,9 +32,10 @@ import _report
 import numpy as np
 from petsc4py import PETSc
 
-from flipfem import mesh, operators
 from flipfem import scene as scn
-from flipfem.helicity import Helicity
+from flipfem.field.helicity import Helicity
+from flipfem.geometry import mesh
+from flipfem.grid import operators
 
 CASES = [("magnetopause", "16x32x16", []),
          ("magnetopause", "32x64x32", ["mesh.cells=[32, 64, 32]"]),

@@ -5,7 +5,7 @@ x and y, 2 x 2 x n cells of a (2/n) x (2/n) x 1 box, 2 x 2 x 2 particles per cel
 magnetic + resistive, eta = 1e-2, dt = 0.05, 5 steps, for both ``solver.field_transfer``s and
 densities 1 and 1e4 (the heavier fluid barely moves, which separates the resistive identity from
 the ideal step's change of H). Per step Delta H of the particles' grid field against
--2 eta dt sum_c V_c B . Pi P J at the midpoint field (flipfem.helicity, the part of J the
+-2 eta dt sum_c V_c B . Pi P J at the midpoint field (flipfem.field.helicity, the part of J the
 resistive E = eta P J sees); closure = sum Delta H / sum prediction - 1 and the largest
 per-step |closure|; H(0) / (B0^2 V / k) - 1 (the deposit); the ideal step's share alone from
 a run with eta = 0 (max |Delta H / H| per step); max |u| at the end.
@@ -28,8 +28,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np
 
 from flipfem import scene as scn
-from flipfem import simulation
-from flipfem.helicity import Helicity
+from flipfem.field.helicity import Helicity
+from flipfem.run import simulation
 
 
 def run(n, transfer, rho, eta, steps=5):

@@ -32,7 +32,7 @@ import numpy as np
 from _report import header, table, write_section
 
 from flipfem import scene as scn
-from flipfem import simulation
+from flipfem.run import simulation
 
 
 def run(cells, boost, end, amplitude, dt, extra=()):

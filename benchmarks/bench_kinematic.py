@@ -1,16 +1,15 @@
 """Kinematic differential rotation against its exact solution: orders of convergence.
 
-The built-in scene ``differential_rotation`` (flipfem/kinematic.py): B(0) = B0 e_z, B0 = 1, in
-the box [-0.5, 0.5]^2 x [0, 1] (walls at x, y = +-0.5, periodic along z), prescribed
-u = Omega0 sin(2 pi z) (1 - r^2 / R^2)^3 e_z x (x - x_c), Omega0 = 1, R = 0.45, n^3 cells,
-2^3 particles per cell, dt = 0.05 to t = 0.2 (4 steps). Exact: B_phi = r B0 t d_z Omega.
-Per run: field_error = ||B - <B_ex>|| / ||<B_ex> - B0 e_z|| (cell L2, <.> exact cell
-averages), the relative error of the rms parallel current rms(J . B) against the exact
-B0^2 Omega0 t k sqrt(6 pi R^2 / (35 Lx Ly)), the identities int J . B = 0, H = int A . B = 0
-and int B . omega = 0 (relative to rms(J . B) V, rms(A . B) V and B0 rms(omega) V), and the
-time per step (wall and process CPU). Variants: the default (mass-matrix field transfer, grid
-velocity at the time-centred position); solver.field_transfer = interpolate; the grid
-velocity at the step's start (u(x_v, t^n)); and a time-step study at n = 16
+The built-in scene ``differential_rotation`` (flipfem/problems/kinematic.py): B(0) = B0 e_z, B0 = 1,
+in the box [-0.5, 0.5]^2 x [0, 1] (walls at x, y = +-0.5, periodic along z), prescribed u = Omega0
+sin(2 pi z) (1 - r^2 / R^2)^3 e_z x (x - x_c), Omega0 = 1, R = 0.45, n^3 cells, 2^3 particles per
+cell, dt = 0.05 to t = 0.2 (4 steps). Exact: B_phi = r B0 t d_z Omega. Per run: field_error = ||B -
+<B_ex>|| / ||<B_ex> - B0 e_z|| (cell L2, <.> exact cell averages), the relative error of the rms
+parallel current rms(J . B) against the exact B0^2 Omega0 t k sqrt(6 pi R^2 / (35 Lx Ly)), the
+identities int J . B = 0, H = int A . B = 0 and int B . omega = 0 (relative to rms(J . B) V, rms(A .
+B) V and B0 rms(omega) V), and the time per step (wall and process CPU). Variants: the default
+(mass-matrix field transfer, grid velocity at the time-centred position); solver.field_transfer =
+interpolate; the grid velocity at the step's start (u(x_v, t^n)); and a time-step study at n = 16
 (dt = 0.1, 0.05, 0.025 to t = 0.4) for the time order.
 
 Usage::
@@ -33,8 +32,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np
 
 from flipfem import scene as scn
-from flipfem import simulation
-from flipfem.helicity import Helicity
+from flipfem.field.helicity import Helicity
+from flipfem.run import simulation
 
 
 def run(n, end=0.2, dt=0.05, overrides=(), centring="midpoint"):

@@ -48,7 +48,9 @@ from dolfinx import fem  # noqa: E402
 from mpi4py import MPI  # noqa: E402
 from numba import njit  # noqa: E402
 
-from flipfem import mesh, natural, particles, transfer  # noqa: E402
+from flipfem.geometry import mesh, natural  # noqa: E402
+from flipfem.particles import store as particles  # noqa: E402
+from flipfem.particles import transfer  # noqa: E402
 
 SIZES = {False: {2: (128, 4), 3: (32, 2)}, True: {2: (16, 4), 3: (8, 2)}}  # cells, per dir
 MESHES = ("uniform", "graded", "sine", "jitter")

@@ -101,8 +101,9 @@ def child(spec: str) -> None:
     from mpi4py import MPI
     from petsc4py import PETSc
 
-    from flipfem import mesh, simulation
     from flipfem import scene as scn
+    from flipfem.geometry import mesh
+    from flipfem.run import simulation
 
     name, overrides, steps = json.loads(spec)
     sc = scn.load(name, overrides)

@@ -89,7 +89,8 @@ def worker(args) -> None:
     from petsc4py import PETSc
 
     from flipfem import scene as scn
-    from flipfem import simulation, syncs
+    from flipfem.grid import syncs
+    from flipfem.run import simulation
 
     comm = MPI.COMM_WORLD
     PETSc.Log.begin()   # PETSc's own event times (PETSC_EVENTS), for the table of PETSc's part
@@ -247,7 +248,7 @@ def event_table(runs) -> list[str]:
 
 
 def sync_table(runs) -> list[str]:
-    """The synchronisations flipfem calls in one step (flipfem.syncs), rank 0's."""
+    """The synchronisations flipfem calls in one step (flipfem.grid.syncs), rank 0's."""
     head = ["run", "residuals", "Krylov", "halo exchanges / residual",
             "reductions / residual", "all-to-all / residual", "PETSc mat-mults / residual",
             "halo exchanges / step", "reductions / step", "all-to-all / step"]
@@ -265,7 +266,7 @@ def sync_table(runs) -> list[str]:
                      str(g("halo")), str(g("reduction")), str(g("alltoall"))])
     calls = runs[-1][1]["syncs"][0]["calls"]  # the last MPI run's
     detail = ", ".join(f"`{k}` {v}" for k, v in sorted(calls.items()))
-    return ["### Synchronisations of one step (flipfem.syncs; PETSc's own inside SNES/KSP not "
+    return ["### Synchronisations of one step (flipfem.grid.syncs; PETSc's own inside SNES/KSP not "
             "counted)", "", *_report.table(head, body), "",
             f"- calls in the last run's counted step (rank 0): {detail}", ""]
 

@@ -26,8 +26,8 @@ import numpy as np
 from mpi4py import MPI
 
 from flipfem import scene as scn
-from flipfem import simulation
-from flipfem.solver import grid_energies
+from flipfem.grid.solver import grid_energies
+from flipfem.run import simulation
 
 KINDS = ("kinetic", "internal", "magnetic")
 

@@ -2,7 +2,7 @@
 
 The magnetization M of a real step is taken from a run of the scene (one step of the FLIP
 cycle, so M has left the seeded, nearly solenoidal state), then the same L phi = D M is solved
-by a fresh :class:`flipfem.projection.Projection` for each preconditioner, in one process:
+by a fresh :class:`flipfem.field.projection.Projection` for each preconditioner, in one process:
 
 - ``gamg``: PETSc smoothed aggregation (the 3D default),
 - ``hypre``: BoomerAMG as flipfem sets it up (2D: hypre's defaults; 3D: HMIS, ext+i, P_max 4),
@@ -28,8 +28,8 @@ import _report
 from petsc4py import PETSc
 
 from flipfem import scene as scn
-from flipfem import simulation
-from flipfem.projection import Projection
+from flipfem.field.projection import Projection
+from flipfem.run import simulation
 
 PREFIX = "flipfem_projection_"
 VARIANTS = {
@@ -46,7 +46,7 @@ def magnetization(name: str, cells: list[int]):
         over.append(f"time.dt={0.4 / cells[0]!r}")
     sim = simulation.Simulation(scn.load(name, over))
     sim.advance()
-    from flipfem import transfer
+    from flipfem.particles import transfer
 
     tr = sim.transfer
     M = transfer.p2g_cell(sim.lm, sim.store, sim.store.extra["moment"], tr.shape)

@@ -1,7 +1,7 @@
 """Cost of one residual evaluation R(u) of the implicit Lagrangian step: compiled against numpy.
 
 Every Krylov iteration of the Jacobian-free Newton solve is one call of
-``LagrangianStep.residual`` (flipfem/solver.py). This script times it on real grid states — a
+``LagrangianStep.residual`` (flipfem/grid/solver.py). This script times it on real grid states — a
 Simulation of the scene takes one step (warm-up: numba compilation, PETSc objects), then the
 next step's grid is deposited and ``begin`` run — for
 
@@ -10,8 +10,8 @@ next step's grid is deposited and ``begin`` run — for
 - 3D MHD field loop (``field_loop_3d``) on 16^3 and 32^3 cells,
 
 all with the scenes' hourglass viscosity (kappa = 3) and consistent mass matrix, comparing the
-compiled residual (flipfem/physics/fused.py, what the solver runs) with the reference, the
-terms' numpy methods as the solver evaluated them before (flipfem/physics/reference.py), in the
+compiled residual (flipfem/grid/physics/fused.py, what the solver runs) with the reference, the
+terms' numpy methods as the solver evaluated them before (flipfem/grid/physics/reference.py), in the
 same process on the same state. Reported per case: evaluations per second and process CPU
 microseconds per (owned) vertex of both, the CPU-time ratio reference / compiled, and the
 largest difference of the two residuals relative to max |R|.
@@ -22,7 +22,7 @@ steps): ``Simulation.advance`` from the same seeded particles with the compiled 
 with the reference patched in, wall and CPU time per step.
 
 With ``--exchanges`` (meant for mpirun) it times instead, on the 2D MHD case at 128^2, each
-halo exchange a residual evaluation makes (flipfem/halo.py) — the velocity's forward exchange
+halo exchange a residual evaluation makes (flipfem/grid/halo.py) — the velocity's forward exchange
 with the periodic masters, the hourglass filter's two forward exchanges over the 3-hop cell
 halo, the force's reverse exchange with the periodic fold, the mass matrix product (with its
 own scatter) — beside the Q1 forward scatter alone and one allreduce, against whole
@@ -50,9 +50,10 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 from mpi4py import MPI  # noqa: E402
 
-from flipfem import particles, simulation  # noqa: E402
 from flipfem import scene as scn  # noqa: E402
-from flipfem.physics import reference  # noqa: E402
+from flipfem.grid.physics import reference  # noqa: E402
+from flipfem.particles import store as particles  # noqa: E402
+from flipfem.run import simulation  # noqa: E402
 
 #: (label, scene, cells per direction, dimension, target CPU us per vertex)
 CASES = [("2D hydro KH", "kelvin_helmholtz", n, 2, 0.25) for n in (64, 128, 256)] + \
@@ -192,8 +193,8 @@ def report(args, rows, step_runs, comm):
               f"- timing: best of {args.repeats} batches (each >= {args.seconds:g} s) of "
               "evaluations; CPU = `time.process_time` of the process, per evaluation, divided "
               "by the owned vertices; `compiled` = `LagrangianStep.residual` "
-              "(flipfem/physics/fused.py), `reference` = the terms' numpy methods "
-              "(flipfem/physics/reference.py, the previous implementation), same process and "
+              "(flipfem/grid/physics/fused.py), `reference` = the terms' numpy methods "
+              "(flipfem/grid/physics/reference.py, the previous implementation), same process and "
               "state; `max dR / max R`: the largest difference of the two "
               "residuals relative to the largest residual entry (absolute values)", ""]
     head = ["case", "cells", "vertices", "compiled evals/s", "compiled CPU us/vertex",

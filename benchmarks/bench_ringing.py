@@ -23,8 +23,8 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 import numpy as np
 from _report import header, table, write_section
 
-from flipfem import diagnostics, simulation
 from flipfem import scene as scn
+from flipfem.run import diagnostics, simulation
 
 
 def run(cells, steps, cfl, mach, theta, kappa, density):

@@ -40,8 +40,11 @@ import numpy as np  # noqa: E402
 from mpi4py import MPI  # noqa: E402
 from petsc4py import PETSc  # noqa: E402
 
-from flipfem import conditions, mesh, particles, simulation  # noqa: E402
 from flipfem import scene as scn  # noqa: E402
+from flipfem.geometry import mesh  # noqa: E402
+from flipfem.particles import store as particles  # noqa: E402
+from flipfem.problems import conditions  # noqa: E402
+from flipfem.run import simulation  # noqa: E402
 
 
 def parse_args(argv=None):
@@ -98,7 +101,7 @@ def copy_store(store):
 PARTS = ("transfer", "solve", "relocate")
 
 #: named variants: solver.preconditioner plus PETSc options (the inner solves of the
-#: assembled preconditioners, :mod:`flipfem.preconditioner`)
+#: assembled preconditioners, :mod:`flipfem.grid.preconditioner`)
 VARIANTS = {
     "schur_hypre_vcycle": ("schur_hypre", {"flipfem_step_schur_ksp_type": "preonly"}),
     "schur_hypre_smooth": ("schur_hypre", {"flipfem_step_smooth_ksp_max_it": "2"}),

@@ -4,7 +4,7 @@ The ``tearing`` scene (B_x = tanh(z), k a = 0.5, beta = 5, sheet held by
 ``physics.sustain_current``) at each S of ``--lundquist`` (eta = 1/S), on the mesh of
 ``--set`` overrides (default: the scene's). The seeded eigenmode's B_z Fourier coefficient is
 recorded every step; ln|b_k| is fitted over the last ``--window`` fraction of the run, which
-lasts ``--efolds`` e-folding times of the linear rate (flipfem.linmhd, the same profile and
+lasts ``--efolds`` e-folding times of the linear rate (flipfem.theory.linmhd, the same profile and
 walls). Reports the fitted rate, its error against linmhd, the fit residual, the local
 exponent d ln(gamma) / d ln(S) between neighbouring S (FKR: -3/5; the exact non-constant-psi
 value over 1e3..1e4 at k a = 0.5 is about -0.55), and the cost. Where the measured rate stops
@@ -32,8 +32,9 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 import numpy as np
 from _report import header, table, write_section
 
-from flipfem import conditions, diagnostics, simulation
 from flipfem import scene as scn
+from flipfem.problems import conditions
+from flipfem.run import diagnostics, simulation
 
 
 def run(S, overrides, efolds, window, dt_efold):

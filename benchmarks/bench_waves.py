@@ -1,6 +1,6 @@
 """Linear MHD waves: phase-speed error, damping per period and convergence order vs resolution.
 
-The Athena++ linear-wave test (docs/validation.md) on flipfem's boxes (:mod:`flipfem.waves`):
+The Athena++ linear-wave test (docs/validation.md) on flipfem's boxes (:mod:`flipfem.run.waves`):
 rho = 1, p = 1/gamma (gamma = 5/3), B = (1, sqrt 2, 0.5) along (k, e_perp1, e_perp2), one
 exact eigenmode of amplitude |du| = 1e-4 on a quiet lattice start, one period, default solver
 settings (theta = 1/2, hourglass 3, particle-volume density, shift 0.3):
@@ -36,8 +36,9 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 import numpy as np
 from _report import header, table, write_section
 
-from flipfem import conditions, simulation, waves
 from flipfem import scene as scn
+from flipfem.problems import conditions
+from flipfem.run import simulation, waves
 
 CASES = [("alfven", "2.5d", "right"), ("alfven", "2.5d", "left"), ("fast", "2d", "right"),
          ("slow", "2d", "right")]

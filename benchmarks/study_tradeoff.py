@@ -4,7 +4,7 @@ Problems (each at two base resolutions, A and B = 2A):
 
 - ``kh``: MHD Kelvin-Helmholtz (the ``kelvin_helmholtz`` scene with ``magnetic``, B_x = 0.1,
   Alfven Mach 10), the growth rate of |a_k| (v_z, the seeded mode) fitted over
-  t in [0.25, 2.5] against the eigenvalue of the initialised profile (flipfem.eigenmode):
+  t in [0.25, 2.5] against the eigenvalue of the initialised profile (flipfem.theory.eigenmode):
   error = rate / sigma - 1 (signed).
 - ``loop``: the advected field loop (``field_loop``, v = (2, 1)) to t = ``LOOP_END``, a time at
   which the uniformly translated particles are not back on their starting lattice
@@ -254,7 +254,7 @@ def lattice_offset(cells, ppc: int, t: float) -> float:
 
 
 def kh_eigenvalue(field: float = 0.1) -> float:
-    from flipfem import eigenmode
+    from flipfem.theory import eigenmode
 
     a, L = 0.05, 0.706611033196
     m = eigenmode.fastest(2 * np.pi / L, 0.5, lambda z: 1 + 0 * z,
@@ -327,8 +327,8 @@ def _advance(sim, end: float, c0: float) -> int:
 
 def measure(problem: str, overrides: list[str]) -> dict:
     """Run one case; returns its error(s), cost and run figures."""
-    from flipfem import diagnostics, simulation
     from flipfem import scene as scn
+    from flipfem.run import diagnostics, simulation
 
     P = PROBLEMS[problem]
     gc.collect()
@@ -456,7 +456,7 @@ def log_session(cases: int, cpu: float, wall_start: float) -> None:
 def warm_up():
     """Compile/load the numba kernels outside the timed cases (a tiny MHD and hydro run)."""
     from flipfem import scene as scn
-    from flipfem import simulation
+    from flipfem.run import simulation
 
     for name, over in (("kelvin_helmholtz", ['physics.terms=["hydro", "magnetic"]',
                                              "initial.field=0.1", "mesh.cells=[4, 8]",
@@ -724,7 +724,7 @@ def report(results: dict, refs: dict) -> None:
              + (f"{tot['load'][0]:.2f} to {tot['load'][1]:.2f}" if tot["load"] else "?"),
              "- versions: " + ", ".join(f"{k} {x}" for k, x in v.items()),
              f"- KH reference: the eigenvalue {refs['kh']:.6f} of the initialised profile "
-             "(flipfem.eigenmode, 96 Chebyshev points)", ""]
+             "(flipfem.theory.eigenmode, 96 Chebyshev points)", ""]
     write_section("tradeoff-run", lines, DOCS / "tradeoff.md")
     readme = []
     seconds = {"loop": ("l1", "L1 error of abs(B) against the exact translated loop")}
@@ -740,7 +740,7 @@ def report(results: dict, refs: dict) -> None:
                f"Error: {P['error']} (signed: > 0 above the reference). A = {a[0]}x{a[1]}, "
                f"B = {b[0]}x{b[1]} cells; the defaults: {P['ppc']}x{P['ppc']} particles per "
                f"cell, {P['dt'][0]} = {P['dt'][1]:g}, the scene's other settings "
-               f"(`flipfem/scenes/{P['scene']}.toml`, overridden by "
+               f"(`flipfem/problems/scenes/{P['scene']}.toml`, overridden by "
                f"{', '.join(f'`{o}`' for o in P['base'])}).", "",
                f"![{P['title']}: error against CPU seconds](tradeoff_{prob}.png)", "",
                "Summary (generated from the cache):", "", *summary_lines(prob, results), "",

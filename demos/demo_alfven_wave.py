@@ -34,8 +34,9 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from flipfem import conditions, simulation, waves
 from flipfem import scene as scn
+from flipfem.problems import conditions
+from flipfem.run import simulation, waves
 
 # ## Parameters
 CI = bool(os.environ.get("CI"))

@@ -8,15 +8,15 @@
 # The paper asks whether reconnection is enhanced in three dimensions even when the vorticity
 # is parallel to the field.
 #
-# The scene (flipfem/scenes/magnetopause.toml, flipfem/conditions/magnetopause.py): the tanh
-# layer U = (V0/2) tanh(y/a) f(z) e_x, V0 = 1, a = 0.1, across a uniform field B0 e_z,
-# B0 = 0.2, with the drive f = cos^2(pi z / L_z) (1 at the equator z = 0, 0 at the poles
-# z = +-L_z/2, the periodic seam of z: a perfectly conducting wall cannot carry the normal
-# field); x periodic (one wavelength of k a = 0.4446), walls at |y| = 5 a. Seeded with the
-# fastest eigenmode of the equatorial layer, the same at every latitude. The momentum is in
-# equilibrium, the induction equation is not: dB_x/dt = B0 dU/dz winds the tubes up.
+# The scene (flipfem/problems/scenes/magnetopause.toml,
+# flipfem/problems/conditions/magnetopause.py): the tanh layer U = (V0/2) tanh(y/a) f(z) e_x, V0 =
+# 1, a = 0.1, across a uniform field B0 e_z, B0 = 0.2, with the drive f = cos^2(pi z / L_z) (1 at
+# the equator z = 0, 0 at the poles z = +-L_z/2, the periodic seam of z: a perfectly conducting wall
+# cannot carry the normal field); x periodic (one wavelength of k a = 0.4446), walls at |y| = 5 a.
+# Seeded with the fastest eigenmode of the equatorial layer, the same at every latitude. The
+# momentum is in equilibrium, the induction equation is not: dB_x/dt = B0 dU/dz winds the tubes up.
 #
-# What the run writes (flipfem/latitude.py), and what this demo reads back:
+# What the run writes (flipfem/run/latitude.py), and what this demo reads back:
 #
 # - latitude.png / latitude_growth.csv: the growth rate of the mode coefficient of v_y in
 #   each latitude band beside the local linear theory (the eigenvalue of the layer with
@@ -45,8 +45,8 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from flipfem import io, simulation
 from flipfem import scene as scn
+from flipfem.run import io, simulation
 
 # ## Parameters
 CI = bool(os.environ.get("CI"))

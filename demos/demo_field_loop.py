@@ -28,7 +28,7 @@ import numpy as np
 from mpi4py import MPI
 
 from flipfem import scene as scn
-from flipfem import simulation
+from flipfem.run import simulation
 
 # ## Parameters
 CI = bool(os.environ.get("CI"))

@@ -3,7 +3,7 @@
 # A tanh shear layer U(z) = (V0/2) tanh(z/a), V0 = 1, a = 0.05, of uniform density in a
 # box periodic along the flow (one wavelength of the fastest mode, k a = 0.4446) with walls
 # at |z| = 10 a, sonic Mach number V0/c_s = 0.5. Linear theory for this profile in this box
-# (`flipfem.linmhd`) gives the growth rate sigma = 1.767 V0/a-units; the eigenmode is seeded.
+# (`flipfem.theory.linmhd`) gives the growth rate sigma = 1.767 V0/a-units; the eigenmode is seeded.
 #
 # A Lagrangian particle method is Galilean invariant: the same layer moving with a uniform
 # boost of 5 V0 (the fluid crosses the periodic box 18 times during the run) must grow at
@@ -20,8 +20,9 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from flipfem import diagnostics, eigenmode, simulation
 from flipfem import scene as scn
+from flipfem.run import diagnostics, simulation
+from flipfem.theory import eigenmode
 
 # ## Parameters
 CI = bool(os.environ.get("CI"))

@@ -1,6 +1,6 @@
 # # MHD Kelvin-Helmholtz instability with a sub-critical field along the flow
 #
-# flipfem's default scene (flipfem/scenes/default.toml): the tanh shear layer
+# flipfem's default scene (flipfem/problems/scenes/default.toml): the tanh shear layer
 # U(z) = (V0/2) tanh(z/a), V0 = 1, a = 0.05, of uniform density rho = 1 and pressure
 # p = 2.4 (sonic Mach number 0.5), in a box periodic along the flow (one wavelength of
 # k a = 0.4446) with conducting walls at |z| = 10 a, threaded by a uniform field B_x = 0.2
@@ -8,7 +8,7 @@
 # of the layer: the layer is stable for V0 <= 2 v_A (Chandrasekhar's vortex-sheet limit),
 # and below that the growth rate is reduced from the hydrodynamic one.
 #
-# Linear theory for this profile in this box (the eigenvalue problem of `flipfem.linmhd`,
+# Linear theory for this profile in this box (the eigenvalue problem of `flipfem.theory.linmhd`,
 # returned by the initial condition's growth()) gives the rate sigma; its fastest eigenmode
 # is seeded at amplitude 1e-4. We measure the projected Fourier coefficient of the particles'
 # vertical velocity,
@@ -28,8 +28,9 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from flipfem import conditions, diagnostics, simulation
 from flipfem import scene as scn
+from flipfem.problems import conditions
+from flipfem.run import diagnostics, simulation
 
 # ## Parameters
 CI = bool(os.environ.get("CI"))

@@ -34,7 +34,8 @@ import numpy as np
 from mpi4py import MPI
 
 from flipfem import scene as scn
-from flipfem import simulation, transfer
+from flipfem.particles import transfer
+from flipfem.run import simulation
 
 # ## Parameters
 CI = bool(os.environ.get("CI"))

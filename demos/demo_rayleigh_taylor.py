@@ -7,7 +7,7 @@
 #
 # on x in [-0.25, 0.25] (periodic) and z in [-0.75, 0.75] (walls). A perturbation
 # ~ exp(i k x + sigma t) with k = 4 pi grows at the rate sigma of the linearised
-# compressible Euler equations for *this* profile, which `flipfem.linmhd` computes by
+# compressible Euler equations for *this* profile, which `flipfem.theory.linmhd` computes by
 # Chebyshev collocation: sigma = 0.5843 (the sharp-interface value sqrt(A k g) = 0.6472 is
 # lowered by the finite width). The scene seeds that eigenmode, so the measured amplitude
 # should grow at sigma from the start.
@@ -15,7 +15,7 @@
 # The particles carry mass, velocity and internal energy; each step deposits them on the
 # grid (consistent mass matrix, quadratic b-splines for cell quantities), solves the
 # implicit Lagrangian step with a Jacobian-free Newton-Krylov method, and interpolates the
-# changes back (FLIP). The scene is `flipfem/scenes/rayleigh_taylor.toml`.
+# changes back (FLIP). The scene is `flipfem/problems/scenes/rayleigh_taylor.toml`.
 #
 # Run: `python demos/demo_rayleigh_taylor.py` (or under `mpirun -n 2 python -m mpi4py`).
 # With the environment variable `CI` set the run is shortened.
@@ -27,8 +27,9 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from flipfem import diagnostics, eigenmode, simulation
 from flipfem import scene as scn
+from flipfem.run import diagnostics, simulation
+from flipfem.theory import eigenmode
 
 # ## Parameters
 CI = bool(os.environ.get("CI"))

@@ -7,11 +7,11 @@
 # magnetic islands at a rate that falls with the Lundquist number S = a v_A / eta
 # (Furth, Killeen & Rosenbluth: gamma ~ S^(-3/5) at small k; S^(-1/2)..S^(-3/5) here).
 #
-# The scene is flipfem/scenes/tearing.toml (a = B0 = rho = 1, so tau_A = 1; walls at
+# The scene is flipfem/problems/scenes/tearing.toml (a = B0 = rho = 1, so tau_A = 1; walls at
 # |z| = 7.5 / k). The resistive step diffuses B with the conjugate curl pair and returns the
 # field energy it removes as Joule heat; `physics.sustain_current` holds the equilibrium
 # against its own diffusion (as the linear theory assumes). The fastest resistive eigenmode
-# of this very profile (`flipfem.linmhd`, compressible, with these walls) is seeded; its
+# of this very profile (`flipfem.theory.linmhd`, compressible, with these walls) is seeded; its
 # B_z Fourier coefficient b_k(t) = sum_p mu_z,p exp(-i k x_p) / sum_p V_p is fitted.
 # The tearing layer is a few cells thick: the mass-matrix field transfer carries its field
 # change to the particles without the smoothing of plain interpolation.
@@ -26,8 +26,9 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from flipfem import conditions, diagnostics, simulation
 from flipfem import scene as scn
+from flipfem.problems import conditions
+from flipfem.run import diagnostics, simulation
 
 # ## Parameters
 CI = bool(os.environ.get("CI"))

@@ -220,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
         _say(scn.options_markdown())
         return 0
 
-    from flipfem.simulation import RunInterrupted, SolverFailure, preflight, run
+    from flipfem.run.simulation import RunInterrupted, SolverFailure, preflight, run
 
     restart = None
     try:
@@ -261,7 +261,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _restart_scene(args):
     """The scene of a checkpoint with the --set overrides (only :data:`RESTART_SAFE` keys),
-    and the checkpoint's data for :func:`flipfem.simulation.run`.
+    and the checkpoint's data for :func:`flipfem.run.simulation.run`.
 
     Raises:
         SceneError: no checkpoint, another rank count, an unsafe key, a scene argument.
@@ -269,9 +269,9 @@ def _restart_scene(args):
     import tomllib
     from pathlib import Path
 
-    from flipfem import checkpoint
     from flipfem import scene as scn
     from flipfem.options import SceneError
+    from flipfem.run import checkpoint
 
     if args.scene not in (None, "default") and args.scene != args.restart:
         raise SceneError("--restart", "scene", f"{args.scene!r} given with --restart: the "
@@ -302,7 +302,7 @@ if __name__ == "__main__":
 
 
 def _plot(args) -> int:
-    from flipfem import plot
+    from flipfem.run import plot
 
     try:
         times = [float(t) for t in args.times.split(",")] if args.times else None
@@ -325,7 +325,7 @@ def _warmup() -> int:
 
     from flipfem import jit
     from flipfem import scene as scn
-    from flipfem.simulation import run
+    from flipfem.run.simulation import run
 
     t0 = time.perf_counter()
     runs = [("default", ["mesh.cells=[8, 8]", "particles.per_cell=[2, 2]", "time.end=0.04",

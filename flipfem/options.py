@@ -1,9 +1,9 @@
 """Option descriptors: one table row per scene key (type, default, unit, range, choices, help).
 
 The table in :mod:`flipfem.scene` and the parameter tables of the initial conditions in
-:mod:`flipfem.conditions` are lists of :class:`Option`. Everything that reads a scene (validation,
-the generated ``docs/scenes.md``, ``--set`` overrides, the effective ``scene.toml`` written beside
-every run) is driven by these rows, so a key is declared exactly once.
+:mod:`flipfem.problems.conditions` are lists of :class:`Option`. Everything that reads a scene
+(validation, the generated ``docs/scenes.md``, ``--set`` overrides, the effective ``scene.toml``
+written beside every run) is driven by these rows, so a key is declared exactly once.
 """
 
 from __future__ import annotations

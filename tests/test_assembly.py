@@ -1,4 +1,4 @@
-"""Element matrices into a distributed PETSc matrix (flipfem.assembly.add_elements): the same
+"""Element matrices into a distributed PETSc matrix (flipfem.grid.assembly.add_elements): the same
 matrix as PETSc's own off-process route (to round-off), and the same bits on every assembly.
 PETSc's route adds off-process entries in message-arrival order, which changes the last bits
 only when the messages happen to arrive in another order: the repeat check here rarely sees
@@ -10,9 +10,10 @@ import pytest
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from flipfem import mesh, transfer
 from flipfem import scene as scn
-from flipfem.assembly import add_elements
+from flipfem.geometry import mesh
+from flipfem.grid.assembly import add_elements
+from flipfem.particles import transfer
 
 pytestmark = pytest.mark.mpi
 

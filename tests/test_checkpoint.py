@@ -6,7 +6,8 @@ import json
 import numpy as np
 import pytest
 
-from flipfem import checkpoint, cli, io
+from flipfem import cli
+from flipfem.run import checkpoint, io
 
 #: columns that measure the wall clock, not the state
 CLOCK_COLUMNS = ("wall_seconds", "control_seconds")
@@ -191,14 +192,15 @@ def test_restart_on_another_partition_redistributes_the_state(case, comm):
     arrays (J0, the helicity potential) the same by logical vertex."""
     from mpi4py import MPI
 
-    from flipfem import particles, simulation
     from flipfem import scene as scn
+    from flipfem.particles import store as particles
+    from flipfem.run import simulation
 
     name, sets, _ = SCENES[case]
     sim = simulation.Simulation(scn.load(name, [*sets, "output.particles=false"]), comm)
     sim.advance()
     if sim._fields is None and sim.lm.dim == 3:
-        from flipfem import diagnostics
+        from flipfem.run import diagnostics
         sim._fields = diagnostics.FieldDiagnostics(sim.lm)
     _, arrays = sim.state()
     ref = _gathered(sim.store, comm)
@@ -227,7 +229,7 @@ def test_restart_on_another_partition_redistributes_the_state(case, comm):
 
 
 def natural_x(lm, store):
-    from flipfem import natural
+    from flipfem.geometry import natural
     return natural.push_forward(lm.vertex_coords, lm.cell_vertices, store.cell, store.xi)
 
 
@@ -235,7 +237,7 @@ def test_an_old_checkpoint_on_another_partition_is_refused(comm):
     """Without the logical ids, a partition change shows as particles whose cell and natural
     coordinates do not give back their position: refused, not continued on wrong cells."""
     from flipfem import scene as scn
-    from flipfem import simulation
+    from flipfem.run import simulation
 
     sim = simulation.Simulation(scn.load("kelvin_helmholtz", [
         "mesh.cells=[8, 8]", "particles.per_cell=[2, 2]", "output.particles=false"]), comm)

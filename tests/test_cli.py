@@ -6,7 +6,8 @@ import re
 import numpy as np
 import pytest
 
-from flipfem import cli, io
+from flipfem import cli
+from flipfem.run import io
 
 
 def test_scenes_lists_builtins(capsys, comm):
@@ -99,8 +100,9 @@ def test_petsc_option_from_the_command_line_reaches_the_step_ksp(capsys, comm):
     default is GMRES), and it is gone again once removed from the database."""
     from petsc4py import PETSc
 
-    from flipfem import mesh, solver
     from flipfem import scene as scn
+    from flipfem.geometry import mesh
+    from flipfem.grid import solver
 
     s = scn.load("default", ["mesh.cells=[4, 8]"])
     lm = mesh.from_scene(s)

@@ -6,7 +6,9 @@ import pytest
 from dolfinx import fem
 from mpi4py import MPI
 
-from flipfem import control, mesh, natural, particles, transfer
+from flipfem.geometry import mesh, natural
+from flipfem.particles import control, transfer
+from flipfem.particles import store as particles
 
 pytestmark = pytest.mark.mpi
 

@@ -5,8 +5,10 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from flipfem import conditions, diagnostics, simulation, transfer
 from flipfem import scene as scn
+from flipfem.particles import transfer
+from flipfem.problems import conditions
+from flipfem.run import diagnostics, simulation
 
 CONTACT = """
 [mesh]

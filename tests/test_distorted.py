@@ -15,10 +15,12 @@ import test_waves
 from dolfinx import fem, la
 from mpi4py import MPI
 
-from flipfem import diagnostics, mesh, operators, simulation, waves
 from flipfem import scene as scn
+from flipfem.geometry import mesh
+from flipfem.grid import operators
+from flipfem.grid.physics.hourglass import Hourglass
 from flipfem.options import SceneError
-from flipfem.physics.hourglass import Hourglass
+from flipfem.run import diagnostics, simulation, waves
 
 KH_DISTORTION = "mesh.distortion=0.45"   # KH 16 x 32: 8.5 degrees of maximum skew
 SINE = "mesh.distortion=0.45"             # the twins' smooth distortion
@@ -143,7 +145,7 @@ def kh_history(overrides):
 
 
 def kh_eigenvalue():
-    from flipfem import eigenmode
+    from flipfem.theory import eigenmode
 
     a = 0.05
     k = 2 * np.pi / 0.706611033196

@@ -40,7 +40,7 @@ def test_every_cited_path_exists(doc):
 def test_code_cites_only_existing_docs():
     missing = []
     for f in [*ROOT.glob("flipfem/**/*.py"), *ROOT.glob("demos/*.py"),
-              *ROOT.glob("benchmarks/*.py"), *ROOT.glob("flipfem/scenes/*.toml")]:
+              *ROOT.glob("benchmarks/*.py"), *ROOT.glob("flipfem/problems/scenes/*.toml")]:
         for ref in re.findall(r"(?<![\w/.])(docs/[\w./-]*\w)", f.read_text()):
             if not (ROOT / ref).exists():
                 missing.append(f"{f.relative_to(ROOT)}: {ref}")

@@ -19,9 +19,11 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from flipfem import conditions, diagnostics, simulation, transfer, waves
 from flipfem import scene as scn
-from flipfem.conditions.hydro import riemann_exact
+from flipfem.particles import transfer
+from flipfem.problems import conditions
+from flipfem.problems.conditions.hydro import riemann_exact
+from flipfem.run import diagnostics, simulation, waves
 
 
 @dataclass
@@ -182,7 +184,7 @@ def test_kelvin_helmholtz_one_particle_per_cell_lumped_mass():
 def rt_density_ratio(ratio=1000.0, cells=(16, 48), end=3.0, pressure=200.0) -> Result:
     """The ``rayleigh_taylor`` scene with rho_heavy / rho_light = ``ratio`` (Atwood
     (r - 1)/(r + 1)), particle control on: the seeded mode's growth rate (fit over
-    [0.5, end]) against the profile's eigenvalue (flipfem.linmhd) and against the sharp
+    [0.5, end]) against the profile's eigenvalue (flipfem.theory.linmhd) and against the sharp
     interface's sqrt(A k g); the smallest particle mass and energy and cell density over the
     run; the fewest particles in a cell at the end."""
     c0 = time.process_time()
@@ -511,7 +513,7 @@ def test_field_loop_at_beta_0_0001():
 def tearing_ideal(cells=(32, 96), dt=3.0, end=600.0, lundquist=None) -> Result:
     """The ``tearing`` scene's Harris sheet with the resistive term off (``lundquist`` None:
     ideal MHD, a simple seed) or at S = ``lundquist``: the fitted growth rate of the B_z mode
-    over the second half of the run, and the resistive eigenvalue at S = 1e5 (flipfem.linmhd)
+    over the second half of the run, and the resistive eigenvalue at S = 1e5 (flipfem.theory.linmhd)
     that a numerical resistivity below 1e-5 must stay under."""
     c0 = time.process_time()
     common = [f"mesh.cells=[{cells[0]}, {cells[1]}]", f"time.dt={dt}", f"time.end={end}"]

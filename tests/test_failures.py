@@ -14,7 +14,8 @@ import h5py
 import numpy as np
 import pytest
 
-from flipfem import checkpoint, cli, io
+from flipfem import cli
+from flipfem.run import checkpoint, io
 
 ROOT = Path(__file__).resolve().parent.parent
 SMALL = ["--set", "mesh.cells=[4, 4]", "--set", "particles.per_cell=[2, 2]"]
@@ -64,8 +65,9 @@ def test_negative_initial_pressure_is_refused(tmp_path, monkeypatch, capsys, ser
 def test_seeded_state_is_checked_too(comm):
     """The particles are checked where the preflight lattice is not used (gmsh meshes, or a
     direct Simulation): a negative pressure stops the construction with the one line."""
-    from flipfem import scene, simulation
+    from flipfem import scene
     from flipfem.options import SceneError
+    from flipfem.run import simulation
 
     s = scene.load("rayleigh_taylor", ["initial.density_heavy=1000", "mesh.cells=[4, 8]",
                                        "particles.per_cell=[2, 2]"])
@@ -85,7 +87,8 @@ def test_output_path_that_cannot_be_made_is_refused(tmp_path, capsys, serial):
 
 
 def test_memory_estimate_can_be_forced(serial):
-    from flipfem import scene, simulation
+    from flipfem import scene
+    from flipfem.run import simulation
 
     s = scene.load("default", ["mesh.cells=[20000, 20000]"])
     need = simulation.memory_estimate(s)
@@ -201,7 +204,8 @@ def test_a_failed_try_is_undone(comm):
     """A failure after the solve (here: the particle move, after G2P changed the store) undoes
     the try: the retry at dt/2 gives bit for bit the step of a run with dt/2 from the start,
     the resistive term's sustained current J0 (set by the failed try) included."""
-    from flipfem import scene, simulation
+    from flipfem import scene
+    from flipfem.run import simulation
 
     over = ["mesh.cells=[6, 10]", "particles.per_cell=[3, 3]"]
     sims = [simulation.Simulation(scene.load("tearing", [*over, f"time.dt={dt}"]), comm)

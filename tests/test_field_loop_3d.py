@@ -34,8 +34,10 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from flipfem import conditions, simulation, transfer
 from flipfem import scene as scn
+from flipfem.particles import transfer
+from flipfem.problems import conditions
+from flipfem.run import simulation
 
 CASE = ["mesh.cells=[8, 8, 16]", "time.dt=0.05"]
 A0 = 1e-3
@@ -149,7 +151,8 @@ def test_translated_deposit_stays_solenoidal():
     offset (0.37, 0.21, 0.55) h that is not a lattice vector: the deposit of the same moments
     stays discretely solenoidal (measured relative div 2.0e-12 - the CG tolerance - against
     2.6e-2 when the moments are B(x_p) V_p; bound 1e-9; runtime about 3 s)."""
-    from flipfem import particles, projection
+    from flipfem.field import projection
+    from flipfem.particles import store as particles
 
     out = {}
     for moments in ("potential", "field"):
@@ -299,7 +302,7 @@ def test_projection_that_stops_at_its_iteration_cap_goes_on_from_its_phi(monkeyp
     (here the cap held at 5 iterations) continues from its phi, round after round, until B
     is solenoidal (or MAX_ROUNDS are spent): the deposit of a tilted loop's field moments
     (relative div 2.6e-2) needs more than one round of 5 GAMG iterations."""
-    from flipfem import projection
+    from flipfem.field import projection
 
     sim = simulation.Simulation(scn.load("field_loop_3d", [
         *CASE, "particles.moments='field'"]))

@@ -1,5 +1,5 @@
 """G2P of the magnetization change (``solver.field_transfer``): interpolation against the
-particle-weighted cell mass matrix (flipfem.flip.Transfer.field_increments)."""
+particle-weighted cell mass matrix (flipfem.run.flip.Transfer.field_increments)."""
 
 import pathlib
 import tempfile
@@ -9,7 +9,8 @@ import pytest
 from mpi4py import MPI
 
 from flipfem import scene as scn
-from flipfem import simulation, transfer
+from flipfem.particles import transfer
+from flipfem.run import simulation
 
 SCENE = """
 [mesh]

@@ -1,4 +1,4 @@
-"""gmsh quad/hex meshes -> structured vertex arrays (flipfem.gmshmesh) and meshes/*.py.
+"""gmsh quad/hex meshes -> structured vertex arrays (flipfem.geometry.gmshmesh) and meshes/*.py.
 
 Serial (gmsh runs on one rank). Areas and volumes are computed here from X, independently
 of flipfem: the shoelace formula in 2D, 2x2x2 Gauss quadrature of det J of the trilinear
@@ -14,7 +14,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flipfem.gmshmesh import MeshError, periodic_translation, read_structured, structured_from_cells
+from flipfem.geometry.gmshmesh import (
+    MeshError,
+    periodic_translation,
+    read_structured,
+    structured_from_cells,
+)
 
 MESHES = Path(__file__).resolve().parents[1] / "meshes"
 

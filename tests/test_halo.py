@@ -1,4 +1,4 @@
-"""The fused exchanges of the residual (flipfem.halo) against the separate ones they replace:
+"""The fused exchanges of the residual (flipfem.grid.halo) against the separate ones they replace:
 the vertex halo's forward exchange gives every local dof (owned or ghost) the value of its
 periodic master and the owners' values, its reverse exchange the complete sums of the owned
 non-slave dofs; the deep cell halo's gather passes give the order-1 and order-2 filters L q
@@ -9,10 +9,12 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from flipfem import compat, halo, mesh
+from flipfem import compat
 from flipfem import scene as scn
-from flipfem.physics import fused
-from flipfem.physics.gridscale import GridScaleFilter
+from flipfem.geometry import mesh
+from flipfem.grid import halo
+from flipfem.grid.physics import fused
+from flipfem.grid.physics.gridscale import GridScaleFilter
 
 pytestmark = pytest.mark.mpi
 

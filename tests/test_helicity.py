@@ -1,5 +1,5 @@
-"""Magnetic helicity H = int A . B (flipfem/helicity.py): the Coulomb-gauge vector potential of
-the conjugate curl pair, gauge invariance, and the resistive budget dH/dt = -2 eta int J . B.
+"""Magnetic helicity H = int A . B (flipfem/field/helicity.py): the Coulomb-gauge vector potential
+of the conjugate curl pair, gauge invariance, and the resistive budget dH/dt = -2 eta int J . B.
 
 Runtime (after the first numba-caching run, 2-vCPU VM at load average 2.5): 4.1 s for the file
 serially (12 tests; the wall tests add 1.2 s of it), 7.4 s for its mpi tests on 2 ranks.
@@ -9,9 +9,11 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from flipfem import diagnostics, io, mesh, operators, simulation
 from flipfem import scene as scn
-from flipfem.helicity import Helicity
+from flipfem.field.helicity import Helicity
+from flipfem.geometry import mesh
+from flipfem.grid import operators
+from flipfem.run import diagnostics, io, simulation
 
 
 def _helix_scene(n=32, end=0.25, overrides=(), walls=False, rho=1.0):
@@ -83,7 +85,7 @@ def test_helical_field_helicity_converges_at_second_order():
 def test_helicity_is_gauge_invariant_and_its_resistive_rate_is_exact():
     """A random solenoidal field B = K a (a random vertex potential, 6 x 8 x 10 periodic cells;
     rank-dependent seeds): the compiled vector Laplacian equals its composition from
-    flipfem.operators; the Coulomb A (CG, ~50 iterations) reproduces B, and H computed with
+    flipfem.grid.operators; the Coulomb A (CG, ~50 iterations) reproduces B, and H computed with
     it equals H with the random a (another gauge; measured 5e-12 relative) and with A plus a
     discrete gradient g = -V_v^-1 sum_c psi_c A_cv (K g = 0; measured 1e-15 relative). H is
     quadratic in B, so the central difference along dB = -K J is its exact derivative: it
@@ -179,7 +181,7 @@ def test_helicity_budget_closes():
     """B = B0 (sin kz, cos kz, 0) at rest, eta = 1e-2, 2 x 2 x 32 cells, dt = 0.05, 5 steps:
     Delta H against -2 eta dt int J . B at the midpoint field (theta = 1/2). With the
     mass-matrix field transfer the particles' re-deposited field is the resistive step's
-    B^{n+1}, and the budget is the discrete identity of flipfem/helicity.py: measured 1e-13
+    B^{n+1}, and the budget is the discrete identity of flipfem/field/helicity.py: measured 1e-13
     per step (serial and 2 ranks). With the default interpolated transfer, which smooths the
     field change, Delta H falls short by 0.97 % (3.8 / 0.97 / 0.24 % at 16 / 32 / 64 cells,
     order 2): within the required 2 %. H decays at 2 eta k^2 (measured -0.32 %), and starts
@@ -304,7 +306,7 @@ def test_helicity_between_walls_is_gauge_invariant_and_its_resistive_rate_is_exa
     surface current, differs from that sum by -1.6 / 2.0 / 2.8 % serially (seed 1; from
     0.04 % to 24 % over seeds 1-6: J . B of a random field is a sum of terms of either sign)
     and by 71 / -38 / 20 % on 2 ranks. 0.05 s each serially."""
-    from flipfem.projection import Projection
+    from flipfem.field.projection import Projection
 
     lm = _box((6, 8, 10), (0.6, 0.8, 1.0), periodic)
     hel = Helicity(lm)

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from flipfem import mesh, operators
-from flipfem.physics.gridscale import GridScaleFilter
-from flipfem.physics.hourglass import orthogonal_bases
+from flipfem.geometry import mesh
+from flipfem.grid import operators
+from flipfem.grid.physics.gridscale import GridScaleFilter
+from flipfem.grid.physics.hourglass import orthogonal_bases
 
 
 @pytest.mark.mpi
@@ -71,7 +72,7 @@ def test_force_and_heat_match_the_cellwise_formula(cells, periodic):
     (about 0.3 s)."""
     from dolfinx import fem, la
 
-    from flipfem.physics.hourglass import Hourglass
+    from flipfem.grid.physics.hourglass import Hourglass
 
     comm = MPI.COMM_WORLD
     d = len(cells)

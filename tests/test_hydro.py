@@ -1,7 +1,7 @@
 """Implicit FLIP hydrodynamics against analytic references (CI-sized runs).
 
 Reference growth rates are the eigenvalues of the very profile each run initialises, from
-flipfem.linmhd (Chebyshev collocation, converged to < 1e-9 at N = 80-160 for these profiles);
+flipfem.theory.linmhd (Chebyshev collocation, converged to < 1e-9 at N = 80-160 for these profiles);
 the fastest eigenmode itself is seeded, so the fits can start early.
 """
 
@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from flipfem import diagnostics, eigenmode, simulation
 from flipfem import scene as scn
+from flipfem.run import diagnostics, simulation
+from flipfem.theory import eigenmode
 
 
 def run_scene(name, overrides=()):

@@ -6,7 +6,7 @@ import h5py
 import numpy as np
 import pytest
 
-from flipfem import io
+from flipfem.run import io
 
 
 class FakeTTY(pyio.StringIO):

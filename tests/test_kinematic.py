@@ -1,5 +1,5 @@
-"""Kinematic mode (flipfem/kinematic.py): the differential rotation of an axial field against
-its exact solution B_phi = r B0 t d_z Omega (Moffatt 1978), and its helicity identities.
+"""Kinematic mode (flipfem/problems/kinematic.py): the differential rotation of an axial field
+against its exact solution B_phi = r B0 t d_z Omega (Moffatt 1978), and its helicity identities.
 
 The built-in scene ``differential_rotation`` on n^3 cells (n = 8, 12, 16), dt = 0.05 to
 t = 0.2. Measured (benchmarks/bench_kinematic.py, benchmarks/RESULTS.md "Kinematic
@@ -14,9 +14,10 @@ are a module fixture).
 import numpy as np
 import pytest
 
-from flipfem import kinematic, simulation
 from flipfem import scene as scn
 from flipfem.options import SceneError
+from flipfem.problems import kinematic
+from flipfem.run import simulation
 
 CELLS = (8, 12, 16)
 

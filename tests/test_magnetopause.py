@@ -1,5 +1,5 @@
 """The magnetopause scene: a 3D shear layer across B0 e_z whose drive falls off with latitude
-(flipfem/conditions/magnetopause.py, flipfem/latitude.py).
+(flipfem/problems/conditions/magnetopause.py, flipfem/run/latitude.py).
 
 CI size: 8 x 8 x 16 cells, 2^3 particles per cell, the box long in z (L_z = 16: the torsional
 Alfven oscillation of the background, omega_A = 2 pi v_A / L_z = 0.079, lowers the equatorial
@@ -13,10 +13,11 @@ import json
 import numpy as np
 import pytest
 
-from flipfem import conditions, io, latitude, simulation
 from flipfem import scene as scn
-from flipfem.conditions import magnetopause as mp
 from flipfem.options import SceneError
+from flipfem.problems import conditions
+from flipfem.problems.conditions import magnetopause as mp
+from flipfem.run import io, latitude, simulation
 
 CI = ["mesh.cells=[8, 8, 16]", "mesh.size=[1.413222062, 1.0, 16.0]",
       "mesh.origin=[0.0, -0.5, -8.0]", "time.end=2.0", "time.dt=0.1"]
@@ -123,7 +124,7 @@ def test_differential_rotation_parallel_current_and_helicity(ci_run):
 def test_ideal_grid_step_conserves_energy():
     """theta = 1/2, ideal: the Lagrangian grid step of the magnetopause layer conserves
     kinetic + internal + magnetic energy to 1e-10 of the kinetic energy, step after step."""
-    from flipfem.solver import grid_energies
+    from flipfem.grid.solver import grid_energies
 
     sim = simulation.Simulation(scn.load("magnetopause", [
         *CI, "mesh.cells=[4, 8, 8]", "initial.amplitude=0.05", "solver.snes_rtol=1e-12",

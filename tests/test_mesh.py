@@ -8,7 +8,7 @@ from dolfinx import fem, la
 from dolfinx import mesh as dmesh
 from mpi4py import MPI
 
-from flipfem import mesh
+from flipfem.geometry import mesh
 
 pytestmark = pytest.mark.mpi
 
@@ -144,7 +144,7 @@ def test_gmsh_mesh_distributed_volume(name, dim, periodic):
     array's cells to 1e-12, whatever the number of ranks."""
     from pathlib import Path
 
-    from flipfem import gmshmesh, natural
+    from flipfem.geometry import gmshmesh, natural
 
     path = Path(__file__).resolve().parent.parent / "meshes" / name
     X = gmshmesh.read_structured(str(path), dim)

@@ -8,8 +8,13 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from flipfem import conditions, diagnostics, eigenmode, mesh, projection, simulation, transfer
 from flipfem import scene as scn
+from flipfem.field import projection
+from flipfem.geometry import mesh
+from flipfem.particles import transfer
+from flipfem.problems import conditions
+from flipfem.run import diagnostics, simulation
+from flipfem.theory import eigenmode
 
 
 @pytest.mark.mpi
@@ -109,7 +114,7 @@ def test_moments_from_the_vector_potential():
     projection (relative div 1.8e-11 against 4.0e-2 from B(x_p) V_p; bound 1e-9) and the
     projection leaves it.
     'potential' for a condition that gives none is a scene error (runtime 2 s)."""
-    from flipfem import operators
+    from flipfem.grid import operators
 
     base = ["mesh.cells=[32, 16]", 'mesh.grading=["geometric", "cluster"]',
             "mesh.grading_ratio=[2.0, 2.0]", "mesh.periodic=[true, false]"]
@@ -123,7 +128,7 @@ def test_moments_from_the_vector_potential():
         B, _ = tr.magnetic_field(st)
         if moments == "potential":
             assert sim.moments_start["deposit_error"] < 1e-8
-            from flipfem import conditions
+            from flipfem.problems import conditions
 
             ic = conditions.get("field_loop")
             A = ic.potential(sim.scene.initial.params, lm.vertex_coords[lm.dof_logical],
@@ -169,7 +174,7 @@ def test_mhd_kelvin_helmholtz_growth_stability_and_boost():
 
 def grid_energy(step, grid, res):
     """Total grid energy at both ends of one Lagrangian step and the final kinetic energy."""
-    from flipfem.solver import grid_energies
+    from flipfem.grid.solver import grid_energies
 
     e = grid_energies(step, grid, res)
     return e[0].sum(), e[1].sum(), e[1, 0]

@@ -1,4 +1,4 @@
-"""The synchronisations of one implicit step (flipfem.syncs): per residual evaluation no global
+"""The synchronisations of one implicit step (flipfem.grid.syncs): per residual evaluation no global
 reduction and no all-to-all from flipfem, at most the halo exchanges counted below; a mesh
 that tangles on one rank only still stops the solve on every rank; the particle migration
 sends only the particles that leave a rank, all their fields intact."""
@@ -7,13 +7,15 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from flipfem import particles, simulation, syncs
 from flipfem import scene as scn
+from flipfem.grid import syncs
+from flipfem.particles import store as particles
+from flipfem.run import simulation
 
 pytestmark = pytest.mark.mpi
 
 #: scene, overrides; the halo exchanges one residual makes on more than one rank are 4 with the
-#: hourglass filter over the deep cell halo (flipfem.halo: the velocity's forward exchange and
+#: hourglass filter over the deep cell halo (flipfem.grid.halo: the velocity's forward exchange and
 #: the force's reverse one, both with the periodic masters, and the filter's two), 8 with the
 #: filter's own collective passes (3 + 3; what these small meshes use by default: their ghost
 #: cells are many per owned cell); 11 before the exchanges were fused
@@ -51,7 +53,7 @@ def test_counter_counts_collectives_scatters_and_residuals(comm):
 @pytest.mark.parametrize("deep", [True, False])
 @pytest.mark.parametrize("case", CASES)
 def test_synchronisations_of_one_step(case, deep, comm, monkeypatch):
-    from flipfem.physics.fused import FusedResidual
+    from flipfem.grid.physics.fused import FusedResidual
 
     name, over = CASES[case]
     halo_bound = 4 if deep else 8
@@ -76,7 +78,7 @@ def test_synchronisations_of_one_step(case, deep, comm, monkeypatch):
     outside = c["reduction"] - c["residual_reduction"]
     assert outside <= 12, c.calls
     # two relocations (move, even-out) and the mass matrix's rows of other ranks
-    # (flipfem.assembly), two each
+    # (flipfem.grid.assembly), two each
     assert c["alltoall"] <= 6, c.calls
 
 

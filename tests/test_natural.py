@@ -1,11 +1,12 @@
-"""Tests of flipfem.natural: cell maps, Jacobians, volumes, Newton inversion, walk location."""
+"""Tests of flipfem.geometry.natural: cell maps, Jacobians, volumes, Newton inversion, walk
+location."""
 
 import itertools
 
 import numpy as np
 import pytest
 
-from flipfem.natural import (
+from flipfem.geometry.natural import (
     FAILED,
     FOUND,
     LEFT_CELLS,
@@ -407,10 +408,10 @@ def test_walk_locate_max_steps():
 
 
 # --------------------------------------------------------------------------------------------
-# track_locate (flipfem.locate): the walk with Newton from the old xi, against walk_locate
+# track_locate (flipfem.geometry.locate): the walk with Newton from the old xi, against walk_locate
 # --------------------------------------------------------------------------------------------
 def track(g, cells, xi_old, x, **kw):
-    from flipfem.locate import track_locate
+    from flipfem.geometry.locate import track_locate
 
     keys = ("vertex_coords", "cell_vertices", "neighbours", "cell_ijk", "ncells", "period")
     return track_locate(*(g[k] for k in keys), cells, xi_old, x, **kw)

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from flipfem import mesh, natural, operators
+from flipfem.geometry import mesh, natural
+from flipfem.grid import operators
 
 
 def cells_of(lm):

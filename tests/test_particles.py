@@ -8,7 +8,9 @@ import pytest
 from dolfinx import fem
 from mpi4py import MPI
 
-from flipfem import mesh, natural, particles, transfer
+from flipfem.geometry import mesh, natural
+from flipfem.particles import store as particles
+from flipfem.particles import transfer
 
 pytestmark = pytest.mark.mpi
 
@@ -187,7 +189,7 @@ def locate_case(kind, d):
     if kind == "sine":
         return distorted(cells, size, (True,) * d), False
     if kind == "gmsh":
-        from flipfem import gmshmesh
+        from flipfem.geometry import gmshmesh
 
         name = "curved_channel_16x8.msh" if d == 2 else "graded_box_8x4x4.msh"
         X = gmshmesh.read_structured(MESHES / name, d)
@@ -275,7 +277,7 @@ def test_box_locate_long_jumps(d):
     shifts, natural coordinates to 1e-12, except that a point on a face shared by two cells
     may land in either (far from its cell the walk steps by exact face planes, not by the eps
     window, so its choice on a face depends on the path)."""
-    from flipfem import locate
+    from flipfem.geometry import locate
 
     cells = (24, 20, 22)[:d]
     X = mesh.box_vertices(cells, (2.0, 1.0, 1.5)[:d], grading=("geometric", "cluster",

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from flipfem import cli, plot
+from flipfem import cli
+from flipfem.run import io, plot
 
 SMALL = ["--set", "mesh.cells=[8, 16]", "--set", "particles.per_cell=[2, 2]",
          "--set", "time.end=0.4", "--set", "initial.amplitude=0.05",
@@ -76,9 +77,9 @@ def test_plot_redraws_from_snapshots_and_from_fields(small_run, tmp_path, capsys
     assert _nontrivial(_image(out / "snapshots.png"))
     assert _nontrivial(_image(out / "energy.png"))
     # without snapshots.npz: the XDMF fields (frames every 10 steps) and no particles
-    fr = plot._load_fields(small_run)
+    fr = io._load_fields(small_run)
     assert np.allclose(fr.times, [0.0, 0.2, 0.4])
-    snap = plot.load(small_run)
+    snap = io.load(small_run)
     # the same density in logical order from both sources (the h5 holds the DG0 deposit)
     assert np.allclose(fr.cells[0]["density"], snap.cells[0]["density"], rtol=1e-12)
     # (XDMF pads 2D vectors with a zero third component)
@@ -101,11 +102,11 @@ def test_flux_function_of_a_uniform_and_a_sheared_field():
     """Contours of A are field lines: for B = (B0, 0) A = B0 y; for B = curl(A e_z) with
     A = sin(2 pi x) y^2 sampled at cell centres the integral recovers A up to a constant
     (second order in h)."""
-    from flipfem import mesh
+    from flipfem.geometry import mesh
 
     X = mesh.box_vertices([16, 24], [1.0, 1.5], [0.0, -0.5], ["uniform", "cluster"],
                           [1.0, 3.0])
-    C = plot._cell_centres(X)
+    C = io._cell_centres(X)
     _, A = plot.flux_function(X, np.column_stack([np.full(len(C), 0.3), np.zeros(len(C))]))
     y = C[:, 1].reshape(16, 24)
     assert np.allclose(A, 0.3 * (y - y[0, 0]), atol=1e-14)

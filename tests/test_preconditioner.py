@@ -1,4 +1,4 @@
-"""The assembled preconditioners of the implicit step (:mod:`flipfem.preconditioner`).
+"""The assembled preconditioners of the implicit step (:mod:`flipfem.grid.preconditioner`).
 
 The Krylov iteration runs on the true (Jacobian-free) operator whatever the preconditioner, so
 every preconditioner must give the same step to the solver tolerance; the assembled
@@ -13,7 +13,7 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 from flipfem import scene as scn
-from flipfem import simulation
+from flipfem.run import simulation
 
 SCENES = {
     "kelvin_helmholtz": ["mesh.cells=[12, 16]", "particles.per_cell=[2, 2]"],

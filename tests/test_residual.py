@@ -1,15 +1,16 @@
-"""The compiled residual of the implicit step (flipfem.physics.fused) against the terms' own
-numpy methods (flipfem.physics.reference): the same equations, equal to round-off, on small
+"""The compiled residual of the implicit step (flipfem.grid.physics.fused) against the terms' own
+numpy methods (flipfem.grid.physics.reference): the same equations, equal to round-off, on small
 distorted meshes with walls and periodic directions, hydro and MHD, hourglass viscosity on."""
 
 import numpy as np
 import pytest
 from mpi4py import MPI
 
-from flipfem import operators, simulation
 from flipfem import scene as scn
-from flipfem.physics import reference
-from flipfem.physics.fused import FusedResidual
+from flipfem.grid import operators
+from flipfem.grid.physics import reference
+from flipfem.grid.physics.fused import FusedResidual
+from flipfem.run import simulation
 
 pytestmark = pytest.mark.mpi
 

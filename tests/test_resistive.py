@@ -1,6 +1,6 @@
 """Resistive MHD: the curl pair's diffusion of B, its Joule heat, and the tearing instability.
 
-The resistive step (flipfem/physics/resistive.py) runs on the moved mesh after the ideal
+The resistive step (flipfem/grid/physics/resistive.py) runs on the moved mesh after the ideal
 Lagrangian step; these tests check it against exact solutions: the field-energy lost equals
 the Joule heat (the grid step conserves total energy), a sinusoidal field decays as
 exp(-eta k^2 t) with second-order convergence, and the Harris sheet tears at the rate of its
@@ -12,7 +12,7 @@ import pytest
 from test_mhd import conserving_grid_steps
 
 from flipfem import scene as scn
-from flipfem import simulation
+from flipfem.run import simulation
 
 SINE = """
 [scene]
@@ -129,7 +129,8 @@ def test_tearing_mode_grows_at_the_resistive_eigenvalue():
 def tearing_fit(extra=()):
     """The tearing test's run (``extra``: further scene overrides, e.g. another mesh): the
     fit of the seeded B_z coefficient over t in [40, 100] and the condition's growth()."""
-    from flipfem import conditions, diagnostics
+    from flipfem.problems import conditions
+    from flipfem.run import diagnostics
 
     s = scn.load("tearing", ["physics.eta=1e-2", "mesh.size=[12.566370614359172, 15.0]",
                              "mesh.origin=[0.0, -7.5]", "mesh.cells=[24, 48]",
@@ -154,9 +155,9 @@ def test_resistive_increment_keeps_b_normal_zero_at_walls_and_edges():
 
     from mpi4py import MPI
 
-    from flipfem import mesh
-    from flipfem.physics.resistive import Resistive
-    from flipfem.projection import Projection
+    from flipfem.field.projection import Projection
+    from flipfem.geometry import mesh
+    from flipfem.grid.physics.resistive import Resistive
 
     lm = mesh.build(mesh.box_vertices((6, 8, 10), (0.6, 0.8, 1.0)), (True, False, False),
                     MPI.COMM_WORLD)

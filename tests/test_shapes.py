@@ -1,12 +1,13 @@
-"""Tests of flipfem.shapes: partition of unity, moments, wall folding, ordering, gradients."""
+"""Tests of flipfem.particles.shapes: partition of unity, moments, wall folding, ordering,
+gradients."""
 
 import itertools
 
 import numpy as np
 import pytest
 
-from flipfem.natural import push_forward
-from flipfem.shapes import SHAPES, get_shape, trilinear_grad_natural
+from flipfem.geometry.natural import push_forward
+from flipfem.particles.shapes import SHAPES, get_shape, trilinear_grad_natural
 
 DIMS = (2, 3)
 

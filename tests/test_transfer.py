@@ -10,7 +10,9 @@ from dolfinx import fem
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from flipfem import mesh, particles, transfer
+from flipfem.geometry import mesh
+from flipfem.particles import store as particles
+from flipfem.particles import transfer
 
 pytestmark = pytest.mark.mpi
 
@@ -147,7 +149,7 @@ def test_mass_matrix_from_gauss_points_is_the_fe_mass_matrix(d):
     lm = distorted(cells, (1.0, 2.0, 1.0)[:d])
     g = 0.5 + np.array([-1, 1]) / (2 * np.sqrt(3))
     xi_cell = np.stack(np.meshgrid(*[g] * d, indexing="ij"), -1).reshape(-1, d)
-    from flipfem import natural
+    from flipfem.geometry import natural
 
     n = lm.num_owned
     cells_ = np.repeat(np.arange(n, dtype=np.int32), len(xi_cell))
@@ -204,7 +206,7 @@ def test_squared_cell_deposit_is_the_sum_of_squared_weights(d, shape):
     """p2g_cell_squared gives sum_p q_p W_c(x_p)^2 (the cell mass operator's diagonal): the
     deposit of q_p W_c(x_p) with every weight squared, here against the particle-by-neighbour
     numpy evaluation of the same shape (walls folded, one direction periodic)."""
-    from flipfem.shapes import get_shape
+    from flipfem.particles.shapes import get_shape
 
     cells = (6, 4) if d == 2 else (4, 3, 3)
     lm = distorted(cells, (2.0, 1.0, 0.5)[:d], periodic=(True,) + (False,) * (d - 1))

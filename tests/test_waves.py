@@ -1,10 +1,10 @@
 """Linear MHD waves (validation.md "Linear MHD waves", the Athena++ linear-wave test).
 
-Each run seeds one exact ideal-MHD eigenmode (:func:`flipfem.conditions.linear_wave`) with k
-oblique to the mesh on a quiet (lattice) start, amplitude |du| = 1e-4, and fits the phase and
+Each run seeds one exact ideal-MHD eigenmode (:func:`flipfem.problems.conditions.linear_wave`) with
+k oblique to the mesh on a quiet (lattice) start, amplitude |du| = 1e-4, and fits the phase and
 log-modulus of the projected Fourier coefficient a(t) of the velocity along the eigenvector
-(:mod:`flipfem.waves`), every step over the run. Default solver settings (theta = 1/2).
-The full three-resolution study (8 to 32 cells per wavelength, one period, every wave) is
+(:mod:`flipfem.run.waves`), every step over the run. Default solver settings (theta = 1/2). The full
+three-resolution study (8 to 32 cells per wavelength, one period, every wave) is
 ``benchmarks/bench_waves.py`` (RESULTS.md, "Linear MHD waves"); here the waves run over half a
 period, at 32 cells per wavelength for the 1 % checks, and the Alfven wave at 3.6, 7.2 and 14.3
 cells per wavelength for a cheap order check. Load average 8.4 during the timing below.
@@ -20,9 +20,10 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from flipfem import conditions, simulation, waves
 from flipfem import scene as scn
 from flipfem.options import SceneError
+from flipfem.problems import conditions
+from flipfem.run import simulation, waves
 
 
 @functools.lru_cache(maxsize=8)

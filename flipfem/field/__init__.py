@@ -1,0 +1,4 @@
+"""The field layer, above :mod:`flipfem.particles`: the solenoidal magnetic field from the
+particles' moments, B = M - grad phi (:mod:`~flipfem.field.projection`), and the vector
+potential of the helicity diagnostics (:mod:`~flipfem.field.helicity`).
+"""

@@ -1,0 +1,89 @@
+"""Gas pressure: the p dV force and the adiabatic update of the internal energy.
+
+Cell c has a fixed mass m_c over the step and volume V_c(x); its specific internal energy
+follows de = -p dV / m. With the step-centred pressure
+
+    p*_c = (1 - theta) p_c^n + theta p_c^{n+1},   p^{n+1} = (gamma - 1) m_c e_c^{n+1} / V_c^{n+1},
+    e_c^{n+1} = e_c^n - p*_c (V_c^{n+1} - V_c^n) / m_c,
+
+p* is linear in itself and has the closed form
+
+    p* = [(1 - theta) p^n + theta (gamma - 1) m e^n / V^{n+1}]
+         / [1 + theta (gamma - 1) (V^{n+1} - V^n) / V^{n+1}].
+
+The vertex force is F_v = sum_c p*_c Abar_cv (see :mod:`flipfem.grid.operators`): its work over the
+step, sum_v F_v . dt u^theta = sum_c p*_c (V^{n+1} - V^n), is exactly the internal energy the
+cells lose, so kinetic + internal energy is conserved to the solver's tolerance at theta = 1/2.
+
+Equation-of-state volume (``solver.density``): with "cell", p = (gamma - 1) m e / V_c. With
+"particle_volume" (the default) every particle carries its own volume V_p (seeded m_p / rho_p, then
+V_p *= sum_c W_c V_c^{n+1} / V_c^n after each step) and the pressure uses r_c V_c(x),
+r_c = V*_c / V_c^n, V*_c = sum_p V_p W_c deposited like the mass: a cell that the particles'
+arrangement leaves with less mass also gets less particle volume, so the ratio, and the
+pressure, do not see the arrangement noise. The force and the energy update keep the geometric
+dV (work = sum_c p*_c (V^{n+1} - V^n) still), so energy conservation is unchanged:
+
+    p* = [(1 - theta) p^n + theta (gamma - 1) m e^n / (r V^{n+1})]
+         / [1 + theta (gamma - 1) (V^{n+1} - V^n) / (r V^{n+1})].
+
+Alone, it leaves the particles' arrangement free to degrade (nothing pushes them apart any
+more): use it with the particle shifting of :meth:`flipfem.run.flip.Transfer.even_out`
+(``particles.shift``, default 0.3). Confined eddy (32^2 x 16, Mach 0.077,
+benchmarks/bench_eddy.py): E_k 0.99924 after 10 turnovers L/U, 0.99872 after 10 rotation
+periods (without shifting 0.959 at t = 6; with the cell density 1.12 at t = 6); KH -0.58 %,
+RT -1.55 % from the eigenvalues (cell: -1.18 %, -1.50 %).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from flipfem.grid.operators import cell_to_vertex
+
+
+class Pressure:
+    """The ``hydro`` term."""
+
+    name = "hydro"
+
+    def __init__(self, scene, lm):
+        self.gamma = scene.physics.gamma
+        self.cell_dofs = lm.cell_dofs
+
+    def begin(self, grid) -> None:
+        """Step start: cell masses, energies and volumes (owned cells)."""
+        self.m = grid.cell_mass
+        self.e0 = grid.cell_energy
+        self.v0 = grid.volume0
+        # equation-of-state volume r V_c(x), r = V*_c / V_c^n (V*_c: the particles' own volumes
+        # deposited like their masses, solver.density = "particle_volume"; else r = 1)
+        self.r = 1.0 if grid.particle_volume is None else grid.particle_volume / grid.volume0
+        self.p0 = (self.gamma - 1.0) * self.m * self.e0 / (self.r * self.v0)
+
+    def pressure_star(self, v1: np.ndarray, theta: float) -> np.ndarray:
+        g1 = self.gamma - 1.0
+        rv1 = self.r * v1
+        num = (1.0 - theta) * self.p0 + theta * g1 * self.m * self.e0 / rv1
+        return num / (1.0 + theta * g1 * (v1 - self.v0) / rv1)
+
+    def cell_force(self, geo, theta: float, out: np.ndarray) -> None:
+        """Add F_v = sum_c p*_c Abar_cv to the local vertex force array ``out`` (ndofs, d)."""
+        self.p_star = self.pressure_star(geo.v1, theta)
+        self.e1 = self.e0 - self.p_star * (geo.v1 - self.v0) / self.m
+        cell_to_vertex(geo.abar, self.p_star, self.cell_dofs, out)
+
+    def pc_blocks(self, a0: np.ndarray, dt: float, theta: float, out: np.ndarray) -> None:
+        """Add the acoustic stiffness theta dt^2 sum_c (gamma p_c / V_c) A_cv A_cv^T to the
+        d x d vertex blocks ``out`` (ndofs, d, d): the dominant part of -dt dF/du."""
+        k = theta * dt * dt * self.gamma * self.p0 / (self.r * self.v0)
+        blocks = k[:, None, None, None] * a0[:, :, :, None] * a0[:, :, None, :]
+        d = a0.shape[2]
+        flat = self.cell_dofs.ravel()
+        for i in range(d):
+            for j in range(d):
+                out[:, i, j] += np.bincount(flat, weights=blocks[:, :, i, j].ravel(),
+                                            minlength=out.shape[0])
+
+    def sound_speed(self) -> np.ndarray:
+        """c_s of the owned cells at the step start."""
+        return np.sqrt(self.gamma * self.p0 * self.r * self.v0 / self.m)

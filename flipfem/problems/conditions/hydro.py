@@ -1,0 +1,190 @@
+"""Hydrodynamic conditions: uniform gas, the uniform flow of the ringing test, the confined
+eddy, the contact of the particle-number control test, and the shock tube of the strong-shock
+test (with its exact solution, :func:`riemann_exact`)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+from flipfem.options import Option
+from flipfem.problems.conditions.base import (
+    Context,
+    InitialCondition,
+    State,
+    _density,
+    _pressure,
+    _velocity,
+    position_noise,
+    register,
+)
+
+
+# -- uniform ---------------------------------------------------------------------------------
+def _uniform_state(p: Mapping, x: np.ndarray, ctx: Context) -> State:
+    n, d = x.shape
+    u = np.zeros((n, d)) if p["velocity"] is None else np.tile(np.asarray(p["velocity"]), (n, 1))
+    return {"density": np.full(n, p["density"]), "pressure": np.full(n, p["pressure"]),
+            "velocity": u}
+
+
+register(InitialCondition(
+    name="uniform",
+    help="uniform gas at rest or in uniform motion",
+    params=(_density(), _pressure(), _velocity()),
+    state=_uniform_state,
+))
+
+
+# -- uniform_flow (the ringing-instability test) ------------------------------------------------
+def _uniform_flow_state(p, x, ctx):
+    n, d = x.shape
+    cs = np.sqrt(ctx.physics.gamma * p["pressure"] / p["density"])
+    a, b = np.radians(p["angle"]), np.radians(p["elevation"])
+    direction = np.array([np.cos(a) * np.cos(b), np.sin(a) * np.cos(b), np.sin(b)])[:d]
+    u = np.tile(p["mach"] * cs * direction, (n, 1))
+    if p["noise"] > 0.0:
+        u = u + p["noise"] * cs * position_noise(x, d)
+    return {"density": np.full(n, p["density"]), "pressure": np.full(n, p["pressure"]),
+            "velocity": u}
+
+
+register(InitialCondition(
+    name="uniform_flow",
+    help="uniform flow at a Mach number and an oblique angle (the ringing-instability test)",
+    params=(_density(), _pressure(),
+            Option("mach", "float", 0.01, "flow speed / sound speed", lo=0.0),
+            Option("angle", "float", 30.0, "angle of the flow to the x axis", unit="degree"),
+            Option("elevation", "float", 0.0, "3D: angle of the flow out of the x-y plane",
+                   unit="degree"),
+            Option("noise", "float", 0.0, "rms velocity noise per particle and component, "
+                   "relative to the sound speed (seeds the ringing instability)", lo=0.0)),
+    state=_uniform_flow_state,
+))
+
+
+# -- confined_eddy -----------------------------------------------------------------------------
+def _eddy_state(p, x, ctx):
+    s = (x - ctx.lo) / ctx.size
+    U, rho0 = p["speed"], p["density"]
+    px, py = np.pi * s[:, 0], np.pi * s[:, 1]
+    u = np.column_stack([U * np.sin(px) * np.cos(py), -U * np.cos(px) * np.sin(py)])
+    pres = p["pressure"] + 0.25 * rho0 * U**2 * (np.cos(2 * px) + np.cos(2 * py))
+    return {"density": np.full(len(x), rho0), "pressure": pres, "velocity": u}
+
+
+register(InitialCondition(
+    name="confined_eddy",
+    help="steady Euler vortex in a closed square box with free-slip walls, "
+         "psi = (U/pi) sin(pi x) sin(pi y) (validation.md)",
+    params=(_density(), _pressure(100.0, help="mean pressure p0 (sets the Mach number)"),
+            Option("speed", "float", 1.0, "peak speed U", unit="length/time", lo=0.0)),
+    state=_eddy_state,
+    dims=(2,),
+))
+
+
+# -- contact (particle-number control test) ----------------------------------------------------
+def _contact_state(p, x, ctx):
+    n, d = x.shape
+    s = (x[:, 0] - ctx.lo[0]) / ctx.size[0]
+    inside = (s >= 0.25) & (s < 0.75)
+    rho = np.where(inside, p["density_inside"], p["density"])
+    u = np.tile(np.asarray(p["velocity"] or (0.0,) * d, dtype=float), (n, 1))
+    return {"density": rho, "pressure": np.full(n, p["pressure"]), "velocity": u}
+
+
+register(InitialCondition(
+    name="contact",
+    help="contact discontinuity in pressure balance: a dense slab (the middle half of the box "
+         "along x) in uniform motion",
+    params=(_density(1.0, help="density outside the slab"),
+            _density(10.0, "density_inside", "density of the slab"), _pressure(),
+            Option("velocity", "float_list", None, "uniform velocity (default at rest)",
+                   unit="length/time", length="dim")),
+    state=_contact_state,
+))
+
+
+# -- shock_tube (the strong-shock test) ----------------------------------------------------------
+def _shock_tube_state(p, x, ctx):
+    n, d = x.shape
+    s = (x[:, 0] - ctx.lo[0]) / ctx.size[0]
+    left = s < p["position"]
+    u = np.zeros((n, d))
+    u[:, 0] = np.where(left, p["velocity_left"], p["velocity_right"])
+    return {"density": np.where(left, p["density_left"], p["density_right"]),
+            "pressure": np.where(left, p["pressure_left"], p["pressure_right"]), "velocity": u}
+
+
+register(InitialCondition(
+    name="shock_tube",
+    help="Riemann problem along x: two uniform states meeting at a plane (a shock tube; a "
+         "strong driver makes a strong shock; exact solution: "
+         "flipfem.problems.conditions.hydro.riemann_exact)",
+    params=(_density(1.0, "density_left", "density left of the plane"),
+            _pressure(1.0, "pressure_left", "pressure left of the plane"),
+            Option("velocity_left", "float", 0.0, "velocity along x left of the plane",
+                   unit="length/time"),
+            _density(0.125, "density_right", "density right of the plane"),
+            _pressure(0.1, "pressure_right", "pressure right of the plane"),
+            Option("velocity_right", "float", 0.0, "velocity along x right of the plane",
+                   unit="length/time"),
+            Option("position", "float", 0.5, "the plane, as a fraction of the box along x",
+                   lo=0.0, hi=1.0, lo_open=True, hi_open=True)),
+    state=_shock_tube_state,
+))
+
+
+def riemann_exact(left, right, gamma: float) -> dict:
+    """The exact solution of a 1D Riemann problem of an ideal gas (Toro, ch. 4): Newton on
+    f_L(p*) + f_R(p*) + u_R - u_L = 0, with f_K the shock (p* > p_K) or rarefaction branch.
+
+    Args:
+        left, right: (density, velocity, pressure) of each state.
+
+    Returns:
+        p_star, u_star, and per side the density next to the contact (rho_star_left/right),
+        whether the wave is a shock (shock_left/right), and its speed (the shock speed, or for
+        a rarefaction its head's): speed_left/right.
+    """
+    g = gamma
+
+    def f(p, rho, pk):
+        c = np.sqrt(g * pk / rho)
+        if p > pk:
+            a, b = 2.0 / ((g + 1.0) * rho), (g - 1.0) / (g + 1.0) * pk
+            q = np.sqrt(a / (p + b))
+            return (p - pk) * q, q * (1.0 - 0.5 * (p - pk) / (p + b))
+        r = (p / pk) ** ((g - 1.0) / (2.0 * g))
+        return (2.0 * c / (g - 1.0) * (r - 1.0),
+                (p / pk) ** (-(g + 1.0) / (2.0 * g)) / (rho * c))
+
+    (rl, ul, pl), (rr, ur, pr) = left, right
+    p = 0.5 * (pl + pr)
+    for _ in range(100):
+        fl, dl = f(p, rl, pl)
+        fr, dr = f(p, rr, pr)
+        step = (fl + fr + ur - ul) / (dl + dr)
+        p = max(p - step, 1e-6 * p)
+        if abs(step) < 1e-14 * p:
+            break
+    fl, _ = f(p, rl, pl)
+    fr, _ = f(p, rr, pr)
+    u = 0.5 * (ul + ur) + 0.5 * (fr - fl)
+    out = {"p_star": p, "u_star": u}
+    for side, (rho, uk, pk), sign in (("left", left, -1.0), ("right", right, 1.0)):
+        c = np.sqrt(g * pk / rho)
+        shock = p > pk
+        if shock:
+            ratio = (p / pk + (g - 1.0) / (g + 1.0)) / ((g - 1.0) / (g + 1.0) * p / pk + 1.0)
+            speed = uk + sign * c * np.sqrt((g + 1.0) / (2.0 * g) * p / pk
+                                            + (g - 1.0) / (2.0 * g))
+        else:
+            ratio = (p / pk) ** (1.0 / g)
+            speed = uk + sign * c
+        out[f"rho_star_{side}"] = rho * ratio
+        out[f"shock_{side}"] = bool(shock)
+        out[f"speed_{side}"] = float(speed)
+    return out

@@ -1,0 +1,475 @@
+"""The FLIP cycle around the grid step: particles -> grid, grid -> particles, move.
+
+P2G (Brackbill & Ruppel 1986; Burgess, Sulsky & Brackbill 1992):
+
+    M_vw = sum_p m_p S_v S_w,   M u^n = sum_p m_p u_p S_v      (or lumped: m_v u_v^n = ...)
+    m_c = sum_p m_p W_c,        e_c^n = sum_p m_p e_p W_c / m_c
+
+G2P interpolates the *changes* of the step (FLIP), blended with the new grid values (PIC) by
+alpha = ``solver.flip``:
+
+    u_p <- alpha (u_p + sum_v S_v (u_v^{n+1} - u_v^n)) + (1 - alpha) sum_v S_v u_v^{n+1}
+    e_p <- alpha (e_p + sum_c W_c (e_c^{n+1} - e_c^n)) + (1 - alpha) sum_c W_c e_c^{n+1}
+
+With the consistent mass matrix and alpha = 1 the particles' kinetic energy changes by exactly
+the grid's, Delta(1/2 u^T M u): FLIP transfers lose no energy. Particles then move with the
+grid, x_p <- x_p + dt sum_v S_v u_v^theta (the trilinear map is linear in the vertex positions,
+so this is the particle's natural-coordinate position in the moved mesh), and are located again
+in the fixed mesh.
+"""
+
+from __future__ import annotations
+
+import weakref
+
+import numpy as np
+from dolfinx import fem
+from mpi4py import MPI
+from numba import njit
+from petsc4py import PETSc
+
+from flipfem import compat
+from flipfem.grid import operators
+from flipfem.grid.state import GridState, StepResult
+from flipfem.particles import store as particles
+from flipfem.particles import transfer
+
+
+class Transfer:
+    """Reusable P2G/G2P objects of a mesh and scene (matrices, functions, the mass solver)."""
+
+    def __init__(self, lm, scene):
+        self.lm, self.scene = lm, scene
+        self.d = lm.dim
+        self.V = lm.vector_space("Q1")
+        self.consistent = scene.solver.mass_matrix == "consistent"
+        self.shape = scene.particles.cell_shape
+        self.alpha = scene.solver.flip
+        self._mom = fem.Function(self.V)
+        self._m = fem.Function(lm.Q1)
+        self._work = fem.Function(self.V)
+        # P2G's u^n (copied into the GridState) and G2P's work vector are never in use at
+        # the same time: one vector Q1 function
+        self._u0 = self._work
+        self._scalar = fem.Function(lm.Q1)
+        self._vertex_volume = None
+        self._mat = None
+        self._ksp = None
+        self.x0 = lm.vertex_coords[lm.cell_vertices]
+        self.volume0, self.a0 = operators.volume_gradients(self.x0)
+        self.magnetic = scene.has("magnetic")
+        self.divb = 0.0
+        self.magnetic_energy = 0.0
+        self.field_transfer = scene.solver.field_transfer
+        self._field_operator = self._field_mat = self._field_ksp = None
+        self.field_iterations, self.field_reason, self.field_residual = 0, 0, 0.0
+        if self.magnetic:
+            from flipfem.field.projection import Projection
+
+            self.projection = Projection(lm, scene.solver.projection_rtol,
+                                         geometry=(self.volume0, self.a0))
+
+    def to_grid(self, store: particles.ParticleStore) -> GridState:
+        """P2G: the grid state at the start of a step (collective)."""
+        lm, d = self.lm, self.d
+        transfer.lumped_mass(lm, store, self._m)
+        transfer.p2g_vertex(lm, store, store.mass[:, None] * store.velocity, self._mom)
+        mv = self._m.x.array
+        if self.consistent:
+            self._mat = transfer.mass_matrix(lm, store, bs=d, mat=self._mat, symmetric=True)
+            self._solve_mass(self._mom, self._u0)
+        else:
+            u = self._u0.x.array.reshape(-1, d)
+            u[:] = self._mom.x.array.reshape(-1, d) / np.where(mv > 0, mv, 1.0)[:, None]
+        # one deposit for m_p, m_p e_p (and V_p): the kernel sums each column on its own
+        cols = [store.mass, store.mass * store.energy]
+        if "volume" in store.extra:
+            cols.append(store.extra["volume"])
+        q = transfer.p2g_cell(lm, store, np.column_stack(cols), self.shape)
+        m_c = q[:, 0]
+        e_c = np.where(m_c > 0, q[:, 1] / np.where(m_c > 0, m_c, 1.0), 0.0)
+        vstar = q[:, 2].copy() if "volume" in store.extra else None
+        B = gphi = None
+        if self.magnetic:
+            B, gphi = self.magnetic_field(store)
+        return GridState(mass_matrix=self._mat if self.consistent else None,
+                         lumped_mass=mv.copy(), u0=self._u0.x.array.reshape(-1, d).copy(),
+                         cell_mass=m_c, cell_energy=e_c, x0=self.x0, volume0=self.volume0,
+                         a0=self.a0, particle_volume=vstar, magnetic_field=B, grad_phi=gphi)
+
+    def magnetic_field(self, store: particles.ParticleStore):
+        """Magnetization M_c = sum_p mu_p W_c / V_c and its projection B = M - G phi;
+        records div B and the magnetic energy (collective)."""
+        from flipfem.grid.physics.magnetic import magnetic_energy
+
+        M = transfer.p2g_cell(self.lm, store, store.extra["moment"], self.shape)
+        M /= self.volume0[:, None]
+        r = self.projection.project(M)
+        self.divb = r.divb
+        self.magnetic_energy = self.lm.comm.allreduce(magnetic_energy(r.B, self.volume0))
+        return r.B, r.grad_phi
+
+    def _solve_mass(self, rhs: fem.Function, out: fem.Function) -> None:
+        """M u = rhs by CG (M is symmetric positive definite), to 1e-14 relative."""
+        if self._ksp is None:
+            ksp = PETSc.KSP().create(self.lm.comm)
+            ksp.setOptionsPrefix("flipfem_mass_")
+            ksp.setType("cg")
+            ksp.getPC().setType("jacobi")
+            ksp.setTolerances(rtol=1e-14, atol=1e-300, max_it=1000)
+            ksp.setFromOptions()
+            self._ksp = ksp
+        self._ksp.setOperators(self._mat)
+        self._ksp.solve(compat.petsc_vec(rhs), compat.petsc_vec(out))
+        reason = self._ksp.getConvergedReason()
+        self._ksp.reset()   # its CG vectors are not held through the step (0.1 KB per cell)
+        if reason <= 0:
+            raise RuntimeError(f"mass-matrix solve failed (KSP reason "
+                               f"{reason}): a vertex without particles?")
+        pf = self.lm.periodic_fold
+        arr = out.x.array.reshape(-1, self.d)
+        if pf.active:
+            arr[pf.slaves] = pf.master_values(out.x.array, self.d)
+        out.x.scatter_forward()
+
+    def to_particles(self, store: particles.ParticleStore, grid: GridState,
+                     result: StepResult) -> None:
+        """G2P (FLIP/PIC blend) of velocity and internal energy (collective)."""
+        lm, a = self.lm, self.alpha
+        w = self._work.x.array.reshape(-1, self.d)
+        w[:] = result.u1 - (grid.u0 if grid.u0_particles is None else grid.u0_particles)
+        if a < 1.0:
+            du = transfer.g2p_vertex(lm, store, self._work)
+            w[:] = result.u1
+            unew = transfer.g2p_vertex(lm, store, self._work)
+            # a (u_p + du) + (1 - a) unew, into the store's own array (the migration keeps
+            # spare rows behind it: ParticleStore.exchange)
+            np.add(store.velocity, du, out=du)
+            du *= a
+            unew *= 1.0 - a
+            np.add(du, unew, out=store.velocity)
+            del du, unew   # (n, d) temporaries not held through the cell fields, moments
+        else:   # u_p += the gathered change, particle by particle: no (n, d) gather
+            vel = store.velocity
+            if not (vel.flags.c_contiguous and vel.flags.writeable and vel.dtype == np.float64):
+                vel = store.velocity = np.array(vel, dtype=np.float64)
+            transfer.g2p_vertex_add(lm, store, self._work, vel)
+        # one gather for all the cell fields (each column is interpolated on its own)
+        cols = {}
+        if result.cell_energy is not None:
+            cols["de"] = result.cell_energy - grid.cell_energy
+            if a < 1.0:
+                cols["enew"] = result.cell_energy
+        if "volume" in store.extra:
+            # V_p follows its cells' compression: V_p *= sum_c W_c V_c^{n+1} / V_c^n
+            cols["ratio"] = result.volume1 / grid.volume0 - 1.0
+        if cols:
+            g = transfer.g2p_cell(lm, store, np.column_stack(list(cols.values())), self.shape)
+            at = {k: g[:, j] for j, k in enumerate(cols)}
+        if result.cell_energy is not None:
+            if a < 1.0:
+                store.energy[:] = a * (store.energy + at["de"]) + (1.0 - a) * at["enew"]
+            else:
+                store.energy += at["de"]
+        if "volume" in store.extra:
+            store.extra["volume"] *= 1.0 + at["ratio"]
+        if cols:     # the (n, columns) gather is not held through the moments' update
+            del g, at
+        if result.magnetic_field is not None:
+            self._moments_to_particles(store, grid, result)
+
+    def _moments_to_particles(self, store, grid, result) -> None:
+        """The particle's magnetization M_p = mu_p / V_p changes by the grid change,
+        mu_p^{n+1} = V_p^{n+1} (mu_p^n / V_p^n + dM_p), with dM = dB - (I - F^{-T}) G phi (the
+        paper's dM/dt = dB/dt - (grad u) . grad phi: grad phi is carried as a gradient field)
+        and the particle volumes V_p = m_p / rho_p, rho_p interpolated from rho_c = m_c / V_c^n
+        and m_c / V_c^{n+1}.
+
+        The factor V_p^{n+1} / V_p^n on the old moment matters: dB of a compression contains
+        -B div u dt, which the crowding of the particles on the fixed grid already supplies;
+        adding V_p dB alone to mu_p counted the compression twice (a perpendicular
+        magnetosonic wave then ran at sqrt(a^2 + 2 b^2) instead of sqrt(a^2 + b^2)). With it,
+        d mu_p = V_p (dB + B div u dt) = V_p (B . grad) u dt: the frozen-in flux of a particle.
+
+        The increment V_p^{n+1} dM_p, by ``solver.field_transfer``: ``"interpolate"``,
+        V_p sum_c W_c dM_c. Re-depositing these increments gives
+        sum_p dmu_p W_c / V_c = (A dM)_c / V_c, A the particle-weighted cell mass matrix of
+        :meth:`field_increments`: a smoothing of dM (its row sums are ~ V_c), the numerical
+        diffusion the paper mentions. ``"mass_matrix"``: increments whose re-deposit is dM
+        exactly (:meth:`field_increments`).
+        """
+        lm = self.lm
+        carried = np.einsum("cij,cj->ci", result.gradient_map, grid.grad_phi)
+        dM = result.magnetic_field - grid.magnetic_field + carried - grid.grad_phi
+        rho0 = grid.cell_mass / grid.volume0
+        rho1 = grid.cell_mass / result.volume1
+        cols = np.column_stack([dM, rho0, rho1])
+        del carried, rho0, rho1
+        interpolate = self.field_transfer == "interpolate"
+        # mu_p *= rho1_p / rho0_p, then (interpolate) mu_p += V_p dM_p, V_p = m_p / rho1_p,
+        # gathered and applied particle by particle: no (n, d + 2) gather (3D: 0.3 KB per
+        # cell at 2^3 per cell) and no (n, d) products
+        vp = np.empty(len(store)) if not interpolate else np.empty(0)
+        halo = transfer.halo_cell_values(lm, cols)
+        del cols
+        _gather_update_moments(transfer._kind(self.shape), store.cell, store.xi, halo,
+                               lm.neighbours, lm.wall_lo, lm.wall_hi, store.extra["moment"],
+                               store.mass, interpolate, vp)
+        if not interpolate:
+            store.extra["moment"] += self.field_increments(store, vp, dM)
+
+    def moments_from_potential(self, store: particles.ParticleStore,
+                               potential: np.ndarray) -> dict:
+        """Set the particles' moments from a vertex vector potential (collective): the
+        moments of :meth:`moments_from_cell_field` for
+
+            B_c = (K A)_c = (1/V_c) sum_v A_cv x A_v     (operators.cell_curl),
+
+        so that the deposit M_c = sum_p mu_p W_c / V_c is K A itself: discretely solenoidal
+        (D K = 0), so the first projection leaves it as it is, and any component that K A
+        lacks (a loop's axial field) is absent to the mass-matrix solve's tolerance. From
+        B(x_p) V_p instead, the deposit is a smoothing of B that is not solenoidal and the
+        projection's G phi adds such components (the tilted 3D loop: 3e-3 A0).
+
+        On a uniform periodic grid with a regular particle lattice, a uniform translation of
+        the particles maps the deposit through a translation-invariant operator, which
+        commutes with D: the moving deposit stays solenoidal too.
+
+        Args:
+            potential: A at the local Q1 dofs (owned and ghost), (n_dofs,) A_z in 2D,
+                (n_dofs, 3) in 3D.
+        """
+        E = np.asarray(potential, dtype=float).reshape(-1, operators.curl_components(self.d))
+        return self.moments_from_cell_field(
+            store, operators.cell_curl(self.a0, self.volume0, E, self.lm.cell_dofs))
+
+    def moments_from_cell_field(self, store: particles.ParticleStore, B: np.ndarray) -> dict:
+        """Set the particles' moments so that their deposit is the cell field B (collective):
+
+            mu_p = V_p sum_c W_c(x_p) y_c,   A_m y = V_c B_c   (:meth:`field_increments`),
+
+        M_c = sum_p mu_p W_c / V_c = B_c to the CG tolerance: the grid starts with B, not with
+        the deposit's smoothing of it (B(x_p) V_p deposits B times the shape's smoothing
+        factor, 0.91 for a wave of 7.2 cells per wavelength; with the non-dissipative
+        mass-matrix field transfer that mismatch between the particles' velocity and the
+        grid's field launches a counter-propagating wave, seen as a beat of the mode).
+
+        Args:
+            B: the field on the owned cells, (num_owned, d).
+
+        Returns:
+            ``{"field_iterations", "field_residual", "deposit_error"}``: the CG solve's
+            figures and max_c |M_c - B_c| / max |B| of the new deposit.
+        """
+        lm = self.lm
+        rho_c = transfer.p2g_cell(lm, store, store.mass, self.shape)[:, 0] / self.volume0
+        vp = store.mass / transfer.g2p_cell(lm, store, rho_c, self.shape)[:, 0]
+        store.extra["moment"] = np.ascontiguousarray(self.field_increments(store, vp, B))
+        M = transfer.p2g_cell(lm, store, store.extra["moment"], self.shape)
+        M /= self.volume0[:, None]
+        comm = lm.comm
+        scale = comm.allreduce(float(np.abs(B).max(initial=0.0)), op=MPI.MAX)
+        err = comm.allreduce(float(np.abs(M - B).max(initial=0.0)), op=MPI.MAX)
+        return {"field_iterations": self.field_iterations,
+                "field_residual": self.field_residual,
+                "deposit_error": err / scale if scale > 0 else 0.0}
+
+    def field_increments(self, store, vp: np.ndarray, dM: np.ndarray) -> np.ndarray:
+        """The mass-matrix field transfer (Burgess, Sulsky & Brackbill 1992, applied to the
+        magnetization): moment increments whose re-deposit reproduces dM exactly (collective).
+
+            dmu_p = V_p sum_c' W_c'(x_p) y_c',    A y = V_c dM,
+            A_cc' = sum_p V_p W_c(x_p) W_c'(x_p)   (the particle-weighted cell mass matrix),
+
+        so that sum_p dmu_p W_c(x_p) / V_c = (A y)_c / V_c = dM_c: re-deposited (before the
+        particles move) the increments give dM itself, not a smoothed dM. Among all
+        increments with that deposit this is the one of least
+        sum_p |dmu_p|^2 / V_p = sum_p V_p |dB_p|^2 (dB_p = dmu_p / V_p): the particles' field
+        change of least energy. For a field that varies
+        slowly on the scale of the shape, A ~ V_c and y ~ dM: with E = I - V^{-1} A,
+        y = (I - E)^{-1} dM = dM + E dM + ..., the interpolation being its first term.
+
+        A is symmetric positive semidefinite and applied matrix-free, A y = P2G(V_p G2P(y)),
+        each of its d components alike; it is solved by CG (PETSc KSP, options prefix
+        ``flipfem_field_``, Jacobi preconditioner from diag A = sum_p V_p W_c^2), from the
+        interpolation's y = dM, to ||V dM - A y|| <= rtol ||V dM|| (rtol =
+        ``solver.field_transfer_rtol``, default 1e-10; the unpreconditioned residual, i.e. the
+        re-deposit error). Cells that no particle reaches (diag A = 0) have zero rows and
+        columns; there y = 0 (the identity is put on their diagonal and their right-hand side
+        is zeroed): their dM is not carried, as with interpolation, which has
+        no particle to sample it there either. If A is singular elsewhere (few particles
+        around many cells), W y only depends on y's component in the range of A, so CG's
+        iterate is kept after ``max_it`` (500) and the re-deposit error is recorded in
+        ``field_residual`` (with ``field_iterations`` and ``field_reason``).
+
+        V_p is the interpolation's m_p / rho_p (rho_p from m_c / V_c^{n+1}), not the shifting
+        volume store.extra["volume"]: the two transfers then differ only by the solve (the
+        identity above holds for any V_p > 0; V_p only decides how a cell's dM is shared
+        among its particles), "interpolate" is unchanged, and both work with either
+        ``solver.density``.
+
+        Args:
+            vp: the particle volumes V_p, shape (n,).
+            dM: the magnetization change of the owned cells, shape (num_owned, d).
+
+        Returns:
+            dmu_p, shape (n, d).
+        """
+        lm, d, n = self.lm, self.d, self.lm.num_owned
+        op = self._field_operator
+        if op is None:
+            op = self._field_operator = _CellMassOperator(lm, self.shape, d)
+            A = PETSc.Mat().createPython(((n * d, None), (n * d, None)), op, comm=lm.comm)
+            A.setUp()
+            ksp = PETSc.KSP().create(lm.comm)
+            ksp.setOptionsPrefix("flipfem_field_")
+            ksp.setType("cg")
+            ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
+            ksp.getPC().setType("jacobi")
+            ksp.setTolerances(rtol=self.scene.solver.field_transfer_rtol, atol=1e-300,
+                             max_it=500)
+            ksp.setInitialGuessNonzero(True)
+            ksp.setFromOptions()
+            self._field_mat, self._field_ksp = A, ksp
+            self._field_y, self._field_b = A.createVecs()
+            # a Python-context Mat left to interpreter teardown crashes PETSc's finalisation:
+            # destroy these at exit (atexit runs before it) if destroy() was not called
+            self._field_finalizer = weakref.finalize(self, _destroy_all, ksp, A,
+                                                     self._field_y, self._field_b)
+        op.update(store, vp)
+        self._field_mat.assemble()      # a new state: the Jacobi preconditioner is rebuilt
+        b, y = self._field_b, self._field_y
+        rhs = self.volume0[:, None] * dM
+        rhs[op.empty] = 0.0
+        guess = np.array(dM, dtype=float)
+        guess[op.empty] = 0.0
+        b.array[:] = rhs.ravel()
+        y.array[:] = guess.ravel()
+        ksp = self._field_ksp
+        ksp.setOperators(self._field_mat)
+        ksp.solve(b, y)
+        self.field_iterations = ksp.getIterationNumber()
+        self.field_reason = ksp.getConvergedReason()
+        bnorm = b.norm()
+        self.field_residual = ksp.getResidualNorm() / bnorm if bnorm > 0 else 0.0
+        ksp.reset()   # its CG vectors are not held through the step (0.14 KB per cell)
+        if self.field_reason < 0 and self.field_reason != PETSc.KSP.ConvergedReason.DIVERGED_MAX_IT:
+            raise RuntimeError(f"field transfer solve failed (KSP reason {self.field_reason})")
+        yc = y.array.reshape(n, d)
+        return vp[:, None] * transfer.g2p_cell(lm, store, yc, self.shape)
+
+    def move(self, store: particles.ParticleStore, result: StepResult, dt: float) -> dict:
+        """x_p += dt sum_v S_v u^theta_v, then relocate (collective)."""
+        w = self._work.x.array.reshape(-1, self.d)
+        w[:] = result.utheta
+        x_new = transfer.g2p_vertex(self.lm, store, self._work)
+        x_new *= dt          # x + dt g, in place: one (n, d) array, not three
+        x_new += store.x
+        return particles.relocate(self.lm, store, x_new)
+
+    def even_out(self, store: particles.ParticleStore, beta: float) -> dict:
+        """Particle shifting by the volume coverage (``particles.shift`` = beta, needs
+        ``solver.density = "particle_volume"``; collective).
+
+        r_c = V*_c / V_c - 1, V*_c = sum_p V_p W_c, measures how far the particles' arrangement
+        leaves cell c over- (r > 0) or under-covered (r < 0), whatever the density. Particles
+        are displaced down its gradient, dx_v = beta sum_c r_c H_c A_cv / V_v (= -beta H grad r;
+        no normal component at walls), interpolated with S_v, then relocated. H_c = sum_a
+        t_a t_a^T, t_a the cell's mean edge vector along logical direction a, is the cell's
+        metric (h^2 I on a square cell): a stretched cell's particles move by about beta r times
+        the cell's width in each direction, not by its mean size. Masses,
+        velocities, energies and moments travel unchanged: mass, momentum and energy are
+        conserved exactly; a smooth field carried by the particles is resampled at O(dx).
+        """
+        lm, d = self.lm, self.d
+        vstar = transfer.p2g_cell(lm, store, store.extra["volume"], self.shape)[:, 0]
+        if self._vertex_volume is None:    # V_v = sum_c V_c / 2^d
+            self._scalar.x.array[:] = np.bincount(
+                lm.cell_dofs.ravel(), weights=np.repeat(self.volume0 / 2**d, 2**d),
+                minlength=self._scalar.x.array.size)
+            self._vertex_volume = lm.complete_vertex_sums(self._scalar, 1).copy()
+        # H_c (d x d per cell) formed per call, not held through the step (72 B per cell in 3D)
+        t = operators.edge_vectors(self.x0)
+        metric = np.einsum("cai,caj->cij", t, t)
+        del t
+        w = self._work.x.array.reshape(-1, d)
+        w[:] = 0.0
+        operators.metric_to_vertex(metric, self.a0, vstar / self.volume0 - 1.0,
+                                   lm.cell_dofs, w)
+        del metric
+        lm.complete_vertex_sums(self._work, d)
+        w *= (beta / self._vertex_volume)[:, None]
+        wd, Q = lm.wall_constraints
+        if wd.size:
+            w[wd] -= np.einsum("nij,nj->ni", Q, w[wd])
+        self._work.x.scatter_forward()
+        x_new = transfer.g2p_vertex(lm, store, self._work)
+        x_new += store.x     # x + dx in place: one (n, d) array, not two
+        return particles.relocate(lm, store, x_new)
+
+    def destroy(self) -> None:
+        if self._ksp is not None:
+            self._ksp.destroy()
+        if self._field_ksp is not None:
+            self._field_finalizer()
+        if self._mat is not None:
+            self._mat.destroy()
+
+
+@njit(cache=True)
+def _gather_update_moments(kind, cells, xi, g, neighbours, wall_lo, wall_hi, moment, mass,
+                           interpolate, vp):
+    """moment_p *= rho1_p / rho0_p; with ``interpolate`` then moment_p += (m_p / rho1_p) dM_p
+    (else ``vp`` gets m_p / rho1_p), each particle's row (dM, rho0, rho1) of the cell gather
+    made where it is used (``g``: those columns with their halo): the arithmetic of the
+    array form, particle by particle, no (n, d + 2) gather."""
+    m = g.shape[1]
+    row = np.empty(m)
+    for p in range(cells.shape[0]):
+        transfer.gather_cell_row(kind, cells, xi, g, neighbours, wall_lo, wall_hi, p, row)
+        r1 = row[m - 1]
+        fac = row[m - 2] / r1
+        v = mass[p] / r1
+        for k in range(moment.shape[1]):
+            moment[p, k] *= fac
+            if interpolate:
+                moment[p, k] += v * row[k]
+        if not interpolate:
+            vp[p] = v
+
+
+def _destroy_all(*objects) -> None:
+    for obj in objects:
+        obj.destroy()
+
+
+class _CellMassOperator:
+    """The particle-weighted cell mass matrix as a PETSc Python (shell) matrix, acting on the
+    owned cells' d-vectors y (interleaved, cell-major):
+
+        (A y)_c = sum_p V_p W_c(x_p) sum_c' W_c'(x_p) y_c'  (+ y_c where no particle reaches c),
+
+    i.e. P2G(V_p G2P(y)) (collective); diag A_c = sum_p V_p W_c(x_p)^2 for Jacobi (summed
+    per stencil entry: on a periodic direction of fewer than 3 cells, where two entries are
+    the same cell, it is only approximate, which affects the preconditioner, not A).
+    """
+
+    def __init__(self, lm, shape: str, d: int):
+        self.lm, self.shape, self.d = lm, shape, d
+        self.store = self.vp = None
+
+    def update(self, store, vp: np.ndarray) -> None:
+        """Take the particles' current positions and volumes; recompute the diagonal."""
+        self.store, self.vp = store, np.ascontiguousarray(vp, dtype=float)
+        self.diag = transfer.p2g_cell_squared(self.lm, store, self.vp, self.shape)
+        self.empty = self.diag == 0.0
+
+    def mult(self, mat, x, y) -> None:
+        yc = x.array_r.reshape(-1, self.d)
+        g = transfer.g2p_cell(self.lm, self.store, yc, self.shape)
+        out = transfer.p2g_cell(self.lm, self.store, self.vp[:, None] * g, self.shape)
+        out[self.empty] = yc[self.empty]
+        y.array[:] = out.ravel()
+
+    def getDiagonal(self, mat, diag) -> None:
+        diag.array[:] = np.repeat(np.where(self.empty, 1.0, self.diag), self.d)

@@ -1,0 +1,726 @@
+"""Run output: the run folder, diagnostics.csv, XDMF grid fields, HDF5 particles, provenance.
+
+A run folder holds
+
+* ``scene.toml``: the effective scene (defaults filled in, ``--set`` overrides applied);
+* ``versions.json``: :func:`versions`: the software versions (flipfem, its git commit and
+  dirty flag, DOLFINx, basix, FFCx, UFL, PETSc, numpy, numba, h5py, gmsh, Python, MPI), the
+  MPI size, date, host name and command line;
+* ``diagnostics.csv``: one row per diagnostics step, leading columns :data:`DIAGNOSTIC_COLUMNS`
+  (in that order; columns that do not apply hold 0), extra columns after them;
+* ``fields.xdmf`` (+ ``fields.h5``): grid fields, readable by ParaView;
+* ``particles.h5``: particle dumps, one group ``step_<n>`` per dump (a single file written
+  collectively where h5py has MPI, else ``particles_r<rank>.h5`` per rank);
+* with ``output.snapshots = n > 0``: ``snapshots.npz`` (:class:`Snapshots`: the cell density,
+  B and a particle sample at n times, a few MB) and the pictures ``snapshots.png`` and
+  ``energy.png`` (:mod:`flipfem.run.plot`; ``flipfem plot RUN_DIR`` redraws them);
+* ``run.log``: a time-stamped line per event (start, restart, checkpoint, failure, end);
+* ``summary.json``: ``status`` (running, finished, interrupted, failed, error), ``exit_status``,
+  ``steps``, ``time`` reached, ``wall_seconds``, ``exit_reason`` and the last ``checkpoint``;
+* ``checkpoints/ckpt_<step>.h5``: :mod:`flipfem.run.checkpoint` (``flipfem run --restart``);
+* ``growth.png`` and ``growth.json`` where the initial condition seeds a mode with a
+  linear-theory growth rate.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from mpi4py import MPI
+
+DIAGNOSTIC_COLUMNS = (
+    "step", "time", "dt", "kinetic_x", "kinetic_y", "kinetic_z", "kinetic", "internal",
+    "magnetic", "total", "mass", "momentum_x", "momentum_y", "momentum_z", "divb",
+    "snes_iterations", "krylov_iterations", "wall_seconds",
+)
+
+
+def default_folder(scene) -> Path:
+    """``runs/<scene name>-<YYYYmmdd-HHMMSS>`` (a numeric suffix if it exists)."""
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    base = Path("runs") / f"{scene.name}-{stamp}"
+    path, i = base, 1
+    while path.exists():
+        path, i = Path(f"{base}-{i}"), i + 1
+    return path
+
+
+def make_run_folder(scene, folder: str | None = None, comm: MPI.Comm = MPI.COMM_WORLD) -> Path:
+    """Create the run folder (collective; the name is decided on rank 0).
+
+    The default is ``runs/<scene name>-<YYYYmmdd-HHMMSS>``; an existing default name gets a
+    numeric suffix, so earlier runs are never overwritten. An explicit folder may exist but must
+    not already hold a ``diagnostics.csv`` (refuse rather than overwrite a run).
+    """
+    path = None
+    error = None
+    if comm.rank == 0:
+        name = folder or scene.output.folder
+        if name:
+            path = Path(name)
+            if (path / "diagnostics.csv").exists():
+                error = f"{path} already holds a run (diagnostics.csv); choose another folder"
+        else:
+            path = default_folder(scene)
+        if error is None:
+            try:
+                path.mkdir(parents=True, exist_ok=True)
+            except OSError as e:
+                error = f"cannot make the run folder {path}: {e.strerror or e}"
+    path, error = comm.bcast((path, error), root=0)
+    if error:
+        raise FileExistsError(error)
+    return path
+
+
+def _git(*args: str) -> str | None:
+    """Output of a git command in the source tree of this flipfem, or None (no git, no repo)."""
+    import subprocess
+
+    try:
+        r = subprocess.run(["git", *args], cwd=Path(__file__).resolve().parent,
+                           capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return r.stdout.strip() if r.returncode == 0 else None
+
+
+def _version_of(module: str) -> str:
+    try:
+        return str(__import__(module).__version__)
+    except Exception:  # a missing optional package is recorded, not fatal
+        return "not installed"
+
+
+def versions(comm: MPI.Comm = MPI.COMM_WORLD) -> dict[str, str]:
+    """Provenance of a run: the software versions, the source commit, date, host and command.
+
+    ``git_commit`` is the commit of the flipfem source tree that ran and ``git_dirty`` whether
+    it had uncommitted changes to tracked files ("unknown" outside a git checkout).
+    """
+    import platform
+
+    import dolfinx
+    import numba
+    from petsc4py import PETSc
+
+    import flipfem
+
+    commit = _git("rev-parse", "HEAD")
+    status = _git("status", "--porcelain", "--untracked-files=no") if commit else None
+    return {
+        "flipfem": flipfem.__version__,
+        "git_commit": commit or "unknown",
+        "git_dirty": "unknown" if status is None else str(bool(status)).lower(),
+        "dolfinx": dolfinx.__version__,
+        "basix": _version_of("basix"),
+        "ffcx": _version_of("ffcx"),
+        "ufl": _version_of("ufl"),
+        "petsc": ".".join(map(str, PETSc.Sys.getVersion())),
+        "numpy": np.__version__,
+        "numba": numba.__version__,
+        "h5py": _version_of("h5py"),
+        "gmsh": _version_of("gmsh"),
+        "python": sys.version.split()[0],
+        "mpi_size": str(comm.size),
+        "mpi": MPI.Get_library_version().rstrip("\x00").splitlines()[0].strip(),
+        "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+        "host": platform.node(),
+        "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]) if sys.argv else "",
+    }
+
+
+def write_provenance(folder: Path, scene, comm: MPI.Comm = MPI.COMM_WORLD) -> None:
+    """Write ``scene.toml`` and ``versions.json`` (rank 0 writes; call on all ranks)."""
+    info = versions(comm)
+    if comm.rank == 0:
+        (folder / "scene.toml").write_text(scene.to_toml())
+        (folder / "versions.json").write_text(json.dumps(info, indent=2) + "\n")
+
+
+class DiagnosticsWriter:
+    """Appends rows to ``diagnostics.csv`` (rank 0 writes; values must already be reduced).
+
+    The file is line buffered: every row reaches the operating system when it is written, so
+    a killed run leaves complete rows.
+
+    Args:
+        path: the CSV file.
+        extra: names of extra columns after :data:`DIAGNOSTIC_COLUMNS`.
+        append: continue an existing file (a restart; its header must be these columns).
+    """
+
+    def __init__(self, path: Path, extra: tuple[str, ...] = (), comm=MPI.COMM_WORLD,
+                 append: bool = False):
+        self.columns = DIAGNOSTIC_COLUMNS + tuple(c for c in extra if c not in DIAGNOSTIC_COLUMNS)
+        self.comm = comm
+        self._file = None
+        if comm.rank == 0:
+            if append:
+                self._file = open(path, "a", buffering=1)
+            else:
+                self._file = open(path, "w", buffering=1)
+                self._file.write(",".join(self.columns) + "\n")
+
+    def write(self, row: dict) -> None:
+        unknown = set(row) - set(self.columns)
+        if unknown:
+            raise KeyError(f"diagnostics columns not declared: {sorted(unknown)}")
+        if self._file is not None:
+            vals = []
+            for c in self.columns:
+                v = row.get(c, 0)
+                vals.append(str(int(v)) if isinstance(v, int | np.integer) else f"{float(v):.16e}")
+            self._file.write(",".join(vals) + "\n")
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def read_diagnostics(path: Path) -> dict[str, np.ndarray]:
+    """Columns of a diagnostics.csv as arrays (for tests, demos and plots)."""
+    with open(path) as f:
+        header = f.readline().strip().split(",")
+    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    return {name: data[:, i] for i, name in enumerate(header)}
+
+
+class FieldWriter:
+    """XDMF time series of DOLFINx functions (collective).
+
+    The file is closed after every frame (and opened again in append mode for the next), so
+    that ``fields.h5`` is complete and readable up to the last frame whenever the run stops.
+
+    Args:
+        append: add frames to an existing file (a restart) instead of writing a new one.
+    """
+
+    def __init__(self, path: Path, msh, comm: MPI.Comm = MPI.COMM_WORLD, append: bool = False):
+        from flipfem import compat
+
+        self.path, self.comm = Path(path), comm
+        self._open = lambda mode: compat.XDMFFile(comm, str(self.path), mode)
+        if not append:
+            xdmf = self._open("w")
+            xdmf.write_mesh(msh)
+            xdmf.close()
+
+    def write(self, functions, t: float) -> None:
+        # DOLFINx rewrites the whole XML index when the file closes: a kill in that moment
+        # leaves it cut short. The index as it was before this frame is kept, written
+        # atomically, as fields.xdmf.bak (the frames it lists are complete in fields.h5);
+        # xdmf_times and the readers fall back to it
+        if self.comm.rank == 0 and self.path.exists():
+            bak = self.path.with_name(self.path.name + ".bak")
+            tmp = bak.with_name(bak.name + ".tmp")
+            tmp.write_bytes(self.path.read_bytes())
+            os.replace(tmp, bak)
+        self.comm.Barrier()
+        xdmf = self._open("a")
+        for f in functions:
+            xdmf.write_function(f, t)
+        xdmf.close()
+
+    def close(self) -> None:
+        """Nothing to do: the file is closed after every frame."""
+
+
+def xdmf_index(path: Path) -> Path:
+    """The XDMF file to read: ``path`` itself, or its ``.bak`` copy (the index before the last
+    frame) when ``path`` was cut short by a kill while DOLFINx rewrote it."""
+    path = Path(path)
+    try:
+        if "</Xdmf>" in path.read_text():
+            return path
+    except (OSError, UnicodeDecodeError):
+        pass
+    bak = path.with_name(path.name + ".bak")
+    return bak if bak.exists() else path
+
+
+def xdmf_times(path: Path) -> list[float]:
+    """The distinct frame times of an XDMF file, sorted (empty if it is missing or unreadable;
+    from its ``.bak`` copy if it was cut short: :func:`xdmf_index`)."""
+    import re
+
+    try:
+        text = xdmf_index(path).read_text()
+    except (OSError, UnicodeDecodeError):
+        return []
+    return sorted({float(v) for v in re.findall(r'<Time Value="([^"]+)"', text)})
+
+
+def truncate_diagnostics(path: Path, step: int) -> int:
+    """Keep the header and the rows of steps <= ``step`` of a diagnostics.csv (a restart from
+    that step; a last line cut short by a kill is dropped too). Returns the rows kept."""
+    lines = Path(path).read_text().splitlines(keepends=True)
+    head, kept = lines[:1], []
+    width = len(head[0].split(",")) if head else 0
+    for line in lines[1:]:
+        cells = line.rstrip("\n").split(",")
+        if not line.endswith("\n") or len(cells) != width:
+            break
+        if int(cells[0]) > step:
+            break
+        kept.append(line)
+    Path(path).write_text("".join(head + kept))
+    return len(kept)
+
+
+def trim_particles(folder: Path, step: int) -> None:
+    """Delete the particle dumps (groups ``step_<n>``) after ``step`` from particles*.h5."""
+    import h5py
+
+    for path in sorted(Path(folder).glob("particles*.h5")):
+        with h5py.File(path, "a") as f:
+            for name in list(f):
+                if name.startswith("step_") and int(name[5:]) > step:
+                    del f[name]
+
+
+def check_output_path(folder: Path | str) -> str | None:
+    """Why a run folder cannot be made at ``folder``, or None: a part of the path is a file,
+    the nearest existing folder is not writable (probed with a temporary file that is removed
+    at once), or the folder already holds a run."""
+    import tempfile
+
+    p = Path(folder).absolute()
+    if p.exists() and not p.is_dir():
+        return f"{p} is a file, not a folder"
+    if (p / "diagnostics.csv").exists():
+        return f"{p} already holds a run (diagnostics.csv); choose another folder"
+    q = p
+    while not q.exists():
+        q = q.parent
+    if not q.is_dir():
+        return f"{q} is a file, so {p} cannot be made"
+    try:
+        with tempfile.TemporaryFile(dir=q):
+            pass
+    except OSError as e:
+        return f"{q} is not writable ({e.strerror or e})"
+    return None
+
+
+def write_summary(folder: Path, summary: dict, comm: MPI.Comm = MPI.COMM_WORLD) -> None:
+    """``summary.json`` (rank 0; written to a temporary name and renamed)."""
+    if comm.rank == 0:
+        tmp = Path(folder) / "summary.json.tmp"
+        tmp.write_text(json.dumps(summary, indent=2) + "\n")
+        os.replace(tmp, Path(folder) / "summary.json")
+
+
+class RunLog:
+    """``run.log``: one time-stamped line per event of the run (rank 0; appended, flushed)."""
+
+    def __init__(self, folder: Path, comm: MPI.Comm = MPI.COMM_WORLD):
+        self.path = Path(folder) / "run.log"
+        self.rank0 = comm.rank == 0
+
+    def __call__(self, text: str) -> None:
+        if self.rank0:
+            stamp = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
+            with open(self.path, "a") as f:
+                f.write(f"{stamp} {text}\n")
+
+
+def write_particles(path: Path, step: int, t: float, fields: dict[str, np.ndarray],
+                    comm: MPI.Comm = MPI.COMM_WORLD) -> Path:
+    """Append a particle dump as group ``step_<step>`` (collective).
+
+    Args:
+        fields: name -> array with the local particles along axis 0 (same names on all ranks).
+
+    Returns:
+        The file written (``particles.h5``, or ``particles_r<rank>.h5`` without MPI h5py).
+    """
+    import h5py
+
+    n = next(iter(fields.values())).shape[0] if fields else 0
+    counts = comm.allgather(n)
+    offset, total = sum(counts[: comm.rank]), sum(counts)
+    group = f"step_{step}"
+    if comm.size == 1 or h5py.get_config().mpi:
+        kw = {"driver": "mpio", "comm": comm} if comm.size > 1 else {}
+        with h5py.File(path, "a", **kw) as f:
+            g = f.create_group(group)
+            g.attrs["time"] = t
+            for name, arr in fields.items():
+                arr = np.asarray(arr)
+                ds = g.create_dataset(name, (total, *arr.shape[1:]), dtype=arr.dtype)
+                ds[offset:offset + n] = arr
+        return path
+    path = path.with_name(f"{path.stem}_r{comm.rank}{path.suffix}")
+    with h5py.File(path, "a") as f:
+        g = f.create_group(group)
+        g.attrs["time"] = t
+        g.attrs["global_offset"] = offset
+        for name, arr in fields.items():
+            g.create_dataset(name, data=np.asarray(arr), compression="gzip")
+    return path
+
+
+class Progress:
+    """One-line progress display: simulated time, steps/s, estimated time left.
+
+    Silent when ``quiet``, when the stream is not a terminal, or on ranks other than 0.
+    """
+
+    def __init__(self, end_time: float, quiet: bool = False, stream=None,
+                 comm: MPI.Comm = MPI.COMM_WORLD):
+        self.stream = stream or sys.stderr
+        self.enabled = (not quiet and comm.rank == 0 and hasattr(self.stream, "isatty")
+                        and self.stream.isatty() and os.environ.get("TERM") != "dumb")
+        self.end = end_time
+        self.start = time.perf_counter()
+        self._last = 0.0
+
+    def update(self, step: int, t: float, force: bool = False) -> None:
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if not force and now - self._last < 0.2:
+            return
+        self._last = now
+        elapsed = now - self.start
+        frac = min(max(t / self.end, 0.0), 1.0) if self.end > 0 else 1.0
+        left = elapsed * (1 - frac) / frac if frac > 0 else float("nan")
+        width = 30
+        bar = "#" * int(width * frac) + "-" * (width - int(width * frac))
+        rate = step / elapsed if elapsed > 0 else 0.0
+        self.stream.write(f"\r[{bar}] t={t:.4g}/{self.end:.4g} step {step} "
+                          f"{rate:.1f} steps/s, {left:.0f} s left ")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+class Snapshots:
+    """Small records of the state at ``count`` evenly spaced times (t = 0 and the end
+    included), for pictures: ``snapshots.npz`` (collective; rank 0 writes).
+
+    Each record holds, in logical cell order (C order of the cell index (i, j[, k])), the cell
+    density rho_c = (sum_p m_p W_c(xi_p)) / V_c, shape (N,), the passive colour
+    (sum_p tau_p W_c) / (sum_p m_p W_c) of the particles' ``tracer`` tau_p (mass times 1 for
+    the fluid that started in the upper half), and in magnetic scenes the
+    projected cell field B_c, shape (N, 3); and a sample of at most ``max_particles``
+    particles (every particle when there are fewer): positions x_p (n, d) and the carried
+    arrays (velocity, energy, mass, moment, volume, tracer, ...) as float32. The file also
+    holds the vertex array X, shape (nx+1, ny+1[, nz+1], d), and the periodic flags.
+
+    Args:
+        path: the npz file.
+        sim: the :class:`flipfem.run.simulation.Simulation`.
+        count: number of records (>= 1; one record is taken at the end).
+        end: the run's end time.
+        times: explicit record times instead (the end is recorded too).
+    """
+
+    def __init__(self, path: Path, sim, count: int, end: float, max_particles: int = 200_000,
+                 times=()):
+        self.path, self.sim = Path(path), sim
+        if len(times):
+            t = np.asarray(times, float)
+            self.times = np.unique(np.append(t[t < end], end))
+        else:
+            self.times = np.linspace(0.0, end, count) if count > 1 else np.array([end])
+        self.end = end
+        self.max_particles = max_particles
+        self.records: list[dict] = []
+        self._next = 0
+        self._rng = np.random.default_rng(1234 + sim.comm.rank)
+
+    def due(self, t: float) -> bool:
+        """Whether the next record's time has been reached at time t."""
+        return (self._next < len(self.times)
+                and t >= self.times[self._next] - 1e-9 * max(abs(self.end), 1.0))
+
+    def maybe_record(self, final: bool = False) -> None:
+        """Record the current state if a record time has been reached (or ``final``)."""
+        if not (self.due(self.sim.t) or (final and self._next < len(self.times))):
+            return
+        while self.due(self.sim.t):
+            self._next += 1
+        if final:
+            self._next = len(self.times)
+        self.records.append(self._record())
+
+    def _record(self) -> dict:
+        from flipfem.particles import transfer
+
+        sim = self.sim
+        lm, st, comm = sim.lm, sim.store, sim.comm
+        n = lm.num_owned
+        cols = [st.mass] + ([st.extra["tracer"]] if "tracer" in st.extra else [])
+        q = transfer.p2g_cell(lm, st, np.column_stack(cols), sim.scene.particles.cell_shape)
+        cells = {"density": q[:, 0] / lm.cell_volumes[:n]}
+        if "tracer" in st.extra:  # the passive colour: cell tracer mass over cell mass
+            cells["tracer"] = q[:, 1] / np.where(q[:, 0] > 0, q[:, 0], 1.0)
+        if sim.transfer.magnetic:
+            B, _ = sim.transfer.magnetic_field(st)
+            cells["magnetic_field"] = np.asarray(B)
+        ids = comm.gather(lm.cell_logical, root=0)
+        vals = {k: comm.gather(v, root=0) for k, v in cells.items()}
+        n_global = comm.allreduce(len(st), op=MPI.SUM)
+        frac = min(1.0, self.max_particles / max(n_global, 1))
+        pick = (self._rng.random(len(st)) < frac) if frac < 1.0 else slice(None)
+        parts = {"x": st.x[pick]}
+        for k, v in st.arrays().items():
+            if k not in ("x", "cell", "xi"):
+                parts[k] = v[pick]
+        parts = {k: comm.gather(np.asarray(v, dtype=np.float32), root=0)
+                 for k, v in parts.items()}
+        if comm.rank != 0:
+            return {}
+        order = np.concatenate(ids)
+        out = {"time": sim.t, "step": sim.step}
+        for k, v in vals.items():
+            a = np.concatenate(v)
+            full = np.empty_like(a)
+            full[order] = a
+            out[f"cell_{k}"] = full
+        for k, v in parts.items():
+            out[f"particle_{k}"] = np.concatenate(v)
+        return out
+
+    def write(self) -> None:
+        """Write ``snapshots.npz`` (rank 0): arrays ``time`` (m,), ``X``, ``periodic`` and per
+        record r ``r<r>_cell_<name>`` and ``r<r>_particle_<name>``."""
+        if self.sim.comm.rank != 0:
+            return
+        lm = self.sim.lm
+        data = {"time": np.array([r["time"] for r in self.records]),
+                "step": np.array([r["step"] for r in self.records]),
+                "X": lm.X, "periodic": np.asarray(lm.periodic)}
+        for i, r in enumerate(self.records):
+            for k, v in r.items():
+                if k not in ("time", "step"):
+                    data[f"r{i}_{k}"] = v
+        np.savez_compressed(self.path, **data)
+
+
+# -- reading a run -----------------------------------------------------------------------------
+@dataclass
+class Frames:
+    """A run's recorded states.
+
+    Attributes:
+        X: vertex array, shape (nx+1, ny+1[, nz+1], d).
+        periodic: per direction.
+        times: shape (m,).
+        cells: per frame, name -> cell values in logical C order, (N,) or (N, c).
+        particles: per frame, name -> per-particle values (possibly empty).
+    """
+
+    X: np.ndarray
+    periodic: tuple
+    times: np.ndarray
+    cells: list = field(default_factory=list)
+    particles: list = field(default_factory=list)
+
+    @property
+    def dim(self) -> int:
+        return self.X.shape[-1]
+
+    @property
+    def ncells(self) -> tuple:
+        return tuple(n - 1 for n in self.X.shape[:-1])
+
+    def pick(self, times=None, count: int | None = None) -> list[int]:
+        """Frame indices nearest to ``times``, or ``count`` evenly spread ones (all if None)."""
+        m = len(self.times)
+        if times:
+            return sorted({int(np.argmin(np.abs(self.times - t))) for t in times})
+        if count is None or count >= m:
+            return list(range(m))
+        return sorted({round(i) for i in np.linspace(0, m - 1, count)})
+
+
+def load(folder: Path, source: str = "auto") -> Frames:
+    """The recorded states of a run folder: ``source`` "snapshots" (snapshots.npz), "fields"
+    (fields.h5 + particles.h5) or "auto" (snapshots.npz where it exists)."""
+    folder = Path(folder)
+    if source not in ("auto", "snapshots", "fields"):
+        raise ValueError(f"source {source!r}: expected auto, snapshots or fields")
+    if source == "fields":
+        return _load_fields(folder)
+    if (folder / "snapshots.npz").is_file() or source == "snapshots":
+        return _load_snapshots(folder / "snapshots.npz")
+    if (folder / "fields.h5").is_file():
+        return _load_fields(folder)
+    raise FileNotFoundError(f"{folder}: neither snapshots.npz nor fields.h5 (is it a run folder?)")
+
+
+def _load_snapshots(path: Path) -> Frames:
+    z = np.load(path)
+    times = z["time"]
+    fr = Frames(X=z["X"], periodic=tuple(bool(p) for p in z["periodic"]), times=times)
+    for i in range(len(times)):
+        pre = f"r{i}_"
+        fr.cells.append({k[len(pre) + 5:]: z[k] for k in z.files if k.startswith(pre + "cell_")})
+        fr.particles.append({k[len(pre) + 9:]: z[k] for k in z.files
+                             if k.startswith(pre + "particle_")})
+    return fr
+
+
+def _cell_centres(X: np.ndarray) -> np.ndarray:
+    """Mean of each cell's vertices, logical C order, shape (N, d)."""
+    d = X.shape[-1]
+    sl = [(slice(0, -1), slice(1, None))] * d
+    acc = 0.0
+    for corner in np.ndindex(*(2,) * d):
+        acc = acc + X[tuple(sl[a][corner[a]] for a in range(d))]
+    return (acc / 2**d).reshape(-1, d)
+
+
+def _load_fields(folder: Path) -> Frames:
+    import h5py
+    from scipy.spatial import cKDTree
+
+    from flipfem import scene as scn
+    from flipfem.geometry import mesh
+
+    s = scn.load(folder / "scene.toml", check_files=False)
+    X = mesh.vertices_from_scene(s)
+    d = X.shape[-1]
+    with h5py.File(folder / "fields.h5", "r") as f:
+        geo = f["Mesh/mesh/geometry"][:, :d]
+        top = f["Mesh/mesh/topology"][:]
+        _, order = cKDTree(geo[top].mean(axis=1)).query(_cell_centres(X))
+        names = list(f["Function"])
+        keys = sorted(f[f"Function/{names[0]}"], key=lambda k: float(k.replace("_", ".")))
+        times = np.array([float(k.replace("_", ".")) for k in keys])
+        frames = []
+        for k in keys:
+            cells = {}
+            for n in names:
+                if k not in f[f"Function/{n}"]:
+                    continue
+                v = f[f"Function/{n}/{k}"][:]
+                if v.shape[0] == geo.shape[0]:  # vertex values: the cell's mean
+                    v = v[top].mean(axis=1)
+                v = v[order]
+                cells[n] = v[:, 0] if v.shape[1] == 1 else v
+            frames.append(cells)
+    fr = Frames(X=X, periodic=tuple(s.mesh.periodic), times=times, cells=frames)
+    dumps = _particle_dumps(folder)
+    for t in times:
+        if dumps:
+            j = int(np.argmin([abs(tt - t) for tt, _ in dumps]))
+            fr.particles.append(dumps[j][1]() if abs(dumps[j][0] - t) <= 1e-9 + 0.01 * abs(t)
+                                else {})
+        else:
+            fr.particles.append({})
+    return fr
+
+
+def _particle_dumps(folder: Path) -> list:
+    """(time, loader) of every particle dump: particles.h5, or the per-rank files."""
+    import h5py
+
+    files = ([folder / "particles.h5"] if (folder / "particles.h5").is_file()
+             else sorted(folder.glob("particles_r*.h5")))
+    if not files:
+        return []
+    with h5py.File(files[0], "r") as f:
+        groups = [(float(f[g].attrs["time"]), g) for g in f]
+
+    def loader(g):
+        def read():
+            out = {}
+            for path in files:
+                with h5py.File(path, "r") as f:
+                    for k in f[g]:
+                        out.setdefault(k, []).append(f[g][k][:])
+            return {k: np.concatenate(v) for k, v in out.items() if k not in ("cell", "xi")}
+        return read
+
+    return [(t, loader(g)) for t, g in sorted(groups)]
+
+
+class RunData:
+    """A run folder read back (:func:`flipfem.read`; serial, any process).
+
+    Attributes:
+        folder: the run folder.
+        summary: ``summary.json`` ({} for runs from before it existed).
+        diagnostics: ``diagnostics.csv`` as a structured array, one field per column
+            (``step`` int64, the others float64), one entry per row: ``d["time"]``,
+            ``d[d["step"] > 10]["kinetic"]``.
+    """
+
+    def __init__(self, folder):
+        self.folder = Path(folder)
+        if not (self.folder / "diagnostics.csv").is_file():
+            raise FileNotFoundError(f"{self.folder}: no diagnostics.csv (is it a run folder?)")
+        s = self.folder / "summary.json"
+        self.summary = json.loads(s.read_text()) if s.is_file() else {}
+        cols = read_diagnostics(self.folder / "diagnostics.csv")
+        self.diagnostics = np.rec.fromarrays(
+            [v.astype(np.int64) if k == "step" else v for k, v in cols.items()],
+            names=list(cols)).view(np.ndarray)
+
+    def fields(self):
+        """The field frames of ``fields.h5``: a :class:`Frames` with ``times``
+        (m,) and per frame ``cells[i][name]``, the cell values in logical C order (vertex
+        fields averaged to the cells), and the particle dump at that time where there is one."""
+        return _load_fields(self.folder)
+
+    def particle_dumps(self) -> list[tuple[int, float]]:
+        """(step, time) of every particle dump, in order."""
+        import h5py
+
+        files = self._particle_files()
+        if not files:
+            return []
+        with h5py.File(files[0], "r") as f:
+            return sorted((int(g[5:]), float(f[g].attrs["time"])) for g in f
+                          if g.startswith("step_"))
+
+    def particles(self, step: int | None = None) -> dict[str, np.ndarray]:
+        """Every array of the particle dump at ``step`` (default: the last), all ranks'
+        particles concatenated in rank order: x (n, d), cell, xi, mass, velocity, energy and
+        the extras (moment, volume, tracer)."""
+        import h5py
+
+        dumps = self.particle_dumps()
+        if not dumps:
+            raise FileNotFoundError(f"{self.folder}: no particle dumps")
+        step = dumps[-1][0] if step is None else step
+        out = {}
+        for path in self._particle_files():
+            with h5py.File(path, "r") as f:
+                if f"step_{step}" not in f:
+                    raise KeyError(f"no particle dump at step {step}; dumps: "
+                                   + ", ".join(str(s) for s, _ in dumps))
+                g = f[f"step_{step}"]
+                for k in g:
+                    out.setdefault(k, []).append(g[k][()])
+        return {k: np.concatenate(v) for k, v in out.items()}
+
+    def _particle_files(self) -> list[Path]:
+        one = self.folder / "particles.h5"
+        return [one] if one.is_file() else sorted(self.folder.glob("particles_r*.h5"))
+
+
+def read_run(folder) -> RunData:
+    """Read a run folder back: :class:`RunData`."""
+    return RunData(folder)

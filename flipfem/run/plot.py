@@ -1,0 +1,426 @@
+"""Pictures of a run folder: ``growth.png``, ``snapshots.png``, ``energy.png`` (and a gif).
+
+The pictures are drawn from what a run records (rank 0 only, no MPI, no DOLFINx):
+
+* ``snapshots.npz`` (:class:`flipfem.run.io.Snapshots`, written when ``output.snapshots > 0``):
+  the cell density and B in logical cell order and a particle sample at a few times;
+* otherwise ``fields.h5`` (the XDMF fields; cells are put in logical order by matching their
+  centroids to the scene's vertex array) and ``particles.h5`` (the particle dump nearest in
+  time to each field frame);
+* ``diagnostics.csv`` for the energies, ``growth.json`` for the growth fit.
+
+Field lines of a 2D field are contours of the flux function A (B = curl(A e_3), so
+B_1 = dA/dx_2, B_2 = -dA/dx_1), integrated along the logical lines of cell centres:
+A_{i+1,j} - A_{i,j} = B_1 dx_2 - B_2 dx_1 with B the mean of the two cells and dx the step
+between their centres (first along j = 0, then up every column). Evenly spaced contour levels
+make the line density proportional to |B|.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from flipfem.run.io import Frames, _cell_centres, load
+
+AXES = "xyz"
+
+
+def linear_window(t: np.ndarray, amplitude: np.ndarray) -> tuple[float, float]:
+    """The window over which a seeded mode's growth is fitted: from 10 % of the window past
+    the first time (the eigenmode settles in) until the amplitude first reaches a fifth of its
+    peak if the mode saturates within the run (the peak is not the last point), else the end.
+
+    Returns:
+        (t0, t1).
+    """
+    t, a = np.asarray(t, float), np.abs(np.asarray(amplitude, float))
+    i_peak = int(np.argmax(a))
+    t1 = t[-1]
+    if i_peak < len(a) - 1:
+        t1 = t[int(np.argmax(a >= 0.2 * a[i_peak]))]
+    return float(t[0] + 0.1 * (t1 - t[0])), float(t1)
+
+
+def write_growth(folder: Path, t, amplitude, theory: float | None, fit, title: str = "") -> None:
+    """``growth.png`` and ``growth.json`` (the theory rate and the fit) of a run folder."""
+    folder = Path(folder)
+    info = {"theory_rate": theory, "fitted_rate": fit.rate, "t0": fit.t0, "t1": fit.t1,
+            "points": fit.points, "residual": fit.residual, "title": title}
+    if theory:
+        info["relative_error"] = fit.rate / theory - 1.0
+    (folder / "growth.json").write_text(json.dumps(info, indent=2) + "\n")
+    plot_growth(folder / "growth.png", t, amplitude, theory, fit.rate, title,
+                   window=(fit.t0, fit.t1))
+
+
+def plot_growth(path: Path, t: np.ndarray, amplitude: np.ndarray, theory: float | None,
+                fitted: float | None = None, title: str = "", window=None) -> None:
+    """PNG of a mode amplitude against time (log scale) with the linear-theory slope, the fit
+    window shaded and the fit's relative error against theory in the legend (call on one rank).
+
+    Args:
+        window: (t0, t1) of the fit, or None.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    label = "flipfem"
+    if fitted is not None:
+        label += f": fitted rate {fitted:.4g}"
+        if theory:
+            label += f" ({fitted / theory - 1:+.2%} from theory)"
+    ax.semilogy(t, amplitude, "o", ms=3, mfc="none", label=label)
+    if window is not None:
+        ax.axvspan(window[0], window[1], color="0.9", zorder=0,
+                   label=f"fit window [{window[0]:.3g}, {window[1]:.3g}]")
+    if theory is not None:
+        # the theory line through the fit window's start, where the eigenmode has settled
+        i = int(np.argmin(np.abs(t - window[0]))) if window is not None else 0
+        line = amplitude[i] * np.exp(theory * (t - t[i]))
+        keep = line <= 3.0 * np.max(amplitude)
+        ax.semilogy(t[keep], line[keep], "k--", label=f"linear theory {theory:.4g}")
+    ax.set_xlabel("t")
+    ax.set_ylabel("mode amplitude |a_k|")
+    ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# -- quantities --------------------------------------------------------------------------------
+def cell_quantity(cells: dict, name: str) -> np.ndarray:
+    """A cell field by name: a scalar field, a vector's magnitude (``magnetic_field``) or one
+    of its components (``magnetic_field.x``)."""
+    base, _, comp = name.partition(".")
+    if base not in cells:
+        raise KeyError(f"no cell field {base!r} recorded (have: {', '.join(sorted(cells))})")
+    v = np.asarray(cells[base], float)
+    if v.ndim == 1:
+        return v
+    if comp:
+        return v[:, AXES.index(comp) if comp in AXES else int(comp)]
+    return np.linalg.norm(v, axis=1)
+
+
+def particle_quantity(parts: dict, name: str) -> np.ndarray:
+    """A carried quantity by name: ``tracer`` (tracer / mass: 1 for the fluid that started in
+    the upper half of the box, 0 below), ``speed`` (|u_p|), ``field`` (|mu_p| / V_p), any
+    carried array (a vector's magnitude) or a component (``velocity.x``)."""
+    if name == "tracer" and "tracer" in parts:
+        return parts["tracer"] / np.where(parts["mass"] > 0, parts["mass"], 1.0)
+    if name == "speed":
+        return np.linalg.norm(parts["velocity"], axis=1)
+    if name == "field" and "moment" in parts:
+        return np.linalg.norm(parts["moment"], axis=1) / parts["volume"]
+    base, _, comp = name.partition(".")
+    if base not in parts:
+        raise KeyError(f"no particle quantity {base!r} recorded (have: "
+                       f"{', '.join(sorted(parts))}, speed, field)")
+    v = np.asarray(parts[base], float)
+    if v.ndim == 1:
+        return v
+    if comp:
+        return v[:, AXES.index(comp) if comp in AXES else int(comp)]
+    return np.linalg.norm(v, axis=1)
+
+
+def flux_function(X: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The flux function of a 2D cell field on the logical grid of cell centres.
+
+    Args:
+        X: vertices, shape (nx+1, ny+1, 2).
+        B: cell field, logical C order, shape (nx*ny, >= 2).
+
+    Returns:
+        centres (nx, ny, 2) and A (nx, ny).
+    """
+    nx, ny = X.shape[0] - 1, X.shape[1] - 1
+    C = _cell_centres(X).reshape(nx, ny, 2)
+    b = np.asarray(B)[:, :2].reshape(nx, ny, 2)
+
+    def step(c0, c1, b0, b1):
+        bm, dx = 0.5 * (b0 + b1), c1 - c0
+        return bm[..., 0] * dx[..., 1] - bm[..., 1] * dx[..., 0]
+
+    A = np.zeros((nx, ny))
+    A[1:, 0] = np.cumsum(step(C[:-1, 0], C[1:, 0], b[:-1, 0], b[1:, 0]))
+    A[:, 1:] = A[:, :1] + np.cumsum(step(C[:, :-1], C[:, 1:], b[:, :-1], b[:, 1:]), axis=1)
+    return C, A
+
+
+# -- slices ------------------------------------------------------------------------------------
+def parse_slice(text: str | None, X: np.ndarray) -> tuple[int, float]:
+    """``"y=0.5"`` -> (normal axis, coordinate); None: the middle of the second axis."""
+    if not text:
+        a = 1
+        return a, float(0.5 * (X[..., a].min() + X[..., a].max()))
+    name, _, at = text.partition("=")
+    if name not in AXES[:3] or not at:
+        raise ValueError(f"slice {text!r}: expected AXIS=VALUE with AXIS one of x, y, z")
+    return AXES.index(name), float(at)
+
+
+def _plane(fr: Frames, normal: int, at: float):
+    """The logical cell layer of a 3D mesh nearest to x_normal = at: (vertex array of the
+    layer's lower face without the normal component (n1+1, n2+1, 2), cell selector, kept axes,
+    half thickness)."""
+    C = _cell_centres(fr.X).reshape(*fr.ncells, 3)
+    means = np.moveaxis(C[..., normal], normal, 0).reshape(fr.ncells[normal], -1).mean(axis=1)
+    k = int(np.argmin(np.abs(means - at)))
+    keep = [a for a in range(3) if a != normal]
+    Xl = np.take(fr.X, [k, k + 1], axis=normal).mean(axis=normal)[..., keep]
+    ids = np.arange(int(np.prod(fr.ncells))).reshape(fr.ncells)
+    sel = np.take(ids, k, axis=normal).ravel()
+    lo = np.take(fr.X[..., normal], k, axis=normal).mean()
+    hi = np.take(fr.X[..., normal], k + 1, axis=normal).mean()
+    return Xl, sel, keep, (lo, hi)
+
+
+def _panel_geometry(fr: Frames, plane):
+    """(vertex array (n1+1, n2+1, 2), cell selector, kept axes, particle slab or None)."""
+    if fr.dim == 2:
+        return fr.X, slice(None), [0, 1], None
+    return _plane(fr, *plane)
+
+
+# -- drawing -----------------------------------------------------------------------------------
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _draw_field(ax, fr: Frames, i: int, name: str, plane, vmin=None, vmax=None,
+                lines: bool = True):
+    Xl, sel, keep, _ = _panel_geometry(fr, plane)
+    n1, n2 = Xl.shape[0] - 1, Xl.shape[1] - 1
+    v = cell_quantity(fr.cells[i], name)[sel].reshape(n1, n2)
+    im = ax.pcolormesh(Xl[..., 0], Xl[..., 1], v, shading="flat",
+                       cmap="coolwarm" if name == "tracer" else "viridis", vmin=vmin, vmax=vmax)
+    if lines and fr.dim == 2 and "magnetic_field" in fr.cells[i]:
+        C, A = flux_function(fr.X, fr.cells[i]["magnetic_field"])
+        if np.ptp(A) > 0:
+            Cx, Cy, Aw = C[..., 0], C[..., 1], A
+            if fr.periodic[0]:  # one wrapped column each side closes the gaps at the seam
+                Lx = fr.X[-1, 0, 0] - fr.X[0, 0, 0]
+                Cx = np.concatenate([Cx[-1:] - Lx, Cx, Cx[:1] + Lx])
+                Cy = np.concatenate([Cy[-1:], Cy, Cy[:1]])
+                jump = A[-1] - A[0] + _seam_step(C, fr.cells[i]["magnetic_field"], Lx)
+                Aw = np.concatenate([A[-1:] - jump, A, A[:1] + jump])
+            levels = np.linspace(A.min(), A.max(), 22)[1:-1]
+            ax.contour(Cx, Cy, Aw, levels=levels, colors="white", linewidths=0.6, alpha=0.9)
+    _frame_axes(ax, Xl, keep)
+    return im
+
+
+def _seam_step(C, B, Lx):
+    """A(first column) - A(last column) across the periodic seam, as one more integration
+    step (so that the wrapped columns continue the contours)."""
+    nx, ny = C.shape[:2]
+    b = np.asarray(B)[:, :2].reshape(nx, ny, 2)
+    bm = 0.5 * (b[-1] + b[0])
+    dx = C[0] + np.array([Lx, 0.0]) - C[-1]
+    return bm[:, 0] * dx[:, 1] - bm[:, 1] * dx[:, 0]
+
+
+def _frame_axes(ax, Xl, keep):
+    ax.set_xlim(Xl[..., 0].min(), Xl[..., 0].max())
+    ax.set_ylim(Xl[..., 1].min(), Xl[..., 1].max())
+    ax.set_aspect("equal")
+    ax.set_xlabel(AXES[keep[0]])
+    ax.set_ylabel(AXES[keep[1]])
+
+
+def _draw_particles(ax, fr: Frames, i: int, colour: str, plane, vmin=None, vmax=None):
+    Xl, _, keep, slab = _panel_geometry(fr, plane)
+    p = fr.particles[i]
+    if not p:
+        ax.text(0.5, 0.5, "no particles\nrecorded", ha="center", va="center",
+                transform=ax.transAxes)
+        _frame_axes(ax, Xl, keep)
+        return None
+    x = np.asarray(p["x"], float)
+    c = particle_quantity(p, colour)
+    if slab is not None:
+        normal = ({0, 1, 2} - set(keep)).pop()
+        w = (x[:, normal] >= slab[0]) & (x[:, normal] <= slab[1])
+        x, c = x[w], c[w]
+    cmap = "coolwarm" if colour == "tracer" else "viridis"
+    size = max(0.3, min(4.0, 2.0e4 / max(len(x), 1)))
+    sc = ax.scatter(x[:, keep[0]], x[:, keep[1]], c=c, s=size, cmap=cmap, vmin=vmin, vmax=vmax,
+                    linewidths=0, rasterized=True)
+    _frame_axes(ax, Xl, keep)
+    return sc
+
+
+def _field_range(fr, frames, name, plane):
+    _, sel, _, _ = _panel_geometry(fr, plane)
+    vals = np.concatenate([cell_quantity(fr.cells[i], name)[sel] for i in frames])
+    return float(vals.min()), float(vals.max())
+
+
+def plot_snapshots(fr: Frames, path: Path, field_name: str = "density", colour: str = "tracer",
+                   times=None, count: int = 6, plane=(1, 0.0), title: str = "") -> list[int]:
+    """``snapshots.png``: a row of the cell field ``field_name`` (with field lines of B in 2D)
+    and a row of the particles coloured by ``colour`` at up to ``count`` times (or the frames
+    nearest ``times``). Returns the frames drawn."""
+    plt = _plt()
+    frames = fr.pick(times, count)
+    have_particles = any(fr.particles[i] for i in frames)
+    rows = 2 if have_particles else 1
+    Xl, _, _, _ = _panel_geometry(fr, plane)
+    aspect = np.ptp(Xl[..., 1]) / max(np.ptp(Xl[..., 0]), 1e-300)
+    w = 2.3
+    fig, axes = plt.subplots(rows, len(frames), figsize=(w * len(frames) + 1.2,
+                                                         rows * (w * aspect + 0.7) + 0.5),
+                             squeeze=False, constrained_layout=True)
+    vmin, vmax = _field_range(fr, frames, field_name, plane)
+    im = sc = None
+    for col, i in enumerate(frames):
+        im = _draw_field(axes[0, col], fr, i, field_name, plane, vmin, vmax)
+        axes[0, col].set_title(f"t = {fr.times[i]:.3g}")
+        if rows == 2:
+            sc = _draw_particles(axes[1, col], fr, i, colour, plane,
+                                 *((0.0, 1.0) if colour == "tracer" else (None, None))) or sc
+        for r in range(rows):
+            if col:
+                axes[r, col].set_ylabel("")
+                axes[r, col].set_yticklabels([])
+    lab = "passive colour" if field_name == "tracer" else field_name
+    if fr.dim == 2 and "magnetic_field" in fr.cells[frames[0]]:
+        lab += " and field lines of B"
+    fig.colorbar(im, ax=axes[0, :].tolist(), shrink=0.9,
+                 label="passive colour (1: started above the middle)" if field_name == "tracer"
+                 else field_name)
+    if sc is not None:
+        fig.colorbar(sc, ax=axes[1, :].tolist(), shrink=0.9,
+                     label="started above the middle" if colour == "tracer" else colour)
+    sub = f"top: {lab}" + (f"; bottom: particles coloured by {'their starting side' if colour == 'tracer' else colour}" if rows == 2 else "")  # noqa: E501
+    if fr.dim == 3:
+        sub += f"; slice {AXES[plane[0]]} = {plane[1]:.3g}"
+    fig.suptitle((title + "\n" if title else "") + sub, fontsize=9)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return frames
+
+
+def plot_energy(diag: dict, path: Path, title: str = "") -> None:
+    """``energy.png``: kinetic and magnetic energy and the change of the internal energy
+    against time, and below the total energy's drift (E(t) - E(0)) / E(0)."""
+    plt = _plt()
+    t = diag["time"]
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(6.4, 5.6), sharex=True,
+                                 gridspec_kw={"height_ratios": [2, 1]}, constrained_layout=True)
+    a1.plot(t, diag["kinetic"], label="kinetic")
+    if np.any(diag.get("magnetic", np.zeros(1)) != 0):
+        a1.plot(t, diag["magnetic"], label="magnetic")
+    a1.plot(t, diag["internal"] - diag["internal"][0], label="internal - internal(0)")
+    a1.set_ylabel("energy")
+    a1.legend()
+    a1.set_title(title, fontsize=9)
+    e0 = diag["total"][0]
+    a2.plot(t, (diag["total"] - e0) / (e0 if e0 else 1.0), "k")
+    a2.set_ylabel("(E - E(0)) / E(0)")
+    a2.set_xlabel("t")
+    a2.ticklabel_format(axis="y", style="sci", scilimits=(-2, 2))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_growth_from_folder(folder: Path) -> bool:
+    """Redraw ``growth.png`` from diagnostics.csv and growth.json; False if the run has none."""
+    from flipfem.run import diagnostics, io
+
+    folder = Path(folder)
+    if not (folder / "growth.json").is_file():
+        return False
+    d = io.read_diagnostics(folder / "diagnostics.csv")
+    info = json.loads((folder / "growth.json").read_text())
+    fit = diagnostics.fit_growth(d["time"], d["mode_amplitude"], info["t0"], info["t1"])
+    write_growth(folder, d["time"], d["mode_amplitude"], info["theory_rate"], fit,
+                 info.get("title", ""))
+    return True
+
+
+def movie(fr: Frames, path: Path, field_name: str = "density", colour: str = "tracer",
+          plane=(1, 0.0), fps: int = 4) -> Path:
+    """An animated gif of every frame: the field (with field lines) and the particles side by
+    side (matplotlib's pillow writer)."""
+    from matplotlib import animation
+
+    plt = _plt()
+    if not animation.PillowWriter.isAvailable():
+        raise RuntimeError("--movie needs pillow (python3-pil) for matplotlib's gif writer")
+    Xl, _, _, _ = _panel_geometry(fr, plane)
+    aspect = np.ptp(Xl[..., 1]) / max(np.ptp(Xl[..., 0]), 1e-300)
+    cols = 2 if any(fr.particles) else 1
+    fig, axes = plt.subplots(1, cols, figsize=(3.2 * cols, 3.2 * aspect + 0.8), squeeze=False)
+    vmin, vmax = _field_range(fr, range(len(fr.times)), field_name, plane)
+    writer = animation.PillowWriter(fps=fps)
+    with writer.saving(fig, str(path), dpi=90):
+        for i in range(len(fr.times)):
+            for ax in axes[0]:
+                ax.clear()
+            _draw_field(axes[0, 0], fr, i, field_name, plane, vmin, vmax)
+            axes[0, 0].set_title(f"{field_name}, t = {fr.times[i]:.3g}", fontsize=9)
+            if cols == 2:
+                _draw_particles(axes[0, 1], fr, i, colour, plane,
+                                *((0.0, 1.0) if colour == "tracer" else (None, None)))
+                axes[0, 1].set_title(f"particles: {colour}", fontsize=9)
+            fig.tight_layout()
+            writer.grab_frame()
+    plt.close(fig)
+    return path
+
+
+def _title(folder: Path) -> str:
+    """``name: description`` of the run's scene (from its scene.toml), else the folder name."""
+    import tomllib
+
+    try:
+        sc = tomllib.loads((folder / "scene.toml").read_text()).get("scene", {})
+        return ": ".join(x for x in (sc.get("name", ""), sc.get("description", "")) if x)
+    except (OSError, tomllib.TOMLDecodeError):
+        return folder.name
+
+
+def run_pictures(folder: Path, field_name: str | None = None, colour: str = "tracer",
+                 times=None, count: int = 6, slice_text: str | None = None,
+                 with_movie: bool = False, out: Path | None = None,
+                 source: str = "auto") -> list[Path]:
+    """Draw the pictures of a run folder into ``out`` (default: the folder): snapshots.png,
+    energy.png, growth.png (where the run seeded a mode) and with ``with_movie`` movie.gif.
+    Returns the files written."""
+    from flipfem.run import io
+
+    folder = Path(folder)
+    out = Path(out) if out else folder
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    name = _title(folder)
+    fr = load(folder, source)
+    if field_name is None:
+        field_name = "tracer" if "tracer" in fr.cells[0] else "density"
+    plane = parse_slice(slice_text, fr.X) if fr.dim == 3 else (1, 0.0)
+    if colour == "tracer" and not any("tracer" in p for p in fr.particles):
+        colour = "speed"
+    plot_snapshots(fr, out / "snapshots.png", field_name, colour, times, count, plane, name)
+    written.append(out / "snapshots.png")
+    if (folder / "diagnostics.csv").is_file():
+        plot_energy(io.read_diagnostics(folder / "diagnostics.csv"), out / "energy.png", name)
+        written.append(out / "energy.png")
+    if out == folder and plot_growth_from_folder(folder):
+        written.append(out / "growth.png")
+    if with_movie:
+        written.append(movie(fr, out / "movie.gif", field_name, colour, plane))
+    return written

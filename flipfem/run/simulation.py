@@ -1,0 +1,833 @@
+"""Running a scene: mesh, particles, the FLIP cycle step after step, diagnostics and output.
+
+One step (docs/method.md, "The FLIP cycle"): P2G (:class:`flipfem.run.flip.Transfer`), the
+implicit Lagrangian grid solve (:class:`flipfem.grid.solver.LagrangianStep`), G2P of the changes,
+move and relocate. A step that fails after P2G (the nonlinear solve does not converge, the mesh
+would tangle, the resistive or field-transfer solve fails, a particle is lost) is undone and
+retried with dt/2 (``solver.retries`` times); a failure of P2G itself (the mass-matrix solve
+with a vertex without particles, the projection) cannot be helped by a smaller step. Either
+way a checkpoint and the particles are written to the run folder and :class:`SolverFailure` is
+raised (the CLI exits with status 3). SIGTERM and SIGINT end the run after the current step
+with a checkpoint (:class:`RunInterrupted`, exit status 4); :mod:`flipfem.run.checkpoint` holds
+everything a continued run needs (``run(..., restart=...)``).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+from mpi4py import MPI
+
+from flipfem.geometry import mesh
+from flipfem.options import SceneError
+from flipfem.particles import store as particles
+from flipfem.problems import conditions
+from flipfem.run import diagnostics, io
+
+
+class SolverFailure(RuntimeError):
+    """A step failed even after its retries; the state was written before this is raised."""
+
+
+class RunInterrupted(RuntimeError):
+    """SIGTERM or SIGINT stopped the run after a step; a checkpoint was written."""
+
+
+#: failures inside a step that end the step (retried, then a clean exit), not bugs
+STEP_ERRORS = (RuntimeError, FloatingPointError, np.linalg.LinAlgError)
+
+
+def totals(store: particles.ParticleStore, comm: MPI.Comm = MPI.COMM_WORLD) -> dict:
+    """Global conserved totals of the particles (collective): mass, momentum, energies."""
+    m = store.mass
+    u = store.velocity
+    d = u.shape[1]
+    local = np.zeros(8)
+    local[0] = m.sum()
+    local[1:1 + d] = (m[:, None] * u).sum(axis=0)
+    local[4:4 + d] = 0.5 * (m[:, None] * u**2).sum(axis=0)
+    local[7] = (m * store.energy).sum()
+    g = np.empty_like(local)
+    comm.Allreduce(local, g, op=MPI.SUM)
+    kin = g[4:7]
+    return {"mass": g[0], "momentum_x": g[1], "momentum_y": g[2], "momentum_z": g[3],
+            "kinetic_x": kin[0], "kinetic_y": kin[1], "kinetic_z": kin[2],
+            "kinetic": kin.sum(), "internal": g[7], "magnetic": 0.0,
+            "total": kin.sum() + g[7]}
+
+
+class Simulation:
+    """A scene's mesh, particles and FLIP cycle (collective construction)."""
+
+    def __init__(self, scene, comm: MPI.Comm = MPI.COMM_WORLD, lm=None, store=None):
+        from flipfem.grid import physics, solver
+        from flipfem.run import flip
+
+        missing = [t for t in scene.physics.terms if t not in physics.TERMS]
+        if missing:
+            raise SceneError(scene.source, "physics.terms",
+                             f"{', '.join(missing)} not implemented; implemented: "
+                             + ", ".join(physics.TERMS))
+        self.scene, self.comm = scene, comm
+        self.lm = lm or mesh.from_scene(scene, comm)
+        self.store = store if store is not None else conditions.seed(self.lm, scene)
+        if store is None:
+            self._check_seeded()
+        self.transfer = flip.Transfer(self.lm, scene)
+        #: the prescribed flow of a kinematic scene (:mod:`flipfem.problems.kinematic`), else None
+        self.kinematic = None
+        if scene.kinematic.enabled:
+            from flipfem.problems.kinematic import Kinematic
+
+            self.kinematic = Kinematic(scene, self.lm)
+            if store is None:
+                self.kinematic.set_particles(self.store, 0.0)
+        #: figures of the moments' start from the vector potential (empty if not used)
+        self.moments_start = {}
+        if store is None and self.transfer.magnetic:
+            self._start_moments()
+        self.step_solver = solver.LagrangianStep(self.lm, scene)
+        self.t = 0.0
+        self.step = 0
+        self._resistive = next((t for t in self.step_solver.terms if t.name == "resistive"),
+                               None)
+        #: 3D resistive scenes: sum over the steps of -2 dt int E . B, the resistive change of
+        #: the magnetic helicity since t = 0 (diagnostics column helicity_resistive)
+        self.helicity_resistive = 0.0
+        self.h = _cell_widths(self.lm)
+        self._fields = None
+        self.last_dt = 0.0
+        #: the projected cell field of the last totals() row (magnetic scenes), or None
+        self.last_field = None
+
+    def _check_seeded(self) -> None:
+        """Refuse an initial state whose density, pressure or energy is not positive at a
+        particle: m_p = rho V_p > 0 and e_p = p / ((gamma - 1) rho) > 0 (collective)."""
+        st = self.store
+        problem = None
+        for what, v in (("density (particle mass)", st.mass),
+                        ("pressure (specific internal energy)", st.energy)):
+            bad = ~(np.isfinite(v) & (v > 0))
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                x = ", ".join(f"{c:.4g}" for c in st.x[i])
+                problem = (f"the {what} is not positive at {int(bad.sum())} particles, e.g. "
+                           f"{v[i]:.4g} at x = ({x})")
+                break
+        problem = next((p for p in self.comm.allgather(problem) if p), None)
+        if problem:
+            raise SceneError(self.scene.source, f"initial ({self.scene.initial.kind})",
+                             problem)
+
+    # -- checkpoint state ---------------------------------------------------------------------
+    def state(self) -> tuple[dict, dict]:
+        """What a continued run needs besides the scene: (scalars, this rank's arrays).
+
+        Scalars: t, step, the last dt, the running resistive helicity change; arrays: the
+        resistive term's sustained current J0 (set at the first step) where it exists, and the
+        3D helicity diagnostic's vector potential (the initial guess of its next CG solve)."""
+        scalars = {"t": self.t, "step": self.step, "dt": self.last_dt,
+                   "helicity_resistive": self.helicity_resistive}
+        arrays = {}
+        res = self._resistive
+        if res is not None and res.J0 is not None:
+            arrays["J0"] = res.J0
+        scalars["J0"] = "J0" in arrays
+        hel = self._fields.helicity if self._fields is not None else None
+        if hel is not None:
+            arrays["helicity_potential"] = hel._x.getArray(readonly=True).copy()
+        # this rank's part of the mesh by logical id: a restart on another partition is
+        # fitted to it (checkpoint.repartition)
+        lm = self.lm
+        arrays["cell_logical"] = np.asarray(lm.cell_logical, dtype=np.int64)
+        arrays["dof_logical"] = np.asarray(lm.dof_logical[: lm.Q1.dofmap.index_map.size_local],
+                                           dtype=np.int64)
+        return scalars, arrays
+
+    def restore(self, scalars: dict, arrays: dict) -> None:
+        """Set the state written by :meth:`state` (the store is given to the constructor)."""
+        self.t, self.step = float(scalars["t"]), int(scalars["step"])
+        self.last_dt = float(scalars["dt"])
+        self.helicity_resistive = float(scalars["helicity_resistive"])
+        if scalars.get("J0"):
+            self._resistive.J0 = np.array(arrays["J0"])
+        if "helicity_potential" in arrays:
+            if self._fields is None:
+                self._fields = diagnostics.FieldDiagnostics(self.lm)
+            self._fields.helicity._x.getArray()[:] = arrays["helicity_potential"]
+
+    def _start_moments(self) -> None:
+        """``particles.moments``: replace the seeded B(x_p) V_p by moments whose deposit is
+        the discrete curl of the condition's vector potential ("potential", and "auto" when
+        the condition gives one) or the condition's field at the cell centres
+        ("cell_centres")."""
+        scene, lm = self.scene, self.lm
+        ic = conditions.get(scene.initial.kind)
+        choice = scene.particles.moments
+        ctx = conditions.context(scene, lm)
+        if choice == "cell_centres":
+            centres = self.transfer.x0.mean(axis=1)
+            state = ic.state(scene.initial.params, centres, ctx)
+            B = state.get("magnetic_field", np.zeros_like(centres))
+            self.moments_start = self.transfer.moments_from_cell_field(self.store, B)
+        elif choice != "field" and ic.potential is not None:
+            A = ic.potential(scene.initial.params, lm.vertex_coords[lm.dof_logical], ctx)
+            self.moments_start = self.transfer.moments_from_potential(self.store, A)
+
+    def cfl_dt(self, grid) -> float:
+        """dt = cfl min_c h_c / (c_c + |u|_c) (c the sound speed, |u| the largest vertex speed
+        of the cell); the solve is implicit, so cfl > 1 is allowed."""
+        gamma = self.scene.physics.gamma
+        c = np.sqrt(gamma * (gamma - 1.0) * np.maximum(grid.cell_energy, 0.0))
+        speed = np.linalg.norm(grid.u0[self.lm.cell_dofs], axis=2).max(axis=1)
+        local = np.min(self.h / np.maximum(c + speed, 1e-300)) if self.h.size else np.inf
+        return self.scene.time.cfl * self.comm.allreduce(local, op=MPI.MIN)
+
+    def advance(self, dt_max: float | None = None) -> dict:
+        """One FLIP step, with retries at dt/2; returns the step's figures.
+
+        Raises:
+            SolverFailure: P2G failed, or every try of the step failed (the store is left as
+                it was before the step).
+        """
+        where = f"step {self.step + 1} at t = {self.t:.6g}"
+        try:
+            grid = self.transfer.to_grid(self.store)
+        except STEP_ERRORS as e:
+            raise SolverFailure(f"{where}: {_one_line(e)} (the particle state itself fails, "
+                                "so a smaller step cannot help)") from e
+        kin = self.kinematic
+        if kin is not None:          # the grid starts with the flow, not the deposit
+            grid.u0[:] = kin.vertex_velocity(self.t)
+        dt = self.scene.time.dt if self.scene.time.dt is not None else self.cfl_dt(grid)
+        if dt_max is not None:
+            dt = min(dt, dt_max)
+        if not (np.isfinite(dt) and dt > 0.0):
+            raise SolverFailure(f"{where}: the CFL time step is {dt:.3g} (a sound or flow speed "
+                                "that is not finite: check physics.gamma and the initial state)")
+        s = self.step_solver
+        s.begin(grid)
+        res = self._resistive
+        J0 = res.J0 if res is not None else None
+        tries = []
+        for _ in range(self.scene.solver.retries + 1):
+            # the grid solve does not touch the particles: their copy (to undo a step that
+            # fails in G2P, the field transfer or the relocate) is taken after it, so that it
+            # and the solve's preconditioner, Krylov vectors and temporaries are not held at
+            # the same time (3D, 2^3 per cell: 1 KB per cell)
+            saved = None
+            try:
+                result = (s.solve(dt) if kin is None
+                          else s.prescribe(dt, kin.vertex_midpoint(self.t, dt)))
+                if result.converged:
+                    # serially the masses are not changed in place after the solve (G2P, the
+                    # moves and the particle control make new arrays where they change them):
+                    # the array itself is the undo state (3D, 2^3 per cell: 64 B per cell); in
+                    # parallel the migration exchanges particles in place, masses included
+                    share = ("mass",) if self.comm.size == 1 else ()
+                    saved = {k: v if k in share else v.copy()
+                             for k, v in self.store.arrays().items()}
+                    out = self._finish_step(grid, result, dt)
+                    break
+                why = f"SNES reason {result.reason}"
+            except STEP_ERRORS as e:
+                why = _one_line(e)
+            tries.append((dt, why))
+            if saved is not None:
+                _restore_into(self.store, saved)
+            if res is not None:
+                res.J0 = J0
+            dt *= 0.5
+        else:
+            raise SolverFailure(f"{where}: the step failed for dt = "
+                                + ", ".join(f"{d:.3g} ({r})" for d, r in tries))
+        out["retries"] = len(tries)
+        return out
+
+    def _finish_step(self, grid, result, dt) -> dict:
+        """G2P, move, even out, time and step counters, particle control (after a converged
+        solve)."""
+        res = self._resistive
+        self.transfer.to_particles(self.store, grid, result)
+        moved = self.transfer.move(self.store, result, dt)
+        if self.scene.particles.shift > 0.0 and "volume" in self.store.extra:
+            self.transfer.even_out(self.store, self.scene.particles.shift)
+        step = self.step + 1
+        ctl = self.scene.control
+        controlled = {}
+        if ctl.enabled and step % ctl.interval == 0:
+            from flipfem.particles.control import control
+
+            c = control(self.lm, self.store, ctl.min_per_cell, ctl.target_per_cell,
+                        ctl.max_per_cell, self.scene.particles.cell_shape)
+            controlled = {"control_created": c["created"], "control_removed": c["removed"],
+                          "control_skipped": c["skipped"], "control_seconds": c["seconds"]}
+        if res is not None and self.lm.dim == 3:
+            self.helicity_resistive += res.helicity_source
+        if self.kinematic is not None:
+            self.kinematic.set_particles(self.store, self.t + dt)
+        self.t += dt
+        self.step = step
+        self.last_dt = dt
+        field = {}
+        if self.transfer.magnetic and self.transfer.field_transfer == "mass_matrix":
+            field = {"field_iterations": self.transfer.field_iterations,
+                     "field_residual": self.transfer.field_residual}
+        return {"dt": dt, "snes_iterations": result.snes_iterations,
+                "krylov_iterations": result.krylov_iterations, **moved, **controlled, **field}
+
+    def totals(self) -> dict:
+        """Particle totals, and for magnetic scenes the grid field's energy sum V |B|^2 / 2,
+        relative div B, current density, vorticity (and in 3D int J . B and the magnetic
+        helicity) at the current particle state
+        (:class:`flipfem.run.diagnostics.FieldDiagnostics`; collective)."""
+        row = totals(self.store, self.comm)
+        if self.transfer.magnetic:
+            B, _ = self.transfer.magnetic_field(self.store)
+            self.last_field = B
+            row["magnetic"] = self.transfer.magnetic_energy
+            row["divb"] = self.transfer.divb
+            row["total"] += row["magnetic"]
+            if self._fields is None:
+                self._fields = diagnostics.FieldDiagnostics(self.lm)
+            row.update(self._fields.row(self.store, B))
+            if self.kinematic is not None and self.kinematic.has_exact:
+                row.update(self.kinematic.exact_row(B, self.t))
+            if self._resistive is not None and "helicity" in row:
+                row["helicity_resistive"] = self.helicity_resistive
+        return row
+
+    def destroy(self) -> None:
+        self.step_solver.destroy()
+        self.transfer.destroy()
+        if self._fields is not None:
+            self._fields.destroy()
+
+
+def _one_line(e: BaseException) -> str:
+    text = " ".join(str(e).split()) or type(e).__name__
+    return text if len(text) < 300 else text[:297] + "..."
+
+
+def _restore_into(store, saved: dict) -> None:
+    """Put the arrays ``saved`` (name -> array, as ``store.arrays()`` gave them) back into
+    ``store`` (the same object: references to it stay valid)."""
+    for k in particles.CORE_FIELDS:
+        setattr(store, k, saved[k])
+    store.extra = {k: v for k, v in saved.items() if k not in particles.CORE_FIELDS}
+
+
+def _cell_widths(lm) -> np.ndarray:
+    """Smallest logical extent of each owned cell (mean edge length per direction)."""
+    xc = lm.vertex_coords[lm.cell_vertices]
+    d = lm.dim
+    widths = []
+    for a in range(d):
+        lo = [v for v in range(2**d) if not (v >> a) & 1]
+        edges = np.stack([xc[:, v | (1 << a)] - xc[:, v] for v in lo], axis=1)
+        widths.append(np.linalg.norm(edges, axis=2).mean(axis=1))
+    return np.min(widths, axis=0)
+
+
+def grid_fields(sim, names) -> list:
+    """The output fields ``names`` (scene ``output.fields``) deposited from the particles, as
+    DOLFINx functions: cell (DG0) density m_c/V_c, internal energy E_c/m_c, pressure
+    (gamma - 1) rho e, particles per cell, magnetic field B and magnetization M; vertex (Q1)
+    velocity (lumped momentum / lumped mass) and phi of the projection (collective)."""
+    from dolfinx import fem
+
+    from flipfem.particles import transfer
+
+    lm, st, n = sim.lm, sim.store, sim.lm.num_owned
+    out = []
+
+    def cell(name, values, vector=False):
+        space = lm.vector_space("DG0") if vector else lm.DG0
+        f = fem.Function(space, name=name)
+        bs = space.dofmap.index_map_bs
+        f.x.array[: n * bs] = np.asarray(values).ravel()
+        out.append(f)
+
+    shape = sim.scene.particles.cell_shape
+    q = transfer.p2g_cell(lm, st, np.column_stack([st.mass, st.mass * st.energy]), shape)
+    V = lm.cell_volumes[:n]
+    rho = q[:, 0] / V
+    e = np.where(q[:, 0] > 0, q[:, 1] / np.where(q[:, 0] > 0, q[:, 0], 1.0), 0.0)
+    for name in names:
+        if name == "density":
+            cell(name, rho)
+        elif name == "internal_energy":
+            cell(name, e)
+        elif name == "pressure":
+            cell(name, (sim.scene.physics.gamma - 1.0) * rho * e)
+        elif name == "particles_per_cell":
+            cell(name, np.bincount(st.cell, minlength=n).astype(float))
+        elif name == "velocity":
+            m, mom = fem.Function(lm.Q1), fem.Function(lm.vector_space("Q1"), name=name)
+            transfer.lumped_mass(lm, st, m)
+            transfer.p2g_vertex(lm, st, st.mass[:, None] * st.velocity, mom)
+            mv = m.x.array
+            mom.x.array.reshape(-1, lm.dim)[:] /= np.where(mv > 0, mv, 1.0)[:, None]
+            out.append(mom)
+        elif name in ("magnetic_field", "magnetization", "phi") and sim.transfer.magnetic:
+            M = transfer.p2g_cell(lm, st, st.extra["moment"], shape) / V[:, None]
+            r = sim.transfer.projection.project(M)
+            if name == "magnetic_field":
+                cell(name, r.B, vector=True)
+            elif name == "magnetization":
+                cell(name, M, vector=True)
+            else:
+                phi = fem.Function(lm.Q1, name="phi")
+                phi.x.array[:] = sim.transfer.projection.phi.x.array
+                out.append(phi)
+    return out
+
+
+#: exit statuses of a run (the CLI's): finished, failed step, stopped by a signal
+EXIT_OK, EXIT_FAILED, EXIT_INTERRUPTED = 0, 3, 4
+
+
+class _Signals:
+    """SIGTERM / SIGINT set a flag (the run stops after the current step, all ranks together,
+    with a checkpoint); a second signal stops at once (KeyboardInterrupt, no checkpoint). The
+    previous handlers are restored on exit."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self):
+        self.received = 0
+        self._old = {}
+
+    def __enter__(self):
+        for s in self.SIGNALS:
+            try:
+                self._old[s] = signal.signal(s, self._handle)
+            except ValueError:  # not the main thread: no handlers, the run is not stoppable
+                pass
+        return self
+
+    def _handle(self, signum, frame):
+        if self.received:
+            raise KeyboardInterrupt(f"second {signal.Signals(signum).name}")
+        self.received = signum
+
+    def __exit__(self, *exc):
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
+def run(scene, folder: str | None = None, quiet: bool = False,
+        comm: MPI.Comm = MPI.COMM_WORLD, restart: dict | None = None,
+        force: bool = False) -> str:
+    """Run ``scene`` into a run folder; returns a summary of what ran.
+
+    Unless ``quiet``, a run that has to compile numba kernels says so on stderr, with the time
+    it took (:class:`flipfem.jit.CompileWatch`).
+
+    Args:
+        restart: continue from a checkpoint: :func:`flipfem.run.checkpoint.read`'s dict plus
+            ``"from"`` (the run folder it belongs to); ``folder`` None continues in that
+            folder, else the continued run goes to the new ``folder``.
+        force: run even where :func:`preflight` estimates more memory than the machine has.
+
+    Raises:
+        SceneError: input that cannot run (:func:`preflight`), before anything is written.
+        FileExistsError: the folder holds a run already.
+        SolverFailure: a step failed (checkpoint written; exit status 3).
+        RunInterrupted: SIGTERM/SIGINT (checkpoint written; exit status 4).
+    """
+    from flipfem import jit
+
+    preflight(scene, folder, comm, force=force, state=restart is None,
+              check_folder=restart is None or folder is not None)
+    with jit.CompileWatch(None if quiet else jit.rank0_printer(comm)) as watch:
+        return _run(scene, folder, quiet, comm, watch, restart)
+
+
+def memory_estimate(scene, ranks: int = 1) -> float:
+    """Estimated peak resident memory of a run in bytes (all ranks together): a fixed
+    300 MB per rank (Python, DOLFINx, PETSc, numba) plus per particle and per cell costs of
+    about 2.5 times the measured peaks of two steps (serial, 2D default scene 128x128 with
+    4x4 and 64x64 with 12x12 per cell: ~240 B per particle, ~2.5 kB per cell; 3D field loop
+    8^3 and 16^3 with 2^3 and 5^3 per cell: ~300 B per particle, ~7 kB per cell); a guard
+    against runs that cannot fit, not a prediction."""
+    cells = float(np.prod(scene.mesh.cells or (1,)))
+    n = cells * float(np.prod(scene.particles.per_cell))
+    per_particle, per_cell = MEMORY_PER_PARTICLE[scene.dim], MEMORY_PER_CELL[scene.dim]
+    return 300e6 * ranks + per_particle * n + per_cell * cells
+
+
+#: bytes per particle and per cell of :func:`memory_estimate` (2D, 3D)
+MEMORY_PER_PARTICLE = {2: 600.0, 3: 800.0}
+MEMORY_PER_CELL = {2: 6e3, 3: 18e3}
+
+
+def machine_memory() -> float:
+    """Physical memory of this machine in bytes (MemTotal; inf where unknown)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemTotal:"):
+                    return float(line.split()[1]) * 1024.0
+    except OSError:
+        pass
+    return float("inf")
+
+
+def preflight(scene, folder=None, comm: MPI.Comm = MPI.COMM_WORLD, force: bool = False,
+              state: bool = True, check_folder: bool = True) -> None:
+    """Refuse input that cannot run, before anything is written (``flipfem check`` and
+    ``flipfem run``): an output folder that cannot be made (a file in its path, not writable,
+    already a run), an estimated memory beyond the machine's (unless ``force``), an initial
+    state whose density, pressure or energy is not positive (``state``; box meshes, on a
+    lattice; every mesh is checked again on the seeded particles).
+
+    Raises:
+        SceneError: the one line for the user (exit status 2).
+    """
+    problem = None
+    node = comm.Split_type(MPI.COMM_TYPE_SHARED)      # the ranks of this machine
+    nodes = comm.allreduce(int(node.rank == 0), op=MPI.SUM)
+    node.Free()
+    if comm.rank == 0:
+        if check_folder:
+            target = folder or scene.output.folder or "runs"
+            why = io.check_output_path(target)
+            if why:
+                problem = ("--out" if folder else "output.folder", why)
+        need, have = memory_estimate(scene, comm.size), machine_memory() * nodes
+        if problem is None and need > have and not force and scene.mesh.cells:
+            n = float(np.prod(scene.mesh.cells)) * float(np.prod(scene.particles.per_cell))
+            problem = ("mesh.cells/particles.per_cell",
+                       f"{float(np.prod(scene.mesh.cells)):.3g} cells and {n:.3g} particles "
+                       f"need about {need / 1e9:.3g} GB, more than the "
+                       f"{have / 1e9:.3g} GB of {nodes} machine(s) (--force runs anyway)")
+        if problem is None and state:
+            why = conditions.check_box_state(scene)
+            if why:
+                problem = (f"initial ({scene.initial.kind})", why)
+    problem = comm.bcast(problem, root=0)
+    if problem:
+        raise SceneError(scene.source, *problem)
+
+
+def _run(scene, folder, quiet, comm, watch, restart) -> str:
+    from flipfem.run import checkpoint
+
+    t_start = time.perf_counter()
+    wall_before = 0.0
+    if restart is None:
+        sim = Simulation(scene, comm)
+        out = io.make_run_folder(scene, folder, comm)
+        io.write_provenance(out, scene, comm)
+    else:
+        store = particles.ParticleStore(**{k: restart["particles"][k]
+                                           for k in particles.CORE_FIELDS},
+                                        extra={k: v for k, v in restart["particles"].items()
+                                               if k not in particles.CORE_FIELDS})
+        from flipfem.geometry import mesh
+
+        lm = mesh.from_scene(scene, comm)
+        repartitioned, arrays = checkpoint.repartition(lm, store, restart["arrays"])
+        sim = Simulation(scene, comm, lm=lm, store=store)
+        st = restart["attrs"]["state"]
+        sim.restore(st["sim"], arrays)
+        wall_before = float(st["wall_seconds"])
+        if folder is None:
+            out = Path(restart["from"])
+            if comm.rank == 0:    # the continued run's effective scene (time.end, ...)
+                (out / "scene.toml").write_text(scene.to_toml())
+        else:
+            out = io.make_run_folder(scene, folder, comm)
+            io.write_provenance(out, scene, comm)
+    t0 = time.perf_counter() - wall_before
+    log = io.RunLog(out, comm)
+    lm, o, T = sim.lm, scene.output, scene.time
+    n_global = comm.allreduce(len(sim.store), op=MPI.SUM)
+    extra = ("particles", "retries", "reflected", "migrated")
+    control_columns = ("control_created", "control_removed", "control_skipped",
+                       "control_seconds")
+    if scene.control.enabled:
+        extra += control_columns
+    if sim.transfer.magnetic:
+        extra += diagnostics.field_columns(lm, resistive=sim._resistive is not None)
+    if sim.kinematic is not None and sim.kinematic.has_exact:
+        from flipfem.problems.kinematic import EXACT_COLUMNS
+
+        extra += EXACT_COLUMNS
+    ic = conditions.get(scene.initial.kind)
+    growth = ic.growth(scene.initial.params, conditions.context(scene, lm)) if ic.growth else None
+    history = []
+    if growth is not None:
+        extra += ("mode_amplitude",)
+    from flipfem.run import latitude
+
+    scene_rec = latitude.recorder(sim)     # scene-specific results (magnetopause), or None
+    if scene_rec is not None:
+        extra += latitude.COLUMNS
+    run_state = {"dumped": {"fields": [], "particles": []}, "fields_file": "fields.xdmf"}
+    if restart is not None:
+        run_state.update(restart["attrs"]["state"]["run"])
+        history = [tuple(r) for r in restart["run"].get("history", np.zeros((0, 2)))]
+    dumped = run_state["dumped"]
+
+    def mode_row():
+        if growth is None:
+            return {}
+        a = diagnostics.mode_amplitude(sim.store, growth, comm)
+        history.append((sim.t, a))
+        return {"mode_amplitude": a}
+
+    def scene_row():
+        return scene_rec.row() if scene_rec is not None else {}
+
+    # -- the output files, new or continued
+    append = False
+    if restart is not None:
+        step0, t_ck = sim.step, sim.t
+        if folder is None:       # continue in the same folder: drop what came after the step
+            if comm.rank == 0:
+                io.truncate_diagnostics(out / "diagnostics.csv", step0)
+                io.trim_particles(out, step0)
+            times = io.xdmf_times(out / run_state["fields_file"]) if comm.rank == 0 else []
+            times = comm.bcast(times, root=0)
+            if times and max(times) <= t_ck * (1 + 1e-12) + 1e-300:
+                append = True
+                fields = out / run_state["fields_file"]
+                if comm.rank == 0 and io.xdmf_index(fields) != fields:   # cut short by a kill
+                    fields.write_bytes(io.xdmf_index(fields).read_bytes())
+            else:                # frames after the checkpoint (or a broken file): a new file
+                run_state["fields_file"] = f"fields_from{step0}.xdmf"
+        else:                    # a new folder: the rows up to the checkpoint come along
+            src = Path(restart["from"]) / "diagnostics.csv"
+            if comm.rank == 0 and src.is_file():
+                (out / "diagnostics.csv").write_text(src.read_text())
+                io.truncate_diagnostics(out / "diagnostics.csv", step0)
+            dumped["fields"], dumped["particles"] = [], []
+            run_state["fields_file"] = "fields.xdmf"
+        comm.Barrier()
+        log(f"restarted from {restart['path']} at step {step0}, t = {t_ck:.6g}, "
+            f"{comm.size} rank(s)" + ("; the mesh is partitioned otherwise than when the "
+                                      "checkpoint was written: particles and vertex arrays "
+                                      "redistributed, the run continues to round-off, not bit "
+                                      "for bit" if repartitioned else ""))
+    else:
+        log(f"started scene {scene.name!r} ({scene.source}) on {comm.size} rank(s)")
+    diag_append = restart is not None and (out / "diagnostics.csv").exists() \
+        if comm.rank == 0 else False
+    diag_append = comm.bcast(diag_append, root=0)
+    progress = io.Progress(T.end, quiet=quiet, comm=comm)
+    fields = io.FieldWriter(out / run_state["fields_file"], lm.msh, comm, append=append)
+
+    snaps = None
+    if o.snapshots or o.snapshot_times:
+        if "tracer" not in sim.store.extra:
+            # a passive colour: mass x 1 for the particles that start in the upper half of
+            # the box (the last coordinate), so tracer / mass shows where each side's fluid went
+            z = lm.X[..., -1]
+            sim.store.extra["tracer"] = sim.store.mass * (sim.store.x[:, -1]
+                                                          > 0.5 * (z.min() + z.max()))
+        snaps = io.Snapshots(out / "snapshots.npz", sim, o.snapshots, T.end,
+                             times=o.snapshot_times)
+        if restart is None:
+            snaps.maybe_record()
+        else:
+            _restore_snapshots(snaps, restart, run_state)
+
+    def dump(what=("fields", "particles")):
+        """Write the fields and/or particles of this step, once per step."""
+        if "fields" in what and sim.step not in dumped["fields"]:
+            dumped["fields"].append(sim.step)
+            fields.write(grid_fields(sim, o.fields), sim.t)
+        if o.particles and "particles" in what and sim.step not in dumped["particles"]:
+            dumped["particles"].append(sim.step)
+            io.write_particles(out / "particles.h5", sim.step, sim.t, sim.store.arrays(), comm)
+
+    last = {"checkpoint": None, "wall": time.perf_counter()}
+
+    def save(reason):
+        """A checkpoint of the current state (collective)."""
+        scalars, arrays = sim.state()
+        state = {"sim": scalars, "run": run_state, "wall_seconds": time.perf_counter() - t0}
+        per_rank = {"particles": sim.store.arrays(), "arrays": arrays}
+        run_arrays = {"history": np.array(history, dtype=float).reshape(-1, 2)}
+        if snaps is not None:
+            state["run"]["snapshots_next"] = snaps._next
+            per_rank["arrays"] = {**arrays, "snapshot_rng": np.frombuffer(
+                json.dumps(snaps._rng.bit_generator.state).encode(), dtype=np.uint8)}
+            for i, r in enumerate(snaps.records):
+                for k, v in r.items():
+                    run_arrays[f"snapshots/r{i}/{k}"] = np.asarray(v)
+        from flipfem import __version__
+
+        try:
+            path, seconds, size = checkpoint.write(
+                out, sim.step, {"time": sim.t, "dt": sim.last_dt, "scene": scene.to_toml(),
+                                "reason": reason, "flipfem": __version__, "state": state},
+                per_rank, run_arrays, keep=o.checkpoint_keep, comm=comm)
+        except OSError as e:
+            if reason != "scheduled":
+                raise
+            log(f"warning: {e}; the run goes on")   # a full disk need not end the run
+            if comm.rank == 0:
+                import sys
+
+                print(f"flipfem: warning: {e}; the run goes on", file=sys.stderr, flush=True)
+            last["wall"] = time.perf_counter()
+            return None
+        last["checkpoint"], last["wall"] = str(path), time.perf_counter()
+        log(f"checkpoint {path.name} ({reason}): step {sim.step}, t = {sim.t:.6g}, "
+            f"{size / 1e6:.3g} MB in {seconds:.2f} s")
+        return path
+
+    def summary(status, code, reason):
+        io.write_summary(out, {"status": status, "exit_status": code, "steps": sim.step,
+                               "time": sim.t, "end_time": T.end,
+                               "wall_seconds": time.perf_counter() - t0,
+                               "exit_reason": reason, "checkpoint": last["checkpoint"],
+                               "ranks": comm.size}, comm)
+
+    failure = stopped = None
+    checkpointing = o.checkpoint_every > 0 or o.checkpoint_seconds > 0 or restart is not None
+    summary("running", None, "")
+    try:
+        with _Signals() as signals, io.DiagnosticsWriter(out / "diagnostics.csv", extra=extra,
+                                                         comm=comm, append=diag_append) as diag:
+            if restart is None:
+                diag.write({"step": 0, "time": 0.0, **sim.totals(), **mode_row(), **scene_row(),
+                            "particles": n_global, "wall_seconds": time.perf_counter() - t0})
+                dump()
+            while sim.t < T.end * (1 - 1e-12) and sim.step < T.max_steps:
+                try:
+                    info = sim.advance(dt_max=T.end - sim.t)
+                except SolverFailure as e:
+                    failure = e
+                    break
+                if sim.step % o.diagnostics_every == 0:
+                    diag.write({"step": sim.step, "time": sim.t, **sim.totals(), **mode_row(),
+                                **scene_row(),
+                                "particles": comm.allreduce(len(sim.store), op=MPI.SUM),
+                                "wall_seconds": time.perf_counter() - t0,
+                                **{k: info[k] for k in ("dt", "snes_iterations",
+                                                        "krylov_iterations", "retries",
+                                                        "reflected", "migrated",
+                                                        *control_columns)
+                                   if k in info}})
+                    if sim._fields is not None and sim._fields.notes:
+                        for note in dict.fromkeys(sim._fields.notes):
+                            log(note)
+                        sim._fields.notes.clear()
+                if o.fields_every and sim.step % o.fields_every == 0:
+                    dump(("fields",))
+                if o.particles_every and sim.step % o.particles_every == 0:
+                    dump(("particles",))
+                if snaps is not None:
+                    snaps.maybe_record()
+                if sim.step == 1:
+                    watch.report()
+                progress.update(sim.step, sim.t)
+                # one small collective per step: a signal on any rank, a wall-clock checkpoint
+                flags = np.array([signals.received, int(
+                    o.checkpoint_seconds > 0
+                    and time.perf_counter() - last["wall"] >= o.checkpoint_seconds)])
+                comm.Allreduce(MPI.IN_PLACE, flags, op=MPI.MAX)
+                if flags[0]:
+                    stopped = signal.Signals(int(flags[0])).name
+                    break
+                if flags[1] or (o.checkpoint_every and sim.step % o.checkpoint_every == 0):
+                    save("scheduled")
+        progress.close()
+        if stopped is not None:
+            path = save(stopped)
+            if snaps is not None:
+                snaps.write()
+            log(f"stopped by {stopped} at step {sim.step}, t = {sim.t:.6g}")
+            summary("interrupted", EXIT_INTERRUPTED, f"{stopped} at step {sim.step}")
+            sim.destroy()
+            raise RunInterrupted(f"{stopped}: stopped at step {sim.step}, t = {sim.t:.6g}; "
+                                 f"continue with: flipfem run --restart {out}")
+        if failure is not None:
+            path = save("failure")
+            dump(("particles",))
+            if snaps is not None:
+                snaps.write()
+            log(f"failed: {failure}")
+            summary("failed", EXIT_FAILED, str(failure))
+            sim.destroy()
+            raise SolverFailure(f"{failure}; the state at t = {sim.t:.6g} is in {path} "
+                                f"(flipfem run --restart {out} --set ...)")
+        dump()
+        if checkpointing and last["checkpoint"] != str(checkpoint.path_for(out, sim.step)):
+            save("end")
+    except (SolverFailure, RunInterrupted):
+        raise
+    except BaseException as e:  # a bug or an I/O error: still say how the run ended
+        summary("error", 1, f"{type(e).__name__}: {_one_line(e)}")
+        log(f"error: {type(e).__name__}: {_one_line(e)}")
+        raise
+    if snaps is not None:
+        snaps.maybe_record(final=True)
+        snaps.write()
+    fields.close()
+    sim.destroy()
+    reason = "end time reached" if sim.t >= T.end * (1 - 1e-12) else "time.max_steps reached"
+    summary("finished", EXIT_OK, reason)
+    log(f"finished: {reason}, step {sim.step}, t = {sim.t:.6g}")
+    fit_text = ""
+    if growth is not None and len(history) > 3:
+        from flipfem.run import plot
+
+        t, a = np.array(history).T
+        try:
+            fit = diagnostics.fit_growth(t, a, *plot.linear_window(t, a))
+        except ValueError as e:   # too short a run for a fit window: say so, no traceback
+            fit = None
+            fit_text = f" No growth-rate fit: {e}."
+        if fit is not None:
+            fit_text = (f" Mode growth rate {fit.rate:.4g} (fit over [{fit.t0:.3g}, "
+                        f"{fit.t1:.3g}]), {growth.get('reference', 'linear theory')} "
+                        f"{growth['rate']:.4g}; plot in "
+                        "growth.png.")
+            if comm.rank == 0:
+                plot.write_growth(out, t, a, growth["rate"], fit, f"{scene.name}: "
+                                  f"{scene.initial.kind}")
+    if scene_rec is not None:
+        res = scene_rec.write(out)
+        if "equatorial_fitted" in res:
+            fit_text += (f" Equatorial growth rate {res['equatorial_fitted']:.4g}, local theory "
+                         f"{res['equatorial_theory']:.4g}; latitude.png, slices.png.")
+    if snaps is not None and comm.rank == 0:
+        from flipfem.run import plot
+
+        plot.run_pictures(out)
+        fit_text += " Pictures: snapshots.png, energy.png."
+    comm.barrier()   # rank 0 writes the run's files: every rank returns once they exist
+    cells = "x".join(map(str, lm.ncells))
+    return (f"flipfem: ran scene {scene.name!r} ({scene.dim}D {scene.mesh.kind} mesh {cells}, "
+            f"{n_global} particles, {comm.size} rank(s), terms {', '.join(scene.physics.terms)}):"
+            f" {sim.step} steps to t = {sim.t:.6g} in {time.perf_counter() - t_start:.1f} s; "
+            f"output in {out}/.{fit_text}")
+
+
+def _restore_snapshots(snaps, restart: dict, run_state: dict) -> None:
+    """The snapshot records, schedule and sampling generator of a checkpoint."""
+    snaps._next = int(run_state.get("snapshots_next", 0))
+    rng = restart["arrays"].get("snapshot_rng")
+    if rng is not None:
+        snaps._rng.bit_generator.state = json.loads(bytes(np.asarray(rng)).decode())
+    records = {}
+    for key, v in restart["run"].items():
+        if key.startswith("snapshots/"):
+            _, r, name = key.split("/", 2)
+            records.setdefault(int(r[1:]), {})[name] = v
+    snaps.records = []
+    for i in sorted(records):
+        rec = records[i]
+        rec["time"], rec["step"] = float(rec["time"]), int(rec["step"])
+        snaps.records.append(rec)
+    if snaps.sim.comm.rank != 0:    # only rank 0 keeps records (io.Snapshots._record)
+        snaps.records = [{} for _ in snaps.records]
