@@ -197,6 +197,15 @@ class Helicity:
         if pf.active:
             once[pf.slaves] = False
         self._once = once                     # owned, non-slave: each vertex once
+        diag = self._vertex_tables()
+        self._walls(diag)
+        self.total_volume = self.comm.allreduce(float(self.V.sum()), op=MPI.SUM)
+        self._build_solver(rtol)
+
+    def _vertex_tables(self) -> np.ndarray:
+        """The vertex volumes sum_c V_c / 8 and the Jacobi diagonal sum_c |A_cv|^2 / V_c of
+        the vector Laplacian (1 at slave rows), kept per component; returns the diagonal."""
+        lm = self.lm
         self._s.x.array[:] = np.bincount(self.dofs.ravel(),
                                          weights=np.repeat(self.V / 8.0, 8),
                                          minlength=self._s.x.array.size)
@@ -205,13 +214,17 @@ class Helicity:
             self.dofs.ravel(), weights=(np.sum(self.A**2, axis=2) / self.V[:, None]).ravel(),
             minlength=self._s.x.array.size)
         diag = lm.complete_vertex_sums(self._s, 1)[: self.n].copy()
-        diag[~once] = 1.0
+        diag[~self._once] = 1.0
         self._diag = np.repeat(diag, 3)
+        return diag
+
+    def _walls(self, diag: np.ndarray) -> None:
+        """The wall condition n x A = 0 and the constant potentials it leaves free."""
         # walls: n x A = 0 at the (non-slave) wall vertices, A_v = Q_v A_v (Q_v the projector
         # onto the normals of mesh.wall_constraints); the complement is an identity block
         # scaled by the vertex's diagonal so that the Jacobi diagonal stays diag
-        wd, Q = lm.wall_constraints
-        keep = once[wd]
+        wd, Q = self.lm.wall_constraints
+        keep = self._once[wd]
         Q = Q[keep]
         # an edge or corner vertex (two or three normals) has no direction normal to all its
         # walls: A = 0 there
@@ -227,8 +240,11 @@ class Helicity:
         self.comm.Allreduce(np.ascontiguousarray(dev, dtype=float), dev_all, op=MPI.MAX)
         dev = dev_all
         self.free_constants = tuple(i for i in range(3) if dev[i] < 1e-12)
-        self.total_volume = self.comm.allreduce(float(self.V.sum()), op=MPI.SUM)
 
+    def _build_solver(self, rtol: float) -> None:
+        """The matrix-free operator, its null space (the free constants) and the Jacobi-CG
+        solve of prefix ``flipfem_helicity_``."""
+        once = self._once
         N = self.n * 3
         self._mat = PETSc.Mat().createPython(((N, None), (N, None)), _Laplacian(self),
                                              comm=self.comm)

@@ -116,8 +116,26 @@ def structured_from_cells(points, cells, faces, dim):
     """
     if dim not in (2, 3):
         raise ValueError(f"dim must be 2 or 3, got {dim!r}")
-    nv = 2**dim
     cellname = "quadrilateral" if dim == 2 else "hexahedral"
+    points, cells = _checked_arrays(points, cells, dim, cellname)
+    c, lookup, xyz = _compact_nodes(points, cells, dim)
+    # mesh-edge graph (duplicate entries are harmless: distances are unweighted)
+    edges = c[:, _EDGES[dim]].reshape(-1, 2)
+    nn = len(xyz)
+    graph = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])),
+                          shape=(nn, nn)).tocsr()
+    idx, n = _logical_indices(graph, faces, lookup, xyz, dim, len(points), cellname)
+    _check_lattice(idx, n, c, edges, dim, cellname)
+    X = np.empty((*(m + 1 for m in n), dim), dtype=np.float64)
+    X[tuple(idx.T)] = xyz[:, :dim]
+    _check_orientation(X, dim)
+    return X
+
+
+def _checked_arrays(points, cells, dim, cellname):
+    """The node coordinates as float64 and the cells as int64, after checking their shapes,
+    types and index range."""
+    nv = 2**dim
     points = np.asarray(points, dtype=np.float64)
     cells = np.asarray(cells)
     if points.ndim != 2 or points.shape[1] < dim:
@@ -130,8 +148,13 @@ def structured_from_cells(points, cells, faces, dim):
     cells = cells.astype(np.int64)
     if cells.min() < 0 or cells.max() >= len(points):
         raise MeshError("cell node index out of range")
+    return points, cells
 
-    # compact numbering of the nodes used by cells
+
+def _compact_nodes(points, cells, dim):
+    """The cells renumbered onto the nodes they use: (cells in the compact numbering, the map
+    node -> compact index (-1 for unused nodes), the used nodes' coordinates). Refuses
+    degenerate cells, non-finite or flat coordinates and a 2D mesh off its plane."""
     used, c = np.unique(cells, return_inverse=True)
     c = c.reshape(cells.shape)
     nn = len(used)
@@ -150,12 +173,13 @@ def structured_from_cells(points, cells, faces, dim):
         if off_plane > 1e-12 * size:
             raise MeshError(f"the {dim}D mesh does not lie in the plane "
                             f"{'z' if dim == 2 else 'w'} = const (spread {off_plane:.3g})")
+    return c, lookup, xyz
 
-    # mesh-edge graph (duplicate entries are harmless: distances are unweighted)
-    edges = c[:, _EDGES[dim]].reshape(-1, 2)
-    graph = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])),
-                          shape=(nn, nn)).tocsr()
 
+def _logical_indices(graph, faces, lookup, xyz, dim, npoints, cellname):
+    """The logical index of every node along each axis, its graph distance from the face
+    ``<a>min``, and the cell counts n (each node must lie on an n_a-edge line from ``<a>min``
+    to ``<a>max``): (idx (nn, dim), n)."""
     missing = [name for name in _face_names(dim) if name not in faces]
     if missing:
         raise MeshError(f"missing physical group '{missing[0]}' (dim {dim - 1}): "
@@ -166,7 +190,7 @@ def structured_from_cells(points, cells, faces, dim):
         if f.size == 0:
             raise MeshError(f"physical group '{name}' (dim {dim - 1}) has no nodes: "
                             f"{_face_hint(dim)}")
-        if not np.issubdtype(f.dtype, np.integer) or f.min() < 0 or f.max() >= len(points):
+        if not np.issubdtype(f.dtype, np.integer) or f.min() < 0 or f.max() >= npoints:
             raise MeshError(f"physical group '{name}': node index out of range")
         f = lookup[f.astype(np.int64)]
         if np.any(f < 0):
@@ -174,7 +198,7 @@ def structured_from_cells(points, cells, faces, dim):
                             f"{cellname} cell")
         return np.unique(f)
 
-    idx = np.empty((nn, dim), dtype=np.int64)
+    idx = np.empty((len(xyz), dim), dtype=np.int64)
     n = []
     for a, ax in enumerate(AXES[:dim]):
         lo, hi = face_nodes(f"{ax}min"), face_nodes(f"{ax}max")
@@ -195,10 +219,15 @@ def structured_from_cells(points, cells, faces, dim):
                 f"{ax}max groups cover whole opposite faces")
         idx[:, a] = dlo.astype(np.int64)
         n.append(na)
-    n = tuple(n)
-    shape = tuple(m + 1 for m in n)
+    return idx, tuple(n)
 
-    # bijection of nodes onto the full lattice
+
+def _check_lattice(idx, n, c, edges, dim, cellname):
+    """The nodes are a bijection onto the full (n + 1) lattice, every mesh edge joins lattice
+    neighbours and every cell is a unit lattice cell, each occupied once."""
+    nv = 2**dim
+    nn = len(idx)
+    shape = tuple(m + 1 for m in n)
     if nn != int(np.prod(shape)):
         raise MeshError(f"not logically rectangular: {nn} nodes for a "
                         f"{' x '.join(map(str, n))} cell lattice ({int(np.prod(shape))} "
@@ -210,8 +239,6 @@ def structured_from_cells(points, cells, faces, dim):
     if len(c) != int(np.prod(n)):
         raise MeshError(f"not logically rectangular: {len(c)} cells for a "
                         f"{' x '.join(map(str, n))} cell lattice")
-
-    # every mesh edge joins lattice neighbours; every cell is a unit lattice cube
     dl = np.abs(idx[edges[:, 0]] - idx[edges[:, 1]]).sum(axis=1)
     if np.any(dl != 1):
         raise MeshError(f"not logically rectangular: a cell edge joins nodes that are not "
@@ -225,10 +252,9 @@ def structured_from_cells(points, cells, faces, dim):
     if np.unique(np.ravel_multi_index(tuple(base.T), n)).size != len(c):
         raise MeshError("not logically rectangular: two cells occupy the same lattice cell")
 
-    X = np.empty((*shape, dim), dtype=np.float64)
-    X[tuple(idx.T)] = xyz[:, :dim]
 
-    # orientation: right-handed frame at the origin cell, then no inverted cell anywhere
+def _check_orientation(X, dim):
+    """A right-handed frame at the origin cell, then no inverted cell anywhere."""
     det0 = _corner_jacobians(X, corners=[(0,) * dim])[0].flat[0]
     names = ", ".join(_face_names(dim))
     if det0 < 0:
@@ -241,7 +267,6 @@ def structured_from_cells(points, cells, faces, dim):
         nbad = len(np.unique(bad[:, 1:], axis=0))
         raise MeshError(f"inverted or degenerate cell at logical index {cell}: "
                         f"non-positive Jacobian at a corner ({nbad} bad cell(s))")
-    return X
 
 
 def _corner_jacobians(X, corners=None):

@@ -457,36 +457,49 @@ class LogicalMesh:
         Returns:
             dofs (nw,) int32 and Q (nw, d, d).
         """
-        d = self.dim
         n_owned = self.Q1.dofmap.index_map.size_local
         vdims = tuple(k + 1 for k in self.ncells)
         vijk = np.stack(np.unravel_index(self.dof_logical[:n_owned], vdims), axis=-1)
-        normals = []  # per direction a: (n_owned, d) unit normals, zero off the a-walls
-        for a in range(d):
-            nrm = np.zeros((n_owned, d))
-            if not self.periodic[a]:
-                on = (vijk[:, a] == 0) | (vijk[:, a] == self.ncells[a])
-                tangents = [np.gradient(self.X, axis=b)[tuple(vijk[on].T)]
-                            for b in range(d) if b != a]
-                if d == 2:
-                    t = tangents[0]
-                    nv = np.stack([-t[:, 1], t[:, 0]], axis=-1)
-                else:
-                    nv = np.cross(tangents[0], tangents[1])
-                nrm[on] = nv / np.linalg.norm(nv, axis=1, keepdims=True)
-            normals.append(nrm)
-        Q = np.zeros((n_owned, d, d))
-        basis = []
-        for nrm in normals:  # Gram-Schmidt against the normals already taken
-            v = nrm.copy()
-            for b in basis:
-                v -= np.sum(v * b, axis=1, keepdims=True) * b
-            length = np.linalg.norm(v, axis=1, keepdims=True)
-            v = np.where(length > 1e-8, v / np.maximum(length, 1e-300), 0.0)
-            basis.append(v)
-            Q += v[:, :, None] * v[:, None, :]
+        Q = _normal_projectors(_wall_normals(self.X, vijk, self.ncells, self.periodic))
         dofs = np.flatnonzero(np.abs(Q).sum(axis=(1, 2)) > 0).astype(np.int32)
         return dofs, Q[dofs]
+
+
+def _wall_normals(X: np.ndarray, vijk: np.ndarray, ncells, periodic) -> list[np.ndarray]:
+    """Per direction a, the unit normals (n, d) of the a-walls at the vertices of logical index
+    ``vijk`` (n, d), zero off those walls: orthogonal to the tangents dX/di_b, b != a."""
+    d = X.shape[-1]
+    normals = []
+    for a in range(d):
+        nrm = np.zeros((len(vijk), d))
+        if not periodic[a]:
+            on = (vijk[:, a] == 0) | (vijk[:, a] == ncells[a])
+            tangents = [np.gradient(X, axis=b)[tuple(vijk[on].T)] for b in range(d) if b != a]
+            if d == 2:
+                t = tangents[0]
+                nv = np.stack([-t[:, 1], t[:, 0]], axis=-1)
+            else:
+                nv = np.cross(tangents[0], tangents[1])
+            nrm[on] = nv / np.linalg.norm(nv, axis=1, keepdims=True)
+        normals.append(nrm)
+    return normals
+
+
+def _normal_projectors(normals: list[np.ndarray]) -> np.ndarray:
+    """Q = sum_k n_k n_k^T (n, d, d) of the normals orthonormalised in turn (Gram-Schmidt
+    against those already taken; a normal parallel to them adds nothing)."""
+    n, d = normals[0].shape
+    Q = np.zeros((n, d, d))
+    basis = []
+    for nrm in normals:
+        v = nrm.copy()
+        for b in basis:
+            v -= np.sum(v * b, axis=1, keepdims=True) * b
+        length = np.linalg.norm(v, axis=1, keepdims=True)
+        v = np.where(length > 1e-8, v / np.maximum(length, 1e-300), 0.0)
+        basis.append(v)
+        Q += v[:, :, None] * v[:, None, :]
+    return Q
 
 
 def _neighbour_ids(ijk: np.ndarray, ncells, periodic) -> np.ndarray:
@@ -527,8 +540,24 @@ def build(X: np.ndarray, periodic=None, comm: MPI.Comm = MPI.COMM_WORLD) -> Logi
         raise ValueError(f"vertex array must have shape (nx+1, ny+1[, nz+1], d), got {X.shape}")
     ncells = tuple(int(s) - 1 for s in X.shape[:-1])
     periodic = tuple(bool(p) for p in (periodic or (False,) * d))
-    vdims = tuple(n + 1 for n in ncells)
+    msh, n_owned, cell_logical, cell_ijk = _dolfinx_mesh(X, ncells, comm)
+    owner, dolfinx_index = _cell_owners(cell_logical, n_owned, ncells, comm)
+    halo_map, halo_logical, local_of_logical, neighbours = _stencil_halo(
+        cell_ijk, cell_logical, owner, dolfinx_index, ncells, periodic, n_owned, comm)
+    return LogicalMesh(comm=comm, msh=msh, dim=d, ncells=ncells, periodic=periodic,
+                       period=_period_vectors(X, periodic), X=X, num_owned=n_owned,
+                       cell_logical=cell_logical, cell_ijk=cell_ijk, owner=owner,
+                       halo_map=halo_map, halo_logical=halo_logical,
+                       local_of_logical=local_of_logical,
+                       neighbours=np.ascontiguousarray(neighbours, dtype=np.int32))
 
+
+def _dolfinx_mesh(X: np.ndarray, ncells, comm: MPI.Comm):
+    """The DOLFINx mesh of the vertex array (rank 0's copy, partitioned by DOLFINx), with the
+    owned cells' count, logical ids and logical indices (i, j(, k)); checks that DOLFINx kept
+    each cell's vertices in tensor order (collective)."""
+    d = X.shape[-1]
+    vdims = tuple(n + 1 for n in ncells)
     cell_kind = {2: dmesh.CellType.quadrilateral, 3: dmesh.CellType.hexahedron}[d]
     if comm.rank == 0:
         ijk = np.indices(ncells).reshape(d, -1).T
@@ -550,8 +579,12 @@ def build(X: np.ndarray, periodic=None, comm: MPI.Comm = MPI.COMM_WORLD) -> Logi
     expect = _linear(cell_ijk[:, None, :].astype(np.int64) + _offsets(d)[None], vdims)
     if not np.array_equal(inode[gdm], expect):
         raise RuntimeError("DOLFINx reordered the vertices of a cell: tensor order lost")
+    return msh, n_owned, cell_logical, cell_ijk
 
-    # owner and global (DOLFINx) index of every logical cell, replicated
+
+def _cell_owners(cell_logical: np.ndarray, n_owned: int, ncells, comm: MPI.Comm):
+    """The owning rank and the global (DOLFINx) index of every logical cell, replicated
+    (collective)."""
     N = int(np.prod(ncells))
     counts = comm.allgather(n_owned)
     all_logical = np.empty(N, dtype=np.int64)
@@ -562,8 +595,16 @@ def build(X: np.ndarray, periodic=None, comm: MPI.Comm = MPI.COMM_WORLD) -> Logi
     owner[all_logical] = ranks
     dolfinx_index = np.empty(N, dtype=np.int64)
     dolfinx_index[all_logical] = global_index
+    return owner, dolfinx_index
 
-    # stencil halo: neighbours of owned cells that other ranks own
+
+def _stencil_halo(cell_ijk, cell_logical, owner, dolfinx_index, ncells, periodic, n_owned,
+                  comm: MPI.Comm):
+    """The cell halo of the 3^d stencil: the neighbours of owned cells that other ranks own,
+    as an index map, the local cells' logical ids (owned, then ghosts), the local index of
+    every logical cell (-1 off this rank) and the owned cells' neighbours as local indices
+    (-1 behind a wall)."""
+    N = int(np.prod(ncells))
     nb_logical = _neighbour_ids(cell_ijk, ncells, periodic)
     reach = np.unique(nb_logical[nb_logical >= 0])
     ghosts = reach[owner[reach] != comm.rank]
@@ -576,13 +617,7 @@ def build(X: np.ndarray, periodic=None, comm: MPI.Comm = MPI.COMM_WORLD) -> Logi
     local_of_logical = np.full(N, -1, dtype=np.int32)
     local_of_logical[halo_logical] = np.arange(halo_logical.size, dtype=np.int32)
     neighbours = np.where(nb_logical >= 0, local_of_logical[np.maximum(nb_logical, 0)], -1)
-
-    return LogicalMesh(comm=comm, msh=msh, dim=d, ncells=ncells, periodic=periodic,
-                       period=_period_vectors(X, periodic), X=X, num_owned=n_owned,
-                       cell_logical=cell_logical, cell_ijk=cell_ijk, owner=owner,
-                       halo_map=halo_map, halo_logical=halo_logical,
-                       local_of_logical=local_of_logical,
-                       neighbours=np.ascontiguousarray(neighbours, dtype=np.int32))
+    return halo_map, halo_logical, local_of_logical, neighbours
 
 
 def from_scene(scene, comm: MPI.Comm = MPI.COMM_WORLD) -> LogicalMesh:

@@ -70,14 +70,19 @@ class LagrangianStep:
         self._u = fem.Function(self.V)
         self._f = fem.Function(self.V)
         self._pf = lm.periodic_fold
-        self.wall_dofs, self.wall_q = lm.wall_constraints
+        self._walls()
+        self._blocks_imap = imap
+        self._build_snes(s)
+
+    def _walls(self) -> None:
+        """The wall vertices and their normal projectors, whether any rank has walls (a
+        collective is then taken by all), and the directions no wall constrains (momentum is
+        restored exactly along them)."""
+        self.wall_dofs, self.wall_q = self.lm.wall_constraints
         self._walls_anywhere = self.comm.allreduce(self.wall_dofs.size, op=MPI.SUM) > 0
-        # momentum can be restored exactly along directions no wall constrains
         free = np.abs(self.wall_q).sum(axis=(0, 2)) if self.wall_q.size else np.zeros(self.d)
         free = self.comm.allreduce(free, op=MPI.SUM)
         self.free_directions = np.flatnonzero(free == 0)
-        self._blocks_imap = imap
-        self._build_snes(s)
 
     # -- PETSc objects ----------------------------------------------------------------------------
     def _build_snes(self, s) -> None:
@@ -104,18 +109,7 @@ class LagrangianStep:
         # Newton iteration then judges the step by the residual itself)
         ksp.setTolerances(rtol=s.ksp_rtol, atol=0.1 * s.snes_atol, max_it=s.ksp_max_it)
         snes.setMaxLinearSolveFailures(s.snes_max_it)
-        pc = ksp.getPC()
-        if s.preconditioner in SCHUR_AMG:
-            self._pc = SchurAMG(self, SCHUR_AMG[s.preconditioner])
-        elif s.preconditioner in VERTEX_AMG:
-            self._pc = VertexAMG(self, VERTEX_AMG[s.preconditioner])
-        else:
-            self._pc = _BlockJacobi(self)
-        if s.preconditioner == "none":
-            pc.setType("none")
-        else:
-            pc.setType(PETSc.PC.Type.PYTHON)
-            pc.setPythonContext(self._pc)
+        self._set_preconditioner(ksp.getPC(), s.preconditioner)
         opts, mf_key = PETSc.Options(), OPTIONS_PREFIX + "snes_mf_operator"
         own_mf = self._mffd and not opts.hasName(mf_key)
         if own_mf:       # SNES replaces the operator by MatMFFD, keeps self.J as the Pmat
@@ -127,6 +121,22 @@ class LagrangianStep:
         # -flipfem_step_pc_lag: build an assembled preconditioner once per step (at u^n), not
         # at every Newton iterate
         self._pc_lag = PETSc.Options().getBool(OPTIONS_PREFIX + "pc_lag", False)
+
+    def _set_preconditioner(self, pc, name: str) -> None:
+        """The Krylov solve's preconditioner ``solver.preconditioner``: the assembled Jacobian
+        approximation inverted by AMG (:mod:`flipfem.grid.preconditioner`), block Jacobi, or
+        none."""
+        if name in SCHUR_AMG:
+            self._pc = SchurAMG(self, SCHUR_AMG[name])
+        elif name in VERTEX_AMG:
+            self._pc = VertexAMG(self, VERTEX_AMG[name])
+        else:
+            self._pc = _BlockJacobi(self)
+        if name == "none":
+            pc.setType("none")
+        else:
+            pc.setType(PETSc.PC.Type.PYTHON)
+            pc.setPythonContext(self._pc)
 
     def destroy(self) -> None:
         for obj in (self.snes, self.J, self.x, self.r):
