@@ -17,7 +17,9 @@ from __future__ import annotations
 import json
 import signal
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import NoReturn
 
 import numpy as np
 from mpi4py import MPI
@@ -64,14 +66,10 @@ class Simulation:
     """A scene's mesh, particles and FLIP cycle (collective construction)."""
 
     def __init__(self, scene, comm: MPI.Comm = MPI.COMM_WORLD, lm=None, store=None):
-        from flipfem.grid import physics, solver
+        from flipfem.grid import solver
         from flipfem.run import flip
 
-        missing = [t for t in scene.physics.terms if t not in physics.TERMS]
-        if missing:
-            raise SceneError(scene.source, "physics.terms",
-                             f"{', '.join(missing)} not implemented; implemented: "
-                             + ", ".join(physics.TERMS))
+        _check_terms(scene)
         self.scene, self.comm = scene, comm
         self.lm = lm or mesh.from_scene(scene, comm)
         self.store = store if store is not None else conditions.seed(self.lm, scene)
@@ -79,13 +77,7 @@ class Simulation:
             self._check_seeded()
         self.transfer = flip.Transfer(self.lm, scene)
         #: the prescribed flow of a kinematic scene (:mod:`flipfem.problems.kinematic`), else None
-        self.kinematic = None
-        if scene.kinematic.enabled:
-            from flipfem.problems.kinematic import Kinematic
-
-            self.kinematic = Kinematic(scene, self.lm)
-            if store is None:
-                self.kinematic.set_particles(self.store, 0.0)
+        self.kinematic = self._start_kinematic(fresh=store is None)
         #: figures of the moments' start from the vector potential (empty if not used)
         self.moments_start = {}
         if store is None and self.transfer.magnetic:
@@ -103,6 +95,18 @@ class Simulation:
         self.last_dt = 0.0
         #: the projected cell field of the last totals() row (magnetic scenes), or None
         self.last_field = None
+
+    def _start_kinematic(self, fresh: bool):
+        """The prescribed flow of a kinematic scene, which also sets the velocity of
+        ``fresh`` (seeded) particles; None for other scenes."""
+        if not self.scene.kinematic.enabled:
+            return None
+        from flipfem.problems.kinematic import Kinematic
+
+        kinematic = Kinematic(self.scene, self.lm)
+        if fresh:
+            kinematic.set_particles(self.store, 0.0)
+        return kinematic
 
     def _check_seeded(self) -> None:
         """Refuse an initial state whose density, pressure or energy is not positive at a
@@ -195,6 +199,17 @@ class Simulation:
                 it was before the step).
         """
         where = f"step {self.step + 1} at t = {self.t:.6g}"
+        grid = self._to_grid(where)
+        dt = self._time_step(grid, dt_max, where)
+        self.step_solver.begin(grid)
+        return self._try_step(grid, dt, where)
+
+    def _to_grid(self, where: str):
+        """P2G of the step; a kinematic scene's grid starts with the prescribed flow.
+
+        Raises:
+            SolverFailure: P2G failed (the particle state itself, not the step).
+        """
         try:
             grid = self.transfer.to_grid(self.store)
         except STEP_ERRORS as e:
@@ -203,15 +218,30 @@ class Simulation:
         kin = self.kinematic
         if kin is not None:          # the grid starts with the flow, not the deposit
             grid.u0[:] = kin.vertex_velocity(self.t)
+        return grid
+
+    def _time_step(self, grid, dt_max: float | None, where: str) -> float:
+        """The step's dt: ``time.dt``, else the CFL step of ``grid``; at most ``dt_max``.
+
+        Raises:
+            SolverFailure: the time step is not finite and positive.
+        """
         dt = self.scene.time.dt if self.scene.time.dt is not None else self.cfl_dt(grid)
         if dt_max is not None:
             dt = min(dt, dt_max)
         if not (np.isfinite(dt) and dt > 0.0):
             raise SolverFailure(f"{where}: the CFL time step is {dt:.3g} (a sound or flow speed "
                                 "that is not finite: check physics.gamma and the initial state)")
-        s = self.step_solver
-        s.begin(grid)
-        res = self._resistive
+        return dt
+
+    def _try_step(self, grid, dt: float, where: str) -> dict:
+        """The grid solve and the rest of the step from ``grid`` (begun), a failed try undone
+        and tried again at dt/2 (``solver.retries`` times); returns the step's figures.
+
+        Raises:
+            SolverFailure: every try failed (the store is left as it was before the step).
+        """
+        s, kin, res = self.step_solver, self.kinematic, self._resistive
         J0 = res.J0 if res is not None else None
         tries = []
         for _ in range(self.scene.solver.retries + 1):
@@ -224,13 +254,7 @@ class Simulation:
                 result = (s.solve(dt) if kin is None
                           else s.prescribe(dt, kin.vertex_midpoint(self.t, dt)))
                 if result.converged:
-                    # serially the masses are not changed in place after the solve (G2P, the
-                    # moves and the particle control make new arrays where they change them):
-                    # the array itself is the undo state (3D, 2^3 per cell: 64 B per cell); in
-                    # parallel the migration exchanges particles in place, masses included
-                    share = ("mass",) if self.comm.size == 1 else ()
-                    saved = {k: v if k in share else v.copy()
-                             for k, v in self.store.arrays().items()}
+                    saved = self._undo_state()
                     out = self._finish_step(grid, result, dt)
                     break
                 why = f"SNES reason {result.reason}"
@@ -247,6 +271,15 @@ class Simulation:
                                 + ", ".join(f"{d:.3g} ({r})" for d, r in tries))
         out["retries"] = len(tries)
         return out
+
+    def _undo_state(self) -> dict:
+        """The particle arrays that undo the rest of a step (:func:`_restore_into`)."""
+        # serially the masses are not changed in place after the solve (G2P, the moves and
+        # the particle control make new arrays where they change them): the array itself is
+        # the undo state (3D, 2^3 per cell: 64 B per cell); in parallel the migration
+        # exchanges particles in place, masses included
+        share = ("mass",) if self.comm.size == 1 else ()
+        return {k: v if k in share else v.copy() for k, v in self.store.arrays().items()}
 
     def _finish_step(self, grid, result, dt) -> dict:
         """G2P, move, even out, time and step counters, particle control (after a converged
@@ -306,6 +339,21 @@ class Simulation:
         self.transfer.destroy()
         if self._fields is not None:
             self._fields.destroy()
+
+
+def _check_terms(scene) -> None:
+    """Refuse ``physics.terms`` that are not implemented.
+
+    Raises:
+        SceneError: naming the missing terms and the implemented ones.
+    """
+    from flipfem.grid import physics
+
+    missing = [t for t in scene.physics.terms if t not in physics.TERMS]
+    if missing:
+        raise SceneError(scene.source, "physics.terms",
+                         f"{', '.join(missing)} not implemented; implemented: "
+                         + ", ".join(physics.TERMS))
 
 
 def _one_line(e: BaseException) -> str:
@@ -516,145 +564,132 @@ def preflight(scene, folder=None, comm: MPI.Comm = MPI.COMM_WORLD, force: bool =
 
 
 def _run(scene, folder, quiet, comm, watch, restart) -> str:
+    """A run after its :func:`preflight` (collective): the simulation, new or restored, its
+    run folder and outputs, the step loop and the end of the run; returns :func:`run`'s
+    summary."""
     from flipfem.run import checkpoint
 
     t_start = time.perf_counter()
-    wall_before = 0.0
-    if restart is None:
-        sim = Simulation(scene, comm)
-        out = io.make_run_folder(scene, folder, comm)
-        io.write_provenance(out, scene, comm)
+    if restart is None:     # made before the folder: a bad seeded state writes nothing
+        sim, wall_before, repartitioned = Simulation(scene, comm), 0.0, False
     else:
-        store = particles.ParticleStore(**{k: restart["particles"][k]
-                                           for k in particles.CORE_FIELDS},
-                                        extra={k: v for k, v in restart["particles"].items()
-                                               if k not in particles.CORE_FIELDS})
-        from flipfem.geometry import mesh
+        sim, wall_before, repartitioned = _restored_simulation(scene, comm, restart)
+    out = _run_folder(scene, folder, comm, restart)
+    run = _prepare_run(sim, out, time.perf_counter() - wall_before, restart)
+    append = False
+    if restart is None:
+        run.log(f"started scene {scene.name!r} ({scene.source}) on {comm.size} rank(s)")
+    else:
+        append = _continue_outputs(run, folder, restart, repartitioned)
+    progress, diag_append = _open_outputs(run, restart, append, quiet)
+    o = scene.output
+    checkpointing = o.checkpoint_every > 0 or o.checkpoint_seconds > 0 or restart is not None
+    run.summary("running", None, "")
+    try:
+        with _Signals() as signals, io.DiagnosticsWriter(out / "diagnostics.csv",
+                                                         extra=run.columns, comm=comm,
+                                                         append=diag_append) as diag:
+            if restart is None:
+                diag.write({"step": 0, "time": 0.0, **sim.totals(), **run.mode_row(),
+                            **run.scene_row(), "particles": run.n_global,
+                            "wall_seconds": time.perf_counter() - run.t0})
+                run.dump()
+            failure, stopped = _step_loop(run, diag, signals, progress, watch)
+        progress.close()
+        if stopped is not None:
+            _interrupted(run, stopped)
+        if failure is not None:
+            _failed(run, failure)
+        run.dump()
+        if checkpointing and run.last_checkpoint != str(checkpoint.path_for(out, sim.step)):
+            run.save("end")
+    except (SolverFailure, RunInterrupted):
+        raise
+    except BaseException as e:  # a bug or an I/O error: still say how the run ended
+        run.summary("error", 1, f"{type(e).__name__}: {_one_line(e)}")
+        run.log(f"error: {type(e).__name__}: {_one_line(e)}")
+        raise
+    return _finish(run, t_start)
 
-        lm = mesh.from_scene(scene, comm)
-        repartitioned, arrays = checkpoint.repartition(lm, store, restart["arrays"])
-        sim = Simulation(scene, comm, lm=lm, store=store)
-        st = restart["attrs"]["state"]
-        sim.restore(st["sim"], arrays)
-        wall_before = float(st["wall_seconds"])
-        if folder is None:
-            out = Path(restart["from"])
-            if comm.rank == 0:    # the continued run's effective scene (time.end, ...)
-                (out / "scene.toml").write_text(scene.to_toml())
-        else:
-            out = io.make_run_folder(scene, folder, comm)
-            io.write_provenance(out, scene, comm)
-    t0 = time.perf_counter() - wall_before
-    log = io.RunLog(out, comm)
-    lm, o, T = sim.lm, scene.output, scene.time
-    n_global = comm.allreduce(len(sim.store), op=MPI.SUM)
-    extra = ("particles", "retries", "reflected", "migrated")
-    control_columns = ("control_created", "control_removed", "control_skipped",
-                       "control_seconds")
-    if scene.control.enabled:
-        extra += control_columns
-    if sim.transfer.magnetic:
-        extra += diagnostics.field_columns(lm, resistive=sim._resistive is not None)
-    if sim.kinematic is not None and sim.kinematic.has_exact:
-        from flipfem.problems.kinematic import EXACT_COLUMNS
 
-        extra += EXACT_COLUMNS
-    ic = conditions.get(scene.initial.kind)
-    growth = ic.growth(scene.initial.params, conditions.context(scene, lm)) if ic.growth else None
-    history = []
-    if growth is not None:
-        extra += ("mode_amplitude",)
-    from flipfem.run import latitude
+#: the diagnostics columns of the particle control (``control.enabled``)
+_CONTROL_COLUMNS = ("control_created", "control_removed", "control_skipped", "control_seconds")
 
-    scene_rec = latitude.recorder(sim)     # scene-specific results (magnetopause), or None
-    if scene_rec is not None:
-        extra += latitude.COLUMNS
-    run_state = {"dumped": {"fields": [], "particles": []}, "fields_file": "fields.xdmf"}
-    if restart is not None:
-        run_state.update(restart["attrs"]["state"]["run"])
-        history = [tuple(r) for r in restart["run"].get("history", np.zeros((0, 2)))]
-    dumped = run_state["dumped"]
 
-    def mode_row():
-        if growth is None:
+@dataclass
+class _Run:
+    """What the phases of a run (:func:`_run`) share: the simulation, its run folder, log and
+    output files, the run state a checkpoint keeps, the last checkpoint."""
+
+    sim: Simulation
+    out: Path
+    log: io.RunLog
+    #: perf_counter() at the start of the run, less the wall seconds before a restart
+    t0: float
+    n_global: int
+    #: the extra diagnostics.csv columns
+    columns: tuple[str, ...]
+    #: the mode and reference rate of a scene with a growth rate, else None
+    growth: dict | None
+    #: the scene-specific results (magnetopause: :func:`flipfem.run.latitude.recorder`)
+    #: or None
+    scene_rec: object
+    #: (t, mode amplitude) of the diagnostics rows, for the growth-rate fit
+    history: list
+    #: what a checkpoint keeps of the run: the steps dumped, the fields file's name, ...
+    run_state: dict
+    fields: io.FieldWriter | None = None
+    snaps: io.Snapshots | None = None
+    last_checkpoint: str | None = None
+    #: perf_counter() at the start and the last checkpoint (written or not): for
+    #: ``output.checkpoint_seconds``
+    last_wall: float = 0.0
+
+    @property
+    def scene(self):
+        """The simulation's scene."""
+        return self.sim.scene
+
+    @property
+    def comm(self) -> MPI.Comm:
+        """The simulation's communicator."""
+        return self.sim.comm
+
+    def mode_row(self) -> dict:
+        """The mode amplitude column of a scene with a growth rate, kept in the history
+        (collective)."""
+        if self.growth is None:
             return {}
-        a = diagnostics.mode_amplitude(sim.store, growth, comm)
-        history.append((sim.t, a))
+        a = diagnostics.mode_amplitude(self.sim.store, self.growth, self.comm)
+        self.history.append((self.sim.t, a))
         return {"mode_amplitude": a}
 
-    def scene_row():
-        return scene_rec.row() if scene_rec is not None else {}
+    def scene_row(self) -> dict:
+        """The scene-specific columns (collective; none for most scenes)."""
+        return self.scene_rec.row() if self.scene_rec is not None else {}
 
-    # -- the output files, new or continued
-    append = False
-    if restart is not None:
-        step0, t_ck = sim.step, sim.t
-        if folder is None:       # continue in the same folder: drop what came after the step
-            if comm.rank == 0:
-                io.truncate_diagnostics(out / "diagnostics.csv", step0)
-                io.trim_particles(out, step0)
-            times = io.xdmf_times(out / run_state["fields_file"]) if comm.rank == 0 else []
-            times = comm.bcast(times, root=0)
-            if times and max(times) <= t_ck * (1 + 1e-12) + 1e-300:
-                append = True
-                fields = out / run_state["fields_file"]
-                if comm.rank == 0 and io.xdmf_index(fields) != fields:   # cut short by a kill
-                    fields.write_bytes(io.xdmf_index(fields).read_bytes())
-            else:                # frames after the checkpoint (or a broken file): a new file
-                run_state["fields_file"] = f"fields_from{step0}.xdmf"
-        else:                    # a new folder: the rows up to the checkpoint come along
-            src = Path(restart["from"]) / "diagnostics.csv"
-            if comm.rank == 0 and src.is_file():
-                (out / "diagnostics.csv").write_text(src.read_text())
-                io.truncate_diagnostics(out / "diagnostics.csv", step0)
-            dumped["fields"], dumped["particles"] = [], []
-            run_state["fields_file"] = "fields.xdmf"
-        comm.Barrier()
-        log(f"restarted from {restart['path']} at step {step0}, t = {t_ck:.6g}, "
-            f"{comm.size} rank(s)" + ("; the mesh is partitioned otherwise than when the "
-                                      "checkpoint was written: particles and vertex arrays "
-                                      "redistributed, the run continues to round-off, not bit "
-                                      "for bit" if repartitioned else ""))
-    else:
-        log(f"started scene {scene.name!r} ({scene.source}) on {comm.size} rank(s)")
-    diag_append = restart is not None and (out / "diagnostics.csv").exists() \
-        if comm.rank == 0 else False
-    diag_append = comm.bcast(diag_append, root=0)
-    progress = io.Progress(T.end, quiet=quiet, comm=comm)
-    fields = io.FieldWriter(out / run_state["fields_file"], lm.msh, comm, append=append)
-
-    snaps = None
-    if o.snapshots or o.snapshot_times:
-        if "tracer" not in sim.store.extra:
-            # a passive colour: mass x 1 for the particles that start in the upper half of
-            # the box (the last coordinate), so tracer / mass shows where each side's fluid went
-            z = lm.X[..., -1]
-            sim.store.extra["tracer"] = sim.store.mass * (sim.store.x[:, -1]
-                                                          > 0.5 * (z.min() + z.max()))
-        snaps = io.Snapshots(out / "snapshots.npz", sim, o.snapshots, T.end,
-                             times=o.snapshot_times)
-        if restart is None:
-            snaps.maybe_record()
-        else:
-            _restore_snapshots(snaps, restart, run_state)
-
-    def dump(what=("fields", "particles")):
+    def dump(self, what=("fields", "particles")) -> None:
         """Write the fields and/or particles of this step, once per step."""
+        sim, o, dumped = self.sim, self.scene.output, self.run_state["dumped"]
         if "fields" in what and sim.step not in dumped["fields"]:
             dumped["fields"].append(sim.step)
-            fields.write(grid_fields(sim, o.fields), sim.t)
+            self.fields.write(grid_fields(sim, o.fields), sim.t)
         if o.particles and "particles" in what and sim.step not in dumped["particles"]:
             dumped["particles"].append(sim.step)
-            io.write_particles(out / "particles.h5", sim.step, sim.t, sim.store.arrays(), comm)
+            io.write_particles(self.out / "particles.h5", sim.step, sim.t, sim.store.arrays(),
+                               self.comm)
 
-    last = {"checkpoint": None, "wall": time.perf_counter()}
+    def save(self, reason: str) -> Path | None:
+        """A checkpoint of the current state (collective); None where a scheduled one could
+        not be written (the run goes on)."""
+        from flipfem.run import checkpoint
 
-    def save(reason):
-        """A checkpoint of the current state (collective)."""
+        sim, snaps, comm = self.sim, self.snaps, self.comm
         scalars, arrays = sim.state()
-        state = {"sim": scalars, "run": run_state, "wall_seconds": time.perf_counter() - t0}
+        state = {"sim": scalars, "run": self.run_state,
+                 "wall_seconds": time.perf_counter() - self.t0}
         per_rank = {"particles": sim.store.arrays(), "arrays": arrays}
-        run_arrays = {"history": np.array(history, dtype=float).reshape(-1, 2)}
+        run_arrays = {"history": np.array(self.history, dtype=float).reshape(-1, 2)}
         if snaps is not None:
             state["run"]["snapshots_next"] = snaps._next
             per_rank["arrays"] = {**arrays, "snapshot_rng": np.frombuffer(
@@ -666,151 +701,334 @@ def _run(scene, folder, quiet, comm, watch, restart) -> str:
 
         try:
             path, seconds, size = checkpoint.write(
-                out, sim.step, {"time": sim.t, "dt": sim.last_dt, "scene": scene.to_toml(),
-                                "reason": reason, "flipfem": __version__, "state": state},
-                per_rank, run_arrays, keep=o.checkpoint_keep, comm=comm)
+                self.out, sim.step, {"time": sim.t, "dt": sim.last_dt,
+                                     "scene": self.scene.to_toml(), "reason": reason,
+                                     "flipfem": __version__, "state": state},
+                per_rank, run_arrays, keep=self.scene.output.checkpoint_keep, comm=comm)
         except OSError as e:
             if reason != "scheduled":
                 raise
-            log(f"warning: {e}; the run goes on")   # a full disk need not end the run
+            self.log(f"warning: {e}; the run goes on")   # a full disk need not end the run
             if comm.rank == 0:
                 import sys
 
                 print(f"flipfem: warning: {e}; the run goes on", file=sys.stderr, flush=True)
-            last["wall"] = time.perf_counter()
+            self.last_wall = time.perf_counter()
             return None
-        last["checkpoint"], last["wall"] = str(path), time.perf_counter()
-        log(f"checkpoint {path.name} ({reason}): step {sim.step}, t = {sim.t:.6g}, "
-            f"{size / 1e6:.3g} MB in {seconds:.2f} s")
+        self.last_checkpoint, self.last_wall = str(path), time.perf_counter()
+        self.log(f"checkpoint {path.name} ({reason}): step {sim.step}, t = {sim.t:.6g}, "
+                 f"{size / 1e6:.3g} MB in {seconds:.2f} s")
         return path
 
-    def summary(status, code, reason):
-        io.write_summary(out, {"status": status, "exit_status": code, "steps": sim.step,
-                               "time": sim.t, "end_time": T.end,
-                               "wall_seconds": time.perf_counter() - t0,
-                               "exit_reason": reason, "checkpoint": last["checkpoint"],
-                               "ranks": comm.size}, comm)
+    def summary(self, status: str, code: int | None, reason: str) -> None:
+        """Write summary.json: how the run stands (``running``) or how it ended."""
+        sim = self.sim
+        io.write_summary(self.out, {"status": status, "exit_status": code, "steps": sim.step,
+                                    "time": sim.t, "end_time": self.scene.time.end,
+                                    "wall_seconds": time.perf_counter() - self.t0,
+                                    "exit_reason": reason, "checkpoint": self.last_checkpoint,
+                                    "ranks": self.comm.size}, self.comm)
 
-    failure = stopped = None
-    checkpointing = o.checkpoint_every > 0 or o.checkpoint_seconds > 0 or restart is not None
-    summary("running", None, "")
-    try:
-        with _Signals() as signals, io.DiagnosticsWriter(out / "diagnostics.csv", extra=extra,
-                                                         comm=comm, append=diag_append) as diag:
-            if restart is None:
-                diag.write({"step": 0, "time": 0.0, **sim.totals(), **mode_row(), **scene_row(),
-                            "particles": n_global, "wall_seconds": time.perf_counter() - t0})
-                dump()
-            while sim.t < T.end * (1 - 1e-12) and sim.step < T.max_steps:
-                try:
-                    info = sim.advance(dt_max=T.end - sim.t)
-                except SolverFailure as e:
-                    failure = e
-                    break
-                if sim.step % o.diagnostics_every == 0:
-                    diag.write({"step": sim.step, "time": sim.t, **sim.totals(), **mode_row(),
-                                **scene_row(),
-                                "particles": comm.allreduce(len(sim.store), op=MPI.SUM),
-                                "wall_seconds": time.perf_counter() - t0,
-                                **{k: info[k] for k in ("dt", "snes_iterations",
-                                                        "krylov_iterations", "retries",
-                                                        "reflected", "migrated",
-                                                        *control_columns)
-                                   if k in info}})
-                    if sim._fields is not None and sim._fields.notes:
-                        for note in dict.fromkeys(sim._fields.notes):
-                            log(note)
-                        sim._fields.notes.clear()
-                if o.fields_every and sim.step % o.fields_every == 0:
-                    dump(("fields",))
-                if o.particles_every and sim.step % o.particles_every == 0:
-                    dump(("particles",))
-                if snaps is not None:
-                    snaps.maybe_record()
-                if sim.step == 1:
-                    watch.report()
-                progress.update(sim.step, sim.t)
-                # one small collective per step: a signal on any rank, a wall-clock checkpoint
-                flags = np.array([signals.received, int(
-                    o.checkpoint_seconds > 0
-                    and time.perf_counter() - last["wall"] >= o.checkpoint_seconds)])
-                comm.Allreduce(MPI.IN_PLACE, flags, op=MPI.MAX)
-                if flags[0]:
-                    stopped = signal.Signals(int(flags[0])).name
-                    break
-                if flags[1] or (o.checkpoint_every and sim.step % o.checkpoint_every == 0):
-                    save("scheduled")
-        progress.close()
-        if stopped is not None:
-            path = save(stopped)
-            if snaps is not None:
-                snaps.write()
-            log(f"stopped by {stopped} at step {sim.step}, t = {sim.t:.6g}")
-            summary("interrupted", EXIT_INTERRUPTED, f"{stopped} at step {sim.step}")
-            sim.destroy()
-            raise RunInterrupted(f"{stopped}: stopped at step {sim.step}, t = {sim.t:.6g}; "
-                                 f"continue with: flipfem run --restart {out}")
-        if failure is not None:
-            path = save("failure")
-            dump(("particles",))
-            if snaps is not None:
-                snaps.write()
-            log(f"failed: {failure}")
-            summary("failed", EXIT_FAILED, str(failure))
-            sim.destroy()
-            raise SolverFailure(f"{failure}; the state at t = {sim.t:.6g} is in {path} "
-                                f"(flipfem run --restart {out} --set ...)")
-        dump()
-        if checkpointing and last["checkpoint"] != str(checkpoint.path_for(out, sim.step)):
-            save("end")
-    except (SolverFailure, RunInterrupted):
-        raise
-    except BaseException as e:  # a bug or an I/O error: still say how the run ended
-        summary("error", 1, f"{type(e).__name__}: {_one_line(e)}")
-        log(f"error: {type(e).__name__}: {_one_line(e)}")
-        raise
-    if snaps is not None:
-        snaps.maybe_record(final=True)
-        snaps.write()
-    fields.close()
+
+def _restored_simulation(scene, comm: MPI.Comm, restart: dict) -> tuple[Simulation, float, bool]:
+    """The simulation of a checkpoint, its particles and arrays fitted to this run's mesh
+    partition (collective); returns it, the wall seconds of the run before the checkpoint and
+    whether the mesh is partitioned otherwise than when the checkpoint was written."""
+    from flipfem.run import checkpoint
+
+    store = particles.ParticleStore(**{k: restart["particles"][k]
+                                       for k in particles.CORE_FIELDS},
+                                    extra={k: v for k, v in restart["particles"].items()
+                                           if k not in particles.CORE_FIELDS})
+    lm = mesh.from_scene(scene, comm)
+    repartitioned, arrays = checkpoint.repartition(lm, store, restart["arrays"])
+    sim = Simulation(scene, comm, lm=lm, store=store)
+    st = restart["attrs"]["state"]
+    sim.restore(st["sim"], arrays)
+    return sim, float(st["wall_seconds"]), repartitioned
+
+
+def _run_folder(scene, folder, comm: MPI.Comm, restart: dict | None) -> Path:
+    """The run folder (collective): a new one with its provenance, or on a restart without
+    ``folder`` the checkpoint's own, its scene.toml replaced by the continued run's."""
+    if restart is not None and folder is None:
+        out = Path(restart["from"])
+        if comm.rank == 0:    # the continued run's effective scene (time.end, ...)
+            (out / "scene.toml").write_text(scene.to_toml())
+        return out
+    out = io.make_run_folder(scene, folder, comm)
+    io.write_provenance(out, scene, comm)
+    return out
+
+
+def _prepare_run(sim: Simulation, out: Path, t0: float, restart: dict | None) -> _Run:
+    """The run's log, diagnostics columns, growth-rate mode and scene-specific recorder, and
+    its run state (on a restart the checkpoint's; collective)."""
+    from flipfem.run import latitude
+
+    scene, comm = sim.scene, sim.comm
+    log = io.RunLog(out, comm)
+    n_global = comm.allreduce(len(sim.store), op=MPI.SUM)
+    ic = conditions.get(scene.initial.kind)
+    growth = (ic.growth(scene.initial.params, conditions.context(scene, sim.lm)) if ic.growth
+              else None)
+    scene_rec = latitude.recorder(sim)
+    run_state = {"dumped": {"fields": [], "particles": []}, "fields_file": "fields.xdmf"}
+    history = []
+    if restart is not None:
+        run_state.update(restart["attrs"]["state"]["run"])
+        history = [tuple(r) for r in restart["run"].get("history", np.zeros((0, 2)))]
+    return _Run(sim=sim, out=out, log=log, t0=t0, n_global=n_global,
+                columns=_diagnostics_columns(sim, growth, scene_rec), growth=growth,
+                scene_rec=scene_rec, history=history, run_state=run_state)
+
+
+def _diagnostics_columns(sim: Simulation, growth, scene_rec) -> tuple[str, ...]:
+    """The run's diagnostics.csv columns after :data:`flipfem.run.io.DIAGNOSTIC_COLUMNS`."""
+    columns = ("particles", "retries", "reflected", "migrated")
+    if sim.scene.control.enabled:
+        columns += _CONTROL_COLUMNS
+    if sim.transfer.magnetic:
+        columns += diagnostics.field_columns(sim.lm, resistive=sim._resistive is not None)
+    if sim.kinematic is not None and sim.kinematic.has_exact:
+        from flipfem.problems.kinematic import EXACT_COLUMNS
+
+        columns += EXACT_COLUMNS
+    if growth is not None:
+        columns += ("mode_amplitude",)
+    if scene_rec is not None:
+        from flipfem.run import latitude
+
+        columns += latitude.COLUMNS
+    return columns
+
+
+def _continue_outputs(run: _Run, folder, restart: dict, repartitioned: bool) -> bool:
+    """A restart's output files up to its checkpoint (collective), and the log line.
+
+    In the checkpoint's folder diagnostics.csv and particles.h5 are cut back to the
+    checkpoint's step, and the fields go on in their file where it ends at the checkpoint,
+    else in a new one; a new folder gets the diagnostics rows up to the checkpoint. Returns
+    whether the fields file is appended to."""
+    sim, comm, out, run_state = run.sim, run.comm, run.out, run.run_state
+    dumped = run_state["dumped"]
+    append = False
+    step0, t_ck = sim.step, sim.t
+    if folder is None:       # continue in the same folder: drop what came after the step
+        if comm.rank == 0:
+            io.truncate_diagnostics(out / "diagnostics.csv", step0)
+            io.trim_particles(out, step0)
+        times = io.xdmf_times(out / run_state["fields_file"]) if comm.rank == 0 else []
+        times = comm.bcast(times, root=0)
+        if times and max(times) <= t_ck * (1 + 1e-12) + 1e-300:
+            append = True
+            fields = out / run_state["fields_file"]
+            if comm.rank == 0 and io.xdmf_index(fields) != fields:   # cut short by a kill
+                fields.write_bytes(io.xdmf_index(fields).read_bytes())
+        else:                # frames after the checkpoint (or a broken file): a new file
+            run_state["fields_file"] = f"fields_from{step0}.xdmf"
+    else:                    # a new folder: the rows up to the checkpoint come along
+        src = Path(restart["from"]) / "diagnostics.csv"
+        if comm.rank == 0 and src.is_file():
+            (out / "diagnostics.csv").write_text(src.read_text())
+            io.truncate_diagnostics(out / "diagnostics.csv", step0)
+        dumped["fields"], dumped["particles"] = [], []
+        run_state["fields_file"] = "fields.xdmf"
+    comm.Barrier()
+    run.log(f"restarted from {restart['path']} at step {step0}, t = {t_ck:.6g}, "
+            f"{comm.size} rank(s)" + ("; the mesh is partitioned otherwise than when the "
+                                      "checkpoint was written: particles and vertex arrays "
+                                      "redistributed, the run continues to round-off, not bit "
+                                      "for bit" if repartitioned else ""))
+    return append
+
+
+def _open_outputs(run: _Run, restart: dict | None, append: bool,
+                  quiet: bool) -> tuple[io.Progress, bool]:
+    """Open the progress line, the fields file (``append``: go on in it) and the snapshots
+    (collective); returns the progress line and whether diagnostics.csv is continued."""
+    comm, out, scene = run.comm, run.out, run.scene
+    diag_append = restart is not None and (out / "diagnostics.csv").exists() \
+        if comm.rank == 0 else False
+    diag_append = comm.bcast(diag_append, root=0)
+    progress = io.Progress(scene.time.end, quiet=quiet, comm=comm)
+    run.fields = io.FieldWriter(out / run.run_state["fields_file"], run.sim.lm.msh, comm,
+                                append=append)
+    run.snaps = _snapshots(run, restart)
+    run.last_wall = time.perf_counter()
+    return progress, diag_append
+
+
+def _snapshots(run: _Run, restart: dict | None) -> io.Snapshots | None:
+    """The run's snapshots (``output.snapshots`` or ``snapshot_times``; else None): the first
+    record, or on a restart the checkpoint's records and schedule (collective)."""
+    sim, o = run.sim, run.scene.output
+    if not (o.snapshots or o.snapshot_times):
+        return None
+    if "tracer" not in sim.store.extra:
+        # a passive colour: mass x 1 for the particles that start in the upper half of
+        # the box (the last coordinate), so tracer / mass shows where each side's fluid went
+        z = sim.lm.X[..., -1]
+        sim.store.extra["tracer"] = sim.store.mass * (sim.store.x[:, -1]
+                                                      > 0.5 * (z.min() + z.max()))
+    snaps = io.Snapshots(run.out / "snapshots.npz", sim, o.snapshots, run.scene.time.end,
+                         times=o.snapshot_times)
+    if restart is None:
+        snaps.maybe_record()
+    else:
+        _restore_snapshots(snaps, restart, run.run_state)
+    return snaps
+
+
+def _step_loop(run: _Run, diag, signals: _Signals, progress: io.Progress,
+               watch) -> tuple[SolverFailure | None, str | None]:
+    """Step until ``time.end`` or ``time.max_steps``, with the outputs and checkpoints at
+    their cadences (collective); returns the failure of a step that stopped the run and the
+    name of the signal that stopped it (None where none did)."""
+    sim, comm, o, T = run.sim, run.comm, run.scene.output, run.scene.time
+    while sim.t < T.end * (1 - 1e-12) and sim.step < T.max_steps:
+        try:
+            info = sim.advance(dt_max=T.end - sim.t)
+        except SolverFailure as e:
+            return e, None
+        _step_outputs(run, diag, info)
+        if sim.step == 1:
+            watch.report()
+        progress.update(sim.step, sim.t)
+        # one small collective per step: a signal on any rank, a wall-clock checkpoint
+        flags = np.array([signals.received, int(
+            o.checkpoint_seconds > 0
+            and time.perf_counter() - run.last_wall >= o.checkpoint_seconds)])
+        comm.Allreduce(MPI.IN_PLACE, flags, op=MPI.MAX)
+        if flags[0]:
+            return None, signal.Signals(int(flags[0])).name
+        if flags[1] or (o.checkpoint_every and sim.step % o.checkpoint_every == 0):
+            run.save("scheduled")
+    return None, None
+
+
+def _step_outputs(run: _Run, diag, info: dict) -> None:
+    """A step's diagnostics row (and the field diagnostics' notes, into the log), fields,
+    particles and snapshot, each at its cadence (collective)."""
+    sim, o = run.sim, run.scene.output
+    if sim.step % o.diagnostics_every == 0:
+        diag.write({"step": sim.step, "time": sim.t, **sim.totals(), **run.mode_row(),
+                    **run.scene_row(),
+                    "particles": run.comm.allreduce(len(sim.store), op=MPI.SUM),
+                    "wall_seconds": time.perf_counter() - run.t0,
+                    **{k: info[k] for k in ("dt", "snes_iterations", "krylov_iterations",
+                                            "retries", "reflected", "migrated",
+                                            *_CONTROL_COLUMNS)
+                       if k in info}})
+        if sim._fields is not None and sim._fields.notes:
+            for note in dict.fromkeys(sim._fields.notes):
+                run.log(note)
+            sim._fields.notes.clear()
+    if o.fields_every and sim.step % o.fields_every == 0:
+        run.dump(("fields",))
+    if o.particles_every and sim.step % o.particles_every == 0:
+        run.dump(("particles",))
+    if run.snaps is not None:
+        run.snaps.maybe_record()
+
+
+def _interrupted(run: _Run, stopped: str) -> NoReturn:
+    """End a run stopped by the signal ``stopped``: checkpoint, snapshots, log, summary.
+
+    Raises:
+        RunInterrupted: always (exit status 4).
+    """
+    sim = run.sim
+    run.save(stopped)
+    if run.snaps is not None:
+        run.snaps.write()
+    run.log(f"stopped by {stopped} at step {sim.step}, t = {sim.t:.6g}")
+    run.summary("interrupted", EXIT_INTERRUPTED, f"{stopped} at step {sim.step}")
+    sim.destroy()
+    raise RunInterrupted(f"{stopped}: stopped at step {sim.step}, t = {sim.t:.6g}; "
+                         f"continue with: flipfem run --restart {run.out}")
+
+
+def _failed(run: _Run, failure: SolverFailure) -> NoReturn:
+    """End a run whose step failed: checkpoint, particles, snapshots, log, summary.
+
+    Raises:
+        SolverFailure: always, naming the checkpoint (exit status 3).
+    """
+    sim = run.sim
+    path = run.save("failure")
+    run.dump(("particles",))
+    if run.snaps is not None:
+        run.snaps.write()
+    run.log(f"failed: {failure}")
+    run.summary("failed", EXIT_FAILED, str(failure))
+    sim.destroy()
+    raise SolverFailure(f"{failure}; the state at t = {sim.t:.6g} is in {path} "
+                        f"(flipfem run --restart {run.out} --set ...)")
+
+
+def _finish(run: _Run, t_start: float) -> str:
+    """The end of a run that reached ``time.end`` or ``time.max_steps`` (collective): the
+    last snapshot, summary.json, the log line, the results; returns :func:`run`'s summary."""
+    sim, scene, comm, T = run.sim, run.scene, run.comm, run.scene.time
+    if run.snaps is not None:
+        run.snaps.maybe_record(final=True)
+        run.snaps.write()
+    run.fields.close()
     sim.destroy()
     reason = "end time reached" if sim.t >= T.end * (1 - 1e-12) else "time.max_steps reached"
-    summary("finished", EXIT_OK, reason)
-    log(f"finished: {reason}, step {sim.step}, t = {sim.t:.6g}")
-    fit_text = ""
-    if growth is not None and len(history) > 3:
-        from flipfem.run import plot
-
-        t, a = np.array(history).T
-        try:
-            fit = diagnostics.fit_growth(t, a, *plot.linear_window(t, a))
-        except ValueError as e:   # too short a run for a fit window: say so, no traceback
-            fit = None
-            fit_text = f" No growth-rate fit: {e}."
-        if fit is not None:
-            fit_text = (f" Mode growth rate {fit.rate:.4g} (fit over [{fit.t0:.3g}, "
-                        f"{fit.t1:.3g}]), {growth.get('reference', 'linear theory')} "
-                        f"{growth['rate']:.4g}; plot in "
-                        "growth.png.")
-            if comm.rank == 0:
-                plot.write_growth(out, t, a, growth["rate"], fit, f"{scene.name}: "
-                                  f"{scene.initial.kind}")
-    if scene_rec is not None:
-        res = scene_rec.write(out)
-        if "equatorial_fitted" in res:
-            fit_text += (f" Equatorial growth rate {res['equatorial_fitted']:.4g}, local theory "
-                         f"{res['equatorial_theory']:.4g}; latitude.png, slices.png.")
-    if snaps is not None and comm.rank == 0:
-        from flipfem.run import plot
-
-        plot.run_pictures(out)
-        fit_text += " Pictures: snapshots.png, energy.png."
+    run.summary("finished", EXIT_OK, reason)
+    run.log(f"finished: {reason}, step {sim.step}, t = {sim.t:.6g}")
+    fit_text = _results(run)
     comm.barrier()   # rank 0 writes the run's files: every rank returns once they exist
-    cells = "x".join(map(str, lm.ncells))
+    cells = "x".join(map(str, sim.lm.ncells))
     return (f"flipfem: ran scene {scene.name!r} ({scene.dim}D {scene.mesh.kind} mesh {cells}, "
-            f"{n_global} particles, {comm.size} rank(s), terms {', '.join(scene.physics.terms)}):"
-            f" {sim.step} steps to t = {sim.t:.6g} in {time.perf_counter() - t_start:.1f} s; "
-            f"output in {out}/.{fit_text}")
+            f"{run.n_global} particles, {comm.size} rank(s), terms "
+            f"{', '.join(scene.physics.terms)}): {sim.step} steps to t = {sim.t:.6g} in "
+            f"{time.perf_counter() - t_start:.1f} s; output in {run.out}/.{fit_text}")
+
+
+def _results(run: _Run) -> str:
+    """The results of a finished run: the growth-rate fit, the scene-specific results and
+    the pictures of the snapshots (rank 0 draws); returns their words for the summary."""
+    text = _growth_fit(run)
+    if run.scene_rec is not None:
+        res = run.scene_rec.write(run.out)
+        if "equatorial_fitted" in res:
+            text += (f" Equatorial growth rate {res['equatorial_fitted']:.4g}, local theory "
+                     f"{res['equatorial_theory']:.4g}; latitude.png, slices.png.")
+    if run.snaps is not None and run.comm.rank == 0:
+        from flipfem.run import plot
+
+        plot.run_pictures(run.out)
+        text += " Pictures: snapshots.png, energy.png."
+    return text
+
+
+def _growth_fit(run: _Run) -> str:
+    """The mode's growth rate fitted over its linear window against the reference rate, and
+    growth.png (rank 0); returns the words for the summary ("" without a growth rate)."""
+    growth, history, scene = run.growth, run.history, run.scene
+    fit_text = ""
+    if growth is None or len(history) <= 3:
+        return fit_text
+    from flipfem.run import plot
+
+    t, a = np.array(history).T
+    try:
+        fit = diagnostics.fit_growth(t, a, *plot.linear_window(t, a))
+    except ValueError as e:   # too short a run for a fit window: say so, no traceback
+        fit = None
+        fit_text = f" No growth-rate fit: {e}."
+    if fit is not None:
+        fit_text = (f" Mode growth rate {fit.rate:.4g} (fit over [{fit.t0:.3g}, "
+                    f"{fit.t1:.3g}]), {growth.get('reference', 'linear theory')} "
+                    f"{growth['rate']:.4g}; plot in "
+                    "growth.png.")
+        if run.comm.rank == 0:
+            plot.write_growth(run.out, t, a, growth["rate"], fit, f"{scene.name}: "
+                              f"{scene.initial.kind}")
+    return fit_text
 
 
 def _restore_snapshots(snaps, restart: dict, run_state: dict) -> None:
