@@ -150,6 +150,11 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                "cell density m_c / V_c, or particle_volume: m_c over the deposit of the "
                "particles' own volumes (arrangement noise cancels)",
                choices=("cell", "particle_volume")),
+        Option("shock_compression", "float", 0.05,
+               "shock sensor (with solver.density = particle_volume): a cell whose step-start "
+               "compression -div(u) h / c exceeds this (and dominates its velocity gradient) "
+               "takes its pressure from the cell volume, and its particles their volumes "
+               "from the cell density (0 = never; flipfem/grid/shocks.py)", lo=0.0),
         Option("flip", "float", 1.0, "FLIP/PIC blend: 1 = pure FLIP, 0 = pure PIC", lo=0.0,
                hi=1.0),
         Option("field_transfer", "str", "interpolate",

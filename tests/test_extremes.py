@@ -674,18 +674,15 @@ def test_exact_riemann_solution():
     assert 3.8 < ex["rho_star_right"] < 4.0
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "no shock capturing: at 100 cells the shock sits 0.5 cells from its exact position, but "
-    "8 particles' internal energies go negative (lowest -26; the driver starts at 150, the "
-    "shocked gas is at 48), all at the contact (x = 0.674, exact 0.671): the particles that "
-    "started at the diaphragm; the post-shock plateau is 7.3 % low on average and 19 % off at "
-    "worst; at 400 cells (benchmarks) the same lowest energy, plateau -11.6 % (15 % at "
-    "worst), shock 5.5 cells ahead"))
 def test_mach_10_shock():
     """The Mach 10 shock tube on 100 cells x 4 (CFL 0.5, until the shock has run 0.5):
     the run completes, every particle's internal energy stays positive, the shock sits
     within 2 cells of the exact position, and the post-shock density plateau is within 5 %
-    of the exact jump 3.88 at every cell of its middle half."""
+    of the exact jump 3.88 at every cell of its middle half. Measured: lowest particle
+    energy 1.50, shock -0.5 cells, plateau +0.19 % (worst cell 2.2 %). Before the shock
+    sensor and the pro-rata energy increments (flipfem/grid/shocks.py,
+    flipfem/run/flip.py): 8 particles at the contact reached e_p = -26, plateau -7.3 %
+    (worst 19 %)."""
     r = strong_shock()
     print(r)
     assert not r.failure, r.failure

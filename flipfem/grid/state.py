@@ -40,6 +40,7 @@ class GridState:
     a0: np.ndarray
     u0_particles: np.ndarray | None = None
     particle_volume: np.ndarray | None = None  # V*_c = sum_p V_p W_c (solver.density)
+    shocked: np.ndarray | None = None          # bool per owned cell (flipfem.grid.shocks)
     magnetic_field: np.ndarray | None = None   # B^n of the owned cells (magnetic scenes)
     grad_phi: np.ndarray | None = None         # G phi of the projection B = M - G phi
 

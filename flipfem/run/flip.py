@@ -30,9 +30,19 @@ from petsc4py import PETSc
 
 from flipfem import compat
 from flipfem.grid import operators
+from flipfem.grid.shocks import dilate, shocked_cells
 from flipfem.grid.state import GridState, StepResult
 from flipfem.particles import store as particles
 from flipfem.particles import transfer
+
+#: the shock sensor's cells widened by this many layers of neighbours: the particles' volumes
+#: are taken from the cell density before the shock reaches them and after it has passed
+#: (Sod's plateau at 100 / 200 / 400 cells: +1.2 / +1.4 / +1.5 % with 0, +0.45 / +0.69 / +0.75 %
+#: with 1, +0.06 / -0.07 / -0.11 % with 2; benchmarks/RESULTS.md, "Shock tubes")
+SHOCK_HOPS = 2
+#: a cell whose energy loss is at least this fraction of the smallest particle energy near it
+#: gives its particles relative increments (:meth:`Transfer._relative_energy_cells`)
+ENERGY_SHARE = 0.5
 
 
 class Transfer:
@@ -53,6 +63,9 @@ class Transfer:
         self._u0 = self._work
         self._scalar = fem.Function(lm.Q1)
         self._vertex_volume = None
+        self.shocked_count = 0
+        self.relative_energy_cells = 0
+        self.nonpositive_energies = 0
         self._mat = None
         self._ksp = None
         self.x0 = lm.vertex_coords[lm.cell_vertices]
@@ -92,10 +105,30 @@ class Transfer:
         B = gphi = None
         if self.magnetic:
             B, gphi = self.magnetic_field(store)
+        u0 = self._u0.x.array.reshape(-1, d).copy()
+        shocked = None
+        if vstar is not None and self.scene.has("hydro"):
+            shocked = self._shock_sensor(u0, m_c, e_c, B)
         return GridState(mass_matrix=self._mat if self.consistent else None,
-                         lumped_mass=mv.copy(), u0=self._u0.x.array.reshape(-1, d).copy(),
+                         lumped_mass=mv.copy(), u0=u0,
                          cell_mass=m_c, cell_energy=e_c, x0=self.x0, volume0=self.volume0,
-                         a0=self.a0, particle_volume=vstar, magnetic_field=B, grad_phi=gphi)
+                         a0=self.a0, particle_volume=vstar, magnetic_field=B, grad_phi=gphi,
+                         shocked=shocked)
+
+    def _shock_sensor(self, u0, m_c, e_c, B) -> np.ndarray | None:
+        """The shocked cells (:mod:`flipfem.grid.shocks`), None when there are none on any
+        rank (collective)."""
+        s0 = self.scene.solver.shock_compression
+        if s0 <= 0.0:
+            return None
+        g = self.scene.physics.gamma
+        c2 = g * (g - 1.0) * np.maximum(e_c, 0.0)
+        if B is not None:
+            c2 = c2 + np.sum(B * B, axis=1) * self.volume0 / np.where(m_c > 0, m_c, np.inf)
+        flags = shocked_cells(self.a0, self.volume0, u0, self.lm.cell_dofs, np.sqrt(c2), s0)
+        flags = dilate(self.lm, flags, SHOCK_HOPS)
+        self.shocked_count = self.lm.comm.allreduce(int(flags.sum()))
+        return flags if self.shocked_count else None
 
     def magnetic_field(self, store: particles.ParticleStore):
         """Magnetization M_c = sum_p mu_p W_c / V_c and its projection B = M - G phi;
@@ -156,27 +189,77 @@ class Transfer:
             transfer.g2p_vertex_add(lm, store, self._work, vel)
         # one gather for all the cell fields (each column is interpolated on its own)
         cols = {}
+        relative = None
         if result.cell_energy is not None:
-            cols["de"] = result.cell_energy - grid.cell_energy
+            de = result.cell_energy - grid.cell_energy
+            relative = self._relative_energy_cells(store, de)
+            if relative is not None:   # those cells' changes go to their particles pro rata
+                cols["rel"] = np.where(relative, de / grid.cell_energy, 0.0)
+                de = np.where(relative, 0.0, de)
+            cols["de"] = de
             if a < 1.0:
                 cols["enew"] = result.cell_energy
         if "volume" in store.extra:
             # V_p follows its cells' compression: V_p *= sum_c W_c V_c^{n+1} / V_c^n
             cols["ratio"] = result.volume1 / grid.volume0 - 1.0
+            if grid.shocked is not None:
+                # ... and in shocked cells takes the cell's: V_p = m_p / sum_c W_c rho_c^{n+1}
+                cols["shocked"] = grid.shocked.astype(float)
+                cols["rho1"] = grid.cell_mass / result.volume1
         if cols:
             g = transfer.g2p_cell(lm, store, np.column_stack(list(cols.values())), self.shape)
             at = {k: g[:, j] for j, k in enumerate(cols)}
         if result.cell_energy is not None:
+            flip_de = at["de"] if relative is None else at["de"] + store.energy * at["rel"]
             if a < 1.0:
-                store.energy[:] = a * (store.energy + at["de"]) + (1.0 - a) * at["enew"]
+                store.energy[:] = a * (store.energy + flip_de) + (1.0 - a) * at["enew"]
             else:
-                store.energy += at["de"]
+                store.energy += flip_de
+            self._count_nonpositive(store)
         if "volume" in store.extra:
-            store.extra["volume"] *= 1.0 + at["ratio"]
+            vp = store.extra["volume"]
+            vp *= 1.0 + at["ratio"]
+            if grid.shocked is not None:
+                w = at["shocked"]
+                vp *= 1.0 - w
+                vp += w * store.mass / at["rho1"]
         if cols:     # the (n, columns) gather is not held through the moments' update
             del g, at
         if result.magnetic_field is not None:
             self._moments_to_particles(store, grid, result)
+
+    def _relative_energy_cells(self, store, de: np.ndarray) -> np.ndarray | None:
+        """The cells whose energy change the particles take in proportion to their own
+        energies (collective): where the cell loses at least ENERGY_SHARE of the smallest
+        particle energy near it, -de_c >= ENERGY_SHARE min_{p near c} e_p (near: in c or a
+        neighbour, the cell shape's support). None where no rank has one.
+
+        The FLIP increment of a particle is de_p = sum_c W_c de_c. A cold particle next to hot
+        gas (a contact, the diaphragm of a shock tube) shares the hot cells' large losses
+        and went negative: e_p = -14 in the Mach 10 tube. In the chosen cells the increment is
+        e_p de_c / e_c^n instead: it conserves the cell's energy exactly as the additive one does
+        (sum_p m_p W_c e_p = m_c e_c^n), and no particle loses its whole energy. Its loss
+        from the additive cells is below ENERGY_SHARE e_p, and from the relative cells below
+        e_p sum_c W_c |de_c / e_c^n| < e_p, since e_c^{n+1} > 0. In smooth flows no cell
+        qualifies, and the update is the additive one bit for bit."""
+        lm = self.lm
+        n = lm.num_owned
+        emin = np.full(n, np.inf)
+        _cell_min(store.cell, store.energy, emin)
+        halo = lm.halo_vector(1)
+        arr = halo.array
+        arr[:n] = emin
+        halo.scatter_forward()
+        nb = lm.neighbours
+        near = np.where(nb >= 0, arr[np.maximum(nb, 0)], np.inf).min(axis=1)
+        chosen = -de >= ENERGY_SHARE * near
+        self.relative_energy_cells = lm.comm.allreduce(int(chosen.sum()))
+        return chosen if self.relative_energy_cells else None
+
+    def _count_nonpositive(self, store) -> None:
+        """:attr:`nonpositive_energies`: the particles whose internal energy is not positive
+        after G2P (collective); zero unless a cell's own energy went non-positive."""
+        self.nonpositive_energies = self.lm.comm.allreduce(int(np.sum(store.energy <= 0.0)))
 
     def _moments_to_particles(self, store, grid, result) -> None:
         """The particle's magnetization M_p = mu_p / V_p changes by the grid change,
@@ -414,6 +497,15 @@ class Transfer:
             self._field_finalizer()
         if self._mat is not None:
             self._mat.destroy()
+
+
+@njit(cache=True)
+def _cell_min(cells, values, out):
+    """out[c] = min(out[c], values[p]) over the particles p of cell c."""
+    for p in range(cells.shape[0]):
+        c = cells[p]
+        if values[p] < out[c]:
+            out[c] = values[p]
 
 
 @njit(cache=True)

@@ -310,6 +310,10 @@ class Simulation:
         if self.transfer.magnetic and self.transfer.field_transfer == "mass_matrix":
             field = {"field_iterations": self.transfer.field_iterations,
                      "field_residual": self.transfer.field_residual}
+        if self.scene.has("hydro"):
+            field |= {"shocked_cells": self.transfer.shocked_count,
+                      "relative_energy_cells": self.transfer.relative_energy_cells,
+                      "nonpositive_energies": self.transfer.nonpositive_energies}
         return {"dt": dt, "snes_iterations": result.snes_iterations,
                 "krylov_iterations": result.krylov_iterations, **moved, **controlled, **field}
 
@@ -614,6 +618,10 @@ def _run(scene, folder, quiet, comm, watch, restart) -> str:
 
 #: the diagnostics columns of the particle control (``control.enabled``)
 _CONTROL_COLUMNS = ("control_created", "control_removed", "control_skipped", "control_seconds")
+#: per step: the shock sensor's cells (flipfem.grid.shocks), the cells whose energy change went
+#: to their particles pro rata (flipfem.run.flip.Transfer._relative_energy_cells), and the
+#: particles left with a non-positive internal energy
+_HYDRO_COLUMNS = ("shocked_cells", "relative_energy_cells", "nonpositive_energies")
 
 
 @dataclass
@@ -786,6 +794,8 @@ def _prepare_run(sim: Simulation, out: Path, t0: float, restart: dict | None) ->
 def _diagnostics_columns(sim: Simulation, growth, scene_rec) -> tuple[str, ...]:
     """The run's diagnostics.csv columns after :data:`flipfem.run.io.DIAGNOSTIC_COLUMNS`."""
     columns = ("particles", "retries", "reflected", "migrated")
+    if sim.scene.has("hydro"):
+        columns += _HYDRO_COLUMNS
     if sim.scene.control.enabled:
         columns += _CONTROL_COLUMNS
     if sim.transfer.magnetic:
@@ -918,8 +928,11 @@ def _step_outputs(run: _Run, diag, info: dict) -> None:
                     "wall_seconds": time.perf_counter() - run.t0,
                     **{k: info[k] for k in ("dt", "snes_iterations", "krylov_iterations",
                                             "retries", "reflected", "migrated",
-                                            *_CONTROL_COLUMNS)
+                                            *_HYDRO_COLUMNS, *_CONTROL_COLUMNS)
                        if k in info}})
+    if info.get("nonpositive_energies"):
+        run.log(f"warning: step {sim.step}: {info['nonpositive_energies']} particles with a "
+                "non-positive internal energy (a cell's own energy went non-positive)")
         if sim._fields is not None and sim._fields.notes:
             for note in dict.fromkeys(sim._fields.notes):
                 run.log(note)

@@ -32,6 +32,9 @@ more): use it with the particle shifting of :meth:`flipfem.run.flip.Transfer.eve
 benchmarks/bench_eddy.py): E_k 0.99924 after 10 turnovers L/U, 0.99872 after 10 rotation
 periods (without shifting 0.959 at t = 6; with the cell density 1.12 at t = 6); KH -0.58 %,
 RT -1.55 % from the eigenvalues (cell: -1.18 %, -1.50 %).
+
+Shocks: in the cells the compression sensor flags (:mod:`flipfem.grid.shocks`) r = 1, the
+cell's own volume: the particles' volumes do not keep the Rankine-Hugoniot jump.
 """
 
 from __future__ import annotations
@@ -58,6 +61,8 @@ class Pressure:
         # equation-of-state volume r V_c(x), r = V*_c / V_c^n (V*_c: the particles' own volumes
         # deposited like their masses, solver.density = "particle_volume"; else r = 1)
         self.r = 1.0 if grid.particle_volume is None else grid.particle_volume / grid.volume0
+        if grid.shocked is not None and grid.shocked.any():   # the cell's own volume there
+            self.r = np.where(grid.shocked, 1.0, self.r)
         self.p0 = (self.gamma - 1.0) * self.m * self.e0 / (self.r * self.v0)
 
     def pressure_star(self, v1: np.ndarray, theta: float) -> np.ndarray:

@@ -188,3 +188,41 @@ def riemann_exact(left, right, gamma: float) -> dict:
         out[f"shock_{side}"] = bool(shock)
         out[f"speed_{side}"] = float(speed)
     return out
+
+
+def riemann_sample(left, right, gamma: float, xi) -> dict[str, np.ndarray]:
+    """The exact solution of a 1D Riemann problem at the similarity coordinates
+    xi = (x - x_0) / t (Toro, ch. 4.5): density, velocity and pressure, each shape of ``xi``.
+
+    Left and right of the contact (u*) the state is the star state of that side, then the
+    wave: a shock at its speed, or a rarefaction fan between its head u_K -+ c_K and tail
+    u* -+ c*_K, inside which u = 2 / (gamma + 1) (+-c_K + (gamma - 1) / 2 u_K + xi) and
+    c = +-(u - xi)."""
+    g = gamma
+    ex = riemann_exact(left, right, g)
+    ps, us = ex["p_star"], ex["u_star"]
+    xi = np.asarray(xi, dtype=float)
+    rho, u, p = np.empty_like(xi), np.empty_like(xi), np.empty_like(xi)
+    for side, (rk, uk, pk), sign in (("left", left, -1.0), ("right", right, 1.0)):
+        here = xi < us if sign < 0 else xi >= us
+        ck = np.sqrt(g * pk / rk)
+        rs = ex[f"rho_star_{side}"]
+        x = xi[here]
+        if ex[f"shock_{side}"]:
+            outside = sign * (x - ex[f"speed_{side}"]) > 0
+            r_, u_, p_ = (np.where(outside, rk, rs), np.where(outside, uk, us),
+                          np.where(outside, pk, ps))
+        else:
+            cs = ck * (ps / pk) ** ((g - 1.0) / (2.0 * g))
+            head, tail = uk + sign * ck, us + sign * cs
+            outside = sign * (x - head) > 0
+            inside = ~outside & (sign * (x - tail) > 0)
+            uf = 2.0 / (g + 1.0) * (-sign * ck + 0.5 * (g - 1.0) * uk + x)
+            cf = np.abs(uf - x)
+            rf = rk * (cf / ck) ** (2.0 / (g - 1.0))
+            pf = pk * (cf / ck) ** (2.0 * g / (g - 1.0))
+            r_ = np.where(outside, rk, np.where(inside, rf, rs))
+            u_ = np.where(outside, uk, np.where(inside, uf, us))
+            p_ = np.where(outside, pk, np.where(inside, pf, ps))
+        rho[here], u[here], p[here] = r_, u_, p_
+    return {"density": rho, "velocity": u, "pressure": p}

@@ -1,0 +1,139 @@
+"""Shock tubes measured against their exact solution: the run of a Riemann problem along x
+(the ``shock_tube`` condition between walls, two cells across) and its errors.
+
+The density profile is the particles' cell deposit m_c / V_c averaged over each column of
+cells; the exact one (:func:`flipfem.problems.conditions.hydro.riemann_sample`) is averaged
+over each cell (16 points). Figures: the L1 error (1/N) sum_i |rho_i - rho_exact,i| over the
+box, the plateau between the contact and the right-moving shock (mean over the middle half of
+contact..shock, relative to the exact rho*_R, and its largest deviation), the shock position
+(the last cell from the right above the mid density between rho_R and rho*_R) in cells, and the
+smallest particle internal energy. Where a wall has reflected a wave into the region of
+interest before the end, the L1 error counts only the cells the exact unbounded solution
+still describes (:func:`_unbounded_region`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from mpi4py import MPI
+
+from flipfem import scene as scn
+from flipfem.particles import transfer
+from flipfem.problems.conditions.hydro import riemann_exact, riemann_sample
+from flipfem.run import simulation
+
+#: Toro's test 1 (Sod 1978): left, right (density, velocity, pressure), gamma, diaphragm, time
+SOD = {"left": (1.0, 0.0, 1.0), "right": (0.125, 0.0, 0.1), "gamma": 1.4, "position": 0.5,
+       "time": 0.2}
+
+
+@dataclass(frozen=True)
+class TubeMeasurement:
+    cells: int
+    t: float
+    steps: int
+    l1_density: float
+    l1_from: float               # the L1 error's region starts here (0 unless a wall reflected)
+    plateau_error: float         # mean post-shock density / exact rho*_R - 1
+    plateau_worst: float         # largest |rho / rho*_R - 1| over the plateau's cells
+    shock_error_cells: float     # measured - exact shock position, in cells
+    min_energy: float            # smallest particle specific internal energy
+    negative_energies: int       # particles with e_p <= 0
+    energy_drift: float          # (E(t) - E(0)) / E(0), kinetic + internal of the particles
+    cpu_seconds: float
+    profile: np.ndarray          # the measured column densities
+    exact: np.ndarray            # the exact cell averages
+
+
+def scene_overrides(problem: dict, cells: int, per_cell: int = 4, cfl: float = 0.5) -> list:
+    """``--set`` strings of the ``shock_tube`` run of ``problem`` (as :data:`SOD`) on
+    ``cells`` x 2 cells between walls at x = 0, 1."""
+    (rl, ul, pl), (rr, ur, pr) = problem["left"], problem["right"]
+    return ["initial.kind=shock_tube", "mesh.kind=box", f"mesh.cells=[{cells}, 2]",
+            f"mesh.size=[1.0, {2.0 / cells!r}]", "mesh.periodic=[false, true]",
+            f"physics.gamma={problem['gamma']!r}", "physics.terms=[\"hydro\"]",
+            f"initial.density_left={rl!r}", f"initial.velocity_left={ul!r}",
+            f"initial.pressure_left={pl!r}", f"initial.density_right={rr!r}",
+            f"initial.velocity_right={ur!r}", f"initial.pressure_right={pr!r}",
+            f"initial.position={problem['position']!r}",
+            f"particles.per_cell=[{per_cell}, {per_cell}]", f"time.cfl={cfl!r}",
+            f"time.end={problem['time']!r}", "output.particles=false"]
+
+
+def run_tube(problem: dict, cells: int, per_cell: int = 4, cfl: float = 0.5,
+             extra=(), scene: str = "sod") -> TubeMeasurement:
+    """Run the tube to ``problem["time"]`` and measure it (collective).
+
+    ``scene`` only supplies the sections the overrides leave at their defaults."""
+    c0 = time.process_time()
+    over = scene_overrides(problem, cells, per_cell, cfl)
+    sim = simulation.Simulation(scn.load(scene, [*over, *extra]))
+    comm = sim.comm
+    end = problem["time"]
+    e0 = _energy(sim)
+    while sim.t < end * (1 - 1e-12):
+        sim.advance(dt_max=end - sim.t)
+    st = sim.store
+    lm = sim.lm
+    min_e = comm.allreduce(float(st.energy.min()) if len(st) else np.inf, op=MPI.MIN)
+    negative = comm.allreduce(int(np.sum(st.energy <= 0.0)), op=MPI.SUM)
+    drift = _energy(sim) / e0 - 1.0
+    rho = transfer.p2g_cell(lm, st, st.mass)[:, 0] / lm.cell_volumes[: lm.num_owned]
+    i = lm.cell_ijk[:, 0]
+    prof = comm.allreduce(np.bincount(i, weights=rho, minlength=cells), op=MPI.SUM)
+    prof /= comm.allreduce(np.bincount(i, minlength=cells), op=MPI.SUM)
+    t, steps = sim.t, sim.step
+    sim.destroy()
+    return measure_profile(problem, prof, t, steps, min_e, negative, drift,
+                           comm.allreduce(time.process_time() - c0, op=MPI.MAX))
+
+
+def _energy(sim) -> float:
+    st = sim.store
+    e = float(np.sum(st.mass * (0.5 * np.sum(st.velocity**2, axis=1) + st.energy)))
+    return sim.comm.allreduce(e, op=MPI.SUM)
+
+
+def measure_profile(problem, prof, t, steps=0, min_energy=np.nan, negative=0, drift=np.nan,
+                    cpu=np.nan) -> TubeMeasurement:
+    """The figures of a measured column-density profile ``prof`` (N,) at time ``t``."""
+    cells = prof.size
+    g, x0 = problem["gamma"], problem["position"]
+    sub = (np.arange(cells)[:, None] + (np.arange(16) + 0.5)[None] / 16) / cells
+    exact = riemann_sample(problem["left"], problem["right"], g,
+                           (sub - x0) / t)["density"].mean(axis=1)
+    ex = riemann_exact(problem["left"], problem["right"], g)
+    xc = (np.arange(cells) + 0.5) / cells
+    xs_exact, xc_exact = x0 + ex["speed_right"] * t, x0 + ex["u_star"] * t
+    valid = _unbounded_region(problem, ex, t, xc)
+    rr, rs = problem["right"][0], ex["rho_star_right"]
+    above = np.flatnonzero(prof > 0.5 * (rr + rs))
+    xs = xc[above[-1]] if above.size else np.nan
+    plateau = (xc > xc_exact + 0.25 * (xs_exact - xc_exact)) & \
+              (xc < xc_exact + 0.75 * (xs_exact - xc_exact))
+    pl = prof[plateau] / rs - 1.0 if plateau.any() else np.array([np.nan])
+    return TubeMeasurement(cells=cells, t=t, steps=steps,
+                           l1_density=float(np.mean(np.abs(prof - exact)[valid])),
+                           l1_from=float(xc[valid][0] - 0.5 / cells),
+                           plateau_error=float(np.mean(pl)),
+                           plateau_worst=float(np.max(np.abs(pl))),
+                           shock_error_cells=float((xs - xs_exact) * cells),
+                           min_energy=min_energy, negative_energies=negative,
+                           energy_drift=drift, cpu_seconds=cpu, profile=prof, exact=exact)
+
+
+def _unbounded_region(problem, ex, t, xc) -> np.ndarray:
+    """The cells where the exact solution of the unbounded tube holds at ``t``: all of them,
+    unless the left rarefaction's head has reached the wall at x = 0 by then (the Mach 10
+    tube: the wave reflected there runs back into the fan), when only the cells right of the
+    fan's tail count. (The right-moving shock of the tubes here does not reach x = 1.)"""
+    g, x0 = problem["gamma"], problem["position"]
+    rl, ul, pl = problem["left"]
+    cl = np.sqrt(g * pl / rl)
+    if ex["shock_left"] or x0 + (ul - cl) * t > 0.0:
+        return np.ones(xc.size, dtype=bool)
+    cs = cl * (ex["p_star"] / pl) ** ((g - 1.0) / (2.0 * g))
+    return xc > x0 + (ex["u_star"] - cs) * t

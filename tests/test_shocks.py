@@ -1,0 +1,95 @@
+"""Shocks: the exact Riemann sampler, the compression sensor, Sod's tube against its exact
+solution, and particle energies that stay positive at a strong contact (the Mach 10 tube is in
+tests/test_extremes.py). The longer versions (400 cells, both tubes, the sensor off) are in
+benchmarks/bench_shocks.py, figures in benchmarks/RESULTS.md "Shock tubes"."""
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from flipfem import scene as scn
+from flipfem.geometry import mesh
+from flipfem.grid import operators
+from flipfem.grid.shocks import dilate, shocked_cells
+from flipfem.problems.conditions.hydro import riemann_sample
+from flipfem.run import shocks, simulation
+
+
+def test_riemann_sample_against_toro_test_1():
+    """Sod at t = 0.25 (Toro, fig. 4.7 / section 4.3.3): the left state, the fan (u, c linear
+    in xi: at xi = -0.8, u = 2/(gamma+1) (c_L + xi) = 0.31935), rho*_L, rho*_R, the right
+    state, and the fan's ends meeting the constant states continuously."""
+    left, right, g = (1.0, 0.0, 1.0), (0.125, 0.0, 0.1), 1.4
+    xi = np.array([-2.0, -0.8, 0.4, 1.2, 2.0])
+    s = riemann_sample(left, right, g, xi)
+    assert s["density"][0] == 1.0 and s["velocity"][0] == 0.0
+    assert s["velocity"][1] == pytest.approx(2.0 / 2.4 * (np.sqrt(1.4) - 0.8), rel=1e-12)
+    assert s["density"][2] == pytest.approx(0.42632, abs=1e-5)
+    assert s["density"][3] == pytest.approx(0.26557, abs=1e-5)
+    assert s["pressure"][3] == pytest.approx(0.30313, abs=1e-5)
+    assert s["density"][4] == 0.125
+    head, tail = -np.sqrt(1.4), 0.92745 - np.sqrt(1.4 * 0.30313 / 0.42632)
+    eps = 1e-9
+    for x in (head, tail):
+        a = riemann_sample(left, right, g, np.array([x - eps, x + eps]))
+        assert np.allclose(a["density"][0], a["density"][1], rtol=1e-6)
+
+
+def test_the_sensor_flags_a_compression_and_not_shear_or_expansion():
+    """On a 16 x 4 box: u = -U x (compression, -div u h / c = U h / c) is flagged above the
+    threshold and not below it; the same as an expansion, a shear u = (U y, 0) and a rigid
+    rotation are never flagged; dilation widens a flagged cell by one ring per hop."""
+    cells = (16, 4)
+    X = mesh.box_vertices(cells, (1.0, 0.25))
+    lm = mesh.build(X, comm=MPI.COMM_SELF)
+    xc = lm.vertex_coords[lm.cell_vertices]
+    V, A = operators.volume_gradients(xc)
+    xv = lm.vertex_coords[lm.dof_logical]
+    h = 1.0 / 16
+    c = np.ones(lm.num_owned)
+    U = 0.8
+    for u, flagged in ((-U * xv * [1, 0], True), (U * xv * [1, 0], False),
+                       (U * xv[:, ::-1] * [1, 0], False),
+                       (U * np.stack([-xv[:, 1], xv[:, 0]], axis=1), False)):
+        f = shocked_cells(A, V, u, lm.cell_dofs, c, 0.5 * U * h)
+        assert f.all() if flagged else not f.any()
+        assert not shocked_cells(A, V, u, lm.cell_dofs, c, 2.0 * U * h).any()
+        assert not shocked_cells(A, V, u, lm.cell_dofs, c, 0.0).any()   # 0: off
+    one = np.zeros(lm.num_owned, bool)
+    one[np.flatnonzero((lm.cell_ijk[:, 0] == 8) & (lm.cell_ijk[:, 1] == 1))] = True
+    assert dilate(lm, one, 1).sum() == 9 and dilate(lm, one, 2).sum() == 5 * 4
+
+
+@pytest.mark.mpi
+def test_sod_plateau_and_convergence(comm):
+    """Sod (gamma 1.4, t = 0.2) on 100 and 200 cells against the exact solution: the
+    post-shock plateau within 0.3 % (measured +0.06 / -0.07 %; with the particles' volumes
+    everywhere, as before the shock sensor, -1.96 / -2.28 %), every cell of it within 1 %
+    (0.45 / 0.13 %; before 7.9 / 4.3 %), the shock within one cell (-0.54 / -0.59), total
+    energy to 1e-8 (1e-10), and the L1 density error converging at order > 0.7 (0.81; before
+    0.56): 5.63e-3 / 3.22e-3."""
+    ms = [shocks.run_tube(shocks.SOD, n) for n in (100, 200)]
+    for m in ms:
+        print(f"Sod {m.cells}: L1 {m.l1_density:.3e}, plateau {m.plateau_error:+.4f} "
+              f"(worst {m.plateau_worst:.4f}), shock {m.shock_error_cells:+.2f} cells, "
+              f"dE {m.energy_drift:+.1e}")
+        assert abs(m.plateau_error) < 0.003
+        assert m.plateau_worst < 0.01
+        assert abs(m.shock_error_cells) <= 1.0
+        assert abs(m.energy_drift) < 1e-8
+        assert m.negative_energies == 0
+    assert np.log2(ms[0].l1_density / ms[1].l1_density) > 0.7
+
+
+def test_the_sensor_stays_off_in_a_smooth_flow():
+    """The default scene (MHD Kelvin-Helmholtz, Mach 0.5) for 20 steps: no cell is flagged
+    and no cell shares its energy change pro rata, so the smooth flow runs as without the
+    sensor (the reference run of the default scene is bit-identical)."""
+    sim = simulation.Simulation(scn.load("default", ["mesh.cells=[12, 24]"]))
+    flagged = relative = 0
+    for _ in range(20):
+        out = sim.advance()
+        flagged += out["shocked_cells"]
+        relative += out["relative_energy_cells"]
+    sim.destroy()
+    assert flagged == 0 and relative == 0
