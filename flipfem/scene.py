@@ -186,9 +186,9 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
     "time": (
         Option("dt", "float", None, "fixed time step (give dt or cfl, not both)", unit="time",
                lo=0.0, lo_open=True),
-        Option("cfl", "float", 0.5, "time step dt = cfl min_c h_c / (c_s + u_max): the Courant "
-               "number of the sound speed plus the flow speed; the Alfven and fast speeds are "
-               "not included, so give dt (or a smaller cfl) in strongly magnetized scenes "
+        Option("cfl", "float", 0.5, "time step dt = cfl min_c h_c / (c + u_max): the Courant "
+               "number of the fastest signal plus the flow speed, c the sound speed, in "
+               "magnetic scenes the fast magnetosonic speed sqrt(c_s^2 + |B|^2 / rho) "
                "(> 1 allowed: the step is implicit)", lo=0.0, lo_open=True),
         Option("end", "float", 1.0, "end time", unit="time", lo=0.0, lo_open=True),
         Option("max_steps", "int", 100000, "stop after this many steps", lo=0),

@@ -262,3 +262,28 @@ def test_mhd_kelvin_helmholtz_nonlinear_peak_is_galilean_invariant():
     assert rest.max() > 1.3
     assert boosted.max() == pytest.approx(rest.max(), rel=1e-3)
     assert np.abs(boosted - rest).max() < 0.01 * (rest.max() - 1.0)
+
+
+def test_cfl_step_uses_the_fast_magnetosonic_speed():
+    """time.cfl in a magnetic scene: dt = cfl h / (c_f + |u|), c_f^2 = c_s^2 + |B|^2 / rho
+    (the fast speed across the field). The fast-wave scene at rest (amplitude 0, beta 0.6:
+    c_f = 1.64 c_s), 8 x 8 cells of width h: dt = 0.5 h / c_f to round-off, where the sound
+    speed alone gave 0.5 h / c_s, 1.64 times longer."""
+    from flipfem.run import waves
+
+    sim = simulation.Simulation(scn.load("fast_wave", [
+        *[o for o in waves.box("fast", 8, "2d", 16) if not o.startswith("time.dt")],
+        "initial.amplitude=0", "time.cfl=0.5"]))
+    grid = sim.transfer.to_grid(sim.store)
+    rho = grid.cell_mass / grid.volume0
+    cs2 = sim.scene.physics.gamma * (sim.scene.physics.gamma - 1.0) * grid.cell_energy
+    cf = np.sqrt(cs2 + np.sum(grid.magnetic_field**2, axis=1) / rho)
+    h = sim.comm.allreduce(float(sim.h.min()), op=MPI.MIN)
+    cf_max = sim.comm.allreduce(float(cf.max()), op=MPI.MAX)
+    dt = sim.cfl_dt(grid)
+    speed = sim.comm.allreduce(float(np.abs(grid.u0).max()) if grid.u0.size else 0.0,
+                               op=MPI.MAX)
+    sim.destroy()
+    assert speed < 1e-12
+    assert dt == pytest.approx(0.5 * h / cf_max, rel=1e-6)
+    assert cf_max > 1.5 * np.sqrt(cs2.max())

@@ -183,10 +183,17 @@ class Simulation:
             self.moments_start = self.transfer.moments_from_potential(self.store, A)
 
     def cfl_dt(self, grid) -> float:
-        """dt = cfl min_c h_c / (c_c + |u|_c) (c the sound speed, |u| the largest vertex speed
-        of the cell); the solve is implicit, so cfl > 1 is allowed."""
+        """dt = cfl min_c h_c / (c_c + |u|_c), |u| the largest vertex speed of the cell and c
+        the fastest signal: the sound speed, in magnetic scenes the fast magnetosonic speed
+        along the worst direction, c_f^2 = c_s^2 + |B_c|^2 / rho_c (across the field); the
+        solve is implicit, so cfl > 1 is allowed."""
         gamma = self.scene.physics.gamma
-        c = np.sqrt(gamma * (gamma - 1.0) * np.maximum(grid.cell_energy, 0.0))
+        c2 = gamma * (gamma - 1.0) * np.maximum(grid.cell_energy, 0.0)
+        if grid.magnetic_field is not None:
+            m = grid.cell_mass
+            c2 = c2 + np.sum(grid.magnetic_field**2, axis=1) * grid.volume0 / np.where(
+                m > 0, m, np.inf)
+        c = np.sqrt(c2)
         speed = np.linalg.norm(grid.u0[self.lm.cell_dofs], axis=2).max(axis=1)
         local = np.min(self.h / np.maximum(c + speed, 1e-300)) if self.h.size else np.inf
         return self.scene.time.cfl * self.comm.allreduce(local, op=MPI.MIN)
