@@ -93,3 +93,29 @@ def test_the_sensor_stays_off_in_a_smooth_flow():
         relative += out["relative_energy_cells"]
     sim.destroy()
     assert flagged == 0 and relative == 0
+
+
+@pytest.mark.mpi
+def test_brio_wu_keeps_its_normal_field(comm):
+    """The Brio-Wu tube (the built-in scene on 400 x 2 cells of [0, 2], t = 0.1): the normal
+    field B_x = 0.75 stays uniform and constant to the projection's tolerance (measured
+    spread 5e-11 at 800 cells; before the flux was kept, 0.744 by t = 0.1, 0.727 with the
+    shock sensor), the run conserves mass exactly, and the field normal to a conducting wall is
+    refused at load time (the projection cannot keep it)."""
+    sim = simulation.Simulation(scn.load("brio_wu", ["mesh.cells=[400, 2]",
+                                                     "mesh.size=[2.0, 0.01]"]))
+    m0 = comm.allreduce(float(sim.store.mass.sum()), op=MPI.SUM)
+    while sim.t < 0.1 * (1 - 1e-12):
+        sim.advance(dt_max=0.1 - sim.t)
+    B, _ = sim.transfer.magnetic_field(sim.store)
+    lo = comm.allreduce(float(B[:, 0].min()), op=MPI.MIN)
+    hi = comm.allreduce(float(B[:, 0].max()), op=MPI.MAX)
+    by = comm.allreduce(float(np.abs(B[:, 1]).max()), op=MPI.MAX)
+    m1 = comm.allreduce(float(sim.store.mass.sum()), op=MPI.SUM)
+    sim.destroy()
+    print(f"Brio-Wu B_x in [{lo:.12f}, {hi:.12f}], max |B_y| {by:.4f}")
+    assert abs(lo - 0.75) < 1e-9 and abs(hi - 0.75) < 1e-9
+    assert 0.9 < by < 1.1       # the transverse field is there and of the right size
+    assert m1 == pytest.approx(m0, rel=1e-14)
+    with pytest.raises(scn.SceneError, match="normal to the conducting walls"):
+        scn.load("brio_wu", ["mesh.periodic=[false, true]"])

@@ -64,6 +64,7 @@ class Transfer:
         self._scalar = fem.Function(lm.Q1)
         self._vertex_volume = None
         self.shocked_count = 0
+        self._free = None
         self.relative_energy_cells = 0
         self.nonpositive_energies = 0
         self._mat = None
@@ -295,11 +296,52 @@ class Transfer:
         vp = np.empty(len(store)) if not interpolate else np.empty(0)
         halo = transfer.halo_cell_values(lm, cols)
         del cols
+        before = self._total_moment(store)
         _gather_update_moments(transfer._kind(self.shape), store.cell, store.xi, halo,
                                lm.neighbours, lm.wall_lo, lm.wall_hi, store.extra["moment"],
                                store.mass, interpolate, vp)
         if not interpolate:
             store.extra["moment"] += self.field_increments(store, vp, dM)
+        self._keep_flux(store, before)
+
+    def _total_moment(self, store) -> np.ndarray:
+        """sum_p mu_p over all ranks (collective)."""
+        mu = store.extra["moment"]
+        local = mu.sum(axis=0) if len(mu) else np.zeros(mu.shape[1])
+        return self.lm.comm.allreduce(np.ascontiguousarray(local, dtype=float), op=MPI.SUM)
+
+    def _keep_flux(self, store, before: np.ndarray) -> None:
+        """Restore sum_p mu_p along the free directions after the moments' update
+        (collective).
+
+        int B dV is an invariant of ideal and resistive MHD between periodic faces and
+        perfectly conducting walls (its change is a surface integral of E). Discretely
+        int M dV = sum_c V_c M_c = sum_p mu_p (the deposit's partition of unity), and the
+        projection keeps it: sum_c V_c (G phi)_c = sum_v phi_v sum_c A_cv vanishes along every
+        direction that no wall's normal has a component in (the free directions). The FLIP
+        update of the moments does not keep sum_p mu_p: Brio-Wu's uniform normal field B_x
+        drifted from 0.75 to 0.744 by t = 0.1 (0.727 with the shock sensor's volumes), where in
+        1D it must stay constant. The change along the free directions is put back as a
+        uniform magnetization, mu_p += V_p delta / sum_p V_p; since D B = 0 makes B_x uniform
+        in 1D, B_x then stays 0.75 to round-off."""
+        free = self._free_field_directions()
+        if not free.any():
+            return
+        delta = np.where(free, before - self._total_moment(store), 0.0)
+        w = store.extra["volume"] if "volume" in store.extra else store.mass
+        total = self.lm.comm.allreduce(float(w.sum()), op=MPI.SUM)
+        store.extra["moment"] += (w / total)[:, None] * delta[None, :]
+
+    def _free_field_directions(self) -> np.ndarray:
+        """The directions no wall normal has a component in (bool (d,), the same on every
+        rank; collective on first use)."""
+        if self._free is None:
+            _, Q = self.lm.wall_constraints
+            local = (np.abs(Q).sum(axis=(0, 1)) if len(Q) else np.zeros(self.d))
+            walls = self.lm.comm.allreduce(np.ascontiguousarray(local, dtype=float),
+                                           op=MPI.SUM)
+            self._free = walls == 0.0
+        return self._free
 
     def moments_from_potential(self, store: particles.ParticleStore,
                                potential: np.ndarray) -> dict:

@@ -114,15 +114,48 @@ def _shock_tube_state(p, x, ctx):
     left = s < p["position"]
     u = np.zeros((n, d))
     u[:, 0] = np.where(left, p["velocity_left"], p["velocity_right"])
-    return {"density": np.where(left, p["density_left"], p["density_right"]),
-            "pressure": np.where(left, p["pressure_left"], p["pressure_right"]), "velocity": u}
+    for i, ax in enumerate("yz"[: d - 1], start=1):
+        u[:, i] = np.where(left, p[f"velocity_{ax}_left"], p[f"velocity_{ax}_right"])
+    out = {"density": np.where(left, p["density_left"], p["density_right"]),
+           "pressure": np.where(left, p["pressure_left"], p["pressure_right"]), "velocity": u}
+    if _shock_tube_magnetic(p):
+        B = np.zeros((n, d))
+        B[:, 0] = p["field_x"]
+        for i, ax in enumerate("yz"[: d - 1], start=1):
+            B[:, i] = np.where(left, p[f"field_{ax}_left"], p[f"field_{ax}_right"])
+        out["magnetic_field"] = B
+    return out
+
+
+_TUBE_FIELDS = ("field_x", "field_y_left", "field_y_right", "field_z_left", "field_z_right")
+
+
+def _shock_tube_magnetic(p) -> bool:
+    return any(p[k] != 0.0 for k in _TUBE_FIELDS)
+
+
+def _shock_tube_check(p, mesh) -> list[tuple[str, str]]:
+    """A field normal to the walls at the tube's ends cannot be held (the projection's wall
+    rows set B . n = 0 there): refused unless x is periodic; z components need a 3D mesh."""
+    out = []
+    if p["field_x"] != 0.0 and not mesh["periodic"][0]:
+        out.append(("field_x", "a field normal to the conducting walls at the tube's ends "
+                    "(x = min, max) is not kept there: make x periodic (mesh.periodic = "
+                    "[true, ...], the tube then meets its mirror image at the seam) or set "
+                    "field_x = 0"))
+    if mesh["dim"] == 2:
+        out += [(k, "only for 3D meshes (a 2D field has no z component)")
+                for k in ("field_z_left", "field_z_right", "velocity_z_left", "velocity_z_right")
+                if p[k] != 0.0]
+    return out
 
 
 register(InitialCondition(
     name="shock_tube",
     help="Riemann problem along x: two uniform states meeting at a plane (a shock tube; a "
-         "strong driver makes a strong shock; exact solution: "
-         "flipfem.problems.conditions.hydro.riemann_exact)",
+         "strong driver makes a strong shock; exact solution of the gas dynamics: "
+         "flipfem.problems.conditions.hydro.riemann_exact), with transverse velocities and "
+         "an MHD field (Brio-Wu, Ryu-Jones) optional",
     params=(_density(1.0, "density_left", "density left of the plane"),
             _pressure(1.0, "pressure_left", "pressure left of the plane"),
             Option("velocity_left", "float", 0.0, "velocity along x left of the plane",
@@ -132,8 +165,19 @@ register(InitialCondition(
             Option("velocity_right", "float", 0.0, "velocity along x right of the plane",
                    unit="length/time"),
             Option("position", "float", 0.5, "the plane, as a fraction of the box along x",
-                   lo=0.0, hi=1.0, lo_open=True, hi_open=True)),
+                   lo=0.0, hi=1.0, lo_open=True, hi_open=True),
+            *(Option(f"velocity_{ax}_{side}", "float", 0.0,
+                     f"transverse velocity along {ax} {side} of the plane", unit="length/time")
+              for ax in "yz" for side in ("left", "right")),
+            Option("field_x", "float", 0.0, "the field normal to the plane, the same on both "
+                   "sides (div B = 0; needs x periodic)", unit="sqrt(mu0 energy/length^d)"),
+            *(Option(f"field_{ax}_{side}", "float", 0.0,
+                     f"transverse field along {ax} {side} of the plane",
+                     unit="sqrt(mu0 energy/length^d)")
+              for ax in "yz" for side in ("left", "right"))),
     state=_shock_tube_state,
+    requires=lambda p: {"magnetic"} if _shock_tube_magnetic(p) else set(),
+    check=_shock_tube_check,
 ))
 
 

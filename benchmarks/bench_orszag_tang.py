@@ -1,0 +1,133 @@
+"""Orszag-Tang at t = 0.5 against Athena++'s 512^2 solution (benchmarks/data/README.md).
+
+Runs the ``orszag_tang`` scene at n x n cells (2 x 2 particles per cell, the scene's CFL) with
+the defaults and with the shock sensor off (``solver.shock_compression = 0``), and reports the
+relative L1 density error mean |rho - rho_ref| / mean rho_ref against the reference averaged
+onto n^2 cells (Athena++ itself at 128^2: 2.46 %), the kinetic and magnetic energies against
+the reference's, the total energy drift over the run, the steps, Newton and Krylov iterations,
+and CPU seconds. The density is the particles' cell deposit m_c / V_c in logical order (axis 0
+x, as the reference). Writes RESULTS.md "Orszag-Tang against Athena++" and, with ``--plot``,
+docs/orszag_tang.png (flipfem beside the reference at the largest n).
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_orszag_tang.py [--cells 128] [--variants defaults,off]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+if __name__ == "__main__":
+    os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+
+import numpy as np
+from _report import header, table, write_section
+from mpi4py import MPI
+
+from flipfem import scene as scn
+from flipfem.particles import transfer
+from flipfem.run import simulation
+
+HERE = Path(__file__).resolve().parent
+REFERENCE = HERE / "data" / "orszag_tang_athena_t0.5.npz"
+VARIANTS = {"defaults": (), "off": ("solver.shock_compression=0",)}
+LABEL = {"defaults": "defaults (shock sensor on)", "off": "shock sensor off"}
+
+
+def run(n: int, extra=()) -> dict:
+    """One run to t = 0.5 and its figures (collective; the density on every rank)."""
+    c0, w0 = time.process_time(), time.perf_counter()
+    sim = simulation.Simulation(scn.load("orszag_tang", [f"mesh.cells=[{n}, {n}]",
+                                                         "output.fields_every=0", *extra]))
+    e0 = sim.totals()
+    newton = krylov = shocked = 0
+    while sim.t < sim.scene.time.end * (1 - 1e-12):
+        out = sim.advance(dt_max=sim.scene.time.end - sim.t)
+        newton += out["snes_iterations"]
+        krylov += out["krylov_iterations"]
+        shocked = max(shocked, out.get("shocked_cells", 0))
+    e1 = sim.totals()
+    lm, st = sim.lm, sim.store
+    rho = transfer.p2g_cell(lm, st, st.mass)[:, 0] / lm.cell_volumes[: lm.num_owned]
+    field = np.zeros(n * n)
+    field[lm.cell_ijk[:, 0] * n + lm.cell_ijk[:, 1]] = rho
+    field = sim.comm.allreduce(field, op=MPI.SUM).reshape(n, n)
+    steps = sim.step
+    sim.destroy()
+    return {"rho": field, "e0": e0, "e1": e1, "steps": steps, "newton": newton,
+            "krylov": krylov, "max_shocked": shocked,
+            "cpu": sim.comm.allreduce(time.process_time() - c0, op=MPI.SUM),
+            "wall": time.perf_counter() - w0}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cells", default="128")
+    ap.add_argument("--variants", default="defaults,off")
+    ap.add_argument("--plot", action="store_true")
+    a = ap.parse_args(argv)
+    ref = np.load(REFERENCE)
+    rows, kept = [], {}
+    for n in (int(c) for c in a.cells.split(",")):
+        rref = ref[f"rho_{n}"]
+        for v in a.variants.split(","):
+            r = run(n, VARIANTS[v])
+            err = float(np.mean(np.abs(r["rho"] - rref)) / np.mean(rref))
+            e0, e1 = r["e0"], r["e1"]
+            kept[(n, v)] = r
+            rows.append([f"{n}^2", LABEL[v], f"{100 * err:.2f} %",
+                         f"{100 * (e1['kinetic'] / float(ref['kinetic']) - 1):+.1f} %",
+                         f"{100 * (e1['magnetic'] / float(ref['magnetic']) - 1):+.1f} %",
+                         f"{(e1['total'] - e0['total']) / e0['total']:+.2e}",
+                         str(r["steps"]), f"{r['newton'] / r['steps']:.2f}",
+                         f"{r['krylov'] / r['steps']:.1f}", str(r["max_shocked"]),
+                         f"{r['cpu']:.1f} / {r['wall']:.1f}"])
+            print(rows[-1], flush=True)
+    if MPI.COMM_WORLD.rank == 0:
+        lines = header("Orszag-Tang against Athena++")
+        lines += ["", "The `orszag_tang` scene at n^2 cells, 2 x 2 particles per cell, to "
+                  "t = 0.5, against Athena++'s 512^2 solution averaged onto n^2 "
+                  "(benchmarks/data/README.md; Athena++ at 128^2: 2.46 %, kinetic -2.4 %, "
+                  "magnetic -2.6 %, 4.6 CPU s). L1: mean |rho - rho_ref| / mean rho_ref; "
+                  "kinetic, magnetic: at t = 0.5 against the reference's; dE: the total "
+                  "energy's drift over the run; shocked: the most cells the shock sensor "
+                  "flagged in a step.", ""]
+        lines += table(["cells", "variant", "L1 density", "kinetic", "magnetic", "dE / E",
+                        "steps", "Newton / step", "Krylov / step", "shocked",
+                        "CPU / wall s"], rows)
+        write_section("Orszag-Tang against Athena++", lines)
+        if a.plot:
+            n = max(k[0] for k in kept)
+            _plot(kept, n, ref[f"rho_{n}"])
+    return 0
+
+
+def _plot(kept, n, rref) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [(LABEL[v], kept[(n, v)]["rho"]) for v in VARIANTS if (n, v) in kept]
+    panels.append(("Athena++ 512^2, averaged", rref))
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4.2))
+    lo, hi = float(rref.min()), float(rref.max())
+    for ax, (title, rho) in zip(np.atleast_1d(axes), panels, strict=True):
+        im = ax.imshow(rho.T, origin="lower", extent=(0, 1, 0, 1), vmin=lo, vmax=hi,
+                       cmap="viridis")
+        err = np.mean(np.abs(rho - rref)) / np.mean(rref)
+        ax.set_title(f"{title}\nL1 {100 * err:.2f} %" if rho is not rref else title,
+                     fontsize=9)
+        ax.set_xticks([0, 0.5, 1])
+        ax.set_yticks([0, 0.5, 1])
+    fig.colorbar(im, ax=np.atleast_1d(axes).tolist(), shrink=0.8, label="density")
+    fig.suptitle(f"Orszag-Tang, density at t = 0.5, {n}^2 cells", fontsize=11)
+    fig.savefig(HERE.parent / "docs" / "orszag_tang.png", dpi=100, bbox_inches="tight")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

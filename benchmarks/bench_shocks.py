@@ -1,0 +1,135 @@
+"""Shock tubes against their exact solutions: Sod (Toro's test 1) and the Mach 10 tube.
+
+Each case runs :func:`flipfem.run.shocks.run_tube` at several resolutions (n x 2 cells between
+walls, 4 x 4 particles per cell, CFL 0.5) with the defaults, and again with the shock sensor
+off (``solver.shock_compression = 0``, the particles' volumes everywhere, as before the
+sensor), and writes the figures to RESULTS.md, "Shock tubes": L1 density error and its order
+between resolutions, the post-shock plateau (mean and worst cell), the shock position, the
+smallest particle energy, the energy drift, steps and CPU seconds; beside them a second-order
+Godunov reference (benchmarks/godunov_reference.py, MUSCL-Hancock with HLLC; its L1 row gives
+flipfem's defaults as a multiple of it). ``--plot`` also writes
+``benchmarks/shock_tubes.png`` (the density profiles beside the exact ones).
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_shocks.py [--cells 100,200,400] [--plot]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+if __name__ == "__main__":
+    os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+
+import godunov_reference
+import numpy as np
+from _report import header, table, write_section
+
+from flipfem.problems.conditions.hydro import riemann_exact
+from flipfem.run import shocks
+
+MACH10 = {"left": (5.18, 0.0, 518.0), "right": (1.0, 0.0, 1.0), "gamma": 5.0 / 3.0,
+          "position": 0.3}
+MACH10["time"] = 0.5 / riemann_exact(MACH10["left"], MACH10["right"],
+                                     MACH10["gamma"])["speed_right"]
+CASES = {"Sod": shocks.SOD, "Mach 10": MACH10}
+VARIANTS = {"defaults": (), "sensor off": ("solver.shock_compression=0",),
+            "cell density": ("solver.density=cell",)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cells", default="100,200,400")
+    ap.add_argument("--plot", action="store_true")
+    a = ap.parse_args(argv)
+    cells = [int(c) for c in a.cells.split(",")]
+    lines = header("Shock tubes")
+    lines += ["", "n x 2 cells between walls, 4 x 4 particles per cell, CFL 0.5 "
+              "(flipfem/run/shocks.py). L1: (1/N) sum |rho_i - rho_exact,i| of the column "
+              "densities against the exact cell averages; order: log2 of the L1 ratio to the "
+              "previous resolution; plateau: mean post-shock density over the middle half of "
+              "contact..shock / exact rho*_R - 1, and its worst cell; shock: measured - exact "
+              "position in cells; dE: the particles' total energy drift. Where the left "
+              "rarefaction has reflected from the wall at x = 0 (Mach 10), L1 counts only the "
+              "cells right of the fan's tail, which the unbounded exact solution still "
+              "describes.", ""]
+    runs = {}
+    for case, problem in CASES.items():
+        rows = []
+        for variant, extra in VARIANTS.items():
+            prev = None
+            for n in cells:
+                t0 = time.perf_counter()
+                try:
+                    m = shocks.run_tube(problem, n, extra=extra)
+                except Exception as e:     # a failed run is a result too
+                    rows.append([variant, str(n), f"failed: {' '.join(str(e).split())[:80]}",
+                                 *[""] * 8])
+                    prev = None
+                    continue
+                wall = time.perf_counter() - t0
+                runs[(case, variant, n)] = m
+                order = f"{np.log2(prev / m.l1_density):.2f}" if prev else ""
+                prev = m.l1_density
+                rows.append([variant, str(n), f"{m.l1_density:.3e}", order,
+                             f"{m.plateau_error:+.4f}", f"{m.plateau_worst:.4f}",
+                             f"{m.shock_error_cells:+.2f}", f"{m.min_energy:.4g}",
+                             f"{m.energy_drift:+.1e}", str(m.steps),
+                             f"{m.cpu_seconds:.1f} / {wall:.1f}"])
+                print(case, rows[-1], flush=True)
+        for limiter in ("mc", "minmod"):
+            prev = None
+            for n in cells:
+                c0 = time.process_time()
+                rho = godunov_reference.solve(problem["left"], problem["right"],
+                                              problem["gamma"], problem["position"],
+                                              problem["time"], n, limiter=limiter)
+                m = shocks.measure_profile(problem, rho, problem["time"])
+                order = f"{np.log2(prev / m.l1_density):.2f}" if prev else ""
+                prev = m.l1_density
+                ours = runs.get((case, "defaults", n))
+                ratio = f" ({ours.l1_density / m.l1_density:.2f}x)" if ours else ""
+                rows.append([f"MUSCL-Hancock HLLC, {limiter}", str(n),
+                             f"{m.l1_density:.3e}{ratio}", order, f"{m.plateau_error:+.4f}",
+                             f"{m.plateau_worst:.4f}", f"{m.shock_error_cells:+.2f}", "", "", "",
+                             f"{time.process_time() - c0:.1f}"])
+        lines += [f"### {case}", ""]
+        lines += table(["variant", "cells", "L1 density", "order", "plateau", "worst",
+                        "shock (cells)", "min e_p", "dE / E", "steps", "CPU / wall s"], rows)
+        lines += [""]
+    write_section("Shock tubes", lines)
+    if a.plot:
+        _plot(runs, cells)
+    return 0
+
+
+def _plot(runs, cells) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    n = cells[-1]
+    for ax, case in zip(axes, CASES, strict=True):
+        x = (np.arange(n) + 0.5) / n
+        for variant, style in (("sensor off", "b."), ("defaults", "r.")):
+            m = runs.get((case, variant, n))
+            if m is not None:
+                ax.plot(x, m.profile, style, ms=2.5, label=f"flipfem, {variant}")
+                exact = m.exact
+        ax.plot(x, exact, "k-", lw=1, label="exact")
+        ax.set_title(f"{case}, {n} cells, t = {CASES[case]['time']:.4g}")
+        ax.set_xlabel("x")
+        ax.set_ylabel("density")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(Path(__file__).resolve().parent / "shock_tubes.png", dpi=110)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
