@@ -14,7 +14,12 @@ E = kinetic + internal + magnetic is summed over the run for each:
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_orszag_energy.py [key=value ...]   # scene overrides
+    .venv/bin/python benchmarks/bench_orszag_energy.py [--scene NAME] [key=value ...]
+
+(``--scene`` another scene than ``orszag_tang``, e.g. ``default``; the rest are overrides.)
+The cycle is driven here step by step; :meth:`flipfem.run.flip.Transfer.end_step` is called
+at each step's end as the driver does, so the field heating (``solver.field_heating``) shows
+as the internal energy of G2P.
 """
 
 from __future__ import annotations
@@ -38,7 +43,10 @@ def particle_energy(sim):
 
 
 def main(overrides):
-    sim = simulation.Simulation(scn.load("orszag_tang", overrides))
+    name = "orszag_tang"
+    if overrides[:1] == ["--scene"]:
+        name, overrides = overrides[1], overrides[2:]
+    sim = simulation.Simulation(scn.load(name, overrides))
     sc, step = sim.scene, sim.step_solver
     t_end = sc.time.end
     e_start = sim.totals()["total"]
@@ -48,7 +56,7 @@ def main(overrides):
     while sim.t < t_end * (1 - 1e-12):
         e_particles = particle_energy(sim)
         grid = sim.transfer.to_grid(sim.store)
-        dt = min(sim.cfl_dt(grid), t_end - sim.t)
+        dt = min(sc.time.dt if sc.time.dt is not None else sim.cfl_dt(grid), t_end - sim.t)
         step.begin(grid)
         res = step.solve(dt)
         if not res.converged:
@@ -58,6 +66,7 @@ def main(overrides):
         sim.transfer.move(sim.store, res, dt)
         if sc.particles.shift > 0.0 and "volume" in sim.store.extra:
             sim.transfer.even_out(sim.store, sc.particles.shift)
+        sim.transfer.end_step(sim.store)
         sim.t += dt
         sim.step += 1
         e_after = particle_energy(sim)
@@ -68,7 +77,7 @@ def main(overrides):
     e_end = sim.totals()["total"]
     sim.destroy()
     if MPI.COMM_WORLD.rank == 0:
-        print(f"orszag_tang {' '.join(overrides)}: {sim.step} steps to t = {sim.t:.4g} in "
+        print(f"{name} {' '.join(overrides)}: {sim.step} steps to t = {sim.t:.4g} in "
               f"{time.perf_counter() - t0:.1f} s; (E_end - E_0) / E_0 = "
               f"{(e_end - e_start) / e_start:+.4e}")
         for k, v in parts.items():

@@ -1,4 +1,5 @@
-"""Shock tubes against their exact solutions: Sod (Toro's test 1) and the Mach 10 tube.
+"""Shock tubes against their exact solutions: Sod (Toro's test 1) and the Mach 10 tube; and
+Noh's cylindrical implosion.
 
 Each case runs :func:`flipfem.run.shocks.run_tube` at several resolutions (n x 2 cells between
 walls, 4 x 4 particles per cell, CFL 0.5) with the defaults, and again with the shock sensor
@@ -12,7 +13,7 @@ flipfem's defaults as a multiple of it). ``--plot`` also writes
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_shocks.py [--cells 100,200,400] [--plot]
+    .venv/bin/python benchmarks/bench_shocks.py [--cells 100,200,400] [--noh 50,100] [--plot]
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ VARIANTS = {"defaults": (), "sensor off": ("solver.shock_compression=0",),
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cells", default="100,200,400")
+    ap.add_argument("--noh", default="50,100", help="Noh's cells per side")
     ap.add_argument("--plot", action="store_true")
     a = ap.parse_args(argv)
     cells = [int(c) for c in a.cells.split(",")]
@@ -101,6 +103,29 @@ def main(argv=None) -> int:
         lines += table(["variant", "cells", "L1 density", "order", "plateau", "worst",
                         "shock (cells)", "min e_p", "dE / E", "steps", "CPU / wall s"], rows)
         lines += [""]
+    lines += ["### Noh (cylindrical, gamma 5/3, t = 0.6)", "",
+              "The `noh` scene: n x n cells on the unit quadrant, symmetry walls at x = 0, "
+              "y = 0 (flipfem/run/shocks.py, run_noh). Plateau: the radial bins' mean density "
+              "over 0.25 r_s < r < 0.75 r_s against the exact 16, and its worst bin; axis: the "
+              "innermost bin / 16 (wall heating shows as a dip below 1); shock: the measured "
+              "radius / the exact 0.2.", ""]
+    rows = []
+    for n in a.noh.split(","):
+        t0 = time.perf_counter()
+        try:
+            m = shocks.run_noh(int(n))
+        except Exception as e:
+            rows.append([n, f"failed: {' '.join(str(e).split())[:120]}", "", "", "", "", "",
+                         ""])
+            continue
+        rows.append([n, f"{m.plateau:+.3f}", f"{m.plateau_worst:.3f}",
+                     f"{m.axis_density:.3f}", f"{m.shock_radius:.3f}", f"{m.min_energy:.3g}",
+                     f"{m.energy_drift:+.1e}", f"{m.cpu_seconds:.1f} / "
+                     f"{time.perf_counter() - t0:.1f}"])
+        print("Noh", rows[-1], flush=True)
+    lines += table(["cells", "plateau", "worst", "axis", "shock radius", "min e_p", "dE / E",
+                    "CPU / wall s"], rows)
+    lines += [""]
     write_section("Shock tubes", lines)
     if a.plot:
         _plot(runs, cells)

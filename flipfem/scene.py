@@ -109,6 +109,12 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
         Option("shift", "float", 0.3, "particle shifting down the gradient of the particles' "
                "volume coverage, dx = -shift h^2 grad(V*/V) per step (with solver.density = "
                "particle_volume; 0 = off)", lo=0.0, hi=1.0),
+        Option("field_volume", "str", "auto",
+               "the volume that divides the moments' deposit into the magnetization: "
+               "particle (the particles' own deposited volumes: a uniform field is uniform on "
+               "any cell), cell (the cell's volume), auto (particle on meshes whose cells are "
+               "not all rectangles, else cell; flipfem/run/flip.py, Transfer.magnetization)",
+               choices=("auto", "particle", "cell")),
         Option("cell_shape", "str", "quadratic_bspline",
                "shape function of cell quantities (density, energy, magnetization)",
                choices=("quadratic_bspline", "ngp")),
@@ -155,6 +161,12 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                "compression -div(u) h / c exceeds this (and dominates its velocity gradient) "
                "takes its pressure from the cell volume, and its particles their volumes "
                "from the cell density (0 = never; flipfem/grid/shocks.py)", lo=0.0),
+        Option("field_heating", "str", "shocks",
+               "magnetic scenes: the field energy the particle-grid cycle loses (the field "
+               "transfer's smoothing, the projection) goes to the internal energy of the cells "
+               "that lost it: always, in the steps with shocked cells (shocks), or never "
+               "(flipfem/run/flip.py, Transfer._heat_field)",
+               choices=("shocks", "always", "never")),
         Option("flip", "float", 1.0, "FLIP/PIC blend: 1 = pure FLIP, 0 = pure PIC", lo=0.0,
                hi=1.0),
         Option("field_transfer", "str", "interpolate",

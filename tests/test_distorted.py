@@ -260,21 +260,17 @@ def test_tearing_mode_on_a_distorted_mesh():
 
 @pytest.mark.parametrize("over", [
     pytest.param([], id="box"),
-    pytest.param([SINE], id="sine", marks=xfail(
-        "a uniform field on non-affine cells is not kept: measured max |u - U| 3.2e-2 U, "
-        "|dB| 3.4e-2 B0 after 40 steps; the start's deposit of mu_p = B0 V_p is already "
-        "4.1e-2 B0 off uniform")),
-    pytest.param([JITTER], id="jitter", marks=xfail(
-        "measured max |u - U| 0.31 U, |dB| 5.9e-2 B0, start 9.9e-2 B0 off uniform"))])
+    pytest.param([SINE], id="sine"),
+    pytest.param([JITTER], id="jitter")])
 def test_uniform_field_free_stream_on_a_distorted_mesh(over):
     """MHD free stream: a uniform field B0 oblique to the mesh (the fast-wave scene with
     amplitude 0, 16 x 8) in a uniform flow (0.6, -0.35) for 40 steps: the velocity and the
-    projected cell field stay uniform to round-off. The box: to 1e-14 (measured 0 and 6.8e-15).
-    On distorted cells the deposit M_c = sum_p mu_p W_c / V_c of mu_p = B0 V_p is B0 V*_c / V_c
-    (V*_c the deposit of the particle volumes, not V_c on a non-affine cell) and the projection
-    turns that into a non-uniform B; moments whose start deposit is B0 exactly
-    (particles.moments = "cell_centres": 1.4e-10) still drift, 1.8e-2 B0 after 40 steps, as the
-    particles cross the cells (measured; not fixed)."""
+    projected cell field stay uniform to round-off. Measured: box 0 and 7.1e-15, sine 0 and
+    1.4e-14, jitter 0 and 1.1e-14 (start spread 1e-15). On non-affine cells the magnetization
+    is the moments' deposit over the particles' deposited volumes (particles.field_volume =
+    "auto"): with the cell volume, M_c = B0 V*_c / V_c was not uniform and the field and flow
+    drifted (sine: |u - U| 3.2e-2 U, |dB| 3.4e-2 B0 after 40 steps, start 4.1e-2 B0 off
+    uniform; jitter: 0.31 U, 5.9e-2 B0, 9.9e-2)."""
     sim = simulation.Simulation(scn.load("fast_wave", [
         *waves.box("fast", 8, "2d", 16), "initial.amplitude=0", "time.dt=0.05", *over]))
     sim.store.velocity[:] = np.array([0.6, -0.35])

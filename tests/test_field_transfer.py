@@ -88,9 +88,12 @@ def test_mass_matrix_redeposit_reproduces_dM(periodic_z):
 
 
 def _decay(transfer_kind, n=16, steps=10, dt=0.02):
-    """Field energies and totals of the resistive decay of B_x = B0 sin(2 pi z), 4 x n cells."""
+    """Field energies and totals of the resistive decay of B_x = B0 sin(2 pi z), 4 x n cells,
+    the transfer's own: without the field heating (solver.field_heating), which returns the
+    cycle's field energy error to the gas and would hide the energy figures measured here."""
     sim = simulation.Simulation(_box((4, n), True,
-                                     [f"solver.field_transfer={transfer_kind}", f"time.dt={dt}"]))
+                                     [f"solver.field_transfer={transfer_kind}", f"time.dt={dt}",
+                                      "solver.field_heating=never"]))
     r = sim.totals()
     e0, ts, ws = r["total"], [0.0], [r["magnetic"]]
     for _ in range(steps):

@@ -287,3 +287,29 @@ def test_cfl_step_uses_the_fast_magnetosonic_speed():
     assert speed < 1e-12
     assert dt == pytest.approx(0.5 * h / cf_max, rel=1e-6)
     assert cf_max > 1.5 * np.sqrt(cs2.max())
+
+
+@pytest.mark.mpi
+def test_the_cycle_returns_its_field_energy_loss_as_heat():
+    """Orszag-Tang, 32^2, to t = 0.25 (shocks form): kinetic + internal + magnetic energy of
+    the particles is kept to 1e-9 of its start (measured 4.6e-12) with the field heating in
+    every step (solver.field_heating = "always"), where without it the particle-grid cycle
+    loses 6.8e-3 of it (the field transfer's smoothing and the projection); the heat returned
+    equals that loss to 2 % (measured 6.74e-3). The default, heating in the steps with shocked
+    cells, returns all but the loss before the first shock: at least 90 % of it (measured
+    drift -1.08e-4, 1.6 % of the loss)."""
+    out = {}
+    for heating in ("always", "never", "shocks"):
+        sim = simulation.Simulation(scn.load("orszag_tang", [
+            "mesh.cells=[32, 32]", "time.end=0.25", f"solver.field_heating={heating}"]))
+        e0 = sim.totals()["total"]
+        heat = 0.0
+        while sim.t < 0.25 * (1 - 1e-12):
+            heat += sim.advance(dt_max=0.25 - sim.t).get("field_heat", 0.0)
+        out[heating] = ((sim.totals()["total"] - e0) / e0, heat / e0)
+        sim.destroy()
+    print("energy drift, heat:", out)
+    assert abs(out["always"][0]) < 1e-9
+    assert out["never"][0] < -3e-3
+    assert out["always"][1] == pytest.approx(-out["never"][0], rel=0.02)
+    assert abs(out["shocks"][0]) < 0.1 * abs(out["never"][0])

@@ -65,12 +65,22 @@ class Transfer:
         self._vertex_volume = None
         self.shocked_count = 0
         self._free = None
+        #: the magnetic energy of the last grid step's end per owned cell (field heating)
+        self._field_energy_end = None
+        self._field_cache = None
+        self._flux_start = None
+        fv = scene.particles.field_volume
+        self._by_particle_volume = fv == "particle" or (fv == "auto" and lm.box_axes is None)
+        self._heats = (scene.has("magnetic") and scene.has("hydro")
+                       and scene.solver.field_heating != "never")
+        self.field_heat = 0.0
         self.relative_energy_cells = 0
         self.nonpositive_energies = 0
         self._mat = None
         self._ksp = None
         self.x0 = lm.vertex_coords[lm.cell_vertices]
         self.volume0, self.a0 = operators.volume_gradients(self.x0)
+        self._total_volume = lm.comm.allreduce(float(self.volume0.sum()), op=MPI.SUM)
         self.magnetic = scene.has("magnetic")
         self.divb = 0.0
         self.magnetic_energy = 0.0
@@ -105,7 +115,17 @@ class Transfer:
         vstar = q[:, 2].copy() if "volume" in store.extra else None
         B = gphi = None
         if self.magnetic:
-            B, gphi = self.magnetic_field(store)
+            cached, self._field_cache = self._field_cache, None
+            if cached is not None and cached[0] is store:    # from end_step: the same state
+                B, gphi, self.divb, self.magnetic_energy = cached[1:]
+            else:
+                B, gphi = self.magnetic_field(store)
+                if self._heat_field(store, B, m_c):
+                    e_c = transfer.p2g_cell(lm, store, store.mass * store.energy,
+                                            self.shape)[:, 0]
+                    e_c = np.where(m_c > 0, e_c / np.where(m_c > 0, m_c, 1.0), 0.0)
+            self._flux_start = lm.comm.allreduce(
+                np.ascontiguousarray(self.volume0 @ B, dtype=float), op=MPI.SUM)
         u0 = self._u0.x.array.reshape(-1, d).copy()
         shocked = None
         if vstar is not None and self.scene.has("hydro"):
@@ -115,6 +135,96 @@ class Transfer:
                          cell_mass=m_c, cell_energy=e_c, x0=self.x0, volume0=self.volume0,
                          a0=self.a0, particle_volume=vstar, magnetic_field=B, grad_phi=gphi,
                          shocked=shocked)
+
+    def end_step(self, store: particles.ParticleStore) -> None:
+        """The end of a FLIP cycle, after every change to the particles (collective): in
+        magnetic scenes the next step's field B' (deposit and projection) is made now, the
+        field energy the cycle lost is returned as heat in this step (:meth:`_heat_field`),
+        and the next :meth:`to_grid` takes B' as it is (the particles are unchanged in
+        between: the same arithmetic, no second projection). Without it (a script that drives
+        the cycle itself) :meth:`to_grid` returns the loss one step late."""
+        if not self.magnetic or self._flux_start is None:
+            return
+        lm = self.lm
+        m_c = transfer.p2g_cell(lm, store, store.mass, self.shape)[:, 0]
+        B, gphi = self.magnetic_field(store)
+        if self._by_particle_volume and "volume" in store.extra:
+            B = self._keep_mean_field(store, B)
+        self._heat_field(store, B, m_c)
+        self._field_cache = (store, B, gphi, self.divb, self.magnetic_energy)
+        self._flux_start = None
+
+    def _keep_mean_field(self, store, B: np.ndarray) -> np.ndarray:
+        """int B dV along the free directions back to its value at the step's start
+        (collective): the volume-weighted deposit of :meth:`magnetization` does not keep
+        sum_p mu_p = int M dV as the geometric one does (:meth:`_keep_flux`), but a uniform
+        magnetization mu_p += V_p delta shifts every M_c = sum_p mu_p W_c / sum_p V_p W_c by
+        delta exactly, and its projection by delta too (D of a field uniform along the free
+        directions is zero at every vertex, walls included): B' = B + delta with
+        delta = (Phi - sum_c V_c B_c) / V, Phi the step start's sum_c V_c B_c. Returns B'."""
+        free = self._free_field_directions()
+        if not free.any():
+            return B
+        comm = self.lm.comm
+        flux = comm.allreduce(np.ascontiguousarray(self.volume0 @ B, dtype=float), op=MPI.SUM)
+        delta = np.where(free, (self._flux_start - flux) / self._total_volume, 0.0)
+        store.extra["moment"] += store.extra["volume"][:, None] * delta[None, :]
+        B = B + delta[None, :]
+        from flipfem.grid.physics.magnetic import magnetic_energy
+
+        self.magnetic_energy = comm.allreduce(magnetic_energy(B, self.volume0))
+        return B
+
+    def _heat_field(self, store, B: np.ndarray, m_c: np.ndarray) -> bool:
+        """Return the magnetic energy the particle-grid cycle lost since the last grid step
+        to the internal energy of the cells that lost it (``solver.field_heating``: in every
+        step, "always", or in the steps with shocked cells, "shocks", the default; collective).
+        Returns whether any rank's particles were heated.
+
+        The grid step ended with B^{n+1}_c on the moved cells (W_c = V_c^{n+1} |B^{n+1}_c|^2 / 2);
+        G2P of the field change, the move, the particle shifting and this P2G's deposit and
+        projection give the field B'_c of the next step, with less energy: the interpolation
+        and re-deposit smooth the field on the grid scale, and the projection removes the
+        deposit's divergent part. The loss dW_c = W_c - V_c^n |B'_c|^2 / 2 sums to L > 0 (it
+        is negative in some cells: the smoothing also moves field energy between cells). L
+        goes to the cells that lost energy, h_c = L max(dW_c, 0) / sum_c max(dW_c, 0), and
+        from each cell to its particles by the cell shape, e_p += sum_c W_c(x_p) h_c / m_c:
+        sum_p m_p e_p grows by exactly L (a step whose L < 0 takes it from the cells that
+        gained, pro rata), so kinetic + internal + magnetic energy is kept by the cycle (the
+        grid step keeps it to the solver tolerance at theta = 1/2). Orszag-Tang
+        64^2 lost 1.17 % of its energy by t = 0.5, all of it here (benchmarks/
+        bench_orszag_energy.py). :attr:`field_heat` is the step's L (diagnostics column).
+
+        Why "shocks" by default: in a shock the lost field energy is the dissipation that must
+        become heat. In a smooth flow the loss is a numerical error, and the heat makes the
+        flow depend more on the frame: the nonlinear MHD KH peak (tests/test_mhd.py, 16 x 32,
+        boosted by 5 V0) moved by -1.01e-3 with it in every step, -6.6e-4 without."""
+        self.field_heat = 0.0
+        w_end, self._field_energy_end = self._field_energy_end, None
+        if w_end is None or not self._heats:
+            return False
+        if self.scene.solver.field_heating == "shocks" and not self.shocked_count:
+            return False
+        dw = w_end - 0.5 * self.volume0 * np.sum(B * B, axis=1)
+        comm = self.lm.comm
+        loss = comm.allreduce(float(dw.sum()), op=MPI.SUM)
+        share = np.maximum(dw if loss > 0.0 else -dw, 0.0)
+        spread = comm.allreduce(float(share.sum()), op=MPI.SUM)
+        if not (loss != 0.0 and spread > 0.0):
+            return False
+        h = (loss / spread) * share
+        safe_m = np.where(m_c > 0, m_c, np.inf)
+        if loss > 0.0:
+            store.energy += transfer.g2p_cell(self.lm, store, h / safe_m, self.shape)[:, 0]
+        else:
+            # a gain (some steps: the re-deposit can sharpen) is taken from the cells that
+            # gained, in proportion to their particles' energies (sum_p m_p e_p W_c = m_c e_c):
+            # exact, and no particle's energy changes sign while |h_c| < m_c e_c
+            e_c = transfer.p2g_cell(self.lm, store, store.mass * store.energy, self.shape)[:, 0]
+            rel = h / np.where(e_c > 0, e_c, np.inf)
+            store.energy *= 1.0 + transfer.g2p_cell(self.lm, store, rel, self.shape)[:, 0]
+        self.field_heat = loss
+        return True
 
     def _shock_sensor(self, u0, m_c, e_c, B) -> np.ndarray | None:
         """The shocked cells (:mod:`flipfem.grid.shocks`), None when there are none on any
@@ -136,12 +246,40 @@ class Transfer:
         records div B and the magnetic energy (collective)."""
         from flipfem.grid.physics.magnetic import magnetic_energy
 
-        M = transfer.p2g_cell(self.lm, store, store.extra["moment"], self.shape)
-        M /= self.volume0[:, None]
+        M, _ = self.magnetization(store)
         r = self.projection.project(M)
         self.divb = r.divb
         self.magnetic_energy = self.lm.comm.allreduce(magnetic_energy(r.B, self.volume0))
         return r.B, r.grad_phi
+
+    def magnetization(self, store: particles.ParticleStore) -> tuple[np.ndarray, np.ndarray]:
+        """The deposit M_c = sum_p mu_p W_c / V*_c of the owned cells and its volumes V*_c
+        (collective).
+
+        ``particles.field_volume``: with "particle" ("auto" on a mesh whose cells are not
+        all rectangles: distorted boxes, gmsh meshes) and particles that carry their own
+        volumes (``solver.density = "particle_volume"``), V*_c = sum_p V_p W_c, the deposit
+        of those volumes, as the pressure's equation-of-state volume uses it; else (and in a
+        cell no particle reaches) V*_c = V_c. On rectangles both deposit a uniform field
+        exactly, and the geometric V_c keeps the particles' volume noise out of the field:
+        with V*_c the nonlinear MHD KH peak moved by 1.5e-3 when boosted by 5 V0 (V_c:
+        8.5e-5, tests/test_mhd.py), hence "auto". On other cells a uniform field,
+        mu_p = B0 V_p, then deposits M_c = B0 exactly on every cell, however shaped: with
+        the geometric V_c its deposit was B0 V*_c / V_c, which on non-affine cells is not
+        uniform (4.1e-2 B0 off on mesh.distortion = 0.45, 9.9e-2 on jitter 0.1), and neither
+        did a uniform field in a uniform flow stay uniform (3.4e-2 B0 after 40 steps; now
+        1.2e-14, tests/test_distorted.py)."""
+        mu = store.extra["moment"]
+        d = mu.shape[1]
+        if not self._by_particle_volume or "volume" not in store.extra:
+            M = transfer.p2g_cell(self.lm, store, mu, self.shape)
+            M /= self.volume0[:, None]
+            return M, self.volume0
+        q = transfer.p2g_cell(self.lm, store, np.column_stack([mu, store.extra["volume"]]),
+                              self.shape)
+        vstar = q[:, d].copy()
+        vstar[~(vstar > 0.0)] = self.volume0[~(vstar > 0.0)]
+        return np.ascontiguousarray(q[:, :d] / vstar[:, None]), vstar
 
     def _solve_mass(self, rhs: fem.Function, out: fem.Function) -> None:
         """M u = rhs by CG (M is symmetric positive definite), to 1e-14 relative."""
@@ -228,6 +366,9 @@ class Transfer:
             del g, at
         if result.magnetic_field is not None:
             self._moments_to_particles(store, grid, result)
+            if self._heats:
+                self._field_energy_end = 0.5 * result.volume1 * np.sum(
+                    result.magnetic_field**2, axis=1)
 
     def _relative_energy_cells(self, store, de: np.ndarray) -> np.ndarray | None:
         """The cells whose energy change the particles take in proportion to their own
@@ -296,13 +437,19 @@ class Transfer:
         vp = np.empty(len(store)) if not interpolate else np.empty(0)
         halo = transfer.halo_cell_values(lm, cols)
         del cols
-        before = self._total_moment(store)
+        by_vp = self._by_particle_volume and "volume" in store.extra
+        before = None if by_vp else self._total_moment(store)
         _gather_update_moments(transfer._kind(self.shape), store.cell, store.xi, halo,
                                lm.neighbours, lm.wall_lo, lm.wall_hi, store.extra["moment"],
                                store.mass, interpolate, vp)
         if not interpolate:
-            store.extra["moment"] += self.field_increments(store, vp, dM)
-        self._keep_flux(store, before)
+            vnorm = None
+            if by_vp:
+                vnorm = transfer.p2g_cell(lm, store, store.extra["volume"], self.shape)[:, 0]
+                vnorm[~(vnorm > 0.0)] = self.volume0[~(vnorm > 0.0)]
+            store.extra["moment"] += self.field_increments(store, vp, dM, vnorm)
+        if before is not None:
+            self._keep_flux(store, before)
 
     def _total_moment(self, store) -> np.ndarray:
         """sum_p mu_p over all ranks (collective)."""
@@ -373,7 +520,8 @@ class Transfer:
 
             mu_p = V_p sum_c W_c(x_p) y_c,   A_m y = V_c B_c   (:meth:`field_increments`),
 
-        M_c = sum_p mu_p W_c / V_c = B_c to the CG tolerance: the grid starts with B, not with
+        M_c = sum_p mu_p W_c / V*_c = B_c to the CG tolerance (:meth:`magnetization`): the
+        grid starts with B, not with
         the deposit's smoothing of it (B(x_p) V_p deposits B times the shape's smoothing
         factor, 0.91 for a wave of 7.2 cells per wavelength; with the non-dissipative
         mass-matrix field transfer that mismatch between the particles' velocity and the
@@ -389,9 +537,11 @@ class Transfer:
         lm = self.lm
         rho_c = transfer.p2g_cell(lm, store, store.mass, self.shape)[:, 0] / self.volume0
         vp = store.mass / transfer.g2p_cell(lm, store, rho_c, self.shape)[:, 0]
-        store.extra["moment"] = np.ascontiguousarray(self.field_increments(store, vp, B))
-        M = transfer.p2g_cell(lm, store, store.extra["moment"], self.shape)
-        M /= self.volume0[:, None]
+        store.extra["moment"] = np.zeros((len(store), self.d))
+        _, vstar = self.magnetization(store)
+        store.extra["moment"] = np.ascontiguousarray(self.field_increments(store, vp, B,
+                                                                           vstar))
+        M, _ = self.magnetization(store)
         comm = lm.comm
         scale = comm.allreduce(float(np.abs(B).max(initial=0.0)), op=MPI.MAX)
         err = comm.allreduce(float(np.abs(M - B).max(initial=0.0)), op=MPI.MAX)
@@ -399,14 +549,16 @@ class Transfer:
                 "field_residual": self.field_residual,
                 "deposit_error": err / scale if scale > 0 else 0.0}
 
-    def field_increments(self, store, vp: np.ndarray, dM: np.ndarray) -> np.ndarray:
+    def field_increments(self, store, vp: np.ndarray, dM: np.ndarray,
+                         vnorm: np.ndarray | None = None) -> np.ndarray:
         """The mass-matrix field transfer (Burgess, Sulsky & Brackbill 1992, applied to the
         magnetization): moment increments whose re-deposit reproduces dM exactly (collective).
 
-            dmu_p = V_p sum_c' W_c'(x_p) y_c',    A y = V_c dM,
+            dmu_p = V_p sum_c' W_c'(x_p) y_c',    A y = V*_c dM,
             A_cc' = sum_p V_p W_c(x_p) W_c'(x_p)   (the particle-weighted cell mass matrix),
 
-        so that sum_p dmu_p W_c(x_p) / V_c = (A y)_c / V_c = dM_c: re-deposited (before the
+        so that sum_p dmu_p W_c(x_p) / V*_c = (A y)_c / V*_c = dM_c (V*_c the deposit's
+        volume, ``vnorm``, :meth:`magnetization`; V_c when not given): re-deposited (before the
         particles move) the increments give dM itself, not a smoothed dM. Among all
         increments with that deposit this is the one of least
         sum_p |dmu_p|^2 / V_p = sum_p V_p |dB_p|^2 (dB_p = dmu_p / V_p): the particles' field
@@ -436,6 +588,7 @@ class Transfer:
         Args:
             vp: the particle volumes V_p, shape (n,).
             dM: the magnetization change of the owned cells, shape (num_owned, d).
+            vnorm: the deposit's volumes V*_c (num_owned,), default V_c.
 
         Returns:
             dmu_p, shape (n, d).
@@ -464,7 +617,7 @@ class Transfer:
         op.update(store, vp)
         self._field_mat.assemble()      # a new state: the Jacobi preconditioner is rebuilt
         b, y = self._field_b, self._field_y
-        rhs = self.volume0[:, None] * dM
+        rhs = (self.volume0 if vnorm is None else vnorm)[:, None] * dM
         rhs[op.empty] = 0.0
         guess = np.array(dM, dtype=float)
         guess[op.empty] = 0.0

@@ -22,7 +22,7 @@ from mpi4py import MPI
 
 from flipfem import scene as scn
 from flipfem.particles import transfer
-from flipfem.problems.conditions.hydro import riemann_exact, riemann_sample
+from flipfem.problems.conditions.hydro import noh_exact, riemann_exact, riemann_sample
 from flipfem.run import simulation
 
 #: Toro's test 1 (Sod 1978): left, right (density, velocity, pressure), gamma, diaphragm, time
@@ -137,3 +137,67 @@ def _unbounded_region(problem, ex, t, xc) -> np.ndarray:
         return np.ones(xc.size, dtype=bool)
     cs = cl * (ex["p_star"] / pl) ** ((g - 1.0) / (2.0 * g))
     return xc > x0 + (ex["u_star"] - cs) * t
+
+
+@dataclass(frozen=True)
+class NohMeasurement:
+    cells: int
+    t: float
+    steps: int
+    plateau: float           # mean density over 0.25 r_s < r < 0.75 r_s / the exact
+    plateau_worst: float     # largest |rho / exact - 1| of the radial bins there
+    axis_density: float      # the density of the cells nearest the centre / the exact (wall
+                             # heating: below 1)
+    shock_radius: float      # measured / exact
+    min_energy: float
+    energy_drift: float
+    cpu_seconds: float
+    radius: np.ndarray       # the radial bins' centres and their mean densities
+    profile: np.ndarray
+
+
+def run_noh(cells: int, t_end: float = 0.6, per_cell: int = 4, cfl: float = 0.5,
+            extra=()) -> NohMeasurement:
+    """Noh's cylindrical implosion (``noh``, gamma 5/3) on the unit quadrant, n x n cells,
+    symmetry walls at x = 0, y = 0 (and walls at x, y = 1, which the cold inflow leaves; at
+    t = 0.6 the gas within r < 0.8 has not felt them), to ``t_end`` (collective). Radial
+    bins of width 1/n of the cell densities m_c / V_c, against :func:`noh_exact`."""
+    c0 = time.process_time()
+    sim = simulation.Simulation(scn.load("noh", [f"mesh.cells=[{cells}, {cells}]",
+                                                 f"particles.per_cell=[{per_cell}, {per_cell}]",
+                                                 f"time.cfl={cfl!r}", f"time.end={t_end!r}",
+                                                 *extra]))
+    comm = sim.comm
+    e0 = _energy(sim)
+    while sim.t < t_end * (1 - 1e-12):
+        sim.advance(dt_max=t_end - sim.t)
+    st, lm = sim.store, sim.lm
+    min_e = comm.allreduce(float(st.energy.min()) if len(st) else np.inf, op=MPI.MIN)
+    drift = _energy(sim) / e0 - 1.0
+    rho = transfer.p2g_cell(lm, st, st.mass)[:, 0] / lm.cell_volumes[: lm.num_owned]
+    xc = lm.vertex_coords[lm.cell_vertices].mean(axis=1)
+    r = np.linalg.norm(xc, axis=1)
+    nb = cells
+    k = np.minimum((r * nb).astype(int), nb - 1)
+    sums = comm.allreduce(np.bincount(k, weights=rho, minlength=nb), op=MPI.SUM)
+    counts = comm.allreduce(np.bincount(k, minlength=nb).astype(float), op=MPI.SUM)
+    t, steps = sim.t, sim.step
+    gamma = sim.scene.physics.gamma
+    sim.destroy()
+    prof = sums / np.maximum(counts, 1.0)
+    rb = (np.arange(nb) + 0.5) / nb
+    rs = (gamma - 1.0) * t / 2.0
+    inside = ((gamma + 1.0) / (gamma - 1.0)) ** 2
+    band = (rb > 0.25 * rs) & (rb < 0.75 * rs)
+    rel = prof[band] / inside - 1.0
+    pre = noh_exact(gamma, 2, t, rs * (1 + 1e-9))
+    half = 0.5 * (inside + float(pre))
+    out = np.flatnonzero((prof < half) & (rb > 0.25 * rs))
+    r_shock = rb[out[0]] if out.size else np.nan
+    return NohMeasurement(cells=cells, t=t, steps=steps, plateau=float(np.mean(rel) + 0.0),
+                          plateau_worst=float(np.max(np.abs(rel))),
+                          axis_density=float(prof[0] / inside),
+                          shock_radius=float(r_shock / rs), min_energy=min_e,
+                          energy_drift=drift,
+                          cpu_seconds=comm.allreduce(time.process_time() - c0, op=MPI.MAX),
+                          radius=rb, profile=prof)

@@ -310,10 +310,15 @@ class Simulation:
             self.helicity_resistive += res.helicity_source
         if self.kinematic is not None:
             self.kinematic.set_particles(self.store, self.t + dt)
+        # the next step's field, now: the cycle's field energy loss returns as heat in this
+        # step, and int B dV is restored (flipfem.run.flip.Transfer.end_step)
+        self.transfer.end_step(self.store)
         self.t += dt
         self.step = step
         self.last_dt = dt
         field = {}
+        if self.transfer.magnetic and self.scene.has("hydro"):
+            field["field_heat"] = self.transfer.field_heat
         if self.transfer.magnetic and self.transfer.field_transfer == "mass_matrix":
             field = {"field_iterations": self.transfer.field_iterations,
                      "field_residual": self.transfer.field_residual}
@@ -433,7 +438,7 @@ def grid_fields(sim, names) -> list:
             mom.x.array.reshape(-1, lm.dim)[:] /= np.where(mv > 0, mv, 1.0)[:, None]
             out.append(mom)
         elif name in ("magnetic_field", "magnetization", "phi") and sim.transfer.magnetic:
-            M = transfer.p2g_cell(lm, st, st.extra["moment"], shape) / V[:, None]
+            M, _ = sim.transfer.magnetization(st)
             r = sim.transfer.projection.project(M)
             if name == "magnetic_field":
                 cell(name, r.B, vector=True)
@@ -803,6 +808,8 @@ def _diagnostics_columns(sim: Simulation, growth, scene_rec) -> tuple[str, ...]:
     columns = ("particles", "retries", "reflected", "migrated")
     if sim.scene.has("hydro"):
         columns += _HYDRO_COLUMNS
+        if sim.transfer.magnetic:
+            columns += ("field_heat",)
     if sim.scene.control.enabled:
         columns += _CONTROL_COLUMNS
     if sim.transfer.magnetic:

@@ -181,6 +181,52 @@ register(InitialCondition(
 ))
 
 
+# -- noh (the implosion test of Lagrangian codes) -------------------------------------------------
+def _noh_state(p, x, ctx):
+    """u = -U (x - c) / |x - c| toward the centre c (the box's lower corner: the quadrant of
+    the cylindrical or spherical problem between symmetry walls), uniform rho and a cold p;
+    the speed falls linearly to 0 over [R - w, R + w] (R = rest_radius times the box's
+    smallest side, w a twentieth of it), so that no void opens at the outer walls, which the
+    inflow would leave (there is no inflow boundary). Gas that is shocked by time t started
+    within r_s + U t of the centre: R - w above it leaves the exact solution there intact."""
+    n = len(x)
+    r = x - ctx.lo
+    dist = np.linalg.norm(r, axis=1, keepdims=True)
+    side = float(np.min(ctx.size))
+    R, w = p["rest_radius"] * side, 0.05 * side
+    taper = np.clip((R + w - dist) / (2.0 * w), 0.0, 1.0)
+    u = -p["speed"] * taper * r / np.where(dist > 0, dist, 1.0)
+    return {"density": np.full(n, p["density"]), "pressure": np.full(n, p["pressure"]),
+            "velocity": u}
+
+
+register(InitialCondition(
+    name="noh",
+    help="Noh's implosion: cold gas streaming toward the box's lower corner at a uniform "
+         "speed (the quadrant (2D) or octant (3D) between the symmetry walls at the corner); "
+         "a shock stands up from the centre, with the exact post-shock density "
+         "rho ((gamma + 1) / (gamma - 1))^d and speed U (gamma - 1) / 2 (Noh 1987)",
+    params=(_density(1.0), _pressure(1e-6, help="uniform gas pressure (cold: small)"),
+            Option("speed", "float", 1.0, "U: the inflow speed toward the centre",
+                   unit="length/time", lo=0.0, lo_open=True),
+            Option("rest_radius", "float", 0.9, "the gas beyond this radius (a fraction of "
+                   "the box's smallest side; tapered over a twentieth of it) starts at rest",
+                   lo=0.1, hi=2.0)),
+    state=_noh_state,
+))
+
+
+def noh_exact(gamma: float, d: int, t: float, r, density: float = 1.0, speed: float = 1.0):
+    """Noh's exact density at radius r and time t (Noh 1987): inside the shock radius
+    r_s = U (gamma - 1) t / 2 the shocked gas at rest, rho_0 ((gamma + 1) / (gamma - 1))^d;
+    outside it the converging stream, rho_0 (1 + U t / r)^(d - 1)."""
+    r = np.asarray(r, dtype=float)
+    rs = speed * (gamma - 1.0) * t / 2.0
+    inside = density * ((gamma + 1.0) / (gamma - 1.0)) ** d
+    return np.where(r < rs, inside, density * (1.0 + speed * t / np.maximum(r, 1e-300))
+                    ** (d - 1))
+
+
 def riemann_exact(left, right, gamma: float) -> dict:
     """The exact solution of a 1D Riemann problem of an ideal gas (Toro, ch. 4): Newton on
     f_L(p*) + f_R(p*) + u_R - u_L = 0, with f_K the shock (p* > p_K) or rarefaction branch.
