@@ -288,3 +288,25 @@ def test_uniform_field_free_stream_on_a_distorted_mesh(over):
     print(f"uniform field free stream {over}: du/U {du / 0.6946:.2e}, dB/B {dB / b0:.2e}, "
           f"initial spread {spread / b0:.2e}")
     assert du <= 1e-12 and dB <= 1e-12 * b0 and spread <= 1e-12 * b0, (du, dB, spread)
+
+
+@pytest.mark.parametrize("over", [pytest.param([SINE], id="sine"),
+                                  pytest.param([JITTER], id="jitter")])
+def test_uniform_field_free_stream_on_a_distorted_3d_mesh(over):
+    """The same in 3D (the fast-wave box 16 x 8 x 8 of hexahedra, distorted in all three
+    directions, flow (0.6, -0.35, 0.2), 20 steps): velocity and field uniform to round-off.
+    Measured 0 and 1.4e-14 (sine), 0 and 1.8e-14 (jitter); with the cell volume in the
+    magnetization the start alone was 6.2e-2 B0 off uniform (sine)."""
+    sim = simulation.Simulation(scn.load("fast_wave", [
+        *waves.box("fast", 8, "3d", 16), "initial.amplitude=0", "time.dt=0.05", *over]))
+    sim.store.velocity[:] = np.array([0.6, -0.35, 0.2])
+    u0 = sim.store.velocity.copy()
+    B0 = sim.transfer.to_grid(sim.store).magnetic_field.copy()
+    for _ in range(20):
+        sim.advance()
+    B1 = sim.transfer.to_grid(sim.store).magnetic_field
+    du = sim.comm.allreduce(float(np.abs(sim.store.velocity - u0).max()), op=MPI.MAX)
+    dB = sim.comm.allreduce(float(np.abs(B1 - B0).max()), op=MPI.MAX)
+    b0 = sim.comm.allreduce(float(np.abs(B0).max()), op=MPI.MAX)
+    sim.destroy()
+    assert du <= 1e-12 and dB <= 1e-12 * b0, (du, dB / b0)
