@@ -1,7 +1,8 @@
 """Orszag-Tang at t = 0.5 against Athena++'s 512^2 solution (benchmarks/data/README.md).
 
 Runs the ``orszag_tang`` scene at n x n cells (2 x 2 particles per cell, the scene's CFL) with
-the defaults and with the shock sensor off (``solver.shock_compression = 0``), and reports the
+the defaults, with the field heating in every step (``solver.field_heating = "always"``) and
+with the shock sensor and the heating off (as before both), and reports the
 relative L1 density error mean |rho - rho_ref| / mean rho_ref against the reference averaged
 onto n^2 cells (Athena++ itself at 128^2: 2.46 %), the kinetic and magnetic energies against
 the reference's, the total energy drift over the run, the steps, Newton and Krylov iterations,
@@ -34,8 +35,11 @@ from flipfem.run import simulation
 
 HERE = Path(__file__).resolve().parent
 REFERENCE = HERE / "data" / "orszag_tang_athena_t0.5.npz"
-VARIANTS = {"defaults": (), "off": ("solver.shock_compression=0",)}
-LABEL = {"defaults": "defaults (shock sensor on)", "off": "shock sensor off"}
+VARIANTS = {"defaults": (), "always": ("solver.field_heating=always",),
+            "off": ("solver.shock_compression=0", "solver.field_heating=never")}
+LABEL = {"defaults": "defaults (shock sensor, heating in shocked steps)",
+         "always": "heating in every step",
+         "off": "shock sensor and heating off (as before both)"}
 
 
 def run(n: int, extra=()) -> dict:
@@ -67,7 +71,7 @@ def run(n: int, extra=()) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cells", default="128")
-    ap.add_argument("--variants", default="defaults,off")
+    ap.add_argument("--variants", default="defaults,always,off")
     ap.add_argument("--plot", action="store_true")
     a = ap.parse_args(argv)
     ref = np.load(REFERENCE)
