@@ -21,7 +21,7 @@ export OMPI_MCA_rmaps_base_oversubscribe := 1
 export OMPI_MCA_mpi_yield_when_idle := 1
 export NUMBA_NUM_THREADS ?= 1
 
-.PHONY: setup warmup run test test-serial test-mpi bench docs lint clean
+.PHONY: setup warmup run test test-serial test-mpi test-fast bench docs lint clean
 
 setup: $(STAMP)
 
@@ -63,6 +63,12 @@ test: setup
 test-serial: setup
 	$(PY) -m pytest -q --durations=15 $(PYTEST_ARGS)
 
+# For contributors: the serial suite without the tests marked `long` (tests/conftest.py:
+# LONG_TESTS, those of a second or more) nor `slow`; about a minute and a half on the 2-core
+# machine. CI runs `make test`, which runs them all.
+test-fast: setup
+	$(PY) -m pytest -q --durations=10 -m "not slow and not long" $(PYTEST_ARGS)
+
 test-mpi: setup
 	timeout 900 $(MPIRUN) -n 2 $(PY) -m mpi4py -m pytest -q -m mpi -p no:cacheprovider $(PYTEST_ARGS)
 	timeout 900 $(MPIRUN) -n 3 $(PY) -m mpi4py -m pytest -q -m mpi -p no:cacheprovider $(PYTEST_ARGS) $(MPI3_TESTS)
@@ -70,8 +76,10 @@ test-mpi: setup
 bench: setup
 	$(PY) benchmarks/bench_transfer.py
 
+# docs/scenes.md from the option tables, docs/api.md from the public API's docstrings
 docs: setup
 	$(PY) -m flipfem docs > docs/scenes.md
+	$(PY) -m flipfem.apidoc > docs/api.md
 
 lint: setup
 	$(PY) -m ruff check flipfem tests demos benchmarks

@@ -688,9 +688,15 @@ def _check_control(control, particles, at):
 
 
 def _find_mesh_file(name: str, base_dir: Path, where: str) -> Path:
+    """The gmsh file ``mesh.file`` names: an absolute path, or a relative one found from the
+    scene's folder, the working folder, the project folder or its ``meshes/``, and last in the
+    package's own ``meshes`` folder, where an installed flipfem (a wheel, without the project
+    folder) has the project's ``meshes/`` (pyproject.toml ships it as ``flipfem.meshes``)."""
     p = Path(name)
+    package = Path(__file__).resolve().parent
     candidates = [p] if p.is_absolute() else [base_dir / p, Path.cwd() / p, PROJECT_DIR / p,
-                                               PROJECT_DIR / "meshes" / p]
+                                               PROJECT_DIR / "meshes" / p, package / p,
+                                               package / "meshes" / p]
     for c in candidates:
         if c.is_file():
             return c.resolve()

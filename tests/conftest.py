@@ -1,9 +1,149 @@
-"""Shared fixtures. Every test is rank-agnostic: it runs serially and under mpirun."""
+"""Shared fixtures. Every test is rank-agnostic: it runs serially and under mpirun.
+
+The tests of :data:`LONG_TESTS` are marked ``long`` here (the test files stay as they are):
+``make test-fast`` leaves them out (``-m "not slow and not long"``); ``make test``, which CI
+runs, runs them all.
+"""
 
 import gc
 
 import pytest
 from mpi4py import MPI
+
+#: The long tests of the default suite, marked ``long`` (an entry names a test function, all
+#: of its parameters, or a file): the test functions whose calls, all parameters and setup
+#: included, took 1 s or more in ``pytest --durations=0`` of the serial suite on the 2-core
+#: machine (2026-12-24, load average 4: 1018 s in all, of which 93 such functions took 922 s;
+#: test_mhd's field-heat test from a later run, 4 s); the wheel, venv and example tests of
+#: test_packaging.py and test_api.py (25 s, measured alone); and the tests that share a
+#: module fixture or a cached run with one of those (left out, they would pay its cost). A
+#: test of more than a second or so belongs here, so that ``make test-fast`` stays under two
+#: minutes; tests/test_packaging.py checks that every entry names tests that exist.
+LONG_TESTS = (
+    "tests/test_api.py::test_the_example_runs",
+    "tests/test_checkpoint.py::test_restart_is_bit_identical",
+    "tests/test_cli.py::test_check_ok_and_override",
+    "tests/test_cli.py::test_run_writes_the_run_folder",
+    "tests/test_compat.py::test_unsupported_versions_stop_with_one_line",
+    "tests/test_control.py::test_control_keeps_grid_contributions",
+    "tests/test_control.py::test_positivity_for_concentrated_particles",
+    "tests/test_control_scenes.py::test_contact_moves_1000_steps_sharp_and_mass_exact",
+    "tests/test_control_scenes.py::test_rayleigh_taylor_density_ratio_100_with_control",
+    "tests/test_demos.py::test_demo_serial_and_two_ranks_agree",
+    "tests/test_distorted.py::test_alfven_wave_oblique_on_a_distorted_mesh",
+    "tests/test_distorted.py::test_confined_eddy_keeps_kinetic_energy_on_a_distorted_mesh",
+    "tests/test_distorted.py::test_field_loop_on_a_distorted_mesh",
+    "tests/test_distorted.py::test_free_stream_is_preserved_on_a_distorted_mesh",
+    "tests/test_distorted.py::"
+    "test_kelvin_helmholtz_growth_of_the_seeded_response_on_a_distorted_mesh",
+    "tests/test_distorted.py::test_kelvin_helmholtz_seeded_growth_on_a_distorted_mesh",
+    "tests/test_distorted.py::test_rayleigh_taylor_growth_rate_on_a_distorted_mesh",
+    "tests/test_distorted.py::test_sound_wave_phase_speed_and_order_on_a_distorted_mesh",
+    "tests/test_distorted.py::test_tearing_mode_on_a_distorted_mesh",
+    "tests/test_distorted.py::test_uniform_field_free_stream_on_a_distorted_mesh",
+    "tests/test_docs.py::test_every_cited_path_exists",
+    "tests/test_extremes.py::test_alfven_wave_at_beta_0_0001",
+    "tests/test_extremes.py::test_confined_eddy_at_courant_number_128",
+    "tests/test_extremes.py::test_confined_eddy_at_courant_number_32",
+    "tests/test_extremes.py::test_confined_eddy_kinetic_energy_monotone_at_courant_number_32",
+    "tests/test_extremes.py::test_confined_eddy_on_cells_of_aspect_ratio_50",
+    "tests/test_extremes.py::test_field_loop_at_beta_0_0001",
+    "tests/test_extremes.py::test_ideal_harris_sheet_does_not_tear_faster_than_s_1e5",
+    "tests/test_extremes.py::test_kelvin_helmholtz_one_particle_per_cell",
+    "tests/test_extremes.py::test_kelvin_helmholtz_one_particle_per_cell_lumped_mass",
+    "tests/test_extremes.py::test_oblique_sound_wave_on_cells_of_aspect_ratio_50",
+    "tests/test_extremes.py::test_rayleigh_taylor_density_ratio_1000_with_control",
+    "tests/test_extremes.py::test_sound_wave_along_cells_of_aspect_ratio_50",
+    "tests/test_extremes.py::test_uniform_flow_at_mach_0_001_stays_quiet",
+    "tests/test_extremes.py::test_uniform_flow_one_particle_per_cell_lumped_mass_stays_quiet",
+    "tests/test_extremes.py::test_uniform_flow_one_particle_per_cell_stays_quiet",
+    "tests/test_failures.py::test_empty_vertex_is_a_clean_exit_3",
+    "tests/test_failures.py::test_kill_9_leaves_readable_output",
+    "tests/test_failures.py::test_sigterm_checkpoints_and_restarts",
+    "tests/test_field_loop_3d.py::test_field_loop_3d_axial_component",
+    "tests/test_field_loop_3d.py::test_field_loop_3d_galilean_invariance",
+    "tests/test_field_loop_3d.py::test_field_loop_3d_moving_loop_on_any_number_of_ranks",
+    "tests/test_field_loop_3d.py::test_field_loop_3d_solenoidal_and_energy",
+    "tests/test_fuzz.py::test_mutated_scene_runs_or_is_refused_cleanly",
+    "tests/test_gmshmesh.py::test_scripts_reproduce_ready_meshes",
+    "tests/test_gmshmesh.py::test_structured_from_cells_errors",
+    "tests/test_gmshmesh.py::test_structured_from_cells_recovers_scrambled_grid",
+    "tests/test_halo.py::test_deep_cell_halo_filter_equals_collective_passes",
+    "tests/test_hydro.py::test_confined_eddy_keeps_kinetic_energy_10_turnovers",
+    "tests/test_hydro.py::test_conservation_periodic_box_200_steps",
+    "tests/test_hydro.py::test_kelvin_helmholtz_growth_and_galilean_invariance",
+    "tests/test_hydro.py::test_rayleigh_taylor_growth_rate",
+    "tests/test_hydro.py::test_ringing_instability_grows_without_hourglass_control",
+    "tests/test_hydro.py::test_ringing_instability_stays_quiet",
+    "tests/test_hydro.py::test_sound_wave_phase_speed_and_order",
+    "tests/test_kinematic.py::test_rotation_converges_at_second_order",
+    "tests/test_kinematic.py::test_rotation_field_grows_linearly_and_keeps_bz",
+    "tests/test_kinematic.py::test_rotation_helicity_identities",
+    "tests/test_kinematic.py::test_scene_rejects_bad_kinematic_keys",
+    "tests/test_layers.py::test_no_import_runs_upward",
+    "tests/test_magnetopause.py::test_differential_rotation_parallel_current_and_helicity",
+    "tests/test_magnetopause.py::test_run_writes_the_latitude_results",
+    "tests/test_magnetopause.py::test_scene_checks_and_local_theory",
+    "tests/test_mhd.py::test_field_loop_is_galilean_invariant",
+    "tests/test_mhd.py::test_magnetic_rayleigh_taylor_growth_and_stabilisation",
+    "tests/test_mhd.py::test_mhd_kelvin_helmholtz_growth_stability_and_boost",
+    "tests/test_mhd.py::test_mhd_kelvin_helmholtz_nonlinear_peak_is_galilean_invariant",
+    "tests/test_mhd.py::test_the_cycle_returns_its_field_energy_loss_as_heat",
+    "tests/test_mpi_sync.py::test_synchronisations_of_one_step",
+    "tests/test_natural.py::test_pull_back_inverts_push_forward",
+    "tests/test_natural.py::test_walk_locate_from_far_cells",
+    "tests/test_packaging.py::test_the_installed_command_lists_and_checks_the_scenes",
+    "tests/test_packaging.py::test_the_installed_command_stops_on_a_missing_module",
+    "tests/test_packaging.py::test_the_long_tests_exist",
+    "tests/test_packaging.py::test_the_wheel_declares_what_pip_may_install",
+    "tests/test_packaging.py::test_the_wheel_holds_the_package_scenes_and_meshes",
+    "tests/test_particles.py::test_box_locate_long_jumps",
+    "tests/test_particles.py::test_exchange_in_place_is_keep_then_append",
+    "tests/test_particles.py::test_fast_locate_matches_newton_walk",
+    "tests/test_plot.py::test_plot_redraws_from_snapshots_and_from_fields",
+    "tests/test_plot.py::test_run_writes_the_three_pictures",
+    "tests/test_plot.py::test_slice_of_a_3d_run",
+    "tests/test_preconditioner.py::test_assembled_jacobian_approximation_is_close",
+    "tests/test_preconditioner.py::test_schur_preconditioner_gives_the_same_step",
+    "tests/test_residual.py::test_compiled_residual_equals_reference",
+    "tests/test_resistive.py::test_resistive_decay_of_a_sine_field_converges_at_second_order",
+    "tests/test_resistive.py::test_tearing_mode_grows_at_the_resistive_eigenvalue",
+    "tests/test_run_folder.py::"
+    "test_run_folder_of_every_builtin_scene_reads_back_plots_and_restarts",
+    "tests/test_scene.py::test_bad_input_exit_2_one_line_naming_key",
+    "tests/test_scene.py::test_bad_input_in_a_real_process_has_no_traceback",
+    "tests/test_shapes.py::test_ngp_is_own_cell",
+    "tests/test_shapes.py::test_partition_of_unity",
+    "tests/test_shapes.py::test_trilinear_gradient_vs_finite_differences",
+    "tests/test_shapes.py::test_trilinear_reproduces_positions",
+    "tests/test_shocks.py::test_brio_wu_keeps_its_normal_field",
+    "tests/test_shocks.py::test_sod_plateau_and_convergence",
+    "tests/test_tradeoff.py::test_one_tiny_loop_case_end_to_end",
+    "tests/test_transfer.py::test_deposited_totals_equal_particle_totals",
+    "tests/test_transfer.py::test_linear_velocity_round_trip_is_exact",
+    "tests/test_transfer.py::test_mass_matrix_from_gauss_points_is_the_fe_mass_matrix",
+    "tests/test_transfer.py::test_squared_cell_deposit_is_the_sum_of_squared_weights",
+    "tests/test_waves.py::test_alfven_wave_converges_at_second_order",
+    "tests/test_waves.py::test_alfven_wave_oblique_32_cells_per_wavelength",
+    "tests/test_waves.py::test_alfven_wave_truly_oblique_3d",
+    "tests/test_waves.py::test_alfven_wave_without_the_start_mismatch_does_not_beat",
+    "tests/test_waves.py::test_eigenvectors_solve_linearised_ideal_mhd",
+    "tests/test_waves.py::test_fast_and_slow_waves_oblique_2d",
+)
+
+
+def is_long(nodeid: str, entries=LONG_TESTS) -> bool:
+    """Whether the test ``nodeid`` is one of ``entries`` (a node id, with any parameters, or
+    a prefix ending at a file or class)."""
+    return any(nodeid == e or nodeid.startswith((e + "[", e + "::")) for e in entries)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    """Mark the long tests, before ``-m`` selects on the marks (hence tryfirst)."""
+    for item in items:
+        if is_long(item.nodeid):
+            item.add_marker(pytest.mark.long)
 
 
 @pytest.fixture(autouse=True)

@@ -2,3 +2,6 @@
 particles' moments, B = M - grad phi (:mod:`~flipfem.field.projection`), and the vector
 potential of the helicity diagnostics (:mod:`~flipfem.field.helicity`).
 """
+
+#: no public names: the modules of this layer are flipfem's own (the API: docs/api.md)
+__all__ = []

@@ -10,3 +10,6 @@ structure), :mod:`~flipfem.geometry.natural` (the isoparametric map x(xi) and it
 curved meshes), :mod:`~flipfem.geometry.numbering` (global dof and owner of every logical
 vertex).
 """
+
+#: no public names: the modules of this layer are flipfem's own (the API: docs/api.md)
+__all__ = []

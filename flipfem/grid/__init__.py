@@ -11,3 +11,6 @@ element matrices (:mod:`~flipfem.grid.assembly`), the residual's fused halo exch
 (:mod:`~flipfem.grid.syncs`). Knows nothing of particles: the particle layer above builds
 the grid state the step starts from.
 """
+
+#: no public names: the modules of this layer are flipfem's own (the API: docs/api.md)
+__all__ = []

@@ -7,3 +7,6 @@ relocation, MPI migration), :mod:`~flipfem.particles.shapes` (the shape function
 :mod:`~flipfem.particles.control` (particle-number control). It uses the grid layer's
 assembly for the mass matrices.
 """
+
+#: no public names: the modules of this layer are flipfem's own (the API: docs/api.md)
+__all__ = []

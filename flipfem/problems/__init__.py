@@ -6,3 +6,6 @@ conditions, one module per family (:mod:`flipfem.problems.conditions`, a registr
 The scene-specific analysis of the magnetopause run (the latitude bands) lives in
 :mod:`flipfem.run` instead: it records during the run through the diagnostics and plots.
 """
+
+#: the registry of initial conditions, an extension point (its own __all__)
+__all__ = ["conditions"]

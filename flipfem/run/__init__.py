@@ -11,3 +11,6 @@ record during a run: :mod:`~flipfem.run.waves` (linear-wave measurements) and
 scene's latitude bands; here rather than in :mod:`flipfem.problems` because they use the
 diagnostics and pictures of this layer).
 """
+
+#: the modules of the public API (docs/api.md); the others are the layer's own
+__all__ = ["io", "plot", "simulation"]

@@ -3,3 +3,6 @@ stability of a sheared, magnetized, stratified slab (:mod:`~flipfem.theory.linmh
 tool) and its fastest eigenmode sampled for seeding (:mod:`~flipfem.theory.eigenmode`). The
 initial conditions above seed from it and the tests compare against it.
 """
+
+#: no public names: the modules of this layer are flipfem's own (the API: docs/api.md)
+__all__ = []
