@@ -32,7 +32,8 @@ MARGIN = 1.25
 
 CHILD = textwrap.dedent("""
     import json
-    from flipfem import scene as scn, simulation
+    from flipfem import scene as scn
+    from flipfem.run import simulation
 
     def run(cells, per_cell, steps):
         s = scn.load("field_loop_3d", [f"mesh.cells=[{cells},{cells},{cells}]",
