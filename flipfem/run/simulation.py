@@ -942,15 +942,16 @@ def _step_outputs(run: _Run, diag, info: dict) -> None:
                     "wall_seconds": time.perf_counter() - run.t0,
                     **{k: info[k] for k in ("dt", "snes_iterations", "krylov_iterations",
                                             "retries", "reflected", "migrated",
-                                            *_HYDRO_COLUMNS, *_CONTROL_COLUMNS)
+                                            *_HYDRO_COLUMNS, "field_heat",
+                                            *_CONTROL_COLUMNS)
                        if k in info}})
     if info.get("nonpositive_energies"):
         run.log(f"warning: step {sim.step}: {info['nonpositive_energies']} particles with a "
                 "non-positive internal energy (a cell's own energy went non-positive)")
-        if sim._fields is not None and sim._fields.notes:
-            for note in dict.fromkeys(sim._fields.notes):
-                run.log(note)
-            sim._fields.notes.clear()
+    if sim._fields is not None and sim._fields.notes:
+        for note in dict.fromkeys(sim._fields.notes):
+            run.log(note)
+        sim._fields.notes.clear()
     if o.fields_every and sim.step % o.fields_every == 0:
         run.dump(("fields",))
     if o.particles_every and sim.step % o.particles_every == 0:
