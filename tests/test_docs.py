@@ -70,7 +70,8 @@ def test_license_and_single_version():
     import flipfem
 
     meta = tomllib.loads((ROOT / "pyproject.toml").read_text())
-    assert meta["project"]["license"] == {"file": "LICENSE"}
+    assert meta["project"]["license"] == "MIT"            # an SPDX identifier
+    assert meta["project"]["license-files"] == ["LICENSE"]
     assert "MIT License" in (ROOT / "LICENSE").read_text()
     assert "version" not in meta["project"] and "version" in meta["project"]["dynamic"]
     assert meta["tool"]["setuptools"]["dynamic"]["version"] == {"attr": "flipfem.__version__"}

@@ -20,7 +20,7 @@ LAYERS = (
     ("problems", ("flipfem.problems",)),
     ("scene", ("flipfem.scene",)),
     ("run", ("flipfem.run",)),
-    ("top", ("flipfem.cli", "flipfem.__main__", "flipfem")),
+    ("top", ("flipfem.cli", "flipfem.__main__", "flipfem.apidoc", "flipfem")),
 )
 
 
