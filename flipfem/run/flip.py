@@ -64,6 +64,8 @@ class Transfer:
         self._scalar = fem.Function(lm.Q1)
         self._vertex_volume = None
         self.shocked_count = 0
+        #: this rank's shocked cells, pro-rata cells, non-positive energies (_reduce_counts)
+        self._local_counts = np.zeros(3, dtype=np.int64)
         self._free = None
         #: the magnetic energy of the last grid step's end per owned cell (field heating)
         self._field_energy_end = None
@@ -71,6 +73,8 @@ class Transfer:
         self._flux_start = None
         fv = scene.particles.field_volume
         self._by_particle_volume = fv == "particle" or (fv == "auto" and lm.box_axes is None)
+        if scene.has("magnetic"):
+            self._free_field_directions()   # collective: here, not inside a step
         self._heats = (scene.has("magnetic") and scene.has("hydro")
                        and scene.solver.field_heating != "never")
         self.field_heat = 0.0
@@ -124,8 +128,7 @@ class Transfer:
                     e_c = transfer.p2g_cell(lm, store, store.mass * store.energy,
                                             self.shape)[:, 0]
                     e_c = np.where(m_c > 0, e_c / np.where(m_c > 0, m_c, 1.0), 0.0)
-            self._flux_start = lm.comm.allreduce(
-                np.ascontiguousarray(self.volume0 @ B, dtype=float), op=MPI.SUM)
+            self._flux_start = self.volume0 @ B     # this rank's part (end_step reduces it)
         u0 = self._u0.x.array.reshape(-1, d).copy()
         shocked = None
         if vstar is not None and self.scene.has("hydro"):
@@ -165,15 +168,16 @@ class Transfer:
         free = self._free_field_directions()
         if not free.any():
             return B
-        comm = self.lm.comm
-        flux = comm.allreduce(np.ascontiguousarray(self.volume0 @ B, dtype=float), op=MPI.SUM)
-        delta = np.where(free, (self._flux_start - flux) / self._total_volume, 0.0)
+        d = self.d
+        both = self.lm.comm.allreduce(np.concatenate([self._flux_start, self.volume0 @ B]),
+                                      op=MPI.SUM)
+        start, flux = both[:d], both[d:]
+        delta = np.where(free, (start - flux) / self._total_volume, 0.0)
         store.extra["moment"] += store.extra["volume"][:, None] * delta[None, :]
-        B = B + delta[None, :]
-        from flipfem.grid.physics.magnetic import magnetic_energy
-
-        self.magnetic_energy = comm.allreduce(magnetic_energy(B, self.volume0))
-        return B
+        # W of B + delta from W of B: sum_c V_c |B_c + delta|^2 / 2 = W + delta . flux +
+        # |delta|^2 V / 2 (no second reduction)
+        self.magnetic_energy += float(delta @ flux + 0.5 * (delta @ delta) * self._total_volume)
+        return B + delta[None, :]
 
     def _heat_field(self, store, B: np.ndarray, m_c: np.ndarray) -> bool:
         """Return the magnetic energy the particle-grid cycle lost since the last grid step
@@ -206,10 +210,11 @@ class Transfer:
         if self.scene.solver.field_heating == "shocks" and not self.shocked_count:
             return False
         dw = w_end - 0.5 * self.volume0 * np.sum(B * B, axis=1)
-        comm = self.lm.comm
-        loss = comm.allreduce(float(dw.sum()), op=MPI.SUM)
+        loss, gain_share, loss_share = self.lm.comm.allreduce(
+            np.array([dw.sum(), np.maximum(dw, 0.0).sum(), np.maximum(-dw, 0.0).sum()]),
+            op=MPI.SUM)
         share = np.maximum(dw if loss > 0.0 else -dw, 0.0)
-        spread = comm.allreduce(float(share.sum()), op=MPI.SUM)
+        spread = gain_share if loss > 0.0 else loss_share
         if not (loss != 0.0 and spread > 0.0):
             return False
         h = (loss / spread) * share
@@ -227,8 +232,8 @@ class Transfer:
         return True
 
     def _shock_sensor(self, u0, m_c, e_c, B) -> np.ndarray | None:
-        """The shocked cells (:mod:`flipfem.grid.shocks`), None when there are none on any
-        rank (collective)."""
+        """The shocked cells (:mod:`flipfem.grid.shocks`), or None with the sensor off
+        (collective: the dilation's exchanges)."""
         s0 = self.scene.solver.shock_compression
         if s0 <= 0.0:
             return None
@@ -238,8 +243,8 @@ class Transfer:
             c2 = c2 + np.sum(B * B, axis=1) * self.volume0 / np.where(m_c > 0, m_c, np.inf)
         flags = shocked_cells(self.a0, self.volume0, u0, self.lm.cell_dofs, np.sqrt(c2), s0)
         flags = dilate(self.lm, flags, SHOCK_HOPS)
-        self.shocked_count = self.lm.comm.allreduce(int(flags.sum()))
-        return flags if self.shocked_count else None
+        self._local_counts[0] = int(flags.sum())   # reduced with G2P's (to_particles)
+        return flags
 
     def magnetic_field(self, store: particles.ParticleStore):
         """Magnetization M_c = sum_p mu_p W_c / V_c and its projection B = M - G phi;
@@ -328,14 +333,14 @@ class Transfer:
             transfer.g2p_vertex_add(lm, store, self._work, vel)
         # one gather for all the cell fields (each column is interpolated on its own)
         cols = {}
-        relative = None
+        self._local_counts[1:] = 0
         if result.cell_energy is not None:
             de = result.cell_energy - grid.cell_energy
             relative = self._relative_energy_cells(store, de)
-            if relative is not None:   # those cells' changes go to their particles pro rata
-                cols["rel"] = np.where(relative, de / grid.cell_energy, 0.0)
-                de = np.where(relative, 0.0, de)
-            cols["de"] = de
+            # those cells' changes go to their particles pro rata; elsewhere the column is 0
+            # and the update the additive one bit for bit (x + e_p 0 = x)
+            cols["rel"] = np.where(relative, de / grid.cell_energy, 0.0)
+            cols["de"] = np.where(relative, 0.0, de)
             if a < 1.0:
                 cols["enew"] = result.cell_energy
         if "volume" in store.extra:
@@ -349,7 +354,7 @@ class Transfer:
             g = transfer.g2p_cell(lm, store, np.column_stack(list(cols.values())), self.shape)
             at = {k: g[:, j] for j, k in enumerate(cols)}
         if result.cell_energy is not None:
-            flip_de = at["de"] if relative is None else at["de"] + store.energy * at["rel"]
+            flip_de = at["de"] + store.energy * at["rel"]
             if a < 1.0:
                 store.energy[:] = a * (store.energy + flip_de) + (1.0 - a) * at["enew"]
             else:
@@ -364,17 +369,33 @@ class Transfer:
                 vp += w * store.mass / at["rho1"]
         if cols:     # the (n, columns) gather is not held through the moments' update
             del g, at
+        flux_change = None
         if result.magnetic_field is not None:
-            self._moments_to_particles(store, grid, result)
+            flux_change = self._moments_to_particles(store, grid, result)
             if self._heats:
                 self._field_energy_end = 0.5 * result.volume1 * np.sum(
                     result.magnetic_field**2, axis=1)
+        self._reduce_counts(store, flux_change)
 
-    def _relative_energy_cells(self, store, de: np.ndarray) -> np.ndarray | None:
+    def _reduce_counts(self, store, flux_change) -> None:
+        """One reduction for the step's counts (shocked cells, cells with pro-rata energy
+        changes, non-positive particle energies) and, with the cell-volume magnetization, the
+        change of sum_p mu_p in G2P, which :meth:`_keep_flux` then puts back (collective)."""
+        local = [self._local_counts.astype(float)]
+        if flux_change is not None:
+            w = store.extra["volume"] if "volume" in store.extra else store.mass
+            local += [flux_change, [float(w.sum())]]
+        total = self.lm.comm.allreduce(np.concatenate(local), op=MPI.SUM)
+        self.shocked_count, self.relative_energy_cells, self.nonpositive_energies = (
+            int(v) for v in total[:3])     # sums of counts: exact in float64
+        if flux_change is not None:
+            self._keep_flux(store, total[3: 3 + self.d], total[-1])
+
+    def _relative_energy_cells(self, store, de: np.ndarray) -> np.ndarray:
         """The cells whose energy change the particles take in proportion to their own
-        energies (collective): where the cell loses at least ENERGY_SHARE of the smallest
-        particle energy near it, -de_c >= ENERGY_SHARE min_{p near c} e_p (near: in c or a
-        neighbour, the cell shape's support). None where no rank has one.
+        energies (collective: a halo exchange): where the cell loses at least ENERGY_SHARE of
+        the smallest particle energy near it, -de_c >= ENERGY_SHARE min_{p near c} e_p (near:
+        in c or a neighbour, the cell shape's support).
 
         The FLIP increment of a particle is de_p = sum_c W_c de_c. A cold particle next to hot
         gas (a contact, the diaphragm of a shock tube) shares the hot cells' large losses
@@ -395,13 +416,14 @@ class Transfer:
         nb = lm.neighbours
         near = np.where(nb >= 0, arr[np.maximum(nb, 0)], np.inf).min(axis=1)
         chosen = -de >= ENERGY_SHARE * near
-        self.relative_energy_cells = lm.comm.allreduce(int(chosen.sum()))
-        return chosen if self.relative_energy_cells else None
+        self._local_counts[1] = int(chosen.sum())
+        return chosen
 
     def _count_nonpositive(self, store) -> None:
-        """:attr:`nonpositive_energies`: the particles whose internal energy is not positive
-        after G2P (collective); zero unless a cell's own energy went non-positive."""
-        self.nonpositive_energies = self.lm.comm.allreduce(int(np.sum(store.energy <= 0.0)))
+        """The particles whose internal energy is not positive after G2P (this rank's; the
+        step's :attr:`nonpositive_energies` after :meth:`_reduce_counts`): none unless a
+        cell's own energy went non-positive."""
+        self._local_counts[2] = int(np.sum(store.energy <= 0.0))
 
     def _moments_to_particles(self, store, grid, result) -> None:
         """The particle's magnetization M_p = mu_p / V_p changes by the grid change,
@@ -438,7 +460,7 @@ class Transfer:
         halo = transfer.halo_cell_values(lm, cols)
         del cols
         by_vp = self._by_particle_volume and "volume" in store.extra
-        before = None if by_vp else self._total_moment(store)
+        before = None if by_vp else self._local_moment(store)
         _gather_update_moments(transfer._kind(self.shape), store.cell, store.xi, halo,
                                lm.neighbours, lm.wall_lo, lm.wall_hi, store.extra["moment"],
                                store.mass, interpolate, vp)
@@ -448,18 +470,16 @@ class Transfer:
                 vnorm = transfer.p2g_cell(lm, store, store.extra["volume"], self.shape)[:, 0]
                 vnorm[~(vnorm > 0.0)] = self.volume0[~(vnorm > 0.0)]
             store.extra["moment"] += self.field_increments(store, vp, dM, vnorm)
-        if before is not None:
-            self._keep_flux(store, before)
+        return None if before is None else before - self._local_moment(store)
 
-    def _total_moment(self, store) -> np.ndarray:
-        """sum_p mu_p over all ranks (collective)."""
+    def _local_moment(self, store) -> np.ndarray:
+        """sum_p mu_p of this rank's particles, (d,)."""
         mu = store.extra["moment"]
-        local = mu.sum(axis=0) if len(mu) else np.zeros(mu.shape[1])
-        return self.lm.comm.allreduce(np.ascontiguousarray(local, dtype=float), op=MPI.SUM)
+        return mu.sum(axis=0) if len(mu) else np.zeros(mu.shape[1])
 
-    def _keep_flux(self, store, before: np.ndarray) -> None:
-        """Restore sum_p mu_p along the free directions after the moments' update
-        (collective).
+    def _keep_flux(self, store, change: np.ndarray, weight: float) -> None:
+        """Restore sum_p mu_p along the free directions after the moments' update: ``change``
+        is the update's change of it and ``weight`` sum_p V_p, both over all ranks.
 
         int B dV is an invariant of ideal and resistive MHD between periodic faces and
         perfectly conducting walls (its change is a surface integral of E). Discretely
@@ -474,10 +494,9 @@ class Transfer:
         free = self._free_field_directions()
         if not free.any():
             return
-        delta = np.where(free, before - self._total_moment(store), 0.0)
+        delta = np.where(free, change, 0.0)
         w = store.extra["volume"] if "volume" in store.extra else store.mass
-        total = self.lm.comm.allreduce(float(w.sum()), op=MPI.SUM)
-        store.extra["moment"] += (w / total)[:, None] * delta[None, :]
+        store.extra["moment"] += (w / weight)[:, None] * delta[None, :]
 
     def _free_field_directions(self) -> np.ndarray:
         """The directions no wall normal has a component in (bool (d,), the same on every
