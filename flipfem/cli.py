@@ -6,7 +6,9 @@ Exit status: 0 success, 2 bad input (one line naming the file and the key; nothi
 
 ``flipfem run --restart RUN_DIR`` continues a run from its newest checkpoint (or from a given
 checkpoint file), in the same folder or into ``--out``; only :data:`RESTART_SAFE` keys may be
-changed with ``--set`` on a restart.
+changed with ``--set`` on a restart. A run holds its folder's lock (``RUN_DIR/.lock``,
+:class:`flipfem.run.io.FolderLock`): a second run or restart of a folder in use is refused
+(exit 2), as is a checkpoint that fails its checksums or is not of the folder's run.
 
 PETSc options reach PETSc's options database before any solver is built: the arguments after
 ``--`` (``flipfem run default -- -flipfem_step_snes_monitor``), single-dash arguments the CLI
@@ -32,8 +34,9 @@ EXIT_INTERRUPTED = 4
 EXIT_CODES = """exit status:
   0  success
   1  an unexpected error (a bug: a traceback; summary.json says so)
-  2  bad input: a scene key, a file, an option, an output folder that cannot be made, too
-     much memory, a non-positive initial density or pressure (one line; nothing written)
+  2  bad input: a scene key, a file, an option, an output folder that cannot be made or is
+     in use by another run, a damaged checkpoint or one of another run, too much memory, a
+     non-positive initial density or pressure (one line; nothing written)
   3  a step failed after its retries (a checkpoint and the particles are in the run folder)
   4  stopped by SIGTERM/SIGINT after a step, with a checkpoint (the state is in the run folder)"""
 
@@ -230,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
             scene = scn.load(args.scene, args.overrides)
         if args.command == "check":
             preflight(scene, args.out)
-    except SceneError as e:
+    except (SceneError, FileExistsError) as e:
         _say(f"flipfem: {e}", sys.stderr)
         return EXIT_BAD_INPUT
     if args.command == "check":
@@ -261,10 +264,15 @@ def main(argv: list[str] | None = None) -> int:
 
 def _restart_scene(args):
     """The scene of a checkpoint with the --set overrides (only :data:`RESTART_SAFE` keys),
-    and the checkpoint's data for :func:`flipfem.run.simulation.run`.
+    and the checkpoint's data for :func:`flipfem.run.simulation.run`, verified before anything
+    expensive (the mesh, the compile): the run folder not in use by another run (a restart in
+    place), the checkpoint's checksums and step (:func:`flipfem.run.checkpoint.read`), its
+    scene and mesh those of the folder's run (:func:`flipfem.run.checkpoint.check_fits`).
 
     Raises:
-        SceneError: no checkpoint, another rank count, an unsafe key, a scene argument.
+        SceneError: no checkpoint, a damaged one or one of another run, another rank count,
+            an unsafe key, a scene argument, a superseded checkpoint continued in place.
+        FileExistsError: the run folder is in use by another run (a restart in place).
     """
     import tomllib
     from pathlib import Path
@@ -278,6 +286,9 @@ def _restart_scene(args):
                          "scene comes from the checkpoint (change safe keys with --set)")
     try:
         path = checkpoint.latest(Path(args.restart))
+        folder = checkpoint.folder_of(path)
+        if args.out is None:
+            _check_in_place(path, folder)
         data = checkpoint.read(path)
     except checkpoint.CheckpointError as e:
         raise SceneError("--restart", "checkpoint", str(e)) from None
@@ -292,9 +303,35 @@ def _restart_scene(args):
             raise SceneError(origins[key], key, "cannot change on a restart (it would not "
                              "continue the same run); allowed: " + ", ".join(sorted(RESTART_SAFE)))
     scene = scn.validate(raw, str(path), origins=origins, default_name=base.name)
-    folder = path.parent.parent if path.parent.name == checkpoint.FOLDER else path.parent
+    try:
+        checkpoint.check_fits(path, data["attrs"], base, RESTART_SAFE)
+    except checkpoint.CheckpointError as e:
+        raise SceneError("--restart", "checkpoint", str(e)) from None
     data["from"], data["path"] = str(folder), str(path)
     return scene, data
+
+
+def _check_in_place(path, folder) -> None:
+    """Refuse a restart in ``folder`` itself that another run is writing, or from a
+    superseded checkpoint (a rewind moved it out of its folder's timeline: it may be continued
+    into a new folder only). Collective.
+
+    Raises:
+        FileExistsError: the folder is in use (:func:`flipfem.run.io.lock_problem`).
+        CheckpointError: a superseded checkpoint.
+    """
+    from mpi4py import MPI
+
+    from flipfem.run import checkpoint, io
+
+    comm = MPI.COMM_WORLD
+    if folder.parent.name == checkpoint.SUPERSEDED:
+        raise checkpoint.CheckpointError(
+            f"{path} belongs to a timeline a rewinding restart superseded; continue it into a "
+            "new folder (--out NEW)")
+    busy = comm.bcast(io.lock_problem(folder) if comm.rank == 0 else None, root=0)
+    if busy:
+        raise io.FolderBusy(busy)
 
 
 if __name__ == "__main__":

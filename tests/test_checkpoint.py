@@ -248,3 +248,175 @@ def test_an_old_checkpoint_on_another_partition_is_refused(comm):
     with pytest.raises(checkpoint.CheckpointError, match="another mesh partition"):
         checkpoint.repartition(sim.lm, sim.store, old)
     sim.destroy()
+
+
+# -- verified checkpoints ----------------------------------------------------------------------
+KH = ["kelvin_helmholtz", "--set", "mesh.cells=[4, 4]", "--set", "particles.per_cell=[2, 2]"]
+
+
+def _flip(path, name, byte, row=5):
+    """Flip one bit of byte ``byte`` of element ``row`` of the dataset ``name`` in the file
+    (as a disk or a copy would: under HDF5, whatever its layout)."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        ds = f[name]
+        offset = ds.id.get_offset()
+        if offset is None:                       # chunked: the first chunk's bytes
+            offset = ds.id.get_chunk_info(0).byte_offset
+        at = offset + row * ds.dtype.itemsize + byte
+    with open(path, "r+b") as fh:
+        fh.seek(at)
+        b = fh.read(1)[0]
+        fh.seek(at)
+        fh.write(bytes([b ^ 0x10]))
+
+
+def _refused(capsys, comm, *words):
+    """The one line of a refused restart (rank 0 prints it)."""
+    err = capsys.readouterr().err.strip()
+    if comm.rank == 0:
+        assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+        for w in words:
+            assert w in err, (w, err)
+    return err
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("damage", ["mantissa", "exponent", "attribute"])
+def test_a_damaged_checkpoint_is_refused(damage, shared_tmp, comm, capsys):
+    """One flipped mantissa bit restarted silently with other numbers, an exponent bit made
+    the continued run fail (here its next step: exit 3): now both, and a changed attribute,
+    are refused (exit 2, one line naming the file and the array) before anything is built or
+    written."""
+    import h5py
+
+    out = shared_tmp / "d"
+    assert _run([*KH, "--out", str(out), "--set", "time.max_steps=2",
+                 "--set", "output.checkpoint_every=2"]) == 0
+    comm.Barrier()
+    path = checkpoint.path_for(out, 2)
+    if comm.rank == 0:
+        if damage == "attribute":
+            with h5py.File(path, "a") as f:
+                f.attrs["time"] = f.attrs["time"] * (1 + 1e-15)
+        else:
+            _flip(path, "rank_0/particles/energy", 0 if damage == "mantissa" else 7)
+    comm.Barrier()
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    capsys.readouterr()
+    assert _run(["--restart", str(out), "--set", "time.max_steps=3"]) == 2
+    _refused(capsys, comm, str(path), "checksum",
+             "attributes" if damage == "attribute" else "rank_0/particles/energy")
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+    comm.Barrier()
+
+
+def test_a_checkpoint_of_another_run_or_step_is_refused(tmp_path, capsys, comm):
+    """A checkpoint of another scene dropped into a run folder was continued there, one
+    renamed to another step was continued from its own: both refused, naming what differs;
+    the keys a restart may change (time.max_steps here) may differ."""
+    import shutil
+
+    if comm.size > 1:
+        pytest.skip("serial")
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert _run([*KH, "--out", str(a), "--set", "time.max_steps=2",
+                 "--set", "output.checkpoint_every=2"]) == 0
+    assert _run([*KH, "--out", str(b), "--set", "time.max_steps=4", "--set", "solver.theta=0.6",
+                 "--set", "output.checkpoint_every=4"]) == 0
+    stranger = checkpoint.path_for(a, 4)
+    shutil.copyfile(checkpoint.path_for(b, 4), stranger)
+    capsys.readouterr()
+    assert _run(["--restart", str(a), "--set", "time.max_steps=5"]) == 2
+    _refused(capsys, comm, str(stranger), "not a checkpoint of the run", "solver.theta",
+             "0.6")
+    stranger.unlink()
+    renamed = checkpoint.path_for(a, 3)
+    shutil.copyfile(checkpoint.path_for(a, 2), renamed)
+    assert _run(["--restart", str(a), "--set", "time.max_steps=5"]) == 2
+    _refused(capsys, comm, str(renamed), "holds step 2, not step 3")
+    renamed.unlink()
+    assert _run(["--restart", str(a), "--set", "time.max_steps=3"]) == 0
+    assert "solver.theta = 0.6" not in (a / "scene.toml").read_text()
+
+
+def test_a_changed_mesh_file_is_refused(tmp_path, capsys, comm):
+    """A gmsh run whose mesh file was rewritten since its checkpoint (the same cells, other
+    vertices) was continued on the new mesh: its mesh signature no longer fits, refused."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    if comm.size > 1:
+        pytest.skip("serial")
+    script = Path(__file__).resolve().parent.parent / "meshes" / "curved_channel.py"
+    spec = importlib.util.spec_from_file_location("meshes_curved_channel", script)
+    channel = importlib.util.module_from_spec(spec)
+    dont, sys.dont_write_bytecode = sys.dont_write_bytecode, True
+    try:
+        spec.loader.exec_module(channel)
+    finally:
+        sys.dont_write_bytecode = dont
+    msh, out = tmp_path / "c.msh", tmp_path / "c"
+    channel.build(msh, n=(6, 4), A=0.1)
+    assert _run(["curved_channel", "--out", str(out), "--set", f'mesh.file="{msh}"',
+                 "--set", "particles.per_cell=[2, 2]", "--set", "time.max_steps=1",
+                 "--set", "output.checkpoint_every=1"]) == 0
+    channel.build(msh, n=(6, 4), A=0.15)
+    capsys.readouterr()
+    assert _run(["--restart", str(out), "--set", "time.max_steps=2"]) == 2
+    _refused(capsys, comm, str(checkpoint.path_for(out, 1)), "vertices differ", str(msh))
+    channel.build(msh, n=(6, 4), A=0.1)
+    assert _run(["--restart", str(out), "--set", "time.max_steps=2"]) == 0
+
+
+# -- a rewind --------------------------------------------------------------------------------
+@pytest.mark.mpi
+def test_a_rewind_leaves_no_later_timeline(shared_tmp, comm, capsys):
+    """A restart in place from an older checkpoint (2 of 2, 4, 6) to step 4 kept the old
+    checkpoint 6, and the next restart of the folder went on from it with rows 5-6 of the old
+    timeline missing. Now the later checkpoints move to superseded/after_step_2/, the rows,
+    field frames and particle dumps after step 2 go, run.log says so, and the folder goes on
+    from its own step 4: the same rows, frames and dumps as the run that never rewound."""
+    import flipfem
+
+    ref, out = shared_tmp / "ref", shared_tmp / "rw"
+    every = ["--set", "output.checkpoint_every=2", "--set", "output.checkpoint_keep=3",
+             "--set", "output.fields_every=1", "--set", "output.particles=true",
+             "--set", "output.particles_every=1"]
+    for folder in (ref, out):
+        assert _run([*KH, "--out", str(folder), "--set", "time.max_steps=6", *every]) == 0
+    comm.Barrier()
+    assert _run(["--restart", str(checkpoint.path_for(out, 2)),
+                 "--set", "time.max_steps=4"]) == 0
+    comm.Barrier()
+    names = [p.name for p in checkpoint.list_checkpoints(out)]
+    assert names == ["ckpt_000000002.h5", "ckpt_000000004.h5"]
+    old = out / "superseded" / "after_step_2"
+    assert [p.name for p in checkpoint.list_checkpoints(old)] == ["ckpt_000000004.h5",
+                                                                   "ckpt_000000006.h5"]
+    assert np.array_equal(io.read_diagnostics(old / "diagnostics.csv")["step"], np.arange(7))
+    run = flipfem.read(out)
+    assert np.array_equal(run.diagnostics["step"], np.arange(5))
+    assert [s for s, _ in run.particle_dumps()] == [0, 1, 2, 3, 4]
+    assert np.allclose(run.fields().times, run.diagnostics["time"])
+    if comm.rank == 0:
+        log = (out / "run.log").read_text()
+        assert "rewound to step 2" in log and "superseded/after_step_2" in log
+        assert "4 diagnostics rows, 4 field frames, 4 particle dumps" in log
+    # the superseded timeline goes on into a new folder only
+    capsys.readouterr()
+    assert _run(["--restart", str(old)]) == 2
+    _refused(capsys, comm, "superseded", "--out")
+    assert _run(["--restart", str(out), "--set", "time.max_steps=6"]) == 0
+    comm.Barrier()
+    rows, ref_rows = _rows(out), _rows(ref)
+    for k in ref_rows:
+        assert np.array_equal(rows[k], ref_rows[k]), k
+    run, whole = flipfem.read(out), flipfem.read(ref)
+    assert [s for s, _ in run.particle_dumps()] == list(range(7))
+    assert np.array_equal(run.fields().times, whole.fields().times)
+    for k, v in whole.particles(6).items():
+        assert np.array_equal(run.particles(6)[k], v), k
+    comm.Barrier()

@@ -1,6 +1,7 @@
 """Every way a run can fail ends cleanly: input that cannot run is refused before anything is
 written (exit 2, one line), a failed step leaves a checkpoint (exit 3, one line), SIGTERM
-leaves a checkpoint and complete output (exit 4), and kill -9 leaves readable output."""
+leaves a checkpoint and complete output (exit 4), and kill -9 leaves readable output (and a
+stale lock, which the restart takes over). Every end but kill -9 releases the folder's lock."""
 
 import json
 import os
@@ -124,6 +125,7 @@ def test_failed_solve_is_retried_then_exit_3(tmp_path, capsys, serial):
     assert s["status"] == "failed" and s["steps"] == 0
     ck = checkpoint.read(Path(s["checkpoint"]))
     assert ck["attrs"]["step"] == 0
+    assert not (out / io.LOCK).exists()               # released on exit 3
 
 
 def _start(out, *over):
@@ -158,6 +160,7 @@ def test_sigterm_checkpoints_and_restarts(tmp_path, serial):
     _, err = p.communicate(timeout=120)
     assert p.returncode == 4, err
     assert len(err.strip().splitlines()) == 1 and "SIGTERM" in err and "--restart" in err
+    assert not (out / io.LOCK).exists()               # released on exit 4
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "interrupted" and s["exit_status"] == 4
     n = s["steps"]
@@ -187,16 +190,23 @@ def test_kill_9_leaves_readable_output(tmp_path, serial):
         for k in frames:
             assert np.all(f["Function/density"][k][()] > 0)
     s = json.loads((out / "summary.json").read_text())
-    assert s["status"] == "running"            # what a killed run leaves
-    # the restart drops the rows after the newest checkpoint and writes frames to a new file
+    assert s["status"] == "running"            # what a killed run leaves: its lock too
+    assert json.loads((out / io.LOCK).read_text())["pid"] == p.pid
+    # the restart takes over the stale lock, drops the rows, frames and particle dumps after
+    # the newest checkpoint and goes on in the same fields file
     n = checkpoint.read(checkpoint.latest(out))["attrs"]["step"]
     assert n >= 4 and n % 4 == 0
     assert cli.main(["run", "--restart", str(out), "--quiet",
                      "--set", f"time.max_steps={n + 2}"]) == 0
     d = io.read_diagnostics(out / "diagnostics.csv")
     assert np.array_equal(d["step"], np.arange(n + 3))
-    if max(times) > d["time"][n]:
-        assert io.xdmf_times(out / f"fields_from{n}.xdmf")[-1] == d["time"][-1]
+    assert np.allclose(io.xdmf_times(out / "fields.xdmf"), d["time"][::2], rtol=1e-14)
+    with h5py.File(out / "fields.h5", "r") as f:
+        assert len(f["Function/density"]) == len(d["time"][::2])
+    assert not list(out.glob("fields_from*"))
+    log = (out / "run.log").read_text()
+    assert f"took over the stale lock {out / io.LOCK} of pid {p.pid}" in log
+    assert not (out / io.LOCK).exists()
 
 
 @pytest.mark.mpi

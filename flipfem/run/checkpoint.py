@@ -4,8 +4,10 @@ A checkpoint ``RUN_DIR/checkpoints/ckpt_<step>.h5`` (``step`` zero-padded to 9 d
 
 * attributes of the root: ``format`` (:data:`FORMAT`), ``version``, ``step``, ``time``,
   ``dt`` (the last step's), ``ranks`` (the MPI size that wrote it), ``scene`` (the effective
-  scene as TOML), ``flipfem`` (the version), ``reason`` (why it was written) and ``state``
-  (JSON: the run's scalars carried across steps, e.g. the running resistive helicity);
+  scene as TOML) and ``scene_sha256`` (its hash), ``mesh_cells`` and ``mesh_sha256`` (the
+  mesh signature: :func:`mesh_signature`), ``flipfem`` (the version), ``reason`` (why it was
+  written), ``state`` (JSON: the run's scalars carried across steps, e.g. the running
+  resistive helicity) and ``attrs_sha256`` (a SHA-256 of all the others);
 * ``rank_<r>/particles/<name>``: every per-particle array of rank r's store (core arrays and
   extras: moments, volumes, tracer), in the rank's order (the attribute ``order`` of each
   group lists the names in the store's order);
@@ -22,12 +24,35 @@ the particles and vertex arrays to the ranks that own them now (the run continue
 round-off; the run log says so). Writing gathers everything to rank 0
 (a collective call), which writes ``ckpt_<step>.h5.tmp`` and renames it: a checkpoint file is
 either complete or absent. The newest ``keep`` checkpoints are kept.
+
+A checkpoint is verified before a restart does any expensive work (:func:`read`,
+:func:`check_fits`): every array against its checksum, the attributes against theirs, the step
+against the file name, the scene against the run folder's ``scene.toml`` (but for the keys a
+restart may change) and the mesh signature against the mesh the scene describes now (a gmsh
+file changed since). A flipped mantissa byte otherwise restarts silently with other numbers,
+an exponent flip fails later (a failed step, or a traceback after the compile), and another
+scene's checkpoint dropped into a folder continues that scene there. Version 1 checkpoints
+(without checksums and signature) are still read; only their scene and step are checked.
+
+The arrays' checksums are HDF5's Fletcher-32 filter on equal row chunks of at most 1 MB,
+checked by HDF5 itself as it reads (a SHA-256 attribute for the arrays HDF5 cannot chunk:
+scalars, empty arrays). Fletcher-32 is the cheaper of the two. Measured CPU time per MB of
+particle arrays (120 MB, 1e6 particles; best of 7, h5py 3.7, HDF5 1.10, on 2 shared cores):
+unchecked 0.33 ms to write and 0.29 ms to read; Fletcher-32 adds 0.3 ms to each, a SHA-256 per
+array (hashlib, with the CPU's SHA instructions) 0.65 ms to each. h5py's own chunk guess for
+an (n, 3) array is one column wide and adds 1.0 ms (write) and 0.8 ms (read): hence the row
+chunks. Through :func:`write` and :func:`read` (the gather and scatter included, 136 MB): write
+no slower than unchecked (1.9 against 2.4-2.7 ms/MB), read 2.05 against 1.8 ms/MB. Fletcher-32
+catches every changed byte of an array; it is a checksum against damage, not a signature
+against a deliberate change.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import re
 import time
 from pathlib import Path
 
@@ -35,8 +60,12 @@ import numpy as np
 from mpi4py import MPI
 
 FORMAT = "flipfem-checkpoint"
-VERSION = 1
+VERSION = 2
 FOLDER = "checkpoints"
+#: the folder of a run folder that holds the later checkpoints a rewinding restart replaced
+SUPERSEDED = "superseded"
+#: rows of one chunk of a checksummed array: about this many bytes
+CHUNK_BYTES = 1 << 20
 
 
 class CheckpointError(ValueError):
@@ -47,10 +76,23 @@ def path_for(folder: Path, step: int) -> Path:
     return Path(folder) / FOLDER / f"ckpt_{step:09d}.h5"
 
 
+def step_of(path: Path) -> int | None:
+    """The step a checkpoint's file name gives (``ckpt_<step>.h5``), or None."""
+    m = re.fullmatch(r"ckpt_(\d+)\.h5", Path(path).name)
+    return int(m[1]) if m else None
+
+
 def list_checkpoints(folder: Path) -> list[Path]:
     """The complete checkpoints of a run folder, oldest first."""
     d = Path(folder) / FOLDER
     return sorted(d.glob("ckpt_*.h5")) if d.is_dir() else []
+
+
+def folder_of(path: Path) -> Path:
+    """The run folder a checkpoint file belongs to: the folder of its ``checkpoints/``, else
+    the folder it lies in."""
+    path = Path(path)
+    return path.parent.parent if path.parent.name == FOLDER else path.parent
 
 
 def latest(path: Path) -> Path:
@@ -68,13 +110,22 @@ def latest(path: Path) -> Path:
     return found[-1]
 
 
+def mesh_signature(X: np.ndarray) -> dict:
+    """The root attributes ``mesh_cells`` (the logical cell counts) and ``mesh_sha256`` (of
+    the structured vertex array X, shape (nx+1, ny+1[, nz+1], d), as float64)."""
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    return {"mesh_cells": np.array(X.shape[:-1], dtype=np.int64) - 1,
+            "mesh_sha256": _sha256(X)}
+
+
 def write(folder: Path, step: int, attrs: dict, per_rank: dict[str, dict[str, np.ndarray]],
           run_arrays: dict[str, np.ndarray] | None = None, keep: int = 2,
           comm: MPI.Comm = MPI.COMM_WORLD) -> tuple[Path, float, int]:
     """Write one checkpoint (collective; rank 0 writes).
 
     Args:
-        attrs: root attributes (scalars and strings; ``state`` a JSON-able dict).
+        attrs: root attributes (scalars, strings and arrays; ``state`` a JSON-able dict);
+            ``scene_sha256`` is added from ``scene``; a run adds its :func:`mesh_signature`.
         per_rank: this rank's groups, e.g. ``{"particles": store.arrays(), "arrays": {...}}``.
         run_arrays: rank 0's run-loop arrays (name -> array, names may contain '/').
         keep: checkpoints kept after this one is in place.
@@ -100,14 +151,17 @@ def write(folder: Path, step: int, attrs: dict, per_rank: dict[str, dict[str, np
                 f.attrs["step"] = step
                 for k, v in attrs.items():
                     f.attrs[k] = json.dumps(v) if isinstance(v, dict | list) else v
+                if "scene" in attrs:
+                    f.attrs["scene_sha256"] = _sha256(str(attrs["scene"]).encode())
                 for r, groups in enumerate(gathered):
                     for gname, arrays in groups.items():
                         g = f.create_group(f"rank_{r}/{gname}")
                         g.attrs["order"] = json.dumps(list(arrays))  # HDF5 sorts names
                         for name, a in arrays.items():
-                            g.create_dataset(name, data=np.asarray(a))
+                            _put(g, name, a)
                 for name, a in (run_arrays or {}).items():
-                    f.create_dataset(f"run/{name}", data=np.asarray(a))
+                    _put(f, f"run/{name}", a)
+                f.attrs["attrs_sha256"] = _attrs_sha256(f.attrs)   # as they read back
             with open(tmp, "rb+") as fh:
                 os.fsync(fh.fileno())
             os.replace(tmp, path)
@@ -122,15 +176,74 @@ def write(folder: Path, step: int, attrs: dict, per_rank: dict[str, dict[str, np
     return path, time.perf_counter() - t0, comm.bcast(size, root=0)
 
 
-def read(path: Path, comm: MPI.Comm = MPI.COMM_WORLD) -> dict:
-    """Read a checkpoint (collective): ``attrs`` (with ``state`` decoded), this rank's
-    ``particles`` and ``arrays``, and (on every rank) ``run`` arrays.
+def _put(group, name: str, a) -> None:
+    """An array as a dataset with its checksum: Fletcher-32 over row chunks of about
+    :data:`CHUNK_BYTES`, or a SHA-256 attribute where HDF5 cannot chunk (scalar, empty)."""
+    a = np.asarray(a)
+    if a.ndim and a.size:
+        chunks = -(-a.nbytes // CHUNK_BYTES)          # equal chunks: the last one is not
+        rows = -(-len(a) // chunks)                   # mostly empty space in the file
+        group.create_dataset(name, data=a, chunks=(rows, *a.shape[1:]), fletcher32=True)
+    else:
+        group.create_dataset(name, data=a).attrs["sha256"] = _sha256(a)
+
+
+def _get(ds, path: Path):
+    """A dataset's array, its checksum verified.
 
     Raises:
-        CheckpointError: not a checkpoint, or written on another number of ranks.
+        CheckpointError: the checksum fails (naming the array).
+    """
+    damaged = CheckpointError(f"{path}: the array {ds.name} fails its checksum (the file is "
+                              "damaged: restart from another checkpoint)")
+    try:
+        a = ds[()]
+    except OSError as e:
+        if ds.fletcher32:
+            raise damaged from None
+        raise CheckpointError(f"{path}: unreadable checkpoint ({ds.name}: {e})") from None
+    want = ds.attrs.get("sha256")
+    if want is not None and _sha256(np.asarray(a)) != want:
+        raise damaged
+    return a
+
+
+def _sha256(data) -> str:
+    """SHA-256 of bytes, or of an array's dtype, shape and bytes."""
+    if isinstance(data, np.ndarray):
+        h = hashlib.sha256(f"{data.dtype.str}{data.shape}".encode())
+        h.update(np.ascontiguousarray(data).data)
+        return h.hexdigest()
+    return hashlib.sha256(data).hexdigest()
+
+
+def _plain(v):
+    """An attribute value as h5py gives it back, as a JSON-able value."""
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    return v.decode() if isinstance(v, bytes) else v
+
+
+def _attrs_sha256(attrs) -> str:
+    """SHA-256 of the root attributes (but ``attrs_sha256``), names sorted."""
+    items = {k: _plain(v) for k, v in attrs.items() if k != "attrs_sha256"}
+    return _sha256(json.dumps(items, sort_keys=True).encode())
+
+
+def read(path: Path, comm: MPI.Comm = MPI.COMM_WORLD) -> dict:
+    """Read a checkpoint, verified (collective): ``attrs`` (with ``state`` decoded), this
+    rank's ``particles`` and ``arrays``, and (on every rank) ``run`` arrays.
+
+    Raises:
+        CheckpointError: not a checkpoint, damaged (an array or the attributes fail their
+            checksum, unreadable), a step other than its file name's, written on another
+            number of ranks.
     """
     import h5py
 
+    path = Path(path)
     out = error = None
     parts = None
     if comm.rank == 0:
@@ -138,9 +251,8 @@ def read(path: Path, comm: MPI.Comm = MPI.COMM_WORLD) -> dict:
             with h5py.File(path, "r") as f:
                 if f.attrs.get("format") != FORMAT:
                     raise CheckpointError(f"{path}: not a flipfem checkpoint")
-                attrs = {k: (v.item() if isinstance(v, np.generic) else v)
-                         for k, v in f.attrs.items()}
-                attrs["state"] = json.loads(attrs.get("state", "{}"))
+                attrs = {k: _plain(v) for k, v in f.attrs.items()}
+                _check_attrs(path, attrs)
                 if attrs["ranks"] != comm.size:
                     raise CheckpointError(
                         f"{path}: written on {attrs['ranks']} MPI rank(s); restart on the same "
@@ -148,17 +260,17 @@ def read(path: Path, comm: MPI.Comm = MPI.COMM_WORLD) -> dict:
                 parts = []
                 for r in range(comm.size):
                     g = f[f"rank_{r}"]
-                    parts.append({name: {k: g[name][k][()]
-                                          for k in json.loads(g[name].attrs["order"])}
-                                   for name in g})
+                    parts.append({name: {k: _get(g[name][k], path)
+                                         for k in json.loads(g[name].attrs["order"])}
+                                  for name in g})
                 run = {}
                 if "run" in f:
-                    f["run"].visititems(lambda k, v: run.__setitem__(k, v[()])
+                    f["run"].visititems(lambda k, v: run.__setitem__(k, _get(v, path))
                                         if isinstance(v, h5py.Dataset) else None)
                 out = {"attrs": attrs, "run": run}
         except CheckpointError as e:
             error = str(e)
-        except (OSError, KeyError) as e:
+        except (OSError, KeyError, ValueError) as e:
             error = f"{path}: unreadable checkpoint ({e})"
     error = comm.bcast(error, root=0)
     if error:
@@ -168,6 +280,147 @@ def read(path: Path, comm: MPI.Comm = MPI.COMM_WORLD) -> dict:
     out["particles"] = mine.get("particles", {})
     out["arrays"] = mine.get("arrays", {})
     return out
+
+
+def _check_attrs(path: Path, attrs: dict) -> None:
+    """The root attributes' checksum (version 2), ``state`` decoded in place, the step
+    against the file name's and the state's.
+
+    Raises:
+        CheckpointError: naming what failed.
+    """
+    version = attrs.get("version", 1)
+    if version > VERSION:
+        raise CheckpointError(f"{path}: checkpoint format version {version}, newer than this "
+                              f"flipfem's ({VERSION})")
+    if version >= 2 and attrs.get("attrs_sha256") != _attrs_sha256(attrs):
+        raise CheckpointError(f"{path}: the attributes (step, time, scene, state) fail their "
+                              "checksum (the file is damaged: restart from another checkpoint)")
+    if version >= 2 and "scene" in attrs and attrs.get("scene_sha256") != _sha256(
+            str(attrs["scene"]).encode()):
+        raise CheckpointError(f"{path}: the scene fails its hash (the file is damaged)")
+    attrs["state"] = json.loads(attrs.get("state", "{}"))
+    named = step_of(path)
+    if named is not None and named != attrs["step"]:
+        raise CheckpointError(f"{path}: holds step {attrs['step']}, not step {named} as its "
+                              "name says (renamed, or copied from another run?)")
+    sim_step = attrs["state"].get("sim", {}).get("step", attrs["step"])
+    if sim_step != attrs["step"]:
+        raise CheckpointError(f"{path}: its state is of step {sim_step}, its attributes of "
+                              f"step {attrs['step']}")
+
+
+def check_fits(path: Path, attrs: dict, scene, safe, comm: MPI.Comm = MPI.COMM_WORLD) -> None:
+    """Refuse (collective) a checkpoint that is not of the run it is to continue: its scene
+    differs from its run folder's ``scene.toml`` (:func:`folder_of`, where there is one) in a
+    key outside ``safe`` (the keys a restart may change), or its mesh signature from the mesh
+    ``scene`` (the checkpoint's scene) describes now (a gmsh file changed since).
+
+    Raises:
+        CheckpointError: one line, naming the file and what differs.
+    """
+    problem = None
+    if comm.rank == 0:
+        try:
+            _check_scene(Path(path), attrs, safe)
+            _check_mesh(Path(path), attrs, scene)
+        except CheckpointError as e:
+            problem = str(e)
+    problem = comm.bcast(problem, root=0)
+    if problem:
+        raise CheckpointError(problem)
+
+
+def _check_scene(path: Path, attrs: dict, safe) -> None:
+    """The checkpoint's scene against its run folder's scene.toml, both validated (defaults
+    filled in, so that a key left out of one is not a difference), but for the keys ``safe``.
+    """
+    import tomllib
+
+    from flipfem import scene as scn
+    from flipfem.options import SceneError
+
+    toml = folder_of(path) / "scene.toml"
+    if not toml.is_file():
+        return
+    try:
+        theirs = scn.validate(tomllib.loads(toml.read_text()), str(toml), check_files=False)
+        ours = scn.validate(tomllib.loads(attrs["scene"]), str(path), check_files=False)
+    except (SceneError, tomllib.TOMLDecodeError, OSError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{toml} cannot be read to check {path} against it: "
+                              f"{' '.join(str(e).split())}") from None
+    a, b = _flat(ours.to_dict()), _flat(theirs.to_dict())
+    differ = sorted(k for k in a.keys() | b.keys() if k not in safe and a.get(k) != b.get(k))
+    if differ:
+        k = differ[0]
+        raise CheckpointError(
+            f"{path}: not a checkpoint of the run in {toml.parent} (another scene): {k} is "
+            f"{a.get(k)!r} in it, {b.get(k)!r} in {toml.name}"
+            + (f" (and {len(differ) - 1} more key(s) differ)" if len(differ) > 1 else ""))
+
+
+def _flat(d: dict) -> dict:
+    """``{section: {key: value}}`` as ``{"section.key": value}``."""
+    return {f"{section}.{key}": v for section, table in d.items() for key, v in table.items()}
+
+
+def _check_mesh(path: Path, attrs: dict, scene) -> None:
+    """The checkpoint's mesh signature against that of the vertices ``scene`` gives now (a box:
+    computed; gmsh: read from its file, which may have been rewritten since)."""
+    if "mesh_sha256" not in attrs:      # version 1
+        return
+    from flipfem.geometry import mesh
+
+    try:
+        X = mesh.vertices_from_scene(scene)
+    except Exception as e:  # gmsh raises plain Exception; any failure is the one line
+        raise CheckpointError(f"{path}: cannot build its scene's mesh to check it "
+                              f"({' '.join(str(e).split())})") from None
+    now = mesh_signature(X)
+    cells = [int(n) for n in np.atleast_1d(attrs["mesh_cells"])]
+    if cells != now["mesh_cells"].tolist():
+        raise CheckpointError(f"{path}: written on a mesh of {'x'.join(map(str, cells))} cells; "
+                              f"its scene gives {'x'.join(map(str, now['mesh_cells']))} now")
+    if attrs["mesh_sha256"] != now["mesh_sha256"]:
+        raise CheckpointError(f"{path}: its mesh's vertices differ from those its scene gives "
+                              f"now (mesh.file {scene.mesh.file} changed since?)"
+                              if scene.mesh.kind == "gmsh" else
+                              f"{path}: its mesh's vertices differ from those its scene gives")
+
+
+def supersede(folder: Path, step: int, diagnostics: Path | None = None) -> Path | None:
+    """Move the checkpoints after ``step`` out of a run folder that a restart rewinds to
+    ``step`` (rank 0): into ``RUN_DIR/superseded/after_step_<step>/checkpoints/``, with a copy
+    of the ``diagnostics`` file they belong to and the scene of the newest as ``scene.toml``,
+    so that the later timeline can still be continued into a new folder
+    (``flipfem run --restart RUN_DIR/superseded/after_step_<step> --out NEW``). Left behind,
+    the newest of them would be the folder's next restart point, and the diagnostics rows
+    between would be missing. Returns that folder, or None where no checkpoint lies after
+    ``step``."""
+    import shutil
+
+    import h5py
+
+    later = [p for p in list_checkpoints(folder)
+             if step_of(p) is not None and step_of(p) > step]
+    if not later:
+        return None
+    base = Path(folder) / SUPERSEDED / f"after_step_{step}"
+    dest, i = base, 1
+    while dest.exists():
+        i += 1
+        dest = base.with_name(f"{base.name}-{i}")
+    (dest / FOLDER).mkdir(parents=True)
+    try:
+        with h5py.File(later[-1], "r") as f:
+            (dest / "scene.toml").write_text(str(_plain(f.attrs["scene"])))
+    except (OSError, KeyError):
+        pass
+    if diagnostics is not None and Path(diagnostics).is_file():
+        shutil.copyfile(diagnostics, dest / "diagnostics.csv")
+    for p in later:
+        os.replace(p, dest / FOLDER / p.name)
+    return dest
 
 
 def repartition(lm, store, arrays: dict) -> tuple[bool, dict]:

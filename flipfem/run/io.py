@@ -18,6 +18,9 @@ A run folder holds
 * ``summary.json``: ``status`` (running, finished, interrupted, failed, error), ``exit_status``,
   ``steps``, ``time`` reached, ``wall_seconds``, ``exit_reason`` and the last ``checkpoint``;
 * ``checkpoints/ckpt_<step>.h5``: :mod:`flipfem.run.checkpoint` (``flipfem run --restart``);
+  ``superseded/after_step_<step>/``: the later checkpoints a restart from ``step`` replaced
+  (:func:`flipfem.run.checkpoint.supersede`);
+* ``.lock``: while a run writes the folder (:class:`FolderLock`);
 * ``growth.png`` and ``growth.json`` where the initial condition seeds a mode with a
   linear-theory growth rate.
 """
@@ -52,32 +55,58 @@ def default_folder(scene) -> Path:
     return path
 
 
-def make_run_folder(scene, folder: str | None = None, comm: MPI.Comm = MPI.COMM_WORLD) -> Path:
-    """Create the run folder (collective; the name is decided on rank 0).
+def make_run_folder(scene, folder: str | None = None, comm: MPI.Comm = MPI.COMM_WORLD,
+                    lock: FolderLock | None = None) -> Path:
+    """Create the run folder and take its ``lock`` (collective; the name is decided on rank 0).
 
     The default is ``runs/<scene name>-<YYYYmmdd-HHMMSS>``; an existing default name gets a
     numeric suffix, so earlier runs are never overwritten. An explicit folder may exist but must
-    not already hold a ``diagnostics.csv`` (refuse rather than overwrite a run).
+    hold no run (:func:`check_output_path`: no lock of a live run, no ``diagnostics.csv``, no
+    ``scene.toml``: a run killed as it started leaves one, and its folder is refused rather than
+    mixed with a new run). A folder that exists without them (made by hand, or a run killed
+    before it wrote its scene) is taken over, and ``lock.notes`` say so for run.log.
+
+    Raises:
+        FileExistsError: the folder holds a run, is locked, or cannot be made.
     """
-    path = None
-    error = None
+    path = error = None
+    notes = []
     if comm.rank == 0:
         name = folder or scene.output.folder
-        if name:
-            path = Path(name)
-            if (path / "diagnostics.csv").exists():
-                error = f"{path} already holds a run (diagnostics.csv); choose another folder"
-        else:
-            path = default_folder(scene)
+        path = Path(name) if name else default_folder(scene)
+        existed = path.is_dir()
+        error = (lock_problem(path) or _run_files(path)) if existed else None
         if error is None:
             try:
                 path.mkdir(parents=True, exist_ok=True)
             except OSError as e:
                 error = f"cannot make the run folder {path}: {e.strerror or e}"
-    path, error = comm.bcast((path, error), root=0)
+        if error is None and lock is not None:
+            error = lock.take(path) or _run_files(path)   # again: a run may have started
+            if error:
+                lock.release()
+        if error is None and existed:
+            others = sorted(p.name for p in path.iterdir() if not p.name.startswith(LOCK))
+            notes.append(f"the folder {path} existed without a run in it (no scene.toml or "
+                         "diagnostics.csv)" + (f", holding {', '.join(others[:5])}"
+                                               + (", ..." if len(others) > 5 else "")
+                                               if others else "") + ": taken over")
+    path, error, notes = comm.bcast((path, error, (lock.notes if lock else []) + notes), root=0)
     if error:
         raise FileExistsError(error)
+    if lock is not None:
+        lock.notes = notes
     return path
+
+
+def _run_files(path: Path) -> str | None:
+    """Why the folder ``path`` already holds a run (its files), or None."""
+    if (path / "diagnostics.csv").exists():
+        return f"{path} already holds a run (diagnostics.csv); choose another folder"
+    if (path / "scene.toml").exists():
+        return (f"{path} holds the scene.toml of a run that wrote no diagnostics.csv (killed as "
+                "it started?); choose another folder, or remove that one")
+    return None
 
 
 def _git(*args: str) -> str | None:
@@ -267,7 +296,8 @@ def xdmf_times(path: Path) -> list[float]:
 
 def truncate_diagnostics(path: Path, step: int) -> int:
     """Keep the header and the rows of steps <= ``step`` of a diagnostics.csv (a restart from
-    that step; a last line cut short by a kill is dropped too). Returns the rows kept."""
+    that step; a last line cut short by a kill is dropped too). Returns the complete rows
+    dropped."""
     lines = Path(path).read_text().splitlines(keepends=True)
     head, kept = lines[:1], []
     width = len(head[0].split(",")) if head else 0
@@ -279,31 +309,88 @@ def truncate_diagnostics(path: Path, step: int) -> int:
             break
         kept.append(line)
     Path(path).write_text("".join(head + kept))
-    return len(kept)
+    return sum(1 for line in lines[1 + len(kept):] if line.endswith("\n"))
 
 
-def trim_particles(folder: Path, step: int) -> None:
-    """Delete the particle dumps (groups ``step_<n>``) after ``step`` from particles*.h5."""
+def trim_particles(folder: Path, step: int) -> int:
+    """Delete the particle dumps (groups ``step_<n>``) after ``step`` from particles*.h5;
+    returns how many dumps (of the first file: one per dump) were deleted."""
     import h5py
 
+    dropped = []
     for path in sorted(Path(folder).glob("particles*.h5")):
         with h5py.File(path, "a") as f:
-            for name in list(f):
-                if name.startswith("step_") and int(name[5:]) > step:
-                    del f[name]
+            late = [name for name in f if name.startswith("step_") and int(name[5:]) > step]
+            for name in late:
+                del f[name]
+        dropped.append(len(late))
+    return dropped[0] if dropped else 0
+
+
+def cut_fields(path: Path, t: float) -> int | None:
+    """Cut an XDMF time series (and its HDF5 file) back to the frames at times <= ``t``: a
+    restart from time t goes on in the same file. Frames after t, listed in the index or only
+    written to the HDF5 file by a run killed in a frame, are deleted (their space is not
+    returned: HDF5 files do not shrink); an index cut short by a kill is replaced by its
+    ``.bak`` copy (:func:`xdmf_index`). Returns the frames (times) deleted, or None where the
+    file is missing or unreadable (the run then starts a new file; this one is left as it is).
+    """
+    import xml.etree.ElementTree as ET
+
+    import h5py
+
+    path = Path(path)
+    index = xdmf_index(path)
+    late = t * (1 + 1e-12) + 1e-300
+
+    def after(key: str) -> bool:      # a frame's name in fields.h5 is its time, "." -> "_"
+        try:
+            return float(key.replace("_", ".")) > late
+        except ValueError:
+            return False
+
+    ET.register_namespace("xi", "http://www.w3.org/2001/XInclude")
+    try:
+        tree = ET.parse(index)
+        h5 = h5py.File(path.with_suffix(".h5"), "r+")
+    except (OSError, ET.ParseError):
+        return None
+    with h5:      # the index first: a kill between the two leaves frames no index lists
+        dropped = set()
+        for series in tree.getroot().iter("Grid"):
+            if series.get("CollectionType") != "Temporal":
+                continue
+            for frame in list(series):
+                when = frame.find("Time")
+                if when is not None and after(when.get("Value", "")):
+                    dropped.add(when.get("Value"))
+                    series.remove(frame)
+        if dropped or index != path:
+            for target in (path, path.with_name(path.name + ".bak")):
+                tmp = target.with_name(target.name + ".tmp")
+                tree.write(tmp, xml_declaration=True, encoding="utf-8")
+                os.replace(tmp, target)
+        functions = h5.get("Function", {})
+        for name in list(functions):
+            for key in [k for k in functions[name] if after(k)]:
+                del functions[name][key]
+    return len(dropped)
 
 
 def check_output_path(folder: Path | str) -> str | None:
     """Why a run folder cannot be made at ``folder``, or None: a part of the path is a file,
     the nearest existing folder is not writable (probed with a temporary file that is removed
-    at once), or the folder already holds a run."""
+    at once), the folder is locked by another run (:func:`lock_problem`) or already holds a
+    run (a diagnostics.csv or a scene.toml)."""
     import tempfile
 
     p = Path(folder).absolute()
     if p.exists() and not p.is_dir():
         return f"{p} is a file, not a folder"
-    if (p / "diagnostics.csv").exists():
-        return f"{p} already holds a run (diagnostics.csv); choose another folder"
+    if p.is_dir():
+        why = lock_problem(p) or _run_files(p)
+        if why:
+            return why
     q = p
     while not q.exists():
         q = q.parent
@@ -337,6 +424,205 @@ class RunLog:
             stamp = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
             with open(self.path, "a") as f:
                 f.write(f"{stamp} {text}\n")
+
+
+
+# -- the run folder's lock ---------------------------------------------------------------------
+#: the lock file of a run folder (:class:`FolderLock`)
+LOCK = ".lock"
+#: an empty lock file older than this (seconds) was left by a process killed as it took it
+_EMPTY_LOCK_AGE = 10.0
+
+
+class FolderBusy(FileExistsError):
+    """A run folder is held by another run, or cannot be taken (one line; exit status 2)."""
+
+
+class FolderLock:
+    """The advisory lock of a run folder: ``RUN_DIR/.lock`` while a run writes the folder.
+
+    Two runs writing one folder interleave run.log, corrupt the HDF5 files and diagnostics.csv
+    (a restart of a folder whose run still goes on). Rank 0 creates the lock file atomically
+    (``O_CREAT | O_EXCL``) with its pid, the start time of that process, the host, the time
+    and the command, and every rank gets the verdict (:meth:`acquire` is collective). It is
+    released (the file removed, if it is still this run's) at every end of the run; a run
+    killed with SIGKILL leaves it behind. A lock of a process no longer running on this host
+    (the pid gone, or the pid now another process's: another start time) is stale and taken
+    over (noted in :attr:`notes` for run.log); one of another host cannot be judged from here
+    and is refused, naming how to remove it by hand. A takeover replaces the stale file
+    (``os.replace``) while holding ``.lock.takeover`` (``O_EXCL``), so that two runs taking
+    over the same stale lock do not both win. The lock is advisory: it keeps flipfem runs
+    apart, nothing else.
+    """
+
+    def __init__(self, comm: MPI.Comm = MPI.COMM_WORLD):
+        self.comm = comm
+        #: the lock file held (rank 0), else None
+        self.path: Path | None = None
+        #: what taking the lock did that run.log should say (a stale lock taken over, ...)
+        self.notes: list[str] = []
+        self._text = ""
+
+    def acquire(self, folder: Path) -> None:
+        """Take the lock of the existing run folder ``folder`` (collective).
+
+        Raises:
+            FolderBusy: another run holds it, or it cannot be judged or written.
+        """
+        problem = self.take(Path(folder)) if self.comm.rank == 0 else None
+        problem, self.notes = self.comm.bcast((problem, self.notes), root=0)
+        if problem:
+            raise FolderBusy(problem)
+
+    def take(self, folder: Path) -> str | None:
+        """Rank 0's part of :meth:`acquire`: take the lock; returns why not, or None."""
+        path = Path(folder) / LOCK
+        self._text = json.dumps(_lock_record()) + "\n"
+        for _ in range(3):         # the lock may change under us: judged again, then given up
+            try:
+                fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+            except FileExistsError:
+                pass
+            except OSError as e:
+                return f"cannot make the lock file {path}: {e.strerror or e}"
+            else:
+                with os.fdopen(fd, "w") as f:
+                    f.write(self._text)
+                self.path = path
+                return None
+            text, holder, why = _judge_lock(path)
+            if why:
+                return why
+            if holder is None:     # gone in the meantime: try again
+                continue
+            took = self._take_over(path, text)
+            if took is True:
+                self.notes.append(
+                    f"took over the stale lock {path} of pid {holder['pid']} (since "
+                    f"{holder.get('since', '?')}): that process runs no more on this host"
+                    if "pid" in holder else f"took over the unreadable lock file {path} (left "
+                    "by a process killed as it took the lock)")
+                return None
+            if took:
+                return took
+        return f"{path} keeps changing: another run is starting in {folder}; try again"
+
+    def _take_over(self, path: Path, stale: str) -> bool | str | None:
+        """Replace the stale lock whose text is ``stale`` by ours: True, None (it changed:
+        judge it again) or why not."""
+        guard = path.with_name(LOCK + ".takeover")
+        try:
+            os.close(os.open(guard, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644))
+        except FileExistsError:
+            return (f"{path} is being taken over by another run; if none is starting there, "
+                    f"remove {guard} by hand")
+        except OSError as e:
+            return f"cannot take over the stale lock {path}: {e.strerror or e}"
+        try:
+            if _read_text(path) != stale:
+                return None
+            tmp = path.with_name(f"{LOCK}.{os.getpid()}.tmp")
+            tmp.write_text(self._text)
+            os.replace(tmp, path)
+            self.path = path
+            return True
+        except OSError as e:
+            return f"cannot take over the stale lock {path}: {e.strerror or e}"
+        finally:
+            guard.unlink(missing_ok=True)
+
+    def release(self) -> None:
+        """Remove the lock file if this run holds it and it is still its own (no collective
+        call: safe on any end of a run, on every rank)."""
+        if self.path is None:
+            return
+        path, self.path = self.path, None
+        try:
+            if _read_text(path) == self._text:
+                path.unlink()
+        except OSError:   # the folder went away: nothing left to release
+            pass
+
+
+def lock_problem(folder: Path) -> str | None:
+    """Why another run holds the lock of ``folder`` (a running process on this host, or any
+    lock of another host), or None: no lock, or a stale one that a run may take over. Reads
+    only (any rank)."""
+    path = Path(folder) / LOCK
+    if not path.exists():
+        return None
+    return _judge_lock(path)[2]
+
+
+def _lock_record() -> dict:
+    import platform
+
+    return {"pid": os.getpid(), "started": _process_start(os.getpid()), "host": platform.node(),
+            "since": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+            "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]) if sys.argv else ""}
+
+
+def _process_start(pid: int) -> str | None:
+    """The start time of process ``pid`` (clock ticks since boot, /proc), None where unknown:
+    tells a live owner from another process that got its pid."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    return stat.rpartition(")")[2].split()[19]       # field 22; the name may hold spaces
+
+
+def _read_text(path: Path) -> str | None:
+    try:
+        return path.read_text()
+    except FileNotFoundError:
+        return None
+    except (OSError, UnicodeDecodeError):
+        return ""
+
+
+def _judge_lock(path: Path) -> tuple[str | None, dict | None, str | None]:
+    """(the lock file's text, its holder, why it may not be taken over): holder None where
+    the file is gone; why None where it is stale (its process no longer runs on this host)."""
+    import platform
+    import time as _time
+
+    text = _read_text(path)
+    if text is None:
+        return None, None, None
+    try:
+        holder = json.loads(text)
+        pid = int(holder["pid"])
+    except (ValueError, KeyError, TypeError):
+        try:
+            age = _time.time() - path.stat().st_mtime
+        except OSError:
+            return None, None, None
+        if age < _EMPTY_LOCK_AGE:
+            return text, {}, f"{path} is being taken by another run; try again"
+        return text, {}, None
+    host = holder.get("host")
+    if host != platform.node():
+        return text, holder, (f"{path.parent} is locked by a run on host {host} (pid {pid}, "
+                              f"since {holder.get('since', '?')}); if no run there writes it "
+                              f"any more, remove {path} by hand")
+    if _alive(pid, holder.get("started")):
+        return text, holder, (f"{path.parent} is in use by another flipfem run (pid {pid} on "
+                              f"this host, since {holder.get('since', '?')}); wait for it to "
+                              f"end or stop it (kill -TERM {pid})")
+    return text, holder, None
+
+
+def _alive(pid: int, started: str | None) -> bool:
+    """Whether process ``pid`` runs (and is the one that started at ``started``)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:       # another user's process
+        pass
+    now = _process_start(pid)
+    return started is None or now is None or now == started
 
 
 def write_particles(path: Path, step: int, t: float, fields: dict[str, np.ndarray],

@@ -498,9 +498,14 @@ def run(scene, folder: str | None = None, quiet: bool = False,
             folder, else the continued run goes to the new ``folder``.
         force: run even where :func:`preflight` estimates more memory than the machine has.
 
+    The run holds its folder's lock (:class:`flipfem.run.io.FolderLock`) from before it writes
+    anything there to its end, whichever end that is; a restart in place takes it before it
+    builds the mesh.
+
     Raises:
         SceneError: input that cannot run (:func:`preflight`), before anything is written.
-        FileExistsError: the folder holds a run already.
+        FileExistsError: the folder holds a run already, or another run holds its lock
+            (:class:`flipfem.run.io.FolderBusy`).
         SolverFailure: a step failed (checkpoint written; exit status 3).
         RunInterrupted: SIGTERM/SIGINT (checkpoint written; exit status 4).
     """
@@ -508,8 +513,14 @@ def run(scene, folder: str | None = None, quiet: bool = False,
 
     preflight(scene, folder, comm, force=force, state=restart is None,
               check_folder=restart is None or folder is not None)
-    with jit.CompileWatch(None if quiet else jit.rank0_printer(comm)) as watch:
-        return _run(scene, folder, quiet, comm, watch, restart)
+    lock = io.FolderLock(comm)
+    try:
+        if restart is not None and folder is None:
+            lock.acquire(Path(restart["from"]))
+        with jit.CompileWatch(None if quiet else jit.rank0_printer(comm)) as watch:
+            return _run(scene, folder, quiet, comm, watch, restart, lock)
+    finally:
+        lock.release()
 
 
 def memory_estimate(scene, ranks: int = 1) -> float:
@@ -579,10 +590,10 @@ def preflight(scene, folder=None, comm: MPI.Comm = MPI.COMM_WORLD, force: bool =
         raise SceneError(scene.source, *problem)
 
 
-def _run(scene, folder, quiet, comm, watch, restart) -> str:
+def _run(scene, folder, quiet, comm, watch, restart, lock: io.FolderLock) -> str:
     """A run after its :func:`preflight` (collective): the simulation, new or restored, its
-    run folder and outputs, the step loop and the end of the run; returns :func:`run`'s
-    summary."""
+    run folder (new ones: made and ``lock`` taken) and outputs, the step loop and the end of
+    the run; returns :func:`run`'s summary."""
     from flipfem.run import checkpoint
 
     t_start = time.perf_counter()
@@ -590,8 +601,10 @@ def _run(scene, folder, quiet, comm, watch, restart) -> str:
         sim, wall_before, repartitioned = Simulation(scene, comm), 0.0, False
     else:
         sim, wall_before, repartitioned = _restored_simulation(scene, comm, restart)
-    out = _run_folder(scene, folder, comm, restart)
+    out = _run_folder(scene, folder, comm, restart, lock)
     run = _prepare_run(sim, out, time.perf_counter() - wall_before, restart)
+    for note in lock.notes:
+        run.log(note)
     append = False
     if restart is None:
         run.log(f"started scene {scene.name!r} ({scene.source}) on {comm.size} rank(s)")
@@ -625,7 +638,7 @@ def _run(scene, folder, quiet, comm, watch, restart) -> str:
         run.summary("error", 1, f"{type(e).__name__}: {_one_line(e)}")
         run.log(f"error: {type(e).__name__}: {_one_line(e)}")
         raise
-    return _finish(run, t_start)
+    return _finish(run, t_start, lock)
 
 
 #: the diagnostics columns of the particle control (``control.enabled``)
@@ -723,7 +736,8 @@ class _Run:
             path, seconds, size = checkpoint.write(
                 self.out, sim.step, {"time": sim.t, "dt": sim.last_dt,
                                      "scene": self.scene.to_toml(), "reason": reason,
-                                     "flipfem": __version__, "state": state},
+                                     "flipfem": __version__, "state": state,
+                                     **checkpoint.mesh_signature(sim.lm.X)},
                 per_rank, run_arrays, keep=self.scene.output.checkpoint_keep, comm=comm)
         except OSError as e:
             if reason != "scheduled":
@@ -768,15 +782,17 @@ def _restored_simulation(scene, comm: MPI.Comm, restart: dict) -> tuple[Simulati
     return sim, float(st["wall_seconds"]), repartitioned
 
 
-def _run_folder(scene, folder, comm: MPI.Comm, restart: dict | None) -> Path:
-    """The run folder (collective): a new one with its provenance, or on a restart without
-    ``folder`` the checkpoint's own, its scene.toml replaced by the continued run's."""
+def _run_folder(scene, folder, comm: MPI.Comm, restart: dict | None,
+                lock: io.FolderLock) -> Path:
+    """The run folder (collective): a new one, its ``lock`` taken, with its provenance, or on
+    a restart without ``folder`` the checkpoint's own (locked by :func:`run`), its scene.toml
+    replaced by the continued run's."""
     if restart is not None and folder is None:
         out = Path(restart["from"])
         if comm.rank == 0:    # the continued run's effective scene (time.end, ...)
             (out / "scene.toml").write_text(scene.to_toml())
         return out
-    out = io.make_run_folder(scene, folder, comm)
+    out = io.make_run_folder(scene, folder, comm, lock=lock)
     io.write_provenance(out, scene, comm)
     return out
 
@@ -828,28 +844,26 @@ def _diagnostics_columns(sim: Simulation, growth, scene_rec) -> tuple[str, ...]:
 
 
 def _continue_outputs(run: _Run, folder, restart: dict, repartitioned: bool) -> bool:
-    """A restart's output files up to its checkpoint (collective), and the log line.
+    """A restart's output files up to its checkpoint (collective), and the log lines.
 
-    In the checkpoint's folder diagnostics.csv and particles.h5 are cut back to the
-    checkpoint's step, and the fields go on in their file where it ends at the checkpoint,
-    else in a new one; a new folder gets the diagnostics rows up to the checkpoint. Returns
-    whether the fields file is appended to."""
+    In the checkpoint's folder what lies after the checkpoint's step is of a timeline the
+    restart replaces (the rest of a killed run, or all that followed an older checkpoint than
+    the newest: a rewind), and goes (:func:`_cut_back`): left there, a later checkpoint would
+    be the folder's next restart point, with the rows in between missing. The fields go on in
+    their file, cut back to the checkpoint, or in a new one where it cannot be read. A new
+    folder gets the diagnostics rows up to the checkpoint. Returns whether the fields file is
+    appended to."""
     sim, comm, out, run_state = run.sim, run.comm, run.out, run.run_state
     dumped = run_state["dumped"]
     append = False
     step0, t_ck = sim.step, sim.t
+    gone = None
     if folder is None:       # continue in the same folder: drop what came after the step
         if comm.rank == 0:
-            io.truncate_diagnostics(out / "diagnostics.csv", step0)
-            io.trim_particles(out, step0)
-        times = io.xdmf_times(out / run_state["fields_file"]) if comm.rank == 0 else []
-        times = comm.bcast(times, root=0)
-        if times and max(times) <= t_ck * (1 + 1e-12) + 1e-300:
-            append = True
-            fields = out / run_state["fields_file"]
-            if comm.rank == 0 and io.xdmf_index(fields) != fields:   # cut short by a kill
-                fields.write_bytes(io.xdmf_index(fields).read_bytes())
-        else:                # frames after the checkpoint (or a broken file): a new file
+            gone = _cut_back(out, step0, t_ck, run_state["fields_file"])
+        gone = comm.bcast(gone, root=0)
+        append = gone["frames"] is not None
+        if not append:       # an unreadable fields file: a new one
             run_state["fields_file"] = f"fields_from{step0}.xdmf"
     else:                    # a new folder: the rows up to the checkpoint come along
         src = Path(restart["from"]) / "diagnostics.csv"
@@ -864,7 +878,46 @@ def _continue_outputs(run: _Run, folder, restart: dict, repartitioned: bool) -> 
                                       "checkpoint was written: particles and vertex arrays "
                                       "redistributed, the run continues to round-off, not bit "
                                       "for bit" if repartitioned else ""))
+    if gone is not None:
+        what = [f"{n} {noun}{'s' if n != 1 else ''}" for n, noun in (
+            (gone["rows"], "diagnostics row"),
+            ((gone["frames"] or 0) + gone["other_frames"], "field frame"),
+            (gone["dumps"], "particle dump")) if n]
+        if gone["moved"]:
+            run.log(f"rewound to step {step0}: the later checkpoints "
+                    f"{', '.join(gone['moved'])} moved to {gone['to']}/ (with the "
+                    "diagnostics.csv they continue: flipfem run --restart "
+                    f"{out / gone['to']} --out NEW continues that timeline)")
+        if what:
+            run.log(f"deleted what followed step {step0} before this restart: "
+                    + ", ".join(what))
     return append
+
+
+def _cut_back(out: Path, step: int, t: float, fields_file: str) -> dict:
+    """Remove from the run folder ``out`` what lies after the checkpoint at ``step``, time
+    ``t`` (rank 0): the later checkpoints move into ``superseded/``
+    (:func:`flipfem.run.checkpoint.supersede`), the diagnostics rows, particle dumps and field
+    frames after it are deleted (fields files begun after the step, too). Returns what went:
+    ``moved`` (checkpoint names), ``to`` (their folder), ``rows``, ``dumps``, ``frames`` (of
+    ``fields_file``; None: it is unreadable) and ``other_frames`` (of the later files)."""
+    from flipfem.run import checkpoint
+
+    diag = out / "diagnostics.csv"
+    dest = checkpoint.supersede(out, step, diag)
+    moved = [p.name for p in checkpoint.list_checkpoints(dest)] if dest else []
+    rows = io.truncate_diagnostics(diag, step) if diag.is_file() else 0
+    dumps = io.trim_particles(out, step)
+    frames = io.cut_fields(out / fields_file, t)
+    others = 0
+    for later in out.glob("fields_from*.xdmf"):   # begun after the step: all of it later
+        begun = later.stem[len("fields_from"):]
+        if later.name != fields_file and begun.isdigit() and int(begun) > step:
+            others += len(io.xdmf_times(later))
+            for f in (later, later.with_suffix(".h5"), later.with_name(later.name + ".bak")):
+                f.unlink(missing_ok=True)
+    return {"moved": moved, "to": str(dest.relative_to(out)) if dest else None, "rows": rows,
+            "dumps": dumps, "frames": frames, "other_frames": others}
 
 
 def _open_outputs(run: _Run, restart: dict | None, append: bool,
@@ -995,9 +1048,10 @@ def _failed(run: _Run, failure: SolverFailure) -> NoReturn:
                         f"(flipfem run --restart {run.out} --set ...)")
 
 
-def _finish(run: _Run, t_start: float) -> str:
+def _finish(run: _Run, t_start: float, lock: io.FolderLock) -> str:
     """The end of a run that reached ``time.end`` or ``time.max_steps`` (collective): the
-    last snapshot, summary.json, the log line, the results; returns :func:`run`'s summary."""
+    last snapshot, summary.json, the log line, the results, the folder's lock released;
+    returns :func:`run`'s summary."""
     sim, scene, comm, T = run.sim, run.scene, run.comm, run.scene.time
     if run.snaps is not None:
         run.snaps.maybe_record(final=True)
@@ -1008,6 +1062,7 @@ def _finish(run: _Run, t_start: float) -> str:
     run.summary("finished", EXIT_OK, reason)
     run.log(f"finished: {reason}, step {sim.step}, t = {sim.t:.6g}")
     fit_text = _results(run)
+    lock.release()
     comm.barrier()   # rank 0 writes the run's files: every rank returns once they exist
     cells = "x".join(map(str, sim.lm.ncells))
     return (f"flipfem: ran scene {scene.name!r} ({scene.dim}D {scene.mesh.kind} mesh {cells}, "
