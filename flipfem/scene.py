@@ -156,11 +156,12 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                "cell density m_c / V_c, or particle_volume: m_c over the deposit of the "
                "particles' own volumes (arrangement noise cancels)",
                choices=("cell", "particle_volume")),
-        Option("shock_compression", "float", 0.05,
+        Option("shock_compression", "float", 0.0,
                "shock sensor (with solver.density = particle_volume): a cell whose step-start "
                "compression -div(u) h / c exceeds this (and dominates its velocity gradient) "
                "takes its pressure from the cell volume, and its particles their volumes "
-               "from the cell density (0 = never; flipfem/grid/shocks.py)", lo=0.0),
+               "from the cell density (0 = never, the default; the shock scenes set 0.05; "
+               "flipfem/grid/shocks.py)", lo=0.0),
         Option("field_heating", "str", "shocks",
                "magnetic scenes: the field energy the particle-grid cycle loses (the field "
                "transfer's smoothing, the projection) goes to the internal energy of the cells "

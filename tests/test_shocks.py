@@ -82,10 +82,12 @@ def test_sod_plateau_and_convergence(comm):
 
 
 def test_the_sensor_stays_off_in_a_smooth_flow():
-    """The default scene (MHD Kelvin-Helmholtz, Mach 0.5) for 20 steps: no cell is flagged
-    and no cell shares its energy change pro rata, so the smooth flow runs as without the
-    sensor (the reference run of the default scene is bit-identical)."""
-    sim = simulation.Simulation(scn.load("default", ["mesh.cells=[12, 24]"]))
+    """The default scene (MHD Kelvin-Helmholtz, Mach 0.5) for 20 steps with the shock sensor
+    on (off by default): no cell is flagged and no cell shares its energy change pro rata,
+    so the smooth flow runs as without the sensor (the reference run of the default scene is
+    bit-identical)."""
+    sim = simulation.Simulation(scn.load("default", ["mesh.cells=[12, 24]",
+                                                     "solver.shock_compression=0.05"]))
     flagged = relative = 0
     for _ in range(20):
         out = sim.advance()

@@ -6,10 +6,16 @@ compression that is strong on the cell's own scale and dominates the gradient:
     -div_c u h_c / c_c > s_0,     |div_c u| / |G u|_F > 1/2,     h_c = V_c^(1/d),
 
 with c_c the cell's signal speed, sqrt(gamma (gamma - 1) e_c + |B_c|^2 / rho_c) (the fast
-speed's upper bound), and s_0 = ``solver.shock_compression`` (0: never). The first condition
-is the velocity jump across a cell in units of the signal speed: about 0.3 in Sod's shock at
-any resolution and near 1 in a Mach 10 one, below 1e-3 in the validation scenes' smooth flows
-(sound and Alfven waves, KH and RT layers, the eddy). The second keeps shear and rotation out
+speed's upper bound), and s_0 = ``solver.shock_compression`` (0, the default: never; the
+shock scenes sod, brio_wu, noh, orszag_tang and benchmarks/shock_tube.toml set 0.05). It is
+off by default because the switch of the equation-of-state volume in a flagged cell is a
+pressure jump of the particles' volume noise (about 1 % of p): in the confined eddy at
+acoustic CFL 32 (Mach 0.077) the corners' grid-scale compressions trip the sensor from step
+18 on, and the run then took 19-59 retries (none without it; tests/test_extremes.py).
+
+The first condition is the velocity jump across a cell in units of the signal speed:
+about 0.3 in Sod's shock at any resolution and near 1 in a Mach 10 one; no cell of the
+default KH scene is flagged. The second keeps shear and rotation out
 (Laghos' psi = |div u| / |grad u|_F switch). The sensor is computed once per step, from u^n, so
 the implicit step's residual stays a smooth function of u^{n+1}.
 
