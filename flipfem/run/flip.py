@@ -193,9 +193,10 @@ class Transfer:
         is negative in some cells: the smoothing also moves field energy between cells). L
         goes to the cells that lost energy, h_c = L max(dW_c, 0) / sum_c max(dW_c, 0), and
         from each cell to its particles by the cell shape, e_p += sum_c W_c(x_p) h_c / m_c:
-        sum_p m_p e_p grows by exactly L (a step whose L < 0 is left alone), so kinetic +
-        internal + magnetic energy is kept by the cycle up to those gains (the grid step keeps
-        it to the solver tolerance at theta = 1/2). Orszag-Tang
+        sum_p m_p e_p grows by exactly L (a step whose L < 0 takes it from the cells that
+        gained, pro rata, at most half of a cell's internal energy), so kinetic + internal +
+        magnetic energy is kept by the cycle (the grid step keeps it to the solver tolerance
+        at theta = 1/2). Orszag-Tang
         64^2 lost 1.17 % of its energy by t = 0.5, all of it here (benchmarks/
         bench_orszag_energy.py). :attr:`field_heat` is the step's L (diagnostics column).
 
@@ -210,16 +211,28 @@ class Transfer:
         if self.scene.solver.field_heating == "shocks" and not self.shocked_count:
             return False
         dw = w_end - 0.5 * self.volume0 * np.sum(B * B, axis=1)
-        loss, gain_share = self.lm.comm.allreduce(
-            np.array([dw.sum(), np.maximum(dw, 0.0).sum()]), op=MPI.SUM)
-        if not (loss > 0.0 and gain_share > 0.0):
-            # a gain (some steps: the re-deposit can sharpen) is left as it is: taken from
-            # the gas it could cool a cold, low-beta plasma to nothing (the beta 1e-4 field
-            # loop's particles fell to 1.5 % of their energy, tests/test_extremes.py)
+        loss, gain_share, loss_share = self.lm.comm.allreduce(
+            np.array([dw.sum(), np.maximum(dw, 0.0).sum(), np.maximum(-dw, 0.0).sum()]),
+            op=MPI.SUM)
+        share = np.maximum(dw if loss > 0.0 else -dw, 0.0)
+        spread = gain_share if loss > 0.0 else loss_share
+        if not (loss != 0.0 and spread > 0.0):
             return False
-        h = (loss / gain_share) * np.maximum(dw, 0.0)
-        safe_m = np.where(m_c > 0, m_c, np.inf)
-        store.energy += transfer.g2p_cell(self.lm, store, h / safe_m, self.shape)[:, 0]
+        h = (loss / spread) * share
+        if loss > 0.0:
+            safe_m = np.where(m_c > 0, m_c, np.inf)
+            store.energy += transfer.g2p_cell(self.lm, store, h / safe_m, self.shape)[:, 0]
+        else:
+            # a gain (some steps: the re-deposit can sharpen) is taken from the cells that
+            # gained, in proportion to their particles' energies (sum_p m_p e_p W_c = m_c e_c),
+            # at most half a cell's internal energy: in a cold, low-beta gas the gain can
+            # exceed it (the beta 1e-4 field loop with the heating on: negative particle
+            # energies without the bound, 1.5 % of their start with it; the shock sensor and
+            # so the default heating are off there); what cannot be taken stays as field energy
+            e_c = transfer.p2g_cell(self.lm, store, store.mass * store.energy, self.shape)[:, 0]
+            rel = np.maximum(h / np.where(e_c > 0, e_c, np.inf), -0.5)
+            store.energy *= 1.0 + transfer.g2p_cell(self.lm, store, rel, self.shape)[:, 0]
+            loss = self.lm.comm.allreduce(float(rel @ e_c), op=MPI.SUM)
         self.field_heat = loss
         return True
 
