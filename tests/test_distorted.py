@@ -258,6 +258,29 @@ def test_tearing_mode_on_a_distorted_mesh():
     assert fit.rate == pytest.approx(g["rate"], rel=0.10), fit
 
 
+def _uniform_field_drift(over, geometry, velocity, steps):
+    """The fast-wave box at rest (amplitude 0, 16 cells along x) in a uniform flow for
+    ``steps`` steps: max |u - U|, max |dB| / max |B0| of the projected cell field, and the
+    start's spread max |B0_c - B0_0| / max |B0| (collective)."""
+    sim = simulation.Simulation(scn.load("fast_wave", [
+        *waves.box("fast", 8, geometry, 16), "initial.amplitude=0", "time.dt=0.05", *over]))
+    sim.store.velocity[:] = np.array(velocity)
+    u0 = sim.store.velocity.copy()
+    B0 = sim.transfer.to_grid(sim.store).magnetic_field.copy()
+    for _ in range(steps):
+        sim.advance()
+    B1 = sim.transfer.to_grid(sim.store).magnetic_field
+    comm = sim.comm
+    du = comm.allreduce(float(np.abs(sim.store.velocity - u0).max()), op=MPI.MAX)
+    dB = comm.allreduce(float(np.abs(B1 - B0).max()), op=MPI.MAX)
+    b0 = comm.allreduce(float(np.abs(B0).max()), op=MPI.MAX)
+    spread = comm.allreduce(float(np.abs(B0 - B0[:1]).max()) if B0.size else 0.0, op=MPI.MAX)
+    sim.destroy()
+    print(f"uniform field free stream {geometry} {over}: du {du:.2e}, dB/B {dB / b0:.2e}, "
+          f"initial spread {spread / b0:.2e}")
+    return du, dB / b0, spread / b0
+
+
 @pytest.mark.parametrize("over", [
     pytest.param([], id="box"),
     pytest.param([SINE], id="sine"),
@@ -271,23 +294,8 @@ def test_uniform_field_free_stream_on_a_distorted_mesh(over):
     "auto"): with the cell volume, M_c = B0 V*_c / V_c was not uniform and the field and flow
     drifted (sine: |u - U| 3.2e-2 U, |dB| 3.4e-2 B0 after 40 steps, start 4.1e-2 B0 off
     uniform; jitter: 0.31 U, 5.9e-2 B0, 9.9e-2)."""
-    sim = simulation.Simulation(scn.load("fast_wave", [
-        *waves.box("fast", 8, "2d", 16), "initial.amplitude=0", "time.dt=0.05", *over]))
-    sim.store.velocity[:] = np.array([0.6, -0.35])
-    u0 = sim.store.velocity.copy()
-    B0 = sim.transfer.to_grid(sim.store).magnetic_field.copy()
-    for _ in range(40):
-        sim.advance()
-    B1 = sim.transfer.to_grid(sim.store).magnetic_field
-    du = sim.comm.allreduce(float(np.abs(sim.store.velocity - u0).max()), op=MPI.MAX)
-    dB = sim.comm.allreduce(float(np.abs(B1 - B0).max()), op=MPI.MAX)
-    b0 = sim.comm.allreduce(float(np.abs(B0).max()), op=MPI.MAX)
-    spread = sim.comm.allreduce(float(np.abs(B0 - B0[:1]).max()) if B0.size else 0.0,
-                                op=MPI.MAX)
-    sim.destroy()
-    print(f"uniform field free stream {over}: du/U {du / 0.6946:.2e}, dB/B {dB / b0:.2e}, "
-          f"initial spread {spread / b0:.2e}")
-    assert du <= 1e-12 and dB <= 1e-12 * b0 and spread <= 1e-12 * b0, (du, dB, spread)
+    du, dB, spread = _uniform_field_drift(over, "2d", [0.6, -0.35], 40)
+    assert du <= 1e-12 and dB <= 1e-12 and spread <= 1e-12, (du, dB, spread)
 
 
 @pytest.mark.parametrize("over", [pytest.param([SINE], id="sine"),
@@ -297,16 +305,6 @@ def test_uniform_field_free_stream_on_a_distorted_3d_mesh(over):
     directions, flow (0.6, -0.35, 0.2), 20 steps): velocity and field uniform to round-off.
     Measured 0 and 1.4e-14 (sine), 0 and 1.8e-14 (jitter); with the cell volume in the
     magnetization the start alone was 6.2e-2 B0 off uniform (sine)."""
-    sim = simulation.Simulation(scn.load("fast_wave", [
-        *waves.box("fast", 8, "3d", 16), "initial.amplitude=0", "time.dt=0.05", *over]))
-    sim.store.velocity[:] = np.array([0.6, -0.35, 0.2])
-    u0 = sim.store.velocity.copy()
-    B0 = sim.transfer.to_grid(sim.store).magnetic_field.copy()
-    for _ in range(20):
-        sim.advance()
-    B1 = sim.transfer.to_grid(sim.store).magnetic_field
-    du = sim.comm.allreduce(float(np.abs(sim.store.velocity - u0).max()), op=MPI.MAX)
-    dB = sim.comm.allreduce(float(np.abs(B1 - B0).max()), op=MPI.MAX)
-    b0 = sim.comm.allreduce(float(np.abs(B0).max()), op=MPI.MAX)
-    sim.destroy()
-    assert du <= 1e-12 and dB <= 1e-12 * b0, (du, dB / b0)
+    du, dB, spread = _uniform_field_drift(over, "3d", [0.6, -0.35, 0.2], 20)
+    assert du <= 1e-12 and dB <= 1e-12 and spread <= 1e-12, (du, dB, spread)
+
