@@ -152,6 +152,24 @@ solve: 2.2 s). What might work is a coarse space of the sign patterns times coar
 functions on aggregates of the logical grid aligned to 2 x 2 x 2 blocks (a user-given
 interpolation for PCMG): not tried.
 
+In a run (benchmarks/bench_helicity_solve.py --run, RESULTS.md "Vector-potential solve in a
+run": field_loop_3d, the diagnostics row of each step) Jacobi-CG took 67 / 120 / 185
+iterations at 16 x 16 x 32 / 32 x 32 x 64 / 48 x 48 x 96 cells, 15 / 24 / 35 % of a step's
+CPU; starting from the previous row's A (the initial guess kept in the KSP) saved nothing
+(65-68 / 118-124 / 170-187 from A = 0): the part of C B the solve spends its iterations on is
+the particles' grid-scale noise, new every step. On a uniform periodic box the operator is
+the projection's L (flipfem/field/projection.py) for each component (in Fourier, |g x a|^2
++ |g . a|^2 = |g|^2 |a|^2 for the mean-gradient symbol g), and the projection's "planes"
+preconditioner applied to each component, under right-preconditioned GMRES, made the count
+flat: 19 / 21 iterations at 16 x 16 x 32 / 32 x 32 x 64 for the run's field, 20 / 22 for a
+random one (Jacobi-CG 228 / 833). It is not used: an iteration costs three V-cycles, about
+7 Jacobi-CG iterations, so the run's field took 0.9 to 1.0 CPU-s at 32 x 32 x 64 against
+Jacobi-CG's 0.42 to 0.46 (the random field 0.93 against 2.7); CG with it made symmetric
+stalled (the exactly null planes amplified by the coarse solves' shift), and on the
+magnetopause's walls (tangential A zero, where L has no condition) GMRES broke down (reason
+-5). Additive or multiplicative two-level variants with trilinear coarse hats (4 cells apart)
+took 89 / 37 iterations against 68 at 16 x 16 x 32, at 2 to 6 times Jacobi-CG's time.
+
 In 2D B is in the plane, A = A_z e_z and A . B = 0 identically: nothing is computed,
 :class:`Helicity` raises ValueError.
 """
