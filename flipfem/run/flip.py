@@ -710,12 +710,19 @@ class Transfer:
         return particles.relocate(lm, store, x_new)
 
     def destroy(self) -> None:
+        """Free the PETSc objects now, on every rank (collective). Why: left to the garbage
+        collector, the projection's GAMG hierarchy was destroyed at a different moment on
+        each rank (its cycles are collected when a rank's allocations say so), inside
+        another collective call of the next run in the same process: two ranks hung in the
+        step preconditioner's set-up."""
         if self._ksp is not None:
             self._ksp.destroy()
         if self._field_ksp is not None:
             self._field_finalizer()
         if self._mat is not None:
             self._mat.destroy()
+        if self.magnetic:
+            self.projection.destroy()
 
 
 @njit(cache=True)
