@@ -1,5 +1,7 @@
+"""``python -m flipfem``: the command line (:func:`flipfem.main`)."""
+
 import sys
 
-from flipfem.cli import main
+from flipfem import main
 
 sys.exit(main())

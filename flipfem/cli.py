@@ -14,8 +14,11 @@ PETSc options reach PETSc's options database before any solver is built: the arg
 ``--`` (``flipfem run default -- -flipfem_step_snes_monitor``), single-dash arguments the CLI
 does not know (``-flipfem_step_ksp_type cg``) and, as always with PETSc, the environment
 variable ``PETSC_OPTIONS``. The prefixes: ``flipfem_step_`` (the implicit step's SNES and its
-KSP), ``flipfem_projection_`` (the projection's KSP), ``flipfem_mass_`` (the consistent mass
-matrix), ``flipfem_field_`` (the mass-matrix field transfer).
+KSP; ``flipfem_step_schur_``, ``flipfem_step_vamg_`` its preconditioner's inner solves),
+``flipfem_projection_`` (the projection's KSP; in 3D ``flipfem_projection_amg_`` and
+``flipfem_projection_planes_``), ``flipfem_mass_`` (the consistent mass matrix),
+``flipfem_field_`` (the mass-matrix field transfer), ``flipfem_resistive_`` (the resistive
+diffusion), ``flipfem_helicity_`` (the 3D vector potential).
 """
 
 from __future__ import annotations
@@ -65,7 +68,8 @@ EXAMPLES = {
   flipfem run default --set output.checkpoint_every=100    # checkpoints/ckpt_<step>.h5
   flipfem run --restart runs/default-20260101-120000 --set time.end=20
 PETSc options: after "--", or any single-dash option flipfem does not know; prefixes
-flipfem_step_ (implicit step SNES/KSP), flipfem_projection_, flipfem_mass_, flipfem_field_.""",
+flipfem_step_ (implicit step SNES/KSP), flipfem_projection_ (3D: also _amg_, _planes_),
+flipfem_mass_, flipfem_field_, flipfem_resistive_, flipfem_helicity_.""",
     "check": """examples:
   flipfem check my_scene.toml
   flipfem check default --set mesh.cells=[16,8]""",
