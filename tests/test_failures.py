@@ -119,7 +119,8 @@ def test_failed_solve_is_retried_then_exit_3(tmp_path, capsys, serial):
     assert cli.main(["run", "kelvin_helmholtz", "--quiet", "--out", str(out), *SMALL,
                      "--set", "solver.snes_max_it=1", "--set", "solver.retries=2",
                      "--set", "solver.snes_rtol=1e-15", "--set", "solver.snes_atol=1e-300"]) == 3
-    err = _one_line_error(capsys, "step 1 at t = 0", "SNES reason")
+    err = _one_line_error(capsys, "step 1 at t = 0", "SNES reason -5 DIVERGED_MAX_IT",
+                          "solver.snes_max_it (now 1)")
     assert err.count("SNES reason") == 3              # dt, dt/2, dt/4
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "failed" and s["steps"] == 0

@@ -251,6 +251,8 @@ class LagrangianStep:
         if hasattr(self._pc, "release"):  # rebuilt at the next step's first Newton iterate
             self._pc.release()
         reason = self.snes.getConvergedReason()
+        ksp = self.snes.getKSP()     # the last linear solve, for :meth:`failure`
+        self.ksp_reason, self.ksp_iterations = ksp.getConvergedReason(), ksp.getIterationNumber()
         # the Krylov basis (flexible GMRES: two vectors per iteration) is not held through
         # G2P and the next P2G: KSPSetUp makes it anew at the next Newton iterate (the SNES
         # sets the operators at each one). 3D MHD, 2^3 particles per cell: 1.0 KB per cell
@@ -304,6 +306,43 @@ class LagrangianStep:
                           magnetic_field=None if mag is None else mag.B1,
                           gradient_map=None if mag is None else mag.gradient_map())
 
+    def failure(self, result: StepResult) -> tuple[str, str]:
+        """Why the solve of a step that did not converge failed, for the user: (the reason,
+        with PETSc's numeric code and enum name, and for a failed linear solve the last KSP's
+        reason and iterations; what to change: the scene keys that would help, with their
+        values)."""
+        s, t = self.scene.solver, self.scene.time
+        step = f"time.dt (now {t.dt:g})" if t.dt is not None else f"time.cfl (now {t.cfl:g})"
+        smaller = f"lower {step} or raise solver.retries (now {s.retries})"
+        code = int(result.reason)
+        why = f"SNES reason {code} {reason_name(PETSc.SNES.ConvergedReason, code)}"
+        if code > 0 or self.kinematic:
+            if self.tangled:
+                return why + ", but a cell would invert", smaller
+            return why, smaller
+        R = PETSc.SNES.ConvergedReason
+        if code == R.DIVERGED_LINEAR_SOLVE:
+            k = int(getattr(self, "ksp_reason", 0))
+            why += (f": KSP reason {k} {reason_name(PETSc.KSP.ConvergedReason, k)} after "
+                    f"{getattr(self, 'ksp_iterations', 0)} iterations")
+            if k == PETSc.KSP.ConvergedReason.DIVERGED_MAX_IT:
+                return why, (f"raise solver.ksp_max_it (now {s.ksp_max_it}) or "
+                             f"solver.ksp_rtol (now {s.ksp_rtol:g}), try another "
+                             f"solver.preconditioner (now {s.preconditioner!r}), or {smaller}")
+            return why, (f"try another solver.preconditioner (now {s.preconditioner!r}) or "
+                         f"solver.ksp_type (now {s.ksp_type!r}), or {smaller}")
+        if code == R.DIVERGED_MAX_IT:
+            return why, (f"raise solver.snes_max_it (now {s.snes_max_it}) or solver.snes_rtol "
+                         f"(now {s.snes_rtol:g}) / solver.snes_atol (now {s.snes_atol:g}), "
+                         f"or {smaller}")
+        if code == R.DIVERGED_FNORM_NAN:
+            return why + " (a cell would invert, or a state is not finite)", smaller
+        if code == R.DIVERGED_FUNCTION_COUNT:
+            return why, f"raise -{OPTIONS_PREFIX}snes_max_funcs, or {smaller}"
+        if code == R.DIVERGED_LINE_SEARCH:
+            return why, f"try -{OPTIONS_PREFIX}snes_linesearch_type basic, or {smaller}"
+        return why, smaller
+
     def _krylov_type(self) -> None:
         """GMRES becomes flexible GMRES under an assembled preconditioner: right
         preconditioning stops on the true residual (KH 64^2 at CFL 8 / 32: 10 / 73 Krylov
@@ -337,6 +376,16 @@ class LagrangianStep:
         a = self.free_directions
         shift[a] = -rsum[a] / mtot
         return u1 + shift[None, :]
+
+
+def reason_name(enum, code: int) -> str:
+    """The name of a PETSc converged reason ``code`` in petsc4py's ``enum``
+    (``PETSc.SNES.ConvergedReason``, ``PETSc.KSP.ConvergedReason``): ``DIVERGED_LINEAR_SOLVE``;
+    "UNKNOWN" for a code it does not name."""
+    names = sorted(k for k, v in vars(enum).items() if k.isupper() and v == code)
+    # CONVERGED_ITERATING is ITERATING's alias
+    return next((n for n in names if n != "CONVERGED_ITERATING"), names[0] if names
+                else "UNKNOWN")
 
 
 def grid_energies(step: LagrangianStep, grid: GridState, res: StepResult) -> np.ndarray:

@@ -250,7 +250,7 @@ class Simulation:
         """
         s, kin, res = self.step_solver, self.kinematic, self._resistive
         J0 = res.J0 if res is not None else None
-        tries = []
+        tries, hint = [], ""
         for _ in range(self.scene.solver.retries + 1):
             # the grid solve does not touch the particles: their copy (to undo a step that
             # fails in G2P, the field transfer or the relocate) is taken after it, so that it
@@ -264,9 +264,9 @@ class Simulation:
                     saved = self._undo_state()
                     out = self._finish_step(grid, result, dt)
                     break
-                why = f"SNES reason {result.reason}"
+                why, hint = s.failure(result)
             except STEP_ERRORS as e:
-                why = _one_line(e)
+                why, hint = _one_line(e), ""
             tries.append((dt, why))
             if saved is not None:
                 _restore_into(self.store, saved)
@@ -275,7 +275,8 @@ class Simulation:
             dt *= 0.5
         else:
             raise SolverFailure(f"{where}: the step failed for dt = "
-                                + ", ".join(f"{d:.3g} ({r})" for d, r in tries))
+                                + ", ".join(f"{d:.3g} ({r})" for d, r in tries)
+                                + (f"; to help: {hint}" if hint else ""))
         out["retries"] = len(tries)
         return out
 
@@ -597,12 +598,14 @@ def _run(scene, folder, quiet, comm, watch, restart, lock: io.FolderLock) -> str
     from flipfem.run import checkpoint
 
     t_start = time.perf_counter()
+    given = petsc_options_given()       # before the solvers add their defaults
     if restart is None:     # made before the folder: a bad seeded state writes nothing
         sim, wall_before, repartitioned = Simulation(scene, comm), 0.0, False
     else:
         sim, wall_before, repartitioned = _restored_simulation(scene, comm, restart)
     out = _run_folder(scene, folder, comm, restart, lock)
     run = _prepare_run(sim, out, time.perf_counter() - wall_before, restart)
+    run.petsc_given = given
     for note in lock.notes:
         run.log(note)
     append = False
@@ -677,6 +680,8 @@ class _Run:
     #: perf_counter() at the start and the last checkpoint (written or not): for
     #: ``output.checkpoint_seconds``
     last_wall: float = 0.0
+    #: the PETSc options given to the run (:func:`petsc_options_given`)
+    petsc_given: frozenset = frozenset()
 
     @property
     def scene(self):
@@ -1023,6 +1028,7 @@ def _interrupted(run: _Run, stopped: str) -> NoReturn:
     run.save(stopped)
     if run.snaps is not None:
         run.snaps.write()
+    _warn_unused_options(run)
     run.log(f"stopped by {stopped} at step {sim.step}, t = {sim.t:.6g}")
     run.summary("interrupted", EXIT_INTERRUPTED, f"{stopped} at step {sim.step}")
     sim.destroy()
@@ -1041,11 +1047,70 @@ def _failed(run: _Run, failure: SolverFailure) -> NoReturn:
     run.dump(("particles",))
     if run.snaps is not None:
         run.snaps.write()
+    _warn_unused_options(run)
     run.log(f"failed: {failure}")
     run.summary("failed", EXIT_FAILED, str(failure))
     sim.destroy()
     raise SolverFailure(f"{failure}; the state at t = {sim.t:.6g} is in {path} "
                         f"(flipfem run --restart {run.out} --set ...)")
+
+
+#: options PETSc reads only as it finalizes: at the end of a run they are not used yet
+_FINALIZE_OPTIONS = frozenset({
+    "log_view", "log_summary", "log_all", "log_trace", "log_view_memory", "memory_view",
+    "malloc_dump", "malloc_debug", "malloc_view", "options_left", "options_view",
+    "objects_dump"})
+
+
+def petsc_options_given() -> frozenset:
+    """The names (without the dash) in PETSc's options database now: taken as a run starts,
+    they are the user's (the command line, ``PETSC_OPTIONS``), not the defaults flipfem's
+    solvers put there as they are built."""
+    from petsc4py import PETSc
+
+    return frozenset(PETSc.Options().getAll())
+
+
+def unused_petsc_options(given, comm: MPI.Comm = MPI.COMM_WORLD) -> list[str]:
+    """The options of ``given`` still in PETSc's options database that nothing read on any
+    rank (PETSc's ``PetscOptionsUsed``, through ctypes: petsc4py 3.18 does not offer it),
+    sorted; options PETSc reads only as it finalizes are left out. Empty where the PETSc
+    library cannot be reached (collective)."""
+    import ctypes
+
+    from petsc4py import PETSc
+
+    try:       # the extension module's symbols resolve through the PETSc library it links
+        used = ctypes.CDLL(PETSc.__file__).PetscOptionsUsed
+    except (OSError, AttributeError):
+        local = None
+    else:
+        now, local = PETSc.Options().getAll(), []
+        for name in sorted(given):
+            if name in now and name not in _FINALIZE_OPTIONS:
+                flag = ctypes.c_int(0)          # PetscBool
+                if used(None, name.encode(), ctypes.byref(flag)) == 0 and not flag.value:
+                    local.append(name)
+    every = comm.allgather(local)
+    if any(names is None for names in every):
+        return []
+    return sorted(set.intersection(*(set(names) for names in every)))
+
+
+def _warn_unused_options(run: _Run) -> None:
+    """One warning line (stderr on rank 0, and run.log) naming the PETSc options given to
+    the run that nothing used: misspelt, or for a solver the run does not build
+    (collective)."""
+    left = unused_petsc_options(run.petsc_given, run.comm)
+    if not left:
+        return
+    text = ("warning: PETSc options never used (misspelt, or for a solver this run does "
+            "not build): " + " ".join(f"-{name}" for name in left))
+    run.log(text)
+    if run.comm.rank == 0:
+        import sys
+
+        print(f"flipfem: {text}", file=sys.stderr, flush=True)
 
 
 def _finish(run: _Run, t_start: float, lock: io.FolderLock) -> str:
@@ -1057,6 +1122,7 @@ def _finish(run: _Run, t_start: float, lock: io.FolderLock) -> str:
         run.snaps.maybe_record(final=True)
         run.snaps.write()
     run.fields.close()
+    _warn_unused_options(run)
     sim.destroy()
     reason = "end time reached" if sim.t >= T.end * (1 - 1e-12) else "time.max_steps reached"
     run.summary("finished", EXIT_OK, reason)
