@@ -33,6 +33,7 @@ import numpy as np
 
 from flipfem.options import Option, SceneError, toml_value
 from flipfem.problems import conditions, kinematic
+from flipfem.problems.conditions import user
 
 #: Physics terms a scene can switch on; only the listed ones are built and run.
 TERMS = ("hydro", "magnetic", "resistive", "gravity")
@@ -92,8 +93,10 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                unit="length/time^2", length="dim"),
     ),
     "initial": (
-        Option("kind", "str", "uniform", "registered initial condition (its parameters follow)",
-               choices=None),
+        Option("kind", "str", "uniform", "registered initial condition (its parameters "
+               "follow), or \"FILE.py:NAME\" / \"MODULE:NAME\": the InitialCondition NAME of a "
+               "Python file (relative to the scene file's folder) or module "
+               "(docs/extending.md)", choices=None),
     ),
     "kinematic": (
         Option("flow", "str", "", "a prescribed flow (kinematic mode: the particles and the "
@@ -305,7 +308,8 @@ class Scene:
         out = {}
         for section in OPTIONS:
             if section == "initial":
-                out[section] = {"kind": self.initial.kind, **self.initial.params}
+                out[section] = {"kind": user.written_kind(self.initial.kind),
+                                **self.initial.params}
             elif section == "kinematic":
                 if self.kinematic.enabled:
                     out[section] = {"flow": self.kinematic.flow, **self.kinematic.params}
@@ -405,6 +409,24 @@ _SAFE_NAME = re.compile(r"[^/\\\x00-\x1f:]{1,100}")
 #: cell widths a box may have (the cell volumes h^d stay normal floating-point numbers)
 CELL_WIDTH_RANGE = (1e-60, 1e60)
 
+
+class SceneWarning(UserWarning):
+    """A valid scene key that has no effect (:func:`warn`)."""
+
+
+#: the warnings shown so far (each is shown once per process; :mod:`warnings` filters apply)
+_WARNED: dict = {}
+
+
+def warn(where: str, key: str, problem: str) -> None:
+    """Warn of a key that has no effect: one line on stderr, ``WHERE:0: SceneWarning: KEY:
+    PROBLEM`` (a Python warning of category :class:`SceneWarning`, shown once)."""
+    import warnings
+
+    warnings.warn_explicit(f"{key}: {problem}", SceneWarning, where, 0, module="flipfem.scene",
+                           registry=_WARNED)
+
+
 #: pairs of keys of which a scene gives at most one
 _EXCLUSIVE = {("time", "dt"): ("time", "cfl"), ("time", "cfl"): ("time", "dt")}
 
@@ -490,10 +512,16 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
     # initial: the kind selects the parameter table
     itab = dict(raw.get("initial", {}))
     ic_name = itab.pop("kind", "uniform")
-    if not isinstance(ic_name, str) or ic_name not in conditions.INITIAL_CONDITIONS:
+    if isinstance(ic_name, str) and user.is_reference(ic_name):
+        try:
+            ic_name = user.load_reference(ic_name, condition_folders(where, base_dir))
+        except user.ConditionLoadError as e:
+            raise SceneError(at("initial", "kind"), "initial.kind", str(e)) from None
+    elif not isinstance(ic_name, str) or ic_name not in conditions.INITIAL_CONDITIONS:
         raise SceneError(at("initial", "kind"), "initial.kind",
-                         f"got {ic_name!r}; allowed: "
-                         + ", ".join(sorted(conditions.INITIAL_CONDITIONS)))
+                         f"got {ic_name!r}; allowed: " + ", ".join(user.registered_names())
+                         + ", or \"FILE.py:NAME\" (a condition of a Python file, "
+                         "docs/extending.md)")
     ic = conditions.get(ic_name)
     params, _ = section_values_initial(itab, ic, dim, at)
     if dim not in ic.dims:
@@ -528,7 +556,11 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
         raise SceneError(at("time", "dt"), "time.dt", "give time.dt or time.cfl, not both")
     if "dt" in ttab:
         time["cfl"] = None
-    output, _ = section_values("output", OPTIONS["output"], dim)
+    output, otab = section_values("output", OPTIONS["output"], dim)
+    if "particles_every" in otab and not output["particles"]:
+        warn(at("output", "particles_every"), "output.particles_every",
+             f"is {output['particles_every']} but output.particles is false: no particle "
+             "dumps are written")
     dup = sorted({f for f in output["fields"] if list(output["fields"]).count(f) > 1})
     if dup:
         raise SceneError(at("output", "fields"), "output.fields",
@@ -688,6 +720,18 @@ def _check_control(control, particles, at):
                          f"(the moments of the {particles['cell_shape']} shape in {d}D)")
 
 
+def condition_folders(where: str, base_dir: Path) -> list[Path]:
+    """Where a relative ``initial.kind = "FILE.py:NAME"`` is looked for: the folder of the
+    file the scene came from (``where``), and where that file lies in a run folder (a folder
+    above it, at most four levels up, holds ``versions.json``: the scene.toml or a checkpoint
+    of a run, or of a superseded timeline in ``superseded/``) the folders up to the run
+    folder, whose ``conditions/`` holds the run's copy; then ``base_dir``."""
+    here = Path(where).absolute().parent
+    up = [here, *list(here.parents)[:4]]
+    run = next((i for i, f in enumerate(up) if (f / "versions.json").is_file()), 0)
+    return list(dict.fromkeys([*up[:run + 1], Path(base_dir)]))
+
+
 def _find_mesh_file(name: str, base_dir: Path, where: str) -> Path:
     """The gmsh file ``mesh.file`` names: an absolute path, or a relative one found from the
     scene's folder, the working folder, the project folder or its ``meshes/``, and last in the
@@ -742,10 +786,9 @@ def options_markdown() -> str:
     for section, options in OPTIONS.items():
         out += [f"## [{section}]", ""]
         if section == "initial":
-            opts = (dataclasses.replace(options[0], choices=tuple(
-                sorted(conditions.INITIAL_CONDITIONS))),)
+            opts = (dataclasses.replace(options[0], choices=tuple(user.registered_names())),)
             out += [*table(opts), ""]
-            for name in sorted(conditions.INITIAL_CONDITIONS):
+            for name in user.registered_names():
                 ic = conditions.INITIAL_CONDITIONS[name]
                 needs = f" Needs: {', '.join(sorted(ic.needs))}." if ic.needs else ""
                 out += [f"### initial.kind = \"{name}\"", "",

@@ -5,7 +5,11 @@ A run folder holds
 * ``scene.toml``: the effective scene (defaults filled in, ``--set`` overrides applied);
 * ``versions.json``: :func:`versions`: the software versions (flipfem, its git commit and
   dirty flag, DOLFINx, basix, FFCx, UFL, PETSc, numpy, numba, h5py, gmsh, Python, MPI), the
-  MPI size, date, host name and command line;
+  MPI size, date, host name and command line; for an initial condition of a user's file or
+  module also ``initial_condition`` (the kind), ``initial_condition_source`` (its copy),
+  ``initial_condition_origin`` and ``initial_condition_sha256``;
+* ``conditions/``: the source of such a condition (the effective scene names the copy of a
+  file's condition: a restart loads that code);
 * ``diagnostics.csv``: one row per diagnostics step, leading columns :data:`DIAGNOSTIC_COLUMNS`
   (in that order; columns that do not apply hold 0), extra columns after them;
 * ``fields.xdmf`` (+ ``fields.h5``): grid fields, readable by ParaView;
@@ -167,9 +171,15 @@ def versions(comm: MPI.Comm = MPI.COMM_WORLD) -> dict[str, str]:
 
 
 def write_provenance(folder: Path, scene, comm: MPI.Comm = MPI.COMM_WORLD) -> None:
-    """Write ``scene.toml`` and ``versions.json`` (rank 0 writes; call on all ranks)."""
+    """Write ``scene.toml`` and ``versions.json`` (rank 0 writes; call on all ranks). The
+    source of an initial condition from a user's file or module is copied to
+    ``conditions/`` and recorded in ``versions.json`` with its sha256
+    (:func:`flipfem.problems.conditions.user.provenance`)."""
+    from flipfem.problems.conditions import user
+
     info = versions(comm)
     if comm.rank == 0:
+        info.update(user.provenance(scene.initial.kind, folder))
         (folder / "scene.toml").write_text(scene.to_toml())
         (folder / "versions.json").write_text(json.dumps(info, indent=2) + "\n")
 

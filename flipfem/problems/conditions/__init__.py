@@ -20,6 +20,11 @@ of conditions is one module that registers its members on import:
 - :mod:`~flipfem.problems.conditions.rotation`: ``axial_field`` (the kinematic differential
   rotation).
 
+Conditions from outside the package (:mod:`~flipfem.problems.conditions.user`,
+docs/extending.md): a scene names a Python file's or module's condition,
+``initial.kind = "blast.py:blast"``, and the plugins of the entry-point group
+``flipfem.conditions`` are registered by name when this package is imported.
+
 :func:`~flipfem.problems.conditions.seeding.seed` turns a condition's state into particles (masses,
 velocities, internal energies, moments).
 """
@@ -30,6 +35,7 @@ from flipfem.problems.conditions import (  # noqa: F401
     instabilities,
     magnetopause,
     rotation,
+    user,
     waves,
 )
 from flipfem.problems.conditions.base import (
@@ -60,3 +66,5 @@ __all__ = [
     "loop_axis", "loop_field_magnitude", "loop_potential_magnitude", "position_noise",
     "register", "seed", "wave_frame", "wave_speeds",
 ]
+
+user.load_plugins()
