@@ -130,7 +130,8 @@ def _parser() -> argparse.ArgumentParser:
     plot = add("plot", "draw the pictures of a run folder")
     plot.add_argument("folder", metavar="RUN_DIR", help="a run folder")
     plot.add_argument("--field", default=None, help="cell field of the upper row (default: "
-                      "tracer where recorded, else density)")
+                      "tracer where recorded, but density in scenes that capture shocks or "
+                      "whose initial density varies, but not along the last axis)")
     plot.add_argument("--colour", default="tracer", help="particle colour (default: tracer, "
                       "the side the fluid started on)")
     plot.add_argument("--times", default=None, help="comma-separated times (the nearest "
@@ -350,7 +351,9 @@ def _plot(args) -> int:
         files = plot.run_pictures(args.folder, args.field, args.colour, times, args.count,
                                   args.slice, args.movie, args.out, args.source)
     except (FileNotFoundError, KeyError, ValueError, RuntimeError) as e:
-        _say(f"flipfem: plot {args.folder}: {e}", sys.stderr)
+        # (a KeyError's str() is its message in quotes)
+        text = e.args[0] if isinstance(e, KeyError) and e.args else e
+        _say(f"flipfem: plot {args.folder}: {text}", sys.stderr)
         return EXIT_BAD_INPUT
     _say("flipfem: wrote " + ", ".join(str(f) for f in files))
     return 0

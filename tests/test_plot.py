@@ -1,10 +1,15 @@
-"""``flipfem plot`` and the pictures a run writes: sizes and non-trivial content.
+"""``flipfem plot`` and the pictures a run writes: non-trivial content, nothing cut off at the
+edges, titles of the effective scene, plain colour-bar ticks, the movie's colour bars, the
+default field, growth.png redrawn.
 
 A small run of the default scene (8 x 16 cells, 2 x 2 particles per cell, to t = 0.4 with a
 large seed so that the layer visibly moves) writes growth.png, snapshots.png and energy.png;
 ``flipfem plot`` redraws them from the run folder, also from fields.h5/particles.h5 alone (a
-run without snapshots), and a 3D run's slice. Runtime about 10 s.
+run without snapshots), and a 3D run's slice. Runtime about 15 s.
 """
+
+import shutil
+import tomllib
 
 import numpy as np
 import pytest
@@ -34,6 +39,15 @@ def _nontrivial(img):
     return len(np.unique(rgb, axis=0)) > 50 and rgb.std() > 10
 
 
+def _uncut(img, border=3):
+    """Nothing drawn at the picture's edges: a title or label cut off by the figure's frame
+    reaches them."""
+    rgb = img[..., :3]
+    edges = np.concatenate([rgb[:border].reshape(-1, 3), rgb[-border:].reshape(-1, 3),
+                            rgb[:, :border].reshape(-1, 3), rgb[:, -border:].reshape(-1, 3)])
+    return bool(np.all(edges > 0.99))
+
+
 @pytest.fixture(scope="module")
 def small_run(tmp_path_factory):
     comm = MPI.COMM_WORLD
@@ -53,12 +67,14 @@ def test_run_writes_the_three_pictures(small_run):
         img = _image(small_run / name)
         sizes[name] = img.shape[:2]
         assert _nontrivial(img), name
-    # growth 6 x 4 in at 120 dpi; energy 6.4 x 5.6 in at 110 dpi; snapshots: 3 frames
-    # (0, 0.2 and the end) in 2 rows of panels 2.3 in wide, of the box's aspect 1 / 0.7066
-    assert sizes["growth.png"] == (480, 720)
-    assert sizes["energy.png"] == (616, 704)
-    assert sizes["snapshots.png"] == (round(110 * (2 * (2.3 / 0.706611033196 + 0.7) + 0.5)),
-                                      round(110 * (3 * 2.3 + 1.2)))
+        assert _uncut(img), name
+    # growth 6 x 4 in at 120 dpi, energy 6.4 x 5.6 in at 110 dpi, cropped to what they draw;
+    # snapshots: 3 frames (0, 0.2 and the end) side by side in 2 rows, each panel of the box's
+    # aspect 1 / 0.7066
+    assert 400 < sizes["growth.png"][0] < 500 and 650 < sizes["growth.png"][1] < 740
+    assert 550 < sizes["energy.png"][0] < 640 and 650 < sizes["energy.png"][1] < 720
+    h, w = sizes["snapshots.png"]
+    assert 700 < w < 1000 and 1.0 < h / w < 1.3
     z = np.load(small_run / "snapshots.npz")
     assert np.allclose(z["time"], [0.0, 0.2, 0.4])
     # the passive colour starts as the two sides of the layer and the particle sample holds
@@ -93,9 +109,109 @@ def test_plot_redraws_from_snapshots_and_from_fields(small_run, tmp_path, capsys
 
     with Image.open(out / "movie" / "movie.gif") as gif:
         assert gif.n_frames == 3
+    capsys.readouterr()
     assert cli.main(["plot", str(small_run), "--field", "no_such_field",
                      "--out", str(out)]) == 2
-    assert "no_such_field" in capsys.readouterr().err
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "'no_such_field'" in err
+    assert "recorded: density, magnetic_field, tracer" in err and '"' not in err
+
+
+def test_plot_redraws_growth_png(small_run, tmp_path):
+    """``flipfem plot`` draws growth.png from diagnostics.csv: into --out too, and for a run
+    that wrote no growth.json (one that failed or was stopped), which it does not write."""
+    if MPI.COMM_WORLD.size > 1:
+        pytest.skip("plots on one process")
+    out = tmp_path / "pics"
+    assert cli.main(["plot", str(small_run), "--out", str(out)]) == 0
+    assert _nontrivial(_image(out / "growth.png"))
+    assert not (out / "growth.json").exists()
+    copy = tmp_path / "copy"
+    shutil.copytree(small_run, copy)
+    for name in ("growth.png", "growth.json"):
+        (copy / name).unlink()
+    assert cli.main(["plot", str(copy)]) == 0
+    img = _image(copy / "growth.png")
+    assert _nontrivial(img) and _uncut(img)
+    assert not (copy / "growth.json").exists()
+
+
+def test_titles_name_the_effective_mesh():
+    """A title keeps the description but not its resolution, which --set may have changed:
+    the mesh and particles per cell are the effective scene's."""
+    from flipfem import scene as scn
+
+    sc = {"scene": {"name": "field_loop", "description": "field-loop advection, 128x64, "
+                                                         "v = (2, 1), t = 2 (Gardiner & Stone)"},
+          "mesh": {"cells": [16, 8]}, "particles": {"per_cell": [2, 2]}}
+    assert plot.title(sc) == ("field_loop: field-loop advection, v = (2, 1), t = 2 (Gardiner & "
+                              "Stone) (16x8 cells, 2x2 particles per cell)")
+    assert plot.title({}, "folder") == "folder"
+    for name, path in scn.builtin_scenes().items():
+        raw = tomllib.loads(path.read_text())
+        given = raw.get("mesh", {}).get("cells")
+        raw.setdefault("mesh", {})["cells"] = [3] * len(given or [0, 0])
+        raw.setdefault("particles", {})["per_cell"] = [1] * len(given or [0, 0])
+        raw.setdefault("scene", {})["name"] = name
+        text = plot.title(raw)
+        assert text.startswith(name + ": ") and "x".join(["3"] * len(given or [0, 0])) in text
+        if given:
+            for form in ("x".join(map(str, given)), " x ".join(map(str, given)),
+                         f"{given[0]}^{len(given)}"):
+                assert form not in text, (name, text)
+        assert "per cell" not in text.replace("particles per cell", ""), (name, text)
+
+
+def test_colour_bar_ticks_have_no_offset():
+    """A nearly uniform field (1 + 1e-7 noise) gets plain tick labels, not an offset."""
+    plt = plot._plt()
+    fig, ax = plt.subplots()
+    v = 1.0 + 1e-7 * np.random.default_rng(0).random((4, 4))
+    cb = plot.colorbar(fig, ax.pcolormesh(v))
+    fig.canvas.draw()
+    assert cb.ax.yaxis.get_offset_text().get_text() == ""
+    labels = [t.get_text().replace("\u2212", "-") for t in cb.ax.get_yticklabels()]
+    values = [float(x) for x in labels if x]
+    assert values and all(abs(x - 1.0) < 1e-6 for x in values)
+    plt.close(fig)
+
+
+def test_movie_has_colour_bars_over_all_its_frames(small_run):
+    if MPI.COMM_WORLD.size > 1:
+        pytest.skip("plots on one process")
+    fr = io.load(small_run)
+    fig, axes, bars, frange, prange = plot.movie_figure(fr, "density", "speed")
+    assert len(bars) == 2 and axes.shape == (1, 2)
+    rho = np.concatenate([c["density"] for c in fr.cells])
+    speed = np.concatenate([plot.particle_quantity(p, "speed") for p in fr.particles])
+    assert (bars[0].norm.vmin, bars[0].norm.vmax) == frange == (rho.min(), rho.max())
+    assert (bars[1].norm.vmin, bars[1].norm.vmax) == prange == (speed.min(), speed.max())
+    plot._plt().close(fig)
+
+
+def _frames(density, tracer=True):
+    """Frames of one state on an 8 x 4 box (logical C order)."""
+    X = np.stack(np.meshgrid(np.linspace(0, 2, 9), np.linspace(0, 1, 5), indexing="ij"), -1)
+    cells = {"density": np.asarray(density, float).ravel()}
+    if tracer:
+        cells["tracer"] = np.tile([0.0, 0.0, 1.0, 1.0], 8)
+    return io.Frames(X=X, periodic=(False, False), times=np.zeros(1), cells=[cells],
+                     particles=[{}])
+
+
+def test_default_field_is_the_density_where_the_passive_colour_shows_nothing():
+    x = np.repeat(np.arange(8), 4).reshape(8, 4)
+    y = np.tile(np.arange(4), 8).reshape(8, 4)
+    tube = np.where(x < 4, 1.0, 0.125)               # two states along x: a shock tube
+    layer = np.where(y < 2, 1.0, 2.0)                 # heavy over light across y
+    uniform = np.ones((8, 4))
+    assert plot.default_field(_frames(tube), {}) == "density"
+    assert plot.default_field(_frames(layer), {}) == "tracer"
+    assert plot.default_field(_frames(uniform), {}) == "tracer"
+    # a scene that captures shocks, from a uniform start (Noh)
+    assert plot.default_field(_frames(uniform), {"solver": {"shock_compression": 0.05}}) \
+        == "density"
+    assert plot.default_field(_frames(uniform, tracer=False), {}) == "density"
 
 
 def test_flux_function_of_a_uniform_and_a_sheared_field():
@@ -130,3 +246,23 @@ def test_slice_of_a_3d_run(tmp_path):
                      "--colour", "field"]) == 0
     assert _nontrivial(_image(out / "snapshots.png"))
     assert cli.main(["plot", str(out), "--slice", "q=1"]) == 2
+
+
+@pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="plots on one process")
+def test_3d_field_from_fields_h5_or_one_line_naming_the_recorded_ones(tmp_path, capsys):
+    """field_loop_3d records B in fields.h5: without snapshots, ``--field magnetic_field``
+    draws it; a run that did not record it is told which fields it has, in one line."""
+    small = ["--set", "mesh.cells=[4, 4, 4]", "--set", "particles.per_cell=[1, 1, 1]",
+             "--set", "time.max_steps=1", "--set", "time.dt=0.01"]
+    out = tmp_path / "run3d"
+    assert cli.main(["run", "field_loop_3d", "--quiet", "--out", str(out), *small]) == 0
+    assert cli.main(["plot", str(out), "--field", "magnetic_field"]) == 0
+    assert _nontrivial(_image(out / "snapshots.png"))
+    bare = tmp_path / "bare"
+    assert cli.main(["run", "field_loop_3d", "--quiet", "--out", str(bare), *small,
+                     "--set", 'output.fields=["density"]']) == 0
+    capsys.readouterr()
+    assert cli.main(["plot", str(bare), "--field", "magnetic_field"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert "no cell field 'magnetic_field' recorded (recorded: density;" in err

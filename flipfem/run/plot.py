@@ -7,7 +7,16 @@ The pictures are drawn from what a run records (rank 0 only, no MPI, no DOLFINx)
 * otherwise ``fields.h5`` (the XDMF fields; cells are put in logical order by matching their
   centroids to the scene's vertex array) and ``particles.h5`` (the particle dump nearest in
   time to each field frame);
-* ``diagnostics.csv`` for the energies, ``growth.json`` for the growth fit.
+* ``diagnostics.csv`` for the energies and the mode amplitude, ``growth.json`` for the growth
+  fit (the theory rate and the fit window), ``scene.toml`` (the effective scene) for the titles
+  and the default picture.
+
+The titles name the run's effective mesh and particles per cell (a scene description's own
+resolution, which ``--set`` may have changed, is left out of them). Colour bars have plain tick
+labels (no offset) and, in a movie, one range over all its frames. The upper row shows the
+passive colour, except where it shows nothing of what happens: in scenes that capture shocks
+(``solver.shock_compression`` > 0) and where the initial density varies but not along the last
+axis (the passive colour tells the two halves of that axis apart), which show the density.
 
 Field lines of a 2D field are contours of the flux function A (B = curl(A e_3), so
 B_1 = dA/dx_2, B_2 = -dA/dx_1), integrated along the logical lines of cell centres:
@@ -19,6 +28,9 @@ make the line density proportional to |B|.
 from __future__ import annotations
 
 import json
+import re
+import textwrap
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -64,11 +76,7 @@ def plot_growth(path: Path, t: np.ndarray, amplitude: np.ndarray, theory: float 
     Args:
         window: (t0, t1) of the fit, or None.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 4))
     label = "flipfem"
     if fitted is not None:
@@ -87,11 +95,10 @@ def plot_growth(path: Path, t: np.ndarray, amplitude: np.ndarray, theory: float 
         ax.semilogy(t[keep], line[keep], "k--", label=f"linear theory {theory:.4g}")
     ax.set_xlabel("t")
     ax.set_ylabel("mode amplitude |a_k|")
-    ax.set_title(title)
+    ax.set_title(_wrap(title, 6.0, 10), fontsize=10)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path, 120)
 
 
 # -- quantities --------------------------------------------------------------------------------
@@ -100,7 +107,9 @@ def cell_quantity(cells: dict, name: str) -> np.ndarray:
     of its components (``magnetic_field.x``)."""
     base, _, comp = name.partition(".")
     if base not in cells:
-        raise KeyError(f"no cell field {base!r} recorded (have: {', '.join(sorted(cells))})")
+        raise KeyError(f"no cell field {base!r} recorded (recorded: "
+                       f"{', '.join(sorted(cells))}; the scene's output.fields chooses those "
+                       "of fields.h5)")
     v = np.asarray(cells[base], float)
     if v.ndim == 1:
         return v
@@ -200,6 +209,38 @@ def _plt():
     return plt
 
 
+def _save(fig, path: Path, dpi: int) -> None:
+    """Write and close ``fig``, cropped to what it draws (nothing clipped at its edges)."""
+    fig.savefig(path, dpi=dpi, bbox_inches="tight", pad_inches=0.1)
+    _plt().close(fig)
+
+
+def _wrap(text: str, width_in: float, fontsize: float) -> str:
+    """``text`` broken into lines that fit ``width_in`` inches at ``fontsize`` points (each
+    of its own lines wrapped on its own)."""
+    chars = max(20, int(width_in * 72.0 / (0.55 * fontsize)))
+    return "\n".join(textwrap.fill(line, chars) for line in text.split("\n"))
+
+
+def colorbar(fig, mappable, **kw):
+    """``fig.colorbar`` with plain tick labels: no offset (a nearly uniform field's ticks
+    read 0.9999999, 1, 1.0000001, not 1e-7 + 9.99999e-1)."""
+    from matplotlib.ticker import ScalarFormatter
+
+    cb = fig.colorbar(mappable, **kw)
+    cb.formatter = ScalarFormatter(useOffset=False)
+    cb.update_ticks()
+    return cb
+
+
+def _spread(vmin: float, vmax: float) -> tuple[float, float]:
+    """A colour range around a single value (a uniform field), else (vmin, vmax)."""
+    if vmax > vmin:
+        return vmin, vmax
+    half = 1e-3 * abs(vmin) if vmin else 1e-3
+    return vmin - half, vmax + half
+
+
 def _draw_field(ax, fr: Frames, i: int, name: str, plane, vmin=None, vmax=None,
                 lines: bool = True):
     Xl, sel, keep, _ = _panel_geometry(fr, plane)
@@ -266,7 +307,28 @@ def _draw_particles(ax, fr: Frames, i: int, colour: str, plane, vmin=None, vmax=
 def _field_range(fr, frames, name, plane):
     _, sel, _, _ = _panel_geometry(fr, plane)
     vals = np.concatenate([cell_quantity(fr.cells[i], name)[sel] for i in frames])
-    return float(vals.min()), float(vals.max())
+    return _spread(float(vals.min()), float(vals.max()))
+
+
+def _particle_range(fr, frames, colour, plane):
+    """The colour range of the particles over ``frames`` (the passive colour: 0 to 1)."""
+    if colour == "tracer":
+        return 0.0, 1.0
+    vals = [particle_quantity(fr.particles[i], colour) for i in frames if fr.particles[i]]
+    if not vals:
+        return 0.0, 1.0
+    vals = np.concatenate(vals)
+    return _spread(float(vals.min()), float(vals.max()))
+
+
+def _field_label(name: str) -> str:
+    """The colour bar's words for a cell field."""
+    if name == "tracer":
+        return "passive colour (1: started above the middle)"
+    base, _, comp = name.partition(".")
+    if base == "magnetic_field":
+        return f"B_{comp}" if comp else "|B|"
+    return name
 
 
 def plot_snapshots(fr: Frames, path: Path, field_name: str = "density", colour: str = "tracer",
@@ -285,13 +347,13 @@ def plot_snapshots(fr: Frames, path: Path, field_name: str = "density", colour: 
                                                          rows * (w * aspect + 0.7) + 0.5),
                              squeeze=False, constrained_layout=True)
     vmin, vmax = _field_range(fr, frames, field_name, plane)
+    prange = _particle_range(fr, frames, colour, plane)
     im = sc = None
     for col, i in enumerate(frames):
         im = _draw_field(axes[0, col], fr, i, field_name, plane, vmin, vmax)
         axes[0, col].set_title(f"t = {fr.times[i]:.3g}")
         if rows == 2:
-            sc = _draw_particles(axes[1, col], fr, i, colour, plane,
-                                 *((0.0, 1.0) if colour == "tracer" else (None, None))) or sc
+            sc = _draw_particles(axes[1, col], fr, i, colour, plane, *prange) or sc
         for r in range(rows):
             if col:
                 axes[r, col].set_ylabel("")
@@ -299,18 +361,16 @@ def plot_snapshots(fr: Frames, path: Path, field_name: str = "density", colour: 
     lab = "passive colour" if field_name == "tracer" else field_name
     if fr.dim == 2 and "magnetic_field" in fr.cells[frames[0]]:
         lab += " and field lines of B"
-    fig.colorbar(im, ax=axes[0, :].tolist(), shrink=0.9,
-                 label="passive colour (1: started above the middle)" if field_name == "tracer"
-                 else field_name)
+    colorbar(fig, im, ax=axes[0, :].tolist(), shrink=0.9, label=_field_label(field_name))
     if sc is not None:
-        fig.colorbar(sc, ax=axes[1, :].tolist(), shrink=0.9,
-                     label="started above the middle" if colour == "tracer" else colour)
+        colorbar(fig, sc, ax=axes[1, :].tolist(), shrink=0.9,
+                 label="started above the middle" if colour == "tracer" else colour)
     sub = f"top: {lab}" + (f"; bottom: particles coloured by {'their starting side' if colour == 'tracer' else colour}" if rows == 2 else "")  # noqa: E501
     if fr.dim == 3:
         sub += f"; slice {AXES[plane[0]]} = {plane[1]:.3g}"
-    fig.suptitle((title + "\n" if title else "") + sub, fontsize=9)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    fig.suptitle(_wrap((title + "\n" if title else "") + sub, fig.get_figwidth(), 9),
+                 fontsize=9)
+    _save(fig, path, 110)
     return frames
 
 
@@ -326,72 +386,172 @@ def plot_energy(diag: dict, path: Path, title: str = "") -> None:
         a1.plot(t, diag["magnetic"], label="magnetic")
     a1.plot(t, diag["internal"] - diag["internal"][0], label="internal - internal(0)")
     a1.set_ylabel("energy")
+    a1.ticklabel_format(axis="y", useOffset=False)
     a1.legend()
-    a1.set_title(title, fontsize=9)
+    if title:
+        fig.suptitle(_wrap(title, fig.get_figwidth(), 9), fontsize=9)
     e0 = diag["total"][0]
     a2.plot(t, (diag["total"] - e0) / (e0 if e0 else 1.0), "k")
     a2.set_ylabel("(E - E(0)) / E(0)")
     a2.set_xlabel("t")
     a2.ticklabel_format(axis="y", style="sci", scilimits=(-2, 2))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path, 110)
 
 
-def plot_growth_from_folder(folder: Path) -> bool:
-    """Redraw ``growth.png`` from diagnostics.csv and growth.json; False if the run has none."""
+def plot_growth_from_folder(folder: Path, out: Path | None = None) -> bool:
+    """Redraw ``growth.png`` into ``out`` (default: the folder) from the mode amplitude of
+    diagnostics.csv: with the theory rate and fit window of growth.json where the run wrote
+    it, else (a run that failed, was stopped or ended before its fit) fitted over
+    :func:`linear_window` where it has the points, without a theory line. growth.json is not
+    written. False if the run recorded no mode amplitude."""
     from flipfem.run import diagnostics, io
 
     folder = Path(folder)
-    if not (folder / "growth.json").is_file():
+    out = Path(out) if out else folder
+    if not (folder / "diagnostics.csv").is_file():
         return False
     d = io.read_diagnostics(folder / "diagnostics.csv")
-    info = json.loads((folder / "growth.json").read_text())
-    fit = diagnostics.fit_growth(d["time"], d["mode_amplitude"], info["t0"], info["t1"])
-    write_growth(folder, d["time"], d["mode_amplitude"], info["theory_rate"], fit,
-                 info.get("title", ""))
+    if "mode_amplitude" not in d or len(d["time"]) < 2:
+        return False
+    t, a = d["time"], d["mode_amplitude"]
+    info = {}
+    if (folder / "growth.json").is_file():
+        info = json.loads((folder / "growth.json").read_text())
+    window = (info["t0"], info["t1"]) if "t0" in info else linear_window(t, a)
+    try:
+        fit = diagnostics.fit_growth(t, a, *window)
+    except ValueError:      # too few points for a fit: the amplitude alone
+        fit = None
+    sc = _scene(folder)
+    title = info.get("title") or ": ".join(
+        x for x in (sc.get("scene", {}).get("name", ""), sc.get("initial", {}).get("kind", ""))
+        if x)
+    plot_growth(out / "growth.png", t, a, info.get("theory_rate"),
+                None if fit is None else fit.rate, title,
+                window=None if fit is None else (fit.t0, fit.t1))
     return True
+
+
+def movie_figure(fr: Frames, field_name: str = "density", colour: str = "tracer",
+                 plane=(1, 0.0)):
+    """The figure of :func:`movie`: the field's axes and, where particles were recorded, the
+    particles' beside them, each with a colour bar whose range is that of every frame.
+
+    Returns:
+        (figure, axes, colour bars, field range, particle range).
+    """
+    from matplotlib import cm, colors
+
+    plt = _plt()
+    Xl, _, _, _ = _panel_geometry(fr, plane)
+    aspect = np.ptp(Xl[..., 1]) / max(np.ptp(Xl[..., 0]), 1e-300)
+    frames = range(len(fr.times))
+    cols = 2 if any(fr.particles) else 1
+    fig, axes = plt.subplots(1, cols, figsize=(4.0 * cols, 3.2 * aspect + 0.8), squeeze=False,
+                             constrained_layout=True)
+    frange = _field_range(fr, frames, field_name, plane)
+    prange = _particle_range(fr, frames, colour, plane)
+    bars = [colorbar(fig, cm.ScalarMappable(colors.Normalize(*frange),
+                                            "coolwarm" if field_name == "tracer" else "viridis"),
+                     ax=axes[0, 0], shrink=0.9, label=_field_label(field_name))]
+    if cols == 2:
+        bars.append(colorbar(fig, cm.ScalarMappable(colors.Normalize(*prange),
+                                                    "coolwarm" if colour == "tracer"
+                                                    else "viridis"),
+                             ax=axes[0, 1], shrink=0.9,
+                             label="started above the middle" if colour == "tracer"
+                             else colour))
+    return fig, axes, bars, frange, prange
 
 
 def movie(fr: Frames, path: Path, field_name: str = "density", colour: str = "tracer",
           plane=(1, 0.0), fps: int = 4) -> Path:
     """An animated gif of every frame: the field (with field lines) and the particles side by
-    side (matplotlib's pillow writer)."""
+    side, with colour bars of one range over the whole movie (matplotlib's pillow writer)."""
     from matplotlib import animation
 
     plt = _plt()
     if not animation.PillowWriter.isAvailable():
         raise RuntimeError("--movie needs pillow (python3-pil) for matplotlib's gif writer")
-    Xl, _, _, _ = _panel_geometry(fr, plane)
-    aspect = np.ptp(Xl[..., 1]) / max(np.ptp(Xl[..., 0]), 1e-300)
-    cols = 2 if any(fr.particles) else 1
-    fig, axes = plt.subplots(1, cols, figsize=(3.2 * cols, 3.2 * aspect + 0.8), squeeze=False)
-    vmin, vmax = _field_range(fr, range(len(fr.times)), field_name, plane)
+    fig, axes, _, frange, prange = movie_figure(fr, field_name, colour, plane)
+    cols = axes.shape[1]
     writer = animation.PillowWriter(fps=fps)
     with writer.saving(fig, str(path), dpi=90):
         for i in range(len(fr.times)):
             for ax in axes[0]:
                 ax.clear()
-            _draw_field(axes[0, 0], fr, i, field_name, plane, vmin, vmax)
+            _draw_field(axes[0, 0], fr, i, field_name, plane, *frange)
             axes[0, 0].set_title(f"{field_name}, t = {fr.times[i]:.3g}", fontsize=9)
             if cols == 2:
-                _draw_particles(axes[0, 1], fr, i, colour, plane,
-                                *((0.0, 1.0) if colour == "tracer" else (None, None)))
+                _draw_particles(axes[0, 1], fr, i, colour, plane, *prange)
                 axes[0, 1].set_title(f"particles: {colour}", fontsize=9)
-            fig.tight_layout()
             writer.grab_frame()
     plt.close(fig)
     return path
 
 
-def _title(folder: Path) -> str:
-    """``name: description`` of the run's scene (from its scene.toml), else the folder name."""
+def _scene(folder: Path) -> dict:
+    """The run's effective scene (its scene.toml) as a dict; empty where it cannot be read."""
     import tomllib
 
     try:
-        sc = tomllib.loads((folder / "scene.toml").read_text()).get("scene", {})
-        return ": ".join(x for x in (sc.get("name", ""), sc.get("description", "")) if x)
+        return tomllib.loads((Path(folder) / "scene.toml").read_text())
     except (OSError, tomllib.TOMLDecodeError):
-        return folder.name
+        return {}
+
+
+#: the parts of a scene description that name a resolution: 128x64, 2 x 2 x 32 cells, 16^3,
+#: 4 per cell, 32 cells per wavelength
+_RESOLUTION = re.compile(r"\d+(\^\d+)?(\s*x\s*\d+(\^\d+)?)+|\b\d+\^\d+|\bper cell\b|"
+                         r"\b\d+ cells\b")
+
+
+def title(scene: dict, fallback: str = "") -> str:
+    """``name: description (mesh, particles per cell)`` of an effective scene (a scene.toml
+    as a dict): the comma-separated parts of the description that name a resolution are left
+    out (they are the scene file's, which ``--set`` may have changed), and the mesh and
+    particles per cell are the scene's own. ``fallback`` where the scene has no name."""
+    sc = scene.get("scene", {})
+    name = sc.get("name", "")
+    if not name:
+        return fallback
+    parts = [x for x in sc.get("description", "").split(", ") if not _RESOLUTION.search(x)]
+    text = ", ".join(parts)
+    size = []
+    cells = scene.get("mesh", {}).get("cells")
+    if cells:
+        size.append("x".join(map(str, cells)) + " cells")
+    per_cell = scene.get("particles", {}).get("per_cell")
+    if per_cell:
+        size.append("x".join(map(str, per_cell)) + " particles per cell")
+    if size:
+        text += f" ({', '.join(size)})" if text else ", ".join(size)
+    return f"{name}: {text}" if text else name
+
+
+def _title(folder: Path) -> str:
+    """:func:`title` of the run's scene.toml, else the folder name."""
+    return title(_scene(folder), Path(folder).name)
+
+
+def default_field(fr: Frames, scene: dict) -> str:
+    """The cell field of the upper row when none is asked for: the passive colour where it
+    was recorded, but the density where the passive colour shows nothing of what happens:
+    in a scene that captures shocks (``solver.shock_compression`` > 0: shock tubes, Noh,
+    Orszag-Tang), and where the initial density varies but not along the last axis (a
+    shock tube's two states side by side: the passive colour marks the halves of the last
+    axis, across which nothing moves)."""
+    if "tracer" not in fr.cells[0] or "density" not in fr.cells[0]:
+        return "density" if "density" in fr.cells[0] else "tracer"
+    if float(scene.get("solver", {}).get("shock_compression", 0.0) or 0.0) > 0.0:
+        return "density"
+    rho = np.asarray(fr.cells[0]["density"], float).reshape(fr.ncells)
+    spread = float(np.ptp(rho))
+    if spread > 1e-6 * float(np.abs(rho).max()):
+        along_last = float(np.ptp(rho, axis=-1).max())
+        if along_last < 1e-3 * spread:
+            return "density"
+    return "tracer"
 
 
 def run_pictures(folder: Path, field_name: str | None = None, colour: str = "tracer",
@@ -399,18 +559,27 @@ def run_pictures(folder: Path, field_name: str | None = None, colour: str = "tra
                  with_movie: bool = False, out: Path | None = None,
                  source: str = "auto") -> list[Path]:
     """Draw the pictures of a run folder into ``out`` (default: the folder): snapshots.png,
-    energy.png, growth.png (where the run seeded a mode) and with ``with_movie`` movie.gif.
-    Returns the files written."""
+    energy.png, growth.png (where the run recorded a mode amplitude) and with ``with_movie``
+    movie.gif. ``field_name`` None: :func:`default_field`. Returns the files written.
+
+    Raises:
+        KeyError: a field or particle quantity the run did not record (naming those it did).
+    """
     from flipfem.run import io
+    from flipfem.scene import SceneWarning
 
     folder = Path(folder)
     out = Path(out) if out else folder
     out.mkdir(parents=True, exist_ok=True)
     written = []
-    name = _title(folder)
-    fr = load(folder, source)
+    scene = _scene(folder)
+    name = title(scene, folder.name)
+    with warnings.catch_warnings():     # the run warned of its scene's keys already
+        warnings.simplefilter("ignore", SceneWarning)
+        fr = load(folder, source)
     if field_name is None:
-        field_name = "tracer" if "tracer" in fr.cells[0] else "density"
+        field_name = default_field(fr, scene)
+    cell_quantity(fr.cells[0], field_name)      # a field the run did not record: say so now
     plane = parse_slice(slice_text, fr.X) if fr.dim == 3 else (1, 0.0)
     if colour == "tracer" and not any("tracer" in p for p in fr.particles):
         colour = "speed"
@@ -419,7 +588,7 @@ def run_pictures(folder: Path, field_name: str | None = None, colour: str = "tra
     if (folder / "diagnostics.csv").is_file():
         plot_energy(io.read_diagnostics(folder / "diagnostics.csv"), out / "energy.png", name)
         written.append(out / "energy.png")
-    if out == folder and plot_growth_from_folder(folder):
+    if plot_growth_from_folder(folder, out):
         written.append(out / "growth.png")
     if with_movie:
         written.append(movie(fr, out / "movie.gif", field_name, colour, plane))
