@@ -253,7 +253,12 @@ _SECTION_CLASSES = {s: _section_class(s, opts) for s, opts in OPTIONS.items()
 
 @dataclasses.dataclass(frozen=True)
 class InitialSection:
-    """``[initial]``: the registered condition and its validated parameters."""
+    """``[initial]``: the registered condition and its validated parameters.
+
+    ``kind`` is the condition's key in the registry: a name, or for a condition of a user's
+    file its absolute path and name (``"/home/you/blast.py:blast"``, loaded by
+    :func:`flipfem.problems.conditions.user.load_reference`; a module's: its reference).
+    """
 
     kind: str
     params: Mapping[str, Any]
@@ -321,7 +326,10 @@ class Scene:
         return out
 
     def to_toml(self) -> str:
-        """The effective scene (after overrides and defaults) as a TOML document."""
+        """The effective scene (after overrides and defaults) as a TOML document. It is
+        the scene of a run folder: a condition of a user's file is written as the folder's
+        copy of that file, ``kind = "conditions/<file name>:NAME"``
+        (:func:`flipfem.run.io.write_provenance` makes the copy)."""
         lines = [f"# effective scene, from {self.source}"]
         for section, values in self.to_dict().items():
             lines.append(f"\n[{section}]")
