@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from flipfem.run.plot import colorbar
+
 AXES = "xyz"
 
 
@@ -82,7 +84,7 @@ def latitude_png(path: Path, rec, res: dict) -> Path:
     ax1.set_ylabel("growth rate")
     ax1.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight", pad_inches=0.1)
     plt.close(fig)
     return path
 
@@ -114,7 +116,7 @@ def time_series_png(path: Path, d: dict) -> Path:
     fig.suptitle("differential rotation of the flux tubes: normal flux, parallel current and "
                  "vorticity, helicity per hemisphere", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight", pad_inches=0.1)
     plt.close(fig)
     return path
 
@@ -137,7 +139,7 @@ def helicity_budget_png(path: Path, d: dict) -> Path:
                  fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight", pad_inches=0.1)
     plt.close(fig)
     return path
 
@@ -195,10 +197,10 @@ def slices_png(path: Path, rec) -> Path:
             im = _panel(ax[row, col], c, normal, idx, cells[..., q], B,
                         f"{name}, {AXES[normal]} = {c[normal][idx]:.3g}, t = {s['time']:.3g}",
                         cmap, sym)
-            fig.colorbar(im, ax=ax[row, col], shrink=0.8)
+            colorbar(fig, im, ax=ax[row, col], shrink=0.8)
     fig.suptitle("equatorial plane (density, B lines), meridional plane (J . B), mid-plane of "
                  "the layer (normal field B_y)", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=100, bbox_inches="tight", pad_inches=0.1)
     plt.close(fig)
     return path
