@@ -564,8 +564,8 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
         raise SceneError(at("time", "dt"), "time.dt", "give time.dt or time.cfl, not both")
     if "dt" in ttab:
         time["cfl"] = None
-    output, otab = section_values("output", OPTIONS["output"], dim)
-    if "particles_every" in otab and not output["particles"]:
+    output, _ = section_values("output", OPTIONS["output"], dim)
+    if output["particles_every"] > 0 and not output["particles"]:
         warn(at("output", "particles_every"), "output.particles_every",
              f"is {output['particles_every']} but output.particles is false: no particle "
              "dumps are written")

@@ -287,6 +287,7 @@ def test_particles_every_without_particles_warns_in_one_line():
         scene.load("default", ["output.particles=true", "output.particles_every=5"])
         scene.load("default", ["output.particles=false"])
         scene.load("default")                    # its output.particles is false
+        scene.load("default", ["output.particles=false", "output.particles_every=0"])
     found = [w for w in caught if issubclass(w.category, scene.SceneWarning)]
     assert len(found) == 1
     w = found[0]
