@@ -296,3 +296,29 @@ def test_particles_every_without_particles_warns_in_one_line():
     assert w.filename == "--set output.particles_every=5"
     shown = warnings.formatwarning(w.message, w.category, w.filename, w.lineno, None)
     assert shown.count("\n") == 1
+
+
+def test_a_run_folders_scenes_find_its_copy_from_below(example, comm, shared_tmp):
+    """The scene.toml of a run folder, of a checkpoint in its checkpoints/ and of a
+    superseded timeline (superseded/after_step_N/, with its checkpoints/) all name
+    conditions/blast.py: each finds the run folder's copy, not a file of the working folder."""
+    run = shared_tmp / "folders"
+    deep = run / "superseded" / "after_step_2" / "checkpoints"
+    if comm.rank == 0:
+        deep.mkdir(parents=True)
+        (run / "conditions").mkdir()
+        (run / "conditions" / "blast.py").write_text((example / "blast.py").read_text())
+        (run / "versions.json").write_text("{}\n")
+    comm.Barrier()
+    raw = tomllib.loads((example / "blast.toml").read_text())
+    raw["initial"]["kind"] = "conditions/blast.py:blast"
+    copy = (run / "conditions" / "blast.py").resolve()
+    for where in (run / "scene.toml", run / "checkpoints" / "ckpt_000000002.h5",
+                  deep.parent / "scene.toml", deep / "ckpt_000000004.h5"):
+        s = scene.validate(raw, str(where), check_files=False)
+        assert s.initial.kind == f"{copy}:blast", where
+        assert s.to_dict()["initial"]["kind"] == "conditions/blast.py:blast"
+    # outside a run folder only the scene's own folder (and base_dir) is searched
+    assert scene.condition_folders(str(example / "blast.toml"), example) == [example]
+    with pytest.raises(SceneError, match="file not found: conditions/blast.py"):
+        scene.validate(raw, str(example / "blast.toml"), base_dir=example)
