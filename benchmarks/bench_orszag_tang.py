@@ -36,10 +36,14 @@ from flipfem.run import simulation
 HERE = Path(__file__).resolve().parent
 REFERENCE = HERE / "data" / "orszag_tang_athena_t0.5.npz"
 VARIANTS = {"defaults": (), "always": ("solver.field_heating=always",),
-            "off": ("solver.shock_compression=0", "solver.field_heating=never")}
+            "off": ("solver.shock_compression=0", "solver.field_heating=never"),
+            "viscosity": ("solver.viscosity_linear=0.5", "solver.viscosity_quadratic=1"),
+            "viscosity_quadratic": ("solver.viscosity_quadratic=1",)}
 LABEL = {"defaults": "defaults (shock sensor, heating in shocked steps)",
          "always": "heating in every step",
-         "off": "shock sensor and heating off (as before both)"}
+         "off": "shock sensor and heating off (as before both)",
+         "viscosity": "artificial viscosity c1 = 0.5, c2 = 1 in shocked cells",
+         "viscosity_quadratic": "artificial viscosity c1 = 0, c2 = 1 in shocked cells"}
 
 
 def run(n: int, extra=()) -> dict:

@@ -107,6 +107,15 @@ VARIANTS = {
     "schur_hypre_smooth": ("schur_hypre", {"flipfem_step_smooth_ksp_max_it": "2"}),
     "schur_hypre_lu": ("schur_hypre", {"flipfem_step_schur_pc_type": "lu"}),
     "vertex_lu": ("vertex_gamg", {"flipfem_step_vamg_pc_type": "lu"}),
+    # Eisenstat-Walker: each Newton step's Krylov tolerance from the last nonlinear
+    # reduction (PETSc's SNESKSPSetUseEW; versions 1-3)
+    "schur_hypre_ew": ("schur_hypre", {"flipfem_step_snes_ksp_ew": "true"}),
+    "schur_hypre_ew3": ("schur_hypre", {"flipfem_step_snes_ksp_ew": "true",
+                                        "flipfem_step_snes_ksp_ew_version": "3"}),
+    # the assembled preconditioner once per step (at u^n), not at every Newton iterate
+    "schur_hypre_lag": ("schur_hypre", {"flipfem_step_pc_lag": "true"}),
+    "schur_hypre_ew_lag": ("schur_hypre", {"flipfem_step_snes_ksp_ew": "true",
+                                           "flipfem_step_pc_lag": "true"}),
 }
 
 

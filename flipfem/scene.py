@@ -165,6 +165,12 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                "takes its pressure from the cell volume, and its particles their volumes "
                "from the cell density (0 = never, the default; the shock scenes set 0.05; "
                "flipfem/grid/shocks.py)", lo=0.0),
+        Option("viscosity_linear", "float", 0.0,
+               "artificial viscosity in the shocked cells (solver.shock_compression > 0): "
+               "q = rho (c1 c Du + c2 Du^2), Du = -div(u) h the velocity jump across the "
+               "cell; this is c1 (flipfem/grid/physics/pressure.py)", lo=0.0),
+        Option("viscosity_quadratic", "float", 0.0,
+               "the artificial viscosity's c2 (solver.viscosity_linear)", lo=0.0),
         Option("field_heating", "str", "shocks",
                "magnetic scenes: the field energy the particle-grid cycle loses (the field "
                "transfer's smoothing, the projection) goes to the internal energy of the cells "

@@ -116,6 +116,7 @@ LONG_TESTS = (
     "tests/test_shapes.py::test_partition_of_unity",
     "tests/test_shapes.py::test_trilinear_gradient_vs_finite_differences",
     "tests/test_shapes.py::test_trilinear_reproduces_positions",
+    "tests/test_shocks.py::test_the_artificial_viscosity_heats_and_keeps_the_energy",
     "tests/test_shocks.py::test_brio_wu_keeps_its_normal_field",
     "tests/test_shocks.py::test_sod_plateau_and_convergence",
     "tests/test_tradeoff.py::test_one_tiny_loop_case_end_to_end",

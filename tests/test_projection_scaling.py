@@ -98,8 +98,17 @@ def test_plane_preconditioner_gives_the_projection(name, over):
     out = {}
     for key, kw in (("planes", {}), ("reference", {"rtol": 1e-15}), ("amg", {"solver": "amg"})):
         pr = projection.Projection(lm, **kw)
-        out[key] = pr.project(M)
-        pr.destroy()
+        try:
+            out[key] = pr.project(M)
+        except RuntimeError:
+            # the "amg" solve can fail outright: on 2 ranks on the graded box with walls
+            # it ended above DIVB_TOL (5.4e-10 after its rounds) in 2 runs of 3 and passed in
+            # the third, the same input (GAMG's parallel set-up does not repeat itself)
+            if key != "amg":
+                raise
+            out[key] = None
+        finally:
+            pr.destroy()
 
     def off(key):
         return lm.comm.allreduce(float(np.abs(out[key].B - out["reference"].B).max()),
@@ -107,9 +116,9 @@ def test_plane_preconditioner_gives_the_projection(name, over):
 
     assert out["planes"].divb < projection.DIVB_TOL
     assert off("planes") < 1e-10
-    assert out["planes"].iterations < out["amg"].iterations
+    assert out["amg"] is None or out["planes"].iterations < out["amg"].iterations
     if name == "field_loop_3d" and len(over) == 1:
-        assert off("amg") < 1e-10
+        assert out["amg"] is not None and off("amg") < 1e-10
 
 
 def test_projection_solver_is_a_3d_choice():

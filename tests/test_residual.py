@@ -26,6 +26,12 @@ CASES = {
     # 3D: triply periodic MHD; graded box with walls in x and z, hydro
     "mhd_3d": ("field_loop_3d", ["mesh.cells=[4,4,6]", "particles.per_cell=[2,2,2]"]),
     "hydro_walls_3d": ("graded_box_3d", ["mesh.cells=[6,4,4]"]),
+    # the artificial viscosity q in the cells a random half of which is taken as shocked
+    "viscosity_2d": ("kelvin_helmholtz", ["mesh.cells=[8,12]", "solver.viscosity_linear=0.5",
+                                          "solver.viscosity_quadratic=1.5"]),
+    "mhd_viscosity_3d": ("field_loop_3d", ["mesh.cells=[4,4,6]", "particles.per_cell=[2,2,2]",
+                                           "solver.viscosity_linear=0.5",
+                                           "solver.viscosity_quadratic=1.5"]),
 }
 
 
@@ -46,6 +52,9 @@ def _distorted_step(name, overrides, seed=3, comm=MPI.COMM_WORLD):
     X[inner] += 0.15 * h * rng.uniform(-1, 1, (inner.sum(), d))
     grid.x0 = X[lm.cell_vertices]
     grid.volume0, grid.a0 = operators.volume_gradients(grid.x0)
+    if s.solver.viscosity_linear > 0.0:     # shocked cells (the sensor is off in the scene)
+        grid.shocked = np.random.default_rng(seed).random(lm.num_owned) < 0.5
+        grid.signal_speed = np.full(lm.num_owned, 2.0)
     st = sim.step_solver
     st.begin(grid)
     st.dt = 0.05 * h
@@ -80,8 +89,14 @@ def test_compiled_residual_equals_reference(case, deep, comm, monkeypatch):
         if "lumped" in case:  # the lumped mass and r = 1 paths are the ones taken
             hydro = next(t for t in st.terms if t.name == "hydro")
             assert st.grid.mass_matrix is None and not isinstance(hydro.r, np.ndarray)
+        if "viscosity" in case:   # q is on in compressed shocked cells
+            hydro = next(t for t in st.terms if t.name == "hydro")
+            assert hydro.qa is not None and hydro.qa.max() > 0
         R = st.residual(u)
         assert isinstance(st._fused, FusedResidual)
+        if "viscosity" in case:
+            q = hydro.viscosity(st.geo.v1, st.dt)
+            assert comm.allreduce(int(np.count_nonzero(q)), op=MPI.SUM) > 0
         if comm.size > 1:
             assert (st._fused.deep is not None) == deep
         got = _states(st)

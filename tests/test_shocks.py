@@ -81,6 +81,22 @@ def test_sod_plateau_and_convergence(comm):
     assert np.log2(ms[0].l1_density / ms[1].l1_density) > 0.7
 
 
+def test_the_artificial_viscosity_heats_and_keeps_the_energy():
+    """Sod on 50 cells with the artificial viscosity q (c1 = 0.5, c2 = 1) in the shocked
+    cells: its work goes into the internal energy, so the total energy is kept to the
+    solver's tolerance as without it (drift < 1e-8; measured 1.0e-10), q does act (the
+    profile moves: L1 density 1.12e-2 against 9.96e-3 without it, the shock more smeared),
+    the shock stays within a cell of the exact one and no energy goes negative."""
+    off = shocks.run_tube(shocks.SOD, 50)
+    on = shocks.run_tube(shocks.SOD, 50, extra=("solver.viscosity_linear=0.5",
+                                                "solver.viscosity_quadratic=1.0"))
+    print(f"L1 {off.l1_density:.3e} -> {on.l1_density:.3e}, dE {on.energy_drift:+.1e}")
+    assert abs(on.energy_drift) < 1e-8
+    assert abs(on.l1_density / off.l1_density - 1.0) > 0.02
+    assert np.abs(on.profile - off.profile).max() > 1e-3
+    assert abs(on.shock_error_cells) <= 1.0 and on.negative_energies == 0
+
+
 def test_the_sensor_stays_off_in_a_smooth_flow():
     """The default scene (MHD Kelvin-Helmholtz, Mach 0.5) for 20 steps with the shock sensor
     on (off by default): no cell is flagged and no cell shares its energy change pro rata,

@@ -131,6 +131,10 @@ class StepOperators:
             if term.name == "hydro":
                 r = term.r if np.ndim(term.r) else np.full(len(term.v0), float(term.r))
                 wp = th * th * dt * dt * (term.p0 / geo.v1) * (1.0 + (term.gamma - 1.0) / r)
+                if term.qa is not None:
+                    # the artificial viscosity: -dt dF/du = theta dt (qb + 2 qa x) A A^T
+                    x = np.maximum(term.v0 - geo.v1, 0.0) / dt
+                    wp = wp + th * dt * (term.qb + 2.0 * term.qa * x)
                 out["hydro"] = (abar[:, None], wp[:, None])
             elif term.name == "magnetic" and field_rows:
                 a1 = 2.0 * abar - a0        # A(x^{n+1}): exact in 2D (A is linear in x there)

@@ -41,6 +41,7 @@ class GridState:
     u0_particles: np.ndarray | None = None
     particle_volume: np.ndarray | None = None  # V*_c = sum_p V_p W_c (solver.density)
     shocked: np.ndarray | None = None          # bool per owned cell (flipfem.grid.shocks)
+    signal_speed: np.ndarray | None = None     # the sensor's c_c, with ``shocked``
     magnetic_field: np.ndarray | None = None   # B^n of the owned cells (magnetic scenes)
     grad_phi: np.ndarray | None = None         # G phi of the projection B = M - G phi
 

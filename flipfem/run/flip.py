@@ -130,14 +130,14 @@ class Transfer:
                     e_c = np.where(m_c > 0, e_c / np.where(m_c > 0, m_c, 1.0), 0.0)
             self._flux_start = self.volume0 @ B     # this rank's part (end_step reduces it)
         u0 = self._u0.x.array.reshape(-1, d).copy()
-        shocked = None
+        shocked = speed = None
         if vstar is not None and self.scene.has("hydro"):
-            shocked = self._shock_sensor(u0, m_c, e_c, B)
+            shocked, speed = self._shock_sensor(u0, m_c, e_c, B)
         return GridState(mass_matrix=self._mat if self.consistent else None,
                          lumped_mass=mv.copy(), u0=u0,
                          cell_mass=m_c, cell_energy=e_c, x0=self.x0, volume0=self.volume0,
                          a0=self.a0, particle_volume=vstar, magnetic_field=B, grad_phi=gphi,
-                         shocked=shocked)
+                         shocked=shocked, signal_speed=speed)
 
     def end_step(self, store: particles.ParticleStore) -> None:
         """The end of a FLIP cycle, after every change to the particles (collective): in
@@ -236,20 +236,21 @@ class Transfer:
         self.field_heat = loss
         return True
 
-    def _shock_sensor(self, u0, m_c, e_c, B) -> np.ndarray | None:
-        """The shocked cells (:mod:`flipfem.grid.shocks`), or None with the sensor off
-        (collective: the dilation's exchanges)."""
+    def _shock_sensor(self, u0, m_c, e_c, B) -> tuple:
+        """The shocked cells (:mod:`flipfem.grid.shocks`) and the cells' signal speeds, or
+        None twice with the sensor off (collective: the dilation's exchanges)."""
         s0 = self.scene.solver.shock_compression
         if s0 <= 0.0:
-            return None
+            return None, None
         g = self.scene.physics.gamma
         c2 = g * (g - 1.0) * np.maximum(e_c, 0.0)
         if B is not None:
             c2 = c2 + np.sum(B * B, axis=1) * self.volume0 / np.where(m_c > 0, m_c, np.inf)
-        flags = shocked_cells(self.a0, self.volume0, u0, self.lm.cell_dofs, np.sqrt(c2), s0)
+        c = np.sqrt(c2)
+        flags = shocked_cells(self.a0, self.volume0, u0, self.lm.cell_dofs, c, s0)
         flags = dilate(self.lm, flags, SHOCK_HOPS)
         self._local_counts[0] = int(flags.sum())   # reduced with G2P's (to_particles)
-        return flags
+        return flags, c
 
     def magnetic_field(self, store: particles.ParticleStore):
         """Magnetization M_c = sum_p mu_p W_c / V_c and its projection B = M - G phi;

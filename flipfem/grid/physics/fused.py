@@ -78,7 +78,7 @@ def _quad_step(x0c, dxc, abar):
 
 @njit(cache=True, error_model="numpy", inline="always")
 def _cells_body(d, nv, u, u0, th, dt, cell_dofs, x0, m0, a0, v0,
-                pres, m, e0, p0, r, g1,
+                pres, m, e0, p0, r, g1, qv,
                 mag, B0, bb,
                 hg, gam, q,
                 ut, force, v1, e1, pstar, B1):
@@ -101,6 +101,7 @@ def _cells_body(d, nv, u, u0, th, dt, cell_dofs, x0, m0, a0, v0,
     dm = np.empty((6, 3))
     qq = np.empty((6, 3))
     nk = gam.shape[1] if hg else 0
+    visc = qv.shape[0] > 0
     vmin = np.inf
     for c in range(n):
         for v in range(nv):
@@ -120,6 +121,9 @@ def _cells_body(d, nv, u, u0, th, dt, cell_dofs, x0, m0, a0, v0,
             num = (1.0 - th) * p0[c] + th * g1 * m[c] * e0[c] / rv1
             ps = num / (1.0 + th * g1 * dv / rv1)
             pstar[c] = ps
+            if visc and dv < 0.0:      # the artificial viscosity q joins p* (pressure.py)
+                x = -dv / dt
+                ps += (qv[c, 0] * x + qv[c, 1]) * x
             e1[c] = e0[c] - ps * dv / m[c]
             for v in range(nv):
                 for i in range(d):
@@ -154,19 +158,19 @@ def _cells_body(d, nv, u, u0, th, dt, cell_dofs, x0, m0, a0, v0,
     return vmin
 
 @njit(cache=True, error_model="numpy")
-def _cells2(u, u0, th, dt, cell_dofs, x0, m0, a0, v0, pres, m, e0, p0, r, g1, mag, B0, bb,
-            hg, gam, q, ut, force, v1, e1, pstar, B1):
+def _cells2(u, u0, th, dt, cell_dofs, x0, m0, a0, v0, pres, m, e0, p0, r, g1, qv, mag,
+            B0, bb, hg, gam, q, ut, force, v1, e1, pstar, B1):
     """:func:`_cells_body` for quadrilaterals (d = 2 a compile-time constant)."""
     return _cells_body(2, 4, u, u0, th, dt, cell_dofs, x0, m0, a0, v0, pres, m, e0, p0, r, g1,
-                       mag, B0, bb, hg, gam, q, ut, force, v1, e1, pstar, B1)
+                       qv, mag, B0, bb, hg, gam, q, ut, force, v1, e1, pstar, B1)
 
 
 @njit(cache=True, error_model="numpy")
-def _cells3(u, u0, th, dt, cell_dofs, x0, m0, a0, v0, pres, m, e0, p0, r, g1, mag, B0, bb,
-            hg, gam, q, ut, force, v1, e1, pstar, B1):
+def _cells3(u, u0, th, dt, cell_dofs, x0, m0, a0, v0, pres, m, e0, p0, r, g1, qv, mag,
+            B0, bb, hg, gam, q, ut, force, v1, e1, pstar, B1):
     """:func:`_cells_body` for hexahedra (d = 3 a compile-time constant)."""
     return _cells_body(3, 8, u, u0, th, dt, cell_dofs, x0, m0, a0, v0, pres, m, e0, p0, r, g1,
-                       mag, B0, bb, hg, gam, q, ut, force, v1, e1, pstar, B1)
+                       qv, mag, B0, bb, hg, gam, q, ut, force, v1, e1, pstar, B1)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -450,9 +454,10 @@ class FusedResidual:
                 if self._r.size != self._n or self._r[0] != r:
                     self._r = np.full(self._n, float(r))
                 r = self._r
-            pargs = (True, P.m, P.e0, P.p0, r, P.gamma - 1.0)
+            visc = P.qab if P.qa is not None else _E2
+            pargs = (True, P.m, P.e0, P.p0, r, P.gamma - 1.0, visc)
         else:
-            pargs = (False, _E1, _E1, _E1, _E1, 0.0)
+            pargs = (False, _E1, _E1, _E1, _E1, 0.0, _E2)
         bargs = (True, B.B0, B.bb) if B is not None else (False, _E2, _E1)
         if H is not None:
             harr = (self.deep.array if self.deep is not None

@@ -34,7 +34,20 @@ periods (without shifting 0.959 at t = 6; with the cell density 1.12 at t = 6); 
 RT -1.55 % from the eigenvalues (cell: -1.18 %, -1.50 %).
 
 Shocks: in the cells the compression sensor flags (:mod:`flipfem.grid.shocks`) r = 1, the
-cell's own volume: the particles' volumes do not keep the Rankine-Hugoniot jump.
+cell's own volume: the particles' volumes do not keep the Rankine-Hugoniot jump. There, too,
+an artificial viscosity (von Neumann-Richtmyer with Landshoff's linear term) joins p*:
+
+    q_c = rho_c (c1 c_c Du_c + c2 Du_c^2),   Du_c = max(0, V^n - V^{n+1}) h_c / (dt V^n),
+
+rho_c = m_c / V^n, h_c = (V^n)^(1/d), c_c the sensor's signal speed (the fast speed's upper
+bound in MHD), c1 = ``solver.viscosity_linear``, c2 = ``solver.viscosity_quadratic``. Du is
+the velocity jump across the cell over the step (-div u h), so q acts in compression only and,
+with the sensor's |div u| / |grad u| switch, not in shear or rotation. Its force is that of a
+pressure, F_v = sum_c q_c Abar_cv, and its work goes into the cell:
+e^{n+1} = e^n - (p* + q) (V^{n+1} - V^n) / m, so kinetic + internal energy stays conserved to
+the solver's tolerance (q (V^n - V^{n+1}) >= 0 is heat). A scalar q, not a tensor one: the
+sensor keeps it to the cells of a shock, where the compression is along the shock normal, so
+it adds no pressure tangential to the shock front that a tensor q would avoid elsewhere.
 """
 
 from __future__ import annotations
@@ -52,6 +65,9 @@ class Pressure:
     def __init__(self, scene, lm):
         self.gamma = scene.physics.gamma
         self.cell_dofs = lm.cell_dofs
+        self.d = lm.dim
+        self.c1 = scene.solver.viscosity_linear
+        self.c2 = scene.solver.viscosity_quadratic
 
     def begin(self, grid) -> None:
         """Step start: cell masses, energies and volumes (owned cells)."""
@@ -61,9 +77,25 @@ class Pressure:
         # equation-of-state volume r V_c(x), r = V*_c / V_c^n (V*_c: the particles' own volumes
         # deposited like their masses, solver.density = "particle_volume"; else r = 1)
         self.r = 1.0 if grid.particle_volume is None else grid.particle_volume / grid.volume0
+        self.qa = self.qb = None
         if grid.shocked is not None and grid.shocked.any():   # the cell's own volume there
             self.r = np.where(grid.shocked, 1.0, self.r)
+            if self.c1 > 0.0 or self.c2 > 0.0:
+                # q = qa (x / dt)^2 + qb x / dt, x = max(0, V^n - V^{n+1})
+                rho = self.m / self.v0
+                jump = self.v0 ** (1.0 / self.d - 1.0)          # h / V^n
+                flag = grid.shocked.astype(float)
+                self.qa = flag * self.c2 * rho * jump * jump
+                self.qb = flag * self.c1 * rho * grid.signal_speed * jump
+                self.qab = np.ascontiguousarray(np.stack([self.qa, self.qb], axis=1))
         self.p0 = (self.gamma - 1.0) * self.m * self.e0 / (self.r * self.v0)
+
+    def viscosity(self, v1: np.ndarray, dt: float) -> np.ndarray | float:
+        """q_c of the module docstring at V^{n+1} = ``v1`` (0 without shocked cells)."""
+        if self.qa is None:
+            return 0.0
+        x = np.maximum(self.v0 - v1, 0.0) / dt
+        return (self.qa * x + self.qb) * x
 
     def pressure_star(self, v1: np.ndarray, theta: float) -> np.ndarray:
         g1 = self.gamma - 1.0
@@ -72,15 +104,19 @@ class Pressure:
         return num / (1.0 + theta * g1 * (v1 - self.v0) / rv1)
 
     def cell_force(self, geo, theta: float, out: np.ndarray) -> None:
-        """Add F_v = sum_c p*_c Abar_cv to the local vertex force array ``out`` (ndofs, d)."""
+        """Add F_v = sum_c (p*_c + q_c) Abar_cv to the local vertex force array ``out``
+        (ndofs, d)."""
         self.p_star = self.pressure_star(geo.v1, theta)
-        self.e1 = self.e0 - self.p_star * (geo.v1 - self.v0) / self.m
-        cell_to_vertex(geo.abar, self.p_star, self.cell_dofs, out)
+        total = self.p_star + self.viscosity(geo.v1, geo.dt)
+        self.e1 = self.e0 - total * (geo.v1 - self.v0) / self.m
+        cell_to_vertex(geo.abar, total, self.cell_dofs, out)
 
     def pc_blocks(self, a0: np.ndarray, dt: float, theta: float, out: np.ndarray) -> None:
         """Add the acoustic stiffness theta dt^2 sum_c (gamma p_c / V_c) A_cv A_cv^T to the
         d x d vertex blocks ``out`` (ndofs, d, d): the dominant part of -dt dF/du."""
         k = theta * dt * dt * self.gamma * self.p0 / (self.r * self.v0)
+        if self.qb is not None:     # the viscosity's linear part: theta dt qb A A^T
+            k = k + theta * dt * self.qb
         blocks = k[:, None, None, None] * a0[:, :, :, None] * a0[:, :, None, :]
         d = a0.shape[2]
         flat = self.cell_dofs.ravel()
