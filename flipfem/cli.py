@@ -130,10 +130,11 @@ def _parser() -> argparse.ArgumentParser:
     plot = add("plot", "draw the pictures of a run folder")
     plot.add_argument("folder", metavar="RUN_DIR", help="a run folder")
     plot.add_argument("--field", default=None, help="cell field of the upper row (default: "
-                      "tracer where recorded, but density in scenes that capture shocks or "
-                      "whose initial density varies, but not along the last axis)")
-    plot.add_argument("--colour", default="tracer", help="particle colour (default: tracer, "
-                      "the side the fluid started on)")
+                      "tracer where recorded, but density or |B| where the tracer shows "
+                      "nothing: shock capturing, two states side by side, a tracer that stays "
+                      "the same)")
+    plot.add_argument("--colour", default=None, help="particle colour (default: tracer, the "
+                      "side the fluid started on, where that is the default field, else speed)")
     plot.add_argument("--times", default=None, help="comma-separated times (the nearest "
                       "recorded frames; default: up to --count evenly spread)")
     plot.add_argument("--count", type=int, default=6, help="frames drawn (default 6)")

@@ -212,6 +212,47 @@ def test_default_field_is_the_density_where_the_passive_colour_shows_nothing():
     assert plot.default_field(_frames(uniform), {"solver": {"shock_compression": 0.05}}) \
         == "density"
     assert plot.default_field(_frames(uniform, tracer=False), {}) == "density"
+    # a passive colour uniform from the start (one cell layer along the last axis)
+    fr = _frames(layer)
+    fr.cells[0]["tracer"] = np.full(32, 0.25)
+    assert plot.default_field(fr, {}) == "density"
+
+
+def test_default_field_where_nothing_moves_along_the_last_axis():
+    """A flow along x only cannot move the passive colour: |B| where it varies more than the
+    density (a field wound up), else the density; a flow across y keeps the passive colour."""
+    y = np.tile(np.arange(4), 8).reshape(8, 4)
+    fr = _frames(np.where(y < 2, 1.0, 1.001))
+    later = {k: v.copy() for k, v in fr.cells[0].items()}
+    fr.cells[0]["magnetic_field"] = np.tile([1.0, 0.0], (32, 1))
+    later["magnetic_field"] = np.column_stack([np.ones(32), np.linspace(0, 0.5, 32)])
+    fr.cells.append(later)
+    fr.times = np.array([0.0, 1.0])
+    u = np.zeros((10, 2))
+    u[:, 0] = 0.3
+    fr.particles = [{"velocity": u}, {"velocity": u}]
+    assert plot.default_field(fr, {}) == "magnetic_field"
+    for c in fr.cells:
+        del c["magnetic_field"]
+    assert plot.default_field(fr, {}) == "density"
+    u[3, 1] = 1e-3
+    assert plot.default_field(fr, {}) == "tracer"
+
+
+def test_thin_boxes_are_drawn_stretched_and_a_one_layer_mesh_in_its_plane():
+    X = np.stack(np.meshgrid(np.linspace(0, 1, 101), np.linspace(0, 0.02, 3),
+                             indexing="ij"), -1)
+    assert plot.panel_aspect(X) == plot.ASPECT_RANGE[0]
+    assert plot.panel_aspect(X[:, :, ::-1]) == plot.ASPECT_RANGE[1]
+    square = np.stack(np.meshgrid(np.linspace(0, 1, 5), np.linspace(0, 1, 5), indexing="ij"),
+                      -1)
+    assert plot.panel_aspect(square) == 1.0
+    X3 = np.stack(np.meshgrid(np.linspace(0, 2, 5), np.linspace(0, 1, 4), [0.0, 0.1],
+                              indexing="ij"), -1)
+    assert plot.parse_slice(None, X3) == (2, pytest.approx(0.05))
+    X3 = np.stack(np.meshgrid(np.linspace(0, 2, 5), np.linspace(0, 1, 4), [0.0, 0.1, 0.2],
+                              indexing="ij"), -1)
+    assert plot.parse_slice(None, X3) == (1, pytest.approx(0.5))
 
 
 def test_flux_function_of_a_uniform_and_a_sheared_field():

@@ -14,9 +14,9 @@ The pictures are drawn from what a run records (rank 0 only, no MPI, no DOLFINx)
 The titles name the run's effective mesh and particles per cell (a scene description's own
 resolution, which ``--set`` may have changed, is left out of them). Colour bars have plain tick
 labels (no offset) and, in a movie, one range over all its frames. The upper row shows the
-passive colour, except where it shows nothing of what happens: in scenes that capture shocks
-(``solver.shock_compression`` > 0) and where the initial density varies but not along the last
-axis (the passive colour tells the two halves of that axis apart), which show the density.
+passive colour, except where it shows nothing of what happens (:func:`default_field`: scenes
+that capture shocks, an initial density that varies but not along the last axis, a passive
+colour that stays the same), which show the density or |B|.
 
 Field lines of a 2D field are contours of the flux function A (B = curl(A e_3), so
 B_1 = dA/dx_2, B_2 = -dA/dx_1), integrated along the logical lines of cell centres:
@@ -77,6 +77,9 @@ def plot_growth(path: Path, t: np.ndarray, amplitude: np.ndarray, theory: float 
         window: (t0, t1) of the fit, or None.
     """
     plt = _plt()
+    name, _, rest = title.partition(": ")
+    if rest == name:                    # "tearing: tearing" (scene and condition alike)
+        title = name
     fig, ax = plt.subplots(figsize=(6, 4))
     label = "flipfem"
     if fitted is not None:
@@ -166,9 +169,11 @@ def flux_function(X: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 
 # -- slices ------------------------------------------------------------------------------------
 def parse_slice(text: str | None, X: np.ndarray) -> tuple[int, float]:
-    """``"y=0.5"`` -> (normal axis, coordinate); None: the middle of the second axis."""
+    """``"y=0.5"`` -> (normal axis, coordinate); None: the middle of the second axis, or of
+    an axis one cell thick (a 2.5D mesh is drawn in its plane)."""
     if not text:
-        a = 1
+        thin = [a for a in range(X.shape[-1]) if X.shape[a] - 1 == 1]
+        a = thin[0] if thin else 1
         return a, float(0.5 * (X[..., a].min() + X[..., a].max()))
     name, _, at = text.partition("=")
     if name not in AXES[:3] or not at:
@@ -248,7 +253,7 @@ def _draw_field(ax, fr: Frames, i: int, name: str, plane, vmin=None, vmax=None,
     v = cell_quantity(fr.cells[i], name)[sel].reshape(n1, n2)
     im = ax.pcolormesh(Xl[..., 0], Xl[..., 1], v, shading="flat",
                        cmap="coolwarm" if name == "tracer" else "viridis", vmin=vmin, vmax=vmax)
-    if lines and fr.dim == 2 and "magnetic_field" in fr.cells[i]:
+    if lines and _field_lines(fr, fr.cells[i]):
         C, A = flux_function(fr.X, fr.cells[i]["magnetic_field"])
         if np.ptp(A) > 0:
             Cx, Cy, Aw = C[..., 0], C[..., 1], A
@@ -264,6 +269,17 @@ def _draw_field(ax, fr: Frames, i: int, name: str, plane, vmin=None, vmax=None,
     return im
 
 
+#: field lines are drawn where the mesh has at least this many cells along each axis (a shock
+#: tube 2 cells across has no lines to draw)
+MIN_LINE_CELLS = 4
+
+
+def _field_lines(fr: Frames, cells: dict) -> bool:
+    """Whether a frame's panel gets the field lines of B: 2D, B recorded, and enough cells
+    along both axes (:data:`MIN_LINE_CELLS`)."""
+    return fr.dim == 2 and "magnetic_field" in cells and min(fr.ncells) >= MIN_LINE_CELLS
+
+
 def _seam_step(C, B, Lx):
     """A(first column) - A(last column) across the periodic seam, as one more integration
     step (so that the wrapped columns continue the contours)."""
@@ -274,12 +290,29 @@ def _seam_step(C, B, Lx):
     return bm[:, 0] * dx[:, 1] - bm[:, 1] * dx[:, 0]
 
 
+#: the panels' height over width: the box's, within these bounds (a shock tube 100 x 2 cells,
+#: 1 x 0.02, is drawn stretched across, not as a strip)
+ASPECT_RANGE = (0.5, 3.0)
+
+
+def panel_aspect(Xl: np.ndarray) -> float:
+    """The height over width of a panel of the vertex array ``Xl`` (n1+1, n2+1, 2): the
+    box's where it lies within :data:`ASPECT_RANGE` (drawn to scale), else the bound."""
+    true = np.ptp(Xl[..., 1]) / max(np.ptp(Xl[..., 0]), 1e-300)
+    return float(np.clip(true, *ASPECT_RANGE))
+
+
 def _frame_axes(ax, Xl, keep):
     ax.set_xlim(Xl[..., 0].min(), Xl[..., 0].max())
     ax.set_ylim(Xl[..., 1].min(), Xl[..., 1].max())
-    ax.set_aspect("equal")
+    true = np.ptp(Xl[..., 1]) / max(np.ptp(Xl[..., 0]), 1e-300)
+    ax.set_aspect("equal" if panel_aspect(Xl) == true else "auto")
     ax.set_xlabel(AXES[keep[0]])
     ax.set_ylabel(AXES[keep[1]])
+    # few round ticks along x: the end labels of panels side by side do not run together
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(nbins=3, steps=[1, 2, 2.5, 5, 10]))
 
 
 def _draw_particles(ax, fr: Frames, i: int, colour: str, plane, vmin=None, vmax=None):
@@ -305,6 +338,9 @@ def _draw_particles(ax, fr: Frames, i: int, colour: str, plane, vmin=None, vmax=
 
 
 def _field_range(fr, frames, name, plane):
+    """The colour range of a cell field over ``frames`` (the passive colour: 0 to 1)."""
+    if name == "tracer":
+        return 0.0, 1.0
     _, sel, _, _ = _panel_geometry(fr, plane)
     vals = np.concatenate([cell_quantity(fr.cells[i], name)[sel] for i in frames])
     return _spread(float(vals.min()), float(vals.max()))
@@ -324,7 +360,7 @@ def _particle_range(fr, frames, colour, plane):
 def _field_label(name: str) -> str:
     """The colour bar's words for a cell field."""
     if name == "tracer":
-        return "passive colour (1: started above the middle)"
+        return "passive colour (1: above)"
     base, _, comp = name.partition(".")
     if base == "magnetic_field":
         return f"B_{comp}" if comp else "|B|"
@@ -338,10 +374,12 @@ def plot_snapshots(fr: Frames, path: Path, field_name: str = "density", colour: 
     nearest ``times``). Returns the frames drawn."""
     plt = _plt()
     frames = fr.pick(times, count)
+    # a final frame recorded at the time of the one before it is drawn once
+    frames = [i for k, i in enumerate(frames) if k == 0 or fr.times[i] > fr.times[frames[k - 1]]]
     have_particles = any(fr.particles[i] for i in frames)
     rows = 2 if have_particles else 1
     Xl, _, _, _ = _panel_geometry(fr, plane)
-    aspect = np.ptp(Xl[..., 1]) / max(np.ptp(Xl[..., 0]), 1e-300)
+    aspect = panel_aspect(Xl)
     w = 2.3
     fig, axes = plt.subplots(rows, len(frames), figsize=(w * len(frames) + 1.2,
                                                          rows * (w * aspect + 0.7) + 0.5),
@@ -358,14 +396,18 @@ def plot_snapshots(fr: Frames, path: Path, field_name: str = "density", colour: 
             if col:
                 axes[r, col].set_ylabel("")
                 axes[r, col].set_yticklabels([])
-    lab = "passive colour" if field_name == "tracer" else field_name
-    if fr.dim == 2 and "magnetic_field" in fr.cells[frames[0]]:
+    lab = ("passive colour (1: the fluid that started in the upper half)"
+           if field_name == "tracer" else field_name)
+    if _field_lines(fr, fr.cells[frames[0]]):
         lab += " and field lines of B"
     colorbar(fig, im, ax=axes[0, :].tolist(), shrink=0.9, label=_field_label(field_name))
     if sc is not None:
         colorbar(fig, sc, ax=axes[1, :].tolist(), shrink=0.9,
-                 label="started above the middle" if colour == "tracer" else colour)
-    sub = f"top: {lab}" + (f"; bottom: particles coloured by {'their starting side' if colour == 'tracer' else colour}" if rows == 2 else "")  # noqa: E501
+                 label="started above (1)" if colour == "tracer" else colour)
+    if rows == 2:
+        lab += "; bottom: particles coloured by " + (
+            "the half they started in" if colour == "tracer" else colour)
+    sub = f"top: {lab}"
     if fr.dim == 3:
         sub += f"; slice {AXES[plane[0]]} = {plane[1]:.3g}"
     fig.suptitle(_wrap((title + "\n" if title else "") + sub, fig.get_figwidth(), 9),
@@ -422,12 +464,8 @@ def plot_growth_from_folder(folder: Path, out: Path | None = None) -> bool:
         fit = diagnostics.fit_growth(t, a, *window)
     except ValueError:      # too few points for a fit: the amplitude alone
         fit = None
-    sc = _scene(folder)
-    title = info.get("title") or ": ".join(
-        x for x in (sc.get("scene", {}).get("name", ""), sc.get("initial", {}).get("kind", ""))
-        if x)
     plot_growth(out / "growth.png", t, a, info.get("theory_rate"),
-                None if fit is None else fit.rate, title,
+                None if fit is None else fit.rate, _title(folder),
                 window=None if fit is None else (fit.t0, fit.t1))
     return True
 
@@ -444,7 +482,7 @@ def movie_figure(fr: Frames, field_name: str = "density", colour: str = "tracer"
 
     plt = _plt()
     Xl, _, _, _ = _panel_geometry(fr, plane)
-    aspect = np.ptp(Xl[..., 1]) / max(np.ptp(Xl[..., 0]), 1e-300)
+    aspect = panel_aspect(Xl)
     frames = range(len(fr.times))
     cols = 2 if any(fr.particles) else 1
     fig, axes = plt.subplots(1, cols, figsize=(4.0 * cols, 3.2 * aspect + 0.8), squeeze=False,
@@ -459,7 +497,7 @@ def movie_figure(fr: Frames, field_name: str = "density", colour: str = "tracer"
                                                     "coolwarm" if colour == "tracer"
                                                     else "viridis"),
                              ax=axes[0, 1], shrink=0.9,
-                             label="started above the middle" if colour == "tracer"
+                             label="started above (1)" if colour == "tracer"
                              else colour))
     return fig, axes, bars, frange, prange
 
@@ -536,37 +574,69 @@ def _title(folder: Path) -> str:
 
 def default_field(fr: Frames, scene: dict) -> str:
     """The cell field of the upper row when none is asked for: the passive colour where it
-    was recorded, but the density where the passive colour shows nothing of what happens:
-    in a scene that captures shocks (``solver.shock_compression`` > 0: shock tubes, Noh,
-    Orszag-Tang), and where the initial density varies but not along the last axis (a
-    shock tube's two states side by side: the passive colour marks the halves of the last
-    axis, across which nothing moves)."""
-    if "tracer" not in fr.cells[0] or "density" not in fr.cells[0]:
-        return "density" if "density" in fr.cells[0] else "tracer"
+    was recorded, but not where it shows nothing of what happens:
+
+    * a scene that captures shocks (``solver.shock_compression`` > 0: shock tubes, Noh,
+      Orszag-Tang) shows the density;
+    * so does an initial density that varies, but not along the last axis (two states side
+      by side: the passive colour marks the halves of the last axis, across which nothing
+      moves);
+    * where the passive colour starts uniform (one cell layer along the last axis: a 2.5D
+      mesh) or nothing moves along the last axis (the recorded velocities' last component is
+      zero: a flow along the other axes, or none), it cannot show anything: the density or
+      |B| is shown, whichever varies more (relative to its largest value) over the frames (a
+      field wound up by a rotation: |B|).
+    """
+    cells0 = fr.cells[0]
+    if "tracer" not in cells0 or "density" not in cells0:
+        return "density" if "density" in cells0 else "tracer"
     if float(scene.get("solver", {}).get("shock_compression", 0.0) or 0.0) > 0.0:
         return "density"
-    rho = np.asarray(fr.cells[0]["density"], float).reshape(fr.ncells)
+    rho = np.asarray(cells0["density"], float).reshape(fr.ncells)
     spread = float(np.ptp(rho))
-    if spread > 1e-6 * float(np.abs(rho).max()):
-        along_last = float(np.ptp(rho, axis=-1).max())
-        if along_last < 1e-3 * spread:
-            return "density"
+    if spread > 1e-6 * float(np.abs(rho).max()) and \
+            float(np.ptp(rho, axis=-1).max()) < 1e-3 * spread:
+        return "density"
+    if np.ptp(cells0["tracer"]) < 1e-6 or _still_along_last_axis(fr):
+        if "magnetic_field" in cells0 and _relative_spread(fr, "magnetic_field") > \
+                _relative_spread(fr, "density"):
+            return "magnetic_field"
+        return "density"
     return "tracer"
 
 
-def run_pictures(folder: Path, field_name: str | None = None, colour: str = "tracer",
+def _still_along_last_axis(fr: Frames) -> bool:
+    """Whether the recorded velocities (the particles', else the cells') have no component
+    along the last axis in any frame (False where no velocity was recorded)."""
+    vals = [np.asarray(p["velocity"], float) for p in fr.particles if p and "velocity" in p]
+    if not vals:
+        vals = [np.asarray(c["velocity"], float) for c in fr.cells if "velocity" in c]
+    vals = [v[:, :fr.dim] for v in vals if v.ndim == 2 and v.shape[1] >= fr.dim]
+    if not vals:
+        return False
+    v = np.concatenate(vals)
+    return bool(np.abs(v[:, -1]).max() <= 1e-8 * max(float(np.abs(v).max()), 1e-300))
+
+
+def _relative_spread(fr: Frames, name: str) -> float:
+    """(max - min) / max |value| of a cell quantity over every frame."""
+    v = np.concatenate([cell_quantity(c, name) for c in fr.cells])
+    return float(np.ptp(v) / max(float(np.abs(v).max()), 1e-300))
+
+
+def run_pictures(folder: Path, field_name: str | None = None, colour: str | None = None,
                  times=None, count: int = 6, slice_text: str | None = None,
                  with_movie: bool = False, out: Path | None = None,
                  source: str = "auto") -> list[Path]:
     """Draw the pictures of a run folder into ``out`` (default: the folder): snapshots.png,
     energy.png, growth.png (where the run recorded a mode amplitude) and with ``with_movie``
-    movie.gif. ``field_name`` None: :func:`default_field`. Returns the files written.
+    movie.gif. ``field_name`` None: :func:`default_field`; ``colour`` None: the passive colour
+    where that is the default field, else the speed. Returns the files written.
 
     Raises:
         KeyError: a field or particle quantity the run did not record (naming those it did).
     """
     from flipfem.run import io
-    from flipfem.scene import SceneWarning
 
     folder = Path(folder)
     out = Path(out) if out else folder
@@ -575,8 +645,10 @@ def run_pictures(folder: Path, field_name: str | None = None, colour: str = "tra
     scene = _scene(folder)
     name = title(scene, folder.name)
     with warnings.catch_warnings():     # the run warned of its scene's keys already
-        warnings.simplefilter("ignore", SceneWarning)
+        warnings.filterwarnings("ignore", module="flipfem.scene")
         fr = load(folder, source)
+    if colour is None:
+        colour = "tracer" if default_field(fr, scene) == "tracer" else "speed"
     if field_name is None:
         field_name = default_field(fr, scene)
     cell_quantity(fr.cells[0], field_name)      # a field the run did not record: say so now
