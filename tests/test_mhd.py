@@ -292,12 +292,13 @@ def test_cfl_step_uses_the_fast_magnetosonic_speed():
 @pytest.mark.mpi
 def test_the_cycle_returns_its_field_energy_loss_as_heat():
     """Orszag-Tang, 32^2, to t = 0.25 (shocks form): kinetic + internal + magnetic energy of
-    the particles is kept to 1e-9 of its start (measured 4.6e-12) with the field heating in
+    the particles is kept to 1e-9 of its start (measured 5.9e-11) with the field heating in
     every step (solver.field_heating = "always"), where without it the particle-grid cycle
-    loses 6.8e-3 of it (the field transfer's smoothing and the projection); the heat returned
-    equals that loss to 2 % (measured 6.74e-3). The default, heating in the steps with shocked
-    cells, returns all but the loss before the first shock: at least 90 % of it (measured
-    drift -1.08e-4, 1.6 % of the loss)."""
+    loses 5.6e-3 of it (the field transfer's smoothing and the projection; 6.8e-3 without the
+    scene's artificial viscosity); the heat returned equals that loss to 2 % (measured
+    5.61e-3). The default, heating in the steps with shocked cells, returns all but the loss
+    before the first shock: at least 90 % of it (measured drift -1.08e-4, 1.9 % of the
+    loss)."""
     out = {}
     for heating in ("always", "never", "shocks"):
         sim = simulation.Simulation(scn.load("orszag_tang", [

@@ -63,11 +63,12 @@ def test_the_sensor_flags_a_compression_and_not_shear_or_expansion():
 @pytest.mark.mpi
 def test_sod_plateau_and_convergence(comm):
     """Sod (gamma 1.4, t = 0.2) on 100 and 200 cells against the exact solution: the
-    post-shock plateau within 0.3 % (measured +0.06 / -0.07 %; with the particles' volumes
+    post-shock plateau within 0.3 % (measured +0.02 / -0.05 %; with the particles' volumes
     everywhere, as before the shock sensor, -1.96 / -2.28 %), every cell of it within 1 %
-    (0.45 / 0.13 %; before 7.9 / 4.3 %), the shock within one cell (-0.54 / -0.59), total
-    energy to 1e-8 (1e-10), and the L1 density error converging at order > 0.7 (0.81; before
-    0.56): 5.63e-3 / 3.22e-3."""
+    (0.66 / 0.13 %; before 7.9 / 4.3 %), the shock within one cell (-0.54 / -0.59), total
+    energy to 1e-8 (2.5e-10 / 2.9e-9), and the L1 density error converging at order > 0.7
+    (0.85: 5.85e-3 / 3.25e-3, the scene's artificial viscosity c2 = 0.5; without it 0.81,
+    5.63e-3 / 3.22e-3; before the sensor 0.56)."""
     ms = [shocks.run_tube(shocks.SOD, n) for n in (100, 200)]
     for m in ms:
         print(f"Sod {m.cells}: L1 {m.l1_density:.3e}, plateau {m.plateau_error:+.4f} "
@@ -87,7 +88,7 @@ def test_the_artificial_viscosity_heats_and_keeps_the_energy():
     solver's tolerance as without it (drift < 1e-8; measured 1.0e-10), q does act (the
     profile moves: L1 density 1.12e-2 against 9.96e-3 without it, the shock more smeared),
     the shock stays within a cell of the exact one and no energy goes negative."""
-    off = shocks.run_tube(shocks.SOD, 50)
+    off = shocks.run_tube(shocks.SOD, 50, extra=("solver.viscosity_quadratic=0",))
     on = shocks.run_tube(shocks.SOD, 50, extra=("solver.viscosity_linear=0.5",
                                                 "solver.viscosity_quadratic=1.0"))
     print(f"L1 {off.l1_density:.3e} -> {on.l1_density:.3e}, dE {on.energy_drift:+.1e}")
