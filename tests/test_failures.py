@@ -154,13 +154,17 @@ def _complete_rows(path):
 
 
 def test_sigterm_checkpoints_and_restarts(tmp_path, serial):
+    """(With a misspelt PETSc option, which the interrupted run names before its end.)"""
     out = tmp_path / "term"
-    p = _start(out, "--set", "time.end=100", "--set", "output.fields_every=3")
+    p = _start(out, "--set", "time.end=100", "--set", "output.fields_every=3",
+               "-flipfem_step_snes_monitr")
     _wait_rows(out / "diagnostics.csv", 5, p)
     p.send_signal(signal.SIGTERM)
     _, err = p.communicate(timeout=120)
     assert p.returncode == 4, err
-    assert len(err.strip().splitlines()) == 1 and "SIGTERM" in err and "--restart" in err
+    warning, end = err.strip().splitlines()
+    assert "never used" in warning and warning.endswith(" -flipfem_step_snes_monitr")
+    assert "SIGTERM" in end and "--restart" in end
     assert not (out / io.LOCK).exists()               # released on exit 4
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "interrupted" and s["exit_status"] == 4
