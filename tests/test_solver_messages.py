@@ -94,21 +94,27 @@ def test_reason_names():
     assert solver.reason_name(PETSc.KSP.ConvergedReason, 123) == "UNKNOWN"
 
 
-@pytest.mark.parametrize("over, words", [
+@pytest.mark.parametrize("name, over, words", [
     # one Krylov iteration per Newton step: every linear solve fails, and at snes_max_it
     # failures SNES gives up
-    (["solver.snes_max_it=2", "solver.ksp_max_it=1"],
+    ("kelvin_helmholtz", ["solver.snes_max_it=2", "solver.ksp_max_it=1"],
      ["SNES reason -3 DIVERGED_LINEAR_SOLVE", "KSP reason -3 DIVERGED_MAX_IT",
       "solver.ksp_max_it (now 1)", "solver.preconditioner", "time.dt (now 0.02)"]),
     # one Newton iteration against tolerances it cannot reach
-    (["solver.snes_max_it=1", "solver.snes_rtol=1e-15", "solver.snes_atol=1e-300"],
+    ("kelvin_helmholtz", ["solver.snes_max_it=1", "solver.snes_rtol=1e-15",
+                          "solver.snes_atol=1e-300"],
      ["SNES reason -5 DIVERGED_MAX_IT", "solver.snes_max_it (now 1)", "solver.snes_rtol",
       "time.dt (now 0.02)"]),
+    # Noh's implosion at a Courant number of 100 (dt 0.6, 0.3): the cells at the centre
+    # invert, the residual is NaN
+    ("noh", ["time.cfl=100"],
+     ["SNES reason -4 DIVERGED_FNORM_NAN: a cell would invert", "lower time.cfl (now 100)"]),
 ])
-def test_a_failed_step_names_the_reason_and_the_key(over, words, tmp_path, capsys, serial):
+def test_a_failed_step_names_the_reason_and_the_key(name, over, words, tmp_path, capsys,
+                                                    serial):
     out = tmp_path / "run"
     sets = [a for o in over for a in ("--set", o)]
-    assert cli.main(["run", "kelvin_helmholtz", "--quiet", "--out", str(out), *SMALL, *sets,
+    assert cli.main(["run", name, "--quiet", "--out", str(out), *SMALL, *sets,
                      "--set", "solver.retries=1"]) == 3
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1, err

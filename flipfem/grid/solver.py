@@ -336,7 +336,7 @@ class LagrangianStep:
                          f"(now {s.snes_rtol:g}) / solver.snes_atol (now {s.snes_atol:g}), "
                          f"or {smaller}")
         if code == R.DIVERGED_FNORM_NAN:
-            return why + " (a cell would invert, or a state is not finite)", smaller
+            return why + ": a cell would invert, or a state is not finite", smaller
         if code == R.DIVERGED_FUNCTION_COUNT:
             return why, f"raise -{OPTIONS_PREFIX}snes_max_funcs, or {smaller}"
         if code == R.DIVERGED_LINE_SEARCH:
