@@ -479,26 +479,26 @@ def movie_figure(fr: Frames, field_name: str = "density", colour: str = "tracer"
         (figure, axes, colour bars, field range, particle range).
     """
     from matplotlib import cm, colors
+    from mpl_toolkits.axes_grid1 import make_axes_locatable
 
     plt = _plt()
     Xl, _, _, _ = _panel_geometry(fr, plane)
     aspect = panel_aspect(Xl)
     frames = range(len(fr.times))
     cols = 2 if any(fr.particles) else 1
-    fig, axes = plt.subplots(1, cols, figsize=(4.0 * cols, 3.2 * aspect + 0.8), squeeze=False,
-                             constrained_layout=True)
+    fig, axes = plt.subplots(1, cols, figsize=(4.0 * cols, 3.2 * aspect + 0.8), squeeze=False)
     frange = _field_range(fr, frames, field_name, plane)
     prange = _particle_range(fr, frames, colour, plane)
-    bars = [colorbar(fig, cm.ScalarMappable(colors.Normalize(*frange),
-                                            "coolwarm" if field_name == "tracer" else "viridis"),
-                     ax=axes[0, 0], shrink=0.9, label=_field_label(field_name))]
+    specs = [(frange, field_name, _field_label(field_name))]
     if cols == 2:
-        bars.append(colorbar(fig, cm.ScalarMappable(colors.Normalize(*prange),
-                                                    "coolwarm" if colour == "tracer"
-                                                    else "viridis"),
-                             ax=axes[0, 1], shrink=0.9,
-                             label="started above (1)" if colour == "tracer"
-                             else colour))
+        specs.append((prange, colour, "started above (1)" if colour == "tracer" else colour))
+    bars = []
+    for ax, (rng, name, label) in zip(axes[0], specs, strict=True):
+        # a colour bar as tall as its panel, beside it (the panel is cleared frame by frame)
+        cax = make_axes_locatable(ax).append_axes("right", size="5%", pad=0.08)
+        norm = colors.Normalize(*rng)
+        bars.append(colorbar(fig, cm.ScalarMappable(norm, "coolwarm" if name == "tracer"
+                                                    else "viridis"), cax=cax, label=label))
     return fig, axes, bars, frange, prange
 
 
@@ -523,6 +523,8 @@ def movie(fr: Frames, path: Path, field_name: str = "density", colour: str = "tr
             if cols == 2:
                 _draw_particles(axes[0, 1], fr, i, colour, plane, *prange)
                 axes[0, 1].set_title(f"particles: {colour}", fontsize=9)
+            if i == 0:          # laid out once, on the first frame's labels: no jitter
+                fig.tight_layout()
             writer.grab_frame()
     plt.close(fig)
     return path
