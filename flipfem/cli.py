@@ -131,15 +131,16 @@ def _parser() -> argparse.ArgumentParser:
     plot.add_argument("folder", metavar="RUN_DIR", help="a run folder")
     plot.add_argument("--field", default=None, help="cell field of the upper row (default: "
                       "tracer where recorded, but density or |B| where the tracer shows "
-                      "nothing: shock capturing, two states side by side, a tracer that stays "
-                      "the same)")
+                      "nothing: shock capturing, two states side by side, no motion along "
+                      "the last axis)")
     plot.add_argument("--colour", default=None, help="particle colour (default: tracer, the "
                       "side the fluid started on, where that is the default field, else speed)")
     plot.add_argument("--times", default=None, help="comma-separated times (the nearest "
                       "recorded frames; default: up to --count evenly spread)")
     plot.add_argument("--count", type=int, default=6, help="frames drawn (default 6)")
     plot.add_argument("--slice", default=None, metavar="AXIS=VALUE",
-                      help="3D runs: the plane drawn (default: y through the middle)")
+                      help="3D runs: the plane drawn (default: y through the middle, or "
+                      "the axis one cell thick)")
     plot.add_argument("--movie", action="store_true", help="also write movie.gif (pillow) of "
                       "every frame of the source")
     plot.add_argument("--source", choices=("auto", "snapshots", "fields"), default="auto",

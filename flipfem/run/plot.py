@@ -16,7 +16,8 @@ resolution, which ``--set`` may have changed, is left out of them). Colour bars 
 labels (no offset) and, in a movie, one range over all its frames. The upper row shows the
 passive colour, except where it shows nothing of what happens (:func:`default_field`: scenes
 that capture shocks, an initial density that varies but not along the last axis, a passive
-colour that stays the same), which show the density or |B|.
+colour uniform from the start or no motion along the last axis), which show the density or
+|B|.
 
 Field lines of a 2D field are contours of the flux function A (B = curl(A e_3), so
 B_1 = dA/dx_2, B_2 = -dA/dx_1), integrated along the logical lines of cell centres:
