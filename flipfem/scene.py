@@ -83,7 +83,10 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
     "physics": (
         Option("terms", "str_list", ("hydro",), "physics terms to build and run",
                choices=TERMS),
-        Option("gamma", "float", 5.0 / 3.0, "ratio of specific heats", lo=1.0, lo_open=True),
+        Option("gamma", "float", 5.0 / 3.0, "ratio of specific heats (1 + 2/f for an ideal gas "
+               "of f degrees of freedom: at most 3; bounded at 10, as the sound speed and the "
+               "step's pressure stiffness grow with it: at 1e300 no step converges)", lo=1.0,
+               lo_open=True, hi=10.0),
         Option("eta", "float", 0.0, "magnetic diffusivity (resistivity / mu0); needs 'resistive'",
                unit="length^2/time", lo=0.0),
         Option("sustain_current", "bool", False, "resistive: E = eta (J - J0), J0 the first "
@@ -517,8 +520,12 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
     mesh["periodic"] = mesh["periodic"] or (False,) * dim
     if kind == "box":
         _check_distortion(mesh, at)
+    box = None      # the mesh's bounding box (lo, hi), where it is known before a mesh exists
+    if kind == "box":
+        box = (mesh["origin"], tuple(o + L for o, L in zip(mesh["origin"], mesh["size"],
+                                                             strict=True)))
     if kind == "gmsh" and check_files:
-        mesh["cells"] = _check_gmsh_file(mesh, dim, at("mesh", "file"))
+        mesh["cells"], box = _check_gmsh_file(mesh, dim, at("mesh", "file"))
 
     physics, _ = section_values("physics", OPTIONS["physics"], dim)
     _check_physics(physics, at)
@@ -547,6 +554,11 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
     if missing:
         raise SceneError(at("physics", "terms"), "physics.terms",
                          f"initial condition {ic_name!r} needs " + ", ".join(sorted(missing)))
+    if box is not None:     # the condition evaluated as the run will: refused here, not there
+        failed = conditions.trial(ic, params, _SECTION_CLASSES["physics"](**physics), *box,
+                                  cells=mesh["cells"])
+        if failed:
+            raise SceneError(at("initial", failed[0]), f"initial.{failed[0]}", failed[1])
 
     kin = _kinematic_section(raw, mesh, physics, at)
 
@@ -764,8 +776,9 @@ def _find_mesh_file(name: str, base_dir: Path, where: str) -> Path:
                      + ", ".join(looked) + ")")
 
 
-def _check_gmsh_file(mesh, dim, where) -> tuple[int, ...]:
-    """Open the gmsh file, check cells/faces/periodicity; returns the logical cell counts."""
+def _check_gmsh_file(mesh, dim, where) -> tuple[tuple[int, ...], tuple]:
+    """Open the gmsh file, check cells/faces/periodicity; returns the logical cell counts and
+    the bounding box (lo, hi) of its vertices."""
     from flipfem.geometry import gmshmesh
 
     try:
@@ -775,7 +788,9 @@ def _check_gmsh_file(mesh, dim, where) -> tuple[int, ...]:
                 gmshmesh.periodic_translation(X, a)
     except gmshmesh.MeshError as e:
         raise SceneError(where, "mesh.file", str(e)) from None
-    return tuple(int(n) - 1 for n in X.shape[:-1])
+    pts = X.reshape(-1, X.shape[-1])
+    box = (tuple(pts.min(axis=0).tolist()), tuple(pts.max(axis=0).tolist()))
+    return tuple(int(n) - 1 for n in X.shape[:-1]), box
 
 
 # -- documentation ---------------------------------------------------------------------------

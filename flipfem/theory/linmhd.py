@@ -6,9 +6,23 @@ It lets tests and demos compute the eigenvalue of the exact profile they initial
 2D compressible ideal/resistive MHD, background depends on z only, perturbation ~ exp(i k x + sigma t).
 Variables: rho1, vx1, vz1, p1, psi1 (flux function, Bx = dpsi/dz, Bz = -dpsi/dx), mu0 = 1.
 Gravity acts in -z. Walls at z=z0,z1: vz1 = 0, psi1 = 0.
+
+The spectrum is computed in the frame moving with the mid-range flow speed U_c (the mean of
+the largest and smallest U at the collocation points) and shifted back by -i k U_c: a Galilean
+boost of any size changes the eigenvalues only by that shift, so the filter of spurious
+eigenvalues (|sigma| >= 1e6 in the moving frame) does not remove the physical ones.
 """
 import numpy as np
 import scipy.linalg as sla
+
+#: eigenvalues of this modulus or more (in the frame moving with U_c) are taken as spurious
+SPURIOUS = 1e6
+
+
+class NoEigenvalue(ValueError):
+    """The profile has no eigenvalue below :data:`SPURIOUS` in the moving frame: its
+    frequencies (k times the flow's spread, the sound and Alfven speeds over the collocation
+    spacing) are too large for the collocation; rescale the problem's units."""
 
 
 def cheb(N):
@@ -31,6 +45,9 @@ def solve(N, z0, z1, k, rho0, U, psi0p, g=0.0, gam=5/3., p_at_top=1.0, eta=0.0, 
     Dz = np.diag(1/dzdxi) @ D
     Dz2 = Dz @ Dz
     r = rho0(z); u = U(z); b = psi0p(z)           # b = Bx0
+    u_c = 0.5 * (float(np.max(u)) + float(np.min(u))) if np.all(np.isfinite(u)) else 0.0
+    u = u - u_c                                    # the moving frame (see the module text)
+    shift = -1j * k * u_c
     rp = Dz @ r; up = Dz @ u; bp = Dz @ b          # J0 = bp
     # hydrostatic pressure: p0' = -rho0 g - b b'
     # integrate from top (z=z1 is index 0) using spectral integration via cumulative trapezoid on fine grid
@@ -57,15 +74,26 @@ def solve(N, z0, z1, k, rho0, U, psi0p, g=0.0, gam=5/3., p_at_top=1.0, eta=0.0, 
             A[row, :] = 0; A[row, row] = 1; Bm[row, :] = 0
     if vectors:  # flipfem addition: the fastest mode's eigenvector, split by variable
         w, V = sla.eig(A, Bm)
-        ok = np.isfinite(w) & (np.abs(w) < 1e6)
+        ok = np.isfinite(w) & (np.abs(w) < SPURIOUS)
+        if not ok.any():
+            raise _no_eigenvalue(k, u_c)
         i = np.flatnonzero(ok)[np.argmax(w[ok].real)]
         v = V[:, i]
         names = ("rho", "vx", "vz", "p", "psi")
-        return w[i], z, {nm: v[j * n:(j + 1) * n] for j, nm in enumerate(names)}
+        return w[i] + shift, z, {nm: v[j * n:(j + 1) * n] for j, nm in enumerate(names)}
     w = sla.eig(A, Bm, right=False)
     w = w[np.isfinite(w)]
-    w = w[np.abs(w) < 1e6]
-    return w[np.argmax(w.real)], z
+    w = w[np.abs(w) < SPURIOUS]
+    if w.size == 0:
+        raise _no_eigenvalue(k, u_c)
+    return w[np.argmax(w.real)] + shift, z
+
+
+def _no_eigenvalue(k, u_c) -> NoEigenvalue:
+    return NoEigenvalue(f"the linear theory of this profile (k = {k:.4g}, flow {u_c:.4g} at "
+                        f"the layer) has no finite eigenvalue below {SPURIOUS:g} in the "
+                        "layer's frame: its speeds are too large for the collocation (rescale "
+                        "the units)")
 
 def growth(N, *a, **kw):
     s, _ = solve(N, *a, **kw)

@@ -40,6 +40,7 @@ from flipfem.problems.conditions import (  # noqa: F401
 )
 from flipfem.problems.conditions.base import (
     INITIAL_CONDITIONS,
+    ConditionError,
     Context,
     InitialCondition,
     State,
@@ -49,6 +50,7 @@ from flipfem.problems.conditions.base import (
     inadmissible,
     position_noise,
     register,
+    trial,
 )
 from flipfem.problems.conditions.fields import (
     LOOP_AXIS,
@@ -61,10 +63,11 @@ from flipfem.problems.conditions.seeding import seed
 from flipfem.problems.conditions.waves import LinearWave, linear_wave, wave_frame, wave_speeds
 
 __all__ = [
-    "INITIAL_CONDITIONS", "LOOP_AXIS", "LOOP_MAX_WINDING", "Context", "InitialCondition",
-    "LinearWave", "State", "check_box_state", "context", "get", "inadmissible", "linear_wave",
-    "loop_axis", "loop_field_magnitude", "loop_potential_magnitude", "position_noise",
-    "register", "seed", "wave_frame", "wave_speeds",
+    "INITIAL_CONDITIONS", "LOOP_AXIS", "LOOP_MAX_WINDING", "ConditionError", "Context",
+    "InitialCondition", "LinearWave", "State", "check_box_state", "context", "get",
+    "inadmissible", "linear_wave", "loop_axis", "loop_field_magnitude",
+    "loop_potential_magnitude", "position_noise", "register", "seed", "trial", "wave_frame",
+    "wave_speeds",
 ]
 
 user.load_plugins()

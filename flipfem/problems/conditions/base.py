@@ -95,6 +95,43 @@ class InitialCondition:
 INITIAL_CONDITIONS: dict[str, InitialCondition] = {}
 
 
+class ConditionError(ValueError):
+    """Parameters of a condition that give no state; ``key`` names the ``[initial]`` key at
+    fault (the scene reports the problem as ``initial.KEY``)."""
+
+    def __init__(self, key: str, problem: str):
+        self.key = key
+        super().__init__(problem)
+
+
+def trial(ic: InitialCondition, params: Mapping, physics, lo, hi,
+          cells=None, max_points: int = 8) -> tuple[str, str] | None:
+    """Evaluate a condition as a run will (its ``state``, ``growth`` and ``potential``) on a
+    cell-centred lattice of the box [lo, hi] (up to ``max_points`` points per direction, at
+    most ``cells``); returns ``(key, problem)`` of the first :class:`ValueError` raised (a
+    :class:`ConditionError`'s key, else ``"kind"``), or None.
+
+    The scene's validation calls it, so that parameters no state can be made of are refused
+    before a run starts (the eigenmode seeds it computes are cached for the run).
+    """
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    n = [max_points if cells is None else max(1, min(int(c), max_points)) for c in
+         (cells if cells is not None else lo)]
+    axes = [lo[a] + (np.arange(k) + 0.5) / k * (hi[a] - lo[a]) for a, k in enumerate(n)]
+    x = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(n))
+    ctx = Context(physics=physics, lo=lo, hi=hi)
+    try:
+        with np.errstate(all="ignore"):
+            ic.state(params, x, ctx)
+            if ic.growth is not None:
+                ic.growth(params, ctx)
+            if ic.potential is not None:
+                ic.potential(params, x, ctx)
+    except ValueError as e:
+        return getattr(e, "key", "kind"), str(e)
+    return None
+
+
 def register(ic: InitialCondition) -> InitialCondition:
     """Add ``ic`` to the registry (names are unique)."""
     if ic.name in INITIAL_CONDITIONS:

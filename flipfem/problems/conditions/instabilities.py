@@ -7,6 +7,7 @@ import numpy as np
 
 from flipfem.options import Option
 from flipfem.problems.conditions.base import (
+    ConditionError,
     InitialCondition,
     _add_mode,
     _amplitude,
@@ -54,7 +55,8 @@ def _rt_state(p, x, ctx):
     z, k, half = _layer(p, x, ctx)
     g = ctx.physics.gravity
     if g is None or g[-1] >= 0.0 or np.any(np.asarray(g[:-1]) != 0.0):
-        raise ValueError("rayleigh_taylor needs gravity along -z (the last direction)")
+        raise ConditionError("kind",
+                             "rayleigh_taylor needs gravity along -z (the last direction)")
     rho, pressure = _rt_profile(p, -g[-1])
     state = {"density": rho(z), "pressure": pressure(z), "velocity": np.zeros(x.shape)}
     if p["field"] != 0.0:
@@ -118,7 +120,8 @@ def _kh_state(p, x, ctx):
         state["magnetic_field"][:, -1] = Bz
 
     if Bz != 0.0 and p["seed"] == "eigenmode":
-        raise ValueError("kelvin_helmholtz: the eigenmode seed needs field_normal = 0")
+        raise ConditionError("field_normal",
+                             "kelvin_helmholtz: the eigenmode seed needs field_normal = 0")
     profile = _kh_layer_profile(p, ctx)
     _add_mode(p, x, z, k, half, state, profile, ctx)
     return state

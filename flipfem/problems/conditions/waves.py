@@ -10,6 +10,7 @@ import numpy as np
 
 from flipfem.options import Option
 from flipfem.problems.conditions.base import (
+    ConditionError,
     Context,
     InitialCondition,
     _amplitude,
@@ -131,7 +132,7 @@ def linear_wave(kind: str, p: Mapping, ctx: Context) -> LinearWave:
     if p["modes"] is None:
         modes[:2] = 1.0
     if not np.any(modes):
-        raise ValueError(f"{kind}_wave: modes must not all be zero")
+        raise ConditionError("modes", f"{kind}_wave: modes must not all be zero")
     k = 2.0 * np.pi * modes / ctx.size
     frame = wave_frame(k)
     gamma = ctx.physics.gamma
@@ -140,8 +141,9 @@ def linear_wave(kind: str, p: Mapping, ctx: Context) -> LinearWave:
     Bf = np.array([p["field_parallel"], p["field_perp1"], p["field_perp2"]])
     if d == 2:
         if Bf[2] != 0.0:
-            raise ValueError(f"{kind}_wave: in 2D the field has in-plane components only; set "
-                             "initial.field_perp2 = 0 (or run on a thin 3D box)")
+            raise ConditionError("field_perp2", f"{kind}_wave: in 2D the field has in-plane "
+                                 "components only; set initial.field_perp2 = 0 (or run on a "
+                                 "thin 3D box)")
         Bf = Bf[:2]
     s = 1.0 if p["direction"] == "right" else -1.0
     c = s * wave_speeds(rho, pres, Bf, gamma)[kind]
@@ -152,26 +154,31 @@ def linear_wave(kind: str, p: Mapping, ctx: Context) -> LinearWave:
     drho = dp = 0.0
     if kind == "alfven":
         if d == 2:
-            raise ValueError("alfven_wave needs a 3D mesh (a thin periodic box is 2.5D): in 2D "
-                             "the Alfven mode's velocity and field are out of the plane")
+            raise ConditionError("kind", "alfven_wave needs a 3D mesh (a thin periodic box is "
+                                 "2.5D): in 2D the Alfven mode's velocity and field are out "
+                                 "of the plane")
         if Bf[0] == 0.0:
-            raise ValueError("alfven_wave: field_parallel = 0 has no propagating Alfven mode")
+            raise ConditionError("field_parallel", "alfven_wave: field_parallel = 0 has no "
+                                 "propagating Alfven mode")
         nb = np.linalg.norm(bperp)
         n = np.array([0.0, -bperp[2], bperp[1]]) / nb if nb > 0 else np.array([0.0, 0.0, 1.0])
         du = n
         dB = -(Bf[0] / c) * n
     else:
         if c == 0.0:
-            raise ValueError(f"{kind}_wave: zero phase speed (no field along k)")
+            raise ConditionError("field_parallel",
+                                 f"{kind}_wave: zero phase speed (no field along k)")
         du[0] = 1.0
         drho, dp = rho / c, rho * a2 / c
         if not np.any(bperp != 0.0) and abs(c * c - a2) > 1e-12 * a2:
-            raise ValueError(f"{kind}_wave: with B along k this mode is the transverse one at "
-                             "c = b_par (an Alfven wave); give field_perp1 or field_perp2")
+            raise ConditionError("field_perp1", f"{kind}_wave: with B along k this mode is the "
+                                 "transverse one at c = b_par (an Alfven wave); give "
+                                 "field_perp1 or field_perp2")
         if np.any(bperp != 0.0):
             gap = c * c - bx2
             if abs(gap) < 1e-12 * max(a2, bx2):
-                raise ValueError(f"{kind}_wave: degenerate with the Alfven wave (c = b_par)")
+                raise ConditionError("field_parallel",
+                                     f"{kind}_wave: degenerate with the Alfven wave (c = b_par)")
             dB = c * bperp / gap
             du = du - Bf[0] * bperp / (rho * gap)
         norm = np.linalg.norm(du)
