@@ -35,6 +35,9 @@ from flipfem.options import Option, SceneError, toml_value
 from flipfem.problems import conditions, kinematic
 from flipfem.problems.conditions import user
 
+#: the largest PETSc integer (32-bit indices): a bound of iteration counts and of the numbers of
+#: cells and of particles per cell
+PETSC_INT_MAX = 2**31 - 1
 #: Physics terms a scene can switch on; only the listed ones are built and run.
 TERMS = ("hydro", "magnetic", "resistive", "gravity")
 #: Fields the output can write (cell or vertex functions, as XDMF).
@@ -138,12 +141,14 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
         Option("snes_rtol", "float", 1e-8, "nonlinear relative tolerance", lo=0.0, lo_open=True,
                hi=1.0, hi_open=True),
         Option("snes_atol", "float", 1e-12, "nonlinear absolute tolerance", lo=0.0, lo_open=True),
-        Option("snes_max_it", "int", 30, "nonlinear iterations per step", lo=1),
+        Option("snes_max_it", "int", 30, "nonlinear iterations per step (a PETSc integer: at "
+               "most 2^31 - 1)", lo=1, hi=PETSC_INT_MAX),
         Option("ksp_type", "str", "gmres", "Krylov method of the Jacobian-free Newton steps",
                choices=("gmres", "fgmres", "cr", "bcgs")),
         Option("ksp_rtol", "float", 1e-6, "Krylov relative tolerance", lo=0.0, lo_open=True,
                hi=1.0, hi_open=True),
-        Option("ksp_max_it", "int", 200, "Krylov iterations per Newton step", lo=1),
+        Option("ksp_max_it", "int", 200, "Krylov iterations per Newton step (a PETSc integer: "
+               "at most 2^31 - 1)", lo=1, hi=PETSC_INT_MAX),
         Option("preconditioner", "str", "schur_hypre",
                "schur_hypre / schur_gamg: the Jacobian's wave operator (pressure, Maxwell "
                "stress, lumped mass and hourglass viscosity diagonal) inverted through its "
@@ -230,7 +235,8 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
         Option("particles", "bool", True, "write particles.h5"),
         Option("snapshots", "int", 0, "record the density, B and a particle sample at this "
                "many evenly spaced times (snapshots.npz) and draw snapshots.png and "
-               "energy.png (0: none)", lo=0),
+               "energy.png (0: none; the times are held in memory: at most 10000)", lo=0,
+               hi=10000),
         Option("snapshot_times", "float_list", (), "the snapshots' times instead of evenly "
                "spaced ones (the end is always recorded)", unit="time", lo=0.0),
         Option("checkpoint_every", "int", 0, "steps between checkpoints (checkpoints/ckpt_<step>"
@@ -564,6 +570,7 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
 
     particles, ptab = section_values("particles", OPTIONS["particles"], dim)
     particles["per_cell"] = particles["per_cell"] or (4,) * dim
+    _check_counts(mesh, particles, at)
     if particles["moments"] == "potential" and ic.potential is None:
         raise SceneError(at("particles", "moments"), "particles.moments",
                          f"initial condition {ic_name!r} gives no vector potential; "
@@ -678,6 +685,19 @@ def _check_grading(mesh, dim, at):
             if not lo < centre[a] < hi:
                 raise SceneError(at("mesh", "grading_centre"), "mesh.grading_centre",
                                  f"entry {a} = {centre[a]:g} is outside the box ({lo:g}, {hi:g})")
+    from flipfem.geometry import mesh as fmesh
+
+    for a, g in enumerate(mesh["grading"]):
+        if g == "uniform":
+            continue
+        with np.errstate(all="ignore"):     # an absurd ratio: no finite vertices
+            x = fmesh.spacing(mesh["cells"][a], mesh["origin"][a], mesh["size"][a], g,
+                              ratio[a], None if centre is None else centre[a])
+        if not (np.all(np.isfinite(x)) and np.all(np.diff(x) > 0.0)):
+            raise SceneError(at("mesh", "grading_ratio"), "mesh.grading_ratio",
+                             f"entry {a} = {ratio[a]:g} gives no {g} spacing of "
+                             f"{mesh['cells'][a]} cells (a cell of zero width, or vertices "
+                             "that are not finite); use a value nearer 1")
 
 
 def _check_distortion(mesh, at):
@@ -724,6 +744,20 @@ def _check_physics(physics, at):
     if physics["gravity"] is not None and "gravity" not in terms:
         raise SceneError(at("physics", "gravity"), "physics.gravity",
                          "is set but 'gravity' is not among physics.terms")
+
+
+def _check_counts(mesh, particles, at):
+    """The numbers of cells and of particles per cell each fit a PETSc integer (the memory a
+    run needs is estimated from them, before it starts: flipfem.run.simulation.preflight)."""
+    for section, key, counts in (("mesh", "cells", mesh["cells"]),
+                                 ("particles", "per_cell", particles["per_cell"])):
+        total = 1
+        for n in counts or ():
+            total *= int(n)
+        if total > PETSC_INT_MAX:
+            raise SceneError(at(section, key), f"{section}.{key}",
+                             f"{' x '.join(map(str, counts))} = {total:.3g} in all, more than "
+                             f"a PETSc integer holds (2^31 - 1)")
 
 
 def _check_control(control, particles, at):

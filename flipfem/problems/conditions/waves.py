@@ -157,9 +157,9 @@ def linear_wave(kind: str, p: Mapping, ctx: Context) -> LinearWave:
             raise ConditionError("kind", "alfven_wave needs a 3D mesh (a thin periodic box is "
                                  "2.5D): in 2D the Alfven mode's velocity and field are out "
                                  "of the plane")
-        if Bf[0] == 0.0:
-            raise ConditionError("field_parallel", "alfven_wave: field_parallel = 0 has no "
-                                 "propagating Alfven mode")
+        if Bf[0] == 0.0 or c == 0.0:
+            raise ConditionError("field_parallel", f"alfven_wave: field_parallel = "
+                                 f"{Bf[0]:g} has no propagating Alfven mode (zero phase speed)")
         nb = np.linalg.norm(bperp)
         n = np.array([0.0, -bperp[2], bperp[1]]) / nb if nb > 0 else np.array([0.0, 0.0, 1.0])
         du = n
