@@ -65,6 +65,7 @@ LONG_TESTS = (
     "tests/test_field_loop_3d.py::test_field_loop_3d_moving_loop_on_any_number_of_ranks",
     "tests/test_field_loop_3d.py::test_field_loop_3d_solenoidal_and_energy",
     "tests/test_fuzz.py::test_mutated_scene_runs_or_is_refused_cleanly",
+    "tests/test_fuzz.py::test_scene_at_bounds_and_extremes_sample",
     "tests/test_gmshmesh.py::test_scripts_reproduce_ready_meshes",
     "tests/test_gmshmesh.py::test_structured_from_cells_errors",
     "tests/test_gmshmesh.py::test_structured_from_cells_recovers_scrambled_grid",
