@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import textwrap
 import time
 from pathlib import Path
 
@@ -37,13 +38,13 @@ HERE = Path(__file__).resolve().parent
 REFERENCE = HERE / "data" / "orszag_tang_athena_t0.5.npz"
 VARIANTS = {"defaults": (), "always": ("solver.field_heating=always",),
             "off": ("solver.shock_compression=0", "solver.field_heating=never"),
-            "viscosity": ("solver.viscosity_linear=0.5", "solver.viscosity_quadratic=1"),
-            "viscosity_quadratic": ("solver.viscosity_quadratic=1",)}
-LABEL = {"defaults": "defaults (shock sensor, heating in shocked steps)",
+            "no_viscosity": ("solver.viscosity_quadratic=0",),
+            "linear_viscosity": ("solver.viscosity_linear=0.5", "solver.viscosity_quadratic=1")}
+LABEL = {"defaults": "defaults (shock sensor, viscosity c2 = 0.5, heating in shocked steps)",
          "always": "heating in every step",
          "off": "shock sensor and heating off (as before both)",
-         "viscosity": "artificial viscosity c1 = 0.5, c2 = 1 in shocked cells",
-         "viscosity_quadratic": "artificial viscosity c1 = 0, c2 = 1 in shocked cells"}
+         "no_viscosity": "no artificial viscosity (the scene's c2 = 0.5 set to 0)",
+         "linear_viscosity": "artificial viscosity c1 = 0.5, c2 = 1"}
 
 
 def run(n: int, extra=()) -> dict:
@@ -128,7 +129,8 @@ def _plot(kept, n, rref) -> None:
         im = ax.imshow(rho.T, origin="lower", extent=(0, 1, 0, 1), vmin=lo, vmax=hi,
                        cmap="viridis")
         err = np.mean(np.abs(rho - rref)) / np.mean(rref)
-        ax.set_title(f"{title}\nL1 {100 * err:.2f} %" if rho is not rref else title,
+        label = textwrap.fill(title, 30)
+        ax.set_title(f"{label}\nL1 {100 * err:.2f} %" if rho is not rref else label,
                      fontsize=9)
         ax.set_xticks([0, 0.5, 1])
         ax.set_yticks([0, 0.5, 1])
