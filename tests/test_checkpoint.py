@@ -156,23 +156,51 @@ def test_read_round_trip(tmp_path, comm):
 
 
 @pytest.mark.mpi
-def test_checkpoint_refuses_another_rank_count(shared_tmp, comm):
+def test_a_checkpoint_is_read_on_any_number_of_ranks(shared_tmp, comm):
+    """A checkpoint of one rank group read on any number of ranks: rank 0 reads the group
+    (group g goes to rank g % size), the other ranks none; each knows the particle arrays'
+    names, dtypes and shapes (for an empty store), and on as many ranks as wrote it the
+    rank's own group is also ``particles`` and ``arrays``."""
     from mpi4py import MPI
 
     if comm.rank == 0:
         checkpoint.write(shared_tmp, 7, {"time": 1.0, "state": {}},
-                         {"particles": {"mass": np.ones(3), "cell": np.arange(3)}},
-                         comm=MPI.COMM_SELF)
+                         {"particles": {"mass": np.ones(3), "cell": np.arange(3),
+                                        "x": np.zeros((3, 2))},
+                          "arrays": {"cell_logical": np.arange(4)}}, comm=MPI.COMM_SELF)
     comm.Barrier()
-    path = checkpoint.path_for(shared_tmp, 7)
-    if comm.size == 1:
-        ck = checkpoint.read(path, comm)
-        assert list(ck["particles"]) == ["mass", "cell"]          # the store's order
-        assert ck["attrs"]["step"] == 7 and ck["particles"]["mass"].tolist() == [1, 1, 1]
-    else:
-        with pytest.raises(checkpoint.CheckpointError, match="same number"):
-            checkpoint.read(path, comm)
+    ck = checkpoint.read(checkpoint.path_for(shared_tmp, 7), comm)
+    assert ck["attrs"]["step"] == 7 and ck["attrs"]["ranks"] == 1
+    assert [(k, np.dtype(d), tuple(s)) for k, d, s in ck["fields"]] == [
+        ("mass", np.float64, ()), ("cell", np.int64, ()), ("x", np.float64, (2,))]
+    assert [p["group"] for p in ck["parts"]] == ([0] if comm.rank == 0 else [])
+    if comm.rank == 0:
+        part = ck["parts"][0]
+        assert list(part["particles"]) == ["mass", "cell", "x"]          # the store's order
+        assert part["particles"]["mass"].tolist() == [1, 1, 1]
+        assert part["arrays"]["cell_logical"].tolist() == [0, 1, 2, 3]
+    assert ck["particles"] == (ck["parts"][0]["particles"] if comm.size == 1 else {})
+    assert checkpoint.groups_of(5, 1, 2) == [1, 3] and checkpoint.groups_of(2, 2, 3) == []
     comm.Barrier()
+
+
+def test_an_old_checkpoint_on_another_rank_count_is_refused(comm):
+    """A checkpoint that does not record its cells by logical id (written before they were
+    recorded) cannot be fitted to another number of ranks: refused, naming the rank count
+    it was written on."""
+    from flipfem import scene as scn
+    from flipfem.run import simulation
+
+    sim = simulation.Simulation(scn.load("kelvin_helmholtz", [
+        "mesh.cells=[4, 4]", "particles.per_cell=[2, 2]", "output.particles=false"]), comm)
+    written = comm.size + 1
+    arrays = sim.store.arrays()
+    ck = {"attrs": {"ranks": written},
+          "fields": [(k, v.dtype.str, v.shape[1:]) for k, v in arrays.items()],
+          "parts": [{"group": comm.rank, "particles": arrays, "arrays": {}}]}
+    with pytest.raises(checkpoint.CheckpointError, match=f"restart it on {written} "):
+        checkpoint.fit(sim.lm, ck)
+    sim.destroy()
 
 
 def _gathered(store, comm):
@@ -231,6 +259,147 @@ def test_restart_on_another_partition_redistributes_the_state(case, comm):
 def natural_x(lm, store):
     from flipfem.geometry import natural
     return natural.push_forward(lm.vertex_coords, lm.cell_vertices, store.cell, store.xi)
+
+
+# -- another number of ranks -------------------------------------------------------------------
+#: (ranks that write the checkpoint, ranks that continue it); a pair runs in the session of
+#: as many ranks as its larger count (the Makefile's 2- and 3-rank sessions), on the first ranks
+RANK_PAIRS = [(2, 1), (1, 2), (2, 3), (3, 2)]
+#: the diagnostics totals compared
+TOTALS = ("mass", "momentum_x", "momentum_y", "momentum_z", "kinetic", "internal", "magnetic",
+          "total")
+#: the totals that are zero but for round-off (by symmetry; the helix is a static
+#: equilibrium): compared relative to their natural scale instead of their value
+NOISE = {"magnetic": ("momentum_x", "momentum_y", "momentum_z"),
+         "magnetic_3d": ("momentum_x", "momentum_y", "momentum_z", "kinetic")}
+#: the solves converged to round-off: their preconditioners (BoomerAMG, GAMG) coarsen each
+#: rank's part of the mesh, so on another number of ranks the iterates differ at the solver
+#: tolerances (at the defaults the tearing run's kinetic energy, continued 2 -> 1, came out
+#: 3.5e-9 off, as the uninterrupted 1-rank run against the 2-rank one: 5.0e-9)
+TIGHT = ["solver.snes_rtol=1e-13", "solver.snes_atol=1e-15", "solver.ksp_rtol=1e-10",
+         "solver.projection_rtol=1e-14", "solver.field_transfer_rtol=1e-14"]
+
+
+def _on_ranks(comm, n, out, sets, scene=None, restart=None):
+    """``flipfem run SCENE`` or ``flipfem run --restart CHECKPOINT`` into ``out`` with the
+    ``--set`` overrides ``sets``, on the first ``n`` ranks of ``comm`` (collective over
+    ``comm``; the other ranks wait). On all of ``comm`` through the command line; on fewer
+    through what the command line calls (:func:`flipfem.run.simulation.run` on a
+    sub-communicator, the checkpoint read, verified and checked against its run as
+    :func:`flipfem.cli.main` does). Returns the exit status on every rank (0: finished)."""
+    import tomllib
+
+    from mpi4py import MPI
+
+    from flipfem import scene as scn
+    from flipfem.run import simulation
+
+    if n == comm.size:
+        first = [scene] if restart is None else ["--restart", str(restart)]
+        return _run([*first, "--out", str(out), *[a for s in sets for a in ("--set", s)]])
+    sub = comm.Split(0 if comm.rank < n else MPI.UNDEFINED, comm.rank)
+    error = None
+    if sub != MPI.COMM_NULL:
+        try:
+            if restart is None:
+                simulation.run(scn.load(scene, sets), str(out), quiet=True, comm=sub)
+            else:
+                data = checkpoint.read(restart, sub)
+                text = data["attrs"]["scene"]
+                base = scn.validate(tomllib.loads(text), str(restart), check_files=False)
+                raw = tomllib.loads(text)
+                origins = scn.apply_overrides(raw, sets)
+                assert set(origins) <= cli.RESTART_SAFE
+                checkpoint.check_fits(restart, data["attrs"], base, cli.RESTART_SAFE, sub)
+                data["from"] = str(checkpoint.folder_of(restart))
+                data["path"] = str(restart)
+                simulation.run(scn.validate(raw, str(restart), origins=origins,
+                                            default_name=base.name),
+                               str(out), quiet=True, comm=sub, restart=data)
+        except Exception as e:  # reported on every rank, not left to hang the others
+            error = f"{type(e).__name__}: {e}"
+        finally:
+            sub.Free()
+    errors = [e for e in comm.allgather(error) if e]
+    assert not errors, errors
+    return 0
+
+
+def _by_logical_vertex(ck, name):
+    """A checkpoint's vertex array ``name`` (J0) over all the rank groups ``ck`` holds, in
+    logical vertex order (each group's owned rows, keyed by its ``dof_logical``)."""
+    ids = np.concatenate([p["arrays"]["dof_logical"] for p in ck["parts"]])
+    rows = np.concatenate([np.asarray(p["arrays"][name])[: len(p["arrays"]["dof_logical"])]
+                           for p in ck["parts"]])
+    assert np.array_equal(np.sort(ids), np.arange(len(ids)))      # every vertex, once
+    out = np.empty_like(rows)
+    out[ids] = rows
+    return out
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("pair", RANK_PAIRS, ids=lambda p: f"{p[0]}to{p[1]}")
+@pytest.mark.parametrize("case", ["magnetic", "magnetic_3d"])
+def test_restart_on_another_number_of_ranks(case, pair, shared_tmp, comm):
+    """A run written on N ranks at step n and continued on M != N ranks to step 2n gives the
+    uninterrupted N-rank run's diagnostics rows to round-off: every total (mass, momentum,
+    kinetic, internal, magnetic, total energy) and the time within 1e-12 of the reference,
+    relative to the value (a total that is zero but for round-off, :data:`NOISE`: to its
+    natural scale, the total energy E or the momentum sqrt(2 M E)); the step and the
+    particle count exactly; the sustained current J0 (tearing) the same by logical vertex bit
+    for bit; the running resistive helicity change (field_helix, 3D) within 1e-12.
+
+    Not bit for bit: the particles arrive on other ranks in another order, and the sums over
+    particles and ranks (P2G, the reductions, the Krylov inner products) are taken in another
+    order. Nor to round-off at the default solver tolerances: the AMG preconditioners coarsen
+    each rank's part of the mesh, so the iterates differ at the tolerances (:data:`TIGHT`,
+    which the runs here use). The same holds between uninterrupted runs on N and on M ranks;
+    the continuation is compared with the run that wrote its checkpoint."""
+    from mpi4py import MPI
+
+    written, continued = pair
+    if max(pair) != comm.size:
+        pytest.skip(f"runs in a session of {max(pair)} MPI ranks")
+    name, sets, n = SCENES[case]
+    sets = [*sets, *TIGHT]
+    whole, cut, moved = shared_tmp / "whole", shared_tmp / "cut", shared_tmp / "moved"
+    every = f"output.checkpoint_every={n}"
+    assert _on_ranks(comm, written, whole, [*sets, f"time.max_steps={2 * n}", every],
+                     scene=name) == 0
+    assert _on_ranks(comm, written, cut, [*sets, f"time.max_steps={n}", every],
+                     scene=name) == 0
+    comm.Barrier()
+    assert _on_ranks(comm, continued, moved, [f"time.max_steps={2 * n}"],
+                     restart=checkpoint.path_for(cut, n)) == 0
+    comm.Barrier()
+    ref, got = _rows(whole), _rows(moved)
+    assert np.array_equal(got["step"], np.arange(2 * n + 1))
+    assert np.array_equal(got["particles"], ref["particles"])
+    energy = np.abs(ref["total"])
+    scale = {k: np.abs(ref[k]) for k in (*TOTALS, "time")}
+    for k in NOISE[case]:
+        scale[k] = np.sqrt(2 * ref["mass"] * energy) if k.startswith("momentum") else energy
+    for k, s in scale.items():
+        assert np.all(np.abs(got[k] - ref[k]) <= 1e-12 * s), (k, got[k] - ref[k])
+    if comm.rank == 0:
+        log = (moved / "run.log").read_text()
+        assert f"the checkpoint was written on {written} rank(s)" in log
+        assert f"{continued} rank(s)" in log
+        ck_a, ck_b = (checkpoint.read(checkpoint.path_for(f, 2 * n), MPI.COMM_SELF)
+                      for f in (whole, moved))
+        assert [p["group"] for p in ck_a["parts"]] == list(range(written))
+        assert [p["group"] for p in ck_b["parts"]] == list(range(continued))
+        sa, sb = ck_a["attrs"]["state"]["sim"], ck_b["attrs"]["state"]["sim"]
+        assert sa["step"] == sb["step"] == 2 * n and sa["J0"] == sb["J0"]
+        assert abs(sa["helicity_resistive"] - sb["helicity_resistive"]) <= 1e-12 * abs(
+            sa["helicity_resistive"])
+        if case == "magnetic":
+            assert sa["J0"]
+            ja, jb = _by_logical_vertex(ck_a, "J0"), _by_logical_vertex(ck_b, "J0")
+            assert np.array_equal(ja, jb) and np.abs(ja).max() > 0
+        else:
+            assert sa["helicity_resistive"] != 0.0
+    comm.Barrier()
 
 
 def test_an_old_checkpoint_on_another_partition_is_refused(comm):

@@ -11,19 +11,29 @@ A checkpoint ``RUN_DIR/checkpoints/ckpt_<step>.h5`` (``step`` zero-padded to 9 d
 * ``rank_<r>/particles/<name>``: every per-particle array of rank r's store (core arrays and
   extras: moments, volumes, tracer), in the rank's order (the attribute ``order`` of each
   group lists the names in the store's order);
-* ``rank_<r>/arrays/<name>``: other per-rank state (the resistive term's sustained current J0);
+* ``rank_<r>/arrays/<name>``: other per-rank state (the resistive term's sustained current J0,
+  the 3D helicity diagnostic's vector potential, the snapshots' sampling generator) and the
+  rank's owned cells and vertices by logical id (``cell_logical``, ``dof_logical``);
 * ``run/...``: what the run loop carries (rank 0): the growth-fit history, the snapshot
   records so far, the steps already written to fields/particles.
 
 The particle order and every carried array are restored exactly, so a continued run computes
-the same floating-point numbers as an uninterrupted one on the same number of ranks (a
-checkpoint refuses another rank count) when DOLFINx partitions the mesh as before. Its graph
-partitioner need not (KH 32 x 32 on 2 ranks: three restarts out of three were cut otherwise):
-each rank's cells and vertices are recorded by logical id, and :func:`repartition` then moves
-the particles and vertex arrays to the ranks that own them now (the run continues to
-round-off; the run log says so). Writing gathers everything to rank 0
-(a collective call), which writes ``ckpt_<step>.h5.tmp`` and renames it: a checkpoint file is
-either complete or absent. The newest ``keep`` checkpoints are kept.
+the same floating-point numbers as an uninterrupted one on the same number of ranks when
+DOLFINx partitions the mesh as before. Its graph partitioner need not (KH 32 x 32 on 2 ranks:
+three restarts out of three were cut otherwise): each rank's cells and vertices are recorded
+by logical id, and :func:`repartition` then moves the particles and vertex arrays to the ranks
+that own them now (the run continues to round-off; the run log says so). The same ids let a
+checkpoint written on N ranks continue on any other number M (:func:`fit`): each rank reads
+the groups :func:`groups_of` gives it (rank r: groups r, r + M, ...), the particles go to the
+owners of their logical cells and the vertex arrays are taken by logical vertex; what is not
+per rank (time, step, dt, the resistive helicity change, the growth history, the snapshot
+records and schedule, the steps dumped) is in the root attributes and ``run/``. Such a run
+continues to round-off where its solves converge to round-off; at looser tolerances it differs
+from the uninterrupted one at the solver tolerances, as runs on N and on M ranks do (the AMG
+preconditioners coarsen each rank's part of the mesh). Writing
+gathers everything to rank 0 (a collective call), which writes ``ckpt_<step>.h5.tmp`` and
+renames it: a checkpoint file is either complete or absent. The newest ``keep`` checkpoints
+are kept.
 
 A checkpoint is verified before a restart does any expensive work (:func:`read`,
 :func:`check_fits`): every array against its checksum, the attributes against theirs, the step
@@ -232,20 +242,37 @@ def _attrs_sha256(attrs) -> str:
     return _sha256(json.dumps(items, sort_keys=True).encode())
 
 
+def groups_of(written: int, rank: int, size: int) -> list[int]:
+    """The rank groups of a checkpoint written on ``written`` ranks that rank ``rank`` of
+    ``size`` reads: group g goes to rank g % size (on as many ranks as wrote it: its own)."""
+    return list(range(rank, written, size))
+
+
 def read(path: Path, comm: MPI.Comm = MPI.COMM_WORLD) -> dict:
-    """Read a checkpoint, verified (collective): ``attrs`` (with ``state`` decoded), this
-    rank's ``particles`` and ``arrays``, and (on every rank) ``run`` arrays.
+    """Read a checkpoint, verified (collective), on any number of ranks.
+
+    Rank 0 checks the root attributes and reads the ``run`` arrays (given to every rank);
+    then each rank opens the file and reads, verified, only the rank groups
+    :func:`groups_of` gives it: a checkpoint written on N ranks and read on M, rank r holds
+    groups r, r + M, ... (at most ceil(N / M) of them, none where r >= N), never the whole
+    file.
+
+    Returns:
+        ``attrs`` (with ``state`` decoded), ``run``, ``parts`` (the groups read: a list of
+        ``{"group": g, "particles": {...}, "arrays": {...}}``, the particle arrays in the
+        store's order), ``fields`` (the particle arrays' names in that order, with dtype and
+        trailing shape: what an empty store holds), and ``particles`` and ``arrays``: this
+        rank's own group where N = M, else empty (:func:`fit` builds this rank's store from
+        ``parts`` and fits the arrays).
 
     Raises:
         CheckpointError: not a checkpoint, damaged (an array or the attributes fail their
-            checksum, unreadable), a step other than its file name's, written on another
-            number of ranks.
+            checksum, unreadable), a step other than its file name's.
     """
     import h5py
 
     path = Path(path)
     out = error = None
-    parts = None
     if comm.rank == 0:
         try:
             with h5py.File(path, "r") as f:
@@ -253,21 +280,21 @@ def read(path: Path, comm: MPI.Comm = MPI.COMM_WORLD) -> dict:
                     raise CheckpointError(f"{path}: not a flipfem checkpoint")
                 attrs = {k: _plain(v) for k, v in f.attrs.items()}
                 _check_attrs(path, attrs)
-                if attrs["ranks"] != comm.size:
-                    raise CheckpointError(
-                        f"{path}: written on {attrs['ranks']} MPI rank(s); restart on the same "
-                        f"number (mpirun -n {attrs['ranks']}), not {comm.size}")
-                parts = []
-                for r in range(comm.size):
-                    g = f[f"rank_{r}"]
-                    parts.append({name: {k: _get(g[name][k], path)
-                                         for k in json.loads(g[name].attrs["order"])}
-                                  for name in g})
+                written = int(attrs["ranks"])
+                missing = [r for r in range(written) if f"rank_{r}" not in f]
+                if missing:
+                    raise CheckpointError(f"{path}: written on {written} rank(s) but holds no "
+                                          f"group rank_{missing[0]} (the file is damaged)")
+                fields = []
+                if "particles" in f["rank_0"]:
+                    g = f["rank_0/particles"]
+                    fields = [(k, g[k].dtype.str, g[k].shape[1:])
+                              for k in json.loads(g.attrs["order"])]
                 run = {}
                 if "run" in f:
                     f["run"].visititems(lambda k, v: run.__setitem__(k, _get(v, path))
                                         if isinstance(v, h5py.Dataset) else None)
-                out = {"attrs": attrs, "run": run}
+                out = {"attrs": attrs, "run": run, "fields": fields}
         except CheckpointError as e:
             error = str(e)
         except (OSError, KeyError, ValueError) as e:
@@ -275,10 +302,28 @@ def read(path: Path, comm: MPI.Comm = MPI.COMM_WORLD) -> dict:
     error = comm.bcast(error, root=0)
     if error:
         raise CheckpointError(error)
-    mine = comm.scatter(parts, root=0)
     out = comm.bcast(out, root=0)
-    out["particles"] = mine.get("particles", {})
-    out["arrays"] = mine.get("arrays", {})
+    written = int(out["attrs"]["ranks"])
+    parts = []
+    try:
+        with h5py.File(path, "r") as f:
+            for r in groups_of(written, comm.rank, comm.size):
+                g = f[f"rank_{r}"]
+                part = {name: {k: _get(g[name][k], path)
+                               for k in json.loads(g[name].attrs["order"])} for name in g}
+                parts.append({"group": r, "particles": part.get("particles", {}),
+                              "arrays": part.get("arrays", {})})
+    except CheckpointError as e:
+        error = str(e)
+    except (OSError, KeyError, ValueError) as e:
+        error = f"{path}: unreadable checkpoint ({e})"
+    error = next((e for e in comm.allgather(error) if e), None)
+    if error:
+        raise CheckpointError(error)
+    out["parts"] = parts
+    own = parts[0] if written == comm.size else {}
+    out["particles"] = own.get("particles", {})
+    out["arrays"] = own.get("arrays", {})
     return out
 
 
@@ -463,26 +508,109 @@ def repartition(lm, store, arrays: dict) -> tuple[bool, dict]:
     old_cells = np.asarray(arrays["cell_logical"], dtype=np.int64)
     store.cell = old_cells[store.cell]      # logical ids, as the migration expects them
     particles._migrate(lm, store, np.zeros(4, dtype=np.int64))
-    old_dofs = np.asarray(arrays["dof_logical"], dtype=np.int64)
-    out = dict(arrays)
+    return True, {**arrays, **_vertex_arrays(lm, [arrays])}
+
+
+def fit(lm, ck: dict):
+    """This rank's particle store and arrays from a checkpoint :func:`read` gave
+    (collective), fitted to this run's mesh partition and number of ranks.
+
+    Written on as many ranks as this run has, the rank's own group is taken as it is
+    (:func:`repartition`: bit for bit where the mesh is partitioned as before). Written on N
+    ranks and continued on M != N, each rank holds the groups :func:`groups_of` gave it: their
+    particles' cells become logical cells (each group's ``cell_logical``), the particles go
+    to the ranks owning those cells (positions, natural coordinates and every carried array
+    unchanged), and the vertex arrays (J0, the helicity potential) are taken by logical vertex
+    from all groups' owned rows (``dof_logical``). The snapshots' sampling generator of rank r
+    is group r's (a rank r >= N starts its own, as a new run's rank r would).
+
+    Returns:
+        (store, arrays, moved): ``moved`` None where nothing moved, else what differs (for
+        the run log: "the mesh is partitioned otherwise ..." or "written on N rank(s)").
+
+    Raises:
+        CheckpointError: written on another number of ranks, or another mesh partition,
+            before the cells were recorded by logical id.
+    """
+    from flipfem.particles import store as particles
+
+    comm = lm.comm
+    written = int(ck["attrs"]["ranks"])
+    if written == comm.size:
+        store = _store(ck["parts"][0]["particles"])
+        moved, arrays = repartition(lm, store, ck["parts"][0]["arrays"])
+        return store, arrays, ("the mesh is partitioned otherwise than when the checkpoint "
+                               "was written" if moved else None)
+    parts = ck["parts"]
+    if not comm.allreduce(all("cell_logical" in p["arrays"] for p in parts), op=MPI.LAND):
+        raise CheckpointError(
+            f"the checkpoint was written on {written} MPI rank(s) and does not record its cells "
+            f"by logical id: restart it on {written} (mpirun -n {written}), not {comm.size}")
+    merged = {}
+    for name, dtype, shape in ck["fields"]:
+        if name == "cell":        # logical ids, as the migration expects them
+            rows = [np.asarray(p["arrays"]["cell_logical"], dtype=np.int64)[
+                np.asarray(p["particles"]["cell"])] for p in parts]
+            dtype = np.int64
+        else:
+            rows = [np.asarray(p["particles"][name]) for p in parts]
+        merged[name] = (np.concatenate(rows) if rows
+                        else np.empty((0, *shape), dtype=np.dtype(dtype)))
+    store = _store(merged)
+    particles._migrate(lm, store, np.zeros(4, dtype=np.int64))
+    arrays = _vertex_arrays(lm, [p["arrays"] for p in parts])
+    own = next((p for p in parts if p["group"] == comm.rank), None)
+    if own is not None and "snapshot_rng" in own["arrays"]:
+        arrays["snapshot_rng"] = own["arrays"]["snapshot_rng"]
+    return store, arrays, f"the checkpoint was written on {written} rank(s)"
+
+
+def _store(arrays: dict):
+    """A particle store of named arrays (the core fields, the rest as extras, in order)."""
+    from flipfem.particles import store as particles
+
+    return particles.ParticleStore(**{k: arrays[k] for k in particles.CORE_FIELDS},
+                                   extra={k: v for k, v in arrays.items()
+                                          if k not in particles.CORE_FIELDS})
+
+
+def _vertex_arrays(lm, old: list[dict]) -> dict:
+    """The vertex arrays of the checkpoint groups ``old`` (this rank's; each with its
+    ``dof_logical``) on this run's partition, by logical vertex (collective): J0 on the local
+    (owned, then ghost) vertex rows, the helicity potential (a blocked PETSc array) on the
+    owned ones; with this partition's ``cell_logical`` and ``dof_logical``."""
+    comm = lm.comm
     n_owned = lm.Q1.dofmap.index_map.size_local
-    if "J0" in arrays:            # local (owned, then ghost) vertex rows
-        a = np.asarray(arrays["J0"])
-        out["J0"] = _by_logical(comm, old_dofs, a[: old_dofs.size], lm.dof_logical).reshape(
-            (len(lm.dof_logical), *a.shape[1:]))
-    if "helicity_potential" in arrays:  # a blocked PETSc array: values per owned vertex
-        a = np.asarray(arrays["helicity_potential"])
-        out["helicity_potential"] = _by_logical(
-            comm, old_dofs, a.reshape(old_dofs.size, -1), lm.dof_logical[:n_owned]).ravel()
+    out = {}
+    for name, new_ids in (("J0", lm.dof_logical), ("helicity_potential",
+                                                   lm.dof_logical[:n_owned])):
+        if not comm.allreduce(any(name in a for a in old), op=MPI.LOR):
+            continue
+        ids, rows = [], []
+        for a in old:
+            if name in a:
+                i = np.asarray(a["dof_logical"], dtype=np.int64)
+                v = np.asarray(a[name])
+                # J0: local rows, owned first; the potential: values per owned vertex
+                v = v[: i.size] if name == "J0" else v.reshape(i.size, -1)
+                ids.append(i)
+                rows.append(v)
+        tail = next(t for t in comm.allgather(rows[0].shape[1:] if rows else None)
+                    if t is not None)
+        k = np.concatenate(ids) if ids else np.empty(0, dtype=np.int64)
+        v = np.concatenate(rows) if rows else np.empty((0, *tail))
+        got = _by_logical(comm, k, v.reshape(len(k), int(np.prod(tail))), new_ids)
+        out[name] = got.reshape((len(new_ids), *tail)) if name == "J0" else got.ravel()
     out["cell_logical"] = np.asarray(lm.cell_logical)
     out["dof_logical"] = np.asarray(lm.dof_logical[:n_owned])
-    return True, out
+    return out
 
 
 def _by_logical(comm, old_ids: np.ndarray, values: np.ndarray, new_ids: np.ndarray):
-    """values (rows keyed by ``old_ids`` on each rank) at ``new_ids``, through a replicated
-    table of all ranks' rows (collective; a restart's one-off cost)."""
-    v = np.asarray(values).reshape(len(old_ids), -1)
+    """values (rows keyed by ``old_ids`` on each rank, shape (len(old_ids), k)) at
+    ``new_ids``, through a replicated table of all ranks' rows (collective; a restart's
+    one-off cost)."""
+    v = np.asarray(values, dtype=np.float64)
     ids = np.concatenate(comm.allgather(np.asarray(old_ids, dtype=np.int64)))
     vals = np.concatenate(comm.allgather(v))
     table = np.full((int(ids.max()) + 1 if ids.size else 0, v.shape[1]), np.nan)

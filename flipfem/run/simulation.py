@@ -769,22 +769,22 @@ class _Run:
                                     "ranks": self.comm.size}, self.comm)
 
 
-def _restored_simulation(scene, comm: MPI.Comm, restart: dict) -> tuple[Simulation, float, bool]:
+def _restored_simulation(scene, comm: MPI.Comm, restart: dict
+                         ) -> tuple[Simulation, float, str | None]:
     """The simulation of a checkpoint, its particles and arrays fitted to this run's mesh
-    partition (collective); returns it, the wall seconds of the run before the checkpoint and
-    whether the mesh is partitioned otherwise than when the checkpoint was written."""
+    partition and number of ranks (collective, :func:`flipfem.run.checkpoint.fit`); returns
+    it, the wall seconds of the run before the checkpoint and what moved the state between
+    ranks (None: nothing, the run continues bit for bit). The fitted arrays replace
+    ``restart["arrays"]`` (the snapshots' sampling generator is read from there)."""
     from flipfem.run import checkpoint
 
-    store = particles.ParticleStore(**{k: restart["particles"][k]
-                                       for k in particles.CORE_FIELDS},
-                                    extra={k: v for k, v in restart["particles"].items()
-                                           if k not in particles.CORE_FIELDS})
     lm = mesh.from_scene(scene, comm)
-    repartitioned, arrays = checkpoint.repartition(lm, store, restart["arrays"])
+    store, arrays, moved = checkpoint.fit(lm, restart)
+    restart["arrays"] = arrays
     sim = Simulation(scene, comm, lm=lm, store=store)
     st = restart["attrs"]["state"]
     sim.restore(st["sim"], arrays)
-    return sim, float(st["wall_seconds"]), repartitioned
+    return sim, float(st["wall_seconds"]), moved
 
 
 def _run_folder(scene, folder, comm: MPI.Comm, restart: dict | None,
@@ -848,7 +848,7 @@ def _diagnostics_columns(sim: Simulation, growth, scene_rec) -> tuple[str, ...]:
     return columns
 
 
-def _continue_outputs(run: _Run, folder, restart: dict, repartitioned: bool) -> bool:
+def _continue_outputs(run: _Run, folder, restart: dict, repartitioned: str | None) -> bool:
     """A restart's output files up to its checkpoint (collective), and the log lines.
 
     In the checkpoint's folder what lies after the checkpoint's step is of a timeline the
@@ -879,8 +879,7 @@ def _continue_outputs(run: _Run, folder, restart: dict, repartitioned: bool) -> 
         run_state["fields_file"] = "fields.xdmf"
     comm.Barrier()
     run.log(f"restarted from {restart['path']} at step {step0}, t = {t_ck:.6g}, "
-            f"{comm.size} rank(s)" + ("; the mesh is partitioned otherwise than when the "
-                                      "checkpoint was written: particles and vertex arrays "
+            f"{comm.size} rank(s)" + (f"; {repartitioned}: particles and vertex arrays "
                                       "redistributed, the run continues to round-off, not bit "
                                       "for bit" if repartitioned else ""))
     if gone is not None:
