@@ -1,5 +1,7 @@
-"""Checkpoints and restart: a run stopped at step N and continued gives, at step 2N, the same
-particle arrays (bit for bit) and the same diagnostics rows as the run that was not stopped."""
+"""Checkpoints and restart: a run stopped at step N and continued on as many MPI ranks gives, at
+step 2N, the same particle arrays (bit for bit) and the same diagnostics rows as the run that
+was not stopped; continued on another number of ranks, the same rows to round-off (not bit
+for bit: the particles' order and the order of the sums differ)."""
 
 import json
 
