@@ -40,7 +40,8 @@ EXIT_CODES = """exit status:
   2  bad input: a scene key, a file, an option, an output folder that cannot be made or is
      in use by another run, a damaged checkpoint or one of another run, too much memory, a
      non-positive initial density or pressure (one line; nothing written)
-  3  a step failed after its retries (a checkpoint and the particles are in the run folder)
+  3  a step failed after its retries (a checkpoint and the particles are in the run folder),
+     or with --strict a run finished with warnings (summary.json "warnings")
   4  stopped by SIGTERM/SIGINT after a step, with a checkpoint (the state is in the run folder)"""
 
 #: scene keys a restart may change (--set); anything else would not continue the same run
@@ -124,6 +125,9 @@ def _parser() -> argparse.ArgumentParser:
                      "change only " + ", ".join(sorted(RESTART_SAFE)))
     run.add_argument("--force", action="store_true", help="run even if the memory estimate "
                      "exceeds the machine's memory")
+    run.add_argument("--strict", action="store_true", help="exit status 3 when the run "
+                     "finishes with warnings (many retries, non-positive particle energies, "
+                     "drifting totals: flipfem/run/health.py)")
     check = add("check", "parse and validate a scene, then stop")
     scene_args(check)
     check.add_argument("--out", help="also check that this output folder can be made")
@@ -230,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
         _say(scn.options_markdown())
         return 0
 
-    from flipfem.run.simulation import RunInterrupted, SolverFailure, preflight, run
+    from flipfem.run.simulation import RunDegraded, RunInterrupted, SolverFailure, preflight, run
 
     restart = None
     try:
@@ -251,14 +255,14 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         summary = run(scene, folder=args.out, quiet=args.quiet, restart=restart,
-                      force=args.force)
+                      force=args.force, strict=args.strict)
     except SceneError as e:
         _say(f"flipfem: {e}", sys.stderr)
         return EXIT_BAD_INPUT
     except FileExistsError as e:
         _say(f"flipfem: {e}", sys.stderr)
         return EXIT_BAD_INPUT
-    except SolverFailure as e:
+    except (SolverFailure, RunDegraded) as e:
         _say(f"flipfem: {e}", sys.stderr)
         return EXIT_SOLVER_FAILED
     except RunInterrupted as e:

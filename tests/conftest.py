@@ -71,6 +71,8 @@ LONG_TESTS = (
     "tests/test_gmshmesh.py::test_structured_from_cells_errors",
     "tests/test_gmshmesh.py::test_structured_from_cells_recovers_scrambled_grid",
     "tests/test_halo.py::test_deep_cell_halo_filter_equals_collective_passes",
+    "tests/test_health.py::test_a_clean_run_has_no_warnings_under_strict",
+    "tests/test_health.py::test_a_run_retried_at_every_step_warns_and_strict_fails",
     "tests/test_hydro.py::test_confined_eddy_keeps_kinetic_energy_10_turnovers",
     "tests/test_hydro.py::test_conservation_periodic_box_200_steps",
     "tests/test_hydro.py::test_kelvin_helmholtz_growth_and_galilean_invariance",

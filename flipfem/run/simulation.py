@@ -14,6 +14,7 @@ everything a continued run needs (``run(..., restart=...)``).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import signal
 import time
@@ -29,10 +30,16 @@ from flipfem.options import SceneError
 from flipfem.particles import store as particles
 from flipfem.problems import conditions
 from flipfem.run import diagnostics, io
+from flipfem.run.health import RunHealth
 
 
 class SolverFailure(RuntimeError):
     """A step failed even after its retries; the state was written before this is raised."""
+
+
+class RunDegraded(RuntimeError):
+    """``--strict``: the run finished, but with the warnings of :mod:`flipfem.run.health`
+    (its outputs are complete; exit status 3)."""
 
 
 class RunInterrupted(RuntimeError):
@@ -487,7 +494,7 @@ class _Signals:
 
 def run(scene, folder: str | None = None, quiet: bool = False,
         comm: MPI.Comm = MPI.COMM_WORLD, restart: dict | None = None,
-        force: bool = False) -> str:
+        force: bool = False, strict: bool = False) -> str:
     """Run ``scene`` into a run folder; returns a summary of what ran.
 
     Unless ``quiet``, a run that has to compile numba kernels says so on stderr, with the time
@@ -498,6 +505,9 @@ def run(scene, folder: str | None = None, quiet: bool = False,
             ``"from"`` (the run folder it belongs to); ``folder`` None continues in that
             folder, else the continued run goes to the new ``folder``.
         force: run even where :func:`preflight` estimates more memory than the machine has.
+        strict: a run that finishes with warnings (:mod:`flipfem.run.health`: retries,
+            non-positive energies, drifts of the totals) raises :class:`RunDegraded`
+            after its outputs are complete.
 
     The run holds its folder's lock (:class:`flipfem.run.io.FolderLock`) from before it writes
     anything there to its end, whichever end that is; a restart in place takes it before it
@@ -508,6 +518,7 @@ def run(scene, folder: str | None = None, quiet: bool = False,
         FileExistsError: the folder holds a run already, or another run holds its lock
             (:class:`flipfem.run.io.FolderBusy`).
         SolverFailure: a step failed (checkpoint written; exit status 3).
+        RunDegraded: ``strict`` and the run finished with warnings (exit status 3).
         RunInterrupted: SIGTERM/SIGINT (checkpoint written; exit status 4).
     """
     from flipfem import jit
@@ -519,7 +530,7 @@ def run(scene, folder: str | None = None, quiet: bool = False,
         if restart is not None and folder is None:
             lock.acquire(Path(restart["from"]))
         with jit.CompileWatch(None if quiet else jit.rank0_printer(comm)) as watch:
-            return _run(scene, folder, quiet, comm, watch, restart, lock)
+            return _run(scene, folder, quiet, comm, watch, restart, lock, strict)
     finally:
         lock.release()
 
@@ -591,7 +602,8 @@ def preflight(scene, folder=None, comm: MPI.Comm = MPI.COMM_WORLD, force: bool =
         raise SceneError(scene.source, *problem)
 
 
-def _run(scene, folder, quiet, comm, watch, restart, lock: io.FolderLock) -> str:
+def _run(scene, folder, quiet, comm, watch, restart, lock: io.FolderLock,
+         strict: bool = False) -> str:
     """A run after its :func:`preflight` (collective): the simulation, new or restored, its
     run folder (new ones: made and ``lock`` taken) and outputs, the step loop and the end of
     the run; returns :func:`run`'s summary."""
@@ -606,6 +618,7 @@ def _run(scene, folder, quiet, comm, watch, restart, lock: io.FolderLock) -> str
     out = _run_folder(scene, folder, comm, restart, lock)
     run = _prepare_run(sim, out, time.perf_counter() - wall_before, restart)
     run.petsc_given = given
+    run.strict = strict
     for note in lock.notes:
         run.log(note)
     append = False
@@ -622,7 +635,9 @@ def _run(scene, folder, quiet, comm, watch, restart, lock: io.FolderLock) -> str
                                                          extra=run.columns, comm=comm,
                                                          append=diag_append) as diag:
             if restart is None:
-                diag.write({"step": 0, "time": 0.0, **sim.totals(), **run.mode_row(),
+                start = sim.totals()
+                run.health.start(start)
+                diag.write({"step": 0, "time": 0.0, **start, **run.mode_row(),
                             **run.scene_row(), "particles": run.n_global,
                             "wall_seconds": time.perf_counter() - run.t0})
                 run.dump()
@@ -682,6 +697,10 @@ class _Run:
     last_wall: float = 0.0
     #: the PETSc options given to the run (:func:`petsc_options_given`)
     petsc_given: frozenset = frozenset()
+    #: how the run degraded (:mod:`flipfem.run.health`; a checkpoint keeps it)
+    health: RunHealth = dataclasses.field(default_factory=RunHealth)
+    #: ``flipfem run --strict``: the end's warnings make the run fail (exit status 3)
+    strict: bool = False
 
     @property
     def scene(self):
@@ -724,6 +743,7 @@ class _Run:
 
         sim, snaps, comm = self.sim, self.snaps, self.comm
         scalars, arrays = sim.state()
+        self.run_state["health"] = self.health.state()
         state = {"sim": scalars, "run": self.run_state,
                  "wall_seconds": time.perf_counter() - self.t0}
         per_rank = {"particles": sim.store.arrays(), "arrays": arrays}
@@ -759,14 +779,17 @@ class _Run:
                  f"{size / 1e6:.3g} MB in {seconds:.2f} s")
         return path
 
-    def summary(self, status: str, code: int | None, reason: str) -> None:
-        """Write summary.json: how the run stands (``running``) or how it ended."""
+    def summary(self, status: str, code: int | None, reason: str,
+                warnings: list[str] | None = None) -> None:
+        """Write summary.json: how the run stands (``running``) or how it ended, with the
+        end's warnings (:mod:`flipfem.run.health`)."""
         sim = self.sim
         io.write_summary(self.out, {"status": status, "exit_status": code, "steps": sim.step,
                                     "time": sim.t, "end_time": self.scene.time.end,
                                     "wall_seconds": time.perf_counter() - self.t0,
                                     "exit_reason": reason, "checkpoint": self.last_checkpoint,
-                                    "ranks": self.comm.size}, self.comm)
+                                    "ranks": self.comm.size, "warnings": warnings or []},
+                         self.comm)
 
 
 def _restored_simulation(scene, comm: MPI.Comm, restart: dict
@@ -821,7 +844,8 @@ def _prepare_run(sim: Simulation, out: Path, t0: float, restart: dict | None) ->
         history = [tuple(r) for r in restart["run"].get("history", np.zeros((0, 2)))]
     return _Run(sim=sim, out=out, log=log, t0=t0, n_global=n_global,
                 columns=_diagnostics_columns(sim, growth, scene_rec), growth=growth,
-                scene_rec=scene_rec, history=history, run_state=run_state)
+                scene_rec=scene_rec, history=history, run_state=run_state,
+                health=RunHealth.from_state(run_state.get("health")))
 
 
 def _diagnostics_columns(sim: Simulation, growth, scene_rec) -> tuple[str, ...]:
@@ -992,6 +1016,7 @@ def _step_outputs(run: _Run, diag, info: dict) -> None:
     """A step's diagnostics row (and the field diagnostics' notes, into the log), fields,
     particles and snapshot, each at its cadence (collective)."""
     sim, o = run.sim, run.scene.output
+    run.health.record(sim.step, info)
     if sim.step % o.diagnostics_every == 0:
         diag.write({"step": sim.step, "time": sim.t, **sim.totals(), **run.mode_row(),
                     **run.scene_row(),
@@ -1112,6 +1137,19 @@ def _warn_unused_options(run: _Run) -> None:
         print(f"flipfem: {text}", file=sys.stderr, flush=True)
 
 
+def _warn_health(run: _Run) -> list[str]:
+    """The warnings of :class:`flipfem.run.health.RunHealth` at the run's end: one line each
+    on stderr (rank 0) and in run.log; returns them (collective: the totals)."""
+    lines = run.health.warnings(run.scene, run.sim.totals())
+    for line in lines:
+        run.log(f"warning: {line}")
+        if run.comm.rank == 0:
+            import sys
+
+            print(f"flipfem: warning: {line}", file=sys.stderr, flush=True)
+    return lines
+
+
 def _finish(run: _Run, t_start: float, lock: io.FolderLock) -> str:
     """The end of a run that reached ``time.end`` or ``time.max_steps`` (collective): the
     last snapshot, summary.json, the log line, the results, the folder's lock released;
@@ -1122,13 +1160,19 @@ def _finish(run: _Run, t_start: float, lock: io.FolderLock) -> str:
         run.snaps.write()
     run.fields.close()
     _warn_unused_options(run)
+    warnings = _warn_health(run)
     sim.destroy()
     reason = "end time reached" if sim.t >= T.end * (1 - 1e-12) else "time.max_steps reached"
-    run.summary("finished", EXIT_OK, reason)
+    failing = run.strict and bool(warnings)
+    run.summary("finished", EXIT_FAILED if failing else EXIT_OK,
+                reason + (" with warnings (--strict)" if failing else ""), warnings=warnings)
     run.log(f"finished: {reason}, step {sim.step}, t = {sim.t:.6g}")
     fit_text = _results(run)
     lock.release()
     comm.barrier()   # rank 0 writes the run's files: every rank returns once they exist
+    if failing:
+        raise RunDegraded(f"--strict: the run finished with {len(warnings)} warning(s) "
+                          f"(summary.json, run.log): {warnings[0]}")
     cells = "x".join(map(str, sim.lm.ncells))
     return (f"flipfem: ran scene {scene.name!r} ({scene.dim}D {scene.mesh.kind} mesh {cells}, "
             f"{run.n_global} particles, {comm.size} rank(s), terms "
