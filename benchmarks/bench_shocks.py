@@ -2,7 +2,8 @@
 Noh's cylindrical implosion.
 
 Each case runs :func:`flipfem.run.shocks.run_tube` at several resolutions (n x 2 cells between
-walls, 4 x 4 particles per cell, CFL 0.5) with the defaults, and again with the shock sensor
+walls, 4 x 4 particles per cell, CFL 0.5) with the defaults (the ``sod`` scene's: the sensor
+and the artificial viscosity c2 = 0.5), again without the viscosity, with the shock sensor
 off (``solver.shock_compression = 0``, the particles' volumes everywhere, as before the
 sensor), and writes the figures to RESULTS.md, "Shock tubes": L1 density error and its order
 between resolutions, the post-shock plateau (mean and worst cell), the shock position, the
@@ -38,7 +39,8 @@ MACH10 = {"left": (5.18, 0.0, 518.0), "right": (1.0, 0.0, 1.0), "gamma": 5.0 / 3
 MACH10["time"] = 0.5 / riemann_exact(MACH10["left"], MACH10["right"],
                                      MACH10["gamma"])["speed_right"]
 CASES = {"Sod": shocks.SOD, "Mach 10": MACH10}
-VARIANTS = {"defaults": (), "sensor off": ("solver.shock_compression=0",),
+VARIANTS = {"defaults": (), "no viscosity": ("solver.viscosity_quadratic=0",),
+            "sensor off": ("solver.shock_compression=0",),
             "cell density": ("solver.density=cell",)}
 
 
