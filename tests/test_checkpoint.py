@@ -339,6 +339,22 @@ def _by_logical_vertex(ck, name):
     return out
 
 
+def _same_snapshots(a, b):
+    """Two snapshots.npz files hold the same records: the same names and shapes, the cell
+    arrays to round-off (1e-12 of each array's largest value), the particle samples (every
+    particle, float32, in the ranks' order) the same values once sorted, to float32 precision.
+    """
+    a, b = np.load(a), np.load(b)
+    assert sorted(a.files) == sorted(b.files) and any("particle_" in k for k in a.files)
+    for k in a.files:
+        x, y = a[k], b[k]
+        assert x.shape == y.shape, k
+        if "particle_" in k:
+            x, y = np.sort(x, axis=0), np.sort(y, axis=0)
+        tol = (1e-6 if x.dtype == np.float32 else 1e-12) * np.abs(x).max(initial=0.0)
+        assert np.allclose(x, y, rtol=0.0, atol=tol), k
+
+
 @pytest.mark.mpi
 @pytest.mark.parametrize("pair", RANK_PAIRS, ids=lambda p: f"{p[0]}to{p[1]}")
 @pytest.mark.parametrize("case", ["magnetic", "magnetic_3d"])
@@ -349,7 +365,8 @@ def test_restart_on_another_number_of_ranks(case, pair, shared_tmp, comm):
     relative to the value (a total that is zero but for round-off, :data:`NOISE`: to its
     natural scale, the total energy E or the momentum sqrt(2 M E)); the step and the
     particle count exactly; the sustained current J0 (tearing) the same by logical vertex bit
-    for bit; the running resistive helicity change (field_helix, 3D) within 1e-12.
+    for bit, and the snapshot records (the ones before the checkpoint carried, the later ones
+    to round-off); the running resistive helicity change (field_helix, 3D) within 1e-12.
 
     Not bit for bit: the particles arrive on other ranks in another order, and the sums over
     particles and ranks (P2G, the reductions, the Krylov inner products) are taken in another
@@ -399,6 +416,7 @@ def test_restart_on_another_number_of_ranks(case, pair, shared_tmp, comm):
             assert sa["J0"]
             ja, jb = _by_logical_vertex(ck_a, "J0"), _by_logical_vertex(ck_b, "J0")
             assert np.array_equal(ja, jb) and np.abs(ja).max() > 0
+            _same_snapshots(whole / "snapshots.npz", moved / "snapshots.npz")
         else:
             assert sa["helicity_resistive"] != 0.0
     comm.Barrier()
