@@ -190,6 +190,15 @@ SWEEP_SAMPLE = {
 }
 
 
+#: sweep cases that still fail, with the reason; run last, as an error of hypre stays set in
+#: the process (every later hypre call fails with it)
+KNOWN_FAILURES = {
+    ("tearing", "mesh.cells=[1, 1]"):
+        "a 1 x 1 box periodic in x has two vertices: hypre's BoomerAMG fails on the "
+        "projection's 2 x 2 Laplacian once D M is not zero (flipfem/field/projection.py)",
+}
+
+
 def _verdict(name, mutation, tmp_path, capsys):
     """Run the tiny scene with the mutation in-process; the verdict: exit 0 (a summary was
     written), 2 (one line on stderr, no folder) or 3 (one line, a failed run's summary)."""
@@ -211,7 +220,8 @@ def _verdict(name, mutation, tmp_path, capsys):
 
 @pytest.mark.filterwarnings("default")
 @pytest.mark.parametrize("name, mutation",
-                         [*SWEEP_SAMPLE, *sweep_cases()[::97]])
+                         [*SWEEP_SAMPLE, *[c for c in sweep_cases()[::97]
+                                           if c not in KNOWN_FAILURES]])
 def test_scene_at_bounds_and_extremes_sample(name, mutation, tmp_path, capsys):
     if MPI.COMM_WORLD.size > 1:
         pytest.skip("in-process runs of one rank")
@@ -220,9 +230,15 @@ def test_scene_at_bounds_and_extremes_sample(name, mutation, tmp_path, capsys):
         assert code == SWEEP_SAMPLE[name, mutation], (code, err)
 
 
+def _sweep_params():
+    known = [pytest.param(*case, marks=pytest.mark.xfail(strict=True, reason=why))
+             for case, why in KNOWN_FAILURES.items()]
+    return [c for c in sweep_cases() if c not in KNOWN_FAILURES] + known
+
+
 @pytest.mark.slow
 @pytest.mark.filterwarnings("default")
-@pytest.mark.parametrize("name, mutation", sweep_cases())
+@pytest.mark.parametrize("name, mutation", _sweep_params())
 def test_scene_at_bounds_and_extremes(name, mutation, tmp_path, capsys, record_property):
     if MPI.COMM_WORLD.size > 1:
         pytest.skip("in-process runs of one rank")

@@ -54,6 +54,10 @@ def loop_axis(axis, size, radius) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
                          "it must be parallel to (m1 Lx, m2 Ly, m3 Lz) with integers "
                          f"|m_i| <= {LOOP_MAX_WINDING} (e.g. [1, 0, 2] in a 1 x 1 x 2 box)")
     m = m // np.gcd.reduce(np.abs(m))
+    if 2.0 * radius > float(L.max()) * (1.0 + 1e-12):   # beyond every image's distance
+        raise ValueError(f"initial.radius {radius:g}: loops of neighbouring periodic images of "
+                         f"the axis {tuple(np.round(a, 6))} overlap (2 R exceeds the longest "
+                         f"box edge {float(L.max()):.6g}, which no image is farther than)")
     # translations n L: a line image repeats every m L along a, so one within distance
     # R + (half diagonal) of the box centre has a representative with |n L| <= that + |m L|/2
     reach = radius + 0.5 * float(np.linalg.norm(L))

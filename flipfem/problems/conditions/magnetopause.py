@@ -178,7 +178,7 @@ def _growth(p, ctx):
 
 def _check(p, mesh) -> list[tuple[str, str]]:
     """x periodic (along the flow), y walls (across the layer), z periodic (along B; the
-    poles are its seam: a wall would carry no normal field)."""
+    poles are its seam: a wall would carry no normal field); at least 2 cells per direction."""
     want = (True, False, True)
     if mesh["dim"] != 3:
         return [("kind", "is a 3D scene")]
@@ -186,6 +186,9 @@ def _check(p, mesh) -> list[tuple[str, str]]:
         return [("kind", "needs mesh.periodic = [true, false, true]: periodic along the flow "
                  "(x) and along the field (z, the poles are the seam; a conducting wall carries "
                  "no normal field), conducting walls across the layer (y)")]
+    if mesh.get("cells") is not None and min(mesh["cells"]) < 2:
+        return [("kind", "needs mesh.cells of at least 2 in every direction (the run draws "
+                 "the latitude analysis's slices across each pair of directions)")]
     if p["envelope"] == "drive" and p["latitude_profile"] == "uniform":
         return [("envelope", "'drive' with latitude_profile = 'uniform' is the same as "
                  "'uniform'; say envelope = 'uniform'")]
