@@ -48,6 +48,21 @@ def test_thresholds():
     assert len(lines) == 2 and "mass" in lines[0] and "-2.00e-02" in lines[1]
 
 
+def test_a_projection_above_its_bound_warns():
+    """The largest relative div B of the steps' projected fields, and its step."""
+    totals = {"mass": 1.0, "total": 1.0}
+    h = health.RunHealth()
+    h.start(totals)
+    for k, divb in enumerate((1e-14, 3e-13, 2.2e-7, 1e-12)):
+        h.record(k + 1, {"dt": 0.1, "retries": 0}, divb=divb)
+    (line,) = h.warnings(_kh(), totals)
+    assert "div B reached 2.20e-07" in line and "step 3" in line
+    h = health.RunHealth()
+    h.start(totals)
+    h.record(1, {"dt": 0.1, "retries": 0}, divb=0.5 * health.DIVB_TOL)
+    assert h.warnings(_kh(), totals) == []
+
+
 def test_the_energy_is_checked_only_where_the_scene_conserves_it():
     """Gravity, resistivity and a prescribed flow change the particles' total energy: no
     energy warning there (the mass is still checked)."""

@@ -13,6 +13,9 @@ each one that passed its threshold:
   particles in one step);
 - mass: the particles' total mass off its start by more than MASS_DRIFT relative (the FLIP
   cycle, the particle shifting and the particle control keep it to round-off);
+- div B: the projected field's relative divergence (after the step's projection, magnetic
+  scenes) above the projection's bound DIVB_TOL (:mod:`flipfem.field.projection`) at any step:
+  its solve did not reach the bound (strongly distorted or curvilinear cells);
 - energy: in a scene whose totals are conserved (terms hydro and magnetic only, no prescribed
   flow) the total (kinetic + internal + magnetic) energy off its start by more than
   ENERGY_DRIFT relative. Walls that remove a normal velocity take energy inelastically, and
@@ -23,6 +26,8 @@ each one that passed its threshold:
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+
+from flipfem.field.projection import DIVB_TOL
 
 #: retried steps, as a fraction of the steps, above which a run warns
 RETRY_FRACTION = 0.1
@@ -50,6 +55,8 @@ class RunHealth:
     nonpositive_first: int = -1
     mass0: float | None = None
     energy0: float | None = None
+    divb_max: float = 0.0
+    divb_step: int = -1
 
     def start(self, totals: dict) -> None:
         """The run's start totals (a restart keeps those of the run it continues)."""
@@ -57,8 +64,11 @@ class RunHealth:
             self.mass0 = float(totals["mass"])
             self.energy0 = float(totals["total"])
 
-    def record(self, step: int, info: dict) -> None:
-        """One step's figures (:meth:`flipfem.run.simulation.Simulation.advance`)."""
+    def record(self, step: int, info: dict, divb: float | None = None) -> None:
+        """One step's figures (:meth:`flipfem.run.simulation.Simulation.advance`) and, in
+        magnetic scenes, the relative div B of its projected field."""
+        if divb is not None and divb > self.divb_max:
+            self.divb_max, self.divb_step = float(divb), step
         self.steps += 1
         retries = int(info.get("retries", 0))
         self.retries += retries
@@ -85,6 +95,10 @@ class RunHealth:
             out.append(f"particles with a non-positive internal energy after "
                        f"{self.nonpositive_steps} steps (first step {self.nonpositive_first}, "
                        f"at most {self.nonpositive_most} in a step)")
+        if self.divb_max > DIVB_TOL:
+            out.append(f"div B reached {self.divb_max:.2e} (relative) at step "
+                       f"{self.divb_step}, above the projection's bound {DIVB_TOL:g}: its solve "
+                       "did not get there (strongly distorted or curvilinear cells?)")
         if self.mass0:
             drift = float(totals["mass"]) / self.mass0 - 1.0
             if abs(drift) > MASS_DRIFT:

@@ -1016,7 +1016,8 @@ def _step_outputs(run: _Run, diag, info: dict) -> None:
     """A step's diagnostics row (and the field diagnostics' notes, into the log), fields,
     particles and snapshot, each at its cadence (collective)."""
     sim, o = run.sim, run.scene.output
-    run.health.record(sim.step, info)
+    run.health.record(sim.step, info,
+                      divb=sim.transfer.divb if sim.transfer.magnetic else None)
     if sim.step % o.diagnostics_every == 0:
         diag.write({"step": sim.step, "time": sim.t, **sim.totals(), **run.mode_row(),
                     **run.scene_row(),
