@@ -281,8 +281,9 @@ def _restart_scene(args):
     scene and mesh those of the folder's run (:func:`flipfem.run.checkpoint.check_fits`).
 
     Raises:
-        SceneError: no checkpoint, a damaged one or one of another run, another rank count,
-            an unsafe key, a scene argument, a superseded checkpoint continued in place.
+        SceneError: no checkpoint, a damaged one or one of another run, an old one (without
+            logical ids) on another rank count, an unsafe key, a scene argument, a superseded
+            checkpoint continued in place.
         FileExistsError: the run folder is in use by another run (a restart in place).
     """
     import tomllib
