@@ -24,6 +24,7 @@ from mpi4py import MPI
 from flipfem import cli
 from flipfem import scene as scn
 from flipfem.problems import conditions, kinematic
+from flipfem.theory import linmhd
 
 BASES = {
     "kelvin_helmholtz": ["mesh.cells=[4, 8]", "particles.per_cell=[2, 2]"],
@@ -173,10 +174,11 @@ def sweep_cases() -> list[tuple[str, str]]:
     return out
 
 
-#: the default suite's share of the sweep: inputs that once ended in a traceback or ran into
-#: retries, with the exit status each has now (a boost is a Galilean change of frame: the
-#: linear theory of the seed follows it; the others are refused up front), and every 97th
-#: case of the sweep
+#: the default suite's share of the sweep: inputs at the edges of the checks (a boost is a
+#: Galilean change of frame, which the linear theory of the seed follows; a degenerate wave
+#: field, a normal field with the eigenmode seed, an absurd gamma, counts beyond a PETSc
+#: integer, a grading without finite vertices, overlapping 3D loops, a magnetopause box without
+#: its slices are refused up front), with their exit status, and every 97th case of the sweep
 SWEEP_SAMPLE = {
     ("kelvin_helmholtz", "initial.boost=-1000000.0"): 0,
     ("default", "initial.boost=-1000000.0"): 0,
@@ -187,6 +189,14 @@ SWEEP_SAMPLE = {
     ("slow_wave", "initial.field_parallel=0.0"): 2,
     ("alfven_wave", "initial.field_parallel=0.0"): 2,
     ("default", "physics.gamma=1e300"): 2,
+    ("alfven_wave", "initial.field_parallel=5e-324"): 2,
+    ("brio_wu", "solver.snes_max_it=1000000000000"): 2,
+    ("sod", "solver.ksp_max_it=1000000000000"): 2,
+    ("noh", "output.snapshots=1000000000000"): 2,
+    ("field_helix", "particles.per_cell=[1000000000000, 1000000000000, 1000000000000]"): 2,
+    ("kelvin_helmholtz", "mesh.grading_ratio=[1000000000000.0, 1000000000000.0]"): 2,
+    ("field_loop_3d", "initial.radius=1000000000000.0"): 2,
+    ("magnetopause", "mesh.cells=[1, 1, 1]"): 2,
 }
 
 
@@ -228,6 +238,24 @@ def test_scene_at_bounds_and_extremes_sample(name, mutation, tmp_path, capsys):
     code, err = _verdict(name, mutation, tmp_path, capsys)
     if (name, mutation) in SWEEP_SAMPLE:
         assert code == SWEEP_SAMPLE[name, mutation], (code, err)
+        if code == 2:                                   # the message names the key
+            assert mutation.partition("=")[0] in err, err
+
+
+def test_a_boost_moves_the_layer_eigenvalue_by_minus_i_k_boost():
+    """The linear theory of a shear layer under a Galilean boost U0 of 1e6: the same growth
+    rate, the frequency shifted by -k U0 (the spectrum is solved in the layer's frame, so its
+    filter of spurious eigenvalues, |sigma| >= 1e6, keeps the physical ones)."""
+    k = 2.0 * np.pi
+
+    def sigma(boost):
+        return linmhd.solve(48, -1.0, 1.0, k, np.ones_like, lambda z: 0.5 * np.tanh(z / 0.1)
+                            + boost, np.zeros_like, p_at_top=1.0)[0]
+
+    s0, s1 = sigma(0.0), sigma(-1e6)
+    assert s0.real > 0.5
+    assert abs(s1.real - s0.real) < 1e-8 * s0.real
+    assert abs(s1.imag - (s0.imag + k * 1e6)) < 1e-6 * k * 1e6
 
 
 def _sweep_params():

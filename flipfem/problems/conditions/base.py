@@ -58,7 +58,10 @@ class InitialCondition:
         name: the ``initial.kind`` value that selects it.
         help: one line for ``flipfem scenes`` and the docs.
         params: its parameters (keys of ``[initial]`` besides ``kind``).
-        state: ``state(params, x, ctx)`` with ``x`` of shape (n, d) returning the fields.
+        state: ``state(params, x, ctx)`` with ``x`` of shape (n, d) returning the fields. A
+            :class:`ValueError` it raises (a :class:`ConditionError` names the key at fault)
+            is the scene's refusal of the parameters: validation evaluates the condition on
+            the box before a run (:func:`trial`).
         dims: mesh dimensions it supports.
         needs: physics terms the condition requires (e.g. ``{"magnetic"}``).
         requires: optional ``requires(params) -> set of terms`` for needs that depend on the
