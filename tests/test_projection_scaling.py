@@ -80,7 +80,7 @@ def test_projection_is_solenoidal_on_a_distorted_3d_mesh(over):
     ("field_loop_3d", ["mesh.cells=[8, 8, 16]"]),
     ("field_loop_3d", ["mesh.cells=[6, 6, 10]", "mesh.jitter=0.1"]),
     ("magnetopause", ["mesh.cells=[9, 15, 7]"]),        # walls in y, odd periodic x and z
-    ("magnetopause", ["mesh.cells=[1, 16, 8]"]),        # one cell across x
+    ("alfven_wave", ["mesh.cells=[16, 8, 1]"]),        # one cell across z (periodic)
     ("graded_box_3d", ["mesh.jitter=0.15"]),            # walls in x and z, graded
 ], ids=["box", "jitter", "odd", "one-cell", "graded-walls"])
 def test_plane_preconditioner_gives_the_projection(name, over):
