@@ -386,7 +386,9 @@ def load(name_or_path: str | Path, overrides: Iterable[str] = (), check_files: b
         name_or_path: a TOML file or the name of a built-in scene.
         overrides: ``"section.key=value"`` strings, ``value`` in TOML syntax (bare words are
             taken as strings).
-        check_files: also open the mesh file (gmsh) and check it (cells, faces, periodicity).
+        check_files: also open the mesh file (gmsh) and check it (cells, faces, periodicity),
+            and evaluate the initial condition on the mesh's box as a run will
+            (:func:`flipfem.problems.conditions.trial`; its eigenmode seeds take seconds).
 
     Raises:
         SceneError: with the one-line message for the user.
@@ -560,7 +562,7 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
     if missing:
         raise SceneError(at("physics", "terms"), "physics.terms",
                          f"initial condition {ic_name!r} needs " + ", ".join(sorted(missing)))
-    if box is not None:     # the condition evaluated as the run will: refused here, not there
+    if box is not None and check_files:   # the condition evaluated as the run will
         failed = conditions.trial(ic, params, _SECTION_CLASSES["physics"](**physics), *box,
                                   cells=mesh["cells"])
         if failed:
