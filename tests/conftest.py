@@ -22,6 +22,7 @@ from mpi4py import MPI
 LONG_TESTS = (
     "tests/test_api.py::test_the_example_runs",
     "tests/test_checkpoint.py::test_restart_is_bit_identical",
+    "tests/test_checkpoint.py::test_the_reader_joins_a_new_fields_file_begun_by_a_restart",
     "tests/test_checkpoint.py::test_restart_on_another_number_of_ranks",
     "tests/test_cli.py::test_check_ok_and_override",
     "tests/test_cli.py::test_run_writes_the_run_folder",

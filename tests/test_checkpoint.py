@@ -609,3 +609,26 @@ def test_a_rewind_leaves_no_later_timeline(shared_tmp, comm, capsys):
     for k, v in whole.particles(6).items():
         assert np.array_equal(run.particles(6)[k], v), k
     comm.Barrier()
+
+
+def test_the_reader_joins_a_new_fields_file_begun_by_a_restart(tmp_path, comm):
+    """A restart in place whose fields.xdmf cannot be cut back (here: overwritten with junk,
+    its backup gone)
+    writes its frames to fields_from<step>.xdmf; flipfem.read(folder).fields() gives the
+    continued timeline: fields.h5's frames up to the step, then the new file's, one frame per
+    diagnostics row (the old file's frames after the step are not in it)."""
+    import flipfem
+
+    if comm.size > 1:
+        pytest.skip("serial")
+    out = tmp_path / "r"
+    every = ["--set", "output.fields_every=1", "--set", "output.checkpoint_every=2"]
+    assert _run([*KH, "--out", str(out), "--set", "time.max_steps=4", *every]) == 0
+    (out / "fields.xdmf").write_text("not xml")
+    (out / "fields.xdmf.bak").unlink(missing_ok=True)
+    assert _run(["--restart", str(out), "--set", "time.max_steps=5"]) == 0
+    assert (out / "fields_from4.h5").is_file(), sorted(p.name for p in out.iterdir())
+    d = io.read_diagnostics(out / "diagnostics.csv")
+    fr = flipfem.read(out).fields()
+    assert np.allclose(fr.times, d["time"], rtol=1e-14)
+    assert len(fr.cells) == len(d["time"]) and "density" in fr.cells[-1]

@@ -860,7 +860,7 @@ def load(folder: Path, source: str = "auto") -> Frames:
         return _load_fields(folder)
     if (folder / "snapshots.npz").is_file() or source == "snapshots":
         return _load_snapshots(folder / "snapshots.npz")
-    if (folder / "fields.h5").is_file():
+    if (folder / "fields.h5").is_file() or any(folder.glob("fields_from*.h5")):
         return _load_fields(folder)
     raise FileNotFoundError(f"{folder}: neither snapshots.npz nor fields.h5 (is it a run folder?)")
 
@@ -888,16 +888,60 @@ def _cell_centres(X: np.ndarray) -> np.ndarray:
 
 
 def _load_fields(folder: Path) -> Frames:
-    import h5py
-    from scipy.spatial import cKDTree
-
+    """The field frames of fields.h5 and, after an in-place restart that began a new fields
+    file (``fields_from<step>.h5``, where fields.xdmf could not be cut back), of those files
+    in order: a later file's frames replace the earlier files' frames after its step's time
+    (diagnostics.csv; else its first frame's), the timeline the restart left."""
     from flipfem import scene as scn
     from flipfem.geometry import mesh
 
     s = scn.load(folder / "scene.toml", check_files=False)
     X = mesh.vertices_from_scene(s)
+    later = sorted((int(p.stem[len("fields_from"):]), p)
+                   for p in folder.glob("fields_from*.h5")
+                   if p.stem[len("fields_from"):].isdigit())
+    step_times = {}
+    if later and (folder / "diagnostics.csv").is_file():
+        d = read_diagnostics(folder / "diagnostics.csv")
+        step_times = dict(zip(d["step"].astype(int).tolist(), d["time"].tolist(),
+                              strict=True))
+    times, frames = np.zeros(0), []
+    if not later:
+        times, frames = _read_fields_file(folder / "fields.h5", X)
+    elif (folder / "fields.h5").is_file():
+        try:         # the file the restart could not continue may be unreadable too
+            times, frames = _read_fields_file(folder / "fields.h5", X)
+        except (OSError, KeyError):
+            pass
+    for step, path in later:
+        t, f = _read_fields_file(path, X)
+        begun = step_times.get(step, t[0] if len(t) else np.inf)
+        eps = 1e-12 * max(1.0, abs(begun))
+        # the earlier frames up to the restart's step (the step's own frame: the new file's
+        # where it wrote one)
+        keep = times < begun - eps if len(t) and t[0] <= begun + eps else times <= begun + eps
+        times = np.concatenate([times[keep], t])
+        frames = [fr for fr, k in zip(frames, keep, strict=True) if k] + f
+    fr = Frames(X=X, periodic=tuple(s.mesh.periodic), times=times, cells=frames)
+    dumps = _particle_dumps(folder)
+    for t in times:
+        if dumps:
+            j = int(np.argmin([abs(tt - t) for tt, _ in dumps]))
+            fr.particles.append(dumps[j][1]() if abs(dumps[j][0] - t) <= 1e-9 + 0.01 * abs(t)
+                                else {})
+        else:
+            fr.particles.append({})
+    return fr
+
+
+def _read_fields_file(path: Path, X: np.ndarray) -> tuple[np.ndarray, list]:
+    """The times and cell fields (in the logical cell order of the vertices ``X``) of one
+    DOLFINx XDMF/HDF5 fields file."""
+    import h5py
+    from scipy.spatial import cKDTree
+
     d = X.shape[-1]
-    with h5py.File(folder / "fields.h5", "r") as f:
+    with h5py.File(path, "r") as f:
         geo = f["Mesh/mesh/geometry"][:, :d]
         top = f["Mesh/mesh/topology"][:]
         _, order = cKDTree(geo[top].mean(axis=1)).query(_cell_centres(X))
@@ -916,16 +960,7 @@ def _load_fields(folder: Path) -> Frames:
                 v = v[order]
                 cells[n] = v[:, 0] if v.shape[1] == 1 else v
             frames.append(cells)
-    fr = Frames(X=X, periodic=tuple(s.mesh.periodic), times=times, cells=frames)
-    dumps = _particle_dumps(folder)
-    for t in times:
-        if dumps:
-            j = int(np.argmin([abs(tt - t) for tt, _ in dumps]))
-            fr.particles.append(dumps[j][1]() if abs(dumps[j][0] - t) <= 1e-9 + 0.01 * abs(t)
-                                else {})
-        else:
-            fr.particles.append({})
-    return fr
+    return times, frames
 
 
 def _particle_dumps(folder: Path) -> list:
