@@ -21,8 +21,11 @@ __all__ = ["__version__", "main", "read"]
 
 #: the modules flipfem needs that pip cannot install without replacing Debian's builds of the
 #: DOLFINx stack (so pyproject.toml does not declare them), and the Debian packages that have
-#: them (the Makefile's APT_PKGS). numpy, scipy, matplotlib and numba are declared instead.
+#: them (the Makefile's APT_PKGS). Only numba is declared (from PyPI).
 _SYSTEM_MODULES = {
+    "numpy": "python3-numpy",
+    "scipy": "python3-scipy",
+    "matplotlib": "python3-matplotlib",
     "mpi4py": "python3-mpi4py",
     "petsc4py": "python3-petsc4py-real",
     "dolfinx": "python3-dolfinx python3-dolfinx-real",
@@ -44,8 +47,8 @@ def read(folder):
 
 
 def main(argv: list[str] | None = None) -> int:
-    """The ``flipfem`` command (the console script of pyproject.toml): checks that mpi4py,
-    petsc4py, dolfinx, gmsh and h5py are there, then runs :func:`flipfem.cli.main`.
+    """The ``flipfem`` command (the console script of pyproject.toml): checks that numpy,
+    scipy, matplotlib, mpi4py, petsc4py, dolfinx, gmsh and h5py are there, then runs :func:`flipfem.cli.main`.
 
     A ``pip install`` into a Python without Debian's DOLFINx stack succeeds (pip cannot
     install that stack, so it is not declared), and the first command would die deep inside

@@ -102,17 +102,10 @@ def test_the_wheel_declares_what_pip_may_install(wheel):
     assert not meta.get_all("Project-URL")      # there is no public one
     runtime = {r.split(";")[0].split(">")[0].split("=")[0].split("<")[0].strip()
                for r in meta.get_all("Requires-Dist") if "extra ==" not in r}
-    assert runtime == {"numpy", "scipy", "matplotlib", "numba"}
-    assert not runtime & set(FROM_DEBIAN)
-    # pip keeps Debian 12's numpy, scipy and matplotlib: their versions satisfy the bounds
-    from importlib.metadata import version
-
-    from packaging.requirements import Requirement
-
-    for r in meta.get_all("Requires-Dist"):
-        req = Requirement(r)
-        if req.name in ("numpy", "scipy", "matplotlib") and req.marker is None:
-            assert req.specifier.contains(version(req.name)), (r, version(req.name))
+    # numpy, scipy and matplotlib too come from Debian: pip must not install PyPI builds
+    # over them
+    assert runtime == {"numba"}
+    assert not runtime & {*FROM_DEBIAN, "numpy", "scipy", "matplotlib"}
     with zipfile.ZipFile(wheel) as z:
         entry = z.read(next(n for n in names if n.endswith("entry_points.txt"))).decode()
     assert "flipfem = flipfem:main" in entry
