@@ -48,7 +48,8 @@ def read(folder):
 
 def main(argv: list[str] | None = None) -> int:
     """The ``flipfem`` command (the console script of pyproject.toml): checks that numpy,
-    scipy, matplotlib, mpi4py, petsc4py, dolfinx, gmsh and h5py are there, then runs :func:`flipfem.cli.main`.
+    scipy, matplotlib, mpi4py, petsc4py, dolfinx, gmsh and h5py are there, then runs
+    :func:`flipfem.cli.main`.
 
     A ``pip install`` into a Python without Debian's DOLFINx stack succeeds (pip cannot
     install that stack, so it is not declared), and the first command would die deep inside
