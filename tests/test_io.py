@@ -61,7 +61,8 @@ def test_particle_dump_holds_every_particle(shared_tmp, comm):
 
 def test_field_index_cut_short_by_a_kill_falls_back_to_the_previous_one(shared_tmp, comm):
     """DOLFINx rewrites the XDMF index at every frame; a kill in that moment leaves it cut
-    short. The index before the frame is kept as fields.xdmf.bak, and the readers use it."""
+    short. The index before the frame is kept as fields.xdmf.bak while the frame is written,
+    and the readers use it; a frame written to the end removes the backup."""
     from dolfinx import fem, mesh
 
     from flipfem import compat
@@ -70,14 +71,28 @@ def test_field_index_cut_short_by_a_kill_falls_back_to_the_previous_one(shared_t
     f = fem.Function(compat.function_space(msh, "DG", 0))
     f.name = "density"
     path = shared_tmp / "fields.xdmf"
+    bak = shared_tmp / "fields.xdmf.bak"
     w = io.FieldWriter(path, msh, comm)
-    for t in (0.0, 0.5, 1.0):
+    for t in (0.0, 0.5):
         f.x.array[:] = 1.0 + t
         w.write([f], t)
-    assert io.xdmf_times(path) == [0.0, 0.5, 1.0]
-    if comm.rank == 0:
-        text = path.read_text()
-        path.write_text(text[: len(text) // 2])        # what a kill mid-rewrite leaves
-    comm.Barrier()
+        assert not bak.exists()
+    assert io.xdmf_times(path) == [0.0, 0.5]
+
+    class Killed(Exception):
+        pass
+
+    class KilledMidRewrite:      # the index cut short as DOLFINx rewrites it, then the kill
+        def write_function(self, *args):
+            if comm.rank == 0:
+                text = path.read_text()
+                path.write_text(text[: len(text) // 2])
+            comm.Barrier()
+            raise Killed
+
+    w._open = lambda mode: KilledMidRewrite()
+    with pytest.raises(Killed):
+        w.write([f], 1.0)
+    assert bak.exists()
     assert io.xdmf_index(path).name == "fields.xdmf.bak"
     assert io.xdmf_times(path) == [0.0, 0.5]

@@ -258,14 +258,17 @@ class FieldWriter:
             xdmf = self._open("w")
             xdmf.write_mesh(msh)
             xdmf.close()
+        if comm.rank == 0:
+            write_xdmf_all(self.path)
 
     def write(self, functions, t: float) -> None:
-        # DOLFINx rewrites the whole XML index when the file closes: a kill in that moment
-        # leaves it cut short. The index as it was before this frame is kept, written
-        # atomically, as fields.xdmf.bak (the frames it lists are complete in fields.h5);
-        # xdmf_times and the readers fall back to it
+        # DOLFINx rewrites the whole XML index at every write_function: a kill in that moment
+        # leaves it cut short. The index as it was before this frame is kept during the frame,
+        # written atomically, as fields.xdmf.bak (the frames it lists are complete in
+        # fields.h5); xdmf_index and the readers fall back to it. Once the frame is written
+        # the backup goes: only a run killed in a frame leaves one behind
+        bak = self.path.with_name(self.path.name + ".bak")
         if self.comm.rank == 0 and self.path.exists():
-            bak = self.path.with_name(self.path.name + ".bak")
             tmp = bak.with_name(bak.name + ".tmp")
             tmp.write_bytes(self.path.read_bytes())
             os.replace(tmp, bak)
@@ -273,7 +276,10 @@ class FieldWriter:
         xdmf = self._open("a")
         for f in functions:
             xdmf.write_function(f, t)
-        xdmf.close()
+        xdmf.close()          # collective; rank 0 has saved the index when it returns
+        if self.comm.rank == 0:
+            write_xdmf_all(self.path)
+            bak.unlink(missing_ok=True)
 
     def close(self) -> None:
         """Nothing to do: the file is closed after every frame."""
@@ -281,7 +287,8 @@ class FieldWriter:
 
 def xdmf_index(path: Path) -> Path:
     """The XDMF file to read: ``path`` itself, or its ``.bak`` copy (the index before the last
-    frame) when ``path`` was cut short by a kill while DOLFINx rewrote it."""
+    frame, which :class:`FieldWriter` keeps only while it writes a frame) when ``path`` was cut
+    short by a kill while DOLFINx rewrote it."""
     path = Path(path)
     try:
         if "</Xdmf>" in path.read_text():
@@ -302,6 +309,71 @@ def xdmf_times(path: Path) -> list[float]:
     except (OSError, UnicodeDecodeError):
         return []
     return sorted({float(v) for v in re.findall(r'<Time Value="([^"]+)"', text)})
+
+
+def xdmf_all_path(path: Path) -> Path:
+    """The one-collection companion of a DOLFINx XDMF file: ``fields.xdmf`` ->
+    ``fields_all.xdmf``, ``fields_from40.xdmf`` -> ``fields_from40_all.xdmf``."""
+    path = Path(path)
+    return path.with_name(path.stem + "_all" + path.suffix)
+
+
+def write_xdmf_all(path: Path) -> bool:
+    """Write :func:`xdmf_all_path` of the DOLFINx XDMF file ``path`` (of its index,
+    :func:`xdmf_index`): the mesh grid, then one temporal collection ``fields`` with one
+    uniform grid per time (in time order) that includes the mesh's topology and geometry and
+    holds the attributes of every function written at that time, their data items pointing
+    into the same HDF5 datasets. Valid XDMF3, for readers that take one collection
+    (``meshio.xdmf.TimeSeriesReader``) and for ParaView. Written atomically (a temporary
+    name, renamed); rank 0 only. Returns False (nothing written) where ``path`` is missing
+    or cannot be parsed."""
+    import copy
+    import xml.etree.ElementTree as ET
+
+    include = "{http://www.w3.org/2001/XInclude}include"
+    ET.register_namespace("xi", "http://www.w3.org/2001/XInclude")
+    try:
+        root = ET.parse(xdmf_index(path)).getroot()
+    except (OSError, ET.ParseError):
+        return False
+    domain = root.find("Domain")
+    if domain is None:
+        return False
+    out = ET.Element("Xdmf", {"Version": root.get("Version", "3.0")})
+    dom = ET.SubElement(out, "Domain")
+    frames: dict[str, list] = {}      # time value -> (include, attributes)
+    for grid in domain.findall("Grid"):
+        if grid.get("GridType") == "Uniform":
+            dom.append(copy.deepcopy(grid))
+        elif grid.get("CollectionType") == "Temporal":
+            for frame in grid.findall("Grid"):
+                when = frame.find("Time")
+                if when is None:
+                    continue
+                entry = frames.setdefault(when.get("Value", ""), [frame.find(include), []])
+                entry[1] += frame.findall("Attribute")
+    series = ET.SubElement(dom, "Grid", {"Name": "fields", "GridType": "Collection",
+                                         "CollectionType": "Temporal"})
+
+    def when(value: str) -> float:
+        try:
+            return float(value)
+        except ValueError:
+            return float("inf")
+
+    for value in sorted(frames, key=when):
+        inc, attributes = frames[value]
+        g = ET.SubElement(series, "Grid", {"Name": "fields", "GridType": "Uniform"})
+        if inc is not None:
+            g.append(copy.deepcopy(inc))
+        ET.SubElement(g, "Time", {"Value": value})
+        g.extend(copy.deepcopy(a) for a in attributes)
+    ET.indent(out)
+    target = xdmf_all_path(path)
+    tmp = target.with_name(target.name + ".tmp")
+    ET.ElementTree(out).write(tmp, xml_declaration=True, encoding="utf-8")
+    os.replace(tmp, target)
+    return True
 
 
 def truncate_diagnostics(path: Path, step: int) -> int:
@@ -342,8 +414,10 @@ def cut_fields(path: Path, t: float) -> int | None:
     restart from time t goes on in the same file. Frames after t, listed in the index or only
     written to the HDF5 file by a run killed in a frame, are deleted (their space is not
     returned: HDF5 files do not shrink); an index cut short by a kill is replaced by its
-    ``.bak`` copy (:func:`xdmf_index`). Returns the frames (times) deleted, or None where the
-    file is missing or unreadable (the run then starts a new file; this one is left as it is).
+    ``.bak`` copy (:func:`xdmf_index`), and the backup a kill in a frame left is removed. The
+    one-collection companion (:func:`write_xdmf_all`) is written again from the cut index.
+    Returns the frames (times) deleted, or None where the file is missing or unreadable (the
+    run then starts a new file; this one is left as it is).
     """
     import xml.etree.ElementTree as ET
 
@@ -376,10 +450,11 @@ def cut_fields(path: Path, t: float) -> int | None:
                     dropped.add(when.get("Value"))
                     series.remove(frame)
         if dropped or index != path:
-            for target in (path, path.with_name(path.name + ".bak")):
-                tmp = target.with_name(target.name + ".tmp")
-                tree.write(tmp, xml_declaration=True, encoding="utf-8")
-                os.replace(tmp, target)
+            tmp = path.with_name(path.name + ".tmp")
+            tree.write(tmp, xml_declaration=True, encoding="utf-8")
+            os.replace(tmp, path)
+        path.with_name(path.name + ".bak").unlink(missing_ok=True)
+        write_xdmf_all(path)
         functions = h5.get("Function", {})
         for name in list(functions):
             for key in [k for k in functions[name] if after(k)]:

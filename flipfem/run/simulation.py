@@ -942,7 +942,8 @@ def _cut_back(out: Path, step: int, t: float, fields_file: str) -> dict:
         begun = later.stem[len("fields_from"):]
         if later.name != fields_file and begun.isdigit() and int(begun) > step:
             others += len(io.xdmf_times(later))
-            for f in (later, later.with_suffix(".h5"), later.with_name(later.name + ".bak")):
+            for f in (later, later.with_suffix(".h5"), later.with_name(later.name + ".bak"),
+                      io.xdmf_all_path(later)):
                 f.unlink(missing_ok=True)
     return {"moved": moved, "to": str(dest.relative_to(out)) if dest else None, "rows": rows,
             "dumps": dumps, "frames": frames, "other_frames": others}
