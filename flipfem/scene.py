@@ -40,6 +40,10 @@ from flipfem.problems.conditions import user
 PETSC_INT_MAX = 2**31 - 1
 #: Physics terms a scene can switch on; only the listed ones are built and run.
 TERMS = ("hydro", "magnetic", "resistive", "gravity")
+#: mesh.kind: a box, or a mesh file read by gmsh or by meshio (:data:`MESH_FILE_KINDS`).
+MESH_KINDS = ("box", "gmsh", "meshio")
+#: the mesh kinds of a file (``mesh.file``, ``mesh.dim`` required; the file fixes the cells)
+MESH_FILE_KINDS = ("gmsh", "meshio")
 #: Fields the output can write (cell or vertex functions, as XDMF).
 FIELDS = ("density", "velocity", "pressure", "internal_energy", "magnetic_field",
           "magnetization", "phi", "particles_per_cell")
@@ -50,10 +54,15 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
         Option("description", "str", "", "one line saying what the scene models"),
     ),
     "mesh": (
-        Option("kind", "str", "box", "how the mesh is made: a (graded) box, or a gmsh file",
-               choices=("box", "gmsh")),
-        Option("dim", "int", None, "mesh dimension (box: taken from cells; gmsh: required)",
-               choices=(2, 3)),
+        Option("kind", "str", "box", "how the mesh is made: a (graded) box; a gmsh file (.msh, "
+               ".geo: faces are its physical groups xmin..zmax); or a file of any format "
+               "meshio reads (meshio: .vtu, .vtk, .inp, .xdmf, .med, ...; faces are its cell "
+               "or point sets xmin..zmax, or, where it names none, from the node order: x "
+               "along the first cell's edge 0 -> 1, y along 0 -> 3, z along 0 -> 4, xmin on "
+               "node 0's side; flipfem.geometry.meshiomesh)",
+               choices=MESH_KINDS),
+        Option("dim", "int", None, "mesh dimension (box: taken from cells; gmsh, meshio: "
+               "required)", choices=(2, 3)),
         Option("cells", "int_list", None, "number of cells per direction (box; sets the dimension)",
                lo=1, length=(2, 3)),
         Option("size", "float_list", None, "domain edge lengths (box; default 1 per direction)",
@@ -80,8 +89,9 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                "edge, per coordinate (fixed seed; zero on every face; below 1/4 no cell "
                "tangles; combines with distortion)", lo=0.0),
         Option("periodic", "bool_list", None, "periodic directions (default none)", length="dim"),
-        Option("file", "str", None, "gmsh .msh file (quadrilateral/hexahedral, faces tagged "
-               "xmin..zmax); relative to the scene file"),
+        Option("file", "str", None, "mesh file of kind gmsh or meshio (first-order "
+               "quadrilateral/hexahedral cells of a logically rectangular mesh); relative to "
+               "the scene file"),
     ),
     "physics": (
         Option("terms", "str_list", ("hydro",), "physics terms to build and run",
@@ -501,7 +511,7 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
                              f"is {mtab['dim']} but mesh.cells has {dim} entries")
     else:
         if "dim" not in mtab:
-            raise SceneError(where, "mesh.dim", "required for kind = 'gmsh'; allowed: 2 or 3")
+            raise SceneError(where, "mesh.dim", f"required for kind = '{kind}'; allowed: 2 or 3")
         dim = pre["dim"].check(mtab["dim"], at("mesh", "dim"), "mesh.dim")
     mesh, _ = section_values("mesh", mesh_opts, dim)
     mesh["dim"] = dim
@@ -509,7 +519,8 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
         mesh["cells"] = cells
         for key in ("file",):
             if mesh[key] is not None:
-                raise SceneError(at("mesh", key), f"mesh.{key}", "only for kind = 'gmsh'")
+                raise SceneError(at("mesh", key), f"mesh.{key}",
+                                 "only for kind = " + " or ".join(map(repr, MESH_FILE_KINDS)))
         mesh["size"] = mesh["size"] or (1.0,) * dim
         mesh["origin"] = mesh["origin"] or (0.0,) * dim
         mesh["grading"] = mesh["grading"] or ("uniform",) * dim
@@ -521,9 +532,9 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
         for key in BOX_ONLY[:6]:          # (distortion and jitter default to 0, not None)
             if mesh[key] is not None:
                 raise SceneError(at("mesh", key), f"mesh.{key}",
-                                 "only for kind = 'box' (a gmsh file fixes the cells)")
+                                 f"only for kind = 'box' (a {kind} file fixes the cells)")
         if mesh["file"] is None:
-            raise SceneError(where, "mesh.file", "required for kind = 'gmsh'")
+            raise SceneError(where, "mesh.file", f"required for kind = '{kind}'")
         mesh["file"] = str(_find_mesh_file(mesh["file"], base_dir, at("mesh", "file")))
     mesh["periodic"] = mesh["periodic"] or (False,) * dim
     if kind == "box":
@@ -532,8 +543,8 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
     if kind == "box":
         box = (mesh["origin"], tuple(o + L for o, L in zip(mesh["origin"], mesh["size"],
                                                              strict=True)))
-    if kind == "gmsh" and check_files:
-        mesh["cells"], box = _check_gmsh_file(mesh, dim, at("mesh", "file"))
+    if kind in MESH_FILE_KINDS and check_files:
+        mesh["cells"], box = _check_mesh_file(kind, mesh, dim, at("mesh", "file"))
 
     physics, _ = section_values("physics", OPTIONS["physics"], dim)
     _check_physics(physics, at)
@@ -812,13 +823,14 @@ def _find_mesh_file(name: str, base_dir: Path, where: str) -> Path:
                      + ", ".join(looked) + ")")
 
 
-def _check_gmsh_file(mesh, dim, where) -> tuple[tuple[int, ...], tuple]:
-    """Open the gmsh file, check cells/faces/periodicity; returns the logical cell counts and
-    the bounding box (lo, hi) of its vertices."""
-    from flipfem.geometry import gmshmesh
+def _check_mesh_file(kind, mesh, dim, where) -> tuple[tuple[int, ...], tuple]:
+    """Open the mesh file (``kind`` gmsh or meshio), check cells/faces/periodicity; returns
+    the logical cell counts and the bounding box (lo, hi) of its vertices."""
+    from flipfem.geometry import gmshmesh, meshiomesh
 
+    reader = meshiomesh if kind == "meshio" else gmshmesh
     try:
-        X = gmshmesh.read_structured(mesh["file"], dim)
+        X = reader.read_structured(mesh["file"], dim)
         for a, periodic in enumerate(mesh["periodic"]):
             if periodic:
                 gmshmesh.periodic_translation(X, a)

@@ -87,6 +87,7 @@ LONG_TESTS = (
     "tests/test_kinematic.py::test_scene_rejects_bad_kinematic_keys",
     "tests/test_layers.py::test_no_import_runs_upward",
     "tests/test_magnetopause.py::test_differential_rotation_parallel_current_and_helicity",
+    "tests/test_meshio.py::test_a_meshio_scene_checks_and_runs_two_steps",
     "tests/test_meshio.py::test_meshio_reads_every_field_at_every_time_as_flipfem_read_does",
     "tests/test_magnetopause.py::test_run_writes_the_latitude_results",
     "tests/test_magnetopause.py::test_scene_checks_and_local_theory",

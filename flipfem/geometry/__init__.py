@@ -5,7 +5,8 @@ parallel numbering of its vertices. Imports nothing of flipfem but :mod:`flipfem
 
 Modules: :mod:`~flipfem.geometry.mesh` (the logical mesh and its DOLFINx spaces, periodic
 folding), :mod:`~flipfem.geometry.gmshmesh` (reading gmsh files, recovering the logical
-structure), :mod:`~flipfem.geometry.natural` (the isoparametric map x(xi) and its inverse),
+structure), :mod:`~flipfem.geometry.meshiomesh` (the same from any file meshio reads),
+:mod:`~flipfem.geometry.natural` (the isoparametric map x(xi) and its inverse),
 :mod:`~flipfem.geometry.locate` (which cell holds a point: fast paths on boxes, tracking on
 curved meshes), :mod:`~flipfem.geometry.numbering` (global dof and owner of every logical
 vertex).

@@ -2,8 +2,9 @@
 
 Every flipfem mesh is a structured array of vertex positions ``X[i, j(, k)]`` of shape
 ``(nx+1, ny+1[, nz+1], d)``: a uniform box, a graded box (per-direction stretching) or a
-curvilinear gmsh mesh whose logical structure :mod:`flipfem.geometry.gmshmesh` recovered. From ``X``
-this module builds
+curvilinear gmsh mesh whose logical structure :mod:`flipfem.geometry.gmshmesh` recovered (or
+:mod:`flipfem.geometry.meshiomesh`, from a file of any format meshio reads). From ``X`` this
+module builds
 
 * the DOLFINx mesh (distributed by DOLFINx; ``GhostMode.none``: the cells of a rank are the
   cells it owns), on which Q1 (vertex) and DG0 (cell) function spaces hold the grid fields;
@@ -243,9 +244,10 @@ def vertices_from_scene(scene) -> np.ndarray:
         X = box_vertices(m.cells, m.size, m.origin, m.grading, m.grading_ratio,
                          m.grading_centre)
         return perturbed(X, m)
-    from flipfem.geometry import gmshmesh
+    from flipfem.geometry import gmshmesh, meshiomesh
 
-    return gmshmesh.read_structured(m.file, m.dim)
+    reader = meshiomesh if m.kind == "meshio" else gmshmesh
+    return reader.read_structured(m.file, m.dim)
 
 
 # -- logical numbering helpers -----------------------------------------------------------------
