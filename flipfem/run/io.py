@@ -12,7 +12,10 @@ A run folder holds
   file's condition: a restart loads that code);
 * ``diagnostics.csv``: one row per diagnostics step, leading columns :data:`DIAGNOSTIC_COLUMNS`
   (in that order; columns that do not apply hold 0), extra columns after them;
-* ``fields.xdmf`` (+ ``fields.h5``): grid fields, readable by ParaView;
+* ``fields.xdmf`` (+ ``fields.h5``): grid fields, DOLFINx's file (one temporal collection per
+  field), readable by ParaView; ``fields_all.xdmf``: the same datasets as one temporal
+  collection of every field per time, for readers that take one (meshio's
+  ``TimeSeriesReader``; :class:`FieldWriter`);
 * ``particles.h5``: particle dumps, one group ``step_<n>`` per dump (a single file written
   collectively where h5py has MPI, else ``particles_r<rank>.h5`` per rank);
 * with ``output.snapshots = n > 0``: ``snapshots.npz`` (:class:`Snapshots`: the cell density,
