@@ -88,7 +88,9 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                "box: interior vertices moved at random by up to jitter x the shorter adjacent "
                "edge, per coordinate (fixed seed; zero on every face; below 1/4 no cell "
                "tangles; combines with distortion)", lo=0.0),
-        Option("periodic", "bool_list", None, "periodic directions (default none)", length="dim"),
+        Option("periodic", "bool_list", None, "periodic directions (default none); a mesh "
+               "file's faces <a>min and <a>max of a periodic direction must match by a "
+               "translation; the faces of the other directions are walls", length="dim"),
         Option("file", "str", None, "mesh file of kind gmsh or meshio (first-order "
                "quadrilateral/hexahedral cells of a logically rectangular mesh); relative to "
                "the scene file"),
