@@ -243,7 +243,20 @@ def read_diagnostics(path: Path) -> dict[str, np.ndarray]:
 
 
 class FieldWriter:
-    """XDMF time series of DOLFINx functions (collective).
+    """XDMF time series of DOLFINx functions (collective), and beside it the same frames as
+    one temporal collection (:func:`write_xdmf_all`).
+
+    ``fields.xdmf`` is DOLFINx's own file: one temporal collection per function, which
+    ParaView's XDMF3 reader opens, but ``meshio.xdmf.TimeSeriesReader`` reads only the last
+    collection (one field of six per step). So after every frame rank 0 also writes
+    ``fields_all.xdmf`` (:func:`xdmf_all_path`; ``fields_from<step>_all.xdmf`` beside a
+    ``fields_from<step>.xdmf``): valid XDMF3 too, a single temporal collection holding every
+    field at every time, pointing into the same ``fields.h5`` datasets (no data is copied).
+    It is a second file rather than a rewrite of ``fields.xdmf`` because DOLFINx's append
+    mode goes on in its own per-function collections: the restart logic (:func:`cut_fields`
+    on a rewind, a new ``fields_from<step>`` file where the index cannot be read) keeps
+    working on DOLFINx's file as it is, and the collection file is derived from it again
+    whenever it changes (each frame, each cut), so it can never disagree with it for long.
 
     The file is closed after every frame (and opened again in append mode for the next), so
     that ``fields.h5`` is complete and readable up to the last frame whenever the run stops.
