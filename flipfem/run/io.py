@@ -387,8 +387,12 @@ def write_xdmf_all(path: Path) -> bool:
     ET.indent(out)
     target = xdmf_all_path(path)
     tmp = target.with_name(target.name + ".tmp")
-    ET.ElementTree(out).write(tmp, xml_declaration=True, encoding="utf-8")
-    os.replace(tmp, target)
+    try:
+        ET.ElementTree(out).write(tmp, xml_declaration=True, encoding="utf-8")
+        os.replace(tmp, target)
+    except OSError:      # a full disk: the previous file stays whole, no .tmp is left
+        tmp.unlink(missing_ok=True)
+        raise
     return True
 
 
