@@ -2,7 +2,9 @@
 
 Exit status: 0 success, 2 bad input (one line naming the file and the key; nothing is written),
 3 a step failed after its retries (a checkpoint of the state before it is written first),
-4 stopped by SIGTERM or SIGINT (after the current step, with a checkpoint).
+4 stopped by SIGTERM or SIGINT (after the current step, with a checkpoint), 5 the disk (or the
+quota) is full (one line; the last complete checkpoint is kept, no temporary file is left, and
+a run that could not start removes its folder again).
 
 ``flipfem run --restart RUN_DIR`` continues a run from its newest checkpoint (or from a given
 checkpoint file), in the same folder or into ``--out``; only :data:`RESTART_SAFE` keys may be
@@ -33,6 +35,7 @@ from flipfem import __version__
 EXIT_BAD_INPUT = 2
 EXIT_SOLVER_FAILED = 3
 EXIT_INTERRUPTED = 4
+EXIT_DISK_FULL = 5
 
 EXIT_CODES = """exit status:
   0  success
@@ -42,7 +45,10 @@ EXIT_CODES = """exit status:
      non-positive initial density or pressure (one line; nothing written)
   3  a step failed after its retries (a checkpoint and the particles are in the run folder),
      or with --strict a run finished with warnings (summary.json "warnings")
-  4  stopped by SIGTERM/SIGINT after a step, with a checkpoint (the state is in the run folder)"""
+  4  stopped by SIGTERM/SIGINT after a step, with a checkpoint (the state is in the run folder)
+  5  the disk (or the quota) is full: the run stopped at the write that failed, its last
+     complete checkpoint kept (summary.json "disk_full"; free space, then --restart); a run
+     that could not start removed its folder again (one line; no temporary file left)"""
 
 #: scene keys a restart may change (--set); anything else would not continue the same run
 RESTART_SAFE = frozenset({
@@ -253,9 +259,14 @@ def main(argv: list[str] | None = None) -> int:
              f"terms {', '.join(scene.physics.terms)})")
         return 0
 
+    from flipfem.run.io import DiskFull
+
     try:
         summary = run(scene, folder=args.out, quiet=args.quiet, restart=restart,
                       force=args.force, strict=args.strict)
+    except DiskFull as e:
+        _say(f"flipfem: {e}", sys.stderr)
+        return EXIT_DISK_FULL
     except SceneError as e:
         _say(f"flipfem: {e}", sys.stderr)
         return EXIT_BAD_INPUT

@@ -62,6 +62,7 @@ LONG_TESTS = (
     "tests/test_failures.py::test_empty_vertex_is_a_clean_exit_3",
     "tests/test_failures.py::test_kill_9_leaves_readable_output",
     "tests/test_failures.py::test_sigterm_checkpoints_and_restarts",
+    "tests/test_full_disk.py::test_a_run_that_fills_the_disk_stops_cleanly_and_restarts",
     "tests/test_field_loop_3d.py::test_field_loop_3d_axial_component",
     "tests/test_field_loop_3d.py::test_field_loop_3d_galilean_invariance",
     "tests/test_field_loop_3d.py::test_field_loop_3d_moving_loop_on_any_number_of_ranks",

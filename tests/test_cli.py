@@ -82,7 +82,8 @@ def test_help_ends_with_examples_and_exit_codes(capsys):
         assert e.value.code == 0
         out = capsys.readouterr().out
         assert "examples:" in out and out.rstrip().endswith(
-            "(the state is in the run folder)"), argv
+            "(one line; no temporary file left)"), argv
+        assert "\n  5  the disk (or the quota) is full" in out, argv
         assert out.index("examples:") > out.index("--help")
 
 

@@ -31,9 +31,15 @@ records and schedule, the steps dumped) is in the root attributes and ``run/``. 
 continues to round-off where its solves converge to round-off; at looser tolerances it differs
 from the uninterrupted one at the solver tolerances, as runs on N and on M ranks do (the AMG
 preconditioners coarsen each rank's part of the mesh). Writing
-gathers everything to rank 0 (a collective call), which writes ``ckpt_<step>.h5.tmp`` and
-renames it: a checkpoint file is either complete or absent. The newest ``keep`` checkpoints
-are kept.
+gathers everything to rank 0 (a collective call), which builds the HDF5 file in memory and
+writes its image to ``ckpt_<step>.h5.tmp``, flushed and renamed: a checkpoint file is either
+complete or absent. A write the full disk refuses (ENOSPC, EDQUOT) removes the ``.tmp`` and
+leaves the previous checkpoints as they were (:class:`flipfem.run.io.DiskFull` on every
+rank); HDF5 itself never meets the full disk (an HDF5 file whose close failed cannot be
+closed, and crashes the interpreter as it exits). The image costs rank 0 the checkpoint's size
+in memory while it is written and about 0.5 ms of CPU per MB (38 MB of particle arrays: 2.2
+ms/MB against 1.65 for HDF5 writing to the file itself). The newest ``keep`` checkpoints are
+kept.
 
 A checkpoint is verified before a restart does any expensive work (:func:`read`,
 :func:`check_fits`): every array against its checksum, the attributes against theirs, the step
@@ -52,7 +58,8 @@ unchecked 0.33 ms to write and 0.29 ms to read; Fletcher-32 adds 0.3 ms to each,
 array (hashlib, with the CPU's SHA instructions) 0.65 ms to each. h5py's own chunk guess for
 an (n, 3) array is one column wide and adds 1.0 ms (write) and 0.8 ms (read): hence the row
 chunks. Through :func:`write` and :func:`read` (the gather and scatter included, 136 MB): write
-no slower than unchecked (1.9 against 2.4-2.7 ms/MB), read 2.05 against 1.8 ms/MB. Fletcher-32
+no slower than unchecked (1.9 against 2.4-2.7 ms/MB, measured when HDF5 wrote the file itself:
+the in-memory image described above adds about 0.5), read 2.05 against 1.8 ms/MB. Fletcher-32
 catches every changed byte of an array; it is a checksum against damage, not a signature
 against a deliberate change.
 """
@@ -64,10 +71,13 @@ import json
 import os
 import re
 import time
+from io import BytesIO
 from pathlib import Path
 
 import numpy as np
 from mpi4py import MPI
+
+from flipfem.run import io
 
 FORMAT = "flipfem-checkpoint"
 VERSION = 2
@@ -142,6 +152,11 @@ def write(folder: Path, step: int, attrs: dict, per_rank: dict[str, dict[str, np
 
     Returns:
         (path, seconds, bytes).
+
+    Raises:
+        flipfem.run.io.DiskFull: the disk or the quota is full (on every rank; the temporary
+            file is removed and the previous checkpoints are as they were).
+        OSError: another failure of the write (on every rank).
     """
     import h5py
 
@@ -152,9 +167,11 @@ def write(folder: Path, step: int, attrs: dict, per_rank: dict[str, dict[str, np
     error = None
     if comm.rank == 0:
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(path.name + ".tmp")
-            with h5py.File(tmp, "w") as f:
+            # built in memory, then written as one file image: HDF5 never meets a full disk
+            # (an HDF5 file whose close failed cannot be closed again, and crashes the
+            # interpreter's exit)
+            image = BytesIO()
+            with h5py.File(image, "w") as f:
                 f.attrs["format"] = FORMAT
                 f.attrs["version"] = VERSION
                 f.attrs["ranks"] = comm.size
@@ -172,15 +189,21 @@ def write(folder: Path, step: int, attrs: dict, per_rank: dict[str, dict[str, np
                 for name, a in (run_arrays or {}).items():
                     _put(f, f"run/{name}", a)
                 f.attrs["attrs_sha256"] = _attrs_sha256(f.attrs)   # as they read back
-            with open(tmp, "rb+") as fh:
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
+            del gathered
+            path.parent.mkdir(parents=True, exist_ok=True)
+            # ckpt_<step>.h5.tmp, flushed to the disk, renamed: complete or absent; a failed
+            # write removes the .tmp and leaves the previous checkpoints as they were
+            io.write_whole(path, lambda fh: fh.write(image.getbuffer()))
             size = path.stat().st_size
             for old in list_checkpoints(folder)[:-keep]:
                 old.unlink()
-        except OSError as e:
-            error = f"cannot write checkpoint {path}: {e}"
+        except io.DiskFull as e:
+            error = e
+        except (OSError, RuntimeError) as e:   # h5py: a failed close is a RuntimeError
+            error = "cannot write checkpoint {}: {}".format(path, " ".join(str(e).split())[:300])
     error = comm.bcast(error, root=0)
+    if isinstance(error, io.DiskFull):
+        raise error
     if error:
         raise OSError(error)
     return path, time.perf_counter() - t0, comm.bcast(size, root=0)

@@ -22,8 +22,9 @@ A run folder holds
   B and a particle sample at n times, a few MB) and the pictures ``snapshots.png`` and
   ``energy.png`` (:mod:`flipfem.run.plot`; ``flipfem plot RUN_DIR`` redraws them);
 * ``run.log``: a time-stamped line per event (start, restart, checkpoint, failure, end);
-* ``summary.json``: ``status`` (running, finished, interrupted, failed, error), ``exit_status``,
-  ``steps``, ``time`` reached, ``wall_seconds``, ``exit_reason`` and the last ``checkpoint``;
+* ``summary.json``: ``status`` (running, finished, interrupted, failed, disk_full, error),
+  ``exit_status``, ``steps``, ``time`` reached, ``wall_seconds``, ``exit_reason`` and the last
+  ``checkpoint``;
 * ``checkpoints/ckpt_<step>.h5``: :mod:`flipfem.run.checkpoint` (``flipfem run --restart``);
   ``superseded/after_step_<step>/``: the later checkpoints a restart from ``step`` replaced
   (:func:`flipfem.run.checkpoint.supersede`);
@@ -35,6 +36,7 @@ A run folder holds
 from __future__ import annotations
 
 import datetime
+import errno
 import json
 import os
 import sys
@@ -71,34 +73,52 @@ def make_run_folder(scene, folder: str | None = None, comm: MPI.Comm = MPI.COMM_
     hold no run (:func:`check_output_path`: no lock of a live run, no ``diagnostics.csv``, no
     ``scene.toml``: a run killed as it started leaves one, and its folder is refused rather than
     mixed with a new run). A folder that exists without them (made by hand, or a run killed
-    before it wrote its scene) is taken over, and ``lock.notes`` say so for run.log.
+    before it wrote its scene) is taken over, and ``lock.notes`` say so for run.log. What it
+    made is recorded in the lock (rank 0: ``lock.made``, the topmost folder it created, or
+    ``lock.found``, the names in a folder taken over) for :func:`remove_run_folder`.
 
     Raises:
         FileExistsError: the folder holds a run, is locked, or cannot be made.
+        DiskFull: the disk or the quota is full (what was made is removed again).
     """
-    path = error = None
+    path = error = full = None
     notes = []
     if comm.rank == 0:
         name = folder or scene.output.folder
         path = Path(name) if name else default_folder(scene)
         existed = path.is_dir()
         error = (lock_problem(path) or _run_files(path)) if existed else None
+        if lock is not None:
+            top = path.absolute()
+            while not top.parent.exists():
+                top = top.parent
+            lock.made = None if existed else top
+            lock.found = frozenset(q.name for q in path.iterdir()) if existed else frozenset()
         if error is None:
             try:
                 path.mkdir(parents=True, exist_ok=True)
             except OSError as e:
+                full = disk_full(e, path)
                 error = f"cannot make the run folder {path}: {e.strerror or e}"
         if error is None and lock is not None:
-            error = lock.take(path) or _run_files(path)   # again: a run may have started
+            try:
+                error = lock.take(path) or _run_files(path)   # again: a run may have started
+            except DiskFull as e:
+                full = error = e
             if error:
                 lock.release()
+        if full is not None and lock is not None:
+            remove_run_folder(path, lock)
         if error is None and existed:
             others = sorted(p.name for p in path.iterdir() if not p.name.startswith(LOCK))
             notes.append(f"the folder {path} existed without a run in it (no scene.toml or "
                          "diagnostics.csv)" + (f", holding {', '.join(others[:5])}"
                                                + (", ..." if len(others) > 5 else "")
                                                if others else "") + ": taken over")
-    path, error, notes = comm.bcast((path, error, (lock.notes if lock else []) + notes), root=0)
+    path, error, full, notes = comm.bcast(
+        (path, error and str(error), full, (lock.notes if lock else []) + notes), root=0)
+    if full is not None:
+        raise DiskFull(full.filename, full.errno, "; the run did not start and left nothing")
     if error:
         raise FileExistsError(error)
     if lock is not None:
@@ -181,17 +201,50 @@ def write_provenance(folder: Path, scene, comm: MPI.Comm = MPI.COMM_WORLD) -> No
     from flipfem.problems.conditions import user
 
     info = versions(comm)
+    full = None
     if comm.rank == 0:
-        info.update(user.provenance(scene.initial.kind, folder))
-        (folder / "scene.toml").write_text(scene.to_toml())
-        (folder / "versions.json").write_text(json.dumps(info, indent=2) + "\n")
+        try:
+            info.update(user.provenance(scene.initial.kind, folder))
+            write_text_whole(folder / "scene.toml", scene.to_toml())
+            write_text_whole(folder / "versions.json", json.dumps(info, indent=2) + "\n")
+        except OSError as e:      # each file whole or absent: the caller removes the folder
+            full = disk_full(e)
+            if full is None:
+                raise
+    full = comm.bcast(full, root=0)
+    if full is not None:
+        raise full
+
+
+def remove_run_folder(path: Path, lock: FolderLock) -> None:
+    """Remove what a run that could not start made (rank 0; after :func:`make_run_folder`
+    took ``lock``): the folder it created, up to the topmost folder it had to create, or in a
+    folder it took over the entries it added; the lock is released first."""
+    import shutil
+
+    lock.release()
+    made = getattr(lock, "made", None)
+    if made is not None:
+        shutil.rmtree(made, ignore_errors=True)
+        return
+    found = getattr(lock, "found", None)
+    if found is None or not Path(path).is_dir():
+        return
+    for q in Path(path).iterdir():
+        if q.name not in found:
+            if q.is_dir() and not q.is_symlink():
+                shutil.rmtree(q, ignore_errors=True)
+            else:
+                q.unlink(missing_ok=True)
 
 
 class DiagnosticsWriter:
     """Appends rows to ``diagnostics.csv`` (rank 0 writes; values must already be reduced).
 
-    The file is line buffered: every row reaches the operating system when it is written, so
-    a killed run leaves complete rows.
+    Every row reaches the operating system when it is written (one ``write`` call), so a
+    killed run leaves complete rows; a row the full disk cuts short is cut back off
+    (:func:`append_whole`), the first such :class:`DiskFull` is kept in :attr:`failed` (rank 0)
+    and no row is written after it (the rows stay consecutive).
 
     Args:
         path: the CSV file.
@@ -203,29 +256,44 @@ class DiagnosticsWriter:
                  append: bool = False):
         self.columns = DIAGNOSTIC_COLUMNS + tuple(c for c in extra if c not in DIAGNOSTIC_COLUMNS)
         self.comm = comm
-        self._file = None
+        self.path = Path(path)
+        self._fd = None
+        #: the first row (or header) the full disk refused (rank 0), else None
+        self.failed: DiskFull | None = None
         if comm.rank == 0:
-            if append:
-                self._file = open(path, "a", buffering=1)
-            else:
-                self._file = open(path, "w", buffering=1)
-                self._file.write(",".join(self.columns) + "\n")
+            flags = os.O_WRONLY | os.O_APPEND | os.O_CREAT | (0 if append else os.O_TRUNC)
+            try:
+                self._fd = os.open(self.path, flags, 0o644)
+            except OSError as e:
+                self.failed = disk_full(e, self.path)
+                if self.failed is None:
+                    raise
+            if not append:
+                self._append(",".join(self.columns) + "\n")
+
+    def _append(self, line: str) -> None:
+        if self._fd is None or self.failed is not None:
+            return
+        try:
+            append_whole(self._fd, line.encode(), self.path)
+        except DiskFull as e:
+            self.failed = e
 
     def write(self, row: dict) -> None:
         unknown = set(row) - set(self.columns)
         if unknown:
             raise KeyError(f"diagnostics columns not declared: {sorted(unknown)}")
-        if self._file is not None:
+        if self._fd is not None:
             vals = []
             for c in self.columns:
                 v = row.get(c, 0)
                 vals.append(str(int(v)) if isinstance(v, int | np.integer) else f"{float(v):.16e}")
-            self._file.write(",".join(vals) + "\n")
+            self._append(",".join(vals) + "\n")
 
     def close(self) -> None:
-        if self._file is not None:
-            self._file.close()
-            self._file = None
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
     def __enter__(self):
         return self
@@ -410,7 +478,8 @@ def truncate_diagnostics(path: Path, step: int) -> int:
         if int(cells[0]) > step:
             break
         kept.append(line)
-    Path(path).write_text("".join(head + kept))
+    # cut in place: shortening a file needs no space on the disk (a rewrite might not fit)
+    os.truncate(path, len("".join(head + kept).encode()))
     return sum(1 for line in lines[1 + len(kept):] if line.endswith("\n"))
 
 
@@ -509,26 +578,212 @@ def check_output_path(folder: Path | str) -> str | None:
     return None
 
 
-def write_summary(folder: Path, summary: dict, comm: MPI.Comm = MPI.COMM_WORLD) -> None:
-    """``summary.json`` (rank 0; written to a temporary name and renamed)."""
+# -- writing on a disk that may fill ---------------------------------------------------------
+#: the errno values of a full disk: no space left (ENOSPC), the user's quota exceeded (EDQUOT)
+DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT)
+
+
+class DiskFull(OSError):
+    """A write of the run failed because its disk (or the user's quota) is full: ENOSPC or
+    EDQUOT from any writer of the run (one line; ``flipfem run`` exits with status 5).
+
+    ``str()`` is ``the disk is full: cannot write PATH (REASON)`` and then ``detail``, where
+    the run's end put how it stands (the last checkpoint, how to continue)."""
+
+    def __init__(self, path, code: int = errno.ENOSPC, detail: str = ""):
+        super().__init__(code, os.strerror(code), str(path))
+        self.detail = detail
+
+    def __reduce__(self):          # pickled between ranks (mpi4py)
+        return DiskFull, (self.filename, self.errno, self.detail)
+
+    def __str__(self) -> str:
+        what = "disk quota is exceeded" if self.errno == errno.EDQUOT else "disk is full"
+        return (f"the {what}: cannot write {self.filename} ({self.strerror})"
+                + (f"{self.detail}" if self.detail else ""))
+
+
+def disk_full(exc: BaseException, path=None, fallback=None) -> DiskFull | None:
+    """``exc`` as a :class:`DiskFull` when it, or an exception it was raised from or during
+    (but not ``from None``), says that the disk or the quota is full (an OSError with errno
+    ENOSPC or EDQUOT, or the message of an HDF5 error: ``errno = 28``), else None. ``path``
+    names the file (before the name in the error: HDF5's messages name theirs,
+    ``filename = '...'``), ``fallback`` where the error names none."""
+    import re
+
+    seen = set()
+    e = exc
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        if isinstance(e, DiskFull):
+            return e
+        code = e.errno if isinstance(e, OSError) else None
+        text = str(e)
+        if code not in DISK_FULL_ERRNOS:
+            code = next((c for c in DISK_FULL_ERRNOS if f"errno = {c}," in text
+                         or os.strerror(c) in text), None)
+        if code is not None:
+            named = re.search(r"filename = '([^']+)'", text)
+            where = (getattr(e, "filename", None) if isinstance(e, OSError) else None) or (
+                named[1] if named else None)
+            return DiskFull(path or where or fallback or "?", code)
+        e = e.__cause__ or (None if e.__suppress_context__ else e.__context__)
+    return None
+
+
+def out_of_space(folder, nbytes: int = 1 << 20) -> int | None:
+    """ENOSPC or EDQUOT when ``nbytes`` cannot be allocated in ``folder`` now (probed with an
+    unnamed temporary file, removed at once), else None: tells a full disk behind a writer's
+    error that names no errno (DOLFINx: ``Failed to close HDF5 dataset``)."""
+    import tempfile
+
+    try:
+        with tempfile.TemporaryFile(dir=folder) as f:
+            try:
+                os.posix_fallocate(f.fileno(), 0, max(int(nbytes), 1))
+            except OSError as e:
+                if e.errno in DISK_FULL_ERRNOS:
+                    raise
+                f.write(b"\0" * max(int(nbytes), 1))     # no fallocate on this file system
+                f.flush()
+                os.fsync(f.fileno())
+    except OSError as e:
+        return e.errno if e.errno in DISK_FULL_ERRNOS else None
+    return None
+
+
+def write_whole(path: Path, write) -> None:
+    """Write ``path`` whole or not at all: ``write(file)`` fills ``<path>.tmp`` (binary), which
+    is flushed to the disk and renamed over ``path``; a failed write removes the temporary
+    file and leaves ``path`` as it was (or absent).
+
+    Raises:
+        DiskFull: the disk or the quota is full.
+        OSError: another failure of the write.
+    """
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        full = disk_full(e, path)
+        if full is not None:
+            raise full from None
+        raise
+
+
+def write_text_whole(path: Path, text: str) -> None:
+    """:func:`write_whole` of a text (UTF-8)."""
+    write_whole(path, lambda f: f.write(text.encode()))
+
+
+def append_whole(fd: int, data: bytes, path: Path) -> None:
+    """Append ``data`` to the open file ``fd`` (of ``path``, opened with ``O_APPEND``) whole or
+    not at all: a write cut short is cut back off, so that the file keeps complete lines.
+
+    Raises:
+        DiskFull: the disk or the quota is full.
+        OSError: another failure of the write.
+    """
+    start = os.lseek(fd, 0, os.SEEK_END)
+    view = memoryview(data)
+    try:
+        while view:
+            view = view[os.write(fd, view):]
+    except OSError as e:
+        try:
+            os.ftruncate(fd, start)
+        except OSError:
+            pass
+        full = disk_full(e, path)
+        if full is not None:
+            raise full from None
+        raise
+
+
+def remove_temporaries(folder: Path) -> list[str]:
+    """Remove the temporary files of the run's writers (``*.tmp`` in the run folder and in
+    ``checkpoints/``: a write the disk cut short; the run holds the folder's lock, so they
+    are its own) and return their names: what a full disk leaves is complete files only."""
+    folder = Path(folder)
+    gone = []
+    for tmp in [*folder.glob("*.tmp"), *folder.glob("checkpoints/*.tmp")]:
+        if tmp.name.startswith(LOCK):
+            continue
+        try:
+            tmp.unlink()
+            gone.append(str(tmp.relative_to(folder)))
+        except OSError:
+            pass
+    return gone
+
+
+def quiet_hdf5() -> None:
+    """Turn off the HDF5 error stack that the HDF5 library DOLFINx links (not h5py's, which
+    is silent already) prints to stderr when a call fails: a failed write of fields.h5 then
+    raises its one-line RuntimeError only (40 lines of HDF5-DIAG otherwise)."""
+    import ctypes
+
+    try:
+        with open("/proc/self/maps") as f:
+            libs = {line.split()[-1] for line in f if "/libhdf5" in line
+                    and ".so" in line and "_hl" not in line}
+    except OSError:
+        return
+    for lib in sorted(libs):
+        try:
+            ctypes.CDLL(lib).H5Eset_auto2(ctypes.c_int64(0), None, None)   # H5E_DEFAULT
+        except (OSError, AttributeError):
+            pass
+
+
+def write_summary(folder: Path, summary: dict, comm: MPI.Comm = MPI.COMM_WORLD
+                  ) -> DiskFull | None:
+    """``summary.json`` (rank 0; written whole to a temporary name and renamed,
+    :func:`write_whole`). Returns the :class:`DiskFull` where the disk is full (on rank 0;
+    the previous summary.json is left as it was, never cut short), else None."""
     if comm.rank == 0:
-        tmp = Path(folder) / "summary.json.tmp"
-        tmp.write_text(json.dumps(summary, indent=2) + "\n")
-        os.replace(tmp, Path(folder) / "summary.json")
+        try:
+            write_text_whole(Path(folder) / "summary.json", json.dumps(summary, indent=2) + "\n")
+        except DiskFull as e:
+            return e
+    return None
 
 
 class RunLog:
-    """``run.log``: one time-stamped line per event of the run (rank 0; appended, flushed)."""
+    """``run.log``: one time-stamped line per event of the run (rank 0; appended, each line
+    whole or not at all: :func:`append_whole`).
+
+    A line the full disk refuses is left out and the first such :class:`DiskFull` kept in
+    :attr:`failed` (rank 0; the run's next collective check ends the run,
+    :mod:`flipfem.run.simulation`); later lines are tried again (the end's line may fit once
+    the failed writes' temporary files are removed)."""
 
     def __init__(self, folder: Path, comm: MPI.Comm = MPI.COMM_WORLD):
         self.path = Path(folder) / "run.log"
         self.rank0 = comm.rank == 0
+        #: the first write the full disk refused (rank 0), else None
+        self.failed: DiskFull | None = None
 
     def __call__(self, text: str) -> None:
         if self.rank0:
             stamp = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
-            with open(self.path, "a") as f:
-                f.write(f"{stamp} {text}\n")
+            try:
+                fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+                try:
+                    append_whole(fd, f"{stamp} {text}\n".encode(), self.path)
+                finally:
+                    os.close(fd)
+            except OSError as e:
+                full = disk_full(e, self.path)
+                if full is None:
+                    raise
+                self.failed = self.failed or full
 
 
 
@@ -573,14 +828,25 @@ class FolderLock:
 
         Raises:
             FolderBusy: another run holds it, or it cannot be judged or written.
+            DiskFull: the disk or the quota is full (no lock file is left).
         """
-        problem = self.take(Path(folder)) if self.comm.rank == 0 else None
-        problem, self.notes = self.comm.bcast((problem, self.notes), root=0)
+        problem = full = None
+        if self.comm.rank == 0:
+            try:
+                problem = self.take(Path(folder))
+            except DiskFull as e:
+                full = e
+        problem, full, self.notes = self.comm.bcast((problem, full, self.notes), root=0)
+        if full is not None:
+            raise DiskFull(full.filename, full.errno, f"; nothing was written in {folder}")
         if problem:
             raise FolderBusy(problem)
 
     def take(self, folder: Path) -> str | None:
-        """Rank 0's part of :meth:`acquire`: take the lock; returns why not, or None."""
+        """Rank 0's part of :meth:`acquire`: take the lock; returns why not, or None.
+
+        Raises:
+            DiskFull: the disk or the quota is full (no lock file is left)."""
         path = Path(folder) / LOCK
         self._text = json.dumps(_lock_record()) + "\n"
         for _ in range(3):         # the lock may change under us: judged again, then given up
@@ -589,10 +855,20 @@ class FolderLock:
             except FileExistsError:
                 pass
             except OSError as e:
+                full = disk_full(e, path)
+                if full is not None:
+                    raise full from None
                 return f"cannot make the lock file {path}: {e.strerror or e}"
             else:
-                with os.fdopen(fd, "w") as f:
-                    f.write(self._text)
+                try:
+                    append_whole(fd, self._text.encode(), path)
+                except OSError as e:     # an empty lock file would hold the folder 10 s
+                    path.unlink(missing_ok=True)
+                    if isinstance(e, DiskFull):
+                        raise
+                    return f"cannot write the lock file {path}: {e.strerror or e}"
+                finally:
+                    os.close(fd)
                 self.path = path
                 return None
             text, holder, why = _judge_lock(path)
@@ -838,6 +1114,8 @@ class Snapshots:
         self.records: list[dict] = []
         self._next = 0
         self._rng = np.random.default_rng(1234 + sim.comm.rank)
+        #: the write of snapshots.npz the full disk refused (rank 0), else None
+        self.failed: DiskFull | None = None
 
     def due(self, t: float) -> bool:
         """Whether the next record's time has been reached at time t."""
@@ -893,8 +1171,10 @@ class Snapshots:
         return out
 
     def write(self) -> None:
-        """Write ``snapshots.npz`` (rank 0): arrays ``time`` (m,), ``X``, ``periodic`` and per
-        record r ``r<r>_cell_<name>`` and ``r<r>_particle_<name>``."""
+        """Write ``snapshots.npz`` (rank 0; whole or not at all, :func:`write_whole`): arrays
+        ``time`` (m,), ``X``, ``periodic`` and per record r ``r<r>_cell_<name>`` and
+        ``r<r>_particle_<name>``. Where the disk is full the file is left as it was and the
+        :class:`DiskFull` kept in :attr:`failed`."""
         if self.sim.comm.rank != 0:
             return
         lm = self.sim.lm
@@ -905,7 +1185,10 @@ class Snapshots:
             for k, v in r.items():
                 if k not in ("time", "step"):
                     data[f"r{i}_{k}"] = v
-        np.savez_compressed(self.path, **data)
+        try:
+            write_whole(self.path, lambda f: np.savez_compressed(f, **data))
+        except DiskFull as e:
+            self.failed = e
 
 
 # -- reading a run -----------------------------------------------------------------------------

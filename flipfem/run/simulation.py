@@ -459,8 +459,9 @@ def grid_fields(sim, names) -> list:
     return out
 
 
-#: exit statuses of a run (the CLI's): finished, failed step, stopped by a signal
-EXIT_OK, EXIT_FAILED, EXIT_INTERRUPTED = 0, 3, 4
+#: exit statuses of a run (the CLI's): finished, failed step, stopped by a signal, the disk
+#: (or the quota) full
+EXIT_OK, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_DISK_FULL = 0, 3, 4, 5
 
 
 class _Signals:
@@ -520,6 +521,11 @@ def run(scene, folder: str | None = None, quiet: bool = False,
         SolverFailure: a step failed (checkpoint written; exit status 3).
         RunDegraded: ``strict`` and the run finished with warnings (exit status 3).
         RunInterrupted: SIGTERM/SIGINT (checkpoint written; exit status 4).
+        flipfem.run.io.DiskFull: a write met a full disk or quota, on any rank (ENOSPC,
+            EDQUOT; exit status 5): the run stopped on every rank, summary.json says
+            ``disk_full`` (or is left whole as it was), no temporary file is left and the
+            checkpoints written before are as they were; a run that could not start removed
+            what it made of its folder.
     """
     from flipfem import jit
 
@@ -615,48 +621,57 @@ def _run(scene, folder, quiet, comm, watch, restart, lock: io.FolderLock,
         sim, wall_before, repartitioned = Simulation(scene, comm), 0.0, False
     else:
         sim, wall_before, repartitioned = _restored_simulation(scene, comm, restart)
-    out = _run_folder(scene, folder, comm, restart, lock)
+    io.quiet_hdf5()        # a failed fields write: DOLFINx's one line, not HDF5's 40
+    out = _run_folder(scene, folder, comm, restart, lock, sim)
     run = _prepare_run(sim, out, time.perf_counter() - wall_before, restart)
     run.petsc_given = given
     run.strict = strict
-    for note in lock.notes:
-        run.log(note)
-    append = False
-    if restart is None:
-        run.log(f"started scene {scene.name!r} ({scene.source}) on {comm.size} rank(s)")
-    else:
-        append = _continue_outputs(run, folder, restart, repartitioned)
-    progress, diag_append = _open_outputs(run, restart, append, quiet)
-    o = scene.output
-    checkpointing = o.checkpoint_every > 0 or o.checkpoint_seconds > 0 or restart is not None
-    run.summary("running", None, "")
     try:
+        for note in lock.notes:
+            run.log(note)
+        append = False
+        if restart is None:
+            run.log(f"started scene {scene.name!r} ({scene.source}) on {comm.size} rank(s)")
+        else:
+            append = _continue_outputs(run, folder, restart, repartitioned)
+        progress, diag_append = _open_outputs(run, restart, append, quiet)
+        o = scene.output
+        checkpointing = o.checkpoint_every > 0 or o.checkpoint_seconds > 0 or restart is not None
+        run.summary("running", None, "")
         with _Signals() as signals, io.DiagnosticsWriter(out / "diagnostics.csv",
                                                          extra=run.columns, comm=comm,
                                                          append=diag_append) as diag:
+            run.diag = diag
             if restart is None:
                 start = sim.totals()
                 run.health.start(start)
                 diag.write({"step": 0, "time": 0.0, **start, **run.mode_row(),
                             **run.scene_row(), "particles": run.n_global,
                             "wall_seconds": time.perf_counter() - run.t0})
-                run.dump()
+                run.output()
+            run.check_disk()
             failure, stopped = _step_loop(run, diag, signals, progress, watch)
         progress.close()
         if stopped is not None:
             _interrupted(run, stopped)
         if failure is not None:
             _failed(run, failure)
-        run.dump()
+        run.output()
+        run.check_disk()
         if checkpointing and run.last_checkpoint != str(checkpoint.path_for(out, sim.step)):
             run.save("end")
-    except (SolverFailure, RunInterrupted):
+        return _finish(run, t_start, lock)
+    except (SolverFailure, RunInterrupted, RunDegraded):
         raise
+    except io.DiskFull as e:     # decided on every rank (collective checks and writes)
+        _disk_full(run, e, restart, lock)
     except BaseException as e:  # a bug or an I/O error: still say how the run ended
+        full = _disk_full_of(e, out)
+        if full is not None:    # a writer's error on this rank alone: no collective call
+            _disk_full(run, full, restart, lock, collective=False)
         run.summary("error", 1, f"{type(e).__name__}: {_one_line(e)}")
         run.log(f"error: {type(e).__name__}: {_one_line(e)}")
         raise
-    return _finish(run, t_start, lock)
 
 
 #: the diagnostics columns of the particle control (``control.enabled``)
@@ -701,6 +716,12 @@ class _Run:
     health: RunHealth = dataclasses.field(default_factory=RunHealth)
     #: ``flipfem run --strict``: the end's warnings make the run fail (exit status 3)
     strict: bool = False
+    #: the diagnostics.csv writer while the steps run
+    diag: io.DiagnosticsWriter | None = None
+    #: the first write of this rank's outputs or summary the full disk refused, else None
+    full: io.DiskFull | None = None
+    #: whether the simulation's solvers were destroyed (the run's end)
+    destroyed: bool = False
 
     @property
     def scene(self):
@@ -736,9 +757,69 @@ class _Run:
             io.write_particles(self.out / "particles.h5", sim.step, sim.t, sim.store.arrays(),
                                self.comm)
 
+    def output(self, what=("fields", "particles")) -> None:
+        """:meth:`dump`, which the ranks begin only together (collective): where a write met a
+        full disk on any rank before (:attr:`full`), or a rank's disk has no room for its
+        particles' bytes (and 64 KiB), no rank begins it, and :attr:`full` says so. A write
+        that fails on the full disk is noted in :attr:`full` (this rank; the run's next
+        :meth:`check_disk` ends the run on every rank). The probe keeps h5py from the full
+        disk but for a race: an HDF5 file whose close failed cannot be closed again, and
+        crashes the interpreter as it exits."""
+        sim, dumped = self.sim, self.run_state["dumped"]
+        for part in what:
+            if sim.step in dumped[part] or (part == "particles"
+                                            and not self.scene.output.particles):
+                continue
+            path = self.out / (self.run_state["fields_file"] if part == "fields"
+                               else "particles.h5")
+            local = self.full
+            if local is None and part == "particles":
+                need = sum(np.asarray(a).nbytes for a in sim.store.arrays().values())
+                code = io.out_of_space(self.out, need + (1 << 16))
+                local = io.DiskFull(path, code) if code else None
+            full = next((f for f in self.comm.allgather(local) if f), None)
+            if full is not None:
+                self.full = self.full or full
+                continue
+            try:
+                self.dump((part,))
+            except (OSError, RuntimeError) as e:
+                self.full = _disk_full_of(e, self.out, path)
+                if self.full is None:
+                    raise
+
+    def disk_problem(self) -> io.DiskFull | None:
+        """The first write on this rank that the full disk refused (the outputs, run.log,
+        diagnostics.csv, snapshots.npz, summary.json), else None."""
+        return (self.full or self.log.failed
+                or (self.diag.failed if self.diag is not None else None)
+                or (self.snaps.failed if self.snaps is not None else None))
+
+    def check_disk(self) -> None:
+        """Raise :class:`flipfem.run.io.DiskFull` on every rank where a write on any rank met a
+        full disk (collective).
+
+        Raises:
+            flipfem.run.io.DiskFull: the first rank's.
+        """
+        full = next((f for f in self.comm.allgather(self.disk_problem()) if f), None)
+        if full is not None:
+            raise full
+
+    def destroy(self) -> None:
+        """Destroy the simulation's solvers, once (collective)."""
+        if not self.destroyed:
+            self.destroyed = True
+            self.sim.destroy()
+
     def save(self, reason: str) -> Path | None:
         """A checkpoint of the current state (collective); None where a scheduled one could
-        not be written (the run goes on)."""
+        not be written for another reason than a full disk (the run goes on).
+
+        Raises:
+            flipfem.run.io.DiskFull: the disk is full (on every rank; the checkpoints written
+                before are as they were).
+        """
         from flipfem.run import checkpoint
 
         sim, snaps, comm = self.sim, self.snaps, self.comm
@@ -764,10 +845,12 @@ class _Run:
                                      "flipfem": __version__, "state": state,
                                      **checkpoint.mesh_signature(sim.lm.X)},
                 per_rank, run_arrays, keep=self.scene.output.checkpoint_keep, comm=comm)
+        except io.DiskFull:
+            raise
         except OSError as e:
             if reason != "scheduled":
                 raise
-            self.log(f"warning: {e}; the run goes on")   # a full disk need not end the run
+            self.log(f"warning: {e}; the run goes on")
             if comm.rank == 0:
                 import sys
 
@@ -784,12 +867,13 @@ class _Run:
         """Write summary.json: how the run stands (``running``) or how it ended, with the
         end's warnings (:mod:`flipfem.run.health`)."""
         sim = self.sim
-        io.write_summary(self.out, {"status": status, "exit_status": code, "steps": sim.step,
-                                    "time": sim.t, "end_time": self.scene.time.end,
-                                    "wall_seconds": time.perf_counter() - self.t0,
-                                    "exit_reason": reason, "checkpoint": self.last_checkpoint,
-                                    "ranks": self.comm.size, "warnings": warnings or []},
-                         self.comm)
+        full = io.write_summary(self.out, {
+            "status": status, "exit_status": code, "steps": sim.step, "time": sim.t,
+            "end_time": self.scene.time.end, "wall_seconds": time.perf_counter() - self.t0,
+            "exit_reason": reason, "checkpoint": self.last_checkpoint, "ranks": self.comm.size,
+            "warnings": warnings or []}, self.comm)
+        if full is not None and status == "running":     # at an end: the previous one stays
+            self.full = self.full or full
 
 
 def _restored_simulation(scene, comm: MPI.Comm, restart: dict
@@ -811,18 +895,41 @@ def _restored_simulation(scene, comm: MPI.Comm, restart: dict
 
 
 def _run_folder(scene, folder, comm: MPI.Comm, restart: dict | None,
-                lock: io.FolderLock) -> Path:
+                lock: io.FolderLock, sim: Simulation) -> Path:
     """The run folder (collective): a new one, its ``lock`` taken, with its provenance, or on
     a restart without ``folder`` the checkpoint's own (locked by :func:`run`), its scene.toml
-    replaced by the continued run's."""
-    if restart is not None and folder is None:
-        out = Path(restart["from"])
-        if comm.rank == 0:    # the continued run's effective scene (time.end, ...)
-            (out / "scene.toml").write_text(scene.to_toml())
+    replaced (whole, or left as it was) by the continued run's.
+
+    Raises:
+        flipfem.run.io.DiskFull: the disk is full: a new folder is removed again (what the
+            run made of it), a restarted one is left as it was.
+    """
+    try:
+        if restart is not None and folder is None:
+            out = Path(restart["from"])
+            full = None
+            if comm.rank == 0:    # the continued run's effective scene (time.end, ...)
+                try:
+                    io.write_text_whole(out / "scene.toml", scene.to_toml())
+                except io.DiskFull as e:
+                    full = e
+            full = comm.bcast(full, root=0)
+            if full is not None:
+                raise io.DiskFull(full.filename, full.errno,
+                                  f"; the restart did not start ({out} is as it was)")
+            return out
+        out = io.make_run_folder(scene, folder, comm, lock=lock)
+        try:
+            io.write_provenance(out, scene, comm)
+        except io.DiskFull as e:
+            if comm.rank == 0:
+                io.remove_run_folder(out, lock)
+            raise io.DiskFull(e.filename, e.errno, f"; the run did not start ({out} was "
+                              "removed again)") from None
         return out
-    out = io.make_run_folder(scene, folder, comm, lock=lock)
-    io.write_provenance(out, scene, comm)
-    return out
+    except io.DiskFull:
+        sim.destroy()
+        raise
 
 
 def _prepare_run(sim: Simulation, out: Path, t0: float, restart: dict | None) -> _Run:
@@ -889,16 +996,30 @@ def _continue_outputs(run: _Run, folder, restart: dict, repartitioned: str | Non
     gone = None
     if folder is None:       # continue in the same folder: drop what came after the step
         if comm.rank == 0:
-            gone = _cut_back(out, step0, t_ck, run_state["fields_file"])
+            try:
+                gone = _cut_back(out, step0, t_ck, run_state["fields_file"])
+            except OSError as e:
+                gone = _disk_full_of(e, out)
+                if gone is None:
+                    raise
         gone = comm.bcast(gone, root=0)
+        if isinstance(gone, io.DiskFull):
+            raise gone
         append = gone["frames"] is not None
         if not append:       # an unreadable fields file: a new one
             run_state["fields_file"] = f"fields_from{step0}.xdmf"
     else:                    # a new folder: the rows up to the checkpoint come along
         src = Path(restart["from"]) / "diagnostics.csv"
+        full = None
         if comm.rank == 0 and src.is_file():
-            (out / "diagnostics.csv").write_text(src.read_text())
-            io.truncate_diagnostics(out / "diagnostics.csv", step0)
+            try:
+                io.write_text_whole(out / "diagnostics.csv", src.read_text())
+                io.truncate_diagnostics(out / "diagnostics.csv", step0)
+            except io.DiskFull as e:
+                full = e
+        full = comm.bcast(full, root=0)
+        if full is not None:
+            raise full
         dumped["fields"], dumped["particles"] = [], []
         run_state["fields_file"] = "fields.xdmf"
     comm.Barrier()
@@ -1001,11 +1122,15 @@ def _step_loop(run: _Run, diag, signals: _Signals, progress: io.Progress,
         if sim.step == 1:
             watch.report()
         progress.update(sim.step, sim.t)
-        # one small collective per step: a signal on any rank, a wall-clock checkpoint
+        # one small collective per step: a signal on any rank, a wall-clock checkpoint, a
+        # write the full disk refused on any rank
         flags = np.array([signals.received, int(
             o.checkpoint_seconds > 0
-            and time.perf_counter() - run.last_wall >= o.checkpoint_seconds)])
+            and time.perf_counter() - run.last_wall >= o.checkpoint_seconds),
+            int(run.disk_problem() is not None)])
         comm.Allreduce(MPI.IN_PLACE, flags, op=MPI.MAX)
+        if flags[2]:
+            run.check_disk()
         if flags[0]:
             return None, signal.Signals(int(flags[0])).name
         if flags[1] or (o.checkpoint_every and sim.step % o.checkpoint_every == 0):
@@ -1037,9 +1162,9 @@ def _step_outputs(run: _Run, diag, info: dict) -> None:
             run.log(note)
         sim._fields.notes.clear()
     if o.fields_every and sim.step % o.fields_every == 0:
-        run.dump(("fields",))
+        run.output(("fields",))
     if o.particles_every and sim.step % o.particles_every == 0:
-        run.dump(("particles",))
+        run.output(("particles",))
     if run.snaps is not None:
         run.snaps.maybe_record()
 
@@ -1054,10 +1179,11 @@ def _interrupted(run: _Run, stopped: str) -> NoReturn:
     run.save(stopped)
     if run.snaps is not None:
         run.snaps.write()
+    run.check_disk()
     _warn_unused_options(run)
     run.log(f"stopped by {stopped} at step {sim.step}, t = {sim.t:.6g}")
     run.summary("interrupted", EXIT_INTERRUPTED, f"{stopped} at step {sim.step}")
-    sim.destroy()
+    run.destroy()
     raise RunInterrupted(f"{stopped}: stopped at step {sim.step}, t = {sim.t:.6g}; "
                          f"continue with: flipfem run --restart {run.out}")
 
@@ -1070,15 +1196,72 @@ def _failed(run: _Run, failure: SolverFailure) -> NoReturn:
     """
     sim = run.sim
     path = run.save("failure")
-    run.dump(("particles",))
+    run.output(("particles",))
     if run.snaps is not None:
         run.snaps.write()
+    run.check_disk()
     _warn_unused_options(run)
     run.log(f"failed: {failure}")
     run.summary("failed", EXIT_FAILED, str(failure))
-    sim.destroy()
+    run.destroy()
     raise SolverFailure(f"{failure}; the state at t = {sim.t:.6g} is in {path} "
                         f"(flipfem run --restart {run.out} --set ...)")
+
+
+def _disk_full_of(e: BaseException, folder: Path, path: Path | None = None
+                  ) -> io.DiskFull | None:
+    """The :class:`flipfem.run.io.DiskFull` behind the error ``e`` of a writer of ``path``
+    (in the run folder ``folder``): one that says so (:func:`flipfem.run.io.disk_full`), or
+    an OSError or RuntimeError naming no errno (DOLFINx's HDF5 writes) while ``folder``'s
+    disk has no megabyte left (:func:`flipfem.run.io.out_of_space`); else None."""
+    full = io.disk_full(e, fallback=path or folder)
+    if full is None and isinstance(e, OSError | RuntimeError):
+        code = io.out_of_space(folder)
+        if code is not None:
+            full = io.DiskFull(path or folder, code)
+    return full
+
+
+def _disk_full(run: _Run, full: io.DiskFull, restart: dict | None, lock: io.FolderLock,
+               collective: bool = True) -> NoReturn:
+    """End a run whose write met a full disk (``collective``: decided on every rank; else on
+    this rank alone, and no collective call is made): the failed writes' temporary files
+    removed (their space returned), the log line and summary.json (``disk_full``, naming the
+    newest complete checkpoint) where they still fit, the previous summary.json left whole
+    where not. A new run that had not made its first step yet removes what it made of its
+    folder (:func:`flipfem.run.io.remove_run_folder`).
+
+    Raises:
+        flipfem.run.io.DiskFull: always, saying how the run stands (exit status 5).
+    """
+    from flipfem.run import checkpoint
+
+    sim, out, comm = run.sim, run.out, run.comm
+    newest = None
+    if comm.rank == 0:
+        io.remove_temporaries(out)
+        found = checkpoint.list_checkpoints(out)
+        newest = str(found[-1]) if found else None
+    if collective:
+        newest = comm.bcast(newest, root=0)
+    if restart is None and sim.step == 0 and newest is None:   # nothing of it to keep
+        if comm.rank == 0:
+            io.remove_run_folder(out, lock)
+        if collective:
+            run.destroy()
+            comm.Barrier()
+        raise io.DiskFull(full.filename, full.errno, f"; the run did not start ({out} was "
+                          "removed again)") from None
+    then = (f"; the last checkpoint is {newest}: free space, then flipfem run --restart "
+            f"{out}" if newest else "; no checkpoint was written (output.checkpoint_every)")
+    detail = f" at step {sim.step}, t = {sim.t:.6g}{then}"
+    run.last_checkpoint = newest
+    run.log(f"disk full: {full}{detail}")
+    run.summary("disk_full", EXIT_DISK_FULL, f"{full}{detail}")
+    if collective:
+        run.destroy()
+        comm.Barrier()    # rank 0 writes the run's files: every rank ends once they exist
+    raise io.DiskFull(full.filename, full.errno, detail) from None
 
 
 #: options PETSc reads only as it finalizes: at the end of a run they are not used yet
@@ -1160,16 +1343,23 @@ def _finish(run: _Run, t_start: float, lock: io.FolderLock) -> str:
     if run.snaps is not None:
         run.snaps.maybe_record(final=True)
         run.snaps.write()
+    run.check_disk()
     run.fields.close()
     _warn_unused_options(run)
     warnings = _warn_health(run)
-    sim.destroy()
+    run.destroy()
     reason = "end time reached" if sim.t >= T.end * (1 - 1e-12) else "time.max_steps reached"
     failing = run.strict and bool(warnings)
     run.summary("finished", EXIT_FAILED if failing else EXIT_OK,
                 reason + (" with warnings (--strict)" if failing else ""), warnings=warnings)
     run.log(f"finished: {reason}, step {sim.step}, t = {sim.t:.6g}")
-    fit_text = _results(run)
+    try:
+        fit_text = _results(run)
+    except (OSError, RuntimeError) as e:   # the pictures on a full disk
+        run.full = _disk_full_of(e, run.out)
+        if run.full is None:
+            raise
+    run.check_disk()
     lock.release()
     comm.barrier()   # rank 0 writes the run's files: every rank returns once they exist
     if failing:
