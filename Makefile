@@ -56,7 +56,7 @@ run: setup
 # into a failure.
 MPI3_TESTS := tests/test_mesh.py tests/test_transfer.py tests/test_particles.py tests/test_control.py \
 	tests/test_halo.py tests/test_residual.py tests/test_mpi_sync.py tests/test_assembly.py \
-	tests/test_checkpoint.py
+	tests/test_checkpoint.py tests/test_particle_ids.py
 test: setup
 	$(MAKE) --no-print-directory test-serial test-mpi
 

@@ -147,9 +147,10 @@ def test_read_round_trip(tmp_path, comm):
     assert [s for s, _ in r.particle_dumps()] == [0, 2, 4]
     last = r.particles()
     ck = checkpoint.read(checkpoint.path_for(out, 4))
-    assert set(last) == set(ck["particles"])
-    for k, v in ck["particles"].items():
-        assert np.array_equal(last[k], v), k
+    assert set(last) == set(ck["particles"]) | {"rank"}
+    logical = ck["arrays"]["cell_logical"]
+    for k, v in ck["particles"].items():     # particles.h5: global logical cells
+        assert np.array_equal(last[k], logical[v] if k == "cell" else v), k
     fr = r.fields()
     assert np.allclose(fr.times, d["time"][[0, 2, 4]])
     rho = fr.cells[-1]["density"]

@@ -80,7 +80,15 @@ kinetic energy: merges lose the sub-cell velocity fluctuations the K new particl
 carry, splits add a little;
 ``control`` reports the relative change of the total kinetic energy.
 
-Under MPI each rank controls its owned cells; only the returned counts are reduced.
+Ids. The old particles of a cell are taken in the order of their ids, so that a cell's new
+particles do not depend on the order the store holds them in (which differs with the number of
+ranks: the migration fills holes); the survivors keep their ids, the removed ones' ids are not
+used again, and the new particles get the next free ids in the order of the logical cell ids
+and, within a cell, of their index k (:func:`flipfem.particles.store.number_new`): the same ids
+for the same particles on any number of ranks.
+
+Under MPI each rank controls its owned cells; the returned counts are reduced and the new
+particles' counts per cell gathered (their ids).
 """
 
 from __future__ import annotations
@@ -312,9 +320,9 @@ def control(lm, store, min_per_cell: int, target: int, max_per_cell: int,
     Args:
         lm: the :class:`~flipfem.geometry.mesh.LogicalMesh`.
         store: the :class:`~flipfem.particles.store.ParticleStore`, modified in place: particles of
-            untouched cells keep their order and values; new particles are appended. Every
-            ``extra`` array (e.g. ``"moment"``) is treated as an extensive quantity deposited
-            with the cell shape.
+            untouched cells keep their order, values and ids; new particles are appended, with
+            new ids from ``store.next_id`` (advanced past them). Every ``extra`` array (e.g.
+            ``"moment"``) is treated as an extensive quantity deposited with the cell shape.
         min_per_cell, max_per_cell: cells with 0 < n_c < min are split, n_c > max merged.
         target: new particles per controlled cell K, min <= K <= max and K >= 3^d (2^d with
             NGP): the number of moments each quantity has to match.
@@ -359,7 +367,7 @@ def control(lm, store, min_per_cell: int, target: int, max_per_cell: int,
     merge = counts > max_per_cell
     ke_before = 0.5 * float(np.sum(store.mass * np.sum(store.velocity**2, axis=1)))
 
-    order = np.argsort(store.cell, kind="stable")
+    order = np.lexsort((store.id, store.cell))        # by cell, within a cell by id
     start = np.concatenate([[0], np.cumsum(counts)])
     nb = (degm + 1) ** d
     if chunk is None:
@@ -380,13 +388,17 @@ def control(lm, store, min_per_cell: int, target: int, max_per_cell: int,
 
     n_removed = int(sum(r.size for r in remove))
     n_created = int(sum(len(o["mass"]) for o in new))
+    merged = {k: np.concatenate([o[k] for o in new]) for k in new[0]} if new else {}
+    ids, store.next_id = particles.number_new(
+        comm, lm.cell_logical[merged["cell"]] if merged else np.empty(0, np.int64),
+        particles.first_free_id(comm, store))
     if remove:
         mask = np.ones(len(store), bool)
         mask[np.concatenate(remove)] = False
         store.keep(mask)
-        merged = {k: np.concatenate([o[k] for o in new]) for k in new[0]}
         merged["x"] = natural.push_forward(lm.vertex_coords, lm.cell_vertices, merged["cell"],
                                            merged["xi"])
+        merged["id"] = ids
         store.append(merged)
     ke_after = 0.5 * float(np.sum(store.mass * np.sum(store.velocity**2, axis=1)))
 

@@ -2,8 +2,12 @@
 
 Each particle p carries its position x_p, the local index c_p of the owned cell that holds it,
 its natural coordinates xi_p in [0, 1]^d in that cell, mass m_p, velocity u_p, specific internal
-energy e_p and (magnetic scenes) magnetic moment mu_p = B V_p. Removing particles is compaction
-(:meth:`ParticleStore.keep`), never a NaN marker.
+energy e_p, (magnetic scenes) magnetic moment mu_p = B V_p, and its id: a global int64 that
+stays with it from its creation to its removal, whatever the number of MPI ranks. Seeding
+gives the particles of logical cell g the ids g * N + k, k = 0..N-1 the index in the cell's
+lattice (:func:`seeded_ids`); particles made later (particle-number control) take the next
+free ids, numbered in logical cell order (:func:`number_new`). Removing particles is
+compaction (:meth:`ParticleStore.keep`), never a NaN marker.
 """
 
 from __future__ import annotations
@@ -11,11 +15,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from mpi4py import MPI
 from numba import njit
 
 #: Per-particle arrays every store has, with their trailing shape ("d": mesh dimension).
 CORE_FIELDS = {"x": "d", "cell": None, "xi": "d", "mass": None, "velocity": "d",
-               "energy": None}
+               "energy": None, "id": None}
+#: the id of a particle that has none (a store built without ids)
+NO_ID = -1
 
 
 @dataclass
@@ -29,7 +36,11 @@ class ParticleStore:
         mass: shape (n,).
         velocity: shape (n, d).
         energy: specific internal energy, shape (n,).
+        id: global particle ids, shape (n,), int64 (:data:`NO_ID` for each particle when the
+            store is built without them).
         extra: further named per-particle arrays (e.g. ``"moment"`` (n, 3)).
+        next_id: the first id not given yet, the same on every rank (-1: unknown, then
+            taken as the largest id held plus one when ids are next given).
     """
 
     x: np.ndarray
@@ -38,7 +49,15 @@ class ParticleStore:
     mass: np.ndarray
     velocity: np.ndarray
     energy: np.ndarray
+    id: np.ndarray | None = None
     extra: dict[str, np.ndarray] = field(default_factory=dict)
+    next_id: int = -1
+
+    def __post_init__(self) -> None:
+        if self.id is None:
+            self.id = np.full(self.mass.shape[0], NO_ID, dtype=np.int64)
+        elif self.id.dtype != np.int64:
+            self.id = np.asarray(self.id, dtype=np.int64)
 
     def __len__(self) -> int:
         return self.mass.shape[0]
@@ -163,6 +182,53 @@ def place(lm, per_cell, seeding: str = "regular", start: int = 0):
     x = natural.push_forward(lm.vertex_coords, cv, cells, xi)
     detj = np.abs(np.linalg.det(natural.jacobian(lm.vertex_coords, cv, cells, xi)))
     return cells, xi, x, detj / nper
+
+
+# -- particle ids ----------------------------------------------------------------------------
+def seeded_ids(lm, nper: int) -> np.ndarray:
+    """The ids of a fresh seeding in :func:`place`'s order (``nper`` particles in every owned
+    cell): id = g * nper + k, g the cell's logical id and k the particle's index in the cell's
+    lattice; the ids of the whole mesh are 0 .. num_cells_global * nper - 1, on any number of
+    ranks."""
+    first = np.asarray(lm.cell_logical, dtype=np.int64) * nper
+    return (np.repeat(first, nper) + np.tile(np.arange(nper, dtype=np.int64), lm.num_owned))
+
+
+def first_free_id(comm, store: ParticleStore) -> int:
+    """``store.next_id``, or where it is unknown (-1) the largest id on any rank plus one
+    (collective)."""
+    if store.next_id >= 0:
+        return int(store.next_id)
+    local = int(store.id.max()) if len(store) else NO_ID
+    return int(comm.allreduce(local, op=MPI.MAX)) + 1
+
+
+def number_new(comm, logical: np.ndarray, start: int) -> tuple[np.ndarray, int]:
+    """New ids for particles given by their logical cells (collective; every cell owned by one
+    rank): the cells' particles are numbered from ``start`` in the order of the logical cell
+    ids and, within a cell, in their order in ``logical``. The ids do not depend on the number
+    of ranks or on the order of the cells on a rank. One collective: an all-gather of the
+    (cell, count) pairs of the cells that get particles.
+
+    Returns:
+        the ids (int64, the order of ``logical``) and the next free id (``start`` plus the
+        number of particles numbered on all ranks).
+    """
+    logical = np.asarray(logical, dtype=np.int64)
+    cells, counts = np.unique(logical, return_counts=True)
+    pairs = comm.allgather(np.stack([cells, counts]))
+    allc = np.concatenate([p[0] for p in pairs])
+    alln = np.concatenate([p[1] for p in pairs])
+    order = np.argsort(allc, kind="stable")
+    offset = np.empty_like(alln)
+    offset[order] = np.cumsum(alln[order]) - alln[order]    # exclusive sum in cell order
+    mine = np.concatenate([np.full(len(p[0]), r, np.int64) for r, p in enumerate(pairs)])
+    local_offset = offset[mine == comm.rank]                # this rank's cells, sorted
+    by_cell = np.argsort(logical, kind="stable")            # stable: order within a cell kept
+    rank_in_cell = np.arange(logical.size) - np.repeat(np.cumsum(counts) - counts, counts)
+    ids = np.empty(logical.size, dtype=np.int64)
+    ids[by_cell] = start + np.repeat(local_offset, counts) + rank_in_cell
+    return ids, int(start + alln.sum())
 
 
 # -- relocation ------------------------------------------------------------------------------
@@ -325,8 +391,8 @@ def _migrate(lm, store: ParticleStore, tally: np.ndarray) -> np.ndarray:
 
     Two collectives whatever the number of fields: an all-to-all of the particle counts (which
     also carries ``tally``, this rank's int64 counters, to every rank) and one Alltoallv of the
-    leaving particles, all their fields packed into one float64 record per particle (int32
-    and float64 fields only; a cell id is exact in a float64).
+    leaving particles, all their fields packed into one float64 record per particle (int32,
+    int64 and float64 fields; a cell id and a particle id below 2^53 are exact in a float64).
 
     Args:
         tally: this rank's counters, shape (k,); entry 2 is overwritten by the number of

@@ -8,9 +8,11 @@ A checkpoint ``RUN_DIR/checkpoints/ckpt_<step>.h5`` (``step`` zero-padded to 9 d
   mesh signature: :func:`mesh_signature`), ``flipfem`` (the version), ``reason`` (why it was
   written), ``state`` (JSON: the run's scalars carried across steps, e.g. the running
   resistive helicity) and ``attrs_sha256`` (a SHA-256 of all the others);
-* ``rank_<r>/particles/<name>``: every per-particle array of rank r's store (core arrays and
-  extras: moments, volumes, tracer), in the rank's order (the attribute ``order`` of each
-  group lists the names in the store's order);
+* ``rank_<r>/particles/<name>``: every per-particle array of rank r's store (core arrays,
+  the particle ids among them, and extras: moments, volumes, tracer), in the rank's order
+  (the attribute ``order`` of each group lists the names in the store's order); the next
+  free particle id is in ``state`` (``next_particle_id``), so that a restart, on any number
+  of ranks, gives the new particles the ids the uninterrupted run would;
 * ``rank_<r>/arrays/<name>``: other per-rank state (the resistive term's sustained current J0,
   the 3D helicity diagnostic's vector potential, the snapshots' sampling generator) and the
   rank's owned cells and vertices by logical id (``cell_logical``, ``dof_logical``);
@@ -547,7 +549,8 @@ def fit(lm, ck: dict):
     to the ranks owning those cells (positions, natural coordinates and every carried array
     unchanged), and the vertex arrays (J0, the helicity potential) are taken by logical vertex
     from all groups' owned rows (``dof_logical``). The snapshots' sampling generator of rank r
-    is group r's (a rank r >= N starts its own, as a new run's rank r would).
+    is group r's (a rank r >= N starts its own, as a new run's rank r would). The particles
+    keep their ids (a checkpoint from before the ids gets new ones: :func:`_carry_ids`).
 
     Returns:
         (store, arrays, moved): ``moved`` None where nothing moved, else what differs (for
@@ -561,9 +564,11 @@ def fit(lm, ck: dict):
 
     comm = lm.comm
     written = int(ck["attrs"]["ranks"])
+    has_ids = any(name == "id" for name, _, _ in ck["fields"])
     if written == comm.size:
         store = _store(ck["parts"][0]["particles"])
         moved, arrays = repartition(lm, store, ck["parts"][0]["arrays"])
+        _carry_ids(lm, store, has_ids)
         return store, arrays, ("the mesh is partitioned otherwise than when the checkpoint "
                                "was written" if moved else None)
     parts = ck["parts"]
@@ -583,6 +588,7 @@ def fit(lm, ck: dict):
                         else np.empty((0, *shape), dtype=np.dtype(dtype)))
     store = _store(merged)
     particles._migrate(lm, store, np.zeros(4, dtype=np.int64))
+    _carry_ids(lm, store, has_ids)
     arrays = _vertex_arrays(lm, [p["arrays"] for p in parts])
     own = next((p for p in parts if p["group"] == comm.rank), None)
     if own is not None and "snapshot_rng" in own["arrays"]:
@@ -591,12 +597,28 @@ def fit(lm, ck: dict):
 
 
 def _store(arrays: dict):
-    """A particle store of named arrays (the core fields, the rest as extras, in order)."""
+    """A particle store of named arrays (the core fields, the rest as extras, in order); the
+    ids :data:`~flipfem.particles.store.NO_ID` where the checkpoint has none."""
     from flipfem.particles import store as particles
 
-    return particles.ParticleStore(**{k: arrays[k] for k in particles.CORE_FIELDS},
+    return particles.ParticleStore(**{k: arrays.get(k) for k in particles.CORE_FIELDS},
                                    extra={k: v for k, v in arrays.items()
                                           if k not in particles.CORE_FIELDS})
+
+
+def _carry_ids(lm, store, has_ids: bool) -> None:
+    """The next free particle id of a restored store (collective): the largest id plus one
+    (the run's own counter, in its state, replaces it: :meth:`Simulation.restore`). A
+    checkpoint written before the particles had ids gets them now, numbered from 0 in the
+    order of the logical cells and, within a cell, of the store."""
+    from flipfem.particles import store as particles
+
+    comm = lm.comm
+    if comm.allreduce(bool(has_ids), op=MPI.LAND):
+        store.next_id = particles.first_free_id(comm, store)
+        return
+    store.id, store.next_id = particles.number_new(
+        comm, np.asarray(lm.cell_logical, dtype=np.int64)[store.cell], 0)
 
 
 def _vertex_arrays(lm, old: list[dict]) -> dict:

@@ -16,8 +16,9 @@ A run folder holds
   field), readable by ParaView; ``fields_all.xdmf``: the same datasets as one temporal
   collection of every field per time, for readers that take one (meshio's
   ``TimeSeriesReader``; :class:`FieldWriter`);
-* ``particles.h5``: particle dumps, one group ``step_<n>`` per dump (a single file written
-  collectively where h5py has MPI, else ``particles_r<rank>.h5`` per rank);
+* ``particles.h5``: particle dumps, one group ``step_<n>`` per dump, one file whatever the
+  number of ranks (:func:`write_particles`: each particle's global id, logical cell, rank
+  and carried arrays, each with its quantity in code units; the dump's scene time);
 * with ``output.snapshots = n > 0``: ``snapshots.npz`` (:class:`Snapshots`: the cell density,
   B and a particle sample at n times, a few MB) and the pictures ``snapshots.png`` and
   ``energy.png`` (:mod:`flipfem.run.plot`; ``flipfem plot RUN_DIR`` redraws them);
@@ -1006,39 +1007,125 @@ def _alive(pid: int, started: str | None) -> bool:
     return started is None or now is None or now == started
 
 
+#: the columns of particles.h5: name -> (quantity, meaning), written as the attributes
+#: ``quantity`` and ``meaning`` of each dataset. Values are in the code's units, the scene's
+#: own (no conversion; the magnetic field in the units where its energy density is |B|^2 / 2).
+#: A carried array not listed here is written with the quantity "unknown".
+PARTICLE_COLUMNS = {
+    "id": ("none (integer)", "global particle id: given at seeding (logical cell g, lattice "
+           "index k: g * particles_per_cell + k), kept through migration between ranks, "
+           "particle control and restarts; new particles of particle control take the next "
+           "free ids; the same on any number of MPI ranks"),
+    "cell": ("none (integer)", "global logical id of the cell holding the particle: the C "
+             "order of its cell index (i, j[, k]) on the scene's logical mesh"),
+    "rank": ("none (integer)", "the MPI rank that held the particle at the dump"),
+    "x": ("length", "position"),
+    "xi": ("none", "natural coordinates of the position in its cell, in [0, 1]^d"),
+    "mass": ("mass", "mass"),
+    "velocity": ("velocity", "velocity"),
+    "energy": ("energy per mass", "specific internal energy"),
+    "moment": ("magnetic field times volume", "magnetic moment mu = B V"),
+    "volume": ("volume (area in 2D)", "particle volume"),
+    "tracer": ("mass", "passive colour: the particle's mass for the fluid that started in "
+               "the upper half of the box, else 0 (tracer / mass is the colour)"),
+}
+#: the format of particles.h5 (the root attribute ``version``): 2 since the file holds ids,
+#: logical cells and units
+PARTICLES_VERSION = 2
+
+
 def write_particles(path: Path, step: int, t: float, fields: dict[str, np.ndarray],
-                    comm: MPI.Comm = MPI.COMM_WORLD) -> Path:
-    """Append a particle dump as group ``step_<step>`` (collective).
+                    comm: MPI.Comm = MPI.COMM_WORLD, cell_logical: np.ndarray | None = None,
+                    collective: bool | None = None) -> Path:
+    """Append a particle dump as group ``step_<step>`` of one file, whatever the number of
+    ranks (collective).
+
+    The group's attributes are ``time`` (the scene time), ``step``, ``ranks`` (the MPI size)
+    and ``particles`` (the count); each dataset holds all ranks' particles in rank order, with
+    the attributes ``quantity`` and ``meaning`` (:data:`PARTICLE_COLUMNS`), and a column
+    ``rank`` is added. The root attributes are ``format``, ``version`` and ``units``.
 
     Args:
         fields: name -> array with the local particles along axis 0 (same names on all ranks).
+        cell_logical: the logical id of each owned cell (``lm.cell_logical``): the column
+            ``cell`` (local indices) is written as global logical cell ids; None: ``cell``
+            holds them already.
+        collective: write through HDF5's MPI driver (every rank its rows); None: where h5py
+            has MPI (or on one rank). Else rank 0 writes, receiving the other ranks' rows one
+            rank at a time (its memory: one rank's particles).
 
     Returns:
-        The file written (``particles.h5``, or ``particles_r<rank>.h5`` without MPI h5py).
+        The file written.
     """
     import h5py
 
+    fields = dict(fields)
     n = next(iter(fields.values())).shape[0] if fields else 0
+    if cell_logical is not None and "cell" in fields:
+        fields["cell"] = np.asarray(cell_logical, dtype=np.int64)[np.asarray(fields["cell"])]
+    fields["rank"] = np.full(n, comm.rank, dtype=np.int32)
+    lead = [k for k in ("id", "cell", "rank") if k in fields]
+    fields = {k: np.ascontiguousarray(fields[k])
+              for k in [*lead, *(k for k in fields if k not in lead)]}
     counts = comm.allgather(n)
-    offset, total = sum(counts[: comm.rank]), sum(counts)
-    group = f"step_{step}"
-    if comm.size == 1 or h5py.get_config().mpi:
-        kw = {"driver": "mpio", "comm": comm} if comm.size > 1 else {}
-        with h5py.File(path, "a", **kw) as f:
-            g = f.create_group(group)
-            g.attrs["time"] = t
-            for name, arr in fields.items():
-                arr = np.asarray(arr)
-                ds = g.create_dataset(name, (total, *arr.shape[1:]), dtype=arr.dtype)
-                ds[offset:offset + n] = arr
-        return path
-    path = path.with_name(f"{path.stem}_r{comm.rank}{path.suffix}")
-    with h5py.File(path, "a") as f:
-        g = f.create_group(group)
+    starts = np.concatenate([[0], np.cumsum(counts)]).astype(int)
+    total = int(starts[-1])
+    if collective is None:
+        collective = comm.size == 1 or bool(h5py.get_config().mpi)
+
+    def open_group(**kw):
+        f = h5py.File(path, "a", **kw)
+        if "format" not in f.attrs:
+            f.attrs["format"] = "flipfem-particles"
+            f.attrs["units"] = ("code units: the scene's own (no conversion); each dataset's "
+                                "attribute quantity says which quantity it is")
+        f.attrs["version"] = PARTICLES_VERSION
+        g = f.create_group(f"step_{step}")
         g.attrs["time"] = t
-        g.attrs["global_offset"] = offset
+        g.attrs["step"] = step
+        g.attrs["ranks"] = comm.size
+        g.attrs["particles"] = total
+        sets = {}
         for name, arr in fields.items():
-            g.create_dataset(name, data=np.asarray(arr), compression="gzip")
+            ds = g.create_dataset(name, (total, *arr.shape[1:]), dtype=arr.dtype)
+            quantity, meaning = PARTICLE_COLUMNS.get(name, ("unknown", f"carried array {name}"))
+            ds.attrs["quantity"] = quantity
+            ds.attrs["meaning"] = meaning
+            sets[name] = ds
+        return f, sets
+
+    if collective:
+        kw = {"driver": "mpio", "comm": comm} if comm.size > 1 else {}
+        f, sets = open_group(**kw)
+        with f:
+            for name, arr in fields.items():
+                sets[name][starts[comm.rank]:starts[comm.rank + 1]] = arr
+        return path
+    error = None
+    if comm.rank == 0:
+        f = sets = None
+        try:
+            f, sets = open_group()
+        except (OSError, ValueError) as e:
+            error = f"cannot write {path}: {e}"
+        for r in range(comm.size):
+            for name, arr in fields.items():
+                if r:       # received whatever happened: the senders must not hang
+                    arr = np.empty((counts[r], *arr.shape[1:]), dtype=arr.dtype)
+                    comm.Recv(arr, source=r, tag=77)
+                if error is None and counts[r]:
+                    try:
+                        sets[name][starts[r]:starts[r + 1]] = arr
+                    except (OSError, ValueError) as e:
+                        error = f"cannot write {path}: {e}"
+        if f is not None:
+            f.close()
+    else:
+        for arr in fields.values():
+            comm.Send(arr, dest=0, tag=77)
+    error = comm.bcast(error, root=0)
+    if error:
+        raise OSError(error)
     return path
 
 
@@ -1153,7 +1240,7 @@ class Snapshots:
         pick = (self._rng.random(len(st)) < frac) if frac < 1.0 else slice(None)
         parts = {"x": st.x[pick]}
         for k, v in st.arrays().items():
-            if k not in ("x", "cell", "xi"):
+            if k not in ("x", "cell", "xi", "id"):     # float32: no place for ids
                 parts[k] = v[pick]
         parts = {k: comm.gather(np.asarray(v, dtype=np.float32), root=0)
                  for k, v in parts.items()}
@@ -1359,7 +1446,8 @@ def _particle_dumps(folder: Path) -> list:
                 with h5py.File(path, "r") as f:
                     for k in f[g]:
                         out.setdefault(k, []).append(f[g][k][:])
-            return {k: np.concatenate(v) for k, v in out.items() if k not in ("cell", "xi")}
+            return {k: np.concatenate(v) for k, v in out.items()
+                    if k not in ("cell", "xi", "rank")}
         return read
 
     return [(t, loader(g)) for t, g in sorted(groups)]
@@ -1404,10 +1492,14 @@ class RunData:
             return sorted((int(g[5:]), float(f[g].attrs["time"])) for g in f
                           if g.startswith("step_"))
 
-    def particles(self, step: int | None = None) -> dict[str, np.ndarray]:
-        """Every array of the particle dump at ``step`` (default: the last), all ranks'
-        particles concatenated in rank order: x (n, d), cell, xi, mass, velocity, energy and
-        the extras (moment, volume, tracer)."""
+    def particles(self, step: int | None = None, names=None) -> dict[str, np.ndarray]:
+        """The arrays ``names`` (default: all) of the particle dump at ``step`` (default: the
+        last), all ranks' particles in rank order: id (int64, the particle's global id, the
+        same on any number of ranks), cell (its cell's global logical id), rank (the MPI
+        rank that held it), x (n, d), xi, mass, velocity, energy and the extras (moment,
+        volume, tracer); :meth:`particle_columns` says what each holds. A dump written
+        before particles had ids (one file per rank) has no id and rank, and its cell is the
+        rank's local index."""
         import h5py
 
         dumps = self.particle_dumps()
@@ -1421,9 +1513,54 @@ class RunData:
                     raise KeyError(f"no particle dump at step {step}; dumps: "
                                    + ", ".join(str(s) for s, _ in dumps))
                 g = f[f"step_{step}"]
-                for k in g:
+                for k in g if names is None else [k for k in names if k in g]:
                     out.setdefault(k, []).append(g[k][()])
         return {k: np.concatenate(v) for k, v in out.items()}
+
+    def particle_columns(self, step: int | None = None) -> dict[str, dict[str, str]]:
+        """What each array of the particle dump at ``step`` (default: the last) holds: name ->
+        ``{"quantity": ..., "meaning": ...}`` (the datasets' attributes; the quantity in code
+        units, e.g. "length", "velocity", "energy per mass"); {} for a dump written before
+        the columns carried them."""
+        import h5py
+
+        dumps = self.particle_dumps()
+        if not dumps:
+            raise FileNotFoundError(f"{self.folder}: no particle dumps")
+        step = dumps[-1][0] if step is None else step
+        with h5py.File(self._particle_files()[0], "r") as f:
+            g = f[f"step_{step}"]
+            return {k: {a: str(g[k].attrs[a]) for a in ("quantity", "meaning")}
+                    for k in g if "quantity" in g[k].attrs}
+
+    def track(self, ids, name: str = "x") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The array ``name`` of the particles ``ids`` through every particle dump.
+
+        Returns:
+            steps (m,), times (m,) and the values, shape (m, len(ids), ...) as float64, NaN
+            where a particle is not in a dump (made later by particle control, or removed).
+
+        Raises:
+            KeyError: the dumps have no ids (written before particles had them).
+        """
+        ids = np.asarray(ids, dtype=np.int64).ravel()
+        dumps = self.particle_dumps()
+        values = []
+        for step, _ in dumps:
+            p = self.particles(step, ("id", name))
+            if "id" not in p:
+                raise KeyError(f"{self.folder}: the particle dump at step {step} has no ids "
+                               "(written before particles had them)")
+            order = np.argsort(p["id"], kind="stable")
+            have = p["id"][order]
+            at = np.minimum(np.searchsorted(have, ids), max(have.size - 1, 0))
+            found = (have[at] == ids) if have.size else np.zeros(ids.size, bool)
+            col = np.asarray(p[name], dtype=np.float64)
+            v = np.full((ids.size, *col.shape[1:]), np.nan)
+            v[found] = col[order[at[found]]]
+            values.append(v)
+        return (np.array([s for s, _ in dumps], dtype=np.int64),
+                np.array([t for _, t in dumps]), np.array(values))
 
     def _particle_files(self) -> list[Path]:
         one = self.folder / "particles.h5"

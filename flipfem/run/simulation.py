@@ -138,11 +138,13 @@ class Simulation:
     def state(self) -> tuple[dict, dict]:
         """What a continued run needs besides the scene: (scalars, this rank's arrays).
 
-        Scalars: t, step, the last dt, the running resistive helicity change; arrays: the
+        Scalars: t, step, the last dt, the running resistive helicity change, the next free
+        particle id (``next_particle_id``, the same on every rank); arrays: the
         resistive term's sustained current J0 (set at the first step) where it exists, and the
         3D helicity diagnostic's vector potential (the initial guess of its next CG solve)."""
         scalars = {"t": self.t, "step": self.step, "dt": self.last_dt,
-                   "helicity_resistive": self.helicity_resistive}
+                   "helicity_resistive": self.helicity_resistive,
+                   "next_particle_id": particles.first_free_id(self.comm, self.store)}
         arrays = {}
         res = self._resistive
         if res is not None and res.J0 is not None:
@@ -164,6 +166,8 @@ class Simulation:
         self.t, self.step = float(scalars["t"]), int(scalars["step"])
         self.last_dt = float(scalars["dt"])
         self.helicity_resistive = float(scalars["helicity_resistive"])
+        if "next_particle_id" in scalars:   # else the checkpoint's largest id + 1 (fit)
+            self.store.next_id = int(scalars["next_particle_id"])
         if scalars.get("J0"):
             self._resistive.J0 = np.array(arrays["J0"])
         if "helicity_potential" in arrays:
@@ -755,7 +759,7 @@ class _Run:
         if o.particles and "particles" in what and sim.step not in dumped["particles"]:
             dumped["particles"].append(sim.step)
             io.write_particles(self.out / "particles.h5", sim.step, sim.t, sim.store.arrays(),
-                               self.comm)
+                               self.comm, cell_logical=sim.lm.cell_logical)
 
     def output(self, what=("fields", "particles")) -> None:
         """:meth:`dump`, which the ranks begin only together (collective): where a write met a

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from flipfem.particles.store import ParticleStore, place
+from flipfem.particles.store import ParticleStore, place, seeded_ids
 from flipfem.problems.conditions.base import context, get
 
 
@@ -15,10 +15,13 @@ def seed(lm, scene) -> ParticleStore:
     of the cell integral of rho), so the particles' total mass in a cell is the cell integral of
     the initial density to the rule's accuracy, exact for uniform density. Velocity and specific
     internal energy e = p / ((gamma - 1) rho) are the initial fields at x_p; magnetic scenes
-    give each particle the moment mu_p = B(x_p) V_p.
+    give each particle the moment mu_p = B(x_p) V_p. The particles of logical cell g get the
+    ids g * N_c + k (:func:`flipfem.particles.store.seeded_ids`), the same on any number of
+    ranks.
     """
     pc = scene.particles
     cells, xi, x, volume = place(lm, pc.per_cell, pc.seeding, pc.seed)
+    nper = int(np.prod(pc.per_cell))
     state = get(scene.initial.kind).state(scene.initial.params, x, context(scene, lm))
     rho = state["density"]
     energy = state["pressure"] / ((scene.physics.gamma - 1.0) * rho)
@@ -31,4 +34,5 @@ def seed(lm, scene) -> ParticleStore:
         extra["moment"] = np.ascontiguousarray(B * volume[:, None])
     return ParticleStore(x=x, cell=cells, xi=xi, mass=rho * volume,
                          velocity=np.ascontiguousarray(state["velocity"], dtype=np.float64),
-                         energy=energy, extra=extra)
+                         energy=energy, id=seeded_ids(lm, nper), extra=extra,
+                         next_id=lm.num_cells_global * nper)
