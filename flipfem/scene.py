@@ -90,7 +90,9 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                "tangles; combines with distortion)", lo=0.0),
         Option("periodic", "bool_list", None, "periodic directions (default none); a mesh "
                "file's faces <a>min and <a>max of a periodic direction must match by a "
-               "translation; the faces of the other directions are walls", length="dim"),
+               "translation; the faces of the other directions are walls (free-slip, "
+               "perfectly conducting: on a box mesh an initial velocity or magnetic field "
+               "normal to a wall is refused)", length="dim"),
         Option("file", "str", None, "mesh file of kind gmsh or meshio (first-order "
                "quadrilateral/hexahedral cells of a logically rectangular mesh); relative to "
                "the scene file"),
@@ -582,6 +584,11 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
             raise SceneError(at("initial", failed[0]), f"initial.{failed[0]}", failed[1])
 
     kin = _kinematic_section(raw, mesh, physics, at)
+    if kind == "box" and check_files:     # the initial state against the box's walls
+        problem = boundary_problem(ic, params, _SECTION_CLASSES["physics"](**physics), mesh,
+                                   velocity=not kin.enabled)
+        if problem:
+            raise SceneError(at("initial", "kind"), f"initial ({ic_name})", problem)
 
     particles, ptab = section_values("particles", OPTIONS["particles"], dim)
     particles["per_cell"] = particles["per_cell"] or (4,) * dim
@@ -841,6 +848,64 @@ def _check_mesh_file(kind, mesh, dim, where) -> tuple[tuple[int, ...], tuple]:
     pts = X.reshape(-1, X.shape[-1])
     box = (tuple(pts.min(axis=0).tolist()), tuple(pts.max(axis=0).tolist()))
     return tuple(int(n) - 1 for n in X.shape[:-1]), box
+
+
+#: what a wall requires of the initial state: (state key, name, symbol, the wall's rule);
+#: every non-periodic face of the box is a free-slip, perfectly conducting wall
+WALL_RULES = (
+    ("magnetic_field", "magnetic field", "B",
+     "a perfectly conducting wall holds B.n = 0 (the projection removes the rest unseen)"),
+    ("velocity", "velocity", "u", "a free-slip wall holds u.n = 0 (the step's wall rows "
+     "remove the rest)"),
+)
+#: the largest normal component a wall allows, relative to the quantity's largest magnitude
+WALL_TOLERANCE = 1e-10
+
+
+def boundary_problem(ic, params: Mapping, physics, mesh: Mapping, velocity: bool = True,
+                     max_cells: int = 16) -> str | None:
+    """Why the initial state of ``ic`` contradicts the walls of a box mesh, or None: on every
+    face of a non-periodic direction (a free-slip, perfectly conducting wall; its normal is
+    the axis) the normal component of the magnetic field (scenes with the ``magnetic`` term)
+    and of the velocity (``velocity``; off for kinematic scenes, whose flow is prescribed)
+    must vanish, to :data:`WALL_TOLERANCE` of the quantity's largest magnitude over the box.
+    The state is evaluated on the vertex lattice of up to ``max_cells`` cells per direction
+    (the faces included). Box meshes only: the faces of a distorted or graded box stay the
+    box's planes; the curved walls of a gmsh or meshio mesh are not checked."""
+    dim = int(mesh["dim"])
+    walls = [a for a in range(dim) if not mesh["periodic"][a]]
+    rules = [r for r in WALL_RULES if (r[0] != "magnetic_field" or "magnetic" in physics.terms)
+             and (r[0] != "velocity" or velocity)]
+    if not walls or not rules:
+        return None
+    lo = np.asarray(mesh["origin"], float)
+    hi = lo + np.asarray(mesh["size"], float)
+    axes = [np.linspace(lo[a], hi[a], min(int(c), max_cells) + 1)
+            for a, c in enumerate(mesh["cells"])]
+    x = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, dim)
+    with np.errstate(all="ignore"):
+        state = ic.state(params, x, conditions.Context(physics=physics, lo=lo, hi=hi))
+    names = "xyz"
+    for key, what, sym, rule in rules:
+        v = state.get(key)
+        if v is None:
+            continue
+        v = np.asarray(v, float).reshape(len(x), -1)
+        scale = np.nanmax(np.linalg.norm(v, axis=1)) if len(v) else 0.0
+        if not (np.isfinite(scale) and scale > 0.0):
+            continue
+        for a in walls:
+            for side, at in (("min", lo[a]), ("max", hi[a])):
+                normal = np.abs(v[x[:, a] == at, a])
+                worst = float(np.nanmax(normal)) if normal.size else 0.0
+                if worst > WALL_TOLERANCE * scale:
+                    ax = names[a]
+                    return (f"the initial {what} crosses the wall {ax} = {side} "
+                            f"({ax} = {at:.6g}): {sym}.n reaches {worst:.4g} there "
+                            f"({worst / scale:.3g} of the largest |{sym}|, {scale:.4g}); {rule}; "
+                            f"allowed: {ax} periodic (mesh.periodic), or {sym}.n = 0 on "
+                            f"the {ax} walls")
+    return None
 
 
 # -- documentation ---------------------------------------------------------------------------

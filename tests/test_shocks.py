@@ -136,5 +136,5 @@ def test_brio_wu_keeps_its_normal_field(comm):
     assert abs(lo - 0.75) < 1e-9 and abs(hi - 0.75) < 1e-9
     assert 0.9 < by < 1.1       # the transverse field is there and of the right size
     assert m1 == pytest.approx(m0, rel=1e-14)
-    with pytest.raises(scn.SceneError, match="normal to the conducting walls"):
+    with pytest.raises(scn.SceneError, match="magnetic field crosses the wall x = min"):
         scn.load("brio_wu", ["mesh.periodic=[false, true]"])

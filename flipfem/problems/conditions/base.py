@@ -236,26 +236,34 @@ def _layer(p, x, ctx):
     return x[:, -1] - z0, k, 0.5 * ctx.size[-1]
 
 
-def _simple_mode(amplitude, k, x, z):
+def _simple_mode(amplitude, k, x, z, half=None):
     """A divergence-free mode localised at the layer (the potential-flow shape of a sharp
-    interface): v_z = A cos(k x) e^{-k|z|}, v_x = A sign(z) sin(k x) e^{-k|z|}."""
-    decay = amplitude * np.exp(-k * np.abs(z))
+    interface): v_z = A cos(k x) e^{-k|z|}, v_x = A sign(z) sin(k x) e^{-k|z|}; between walls
+    at |z| = ``half`` the same flow with v_z = 0 on them, e^{-k|z|} replaced by
+    sinh(k (half - |z|)) / sinh(k half) in v_z and cosh(k (half - |z|)) / sinh(k half) in v_x
+    (they differ by O(e^{-2 k half}) in the interior)."""
     kx = k * x[:, 0]
-    return np.sign(z) * np.sin(kx) * decay, np.cos(kx) * decay
+    if half is None:
+        decay = amplitude * np.exp(-k * np.abs(z))
+        return np.sign(z) * np.sin(kx) * decay, np.cos(kx) * decay
+    d = half - np.abs(z)           # e^{-k|z|} (1 -+ e^{-2 k d}) / (1 - e^{-2 k half}): no overflow
+    base = amplitude * np.exp(-k * np.abs(z)) / (1.0 - np.exp(-2.0 * k * half))
+    return (np.sign(z) * np.sin(kx) * base * (1.0 + np.exp(-2.0 * k * d)),
+            np.cos(kx) * base * (1.0 - np.exp(-2.0 * k * d)))
 
 
 def _add_mode(p, x, z, k, half, state, profile, ctx):
     """Add the seeded perturbation to ``state`` (density, pressure, velocity) in place."""
     u = state["velocity"]
     if p["seed"] == "simple":
-        vx, vz = _simple_mode(p["amplitude"], k, x, z)
+        vx, vz = _simple_mode(p["amplitude"], k, x, z, half)
         u[:, 0] += vx
         u[:, -1] += vz
         return
     mode = _fastest_mode(k, half, profile, ctx, _mode_key(p, ctx))
     if not (np.isfinite(mode.scale) and mode.sigma.real > 0):
         # a stable profile has no growing mode to seed: perturb with the simple shape
-        vx, vz = _simple_mode(p["amplitude"], k, x, z)
+        vx, vz = _simple_mode(p["amplitude"], k, x, z, half)
         u[:, 0] += vx
         u[:, -1] += vz
         return

@@ -135,14 +135,10 @@ def _shock_tube_magnetic(p) -> bool:
 
 
 def _shock_tube_check(p, mesh) -> list[tuple[str, str]]:
-    """A field normal to the walls at the tube's ends cannot be held (the projection's wall
-    rows set B . n = 0 there): refused unless x is periodic; z components need a 3D mesh."""
+    """z components need a 3D mesh. (A field normal to the walls at the tube's ends, or a
+    velocity into them, is refused by the scene's check of every condition against its walls:
+    :func:`flipfem.scene.boundary_problem`.)"""
     out = []
-    if p["field_x"] != 0.0 and not mesh["periodic"][0]:
-        out.append(("field_x", "a field normal to the conducting walls at the tube's ends "
-                    "(x = min, max) is not kept there: make x periodic (mesh.periodic = "
-                    "[true, ...], the tube then meets its mirror image at the seam) or set "
-                    "field_x = 0"))
     if mesh["dim"] == 2:
         out += [(k, "only for 3D meshes (a 2D field has no z component)")
                 for k in ("field_z_left", "field_z_right", "velocity_z_left", "velocity_z_right")

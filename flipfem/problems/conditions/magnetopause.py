@@ -121,7 +121,7 @@ def local_rate(p, ctx, zeta) -> np.ndarray:
 
 
 def _state(p, x, ctx):
-    y, zeta, k, _ = _coordinates(p, x, ctx)
+    y, zeta, k, half = _coordinates(p, x, ctx)
     n = len(x)
     gamma, B0, rho0, p0 = ctx.physics.gamma, p["field"], p["density"], p["pressure"]
     f = drive(p, zeta, ctx.size[ALONG])
@@ -135,7 +135,7 @@ def _state(p, x, ctx):
     A, xs = p["amplitude"], x[:, FLOW]
     mode = equatorial_mode(p, ctx) if p["seed"] == "eigenmode" else None
     if mode is None or not (np.isfinite(mode.scale) and mode.sigma.real > 0):
-        vx, vy = _simple_mode(A, k, x, y)
+        vx, vy = _simple_mode(A, k, x, y, half)      # v_y = 0 on the walls at y ends
         u[:, FLOW] += env * vx
         u[:, ACROSS] += env * vy
         return state
