@@ -107,6 +107,7 @@ LONG_TESTS = (
     "tests/test_packaging.py::test_the_wheel_holds_the_package_scenes_and_meshes",
     "tests/test_particle_ids.py::test_a_restart_keeps_the_ids_on_any_number_of_ranks",
     "tests/test_particle_ids.py::test_particles_h5_columns_and_attributes",
+    "tests/test_particle_ids.py::test_the_ids_change_no_number_of_a_run",
     "tests/test_particles.py::test_box_locate_long_jumps",
     "tests/test_particles.py::test_exchange_in_place_is_keep_then_append",
     "tests/test_particles.py::test_fast_locate_matches_newton_walk",

@@ -316,3 +316,47 @@ def test_particles_h5_columns_and_attributes(shared_tmp, comm):
         for k in ga:
             assert np.array_equal(ga[k][()], gb[k][()]) and dict(ga[k].attrs) == dict(
                 gb[k].attrs), k
+
+
+def test_a_checkpoint_without_ids_gets_them(shared_tmp, comm):
+    """A checkpoint written before the particles had ids (no ``id`` array, no
+    ``next_particle_id``) is continued with ids 0 .. n-1, numbered in logical cell order, each
+    once, and the next free id n."""
+    s = scn.load("confined_eddy", EDDY)
+    sim = simulation.Simulation(s, comm)
+    _, arrays = sim.state()
+    old = {k: v for k, v in sim.store.arrays().items() if k != "id"}
+    path, _, _ = checkpoint.write(shared_tmp, 0, {"time": 0.0, "state": {"sim": {"step": 0}}},
+                                  {"particles": old, "arrays": arrays}, comm=comm)
+    store, _, _ = checkpoint.fit(sim.lm, checkpoint.read(path, comm))
+    logical = sim.lm.cell_logical[store.cell]
+    sim.destroy()
+    ids = np.concatenate(comm.allgather(store.id))
+    cells = np.concatenate(comm.allgather(logical))
+    assert np.array_equal(np.sort(ids), np.arange(64 * 9))
+    assert np.all(np.diff(cells[np.argsort(ids)]) >= 0)
+    assert store.next_id == 64 * 9
+
+
+def test_the_ids_change_no_number_of_a_run(comm):
+    """The ids are carried, not used: the default scene (small) with its particles' ids
+    reversed computes the same diagnostics rows, bit for bit, over 3 steps. (Measured against
+    the code before the ids: the diagnostics of the default scene, 10 steps on 1 and on 2
+    ranks, and of the tearing scene with particle control, 6 steps, are unchanged bit for
+    bit.) Serial: two runs of one process on 2 ranks differ in the last digits (the projection
+    at step 0 already, with the ids as seeded too)."""
+    if comm.size > 1:
+        pytest.skip("serial: runs repeated in one process on several ranks differ at round-off")
+    s = scn.load("default", ["mesh.cells=[8, 16]", "particles.per_cell=[2, 2]"])
+    rows = []
+    for flip in (False, True):
+        sim = simulation.Simulation(s, comm)
+        if flip:
+            sim.store.id = sim.store.next_id - 1 - sim.store.id
+        rows.append([sim.totals()] + [{**sim.advance(), **sim.totals()} for _ in range(3)])
+        sim.destroy()
+    for a, b in zip(*rows, strict=True):
+        assert set(a) == set(b)
+        for k in a:
+            if k not in ("seconds", "control_seconds"):
+                assert a[k] == b[k], k
