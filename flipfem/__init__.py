@@ -40,6 +40,7 @@ _EXIT_MISSING = 2
 
 def read(folder):
     """A run folder read back: diagnostics (structured array), field frames, particle dumps
+    with each particle's global id, to follow particles through them
     (:class:`flipfem.run.io.RunData`)."""
     from flipfem.run.io import read_run
 

@@ -1498,8 +1498,9 @@ class RunData:
         same on any number of ranks), cell (its cell's global logical id), rank (the MPI
         rank that held it), x (n, d), xi, mass, velocity, energy and the extras (moment,
         volume, tracer); :meth:`particle_columns` says what each holds. A dump written
-        before particles had ids (one file per rank) has no id and rank, and its cell is the
-        rank's local index."""
+        before particles had ids has no id and rank, and its cell is the rank's local index
+        (on several ranks without MPI h5py it is in the files ``particles_r<rank>.h5``,
+        read here concatenated)."""
         import h5py
 
         dumps = self.particle_dumps()
