@@ -6,6 +6,7 @@ runs, runs them all.
 """
 
 import gc
+import os
 
 import pytest
 from mpi4py import MPI
@@ -131,6 +132,7 @@ LONG_TESTS = (
     "tests/test_shocks.py::test_brio_wu_keeps_its_normal_field",
     "tests/test_shocks.py::test_sod_plateau_and_convergence",
     "tests/test_tradeoff.py::test_one_tiny_loop_case_end_to_end",
+    "tests/test_user_path.py",
     "tests/test_transfer.py::test_deposited_totals_equal_particle_totals",
     "tests/test_transfer.py::test_linear_velocity_round_trip_is_exact",
     "tests/test_transfer.py::test_mass_matrix_from_gauss_points_is_the_fe_mass_matrix",
@@ -164,6 +166,18 @@ def _collect_and_sync():
     yield
     gc.collect()
     MPI.COMM_WORLD.Barrier()
+
+
+def child_env(**extra: str) -> dict[str, str]:
+    """The environment of a child process that runs flipfem serially or under its own
+    ``mpirun``: one numba thread, Open MPI allowed as root, waiting ranks yielding their core
+    (more ranks than cores spin otherwise), ``extra`` on top; without the MPI world of an
+    mpirun'd pytest, which the child must not join."""
+    env = dict(os.environ, NUMBA_NUM_THREADS="1", OMPI_ALLOW_RUN_AS_ROOT="1",
+               OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1", OMPI_MCA_mpi_yield_when_idle="1", **extra)
+    for k in [k for k in env if k.startswith(("OMPI_COMM_WORLD", "PMIX_", "OMPI_MCA_ess"))]:
+        del env[k]
+    return env
 
 
 @pytest.fixture

@@ -3,12 +3,12 @@
 A demo that is not listed here fails the registration test, so none is forgotten.
 """
 
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from conftest import child_env
 from mpi4py import MPI
 
 DEMOS = Path(__file__).resolve().parent.parent / "demos"
@@ -22,10 +22,7 @@ def test_every_demo_is_listed():
 
 
 def run(demo, out, ranks):
-    env = dict(os.environ, CI="1", NUMBA_NUM_THREADS="1", OMPI_ALLOW_RUN_AS_ROOT="1",
-               OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1", OMPI_MCA_rmaps_base_oversubscribe="1")
-    for k in [k for k in env if k.startswith(("OMPI_COMM_WORLD", "PMIX_", "OMPI_MCA_ess"))]:
-        del env[k]  # a demo launched from an mpirun'd pytest must not inherit its world
+    env = child_env(CI="1", OMPI_MCA_rmaps_base_oversubscribe="1")
     cmd = [sys.executable, "-m", "mpi4py", str(DEMOS / demo), str(out)]
     if ranks > 1:
         cmd = ["mpirun", "-n", str(ranks), *cmd]

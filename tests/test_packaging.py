@@ -37,8 +37,11 @@ sys.meta_path.insert(0, Refuse())
 """
 
 
-def _run(args, timeout=300, **kw):
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
+def _run(args, timeout=300, env=None, **kw):
+    """``args`` in a child process of ``env`` (default: this one's) without PYTHONPATH and
+    VIRTUAL_ENV, so that it sees only what its Python installs."""
+    env = {k: v for k, v in (os.environ if env is None else env).items()
+           if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
     env.setdefault("NUMBA_NUM_THREADS", "1")
     return subprocess.run([str(a) for a in args], capture_output=True, text=True,
                           timeout=timeout, env=env, **kw)
