@@ -140,9 +140,10 @@ def _parser() -> argparse.ArgumentParser:
     plot = add("plot", "draw the pictures of a run folder")
     plot.add_argument("folder", metavar="RUN_DIR", help="a run folder")
     plot.add_argument("--field", default=None, help="cell field of the upper row (default: "
-                      "tracer where recorded, but density or |B| where the tracer shows "
-                      "nothing: shock capturing, two states side by side, no motion along "
-                      "the last axis)")
+                      "tracer where recorded, but density, |B| or the component of B that "
+                      "varies where the tracer shows nothing: shock capturing, two states "
+                      "side by side, no motion along the last axis, a fluid at rest or in "
+                      "uniform translation)")
     plot.add_argument("--colour", default=None, help="particle colour (default: tracer, the "
                       "side the fluid started on, where that is the default field, else speed)")
     plot.add_argument("--times", default=None, help="comma-separated times (the nearest "

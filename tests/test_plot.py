@@ -239,6 +239,38 @@ def test_default_field_where_nothing_moves_along_the_last_axis():
     assert plot.default_field(fr, {}) == "tracer"
 
 
+def test_default_field_of_a_translation_a_fluid_at_rest_a_turning_field():
+    """A uniform translation (a field loop carried along) and a fluid at rest up to round-off
+    cannot move the passive colour: |B|, or where B turns and |B| stays (a helix, an Alfven
+    wave) the component of B that varies; without B recorded, the density; a flow that shears
+    keeps the passive colour."""
+    fr = _frames(np.ones((8, 4)))
+    x = np.repeat(np.arange(8), 4)
+    loop = np.zeros((32, 2))
+    loop[(x > 2) & (x < 5), 0] = 1e-3
+    later = {k: v.copy() for k, v in fr.cells[0].items()}
+    fr.cells[0]["magnetic_field"] = loop
+    later["magnetic_field"] = np.roll(loop, 4, axis=0)
+    fr.cells.append(later)
+    fr.times = np.array([0.0, 1.0])
+    u = np.tile([2.0, 1.0], (10, 1))
+    u[2] += 1e-7
+    fr.particles = [{"velocity": u}, {"velocity": u}]
+    assert plot.default_field(fr, {}) == "magnetic_field"
+    turn = 2 * np.pi * np.tile(np.arange(4), 8) / 4
+    for c in fr.cells:
+        c["magnetic_field"] = 1e-2 * np.column_stack([np.sin(turn), np.cos(turn)])
+    assert plot.default_field(fr, {}) == "magnetic_field.x"
+    u[:] = 1e-17 * np.random.default_rng(1).standard_normal(u.shape)   # at rest
+    assert plot.default_field(fr, {}) == "magnetic_field.x"
+    for c in fr.cells:
+        del c["magnetic_field"]
+    assert plot.default_field(fr, {}) == "density"
+    u[:, 0] = np.linspace(-1, 1, 10)                   # a shear
+    u[:, 1] = 0.5
+    assert plot.default_field(fr, {}) == "tracer"
+
+
 def test_thin_boxes_are_drawn_stretched_and_a_one_layer_mesh_in_its_plane():
     X = np.stack(np.meshgrid(np.linspace(0, 1, 101), np.linspace(0, 0.02, 3),
                              indexing="ij"), -1)

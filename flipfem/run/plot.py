@@ -16,8 +16,8 @@ resolution, which ``--set`` may have changed, is left out of them). Colour bars 
 labels (no offset) and, in a movie, one range over all its frames. The upper row shows the
 passive colour, except where it shows nothing of what happens (:func:`default_field`: scenes
 that capture shocks, an initial density that varies but not along the last axis, a passive
-colour uniform from the start or no motion along the last axis), which show the density or
-|B|.
+colour not recorded or uniform from the start, no motion along the last axis, a fluid at rest
+or in uniform translation), which show the density, |B| or a component of B.
 
 Field lines of a 2D field are contours of the flux function A (B = curl(A e_3), so
 B_1 = dA/dx_2, B_2 = -dA/dx_1), integrated along the logical lines of cell centres:
@@ -584,47 +584,86 @@ def default_field(fr: Frames, scene: dict) -> str:
     * so does an initial density that varies, but not along the last axis (two states side
       by side: the passive colour marks the halves of the last axis, across which nothing
       moves);
-    * where the passive colour starts uniform (one cell layer along the last axis: a 2.5D
-      mesh) or nothing moves along the last axis (the recorded velocities' last component is
-      zero: a flow along the other axes, or none), it cannot show anything: the density or
-      |B| is shown, whichever varies more (relative to its largest value) over the frames (a
-      field wound up by a rotation: |B|).
+    * where the passive colour was not recorded, starts uniform (one cell layer along the
+      last axis: a 2.5D mesh) or cannot move (:func:`_passive_colour_still`: no motion along
+      the last axis, a fluid at rest, one uniform translation), it shows nothing of what
+      happens: the density or B is shown, whichever varies more in space (relative to its
+      largest magnitude) in some frame; of B, |B| (a field wound up by a rotation, a field
+      loop), or the component of B that varies more than ten times as much where |B| hardly
+      varies (an Alfven wave, a helix: B turns, |B| stays).
     """
     cells0 = fr.cells[0]
-    if "tracer" not in cells0 or "density" not in cells0:
-        return "density" if "density" in cells0 else "tracer"
+    if "density" not in cells0:
+        return "tracer"
     if float(scene.get("solver", {}).get("shock_compression", 0.0) or 0.0) > 0.0:
         return "density"
     rho = np.asarray(cells0["density"], float).reshape(fr.ncells)
     spread = float(np.ptp(rho))
-    if spread > 1e-6 * float(np.abs(rho).max()) and \
+    if "tracer" in cells0 and spread > 1e-6 * float(np.abs(rho).max()) and \
             float(np.ptp(rho, axis=-1).max()) < 1e-3 * spread:
         return "density"
-    if np.ptp(cells0["tracer"]) < 1e-6 or _still_along_last_axis(fr):
-        if "magnetic_field" in cells0 and _relative_spread(fr, "magnetic_field") > \
-                _relative_spread(fr, "density"):
-            return "magnetic_field"
+    if "tracer" in cells0 and np.ptp(cells0["tracer"]) >= 1e-6 and \
+            not _passive_colour_still(fr):
+        return "tracer"
+    if "magnetic_field" not in cells0:
         return "density"
-    return "tracer"
+    scale = max(float(np.abs(cell_quantity(c, "magnetic_field")).max()) for c in fr.cells)
+    field = "magnetic_field"
+    best = _spatial_spread(fr, field, scale)
+    comps = np.asarray(cells0["magnetic_field"]).shape[-1] if \
+        np.asarray(cells0["magnetic_field"]).ndim == 2 else 0
+    for a in AXES[:comps]:
+        s = _spatial_spread(fr, f"magnetic_field.{a}", scale)
+        if s > 10.0 * _spatial_spread(fr, "magnetic_field", scale) and s > best:
+            field, best = f"magnetic_field.{a}", s
+    return field if best > _spatial_spread(fr, "density") else "density"
+
+
+def _passive_colour_still(fr: Frames) -> bool:
+    """Whether the recorded flow cannot move the passive colour's interface: no motion along
+    the last axis (:func:`_still_along_last_axis`), a fluid at rest (the largest recorded
+    speed times the recorded time span below a millionth of the smallest cell width) or one
+    uniform translation (every recorded velocity the same to 1e-3 of the largest: the
+    colour's bands only shift)."""
+    if _still_along_last_axis(fr):
+        return True
+    v = _velocities(fr)
+    if v is None:
+        return False
+    vmax = float(np.abs(v).max())
+    span = float(np.ptp(fr.times)) if len(fr.times) else 0.0
+    h = min(float(np.ptp(fr.X[..., a])) / n for a, n in enumerate(fr.ncells))
+    if span > 0.0 and vmax * span < 1e-6 * h:
+        return True
+    return bool(np.ptp(v, axis=0).max() <= 1e-3 * vmax)
+
+
+def _velocities(fr: Frames) -> np.ndarray | None:
+    """The recorded velocities of every frame, (n, dim): the particles', else the cells';
+    None where no velocity was recorded."""
+    vals = [np.asarray(p["velocity"], float) for p in fr.particles if p and "velocity" in p]
+    if not vals:
+        vals = [np.asarray(c["velocity"], float) for c in fr.cells if "velocity" in c]
+    vals = [v[:, :fr.dim] for v in vals if v.ndim == 2 and v.shape[1] >= fr.dim]
+    return np.concatenate(vals) if vals else None
 
 
 def _still_along_last_axis(fr: Frames) -> bool:
     """Whether the recorded velocities (the particles', else the cells') have no component
     along the last axis in any frame (False where no velocity was recorded)."""
-    vals = [np.asarray(p["velocity"], float) for p in fr.particles if p and "velocity" in p]
-    if not vals:
-        vals = [np.asarray(c["velocity"], float) for c in fr.cells if "velocity" in c]
-    vals = [v[:, :fr.dim] for v in vals if v.ndim == 2 and v.shape[1] >= fr.dim]
-    if not vals:
+    v = _velocities(fr)
+    if v is None:
         return False
-    v = np.concatenate(vals)
     return bool(np.abs(v[:, -1]).max() <= 1e-8 * max(float(np.abs(v).max()), 1e-300))
 
 
-def _relative_spread(fr: Frames, name: str) -> float:
-    """(max - min) / max |value| of a cell quantity over every frame."""
-    v = np.concatenate([cell_quantity(c, name) for c in fr.cells])
-    return float(np.ptp(v) / max(float(np.abs(v).max()), 1e-300))
+def _spatial_spread(fr: Frames, name: str, scale: float | None = None) -> float:
+    """The largest (max - min) of a cell quantity within a frame, over the frames, relative
+    to ``scale`` (default: its largest magnitude over the frames)."""
+    vals = [cell_quantity(c, name) for c in fr.cells]
+    if scale is None:
+        scale = max(float(np.abs(v).max()) for v in vals)
+    return max(float(np.ptp(v)) for v in vals) / max(scale, 1e-300)
 
 
 def run_pictures(folder: Path, field_name: str | None = None, colour: str | None = None,
