@@ -136,6 +136,11 @@ def test_install_write_a_condition_check_run_on_two_ranks_and_read_back(venv, tm
     for s in range(STEPS + 1):
         assert np.array_equal(x[s, 0], dumps[s]["x"][dumps[s]["id"] == pid][0]), s
     assert np.isnan(result.track([CELLS * PER_CELL], "x")[2]).all()   # no such particle
+    # the installed package reads the same (the user's Python: the venv's)
+    code = f"import flipfem; print(flipfem.read('R').track([{pid}], 'x')[2].tolist())"
+    r = _run([venv / "bin" / "python", "-c", code], cwd=work)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert np.array_equal(np.array(json.loads(r.stdout)), x), r.stdout
     # the same id is the same particle on 1 rank (to the solver tolerances)
     _, _, x1 = flipfem.read(work / "serial").track([pid], "x")
     assert np.abs(x1 - x).max() < 1e-6
