@@ -1,5 +1,5 @@
-"""Shock tubes against their exact solutions: Sod (Toro's test 1) and the Mach 10 tube; and
-Noh's cylindrical implosion.
+"""Shock tubes against their exact solutions: Sod (Toro's test 1) and the Mach 10 tube; Noh's
+cylindrical implosion; Sedov's cylindrical blast.
 
 Each case runs :func:`flipfem.run.shocks.run_tube` at several resolutions (n x 2 cells between
 walls, 4 x 4 particles per cell, CFL 0.5) with the defaults (the ``sod`` scene's: the sensor
@@ -14,7 +14,8 @@ flipfem's defaults as a multiple of it). ``--plot`` also writes
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_shocks.py [--cells 100,200,400] [--noh 50,100] [--plot]
+    .venv/bin/python benchmarks/bench_shocks.py [--cells 100,200,400] [--noh 50,100]
+        [--sedov 50,100] [--plot]
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cells", default="100,200,400")
     ap.add_argument("--noh", default="50,100", help="Noh's cells per side")
+    ap.add_argument("--sedov", default="50,100", help="Sedov's cells per side")
     ap.add_argument("--plot", action="store_true")
     a = ap.parse_args(argv)
     cells = [int(c) for c in a.cells.split(",")]
@@ -127,6 +129,38 @@ def main(argv=None) -> int:
         print("Noh", rows[-1], flush=True)
     lines += table(["cells", "plateau", "worst", "axis", "shock radius", "min e_p", "dE / E",
                     "CPU / wall s"], rows)
+    lines += [""]
+    lines += ["### Sedov (cylindrical, gamma 1.4, t = 0.5)", "",
+              "The `sedov` scene: n x n cells on the unit quadrant, symmetry walls at x = 0, "
+              "y = 0, E = 1 in a disc of radius 0.03 (flipfem/run/shocks.py, run_sedov). "
+              "Shock radius: where the radial bins' density, coming in from outside, reaches "
+              "half way to its peak, / the self-similar R(t) = 1.0040 (E t^2 / rho)^(1/4) of the "
+              "energy deposited (0.9903: the particles sample the disc); axis, diagonal: the "
+              "same of the cells within 22.5 degrees of the walls and of the diagonal; peak: "
+              "the bins' largest density / the exact 6; L1: mean |rho - rho_exact| over "
+              "r < 1.2 R; ahead: the smallest bin density between the front and 1.25 R (the "
+              "undisturbed gas: 1). The scene has no particle shifting (its own comment says "
+              "why); the second variant turns on the default 0.3.", ""]
+    rows = []
+    for n in a.sedov.split(","):
+        for variant, extra in (("defaults", ()),
+                               ("particle shifting 0.3", ("particles.shift=0.3",))):
+            t0 = time.perf_counter()
+            try:
+                m = shocks.run_sedov(int(n), extra=extra)
+            except Exception as e:
+                rows.append([variant, n, f"failed: {' '.join(str(e).split())[:120]}", "", "",
+                             "", "", "", "", "", ""])
+                continue
+            rows.append([variant, n, f"{m.shock_radius:.4f}", f"{m.axis_radius:.4f}",
+                         f"{m.diagonal_radius:.4f}", f"{m.ahead_density:.4f}",
+                         f"{m.peak_density:.3f}",
+                         f"{m.l1_density:.3f}", f"{m.min_energy:.3g}",
+                         f"{m.energy_drift:+.1e}", f"{m.steps}",
+                         f"{m.cpu_seconds:.1f} / {time.perf_counter() - t0:.1f}"])
+            print("Sedov", rows[-1], flush=True)
+    lines += table(["variant", "cells", "shock radius", "axis", "diagonal", "ahead", "peak", "L1",
+                    "min e_p", "dE / E", "steps", "CPU / wall s"], rows)
     lines += [""]
     write_section("Shock tubes", lines)
     if a.plot:

@@ -131,6 +131,7 @@ LONG_TESTS = (
     "tests/test_shocks.py::test_the_artificial_viscosity_heats_and_keeps_the_energy",
     "tests/test_shocks.py::test_brio_wu_keeps_its_normal_field",
     "tests/test_shocks.py::test_sod_plateau_and_convergence",
+    "tests/test_shocks.py::test_sedov_blast_radius_symmetry_and_undisturbed_gas",
     "tests/test_tradeoff.py::test_one_tiny_loop_case_end_to_end",
     "tests/test_user_path.py",
     "tests/test_transfer.py::test_deposited_totals_equal_particle_totals",

@@ -138,3 +138,38 @@ def test_brio_wu_keeps_its_normal_field(comm):
     assert m1 == pytest.approx(m0, rel=1e-14)
     with pytest.raises(scn.SceneError, match="magnetic field crosses the wall x = min"):
         scn.load("brio_wu", ["mesh.periodic=[false, true]"])
+
+
+@pytest.mark.parametrize("gamma, d, xi0", [(1.4, 3, 1.0328), (5.0 / 3.0, 3, 1.1517),
+                                            (1.4, 2, 1.0040)])
+def test_sedov_solution_against_the_published_constants(gamma, d, xi0):
+    """xi_0 of Sedov's blast, R = xi_0 (E t^2 / rho)^(1/(d+2)), from the similarity equations'
+    energy integral against the published values (Sedov 1959; Kamm & Timmes 2007: 1.0328 and
+    1.1517 spherical, 1.0040 cylindrical); the profile starts from the strong-shock jump and
+    the density falls towards the centre."""
+    s = shocks.sedov_solution(gamma, d)
+    assert s.xi0 == pytest.approx(xi0, abs=1e-4)
+    assert s.g[0] == pytest.approx((gamma + 1) / (gamma - 1), rel=1e-12)
+    assert np.all(np.diff(s.g) < 1e-12) and s.g[-1] < 1e-3
+    assert s.radius(0.5) == pytest.approx(xi0 * 0.25 ** (1 / (d + 2)), rel=1e-4)
+
+
+def test_sedov_blast_radius_symmetry_and_undisturbed_gas(comm):
+    """Sedov's cylindrical blast (the ``sedov`` scene, gamma 1.4, E = 1) at 50^2 to
+    t = 0.15 (R = 0.39, 20 cells): the shock's radius within 5 % of the self-similar R(t) of
+    the energy deposited (measured +2.96 %; to t = 0.5 at 50^2 +1.99 %, at 100^2 +0.74 %:
+    benchmarks/RESULTS.md "Shock tubes"), the same along the walls and along the diagonal
+    within 1 % of R (a box mesh keeps the blast round; measured 0.38 %), the gas ahead of the
+    front undisturbed to 1 % (measured 1.0000; with the default particle shifting, 0.901: it
+    read the shocked cells' coverage as under-covered and drew the cold gas into the shock),
+    the total energy within 2e-3 (-7.9e-4, the control's merges) and every particle energy
+    positive."""
+    m = shocks.run_sedov(50, t_end=0.15)
+    print(f"Sedov 50, t = 0.15: R {m.shock_radius:.4f} (axis {m.axis_radius:.4f}, diagonal "
+          f"{m.diagonal_radius:.4f}), ahead {m.ahead_density:.4f}, peak {m.peak_density:.3f}, "
+          f"dE {m.energy_drift:+.1e}")
+    assert abs(m.shock_radius - 1.0) < 0.05
+    assert abs(m.axis_radius - m.diagonal_radius) < 0.01
+    assert abs(m.ahead_density - 1.0) < 0.01
+    assert abs(m.energy_drift) < 2e-3
+    assert m.min_energy > 0.0

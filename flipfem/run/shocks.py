@@ -22,7 +22,12 @@ from mpi4py import MPI
 
 from flipfem import scene as scn
 from flipfem.particles import transfer
-from flipfem.problems.conditions.hydro import noh_exact, riemann_exact, riemann_sample
+from flipfem.problems.conditions.hydro import (
+    noh_exact,
+    riemann_exact,
+    riemann_sample,
+    sedov_solution,
+)
 from flipfem.run import simulation
 
 #: Toro's test 1 (Sod 1978): left, right (density, velocity, pressure), gamma, diaphragm, time
@@ -201,3 +206,99 @@ def run_noh(cells: int, t_end: float = 0.6, per_cell: int = 4, cfl: float = 0.5,
                           energy_drift=drift,
                           cpu_seconds=comm.allreduce(time.process_time() - c0, op=MPI.MAX),
                           radius=rb, profile=prof)
+
+
+@dataclass(frozen=True)
+class SedovMeasurement:
+    cells: int
+    t: float
+    steps: int
+    energy: float            # the blast's energy E as deposited (2^d x the corner's share)
+    shock_radius: float      # measured / exact R(t) (all angles)
+    axis_radius: float       # measured / exact, the cells within 22.5 degrees of the walls
+    diagonal_radius: float   # measured / exact, the cells between 22.5 and 67.5 degrees
+    peak_density: float      # the radial bins' largest density / the exact (gamma+1)/(gamma-1)
+    l1_density: float        # mean |rho - rho_exact| / rho_0 over the cells within 1.2 R
+    ahead_density: float     # the smallest bin density between the front and 1.25 R / rho_0
+                             # (the gas the shock has not reached: exactly 1)
+    min_energy: float
+    energy_drift: float
+    cpu_seconds: float
+    radius: np.ndarray       # the radial bins' centres and their mean densities
+    profile: np.ndarray
+
+
+def _front(rb: np.ndarray, prof: np.ndarray, ambient: float) -> float:
+    """The radius at which the binned density, coming in from outside, first reaches half
+    way between the ambient density and its peak (linear between the bins)."""
+    peak = float(prof.max())
+    half = 0.5 * (ambient + peak)
+    above = np.flatnonzero(prof >= half)
+    if not above.size:
+        return np.nan
+    i = above[-1]
+    if i + 1 >= len(prof):
+        return float(rb[i])
+    return float(rb[i] + (prof[i] - half) / (prof[i] - prof[i + 1]) * (rb[i + 1] - rb[i]))
+
+
+def run_sedov(cells: int, per_cell: int = 4, cfl: float = 0.5, t_end: float | None = None,
+              extra=()) -> SedovMeasurement:
+    """Sedov's cylindrical blast (``sedov``, gamma 1.4) on the unit quadrant, n x n cells,
+    symmetry walls at x = 0, y = 0, to ``t_end`` (the scene's 0.5 by default; collective).
+    The cell densities m_c / V_c in radial bins of width 1/n: the front (:func:`_front`) of
+    all cells, of those near the walls and of those near the diagonal, against
+    :meth:`SedovSolution.radius` of the energy actually deposited (the particles' internal
+    energy at t = 0 above the ambient gas's, times 2^d: the particles sample the deposit's
+    disc)."""
+    c0 = time.process_time()
+    sim = simulation.Simulation(scn.load("sedov", [f"mesh.cells=[{cells}, {cells}]",
+                                                   f"particles.per_cell=[{per_cell}, {per_cell}]",
+                                                   f"time.cfl={cfl!r}", *extra]))
+    comm, sc = sim.comm, sim.scene
+    t_end = sc.time.end if t_end is None else t_end
+    gamma, d = sc.physics.gamma, sim.lm.dim
+    ini = sc.initial.params
+    e0 = _energy(sim)
+    box = float(np.prod(sc.mesh.size))
+    blast = 2.0 ** d * (e0 - ini["pressure"] * box / (gamma - 1.0))
+    while sim.t < t_end * (1 - 1e-12):
+        sim.advance(dt_max=t_end - sim.t)
+    st, lm = sim.store, sim.lm
+    min_e = comm.allreduce(float(st.energy.min()) if len(st) else np.inf, op=MPI.MIN)
+    drift = _energy(sim) / e0 - 1.0
+    rho = transfer.p2g_cell(lm, st, st.mass)[:, 0] / lm.cell_volumes[: lm.num_owned]
+    xc = lm.vertex_coords[lm.cell_vertices].mean(axis=1)
+    r = np.linalg.norm(xc, axis=1)
+    angle = np.degrees(np.arctan2(xc[:, 1], xc[:, 0]))
+    t, steps = sim.t, sim.step
+    sim.destroy()
+    exact = sedov_solution(gamma, d)
+    R = exact.radius(t, blast, ini["density"])
+    nb = cells
+    k = np.minimum((r * nb).astype(int), nb - 1)
+    rb = (np.arange(nb) + 0.5) / nb
+
+    def binned(mask):
+        sums = comm.allreduce(np.bincount(k[mask], weights=rho[mask], minlength=nb), op=MPI.SUM)
+        n = comm.allreduce(np.bincount(k[mask], minlength=nb).astype(float), op=MPI.SUM)
+        return sums / np.maximum(n, 1.0)
+
+    prof = binned(np.ones(len(r), bool))
+    axis = binned((angle < 22.5) | (angle > 67.5))
+    diagonal = binned((angle >= 22.5) & (angle <= 67.5))
+    near = r < 1.2 * R
+    err = comm.allreduce(float(np.abs(rho - exact.density(r, t, blast, ini["density"]))[near]
+                               .sum()), op=MPI.SUM)
+    count = comm.allreduce(int(near.sum()), op=MPI.SUM)
+    rho0 = ini["density"]
+    front = _front(rb, prof, rho0)
+    ahead = (rb > front + 1.0 / nb) & (rb < 1.25 * R)
+    return SedovMeasurement(
+        cells=cells, t=t, steps=steps, energy=blast, shock_radius=front / R,
+        ahead_density=float(prof[ahead].min()) / rho0 if ahead.any() else np.nan,
+        axis_radius=_front(rb, axis, rho0) / R, diagonal_radius=_front(rb, diagonal, rho0) / R,
+        peak_density=float(prof.max()) / (rho0 * (gamma + 1.0) / (gamma - 1.0)),
+        l1_density=err / max(count, 1) / rho0, min_energy=min_e, energy_drift=drift,
+        cpu_seconds=comm.allreduce(time.process_time() - c0, op=MPI.MAX), radius=rb,
+        profile=prof)

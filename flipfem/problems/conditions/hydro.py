@@ -1,10 +1,12 @@
 """Hydrodynamic conditions: uniform gas, the uniform flow of the ringing test, the confined
-eddy, the contact of the particle-number control test, and the shock tube of the strong-shock
-test (with its exact solution, :func:`riemann_exact`)."""
+eddy, the contact of the particle-number control test, the shock tube of the strong-shock
+test (with its exact solution, :func:`riemann_exact`), Noh's implosion and Sedov's point blast
+(with theirs, :func:`noh_exact` and :func:`sedov_solution`)."""
 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -221,6 +223,98 @@ def noh_exact(gamma: float, d: int, t: float, r, density: float = 1.0, speed: fl
     inside = density * ((gamma + 1.0) / (gamma - 1.0)) ** d
     return np.where(r < rs, inside, density * (1.0 + speed * t / np.maximum(r, 1e-300))
                     ** (d - 1))
+
+
+# -- sedov (the point blast) -----------------------------------------------------------------
+def _sedov_volume(r0: float, d: int) -> float:
+    """The volume of the ball of radius r0 in the corner's 2^-d share (the quadrant, octant,
+    or in 1D the half line)."""
+    return {1: r0, 2: np.pi * r0 ** 2 / 4.0, 3: np.pi * r0 ** 3 / 6.0}[d]
+
+
+def _sedov_state(p, x, ctx):
+    """Uniform gas at rest; inside the deposit radius r0 of the box's lower corner (the
+    centre of the blast, between symmetry walls) the pressure (gamma - 1) (E / 2^d) / V_0 that
+    holds the corner's share of the blast energy E in the share's volume V_0 of the ball."""
+    n, d = x.shape
+    r0 = p["deposit_radius"] * float(np.min(ctx.size))
+    dist = np.linalg.norm(x - ctx.lo, axis=1)
+    hot = (ctx.physics.gamma - 1.0) * p["energy"] / 2.0 ** d / _sedov_volume(r0, d)
+    return {"density": np.full(n, p["density"]),
+            "pressure": np.where(dist < r0, hot, p["pressure"]), "velocity": np.zeros((n, d))}
+
+
+register(InitialCondition(
+    name="sedov",
+    help="Sedov's point blast: the energy E in a small ball at the box's lower corner (the "
+         "quadrant (2D) or octant (3D) between the symmetry walls there), cold uniform gas "
+         "around it; the shock runs out at R = xi_0 (E t^2 / rho)^(1 / (d + 2)) (Sedov 1959; "
+         "flipfem.problems.conditions.hydro.sedov_solution)",
+    params=(_density(1.0), _pressure(1e-5, help="the ambient gas pressure (cold: small)"),
+            Option("energy", "float", 1.0, "E: the blast's energy, of the whole (unmirrored) "
+                   "problem; the box's corner holds E / 2^d", unit="energy", lo=0.0,
+                   lo_open=True),
+            Option("deposit_radius", "float", 0.03, "the ball that holds the energy at t = 0, "
+                   "a fraction of the box's smallest side", lo=0.0, hi=0.5, lo_open=True)),
+    state=_sedov_state,
+))
+
+
+@dataclass(frozen=True)
+class SedovSolution:
+    """The self-similar blast of an ideal gas into cold gas at rest (Sedov 1959, Taylor 1950):
+    R(t) = xi_0 (E t^2 / rho_0)^(1 / (d + 2)), and behind the shock, at lambda = r / R,
+    u = R' f(lambda), rho = rho_0 g(lambda), p = rho_0 R'^2 h(lambda)."""
+
+    gamma: float
+    d: int
+    xi0: float
+    lam: np.ndarray          # decreasing from 1 (the shock) towards 0
+    f: np.ndarray
+    g: np.ndarray
+    h: np.ndarray
+
+    def radius(self, t: float, energy: float = 1.0, density: float = 1.0) -> float:
+        return self.xi0 * (energy * t ** 2 / density) ** (1.0 / (self.d + 2))
+
+    def density(self, r, t: float, energy: float = 1.0, density: float = 1.0):
+        """rho_0 g(r / R) inside the shock, rho_0 outside it."""
+        lam = np.asarray(r, dtype=float) / self.radius(t, energy, density)
+        inside = np.interp(lam, self.lam[::-1], self.g[::-1])
+        return density * np.where(lam < 1.0, inside, 1.0)
+
+
+def sedov_solution(gamma: float, d: int) -> SedovSolution:
+    """Sedov's solution by integrating its similarity equations (with delta = 2 / (d + 2),
+    R R'' / R'^2 = -d / 2 and a = f - lambda)
+
+        a g' + g f'                 = -(d - 1) f g / lambda      (mass)
+        a f' + h' / g               = (d / 2) f                  (momentum)
+        a (h' / h - gamma g' / g)   = d                          (entropy along paths)
+
+    from the strong-shock values f = h = 2 / (gamma + 1), g = (gamma + 1) / (gamma - 1) at
+    lambda = 1 inward to 1e-4; xi_0 from the energy integral
+    E = rho_0 R'^2 R^d S_d int_0^1 (g f^2 / 2 + h / (gamma - 1)) lambda^(d-1) d lambda
+    (S_d = 2, 2 pi, 4 pi). It gives xi_0 = 1.0328 (gamma 1.4, spherical), 1.1517 (5/3,
+    spherical) and 1.0040 (1.4, cylindrical), Sedov's and Kamm & Timmes' (2007) values."""
+    from scipy.integrate import solve_ivp
+
+    gm = gamma
+
+    def rhs(lam, y):
+        f, g, h = y
+        a = f - lam
+        A = np.array([[g, a, 0.0], [a, 0.0, 1.0 / g], [0.0, -a * gm / g, a / h]])
+        return np.linalg.solve(A, [-(d - 1) * f * g / lam, 0.5 * d * f, d])
+
+    lam = np.linspace(1.0, 1e-4, 4000)
+    sol = solve_ivp(rhs, (1.0, 1e-4), [2 / (gm + 1), (gm + 1) / (gm - 1), 2 / (gm + 1)],
+                    t_eval=lam, rtol=1e-10, atol=1e-13, method="LSODA")
+    f, g, h = sol.y
+    integral = -np.trapz((0.5 * g * f ** 2 + h / (gm - 1)) * lam ** (d - 1), lam)
+    share = {1: 2.0, 2: 2.0 * np.pi, 3: 4.0 * np.pi}[d]
+    xi0 = ((2.0 / (d + 2)) ** 2 * share * integral) ** (-1.0 / (d + 2))
+    return SedovSolution(gamma=gamma, d=d, xi0=float(xi0), lam=lam, f=f, g=g, h=h)
 
 
 def riemann_exact(left, right, gamma: float) -> dict:
