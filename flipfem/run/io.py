@@ -226,7 +226,14 @@ def remove_run_folder(path: Path, lock: FolderLock) -> None:
     lock.release()
     made = getattr(lock, "made", None)
     if made is not None:
-        shutil.rmtree(made, ignore_errors=True)
+        shutil.rmtree(path, ignore_errors=True)
+        up = Path(path).absolute().parent      # the parents it made, while empty (another
+        while made in (up, *up.parents):       # run may have begun in one of them since)
+            try:
+                up.rmdir()
+            except OSError:
+                break
+            up = up.parent
         return
     found = getattr(lock, "found", None)
     if found is None or not Path(path).is_dir():
