@@ -220,6 +220,10 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
     "control": (
         Option("enabled", "bool", False, "particle-number control (Lapenta & Brackbill 1995)"),
         Option("interval", "int", 10, "steps between control passes", lo=1),
+        Option("heat", "bool", True, "keep the total energy: the kinetic energy a controlled "
+               "cell's new particles do not carry (merges lose the sub-cell velocity "
+               "fluctuations) goes into their internal energy (scenes with hydro; "
+               "flipfem.particles.control)"),
         Option("min_per_cell", "int", None, "fewest particles a cell may hold (default target/2)",
                lo=1),
         Option("target_per_cell", "int", None,

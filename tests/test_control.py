@@ -126,6 +126,40 @@ def test_control_keeps_grid_contributions(case):
     assert np.all(counts(lm, st) == args[1])
 
 
+@pytest.mark.parametrize("case", ["merge-2d", "split-2d", "merge-3d"])
+def test_control_with_heat_keeps_the_total_energy(case):
+    """control(heat=True): every controlled cell's kinetic energy change goes into its new
+    particles' internal energy, so sum m (|u|^2 / 2 + e) is kept to round-off where without
+    it a merge loses the sub-cell velocity fluctuations' energy (these random velocities: 42 %
+    of the total in 2D, 51 % in 3D); mass and momentum deposits are still exact, every
+    energy stays positive, and a cell's internal energy deposit changes by its heat."""
+    d, cells, periodic, per, args = CASES[case]
+    lm = distorted(cells, (2.0, 1.0, 1.5)[:d], periodic)
+
+    def energies(st):
+        q = np.array([0.5 * np.sum(st.mass * np.sum(st.velocity**2, axis=1)),
+                      np.sum(st.mass * st.energy)])
+        return lm.comm.allreduce(q, op=MPI.SUM)
+
+    changes = {}
+    for heat in (False, True):
+        st = random_store(lm, per, seed=len(case))
+        (v0, c0), e0 = deposits(lm, st), energies(st)
+        control.control(lm, st, *args, heat=heat)
+        (v1, c1), e1 = deposits(lm, st), energies(st)
+        assert_same_field(v0, v1, lm.comm)
+        assert_same_field(c0[:, [0, 2, 3, 4]], c1[:, [0, 2, 3, 4]], lm.comm)
+        check_store(lm, st)
+        changes[heat] = (e1.sum() - e0.sum()) / e0.sum()
+        if heat:
+            heat_in = lm.comm.allreduce(float(np.sum(c1[:, 1] - c0[:, 1])), op=MPI.SUM)
+            assert heat_in == pytest.approx(e0[0] - e1[0], rel=1e-9)
+    print(case, changes)
+    assert abs(changes[True]) < 1e-12        # measured 4.6e-15, 1.2e-14, 7.0e-15
+    if case.startswith("merge"):
+        assert changes[False] < -0.1         # measured -0.42 (2D), -0.51 (3D)
+
+
 def test_merge_to_3d_minimum_target():
     """64 -> 27 in 3D: cells the lattice or a 27-subset cannot serve keep 54 = 2 * 27 particles
     (a subset matching mass and energy moments at once), still exact and positive."""

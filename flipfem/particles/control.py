@@ -78,7 +78,10 @@ split reliably to K >= 32..36 (to K = 27, 10-30 % fail). Matching only moments c
 velocity distribution inside the cell (prior plus a Q1 correction) and so the particles'
 kinetic energy: merges lose the sub-cell velocity fluctuations the K new particles cannot
 carry, splits add a little;
-``control`` reports the relative change of the total kinetic energy.
+``control`` reports the relative change of the total kinetic energy. With ``heat`` that
+change goes into the new particles' internal energy, cell by cell, so the total energy is
+kept (the energy moments then change by the heat; the scenes' default,
+``control.heat = true``).
 
 Ids. The old particles of a cell are taken in the order of their ids, so that a cell's new
 particles do not depend on the order the store holds them in (which differs with the number of
@@ -314,7 +317,7 @@ def _eliminate(A, w, active, T):
 def control(lm, store, min_per_cell: int, target: int, max_per_cell: int,
             cell_shape: str = "quadratic_bspline", *, floor: float = 1e-3,
             spreads=SPREADS, merges=MERGES, tol: float = 1e-13, maxit: int = 40,
-            chunk: int | None = None) -> dict:
+            chunk: int | None = None, heat: bool = False) -> dict:
     """Replace the particles of cells with too few or too many of them (collective).
 
     Args:
@@ -334,6 +337,12 @@ def control(lm, store, min_per_cell: int, target: int, max_per_cell: int,
         tol: accepted moment residual, relative to the cell's sum of |q_p|.
         maxit: Newton iterations of the maximum-entropy solves.
         chunk: cells solved together (memory bound); default from the system sizes.
+        heat: keep each controlled cell's total energy: the kinetic energy its new particles'
+            velocities do not carry, sum_p m_p |u_p|^2 / 2 - sum_k w_k |u_k|^2 / 2, goes into
+            their specific energies, e_k += that / M_c (M_c the cell's mass), so the cell's
+            internal energy deposit changes by exactly that heat (a candidate whose energies
+            would not stay positive is rejected). Off: the energy moments are kept instead,
+            and merges lose the sub-cell velocity fluctuations' energy.
 
     Returns:
         Global counts: ``cells_split``, ``cells_merged``, ``created``, ``removed``,
@@ -360,7 +369,8 @@ def control(lm, store, min_per_cell: int, target: int, max_per_cell: int,
         shape = lattice_shape(K, d, degm + 1)
     except ValueError:
         shape = None                              # no merge lattice: subsets only
-    opts = dict(K=K, shape=shape, degc=degc, degm=degm, floor=floor, tol=tol, maxit=maxit)
+    opts = dict(K=K, shape=shape, degc=degc, degm=degm, floor=floor, tol=tol, maxit=maxit,
+                heat=bool(heat))
 
     counts = np.bincount(store.cell, minlength=lm.num_owned)[: lm.num_owned]
     split = (counts > 1) & (counts < min_per_cell)   # one particle: its moments are a point's
@@ -457,6 +467,7 @@ class _Cells:
         self.B_x = {k: seg_sum(self.phic[:, :, None] * v[:, None, :])
                     for k, v in self.extras.items()}
         self.M = seg_sum(m)
+        self.K = seg_sum(0.5 * m * np.sum(u * u, axis=1))
         self.E = np.maximum(seg_sum(np.abs(m * e)), 1e-300)
         self.P = np.maximum(seg_sum(m * np.linalg.norm(u, axis=1)), 1e-300)
         self.X = {k: np.maximum(seg_sum(np.abs(v).sum(axis=1)), 1e-300)
@@ -544,6 +555,12 @@ def _solve(C, todo, xin, w0, e0, u0, g0, valid, o):
         ext[k] += _weighted_fit(Ac, w, C.B_x[k][todo] - Ac @ ext[k])
         good &= np.abs(Ac @ ext[k] - C.B_x[k][todo]).max(axis=(1, 2)) <= tol * C.X[k][todo]
     vel = np.divide(mom, w[..., None], out=np.zeros_like(mom), where=valid[..., None])
+    if o["heat"]:
+        # the kinetic energy the new velocities do not carry, as heat spread over the mass
+        lost = C.K[todo] - 0.5 * np.sum(np.where(valid, w * np.sum(vel * vel, axis=2), 0.0),
+                                        axis=1)
+        en = np.where(valid, en + (lost / C.M[todo])[:, None], en)
+        good &= np.all(~valid | (en > 0.0), axis=1)
     good &= np.all(np.isfinite(vel), axis=(1, 2)) & np.all(np.isfinite(en), axis=1)
     if not good.any():
         return None

@@ -315,7 +315,8 @@ class Simulation:
             from flipfem.particles.control import control
 
             c = control(self.lm, self.store, ctl.min_per_cell, ctl.target_per_cell,
-                        ctl.max_per_cell, self.scene.particles.cell_shape)
+                        ctl.max_per_cell, self.scene.particles.cell_shape,
+                        heat=ctl.heat and self.scene.has("hydro"))
             controlled = {"control_created": c["created"], "control_removed": c["removed"],
                           "control_skipped": c["skipped"], "control_seconds": c["seconds"]}
         if res is not None and self.lm.dim == 3:
