@@ -162,8 +162,9 @@ def test_sedov_blast_radius_symmetry_and_undisturbed_gas(comm):
     within 1 % of R (a box mesh keeps the blast round; measured 0.38 %), the gas ahead of the
     front undisturbed to 1 % (measured 1.0000; with the default particle shifting, 0.901: it
     read the shocked cells' coverage as under-covered and drew the cold gas into the shock),
-    the total energy within 2e-3 (-7.9e-4, the control's merges) and every particle energy
-    positive."""
+    the total energy within 2e-3 (+5.5e-4: the wall condition on u^n, which is not
+    M-orthogonal, gains it where the blast meets the symmetry walls; the control passes keep
+    it to 5e-14) and every particle energy positive."""
     m = shocks.run_sedov(50, t_end=0.15)
     print(f"Sedov 50, t = 0.15: R {m.shock_radius:.4f} (axis {m.axis_radius:.4f}, diagonal "
           f"{m.diagonal_radius:.4f}), ahead {m.ahead_density:.4f}, peak {m.peak_density:.3f}, "
