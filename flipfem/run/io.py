@@ -360,11 +360,20 @@ class FieldWriter:
         # fields.h5); xdmf_index and the readers fall back to it. Once the frame is written
         # the backup goes: only a run killed in a frame leaves one behind
         bak = self.path.with_name(self.path.name + ".bak")
+        error = None
         if self.comm.rank == 0 and self.path.exists():
             tmp = bak.with_name(bak.name + ".tmp")
-            tmp.write_bytes(self.path.read_bytes())
-            os.replace(tmp, bak)
-        self.comm.Barrier()
+            try:
+                tmp.write_bytes(self.path.read_bytes())
+                os.replace(tmp, bak)
+            except OSError as e:
+                tmp.unlink(missing_ok=True)
+                error = disk_full(e, bak) or e
+        # every rank waits for the backup, and learns when rank 0 could not write it (a full
+        # disk): the frame is then begun by no rank
+        error = self.comm.bcast(error, root=0)
+        if error is not None:
+            raise error
         xdmf = self._open("a")
         for f in functions:
             xdmf.write_function(f, t)
