@@ -764,9 +764,9 @@ class _Run:
 
     def output(self, what=("fields", "particles")) -> None:
         """:meth:`dump`, which the ranks begin only together (collective): where a write met a
-        full disk on any rank before (:attr:`full`), or a rank's disk has no room for its
-        particles' bytes (and 64 KiB), no rank begins it, and :attr:`full` says so. A write
-        that fails on the full disk is noted in :attr:`full` (this rank; the run's next
+        full disk on any rank before (:attr:`full`), or the disk has no room for the particles'
+        bytes (and 64 KiB; probed on every rank), no rank begins it, and :attr:`full` says so. A
+        write that fails on the full disk is noted in :attr:`full` (this rank; the run's next
         :meth:`check_disk` ends the run on every rank). The probe keeps h5py from the full
         disk but for a race: an HDF5 file whose close failed cannot be closed again, and
         crashes the interpreter as it exits."""
@@ -778,10 +778,11 @@ class _Run:
             path = self.out / (self.run_state["fields_file"] if part == "fields"
                                else "particles.h5")
             local = self.full
-            if local is None and part == "particles":
-                need = sum(np.asarray(a).nbytes for a in sim.store.arrays().values())
-                code = io.out_of_space(self.out, need + (1 << 16))
-                local = io.DiskFull(path, code) if code else None
+            if part == "particles":      # the file holds every rank's particles
+                need = self.comm.allreduce(sum(np.asarray(a).nbytes
+                                               for a in sim.store.arrays().values()))
+                code = io.out_of_space(self.out, need + (1 << 16)) if local is None else None
+                local = local or (io.DiskFull(path, code) if code else None)
             full = next((f for f in self.comm.allgather(local) if f), None)
             if full is not None:
                 self.full = self.full or full
