@@ -887,14 +887,17 @@ def boundary_problem(ic, params: Mapping, physics, mesh: Mapping, velocity: bool
     axes = [np.linspace(lo[a], hi[a], min(int(c), max_cells) + 1)
             for a, c in enumerate(mesh["cells"])]
     x = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, dim)
-    with np.errstate(all="ignore"):
-        state = ic.state(params, x, conditions.Context(physics=physics, lo=lo, hi=hi))
+    try:        # a state that cannot be made is reported by conditions.trial and the seeding
+        with np.errstate(all="ignore"):
+            state = ic.state(params, x, conditions.Context(physics=physics, lo=lo, hi=hi))
+    except ValueError:
+        return None
     names = "xyz"
     for key, what, sym, rule in rules:
         v = state.get(key)
-        if v is None:
+        if v is None or np.ndim(v) != 2 or len(v) != len(x):
             continue
-        v = np.asarray(v, float).reshape(len(x), -1)
+        v = np.asarray(v, float)
         scale = np.nanmax(np.linalg.norm(v, axis=1)) if len(v) else 0.0
         if not (np.isfinite(scale) and scale > 0.0):
             continue
