@@ -919,11 +919,11 @@ class FolderLock:
         try:
             if _read_text(path) != stale:
                 return None
-            tmp = path.with_name(f"{LOCK}.{os.getpid()}.tmp")
-            tmp.write_text(self._text)
-            os.replace(tmp, path)
+            write_text_whole(path, self._text)    # via <path>.tmp: no .tmp left on a failure
             self.path = path
             return True
+        except DiskFull:
+            raise
         except OSError as e:
             return f"cannot take over the stale lock {path}: {e.strerror or e}"
         finally:
