@@ -1178,7 +1178,9 @@ class Progress:
         self.stream.flush()
 
     def close(self) -> None:
+        """End the progress line (once)."""
         if self.enabled:
+            self.enabled = False
             self.stream.write("\n")
             self.stream.flush()
 

@@ -631,6 +631,7 @@ def _run(scene, folder, quiet, comm, watch, restart, lock: io.FolderLock,
     run = _prepare_run(sim, out, time.perf_counter() - wall_before, restart)
     run.petsc_given = given
     run.strict = strict
+    progress = None
     try:
         for note in lock.notes:
             run.log(note)
@@ -669,6 +670,8 @@ def _run(scene, folder, quiet, comm, watch, restart, lock: io.FolderLock,
     except (SolverFailure, RunInterrupted, RunDegraded):
         raise
     except io.DiskFull as e:     # decided on every rank (collective checks and writes)
+        if progress is not None:
+            progress.close()     # the one line below the progress line, not on it
         _disk_full(run, e, restart, lock)
     except BaseException as e:  # a bug or an I/O error: still say how the run ended
         full = _disk_full_of(e, out)
