@@ -174,6 +174,13 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
         Option("mass_matrix", "str", "consistent",
                "particle-weighted consistent mass matrix, or its lumped diagonal",
                choices=("consistent", "lumped")),
+        Option("wall_projection", "str", "pointwise",
+               "how u^n meets the walls (u.n = 0): pointwise (remove the normal component at "
+               "the wall vertices) or mass_matrix (the particle-weighted least-squares fit "
+               "among the velocities that meet them: the kinetic energy the walls take is "
+               "then a loss, never a gain; one more mass-matrix solve a step; with the "
+               "consistent mass matrix; flipfem.grid.solver.LagrangianStep._wall_projection)",
+               choices=("pointwise", "mass_matrix")),
         Option("hourglass", "float", 3.0,
                "grid-scale hourglass viscosity kappa, against the ringing instability "
                "(0 = off; its work heats the cells)", lo=0.0),

@@ -34,7 +34,7 @@ def xfail(reason):
 @pytest.mark.parametrize("name, over", [
     ("kelvin_helmholtz", []),
     ("ringing", ["mesh.cells=[6, 5, 4]", "mesh.periodic=[true, false, true]",
-                 "particles.per_cell=[2, 2, 2]"])])
+                 "particles.per_cell=[2, 2, 2]", "initial.angle=0", "initial.noise=0"])])
 def test_distortion_moves_interior_vertices_only(name, over):
     """Faces stay where the box put them (so walls stay flat and periodic faces match), the
     interior moves, no cell tangles, and a tangling amplitude is a scene error."""

@@ -22,7 +22,7 @@ from flipfem.theory import eigenmode
 def test_projection_is_solenoidal_to_round_off(periodic):
     """D(M - G phi) = 0 at every vertex (walls and periodic faces included), relative to
     |B|/h: the required target is 1e-10; measured ~1e-14."""
-    s = scn.load("field_loop", ["mesh.cells=[24, 12]",
+    s = scn.load("field_loop", ["mesh.cells=[24, 12]", "initial.velocity=[0.0, 0.0]",
                                 f"mesh.periodic=[{str(periodic[0]).lower()}, "
                                 f"{str(periodic[1]).lower()}]"])
     X = mesh.box_vertices(s.mesh.cells, s.mesh.size, s.mesh.origin,
@@ -117,7 +117,8 @@ def test_moments_from_the_vector_potential():
     from flipfem.grid import operators
 
     base = ["mesh.cells=[32, 16]", 'mesh.grading=["geometric", "cluster"]',
-            "mesh.grading_ratio=[2.0, 2.0]", "mesh.periodic=[true, false]"]
+            "mesh.grading_ratio=[2.0, 2.0]", "mesh.periodic=[true, false]",
+            "initial.velocity=[2.0, 0.0]"]   # along the walls, which the scene refuses crossed
     div = {}
     for moments in ("potential", "field"):
         sim = simulation.Simulation(scn.load("field_loop", [*base,

@@ -174,3 +174,27 @@ def test_sedov_blast_radius_symmetry_and_undisturbed_gas(comm):
     assert abs(m.ahead_density - 1.0) < 0.01
     assert abs(m.energy_drift) < 2e-3
     assert m.min_energy > 0.0
+
+
+def test_the_mass_matrix_wall_projection_turns_the_walls_gain_into_a_loss():
+    """u^n meets the walls (u.n = 0 at the wall vertices) before the step. Removing the
+    normal components pointwise is not M-orthogonal, so the cycle can gain kinetic energy
+    there: a Sedov blast between symmetry walls gains 8.3e-4 of E in its first 6 steps.
+    solver.wall_projection = "mass_matrix" (the least-squares fit among the velocities that
+    meet the walls) makes it a loss, -3.6e-5, and the step's u^n meets the walls exactly."""
+    drift = {}
+    for kind in ("pointwise", "mass_matrix"):
+        sim = simulation.Simulation(scn.load("sedov", ["time.end=0.003",
+                                                       f"solver.wall_projection={kind}"]))
+        e0 = sim.totals()["total"]
+        while sim.t < 0.003 * (1 - 1e-12):
+            sim.advance(dt_max=0.003 - sim.t)
+        drift[kind] = sim.totals()["total"] / e0 - 1.0
+        step = sim.step_solver
+        u0 = step.grid.u0[: step.n_owned]
+        normal = np.einsum("nij,nj->ni", step.wall_q, u0[step.wall_dofs])
+        assert np.abs(normal).max() <= 1e-12 * np.abs(u0).max()
+        sim.destroy()
+    print(drift)
+    assert drift["pointwise"] > 1e-4
+    assert -1e-4 < drift["mass_matrix"] < 0.0

@@ -70,6 +70,8 @@ class LagrangianStep:
         self._u = fem.Function(self.V)
         self._f = fem.Function(self.V)
         self._pf = lm.periodic_fold
+        self.wall_projection = s.wall_projection
+        self._wall_ksp = self._wall_op = None
         self._walls()
         self._blocks_imap = imap
         self._build_snes(s)
@@ -141,6 +143,9 @@ class LagrangianStep:
     def destroy(self) -> None:
         for obj in (self.snes, self.J, self.x, self.r):
             obj.destroy()
+        if self._wall_ksp is not None:
+            self._wall_ksp.destroy()
+            self._wall_op.destroy()
         if hasattr(self._pc, "free"):
             self._pc.free()
         for term in self.terms:
@@ -148,6 +153,52 @@ class LagrangianStep:
                 term.destroy()
 
     # -- residual -------------------------------------------------------------------------------
+    def _wall_projection(self, M: PETSc.Mat, u_owned: np.ndarray) -> np.ndarray:
+        """u^n with the wall conditions by the mass matrix (``solver.wall_projection =
+        "mass_matrix"``; collective): the M-orthogonal projection of the deposited u onto
+        the velocities with Q u = 0 at the wall vertices, i.e. the particle-weighted least
+        squares fit min sum_p m_p |u(x_p) - u_p|^2 among those, solved as
+
+            (P M P + Q) u = P M u_dep,      P = I - Q at the wall vertices (I elsewhere)
+
+        by CG with M's diagonal as the preconditioner (Q u = 0 follows: Q P = 0). Then
+        u_dep M u_dep = u M u + (u_dep - u) M (u_dep - u): the kinetic energy the walls take
+        out of the particles (G2P interpolates u^{n+1} - u_dep) is a loss. The pointwise
+        removal of the normal components (the default) is not M-orthogonal and can gain
+        energy: a Sedov blast between symmetry walls gained 8.3e-4 of E in its first 6
+        steps (benchmarks/bench_orszag_energy.py --scene sedov)."""
+        d, w, Q = self.d, self.wall_dofs, self.wall_q
+        x, b = M.createVecs()
+        x.array[:] = u_owned.ravel()
+        M.mult(x, b)
+        bb = b.array.reshape(-1, d)
+        bb[w] -= np.einsum("nij,nj->ni", Q, bb[w])
+        xx = x.array.reshape(-1, d)
+        xx[w] -= np.einsum("nij,nj->ni", Q, xx[w])
+        if self._wall_ksp is None:
+            A = PETSc.Mat().createPython((M.getSizes()[0], M.getSizes()[1]),
+                                         _WallProjected(self), comm=self.comm)
+            A.setUp()
+            ksp = PETSc.KSP().create(self.comm)
+            ksp.setOptionsPrefix(OPTIONS_PREFIX + "walls_")
+            ksp.setType("cg")
+            ksp.getPC().setType("jacobi")
+            ksp.setTolerances(rtol=1e-14, atol=1e-300, max_it=1000)
+            ksp.setInitialGuessNonzero(True)
+            ksp.setFromOptions()
+            self._wall_ksp, self._wall_op = ksp, A
+        self._wall_op.getPythonContext().M = M
+        self._wall_ksp.setOperators(self._wall_op, M)
+        self._wall_ksp.solve(b, x)
+        reason = self._wall_ksp.getConvergedReason()
+        self._wall_ksp.reset()
+        if reason <= 0:
+            raise RuntimeError(f"the wall projection of u^n failed (KSP reason {reason})")
+        out = x.array.reshape(-1, d).copy()
+        x.destroy()
+        b.destroy()
+        return out
+
     def _local_velocity(self, u_owned: np.ndarray) -> np.ndarray:
         """Owned values -> local (owned + ghost) array, slaves set to their masters."""
         d = self.d
@@ -232,7 +283,10 @@ class LagrangianStep:
         w, Q = self.wall_dofs, self.wall_q
         if self._walls_anywhere:  # collective: a rank without wall vertices takes part too
             u0 = grid.u0[: self.n_owned]
-            u0[w] -= np.einsum("nij,nj->ni", Q, u0[w])
+            if self.wall_projection == "mass_matrix" and grid.mass_matrix is not None:
+                u0 = self._wall_projection(grid.mass_matrix, u0)
+            else:
+                u0[w] -= np.einsum("nij,nj->ni", Q, u0[w])
             grid.u0[:] = self._local_velocity(u0)
         for term in self.terms:
             term.begin(grid)
@@ -417,6 +471,30 @@ def grid_energies(step: LagrangianStep, grid: GridState, res: StepResult) -> np.
         [ke(res.u1), np.sum(grid.cell_mass * res.cell_energy),
          w(res.magnetic_field, res.volume1)]])
     return step.comm.allreduce(local, op=MPI.SUM)
+
+
+class _WallProjected:
+    """The operator P M P + Q of :meth:`LagrangianStep._wall_projection` (a PETSc Python
+    matrix over the owned velocity dofs)."""
+
+    def __init__(self, step: LagrangianStep):
+        self.step = step
+        self.M = None
+        self._t = None
+
+    def mult(self, mat, X, Y) -> None:
+        st = self.step
+        w, Q = st.wall_dofs, st.wall_q
+        if self._t is None:
+            self._t = X.duplicate()
+        t = self._t.array.reshape(-1, st.d)
+        t[:] = X.array.reshape(-1, st.d)
+        qx = np.einsum("nij,nj->ni", Q, t[w])
+        t[w] -= qx
+        self.M.mult(self._t, Y)
+        y = Y.array.reshape(-1, st.d)
+        y[w] -= np.einsum("nij,nj->ni", Q, y[w])
+        y[w] += qx
 
 
 class _FDJacobian:
