@@ -157,7 +157,7 @@ def test_sedov_solution_against_the_published_constants(gamma, d, xi0):
 def test_sedov_blast_radius_symmetry_and_undisturbed_gas(comm):
     """Sedov's cylindrical blast (the ``sedov`` scene, gamma 1.4, E = 1) at 50^2 to
     t = 0.15 (R = 0.39, 20 cells): the shock's radius within 5 % of the self-similar R(t) of
-    the energy deposited (measured +2.96 %; to t = 0.5 at 50^2 +1.99 %, at 100^2 +0.74 %:
+    the energy deposited (measured +3.0 %; to t = 0.5 at 50^2 +2.01 %, at 100^2 +0.76 %:
     benchmarks/RESULTS.md "Shock tubes"), the same along the walls and along the diagonal
     within 1 % of R (a box mesh keeps the blast round; measured 0.38 %), the gas ahead of the
     front undisturbed to 1 % (measured 1.0000; with the default particle shifting, 0.901: it
