@@ -319,7 +319,7 @@ def _restart_scene(args):
     text = data["attrs"]["scene"]
     raw = tomllib.loads(text)
     base = scn.validate(tomllib.loads(text), str(path), check_files=False)
-    if base.mesh.kind == "gmsh":   # the cells were read from the file: not a scene key
+    if base.mesh.kind in ("gmsh", "meshio"):   # cells read from the file: not a scene key
         raw["mesh"].pop("cells", None)
     origins = scn.apply_overrides(raw, args.overrides)
     for key in origins:

@@ -456,7 +456,7 @@ def _check_mesh(path: Path, attrs: dict, scene) -> None:
     if attrs["mesh_sha256"] != now["mesh_sha256"]:
         raise CheckpointError(f"{path}: its mesh's vertices differ from those its scene gives "
                               f"now (mesh.file {scene.mesh.file} changed since?)"
-                              if scene.mesh.kind == "gmsh" else
+                              if scene.mesh.kind in ("gmsh", "meshio") else
                               f"{path}: its mesh's vertices differ from those its scene gives")
 
 
