@@ -183,7 +183,8 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                choices=("pointwise", "mass_matrix")),
         Option("hourglass", "float", 3.0,
                "grid-scale hourglass viscosity kappa, against the ringing instability "
-               "(0 = off; its work heats the cells)", lo=0.0),
+               "(0 = off; its work heats the cells; 1e300 overflowed the force)", lo=0.0,
+               hi=1e6),
         Option("density", "str", "particle_volume",
                "cell density m_c / V_c, or particle_volume: m_c over the deposit of the "
                "particles' own volumes (arrangement noise cancels)",

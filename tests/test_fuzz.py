@@ -77,6 +77,7 @@ def cases(n: int = 120, seed: int = 20261216):
     return out
 
 
+@pytest.mark.filterwarnings("default")   # a SceneWarning is an answer, not a traceback
 @pytest.mark.parametrize("base, mutation", cases())
 def test_mutated_scene_runs_or_is_refused_cleanly(base, mutation, tmp_path, capsys):
     if MPI.COMM_WORLD.size > 1:
