@@ -144,6 +144,18 @@ def _unbounded_region(problem, ex, t, xc) -> np.ndarray:
     return xc > x0 + (ex["u_star"] - cs) * t
 
 
+def _run_to(sim, t_end: float, e0: float) -> tuple:
+    """Advance ``sim`` to ``t_end`` (collective); the smallest particle energy, the energy
+    drift from ``e0``, the owned cells' densities m_c / V_c and their centres."""
+    while sim.t < t_end * (1 - 1e-12):
+        sim.advance(dt_max=t_end - sim.t)
+    st, lm = sim.store, sim.lm
+    min_e = sim.comm.allreduce(float(st.energy.min()) if len(st) else np.inf, op=MPI.MIN)
+    rho = transfer.p2g_cell(lm, st, st.mass)[:, 0] / lm.cell_volumes[: lm.num_owned]
+    xc = lm.vertex_coords[lm.cell_vertices].mean(axis=1)
+    return min_e, _energy(sim) / e0 - 1.0, rho, xc
+
+
 @dataclass(frozen=True)
 class NohMeasurement:
     cells: int
@@ -173,14 +185,7 @@ def run_noh(cells: int, t_end: float = 0.6, per_cell: int = 4, cfl: float = 0.5,
                                                  f"time.cfl={cfl!r}", f"time.end={t_end!r}",
                                                  *extra]))
     comm = sim.comm
-    e0 = _energy(sim)
-    while sim.t < t_end * (1 - 1e-12):
-        sim.advance(dt_max=t_end - sim.t)
-    st, lm = sim.store, sim.lm
-    min_e = comm.allreduce(float(st.energy.min()) if len(st) else np.inf, op=MPI.MIN)
-    drift = _energy(sim) / e0 - 1.0
-    rho = transfer.p2g_cell(lm, st, st.mass)[:, 0] / lm.cell_volumes[: lm.num_owned]
-    xc = lm.vertex_coords[lm.cell_vertices].mean(axis=1)
+    min_e, drift, rho, xc = _run_to(sim, t_end, _energy(sim))
     r = np.linalg.norm(xc, axis=1)
     nb = cells
     k = np.minimum((r * nb).astype(int), nb - 1)
@@ -262,13 +267,7 @@ def run_sedov(cells: int, per_cell: int = 4, cfl: float = 0.5, t_end: float | No
     e0 = _energy(sim)
     box = float(np.prod(sc.mesh.size))
     blast = 2.0 ** d * (e0 - ini["pressure"] * box / (gamma - 1.0))
-    while sim.t < t_end * (1 - 1e-12):
-        sim.advance(dt_max=t_end - sim.t)
-    st, lm = sim.store, sim.lm
-    min_e = comm.allreduce(float(st.energy.min()) if len(st) else np.inf, op=MPI.MIN)
-    drift = _energy(sim) / e0 - 1.0
-    rho = transfer.p2g_cell(lm, st, st.mass)[:, 0] / lm.cell_volumes[: lm.num_owned]
-    xc = lm.vertex_coords[lm.cell_vertices].mean(axis=1)
+    min_e, drift, rho, xc = _run_to(sim, t_end, e0)
     r = np.linalg.norm(xc, axis=1)
     angle = np.degrees(np.arctan2(xc[:, 1], xc[:, 0]))
     t, steps = sim.t, sim.step
