@@ -559,8 +559,9 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
     if kind == "box":
         box = (mesh["origin"], tuple(o + L for o, L in zip(mesh["origin"], mesh["size"],
                                                              strict=True)))
+    vertices = None   # a mesh file's vertex array, for the walls' check below
     if kind in MESH_FILE_KINDS and check_files:
-        mesh["cells"], box = _check_mesh_file(kind, mesh, dim, at("mesh", "file"))
+        mesh["cells"], box, vertices = _check_mesh_file(kind, mesh, dim, at("mesh", "file"))
 
     physics, _ = section_values("physics", OPTIONS["physics"], dim)
     _check_physics(physics, at)
@@ -596,9 +597,9 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
             raise SceneError(at("initial", failed[0]), f"initial.{failed[0]}", failed[1])
 
     kin = _kinematic_section(raw, mesh, physics, at)
-    if kind == "box" and check_files:     # the initial state against the box's walls
+    if check_files:     # the initial state against the walls
         problem = boundary_problem(ic, params, _SECTION_CLASSES["physics"](**physics), mesh,
-                                   velocity=not kin.enabled)
+                                   velocity=not kin.enabled, vertices=vertices)
         if problem:
             raise SceneError(at("initial", "kind"), f"initial ({ic_name})", problem)
 
@@ -844,9 +845,10 @@ def _find_mesh_file(name: str, base_dir: Path, where: str) -> Path:
                      + ", ".join(looked) + ")")
 
 
-def _check_mesh_file(kind, mesh, dim, where) -> tuple[tuple[int, ...], tuple]:
+def _check_mesh_file(kind, mesh, dim, where) -> tuple[tuple[int, ...], tuple, np.ndarray]:
     """Open the mesh file (``kind`` gmsh or meshio), check cells/faces/periodicity; returns
-    the logical cell counts and the bounding box (lo, hi) of its vertices."""
+    the logical cell counts, the bounding box (lo, hi) of its vertices and the structured
+    vertex array."""
     from flipfem.geometry import gmshmesh, meshiomesh
 
     reader = meshiomesh if kind == "meshio" else gmshmesh
@@ -859,7 +861,7 @@ def _check_mesh_file(kind, mesh, dim, where) -> tuple[tuple[int, ...], tuple]:
         raise SceneError(where, "mesh.file", str(e)) from None
     pts = X.reshape(-1, X.shape[-1])
     box = (tuple(pts.min(axis=0).tolist()), tuple(pts.max(axis=0).tolist()))
-    return tuple(int(n) - 1 for n in X.shape[:-1]), box
+    return tuple(int(n) - 1 for n in X.shape[:-1]), box, X
 
 
 #: what a wall requires of the initial state: (state key, name, symbol, the wall's rule);
@@ -874,27 +876,66 @@ WALL_RULES = (
 WALL_TOLERANCE = 1e-10
 
 
-def boundary_problem(ic, params: Mapping, physics, mesh: Mapping, velocity: bool = True,
-                     max_cells: int = 16) -> str | None:
-    """Why the initial state of ``ic`` contradicts the walls of a box mesh, or None: on every
-    face of a non-periodic direction (a free-slip, perfectly conducting wall; its normal is
-    the axis) the normal component of the magnetic field (scenes with the ``magnetic`` term)
-    and of the velocity (``velocity``; off for kinematic scenes, whose flow is prescribed)
-    must vanish, to :data:`WALL_TOLERANCE` of the quantity's largest magnitude over the box.
-    The state is evaluated on the vertex lattice of up to ``max_cells`` cells per direction
-    (the faces included). Box meshes only: the faces of a distorted or graded box stay the
-    box's planes; the curved walls of a gmsh or meshio mesh are not checked."""
+def _wall_faces(mesh: Mapping, vertices, max_cells: int) -> list:
+    """(axis, side, points (n, d), unit normals (n, d)) of every wall face: a box's faces
+    as planes sampled on a lattice of up to ``max_cells`` cells per direction, or a mesh
+    file's faces at its own vertices, the normal orthogonal to the face's tangents (the
+    logical directions along it)."""
     dim = int(mesh["dim"])
-    walls = [a for a in range(dim) if not mesh["periodic"][a]]
+    faces = []
+    for a in (a for a in range(dim) if not mesh["periodic"][a]):
+        for side, k in (("min", 0), ("max", -1)):
+            if vertices is None:
+                lo = np.asarray(mesh["origin"], float)
+                hi = lo + np.asarray(mesh["size"], float)
+                axes = [np.linspace(lo[b], hi[b], min(int(c), max_cells) + 1)
+                        for b, c in enumerate(mesh["cells"])]
+                axes[a] = np.array([lo[a] if k == 0 else hi[a]])
+                pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, dim)
+                nrm = np.zeros_like(pts)
+                nrm[:, a] = 1.0
+            else:
+                F = np.take(np.asarray(vertices, float), k, axis=a)     # (..., d) face
+                tangents = [np.gradient(F, axis=b) for b in range(dim - 1)]
+                if dim == 2:
+                    t = tangents[0]
+                    nrm = np.stack([-t[..., 1], t[..., 0]], axis=-1)
+                else:
+                    nrm = np.cross(tangents[0], tangents[1])
+                pts = F.reshape(-1, dim)
+                nrm = nrm.reshape(-1, dim)
+                nrm = nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
+            faces.append((a, side, pts, nrm))
+    return faces
+
+
+def boundary_problem(ic, params: Mapping, physics, mesh: Mapping, velocity: bool = True,
+                     max_cells: int = 16, vertices=None) -> str | None:
+    """Why the initial state of ``ic`` contradicts the mesh's walls, or None: on every face of
+    a non-periodic direction (a free-slip, perfectly conducting wall) the normal component of
+    the magnetic field (scenes with the ``magnetic`` term) and of the velocity (``velocity``;
+    off for kinematic scenes, whose flow is prescribed) must vanish, to
+    :data:`WALL_TOLERANCE` of the quantity's largest magnitude on the walls and inside.
+    A box's faces are its planes (a distorted or graded box keeps them), sampled on a lattice
+    of up to ``max_cells`` cells per direction; a mesh file's (``vertices``, the structured
+    vertex array) are checked at its vertices against their own normals, curved or not."""
+    dim = int(mesh["dim"])
     rules = [r for r in WALL_RULES if (r[0] != "magnetic_field" or "magnetic" in physics.terms)
              and (r[0] != "velocity" or velocity)]
-    if not walls or not rules:
+    faces = _wall_faces(mesh, vertices, max_cells)
+    if not faces or not rules:
         return None
-    lo = np.asarray(mesh["origin"], float)
-    hi = lo + np.asarray(mesh["size"], float)
-    axes = [np.linspace(lo[a], hi[a], min(int(c), max_cells) + 1)
-            for a, c in enumerate(mesh["cells"])]
-    x = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, dim)
+    if vertices is None:
+        lo = np.asarray(mesh["origin"], float)
+        hi = lo + np.asarray(mesh["size"], float)
+        axes = [np.linspace(lo[a], hi[a], min(int(c), max_cells) + 1)
+                for a, c in enumerate(mesh["cells"])]
+        inside = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, dim)
+    else:
+        allv = np.asarray(vertices, float).reshape(-1, dim)
+        lo, hi = allv.min(axis=0), allv.max(axis=0)
+        inside = allv[:: max(1, len(allv) // 4096)]
+    x = np.concatenate([inside] + [f[2] for f in faces])
     try:        # a state that cannot be made is reported by conditions.trial and the seeding
         with np.errstate(all="ignore"):
             state = ic.state(params, x, conditions.Context(physics=physics, lo=lo, hi=hi))
@@ -909,17 +950,21 @@ def boundary_problem(ic, params: Mapping, physics, mesh: Mapping, velocity: bool
         scale = np.nanmax(np.linalg.norm(v, axis=1)) if len(v) else 0.0
         if not (np.isfinite(scale) and scale > 0.0):
             continue
-        for a in walls:
-            for side, at in (("min", lo[a]), ("max", hi[a])):
-                normal = np.abs(v[x[:, a] == at, a])
-                worst = float(np.nanmax(normal)) if normal.size else 0.0
-                if worst > WALL_TOLERANCE * scale:
-                    ax = names[a]
-                    return (f"the initial {what} crosses the wall {ax} = {side} "
-                            f"({ax} = {at:.6g}): {sym}.n reaches {worst:.4g} there "
-                            f"({worst / scale:.3g} of the largest |{sym}|, {scale:.4g}); {rule}; "
-                            f"allowed: {ax} periodic (mesh.periodic), or {sym}.n = 0 on "
-                            f"the {ax} walls")
+        start = len(inside)
+        for a, side, pts, nrm in faces:
+            vf = v[start : start + len(pts)]
+            start += len(pts)
+            normal = np.abs(np.sum(vf[:, : nrm.shape[1]] * nrm, axis=1))
+            worst = float(np.nanmax(normal)) if normal.size else 0.0
+            if worst > WALL_TOLERANCE * scale:
+                ax = names[a]
+                where = pts[int(np.nanargmax(normal))]
+                place = (f"{ax} = {where[a]:.6g}" if vertices is None else
+                         "at (" + ", ".join(f"{c:.4g}" for c in where) + ")")
+                return (f"the initial {what} crosses the wall {ax} = {side} ({place}): "
+                        f"{sym}.n reaches {worst:.4g} there ({worst / scale:.3g} of the "
+                        f"largest |{sym}|, {scale:.4g}); {rule}; allowed: {ax} periodic "
+                        f"(mesh.periodic), or {sym}.n = 0 on the {ax} walls")
     return None
 
 

@@ -1,7 +1,10 @@
-"""The initial state against the box's walls: a magnetic field normal to a perfectly
-conducting wall, or a velocity into a free-slip wall, would be removed at the start without a
-word (the projection, the step's wall rows); the scene refuses it with one line naming the
-wall, the quantity, its largest value and the boundary kind that allows it."""
+"""The initial state against the walls (a box's planes, a mesh file's curved faces): a
+magnetic field normal to a perfectly conducting wall, or a velocity into a free-slip wall,
+would be removed at the start without a word (the projection, the step's wall rows); the
+scene refuses it with one line naming the wall, the quantity, its largest value and the
+boundary kind that allows it."""
+
+from pathlib import Path
 
 import pytest
 
@@ -68,3 +71,23 @@ def test_the_tolerance_is_relative_to_the_field(field_x, scale, refused):
         _refused(over, "B.n reaches")
     else:
         scn.load("brio_wu", over)
+
+
+def test_the_curved_walls_of_a_mesh_file_are_checked_at_their_vertices(tmp_path, comm):
+    """A gmsh mesh's walls are checked against their own normals: the built-in
+    curved_channel's uniform flow crosses its sine walls (u.n up to 0.19 of |u| at x = Lx,
+    where the wall's slope is largest) once y is not periodic, so that is refused (the
+    scene itself is periodic both ways); the annulus sector with walls all round is
+    refused a uniform flow and accepts the gas at rest."""
+    _refused(["mesh.periodic=[true, false]"], "initial (uniform)",
+             "velocity crosses the wall y = min", "u.n reaches 0.19", "allowed: y periodic",
+             name="curved_channel")
+    scn.load("curved_channel")
+    mesh = Path(__file__).resolve().parent.parent / "meshes" / "annulus_sector_8x8.msh"
+    path = comm.bcast(tmp_path / "annulus.toml" if comm.rank == 0 else None, root=0)
+    if comm.rank == 0:
+        path.write_text(f'[mesh]\nkind = "gmsh"\ndim = 2\nfile = "{mesh}"\n'
+                        '[initial]\nkind = "uniform"\nvelocity = [1.0, 0.0]\n')
+    comm.Barrier()
+    _refused([], "initial (uniform)", "velocity crosses the wall", name=path)
+    scn.load(path, ["initial.velocity=[0.0, 0.0]"])

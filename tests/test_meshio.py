@@ -171,7 +171,7 @@ periodic = {periodic}
 
 [initial]
 kind = "uniform"
-velocity = [0.5, 0.0]
+velocity = [0.0, 0.0]   # at rest: a flow would cross the walls, which a scene may not
 
 [particles]
 per_cell = [2, 2]
