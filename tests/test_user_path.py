@@ -53,6 +53,7 @@ PER_CELL = 4
 
 
 @pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="launches its own mpirun")
+@pytest.mark.slow   # 41-110 s, most of it a fresh install's first compile: run with -m slow
 def test_install_write_a_condition_check_run_on_two_ranks_and_read_back(venv, tmp_path):  # noqa: F811
     flipfem_cmd = venv / "bin" / "flipfem"
     work = tmp_path / "blast"
