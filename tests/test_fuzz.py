@@ -203,11 +203,6 @@ SWEEP_SAMPLE = {
 
 #: sweep cases that still fail, with the reason; run last, as an error of hypre stays set in
 #: the process (every later hypre call fails with it)
-KNOWN_FAILURES = {
-    ("tearing", "mesh.cells=[1, 1]"):
-        "a 1 x 1 box periodic in x has two vertices: hypre's BoomerAMG fails on the "
-        "projection's 2 x 2 Laplacian once D M is not zero (flipfem/field/projection.py)",
-}
 
 
 def _verdict(name, mutation, tmp_path, capsys):
@@ -231,8 +226,7 @@ def _verdict(name, mutation, tmp_path, capsys):
 
 @pytest.mark.filterwarnings("default")
 @pytest.mark.parametrize("name, mutation",
-                         [*SWEEP_SAMPLE, *[c for c in sweep_cases()[::97]
-                                           if c not in KNOWN_FAILURES]])
+                         [*SWEEP_SAMPLE, *sweep_cases()[::97]])
 def test_scene_at_bounds_and_extremes_sample(name, mutation, tmp_path, capsys):
     if MPI.COMM_WORLD.size > 1:
         pytest.skip("in-process runs of one rank")
@@ -259,15 +253,11 @@ def test_a_boost_moves_the_layer_eigenvalue_by_minus_i_k_boost():
     assert abs(s1.imag - (s0.imag + k * 1e6)) < 1e-6 * k * 1e6
 
 
-def _sweep_params():
-    known = [pytest.param(*case, marks=pytest.mark.xfail(strict=True, reason=why))
-             for case, why in KNOWN_FAILURES.items()]
-    return [c for c in sweep_cases() if c not in KNOWN_FAILURES] + known
 
 
 @pytest.mark.slow
 @pytest.mark.filterwarnings("default")
-@pytest.mark.parametrize("name, mutation", _sweep_params())
+@pytest.mark.parametrize("name, mutation", sweep_cases())
 def test_scene_at_bounds_and_extremes(name, mutation, tmp_path, capsys, record_property):
     if MPI.COMM_WORLD.size > 1:
         pytest.skip("in-process runs of one rank")
