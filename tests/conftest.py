@@ -48,7 +48,7 @@ LONG_TESTS = (
     "tests/test_extremes.py::test_alfven_wave_at_beta_0_0001",
     "tests/test_extremes.py::test_confined_eddy_at_courant_number_128",
     "tests/test_extremes.py::test_confined_eddy_at_courant_number_32",
-    "tests/test_extremes.py::test_confined_eddy_kinetic_energy_monotone_at_courant_number_32",
+    "tests/test_extremes.py::test_confined_eddy_kinetic_energy_rises_little_at_courant_number_32",
     "tests/test_extremes.py::test_confined_eddy_on_cells_of_aspect_ratio_50",
     "tests/test_extremes.py::test_field_loop_at_beta_0_0001",
     "tests/test_extremes.py::test_ideal_harris_sheet_does_not_tear_faster_than_s_1e5",
