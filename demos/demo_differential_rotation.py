@@ -68,6 +68,7 @@ p = scene.initial.params
 Lx = scene.mesh.size[0]
 kinematic = p["field"] ** 2 * p["shear_speed"] * Lx * d["time"][-1] * np.tanh(
     0.5 * scene.mesh.size[1] / p["width"])
+h = np.flatnonzero(np.isfinite(d["helicity"]))[-1]    # the last row of output.helicity_every
 if MPI.COMM_WORLD.rank == 0:
     print(summary)
     print(f"equatorial growth rate {res['equatorial_fitted']:.4f} over [{res['t0']:.3g}, "
@@ -79,8 +80,9 @@ if MPI.COMM_WORLD.rank == 0:
               f"{res['fitted'][j]:.4f}  {amp[j]:.3e}")
     print(f"at t = {d['time'][-1]:.3g}: int J.B north {d['jdotb_north'][-1]:.4g} (kinematic "
           f"winding B0^2 V0 Lx t tanh(Ly/2a) = {kinematic:.4g}), south "
-          f"{d['jdotb_south'][-1]:.4g}; int A.B north {d['helicity_north'][-1]:.4g}, south "
-          f"{d['helicity_south'][-1]:.4g}, box {d['helicity'][-1]:.3g}; normal flux through "
+          f"{d['jdotb_south'][-1]:.4g}; int A.B at t = {d['time'][h]:.3g} north "
+          f"{d['helicity_north'][h]:.4g}, south {d['helicity_south'][h]:.4g}, box "
+          f"{d['helicity'][h]:.3g}; normal flux through "
           f"the mid-plane {d['normal_flux'][-1]:.3g} (max |B_y| {d['normal_field_max'][-1]:.3g}"
           f" = {d['normal_field_max'][-1] / p['field']:.3g} B0); max div B "
           f"{np.max(d['divb']):.1e}")

@@ -33,6 +33,7 @@ LONG_TESTS = (
     "tests/test_control_scenes.py::test_contact_moves_1000_steps_sharp_and_mass_exact",
     "tests/test_control_scenes.py::test_rayleigh_taylor_density_ratio_100_with_control",
     "tests/test_demos.py::test_demo_serial_and_two_ranks_agree",
+    "tests/test_diagnostics_cost.py::test_helicity_only_on_its_rows",
     "tests/test_distorted.py::test_alfven_wave_oblique_on_a_distorted_mesh",
     "tests/test_distorted.py::test_confined_eddy_keeps_kinetic_energy_on_a_distorted_mesh",
     "tests/test_distorted.py::test_field_loop_on_a_distorted_mesh",

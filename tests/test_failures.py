@@ -260,7 +260,8 @@ def test_a_failed_helicity_solve_is_a_nan_not_the_end_of_the_run(tmp_path, seria
         out = tmp_path / "hel"
         code = cli.main(["run", "field_loop_3d", "--quiet", "--out", str(out), "--set",
                          "mesh.cells=[4, 4, 4]", "--set", "particles.per_cell=[1, 1, 1]",
-                         "--set", "time.max_steps=2", "--set", "output.particles=false"])
+                         "--set", "time.max_steps=2", "--set", "output.particles=false",
+                         "--set", "output.helicity_every=1"])
     finally:
         opts.delValue("flipfem_helicity_ksp_max_it")
     assert code == 0

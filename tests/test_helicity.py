@@ -205,7 +205,7 @@ def test_run_writes_the_helicity_column(shared_tmp, walls):
     18.8 % below B0^2 V / k at 8 cells per wavelength, the quadratic B-spline deposit),
     decreasing under resistivity; any 3D mesh (walls included: flipfem has no open
     boundaries) has the column, 2D none. 0.05-0.7 s each serially."""
-    s = _helix_scene(n=8, end=0.1, walls=walls)
+    s = _helix_scene(n=8, end=0.1, walls=walls, overrides=["output.helicity_every=1"])
     out = shared_tmp / f"run{int(walls)}"
     simulation.run(s, str(out), quiet=True)
     MPI.COMM_WORLD.Barrier()
@@ -235,7 +235,8 @@ def test_run_writes_the_helicity_budget(shared_tmp):
     helicity column's change equals it row by row (the discrete identity: measured 4e-14
     relative; bound 1e-8; with interpolation -0.95 %), and it is negative and grows in
     size; without resistivity the column is absent (runtime ~1 s)."""
-    s = _helix_scene(n=32, overrides=["solver.field_transfer='mass_matrix'"])
+    s = _helix_scene(n=32, overrides=["solver.field_transfer='mass_matrix'",
+                                      "output.helicity_every=1"])
     out = shared_tmp / "budget"
     simulation.run(s, str(out), quiet=True)
     MPI.COMM_WORLD.Barrier()

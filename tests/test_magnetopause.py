@@ -109,11 +109,13 @@ def test_differential_rotation_parallel_current_and_helicity(ci_run):
     parallel current grows as the kinematic winding b_x = B0 t dU/dz gives,
     int_north J . B = B0^2 V0 L_x t tanh(L_y / 2a) (to 15 % at this size)."""
     d = io.read_diagnostics(ci_run / "diagnostics.csv")
-    jn, js, hn, hs = (d[k][-1] for k in ("jdotb_north", "jdotb_south", "helicity_north",
-                                         "helicity_south"))
+    jn, js = d["jdotb_north"][-1], d["jdotb_south"][-1]
+    last = np.flatnonzero(np.isfinite(d["helicity"]))[-1]   # a row of output.helicity_every
+    assert last > 0
+    hn, hs = d["helicity_north"][last], d["helicity_south"][last]
     assert jn > 0 and js == pytest.approx(-jn, rel=1e-6)
     assert hn > 0 and hs == pytest.approx(-hn, rel=1e-6)
-    assert abs(d["helicity"][-1]) < 1e-6 * hn
+    assert abs(d["helicity"][last]) < 1e-6 * hn
     t = d["time"][-1]
     kinematic = 0.2**2 * 1.0 * 1.413222062 * t * np.tanh(0.5 / 0.1)
     assert jn == pytest.approx(kinematic, rel=0.15)

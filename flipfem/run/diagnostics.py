@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from mpi4py import MPI
+from numba import njit
 
 
 def mode_coefficient(store, k: np.ndarray, component: int,
@@ -171,9 +172,12 @@ class FieldDiagnostics:
     mix of periodic directions and perfectly conducting walls: flipfem has no open boundaries)
     the row also has the helicity H = sum_c V_c B_c . (mean of A over the cell's vertices), A
     the Coulomb-gauge vector potential of :class:`flipfem.field.helicity.Helicity` with n x A = 0 on
-    the walls (one warm-started CG solve per row). j_dot_b keeps the wall vertices' tangential
-    J (the wall's surface current, which the resistive E = eta P J does not see; see
-    :meth:`flipfem.field.helicity.Helicity.conducting_j_dot_b`).
+    the walls (one CG solve, warm-started from the last one's A). That solve costs about as
+    much as a step (field_loop_3d: 0.85 CPU-s against 1.0 s a step at 32^3), the rest of the
+    row a few % of one, so a run computes it only on the rows of ``output.helicity_every``
+    (``helicity=False`` in :meth:`row`: the column is NaN on the others). j_dot_b keeps the
+    wall vertices' tangential J (the wall's surface current, which the resistive E = eta P J
+    does not see; see :meth:`flipfem.field.helicity.Helicity.conducting_j_dot_b`).
 
     Also in 3D: the rms of the parallel current, parallel_current_rms = sqrt(sum_c V_c
     (B_c . (Pi J)_c)^2 / sum_c V_c) (gauge-free, and non-zero where int J . B vanishes by
@@ -207,6 +211,9 @@ class FieldDiagnostics:
         self._m = fem.Function(lm.Q1)
         self._mom = fem.Function(lm.vector_space("Q1"))
         self.helicity = None
+        # (B, A) of the last row: its vector potential (None: not computed, or the solve
+        # failed), which potential_dot gives again for the same B instead of a second solve
+        self._last = None
         if has_helicity(lm):
             from flipfem.field.helicity import Helicity
 
@@ -222,9 +229,10 @@ class FieldDiagnostics:
         self.lm.complete_vertex_sums(self._j, self.nc)
         return j / self.vertex_volume[:, None]
 
-    def row(self, store, B: np.ndarray) -> dict:
+    def row(self, store, B: np.ndarray, helicity: bool = True) -> dict:
         """current_max, current_rms, vorticity_rms (and in 3D j_dot_b, parallel_current_rms,
-        b_dot_omega, helicity) for the diagnostics."""
+        b_dot_omega, helicity) for the diagnostics; ``helicity=False``: the helicity (the
+        row's one global solve) is NaN, not computed."""
         from flipfem.grid import operators
         from flipfem.particles import transfer
 
@@ -239,20 +247,21 @@ class FieldDiagnostics:
         transfer.p2g_vertex(self.lm, store, store.mass[:, None] * store.velocity, self._mom)
         mv = self._m.x.array
         u = self._mom.x.array.reshape(-1, self.d) / np.where(mv > 0, mv, 1.0)[:, None]
-        uc = u[self.lm.cell_dofs]
         if self.d == 2:
+            uc = u[self.lm.cell_dofs]
             w = np.einsum("cv,cv->c", self.A[:, :, 0], uc[:, :, 1]) - np.einsum(
                 "cv,cv->c", self.A[:, :, 1], uc[:, :, 0])
             w2 = w**2 / self.V**2
         else:
-            omega = np.cross(self.A, uc).sum(axis=1) / self.V[:, None]
-            w2 = np.sum(omega**2, axis=1)
+            # |omega_c|^2, B_c . (Pi J)_c, B_c . omega_c in one compiled pass
+            cell = np.empty((self.V.size, 3))
+            _cell_terms3(self.A, self.V, B, J, u, self.lm.cell_dofs, cell)
+            w2 = cell[:, 0]
         local = np.concatenate([sums, [np.sum(self.V * w2), np.sum(self.V)]])
         if self.d == 3:
             jb = operators.cell_vertex_dot(self.V, B, J, self.lm.cell_dofs)
-            jb_c = np.sum(B * J[self.lm.cell_dofs].mean(axis=1), axis=1)
-            local = np.concatenate([local, [jb, np.sum(self.V * jb_c**2),
-                                            np.sum(self.V * np.sum(B * omega, axis=1))]])
+            local = np.concatenate([local, [jb, np.sum(self.V * cell[:, 1]**2),
+                                            np.sum(self.V * cell[:, 2])]])
         g = np.empty_like(local)
         comm.Allreduce(local, g, op=MPI.SUM)
         out = {"current_max": np.sqrt(jmax), "current_rms": np.sqrt(g[0] / g[1]),
@@ -262,14 +271,25 @@ class FieldDiagnostics:
             out["parallel_current_rms"] = np.sqrt(g[5] / g[3])
             out["b_dot_omega"] = g[6]
         if self.helicity is not None:
-            out["helicity"] = self.potential_dot(B, None)
+            self._last = None
+            a = self.potential_dot(B, "potential") if helicity else None
+            self._last = (B, a)
+            out["helicity"] = (self.helicity.cell_dot(B, a) if a is not None
+                               else float("nan"))
         return out
 
     def potential_dot(self, B: np.ndarray, weights) -> float:
         """int A . B (``weights`` None) or the vector potential A itself (``weights`` =
         "potential"); NaN (or None) with a note for the run log when the CG solve for A fails:
         the helicity is a diagnostic and does not stop the run (collective: the KSP's verdict
-        is global)."""
+        is global). For the B of the last :meth:`row` the row's A is given again (None where
+        that row did not compute it: ``helicity=False``, or a failed solve), not solved for."""
+        last = self._last
+        if last is not None and last[0] is B:
+            a = last[1]
+            if weights == "potential":
+                return a
+            return self.helicity.cell_dot(B, a) if a is not None else float("nan")
         try:
             if weights == "potential":
                 return self.helicity.vector_potential(B)
@@ -281,6 +301,30 @@ class FieldDiagnostics:
     def destroy(self) -> None:
         if self.helicity is not None:
             self.helicity.destroy()
+
+
+@njit(cache=True)
+def _cell_terms3(A, V, B, J, u, cell_dofs, out):
+    # out[c] = |omega_c|^2, B_c . (Pi J)_c, B_c . omega_c with omega_c = sum_v A_cv x u_v / V_c
+    # and Pi J the mean of J over the cell's vertices
+    n, nv, _ = A.shape
+    for c in range(n):
+        w0 = w1 = w2 = j0 = j1 = j2 = 0.0
+        for v in range(nv):
+            dof = cell_dofs[c, v]
+            g0, g1, g2 = A[c, v, 0], A[c, v, 1], A[c, v, 2]
+            w0 += g1 * u[dof, 2] - g2 * u[dof, 1]
+            w1 += g2 * u[dof, 0] - g0 * u[dof, 2]
+            w2 += g0 * u[dof, 1] - g1 * u[dof, 0]
+            j0 += J[dof, 0]
+            j1 += J[dof, 1]
+            j2 += J[dof, 2]
+        w0 /= V[c]
+        w1 /= V[c]
+        w2 /= V[c]
+        out[c, 0] = w0 * w0 + w1 * w1 + w2 * w2
+        out[c, 1] = (B[c, 0] * j0 + B[c, 1] * j1 + B[c, 2] * j2) / nv
+        out[c, 2] = B[c, 0] * w0 + B[c, 1] * w1 + B[c, 2] * w2
 
 
 FIELD_COLUMNS = ("current_max", "current_rms", "vorticity_rms", "j_dot_b",

@@ -16,12 +16,19 @@ AXES = "xyz"
 
 def _hemispheres(a, t, d, key: str, label: str, box: str | None = None) -> None:
     """int ``label`` over the northern and southern hemispheres (and the box) against t."""
-    a.plot(t, d[f"{key}_north"], label=f"int {label}, north")
-    a.plot(t, d[f"{key}_south"], label=f"int {label}, south")
+    a.plot(*_finite(t, d[f"{key}_north"]), label=f"int {label}, north")
+    a.plot(*_finite(t, d[f"{key}_south"]), label=f"int {label}, south")
     if box is not None:
-        a.plot(t, d[box], "k:", label=f"int {label}, box")
+        a.plot(*_finite(t, d[box]), "k:", label=f"int {label}, box")
     a.set_ylabel(f"int {label.replace('.', ' . ')}")
     a.legend(fontsize=8)
+
+
+def _finite(t: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rows where ``y`` is finite (the helicity columns are NaN off the rows of
+    ``output.helicity_every``: a line through them would not be drawn)."""
+    ok = np.isfinite(y)
+    return t[ok], y[ok]
 
 
 def _plt():
@@ -126,9 +133,10 @@ def helicity_budget_png(path: Path, d: dict) -> Path:
     resistive term) and the rest (ideal step, transfers; the surface terms vanish: see
     :mod:`flipfem.run.latitude`)."""
     plt = _plt()
-    t = d["time"]
-    dH = d["helicity"] - d["helicity"][0]
-    res = d.get("helicity_resistive", np.zeros_like(t))
+    ok = np.isfinite(d["helicity"])         # the rows of output.helicity_every
+    t = d["time"][ok]
+    dH = d["helicity"][ok] - d["helicity"][ok][0]
+    res = d["helicity_resistive"][ok] if "helicity_resistive" in d else np.zeros_like(t)
     fig, ax = plt.subplots(figsize=(6.5, 4))
     ax.plot(t, dH, label="H(t) - H(0)")
     ax.plot(t, res, "--", label="resistive: sum of -2 dt int E . B")

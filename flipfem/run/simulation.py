@@ -342,21 +342,27 @@ class Simulation:
         return {"dt": dt, "snes_iterations": result.snes_iterations,
                 "krylov_iterations": result.krylov_iterations, **moved, **controlled, **field}
 
-    def totals(self) -> dict:
+    def totals(self, helicity: bool = True) -> dict:
         """Particle totals, and for magnetic scenes the grid field's energy sum V |B|^2 / 2,
-        relative div B, current density, vorticity (and in 3D int J . B and the magnetic
-        helicity) at the current particle state
-        (:class:`flipfem.run.diagnostics.FieldDiagnostics`; collective)."""
+        relative div B, current density, vorticity (and in 3D int J . B and, unless
+        ``helicity`` is False, the magnetic helicity: NaN then) at the current particle state
+        (:class:`flipfem.run.diagnostics.FieldDiagnostics`; collective). The field is the
+        one the last step projected for the next (``Transfer.end_step``) where the particles
+        have not changed since, else projected here."""
         row = totals(self.store, self.comm)
         if self.transfer.magnetic:
-            B, _ = self.transfer.magnetic_field(self.store)
+            cached = self.transfer._field_cache
+            if cached is not None and cached[0] is self.store:
+                B = cached[1]       # divb and magnetic_energy are that projection's too
+            else:
+                B, _ = self.transfer.magnetic_field(self.store)
             self.last_field = B
             row["magnetic"] = self.transfer.magnetic_energy
             row["divb"] = self.transfer.divb
             row["total"] += row["magnetic"]
             if self._fields is None:
                 self._fields = diagnostics.FieldDiagnostics(self.lm)
-            row.update(self._fields.row(self.store, B))
+            row.update(self._fields.row(self.store, B, helicity=helicity))
             if self.kinematic is not None and self.kinematic.has_exact:
                 row.update(self.kinematic.exact_row(B, self.t))
             if self._resistive is not None and "helicity" in row:
@@ -1154,7 +1160,8 @@ def _step_outputs(run: _Run, diag, info: dict) -> None:
     run.health.record(sim.step, info,
                       divb=sim.transfer.divb if sim.transfer.magnetic else None)
     if sim.step % o.diagnostics_every == 0:
-        diag.write({"step": sim.step, "time": sim.t, **sim.totals(), **run.mode_row(),
+        diag.write({"step": sim.step, "time": sim.t,
+                    **sim.totals(helicity=sim.step % o.helicity_every == 0), **run.mode_row(),
                     **run.scene_row(),
                     "particles": run.comm.allreduce(len(sim.store), op=MPI.SUM),
                     "wall_seconds": time.perf_counter() - run.t0,
