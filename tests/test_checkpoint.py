@@ -22,8 +22,10 @@ SCENES = {
                              "control.enabled=true", "control.interval=2",
                              "output.particles=true", "output.snapshots=3",
                              "output.fields_every=2"], 3),
-    # 3D resistive: the running helicity change helicity_resistive
-    "magnetic_3d": ("field_helix", ["mesh.cells=[3, 3, 3]", "particles.per_cell=[2, 2, 2]"], 2),
+    # 3D resistive: the running helicity change helicity_resistive; the helicity every 2
+    # steps (NaN rows between; the checkpoint carries its solve's warm start)
+    "magnetic_3d": ("field_helix", ["mesh.cells=[3, 3, 3]", "particles.per_cell=[2, 2, 2]",
+                                    "output.helicity_every=2"], 2),
 }
 
 
@@ -78,7 +80,7 @@ def test_restart_is_bit_identical(case, shared_tmp, comm):
         rows = _rows(folder)
         assert set(rows) == set(ref_rows)
         for k in ref_rows:
-            assert np.array_equal(rows[k], ref_rows[k]), (folder.name, k)
+            assert np.array_equal(rows[k], ref_rows[k], equal_nan=True), (folder.name, k)
     if comm.rank == 0:
         s = json.loads((cut / "summary.json").read_text())
         assert s["status"] == "finished" and s["steps"] == 2 * n
