@@ -270,6 +270,7 @@ def test_annulus_sector_msh():
         ("graded_box", dict(n=(8, 4, 4), r=1.2), "graded_box_8x4x4", 3),
         ("curved_channel", dict(n=(16, 8)), "curved_channel_16x8", 2),
         ("annulus_sector", dict(n=(8, 8)), "annulus_sector_8x8", 2),
+        ("curved_duct", dict(n=(8, 4, 4)), "curved_duct_8x4x4", 3),
     ],
 )
 def test_scripts_reproduce_ready_meshes(tmp_path, script, kw, ready, dim):

@@ -40,6 +40,21 @@ def test_volumes_and_gradients_match_finite_differences(d):
 
 
 @pytest.mark.parametrize("d", [2, 3])
+def test_a_step_that_does_not_move_the_mesh_keeps_the_volumes_bit_for_bit(d):
+    """V^{n+1} of the step's closed form (operators.step_geometry, and the compiled
+    residual's) at u = 0 is the cell volume V^n that volume_gradients gives, bit for bit: a
+    ratio V^n / V^{n+1} off 1 by round-off, the same each step, drove a uniform field at rest
+    off uniform by 1.3e-15 a step (tests/test_free_stream.py)."""
+    X = distorted((3,) * d, seed=3)
+    lm = mesh.build(X, comm=__import__("mpi4py").MPI.COMM_SELF)
+    xc = cells_of(lm)
+    V, A = operators.volume_gradients(xc)
+    ut = np.zeros((int(lm.cell_dofs.max()) + 1, d))
+    _, v1, _ = operators.step_geometry(xc, A, ut, lm.cell_dofs, 0.1)
+    assert np.array_equal(v1, V)
+
+
+@pytest.mark.parametrize("d", [2, 3])
 def test_simpson_average_gives_exact_volume_change(d):
     X = distorted((3,) * d, seed=1)
     lm = mesh.build(X, comm=__import__("mpi4py").MPI.COMM_SELF)

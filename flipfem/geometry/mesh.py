@@ -247,7 +247,28 @@ def vertices_from_scene(scene) -> np.ndarray:
     from flipfem.geometry import gmshmesh, meshiomesh
 
     reader = meshiomesh if m.kind == "meshio" else gmshmesh
-    return reader.read_structured(m.file, m.dim)
+    return periodic_snapped(reader.read_structured(m.file, m.dim), m.periodic)
+
+
+def periodic_snapped(X: np.ndarray, periodic) -> np.ndarray:
+    """X with the max face of each periodic direction moved onto the min face plus the period
+    (the faces' mean difference), direction by direction.
+
+    A file mesh's faces match by a translation only to the accuracy of its writer (the
+    scene accepts 1e-10 of the domain): curved_channel_16x8.msh's top wall lay up to 1.5e-11
+    off its bottom wall + (0, H), and the discrete divergence of a uniform field, sum_c A_cv
+    . B0, was then 1.0e-11 of its scale at the seam instead of round-off, which the projection
+    turned into a 2e-11 non-uniform B at t = 0. Snapped, the cells on both sides of the seam
+    are exact translates and D B0 is round-off."""
+    X = np.array(X, dtype=np.float64)
+    period = _period_vectors(X, periodic)
+    for a in range(X.shape[-1]):
+        if periodic[a]:
+            hi = [slice(None)] * (X.ndim - 1)
+            lo = list(hi)
+            hi[a], lo[a] = X.shape[a] - 1, 0
+            X[tuple(hi)] = X[tuple(lo)] + period[a]
+    return X
 
 
 # -- logical numbering helpers -----------------------------------------------------------------

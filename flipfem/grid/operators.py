@@ -115,7 +115,27 @@ def volume_gradients(xc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     vol = np.empty(n)
     grad = np.empty((n, nv, d))
     (_volume_gradients2 if d == 2 else _volume_gradients3)(xc, vol, grad)
+    # V from the step's closed form (the Gauss rule's V differs by round-off): a step that
+    # does not move the mesh then has V^{n+1} = V^n bit for bit. With the Gauss rule's V,
+    # V^n / V^{n+1} was 1 - 2e-15 at rest, the same every step, and a uniform field at rest
+    # grew off uniform by that every step (1.3e-12 of B0 after 1000 steps on a 16 x 8 box)
+    _closed_volumes(xc, vol)
     return vol, grad
+
+
+@njit(cache=True)
+def _closed_volumes(xc, vol):
+    """vol[c] = V(x_c) as :func:`step_geometry` and the compiled residual compute V^{n+1}."""
+    if xc.shape[1] == 4:
+        for c in range(xc.shape[0]):
+            x = xc[c]
+            vol[c] = 0.5 * ((x[3, 0] - x[0, 0]) * (x[2, 1] - x[1, 1])
+                            - (x[3, 1] - x[0, 1]) * (x[2, 0] - x[1, 0]))
+    else:
+        m = np.empty((6, 3))
+        for c in range(xc.shape[0]):
+            _hex_moments(xc[c], m)
+            vol[c] = _hex_volume(m)
 
 
 def edge_vectors(xc: np.ndarray) -> np.ndarray:

@@ -1,0 +1,114 @@
+"""Uniform states stay uniform on every mesh of the fixture (tests/mesh_fixture.py): a
+uniform field at rest, a uniform field carried by a uniform flow, and (on the annulus, whose
+walls a uniform flow or field would cross) a uniform gas at rest, for 1000 steps (3D: 200;
+the default suite runs 200 and 40 with the bound scaled by the steps), serially and on 2
+ranks. Every particle carries the uniform state exactly, so the grid's field at t = 0 is B0
+to round-off, and the whole cycle (P2G, projection, the implicit step, G2P, move,
+relocation) must keep it: max |u - U| and max |B_c - B0| / |B0| to 1e-12.
+
+Two round-off effects used to break this and are fixed where they arose:
+- V^n / V^{n+1} was 1 - 2e-15 at rest, the same every step: the cell volumes came from a Gauss
+  rule and the step's V^{n+1} from its closed form (flipfem.grid.operators.volume_gradients
+  now gives the closed form's V). A field at rest drifted 1.3e-12 off uniform in 1000 steps
+  on the 16 x 8 box, 4.3e-13 on the sine map; now 2.9e-14 and 1.2e-13.
+- the channel's gmsh file has its top wall up to 1.5e-11 off the bottom wall + (0, H), so
+  the discrete divergence of a uniform field was 1e-11 of its scale at the seam and B at
+  t = 0 2e-11 off uniform (flipfem.geometry.mesh.periodic_snapped now snaps the faces of a
+  periodic direction onto each other); now 8.6e-16.
+"""
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from flipfem.run import simulation, waves
+from tests import mesh_fixture as fx
+
+TOL = 1e-12
+
+
+def _run(scene, velocity, steps):
+    """max |u - U|, max |B - B0| / |B0| (None without a field) after ``steps`` steps, and the
+    grid field's spread at t = 0 (collective)."""
+    sim = simulation.Simulation(scene)
+    comm = sim.comm
+    U = np.array(velocity, dtype=float)
+    sim.store.velocity[:] = U
+    magnetic = sim.scene.has("magnetic")
+    if magnetic:
+        B0 = sim.transfer.to_grid(sim.store).magnetic_field.copy()
+    for _ in range(steps):
+        sim.advance()
+    du = comm.allreduce(float(np.abs(sim.store.velocity - U).max(initial=0.0)), op=MPI.MAX)
+    dB = spread = None
+    if magnetic:
+        B1 = sim.transfer.to_grid(sim.store).magnetic_field
+        b0 = comm.allreduce(float(np.abs(B0).max(initial=0.0)), op=MPI.MAX)
+        ref = comm.bcast(B0[0].copy() if comm.rank == 0 else None)
+        dB = comm.allreduce(float(np.abs(B1 - B0).max(initial=0.0)), op=MPI.MAX) / b0
+        spread = comm.allreduce(float(np.abs(B0 - ref).max(initial=0.0)), op=MPI.MAX) / b0
+    sim.destroy()
+    return du, dB, spread
+
+
+def _field_scene(mesh, dim):
+    if mesh.box is not None:
+        base = [*waves.box("fast", 8, f"{dim}d", 16)]
+    else:
+        base = [f"particles.per_cell={[2] * dim}", f"initial.modes={[1] * dim}", "time.end=1e3"]
+        base.append("initial.field_perp2=0.0" if dim == 2 else "initial.field_perp2=0.5")
+    over = [*base, "initial.amplitude=0", "time.dt=0.02", "output.particles=false"]
+    return fx.load("fast_wave", mesh, over)
+
+
+#: the meshes also run on 2 ranks (the suite's MPI time is tight): a random map, the gmsh
+#: channel and the gmsh duct
+PARALLEL = {(2, "jitter"), (2, "channel"), (3, "duct")}
+FIELD_MESHES = [pytest.param(m, id=f"{m.dim}d-{m.name}",
+                             marks=[pytest.mark.mpi] if (m.dim, m.name) in PARALLEL else [])
+                for m in [*fx.MESHES_2D.values(), *fx.MESHES_3D.values()] if not m.walls]
+
+
+def _check_field(mesh, moving, steps, tol):
+    dim = mesh.dim
+    U = [0.6, -0.35, 0.2][:dim] if moving else [0.0] * dim
+    du, dB, spread = _run(_field_scene(mesh, dim), U, steps)
+    print(f"{mesh.dim}d {mesh.name} moving={moving}, {steps} steps: du {du:.1e}, dB/B0 "
+          f"{dB:.1e}, spread at t=0 {spread:.1e}")
+    assert spread <= 1e-13, spread
+    assert du <= tol and dB <= tol, (du, dB)
+
+
+@pytest.mark.parametrize("moving", [False, True], ids=["at_rest", "in_flow"])
+@pytest.mark.parametrize("mesh", FIELD_MESHES)
+def test_uniform_field_stays_uniform(mesh, moving):
+    """A uniform field B0 oblique to the mesh (the fast-wave background, 16 x 8 or 16 x 8 x 8
+    on the boxes), at rest or in the flow U = (0.6, -0.35[, 0.2]), dt = 0.02 (fast-wave
+    Courant number about 0.6 on the 2D box): 200 steps (3D: 40), held to TOL scaled by the
+    steps (the round-off that remains grows linearly, the same each step at rest): 2e-13.
+    Measured after 1000 steps (2D) / 200 (3D), the target's run
+    (``test_uniform_field_stays_uniform_1000_steps``, marked slow): du <= 3.9e-15, dB/B0
+    <= 1.2e-13 on every mesh (the box 8.5e-14)."""
+    steps = 200 if mesh.dim == 2 else 40
+    _check_field(mesh, moving, steps, TOL * steps / (1000 if mesh.dim == 2 else 200))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("moving", [False, True], ids=["at_rest", "in_flow"])
+@pytest.mark.parametrize("mesh", FIELD_MESHES)
+def test_uniform_field_stays_uniform_1000_steps(mesh, moving):
+    """The target's run: 1000 steps in 2D, 200 in 3D, to 1e-12 (70 s for all the meshes)."""
+    _check_field(mesh, moving, 1000 if mesh.dim == 2 else 200, TOL)
+
+
+@pytest.mark.mpi
+def test_uniform_gas_at_rest_between_curved_walls():
+    """The annulus sector (walls all round, 8 x 8 curved cells): a uniform gas at rest stays
+    at rest for 200 steps (the wall rows, the pressure's Abar sums and the particles'
+    reflection must balance exactly). Measured: 0.0 after 1000 steps."""
+    scene = fx.load("ringing", fx.MESHES_2D["annulus"], [
+        "initial.mach=0.0", "initial.noise=0.0", "time.dt=0.02",
+        "time.end=1e3", "output.particles=false"])
+    du, _, _ = _run(scene, [0.0, 0.0], 200)
+    print(f"annulus gas at rest: du {du:.1e}")
+    assert du <= TOL, du
