@@ -21,6 +21,14 @@ Usage::
 
     .venv/bin/python benchmarks/bench_step.py            # writes its section of RESULTS.md
     .venv/bin/python benchmarks/bench_step.py --quick    # 16 x 16 cells, prints only
+    # the Newton iteration's initial guess: u^n against the extrapolated last change
+    .venv/bin/python benchmarks/bench_step.py --cfl 0.5,8,32 --steps 10 \
+        --preconditioners schur_hypre_u0,schur_hypre_extrapolate --tag "predictor, KH 64^2"
+
+``--preconditioners`` takes solver.preconditioner values or the names of :data:`VARIANTS`
+(a preconditioner with PETSc options and scene overrides). The column ``final abs.
+residual`` (|R(u^{n+1})| of the timed solves) shows that a variant's answers meet the same
+absolute tolerance.
 """
 
 from __future__ import annotations
@@ -79,14 +87,15 @@ def parse_args(argv=None):
     return a
 
 
-def load_scene(args, cfl, preconditioner):
-    """The scene with the overrides; its ``time.dt`` removed, ``time.cfl`` set."""
+def load_scene(args, cfl, preconditioner, sets=()):
+    """The scene with the overrides (``sets`` after ``--set``'s); its ``time.dt`` removed,
+    ``time.cfl`` set."""
     path = scn.resolve(args.scene)
     raw = tomllib.loads(path.read_text())
     raw.setdefault("time", {}).pop("dt", None)
     overrides = [f"mesh.cells=[{args.cells}]", f"particles.per_cell=[{args.per_cell}]",
                  f"time.cfl={cfl}", f"solver.preconditioner={preconditioner!r}",
-                 "output.particles=false", *args.set]
+                 "output.particles=false", *args.set, *sets]
     origins = scn.apply_overrides(raw, overrides)
     return scn.validate(raw, str(path), base_dir=path.parent, origins=origins,
                         default_name=path.stem)
@@ -95,6 +104,7 @@ def load_scene(args, cfl, preconditioner):
 def copy_store(store):
     return particles.ParticleStore(**{k: v.copy() if isinstance(v, np.ndarray) else
                                       {n: a.copy() for n, a in v.items()}
+                                      if isinstance(v, dict) else v
                                       for k, v in vars(store).items()})
 
 
@@ -116,12 +126,19 @@ VARIANTS = {
     "schur_hypre_lag": ("schur_hypre", {"flipfem_step_pc_lag": "true"}),
     "schur_hypre_ew_lag": ("schur_hypre", {"flipfem_step_snes_ksp_ew": "true",
                                            "flipfem_step_pc_lag": "true"}),
+    # the Newton iteration's initial guess (solver.predictor): u^n, or u^n plus the last
+    # step's change (a scene override: the third entry)
+    "schur_hypre_u0": ("schur_hypre", {}, ["solver.predictor='none'"]),
+    "schur_hypre_extrapolate": ("schur_hypre", {}, ["solver.predictor='extrapolate'"]),
+    "schur_hypre_extrapolate_lag": ("schur_hypre", {"flipfem_step_pc_lag": "true"},
+                                    ["solver.predictor='extrapolate'"]),
 }
 
 
 def variant(name):
-    """solver.preconditioner and the PETSc options of a variant name."""
-    return VARIANTS.get(name, (name, {}))
+    """solver.preconditioner, the PETSc options and the scene overrides of a variant name."""
+    v = VARIANTS.get(name, (name, {}))
+    return (*v, []) if len(v) == 2 else v
 
 
 def instrument(sim, acc):
@@ -147,25 +164,35 @@ def instrument(sim, acc):
 
 
 def run_variant(lm, store0, args, cfl, name):
-    pc, petsc_opts = variant(name)
+    pc, petsc_opts, sets = variant(name)
     opts = PETSc.Options()
     for k, v in petsc_opts.items():
         opts.setValue(k, v)
     try:
-        return _run(lm, store0, args, cfl, pc)
+        return _run(lm, store0, args, cfl, pc, sets)
     finally:
         for k in petsc_opts:
             opts.delValue(k)
 
 
-def _run(lm, store0, args, cfl, pc):
-    scene = load_scene(args, cfl, pc)
+def _run(lm, store0, args, cfl, pc, sets=()):
+    scene = load_scene(args, cfl, pc, sets)
     sim = simulation.Simulation(scene, lm.comm, lm=lm, store=copy_store(store0))
     acc = dict.fromkeys(PARTS, 0.0)
+    residuals = []       # |R(u^{n+1})| of every solve, the answer's absolute accuracy
+    solve = sim.step_solver.solve
+
+    def solve_and_record(dt):
+        result = solve(dt)
+        residuals.append(result.residual_norm)
+        return result
+
+    sim.step_solver.solve = solve_and_record
     instrument(sim, acc)
     sim.advance()  # warm-up: numba, PETSc objects, first mass-matrix fill
     for k in acc:
         acc[k] = 0.0
+    residuals.clear()
     infos, total, cpu = [], 0.0, 0.0
     for _ in range(args.steps):
         lm.comm.Barrier()
@@ -185,6 +212,7 @@ def _run(lm, store0, args, cfl, pc):
     for key in ("dt", "snes_iterations", "krylov_iterations", "retries", "ksp_failures"):
         out[key] = float(np.mean([i[key] for i in infos]))
     out["krylov_per_newton"] = out["krylov_iterations"] / max(out["snes_iterations"], 1e-300)
+    out["residual"] = float(np.exp(np.mean(np.log(np.maximum(residuals, 1e-300)))))
     out["steps"] = n
     return out
 
@@ -198,10 +226,12 @@ def report(args, results, n_particles, ncells):
               f"{', '.join(args.set) or 'none'}",
               f"- per variant: 1 warm-up step, then the mean of {args.steps} timed steps "
               "(wall time, ms per step); `KSP stops` = linear solves per step that ended "
-              "unconverged (at solver.ksp_max_it; SNES goes on with them)", ""]
+              "unconverged (at solver.ksp_max_it; SNES goes on with them); `final abs. "
+              "residual` = geometric mean of |R(u^{n+1})| over the timed solves", ""]
     head = ["preconditioner", "CFL", "dt", "transfer", "solve", "relocate", "other",
             "total ms/step", "CPU ms/step", "SNES its/step", "Krylov its/step", "Krylov/Newton",
-            "KSP stops/step", "retries", "CPU/step ratio", "CPU/sim. time ratio"]
+            "KSP stops/step", "retries", "final abs. residual", "CPU/step ratio",
+            "CPU/sim. time ratio"]
     body = []
     ref = results[0][2]
     for pc, cfl, r in results:
@@ -209,7 +239,7 @@ def report(args, results, n_particles, ncells):
                      *(f"{1e3 * r[k]:.0f}" for k in (*PARTS, "other", "total", "cpu")),
                      f"{r['snes_iterations']:.1f}", f"{r['krylov_iterations']:.1f}",
                      f"{r['krylov_per_newton']:.1f}", f"{r['ksp_failures']:.1f}",
-                     f"{r['retries']:.1f}",
+                     f"{r['retries']:.1f}", f"{r['residual']:.2e}",
                      f"{r['cpu'] / ref['cpu']:.2f}",
                      f"{(r['cpu'] / r['dt']) / (ref['cpu'] / ref['dt']):.3f}"])
     lines += [*_report.table(head, body), ""]

@@ -171,6 +171,12 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                "matrix; block_jacobi (d x d per vertex), jacobi, or none",
                choices=("schur_hypre", "schur_gamg", "vertex_hypre", "vertex_gamg",
                         "block_jacobi", "jacobi", "none")),
+        Option("predictor", "str", "extrapolate",
+               "initial guess of each step's Newton iteration: none (u^n) or extrapolate "
+               "(u^n plus the last step's change u^{n} - u^{n-1}, scaled by dt_n / dt_{n-1}); "
+               "the step converges at the same absolute residual either way "
+               "(flipfem.grid.solver.LagrangianStep.predict)",
+               choices=("none", "extrapolate")),
         Option("mass_matrix", "str", "consistent",
                "particle-weighted consistent mass matrix, or its lumped diagonal",
                choices=("consistent", "lumped")),

@@ -74,6 +74,12 @@ class LagrangianStep:
         self._wall_ksp = self._wall_op = None
         self._walls()
         self._blocks_imap = imap
+        #: solver.predictor: the Newton iteration's initial guess (:meth:`predict`)
+        self.predictor = s.predictor
+        #: the last converged solve's (u^{n+1} - u^n over the owned dofs, dt), the
+        #: extrapolating predictor's history (a checkpoint holds it); None before one
+        self.history = None
+        self._step_history = None
         self._build_snes(s)
 
     def _walls(self) -> None:
@@ -120,6 +126,8 @@ class LagrangianStep:
         if own_mf:
             opts.delValue(mf_key)
         self.snes = snes
+        # (rtol, atol, stol, max_it) as the scene and the command line set them
+        self._tolerances = snes.getTolerances()
         # -flipfem_step_pc_lag: build an assembled preconditioner once per step (at u^n), not
         # at every Newton iterate
         self._pc_lag = PETSc.Options().getBool(OPTIONS_PREFIX + "pc_lag", False)
@@ -279,6 +287,7 @@ class LagrangianStep:
         near it feel the wall through Delta u.
         """
         self.grid = grid
+        self._step_history = self.history   # the tries of this step extrapolate the last one
         grid.u0_particles = grid.u0.copy()
         w, Q = self.wall_dofs, self.wall_q
         if self._walls_anywhere:  # collective: a rank without wall vertices takes part too
@@ -294,14 +303,23 @@ class LagrangianStep:
             self._mx, self._my = grid.mass_matrix.createVecs()
 
     def solve(self, dt: float) -> StepResult:
-        """Solve R(u^{n+1}) = 0 from the initial guess u^n (collective)."""
+        """Solve R(u^{n+1}) = 0 from the initial guess of :meth:`predict` (collective); a
+        solve from a predicted guess that fails is done again from u^n."""
         self.dt = dt
         self._pc.setup(dt)
-        self._pc_fresh = True
         self._krylov_type()
         u0 = self.grid.u0[: self.n_owned]
-        self.x.getArray()[:] = u0.ravel()
+        guess = self.predict(dt)
+        self.x.getArray()[:] = (u0 if guess is None else guess).ravel()
+        self._pc_fresh = True
         self.snes.solve(None, self.x)
+        spent = (0, 0)        # the iterations of a failed solve from the prediction
+        if guess is not None and self.snes.getConvergedReason() <= 0:
+            spent = (self.snes.getIterationNumber(), self.snes.getLinearSolveIterations())
+            self.snes.setTolerances(rtol=self._tolerances[0], atol=self._tolerances[1])
+            self.x.getArray()[:] = u0.ravel()
+            self._pc_fresh = True
+            self.snes.solve(None, self.x)
         if hasattr(self._pc, "release"):  # rebuilt at the next step's first Newton iterate
             self._pc.release()
         reason = self.snes.getConvergedReason()
@@ -315,8 +333,37 @@ class LagrangianStep:
         ok = reason > 0
         if ok:
             u1 = self._restore_momentum(u1)
-        return self._finish(u1, ok, reason, self.snes.getIterationNumber(),
-                            self.snes.getLinearSolveIterations())
+            if self.predictor != "none":
+                self.history = (u1 - u0, dt)
+        return self._finish(u1, ok, reason, spent[0] + self.snes.getIterationNumber(),
+                            spent[1] + self.snes.getLinearSolveIterations())
+
+    def predict(self, dt: float) -> np.ndarray | None:
+        """The Newton iteration's initial guess over the owned dofs (collective), by
+        ``solver.predictor``: None for u^n (none, and before the first converged step), or u^n +
+        (dt / dt_{n-1}) (u^{n} - u^{n-1}), the last converged step's change (extrapolate:
+        the grid acceleration of the last step; u^n is this step's deposit, the change the
+        last step's solution minus its own start).
+
+        SNES's rtol is relative to the residual of its initial guess: a guess better than u^n
+        would tighten it, a worse one loosen it. With a predicted guess the SNES stops
+        instead at max(atol, rtol |R(u^n)|) (one more residual evaluation), the threshold of
+        the solve from u^n, so the answer meets the same absolute residual."""
+        u0 = self.grid.u0[: self.n_owned]
+        rtol, atol = self._tolerances[:2]
+        h = self._step_history
+        if self.predictor == "none" or h is None:
+            self.snes.setTolerances(rtol=rtol, atol=atol)
+            return None
+        du, dt_prev = h
+        R = self.residual(u0)
+        local = np.nan if self.tangled_here else float(np.sum(R * R))
+        r0 = float(np.sqrt(self.comm.allreduce(local, op=MPI.SUM)))
+        if not np.isfinite(r0):
+            self.snes.setTolerances(rtol=rtol, atol=atol)
+            return None
+        self.snes.setTolerances(rtol=0.0, atol=max(atol, rtol * r0))
+        return u0 + (dt / dt_prev) * du
 
     def prescribe(self, dt: float, utheta: np.ndarray) -> StepResult:
         """Kinematic mode: the mesh moves with a given u^theta, x^{n+1} = x^n + dt u^theta;

@@ -14,7 +14,8 @@ A checkpoint ``RUN_DIR/checkpoints/ckpt_<step>.h5`` (``step`` zero-padded to 9 d
   free particle id is in ``state`` (``next_particle_id``), so that a restart, on any number
   of ranks, gives the new particles the ids the uninterrupted run would;
 * ``rank_<r>/arrays/<name>``: other per-rank state (the resistive term's sustained current J0,
-  the 3D helicity diagnostic's vector potential, the snapshots' sampling generator) and the
+  the 3D helicity diagnostic's vector potential, the step predictor's last change
+  ``predictor_du``, the snapshots' sampling generator) and the
   rank's owned cells and vertices by logical id (``cell_logical``, ``dof_logical``);
 * ``run/...``: what the run loop carries (rank 0): the growth-fit history, the snapshot
   records so far, the steps already written to fields/particles.
@@ -504,10 +505,11 @@ def repartition(lm, store, arrays: dict) -> tuple[bool, dict]:
     each rank's owned cells and vertices by logical id (``cell_logical``, ``dof_logical``);
     where any rank's differ from this run's, the particles are sent to the ranks owning their
     cells (their cells, natural coordinates and positions are unchanged: the same logical
-    cell) and the vertex arrays (J0, the helicity potential) are taken by logical vertex. The
-    continued run is then the same computation in another summation order (round-off), not
-    bit for bit. A checkpoint without the ids (written before they were recorded) is checked
-    instead: each particle's cell and natural coordinates must give back its position.
+    cell) and the vertex arrays (J0, the helicity potential, the step predictor's history)
+    are taken by logical vertex. The continued run is then the same computation in another
+    summation order (round-off), not bit for bit. A checkpoint without the ids (written
+    before they were recorded) is checked instead: each particle's cell and natural
+    coordinates must give back its position.
 
     Returns:
         whether the partition differed, and the arrays fitted to this partition.
@@ -547,10 +549,11 @@ def fit(lm, ck: dict):
     ranks and continued on M != N, each rank holds the groups :func:`groups_of` gave it: their
     particles' cells become logical cells (each group's ``cell_logical``), the particles go
     to the ranks owning those cells (positions, natural coordinates and every carried array
-    unchanged), and the vertex arrays (J0, the helicity potential) are taken by logical vertex
-    from all groups' owned rows (``dof_logical``). The snapshots' sampling generator of rank r
-    is group r's (a rank r >= N starts its own, as a new run's rank r would). The particles
-    keep their ids (a checkpoint from before the ids gets new ones: :func:`_carry_ids`).
+    unchanged), and the vertex arrays (J0, the helicity potential, the step predictor's
+    history) are taken by logical vertex from all groups' owned rows (``dof_logical``). The
+    snapshots' sampling generator of rank r is group r's (a rank r >= N starts its own, as a
+    new run's rank r would). The particles keep their ids (a checkpoint from before the ids
+    gets new ones: :func:`_carry_ids`).
 
     Returns:
         (store, arrays, moved): ``moved`` None where nothing moved, else what differs (for
@@ -624,13 +627,15 @@ def _carry_ids(lm, store, has_ids: bool) -> None:
 def _vertex_arrays(lm, old: list[dict]) -> dict:
     """The vertex arrays of the checkpoint groups ``old`` (this rank's; each with its
     ``dof_logical``) on this run's partition, by logical vertex (collective): J0 on the local
-    (owned, then ghost) vertex rows, the helicity potential (a blocked PETSc array) on the
-    owned ones; with this partition's ``cell_logical`` and ``dof_logical``."""
+    (owned, then ghost) vertex rows, the helicity potential (a blocked PETSc array) and the
+    step predictor's history on the owned ones; with this partition's ``cell_logical`` and
+    ``dof_logical``."""
     comm = lm.comm
     n_owned = lm.Q1.dofmap.index_map.size_local
     out = {}
-    for name, new_ids in (("J0", lm.dof_logical), ("helicity_potential",
-                                                   lm.dof_logical[:n_owned])):
+    for name, new_ids in (("J0", lm.dof_logical),
+                          ("helicity_potential", lm.dof_logical[:n_owned]),
+                          ("predictor_du", lm.dof_logical[:n_owned])):
         if not comm.allreduce(any(name in a for a in old), op=MPI.LOR):
             continue
         ids, rows = [], []
@@ -638,7 +643,8 @@ def _vertex_arrays(lm, old: list[dict]) -> dict:
             if name in a:
                 i = np.asarray(a["dof_logical"], dtype=np.int64)
                 v = np.asarray(a[name])
-                # J0: local rows, owned first; the potential: values per owned vertex
+                # J0: local rows, owned first; the potential and the step predictor's
+                # history: values per owned vertex
                 v = v[: i.size] if name == "J0" else v.reshape(i.size, -1)
                 ids.append(i)
                 rows.append(v)

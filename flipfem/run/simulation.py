@@ -140,8 +140,10 @@ class Simulation:
 
         Scalars: t, step, the last dt, the running resistive helicity change, the next free
         particle id (``next_particle_id``, the same on every rank); arrays: the
-        resistive term's sustained current J0 (set at the first step) where it exists, and the
-        3D helicity diagnostic's vector potential (the initial guess of its next CG solve)."""
+        resistive term's sustained current J0 (set at the first step) where it exists, the
+        3D helicity diagnostic's vector potential (the initial guess of its next CG solve),
+        and the step predictor's history (``predictor_du`` per owned vertex, its dt the
+        scalar ``predictor_dt``, 0 without one: :meth:`LagrangianStep.predict`)."""
         scalars = {"t": self.t, "step": self.step, "dt": self.last_dt,
                    "helicity_resistive": self.helicity_resistive,
                    "next_particle_id": particles.first_free_id(self.comm, self.store)}
@@ -153,6 +155,11 @@ class Simulation:
         hel = self._fields.helicity if self._fields is not None else None
         if hel is not None:
             arrays["helicity_potential"] = hel._x.getArray(readonly=True).copy()
+        # solver.predictor = "extrapolate": the last step's change, per owned vertex
+        history = self.step_solver.history
+        scalars["predictor_dt"] = 0.0 if history is None else float(history[1])
+        if history is not None:
+            arrays["predictor_du"] = history[0].ravel().copy()
         # this rank's part of the mesh by logical id: a restart on another partition is
         # fitted to it (checkpoint.repartition)
         lm = self.lm
@@ -174,6 +181,10 @@ class Simulation:
             if self._fields is None:
                 self._fields = diagnostics.FieldDiagnostics(self.lm)
             self._fields.helicity._x.getArray()[:] = arrays["helicity_potential"]
+        if scalars.get("predictor_dt") and "predictor_du" in arrays:
+            self.step_solver.history = (
+                np.array(arrays["predictor_du"], dtype=float).reshape(-1, self.lm.dim),
+                float(scalars["predictor_dt"]))
 
     def _start_moments(self) -> None:
         """``particles.moments``: replace the seeded B(x_p) V_p by moments whose deposit is
