@@ -181,15 +181,14 @@ def test_kelvin_helmholtz_seeded_growth_on_a_distorted_mesh():
     pytest.param([SINE], id="sine"),
     pytest.param([JITTER], id="jitter")])
 def test_rayleigh_taylor_growth_rate_on_a_distorted_mesh(over):
-    """test_hydro's Rayleigh-Taylor run (16 x 48, box: -1.19 %) on a distorted mesh, the box
-    test's bounds: residual < 0.01, 5 %. Measured: jitter 0.1 -2.85 % (residual 0.0049).
-    The sine map (0.45, 11.8 degrees) does not meet them: the hydrostatic layer is not a
-    discrete equilibrium on non-affine cells, +4.90 % with fit residual 0.054; its bounds
-    here are 10 % and a residual below 0.1."""
+    """test_hydro's Rayleigh-Taylor run (16 x 48, box: -1.21 %) on a distorted mesh, the box
+    test's bounds: residual < 0.01, 5 %. Measured: sine 0.45 -1.10 % (residual 0.0004),
+    jitter 0.1 -1.81 % (0.0008), with the scene's solver.well_balanced (the hydrostatic
+    layer a discrete equilibrium on any cells). Without it the layer is not one on
+    non-affine cells: sine +4.90 % (residual 0.054), jitter -2.86 % (0.0049)."""
     fit = test_hydro.rt_rate(over)
-    sine = over == [SINE]
-    assert fit.residual < (0.1 if sine else 0.01), fit
-    assert fit.rate == pytest.approx(test_hydro.rt_eigenvalue(), rel=0.1 if sine else 0.05)
+    assert fit.residual < 0.01, fit
+    assert fit.rate == pytest.approx(test_hydro.rt_eigenvalue(), rel=0.05)
 
 
 def test_sound_wave_phase_speed_and_order_on_a_distorted_mesh():

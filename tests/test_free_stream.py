@@ -112,3 +112,23 @@ def test_uniform_gas_at_rest_between_curved_walls():
     du, _, _ = _run(scene, [0.0, 0.0], 200)
     print(f"annulus gas at rest: du {du:.1e}")
     assert du <= TOL, du
+
+
+BOX_MESHES = [pytest.param(m, id=m.name) for m in fx.MESHES_2D.values() if m.box is not None]
+
+
+@pytest.mark.parametrize("mesh", BOX_MESHES)
+def test_hydrostatic_layer_stays_at_rest(mesh):
+    """The Rayleigh-Taylor layer unseeded (initial.amplitude = 0; 8 x 24 cells, its scene's
+    solver.well_balanced = true) stays at rest to round-off for 10 steps (t = 0.5): max |u|
+    below 1e-13 of sqrt(g L) = 0.39. Without the balance the layer is not a discrete
+    equilibrium: at 16 x 48 by t = 0.5, 4.5e-5 on the box, 3.2e-4 on the sine map (0.45),
+    2.3e-3 on the jittered mesh (0.1), with a seed of 1e-3; balanced but with the particle
+    shifting aimed at a uniform coverage, still 2.6e-3 on the jittered mesh. Measured: 1e-17."""
+    scene = fx.load("rayleigh_taylor", mesh, [
+        "initial.amplitude=0", "mesh.cells=[8, 24]", "particles.per_cell=[3, 3]",
+        "time.end=0.5", "output.particles=false"])
+    assert scene.solver.well_balanced
+    du, _, _ = _run(scene, [0.0, 0.0], 10)
+    print(f"hydrostatic layer {mesh.name}: max |u| {du:.1e}")
+    assert du <= 1e-13 * np.sqrt(0.1 * 1.5), du

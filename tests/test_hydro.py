@@ -103,7 +103,8 @@ def rt_eigenvalue():
 
 def test_rayleigh_taylor_growth_rate():
     """16 x 48 cells (delta = 0.02 = 0.64 h), 16 per cell, dt = 0.05 (gamma dt = 0.03):
-    measured -1.19 % with the defaults (-1.55 % with the one-pass hourglass filter; -0.66 %
+    measured -1.21 % with the defaults (the scene's solver.well_balanced; -1.19 % without
+    it; -1.55 % with the one-pass hourglass filter; -0.66 %
     with the cell density and no hourglass viscosity; 32 x 96 then: -0.07 %). Fit over t in
     [1, 4.5], where the interface displacement stays below 0.05 wavelengths. Bound: the
     required 5 %."""

@@ -63,6 +63,10 @@ class LagrangianStep:
         self.kinematic = scene.kinematic.enabled
         if s.hourglass > 0.0 and not self.kinematic:
             self.terms.append(Hourglass(scene, lm, s.hourglass))
+        if s.well_balanced:
+            from flipfem.grid.physics.balance import Balance
+
+            self.terms.append(Balance(scene, lm))
         self.V = lm.vector_space("Q1")
         imap = self.V.dofmap.index_map
         self.n_owned = imap.size_local

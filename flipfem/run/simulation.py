@@ -96,6 +96,11 @@ class Simulation:
                                None)
         #: 3D resistive scenes: sum over the steps of -2 dt int E . B, the resistive change of
         #: the magnetic helicity since t = 0 (diagnostics column helicity_resistive)
+        #: solver.well_balanced: the force of the initial equilibrium at rest (measured here
+        #: for a new run, restored from the checkpoint for a continued one)
+        self._balance = next((t for t in self.step_solver.terms if t.name == "balance"), None)
+        if self._balance is not None and store is None:
+            self._measure_equilibrium()
         self.helicity_resistive = 0.0
         self.h = _cell_widths(self.lm)
         self._fields = None
@@ -138,12 +143,37 @@ class Simulation:
     def state(self) -> tuple[dict, dict]:
         """What a continued run needs besides the scene: (scalars, this rank's arrays).
 
+    def _measure_equilibrium(self) -> None:
+        """F^eq of ``solver.well_balanced`` (collective): the force at rest of the initial
+        condition's equilibrium, the condition with ``initial.amplitude = 0`` where it has a
+        seed amplitude (its seed, which may perturb density and pressure too, must not be
+        balanced away: the Rayleigh-Taylor mode's own eigenfunction then grew 12 % slowly),
+        seeded as the run's particles are (:mod:`flipfem.grid.physics.balance`)."""
+        scene = self.scene
+        params = dict(scene.initial.params)
+        if "amplitude" in params:
+            params["amplitude"] = 0.0
+        eq = dataclasses.replace(scene, initial=dataclasses.replace(scene.initial,
+                                                                    params=params))
+        store = conditions.seed(self.lm, eq)
+        if self.transfer.magnetic:
+            run, figures = self.store, self.moments_start
+            self.store, self.scene = store, eq
+            try:
+                self._start_moments()
+            finally:
+                self.store, self.scene, self.moments_start = run, scene, figures
+        self._balance.measure(self.step_solver, self.transfer.to_grid(store))
+
         Scalars: t, step, the last dt, the running resistive helicity change, the next free
         particle id (``next_particle_id``, the same on every rank); arrays: the
         resistive term's sustained current J0 (set at the first step) where it exists, the
         3D helicity diagnostic's vector potential (the initial guess of its next CG solve),
         and the step predictor's history (``predictor_du`` per owned vertex, its dt the
-        scalar ``predictor_dt``, 0 without one: :meth:`LagrangianStep.predict`)."""
+        scalar ``predictor_dt``, 0 without one: :meth:`LagrangianStep.predict`), and the
+        well-balanced step's F^eq (``balance_force`` per owned vertex,
+        :mod:`flipfem.grid.physics.balance`) and the particle shifting's target coverage
+        (``shift_coverage`` per owned cell, :meth:`Transfer.even_out`)."""
         scalars = {"t": self.t, "step": self.step, "dt": self.last_dt,
                    "helicity_resistive": self.helicity_resistive,
                    "next_particle_id": particles.first_free_id(self.comm, self.store)}
@@ -156,6 +186,10 @@ class Simulation:
         if hel is not None:
             arrays["helicity_potential"] = hel._x.getArray(readonly=True).copy()
         # solver.predictor = "extrapolate": the last step's change, per owned vertex
+        if self._balance is not None and self._balance.f is not None:
+            arrays["balance_force"] = self._balance.f.ravel().copy()
+        if self.transfer.coverage0 is not None:
+            arrays["shift_coverage"] = self.transfer.coverage0.copy()
         history = self.step_solver.history
         scalars["predictor_dt"] = 0.0 if history is None else float(history[1])
         if history is not None:
@@ -184,6 +218,11 @@ class Simulation:
         if scalars.get("predictor_dt") and "predictor_du" in arrays:
             self.step_solver.history = (
                 np.array(arrays["predictor_du"], dtype=float).reshape(-1, self.lm.dim),
+        if "shift_coverage" in arrays:
+            self.transfer.coverage0 = np.array(arrays["shift_coverage"], dtype=float)
+        if self._balance is not None and "balance_force" in arrays:
+            self._balance.f = np.array(arrays["balance_force"], dtype=float).reshape(
+                -1, self.lm.dim)
                 float(scalars["predictor_dt"]))
 
     def _start_moments(self) -> None:

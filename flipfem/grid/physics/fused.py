@@ -44,7 +44,7 @@ from flipfem.grid.operators import hex_moments, hex_step_moments
 from flipfem.grid.physics.hourglass import _force as _hourglass_G_T
 
 #: the terms this module knows how to fuse (by ``name``); others leave the generic path on
-FUSED_TERMS = ("hydro", "magnetic", "hourglass", "gravity", "resistive")
+FUSED_TERMS = ("hydro", "magnetic", "hourglass", "gravity", "resistive", "balance")
 
 
 @njit(cache=True, inline="always")
