@@ -57,7 +57,7 @@ RESTART_SAFE = frozenset({
     "output.checkpoint_every", "output.checkpoint_seconds", "output.checkpoint_keep",
     "solver.snes_rtol", "solver.snes_atol", "solver.snes_max_it", "solver.ksp_rtol",
     "solver.ksp_max_it", "solver.field_transfer_rtol", "solver.projection_rtol",
-    "solver.retries",
+    "solver.retries", "solver.predictor",
 })
 
 EXAMPLES = {
