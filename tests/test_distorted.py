@@ -249,7 +249,8 @@ def test_alfven_wave_oblique_on_a_distorted_mesh():
 
 def test_tearing_mode_on_a_distorted_mesh():
     """test_resistive's tearing mode (S = 100, 24 x 48 clustered; box: +2.4 %) on the
-    sine-distorted box, the box test's bound 10 %. Measured -9.18 % (fit residual 0.046)."""
+    sine-distorted box, the box test's bound 10 %. Measured +1.27 % (fit residual 0.026; an
+    earlier version gave -9.18 %)."""
     fit, g = test_resistive.tearing_fit([SINE])
     assert fit.rate == pytest.approx(g["rate"], rel=0.10), fit
 
@@ -304,3 +305,139 @@ def test_uniform_field_free_stream_on_a_distorted_3d_mesh(over):
     du, dB, spread = _uniform_field_drift(over, "3d", [0.6, -0.35, 0.2], 20)
     assert du <= 1e-12 and dB <= 1e-12 and spread <= 1e-12, (du, dB, spread)
 
+
+
+# -- the MHD twins: field along the KH layer, fast and slow waves, resistive decay, 3D loop --
+MHD_KH = ('physics.terms=["hydro", "magnetic"]', "initial.field=0.1")
+
+
+def mhd_kh_eigenvalue(field=0.1):
+    """test_mhd's eigenvalue of the KH layer with a uniform field along the flow."""
+    from flipfem.theory import eigenmode
+
+    a = 0.05
+    k = 2 * np.pi / 0.706611033196
+    m = eigenmode.fastest(k, 0.5, lambda z: 1 + 0 * z, lambda z: 0.5 * np.tanh(z / a),
+                          lambda z: field + 0 * z, gamma=5 / 3, p_top=2.4, N=96, map_c=3.0)
+    return m.sigma.real
+
+
+def mhd_kh_fits(over, boost=0.0):
+    """test_mhd's KH run (B = 0.1 along the flow, Alfven Mach 10) with ``over``: the growth
+    fits over t in [0.25, 2.5] of |a_seeded| and of the response to the seed,
+    |a_seeded - a_unseeded| (the shear is not a discrete equilibrium on non-affine cells)."""
+    base = [*MHD_KH, f"initial.boost={boost}", *over]
+    t, a = kh_history(base)
+    _, a0 = kh_history([*base, "initial.amplitude=0"])
+    return (diagnostics.fit_growth(t, np.abs(a), 0.25, 2.5),
+            diagnostics.fit_growth(t, np.abs(a - a0), 0.25, 2.5))
+
+
+def test_mhd_kelvin_helmholtz_growth_on_a_sine_distorted_mesh():
+    """test_mhd's MHD KH layer (16 x 32, B = 0.1 along the flow, Alfven Mach 10; box -0.39 %
+    from the eigenvalue with this fit of the complex mode) on the sine map (0.45): the
+    response to the seed grows at the eigenvalue, the box test's bound 5 %: measured
+    -1.73 % (fit residual 0.0048; bound 0.01). The fit of |a_seeded| alone is +39.0 %
+    (residual 0.19): the shear layer's own k-mode, as in the hydro twin above."""
+    _, response = mhd_kh_fits([SINE])
+    assert response.residual < 0.01, response
+    assert response.rate == pytest.approx(mhd_kh_eigenvalue(), rel=0.05), response
+
+
+def test_mhd_kelvin_helmholtz_growth_on_a_jittered_mesh():
+    """The same on the jittered mesh (0.1). The box test's 5 % is not met: the response
+    grows at -6.01 % of the eigenvalue with fit residual 0.024 (|a_seeded| alone -17.3 %,
+    residual 0.18): the unseeded layer's k-mode (1.8e-5 at t = 0.5, the seed 1.5e-5) is
+    not a smooth truncation error here and the difference of the two runs is noisy. Bounds
+    it holds: within 10 %, residual below 0.05."""
+    _, response = mhd_kh_fits([JITTER])
+    assert response.residual < 0.05, response
+    assert response.rate == pytest.approx(mhd_kh_eigenvalue(), rel=0.10), response
+
+
+@pytest.mark.parametrize("kind, steps, over", [
+    pytest.param("fast", 32, SINE, id="fast-sine"),
+    pytest.param("fast", 32, JITTER, id="fast-jitter"),
+    pytest.param("slow", 64, SINE, id="slow-sine"),
+    pytest.param("slow", 64, JITTER, id="slow-jitter")])
+def test_fast_and_slow_waves_on_a_distorted_mesh(kind, steps, over):
+    """test_waves' 2D fast and slow waves (72 x 36 cells, 32.2 per wavelength, half a
+    period; box: fast -0.49 %, loss 0.22 %; slow -0.74 %, -0.004 %) on the sine map (0.45)
+    and the jittered mesh (0.1), the box test's bounds: speed within 1 %, -0.5 % <= loss per
+    period < 2 %. Measured: fast -0.62 % / 0.25 % (sine), -0.64 % / 0.39 % (jitter); slow
+    -0.68 % / -0.048 % (sine), -0.69 % / +0.007 % (jitter)."""
+    m = test_waves.run(kind, 36, "2d", steps, extra=(over,))
+    assert abs(m.speed_error) < 0.01
+    assert -0.005 <= m.loss_per_period < 0.02
+
+
+def resistive_decay(tmp_path, n, over):
+    """test_resistive's decay of B_x = B0 sin(2 pi z) (4 x n cells of width 1 / n, eta =
+    1e-2, to t = 1) with ``over``: the fitted decay rate of the field amplitude, the
+    whole-cycle energy change relative to W0 and the largest div B of the run."""
+    path = tmp_path / f"sine{n}.toml"
+    path.write_text(test_resistive.SINE.format(n=n, w=4.0 / n))
+    sim = simulation.Simulation(scn.load(str(path), list(over)))
+    first = sim.totals()
+    t, w, divb = [0.0], [first["magnetic"]], 0.0
+    while sim.t < sim.scene.time.end * (1 - 1e-12):
+        sim.advance(dt_max=sim.scene.time.end - sim.t)
+        last = sim.totals()
+        t.append(sim.t)
+        w.append(last["magnetic"])
+        divb = max(divb, last["divb"])
+    sim.destroy()
+    rate = -0.5 * np.polyfit(t, np.log(w), 1)[0]
+    return rate, (last["total"] - first["total"]) / first["magnetic"], divb
+
+
+@pytest.mark.parametrize("over", [pytest.param(SINE, id="sine"),
+                                  pytest.param(JITTER, id="jitter")])
+def test_resistive_decay_on_a_distorted_mesh(tmp_path, over):
+    """test_resistive's sine-field decay at 16 / 32 / 64 cells per wavelength (box: -5.0 /
+    -1.28 / -0.32 %, order 2.0) on the sine map (0.45 at every resolution: the box is 4
+    cells wide, so the map is one of the cell scale, skew 40 degrees) and the jittered mesh
+    (0.1), the box test's bounds: order in [1.7, 2.3], 64-cell error below 0.5 %, energy
+    change below 2.6e-3 W0, div B below 1e-12. Measured: sine -5.55 / -1.42 / -0.36 %
+    (order 1.98), change 1.4e-3; jitter -5.02 / -1.27 / -0.32 % (1.98), 1.3e-3."""
+    exact = 1e-2 * (2 * np.pi) ** 2
+    err, drift = [], []
+    for n in (16, 32, 64):
+        rate, d, divb = resistive_decay(tmp_path, n, [over])
+        assert divb < 1e-12, divb
+        err.append(rate / exact - 1.0)
+        drift.append(d)
+    order = np.polyfit(np.log([16, 32, 64]), np.log(np.abs(err)), 1)[0]
+    assert 1.7 <= -order <= 2.3, err
+    assert abs(err[-1]) < 5e-3, err
+    assert abs(drift[-1]) < 2 * 1.3e-3, drift
+
+
+@pytest.mark.parametrize("over", [pytest.param(SINE, id="sine"),
+                                  pytest.param(JITTER, id="jitter")])
+def test_field_loop_3d_on_a_distorted_mesh(over):
+    """test_field_loop_3d's tilted loop (8 x 8 x 16, v = (1, 1, 2), t = 1; box: kept
+    0.9999984, max |B . a| 1.3e-11 A0 at t = 0 and 5e-7 over the run) on the sine map
+    (0.45) and the jittered mesh (0.1). div B stays at round-off (the box test's 1e-10;
+    measured 1.1e-13 / 1.4e-13), but the box test's other bounds are not met:
+
+    * energy kept 1.0045 (sine) / 0.99875 (jitter), against the box's 0.999 from below and
+      1e-4 between the moving, 5x faster and resting loops (sine 1.0006 / 1.0073, jitter
+      0.99947 / 0.99744; benchmarks/bench_distorted.py --case mhd);
+    * max |B . a|: 8.0e-3 / 0.11 A0 already at t = 0 (the box's 1e-10), 3.5e-2 / 0.11 over
+      the run (the box's 2e-6). The start's deposit is K A with M . a = 0 exactly, but on
+      non-affine hexahedra the conjugate pair has D K != 0 (relative div of K A 3.9e-3 /
+      1.0e-2; 2.7e-3 and 1.7e-3 at 12 x 12 x 24 and 16 x 16 x 32 on the same sine map, where
+      |B . a| is 3.3e-3 and 2.4e-3 A0), so the first projection's G phi has axial parts.
+
+    Bounds it holds: div B < 1e-10, |kept - 1| < 2e-2, max |B . a| < 0.3 A0 at t = 0 and
+    over the run."""
+    import test_field_loop_3d
+
+    r = test_field_loop_3d.loop_run("[1.0, 1.0, 2.0]", over)
+    print(f"3D field loop {over}: kept {r['kept']:.7f}, div B {r['divb']:.1e}, |B . a| "
+          f"{r['axial'][0]:.2e} at t = 0, {r['axial'].max():.2e} over the run")
+    assert r["steps"] == 20
+    assert r["divb"] < 1e-10
+    assert abs(r["kept"] - 1.0) < 2e-2
+    assert r["axial"].max() < 0.3
