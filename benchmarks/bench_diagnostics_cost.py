@@ -12,9 +12,9 @@ Per step, on the same particle state:
   step's A (as a run with helicity_every = 1);
 - old row: what every row cost before: the cheap row, a second projection of the particles'
   field and the helicity solve (the projection and the solve timed here on their own);
-- the projection of the same M from phi = 0 (as in a run) and from the last step's phi
-  (``Projection(warm_start=True)``, a second projector), their GMRES iterations and the
-  largest difference of the two B over max |B|;
+- the projection of the same M from phi = 0 and from the last step's phi
+  (``Projection(warm_start=True)``, as the run's projection), two projectors beside the
+  run's, their GMRES iterations and the largest difference of the two B over max |B|;
 - the helicity solve from the previous step's A (the run's) and from A = 0 (a second
   Helicity), their CG iterations and the largest difference of the two A over max |A|.
 
@@ -24,7 +24,10 @@ at the start of each size.
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_diagnostics_cost.py [--sizes 16,32] [--steps 6] [--write]
+    .venv/bin/python benchmarks/bench_diagnostics_cost.py [--sizes 16,32] [--steps 6]
+        [--scene magnetopause] [--write]
+
+``--scene``: one more row, that scene at its own mesh and time step.
 """
 
 from __future__ import annotations
@@ -53,13 +56,17 @@ def _timed(fn, *args):
     return out, time.process_time() - c0, time.perf_counter() - t0
 
 
-def run_size(n: int, steps: int, every: int) -> tuple[list[str], dict]:
+def run_size(n: int | None, steps: int, every: int, name: str = "field_loop_3d"):
+    """One size's table row and means; ``n`` None: the scene's own mesh."""
     load0 = _report.load_average()
-    sc = scn.load("field_loop_3d", [f"mesh.cells=[{n}, {n}, {n}]"])
+    sc = scn.load(name, [f"mesh.cells=[{n}, {n}, {n}]"] if n else [])
     sim = simulation.Simulation(sc)
     lm, tr = sim.lm, sim.transfer
-    warm_proj = Projection(lm, sc.solver.projection_rtol, geometry=(tr.volume0, tr.a0),
-                           warm_start=True)
+    # the same solves beside the run's (which would change its warm start): from zero, and
+    # from the last step's phi (as the run's own projection)
+    cold_proj, warm_proj = (Projection(lm, sc.solver.projection_rtol,
+                                       geometry=(tr.volume0, tr.a0), warm_start=w)
+                            for w in (False, True))
     cold_hel = Helicity(lm)
     sim.advance()
     sim.totals()
@@ -89,15 +96,16 @@ def run_size(n: int, steps: int, every: int) -> tuple[list[str], dict]:
         rec["dA"].append(float(np.abs(a - ac).max() / np.abs(ac).max()))
         h = hel.cell_dot(B, a)
         M = tr.magnetization(sim.store)[0]
-        r, c, _ = _timed(tr.projection.project, M)
+        r, c, _ = _timed(cold_proj.project, M)
         rec["proj"].append(c)
         rec["its"].append(r.iterations)
         rw, c, _ = _timed(warm_proj.project, M)
         rec["proj_warm"].append(c)
         rec["its_warm"].append(rw.iterations)
         rec["dB"].append(float(np.abs(rw.B - r.B).max() / np.abs(r.B).max()))
-        assert np.array_equal(r.B, B) and row["helicity"] == h
+        assert np.abs(r.B - B).max() < 1e-10 * np.abs(B).max() and row["helicity"] == h
     sim.destroy()
+    cold_proj.destroy()
     warm_proj.destroy()
     cold_hel.destroy()
     m = {k: float(np.mean(v)) for k, v in rec.items()}
@@ -108,7 +116,8 @@ def run_size(n: int, steps: int, every: int) -> tuple[list[str], dict]:
     its_w = " ".join(str(i) for i in rec["its_warm"])
     hits = " ".join(str(i) for i in rec["hits"])
     hits_c = " ".join(str(i) for i in rec["hits_cold"])
-    row = [f"{n}^3", f"{m['step']:.3f} ({m['step_wall']:.3f})", f"{m['cheap']:.3f}",
+    label = f"{n}^3" if n else f"{name} {'x'.join(str(c) for c in sc.mesh.cells)}"
+    row = [label, f"{m['step']:.3f} ({m['step_wall']:.3f})", f"{m['cheap']:.3f}",
            f"{m['full']:.3f}", f"{old:.3f}", f"{100 * old / m['step']:.0f}",
            f"{100 * m['cheap'] / m['step']:.1f}", f"{share:.1f}",
            f"{its} / {its_w}", f"{m['proj']:.3f} / {m['proj_warm']:.3f}",
@@ -124,6 +133,8 @@ def main():
     ap.add_argument("--every", type=int, default=None,
                     help="helicity_every for the share column (default: the scene option's)")
     ap.add_argument("--write", action="store_true", help="write the RESULTS.md section")
+    ap.add_argument("--scene", default=None,
+                    help="also this scene at its own mesh (e.g. magnetopause)")
     args = ap.parse_args()
     every = args.every or scn.load("field_loop_3d").output.helicity_every
     c0, t0 = time.process_time(), time.perf_counter()
@@ -134,13 +145,17 @@ def main():
               "reused; helicity row: with the vector-potential solve; old row: the cheap row, "
               "a second projection and the solve (every row before output.helicity_every). "
               f"Row / step % at helicity_every = {every}: (cheap + (helicity - cheap) / "
-              f"{every}) / step. Projection and helicity columns: cold (from zero; the "
-              "run's projection) / warm (from the last step's phi or A; the run's helicity), "
+              f"{every}) / step. Projection and helicity columns: cold (from zero) / "
+              "warm (from the last step's phi or A, as the run's projection and helicity), "
               "per step's iterations, CPU s; dB = max |B_warm - B_cold| / max |B|, dA the same "
               "for the vector potentials.", ""]
     rows = []
     for n in (int(s) for s in args.sizes.split(",")):
         row, _ = run_size(n, args.steps, every)
+        rows.append(row)
+        print(" | ".join(row), flush=True)
+    if args.scene:
+        row, _ = run_size(None, args.steps, every, args.scene)
         rows.append(row)
         print(" | ".join(row), flush=True)
     lines += _report.table(["cells", "step CPU (wall) s", "cheap row s", "helicity row s",

@@ -46,17 +46,22 @@ def test_helicity_only_on_its_rows(shared_tmp, comm):
 
 
 def test_rows_reuse_the_steps_projection():
-    """After a step the row's field is the projection the step made for the next one (equal,
-    bit for bit, to projecting the particles again); helicity=False leaves the helicity NaN
-    and the vector potential to a scene's recorder None; with it the helicity is that of the
-    field (a fresh solve, to 1e-9), and the recorder gets the row's A, not a second solve."""
+    """After a step the row's field is the projection the step made for the next one (no
+    solve in the row; projecting the particles again gives it to 1e-10); helicity=False
+    leaves the helicity NaN and the vector potential to a scene's recorder None; with it the
+    helicity is that of the field (a fresh solve, to 1e-9), and the recorder gets the row's
+    A, not a second solve."""
     sim = simulation.Simulation(scn.load("field_helix", TINY))
     sim.totals()
     sim.advance()
     off = sim.totals(helicity=False)
     B = sim.last_field
-    fresh, _ = sim.transfer.magnetic_field(sim.store)
-    assert np.array_equal(B, fresh)
+    assert B is sim.transfer._field_cache[1]
+    tr = sim.transfer
+    cold = Projection(sim.lm, sim.scene.solver.projection_rtol, geometry=(tr.volume0, tr.a0))
+    fresh = cold.project(tr.magnetization(sim.store)[0]).B
+    cold.destroy()
+    assert np.abs(B - fresh).max() < 1e-10 * np.abs(fresh).max()
     assert np.isnan(off["helicity"]) and np.isfinite(off["j_dot_b"])
     fd = sim._fields
     assert fd.potential_dot(B, "potential") is None
@@ -76,20 +81,23 @@ def test_rows_reuse_the_steps_projection():
 
 def test_warm_starts_give_the_cold_starts_field():
     """Over 3 steps of field_loop_3d (4^3), the projection from the last step's phi
-    (warm_start) gives the B of the projection from zero to 1e-10 of max |B|, both
-    solenoidal to DIVB_TOL; the helicity's solve from the last step's A (as the run's) gives
-    the curl of the cold solve's A to 1e-10 of max |B| and its helicity."""
+    (warm_start, as the run's own: its field too) gives the B of the projection from zero to
+    1e-10 of max |B|, both solenoidal to DIVB_TOL; the helicity's solve from the last step's
+    A (as the run's) gives the curl of the cold solve's A to 1e-10 of max |B| and its
+    helicity."""
     sim = simulation.Simulation(scn.load("field_loop_3d", TINY))
     tr = sim.transfer
-    warm = Projection(sim.lm, sim.scene.solver.projection_rtol,
-                      geometry=(tr.volume0, tr.a0), warm_start=True)
+    cold_p, warm = (Projection(sim.lm, sim.scene.solver.projection_rtol,
+                               geometry=(tr.volume0, tr.a0), warm_start=w) for w in (False, True))
     hot, cold = Helicity(sim.lm), Helicity(sim.lm)
     for _ in range(3):
         sim.advance()
+        assert tr.projection.warm_start and tr.projection.last_guess is not None
         M, _ = tr.magnetization(sim.store)
-        rc, rw = tr.projection.project(M), warm.project(M)
+        rc, rw = cold_p.project(M), warm.project(M)
         scale = np.abs(rc.B).max()
         assert np.abs(rw.B - rc.B).max() < 1e-10 * scale
+        assert np.abs(sim.field() - rc.B).max() < 1e-10 * scale
         assert rc.divb < DIVB_TOL and rw.divb < DIVB_TOL
         cold._x.set(0.0)
         aw, ac = hot.vector_potential(rc.B), cold.vector_potential(rc.B)
@@ -98,6 +106,6 @@ def test_warm_starts_give_the_cold_starts_field():
         hw, hc = hot.cell_dot(rc.B, aw), cold.cell_dot(rc.B, ac)
         assert abs(hw - hc) <= 1e-10 * hot.total_volume * scale**2
     assert hot.iterations > 0 and warm._warm
-    for obj in (warm, hot, cold):
+    for obj in (cold_p, warm, hot, cold):
         obj.destroy()
     sim.destroy()

@@ -157,7 +157,11 @@ run": field_loop_3d, the diagnostics row of each step) Jacobi-CG took 67 / 120 /
 iterations at 16 x 16 x 32 / 32 x 32 x 64 / 48 x 48 x 96 cells, 15 / 24 / 35 % of a step's
 CPU; starting from the previous row's A (the initial guess kept in the KSP) saved nothing
 (65-68 / 118-124 / 170-187 from A = 0): the part of C B the solve spends its iterations on is
-the particles' grid-scale noise, new every step. On a uniform periodic box the operator is
+the particles' grid-scale noise, new every step (measured again: 76-78 / 279-287 warm
+against 77-79 / 281-287 cold at 16^3 / 32^3 cells, A the same to 1e-10; RESULTS.md
+"Diagnostics cost in 3D"). So a run solves only on the rows of ``output.helicity_every``
+(flipfem/run/diagnostics.py), from the A of the last such row (carried by a checkpoint: a
+restart repeats the run bit for bit). On a uniform periodic box the operator is
 the projection's L (flipfem/field/projection.py) for each component (in Fourier, |g x a|^2
 + |g . a|^2 = |g|^2 |a|^2 for the mean-gradient symbol g), and the projection's "planes"
 preconditioner applied to each component, under right-preconditioned GMRES, made the count

@@ -74,11 +74,18 @@ families: 10 / 12 / 14 iterations on the uniform box, but 1000 and more on the d
 Tried and not kept. (a) GAMG's near-null space: the constants and the four checkerboards
 (Mat.setNearNullSpace) took 56 / 59 iterations at 16 x 16 x 32 against 47 (the exact null
 patterns make the coarse problems singular), T times {1, x, y, z} 14 at 16 x 16 x 32 without
-graph squaring but 60 and a GMRES breakdown at 32 x 32 x 64. (b) A warm start from the last
-projection's phi (``warm_start``, null-space components removed): at most one iteration
-fewer (the part of M that L phi removes is particle noise, new every step), and a restart
-would not repeat the run bit for bit (phi would depend on the projections before); it is off
-by default. (c) GAMG's threshold (0.01 to 0.1), no graph squaring, more smoothing steps, CG:
+graph squaring but 60 and a GMRES breakdown at 32 x 32 x 64. (b) (now used in runs) A warm start
+from the last projection's phi (``warm_start``, null-space components removed) saves at
+most one iteration on the field loop (the part of M that L phi removes is particle noise, new every
+step): 6-10 iterations a step cold, 0 or 1 fewer warm, the same CPU to 4 % at 16^3 / 32^3.
+It pays where the field has structure: on the magnetopause box (16 x 32 x 16) the count
+grows from 23 to 78 over the first 12 steps cold, to 54 warm, 21 % less CPU
+(benchmarks/bench_diagnostics_cost.py, RESULTS.md "Diagnostics cost in 3D"; B agrees with
+the cold start's to 1e-11 of max |B|). Off by default here; a run
+(:class:`flipfem.run.simulation.Simulation`) turns it on and keeps ``last_guess``, the phi
+its last solve started from, in the checkpoint: a restart starts that solve again from it
+(:meth:`Projection.start_from`) and repeats the run bit for bit.
+(c) GAMG's threshold (0.01 to 0.1), no graph squaring, more smoothing steps, CG:
 no fewer iterations or more time. In the preconditioner: the three families corrected
 together (additively) took 74 iterations against 25 on the sine-distorted box (they share
 the envelopes smooth in all three directions); the families applied again after GAMG
@@ -159,6 +166,9 @@ class Projection:
         self.phi = fem.Function(lm.Q1)
         self.rhs = fem.Function(lm.Q1)
         self._warm = False                  # self.phi holds a projection's phi
+        #: ``warm_start``: the owned phi the last solve started from (None: from zero), what a
+        #: checkpoint keeps so that a restart repeats that solve (:meth:`start_from`)
+        self.last_guess = None
         self.L = self._assemble()
         null = self._null_vectors()
         ns = PETSc.NullSpace().create(vectors=null, comm=self.comm)
@@ -325,6 +335,8 @@ class Projection:
         phi = np.zeros_like(self.phi.x.array)
         B, iterations = M, 0
         vec = compat.petsc_vec(self.phi)
+        self.last_guess = (self.phi.x.array[: vec.getLocalSize()].copy()
+                           if self.warm_start and self._warm else None)
         for round_ in range(MAX_ROUNDS):
             self.divergence(B)                      # D M, then the residual D B
             if pf.active:
@@ -370,6 +382,13 @@ class Projection:
             raise RuntimeError(f"projection solve failed: KSP reason {reason}, relative "
                                f"div B {divb:.2e}")
         return ProjectionResult(B=B, grad_phi=gphi, divb=divb, iterations=iterations)
+
+    def start_from(self, guess: np.ndarray) -> None:
+        """Start the next solve (``warm_start``) from the owned phi ``guess``, a
+        :attr:`last_guess`: given the same M, it repeats that solve bit for bit."""
+        n = compat.petsc_vec(self.phi).getLocalSize()
+        self.phi.x.array[:n] = guess
+        self._warm = True
 
     def relative_divergence(self, B: np.ndarray) -> float:
         """max_v |(D B)_v| / (max |B| max_v sum_c |A_cv|): round-off for a projected field."""

@@ -172,12 +172,12 @@ class FieldDiagnostics:
     mix of periodic directions and perfectly conducting walls: flipfem has no open boundaries)
     the row also has the helicity H = sum_c V_c B_c . (mean of A over the cell's vertices), A
     the Coulomb-gauge vector potential of :class:`flipfem.field.helicity.Helicity` with n x A = 0 on
-    the walls (one CG solve, warm-started from the last one's A). That solve costs about as
-    much as a step (field_loop_3d: 0.85 CPU-s against 1.0 s a step at 32^3), the rest of the
-    row a few % of one, so a run computes it only on the rows of ``output.helicity_every``
-    (``helicity=False`` in :meth:`row`: the column is NaN on the others). j_dot_b keeps the
-    wall vertices' tangential J (the wall's surface current, which the resistive E = eta P J
-    does not see; see :meth:`flipfem.field.helicity.Helicity.conducting_j_dot_b`).
+    the walls (one CG solve, warm-started from the last one's A). That solve costs nearly a
+    step (field_loop_3d at 32^3: 285 iterations, 0.76 CPU-s against 0.93 s a step), the rest
+    of the row 3.7 % of one, so a run computes it only on the rows of
+    ``output.helicity_every`` (``helicity=False`` in :meth:`row`: NaN on the others). j_dot_b
+    keeps the wall vertices' tangential J (the wall's surface current, which the resistive
+    E = eta P J does not see; see :meth:`flipfem.field.helicity.Helicity.conducting_j_dot_b`).
 
     Also in 3D: the rms of the parallel current, parallel_current_rms = sqrt(sum_c V_c
     (B_c . (Pi J)_c)^2 / sum_c V_c) (gauge-free, and non-zero where int J . B vanishes by

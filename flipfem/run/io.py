@@ -1249,8 +1249,7 @@ class Snapshots:
         if "tracer" in st.extra:  # the passive colour: cell tracer mass over cell mass
             cells["tracer"] = q[:, 1] / np.where(q[:, 0] > 0, q[:, 0], 1.0)
         if sim.transfer.magnetic:
-            B, _ = sim.transfer.magnetic_field(st)
-            cells["magnetic_field"] = np.asarray(B)
+            cells["magnetic_field"] = np.asarray(sim.field())     # the step's projection
         ids = comm.gather(lm.cell_logical, root=0)
         vals = {k: comm.gather(v, root=0) for k, v in cells.items()}
         n_global = comm.allreduce(len(st), op=MPI.SUM)

@@ -83,6 +83,10 @@ class Simulation:
         if store is None:
             self._check_seeded()
         self.transfer = flip.Transfer(self.lm, scene)
+        if self.transfer.magnetic:
+            # each projection starts from the last one's phi (a restart from the checkpoint's
+            # projection_guess, so that it repeats the run bit for bit)
+            self.transfer.projection.warm_start = True
         #: the prescribed flow of a kinematic scene (:mod:`flipfem.problems.kinematic`), else None
         self.kinematic = self._start_kinematic(fresh=store is None)
         #: figures of the moments' start from the vector potential (empty if not used)
@@ -185,6 +189,9 @@ class Simulation:
         hel = self._fields.helicity if self._fields is not None else None
         if hel is not None:
             arrays["helicity_potential"] = hel._x.getArray(readonly=True).copy()
+        guess = self.transfer.projection.last_guess if self.transfer.magnetic else None
+        if guess is not None:           # the owned phi the last projection started from
+            arrays["projection_guess"] = guess.copy()
         # solver.predictor = "extrapolate": the last step's change, per owned vertex
         if self._balance is not None and self._balance.f is not None:
             arrays["balance_force"] = self._balance.f.ravel().copy()
@@ -215,6 +222,13 @@ class Simulation:
             if self._fields is None:
                 self._fields = diagnostics.FieldDiagnostics(self.lm)
             self._fields.helicity._x.getArray()[:] = arrays["helicity_potential"]
+        guess = arrays.get("projection_guess")
+        if (guess is not None and self.transfer.magnetic
+                and len(guess) == self.lm.Q1.dofmap.index_map.size_local):
+            # the next projection, of the checkpoint's particles, is the last one before it
+            # (Transfer.end_step) again: from the same phi (not fitted to another partition,
+            # checkpoint.repartition: that restart starts from zero)
+            self.transfer.projection.start_from(np.asarray(guess, dtype=float))
         if scalars.get("predictor_dt") and "predictor_du" in arrays:
             self.step_solver.history = (
                 np.array(arrays["predictor_du"], dtype=float).reshape(-1, self.lm.dim),
@@ -401,11 +415,7 @@ class Simulation:
         have not changed since, else projected here."""
         row = totals(self.store, self.comm)
         if self.transfer.magnetic:
-            cached = self.transfer._field_cache
-            if cached is not None and cached[0] is self.store:
-                B = cached[1]       # divb and magnetic_energy are that projection's too
-            else:
-                B, _ = self.transfer.magnetic_field(self.store)
+            B = self.field()        # divb and magnetic_energy are its projection's
             self.last_field = B
             row["magnetic"] = self.transfer.magnetic_energy
             row["divb"] = self.transfer.divb
@@ -418,6 +428,16 @@ class Simulation:
             if self._resistive is not None and "helicity" in row:
                 row["helicity_resistive"] = self.helicity_resistive
         return row
+
+    def field(self) -> np.ndarray:
+        """The projected cell field B of the particles (magnetic scenes; collective): the one
+        the last step projected for the next (``Transfer.end_step``) where the particles have
+        not changed since, else projected now. The outputs take it from here, so that the
+        projections, warm-started one from the other, are the steps' only."""
+        cached = self.transfer._field_cache
+        if cached is not None and cached[0] is self.store:
+            return cached[1]
+        return self.transfer.magnetic_field(self.store)[0]
 
     def destroy(self) -> None:
         self.step_solver.destroy()
@@ -507,12 +527,11 @@ def grid_fields(sim, names) -> list:
             mom.x.array.reshape(-1, lm.dim)[:] /= np.where(mv > 0, mv, 1.0)[:, None]
             out.append(mom)
         elif name in ("magnetic_field", "magnetization", "phi") and sim.transfer.magnetic:
-            M, _ = sim.transfer.magnetization(st)
-            r = sim.transfer.projection.project(M)
+            B = sim.field()         # the step's projection (phi: its phi), or one now
             if name == "magnetic_field":
-                cell(name, r.B, vector=True)
+                cell(name, B, vector=True)
             elif name == "magnetization":
-                cell(name, M, vector=True)
+                cell(name, sim.transfer.magnetization(st)[0], vector=True)
             else:
                 phi = fem.Function(lm.Q1, name="phi")
                 phi.x.array[:] = sim.transfer.projection.phi.x.array
