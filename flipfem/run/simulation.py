@@ -96,15 +96,15 @@ class Simulation:
         self.step_solver = solver.LagrangianStep(self.lm, scene)
         self.t = 0.0
         self.step = 0
-        self._resistive = next((t for t in self.step_solver.terms if t.name == "resistive"),
-                               None)
-        #: 3D resistive scenes: sum over the steps of -2 dt int E . B, the resistive change of
-        #: the magnetic helicity since t = 0 (diagnostics column helicity_resistive)
         #: solver.well_balanced: the force of the initial equilibrium at rest (measured here
         #: for a new run, restored from the checkpoint for a continued one)
         self._balance = next((t for t in self.step_solver.terms if t.name == "balance"), None)
         if self._balance is not None and store is None:
             self._measure_equilibrium()
+        self._resistive = next((t for t in self.step_solver.terms if t.name == "resistive"),
+                               None)
+        #: 3D resistive scenes: sum over the steps of -2 dt int E . B, the resistive change of
+        #: the magnetic helicity since t = 0 (diagnostics column helicity_resistive)
         self.helicity_resistive = 0.0
         self.h = _cell_widths(self.lm)
         self._fields = None
@@ -143,10 +143,6 @@ class Simulation:
             raise SceneError(self.scene.source, f"initial ({self.scene.initial.kind})",
                              problem)
 
-    # -- checkpoint state ---------------------------------------------------------------------
-    def state(self) -> tuple[dict, dict]:
-        """What a continued run needs besides the scene: (scalars, this rank's arrays).
-
     def _measure_equilibrium(self) -> None:
         """F^eq of ``solver.well_balanced`` (collective): the force at rest of the initial
         condition's equilibrium, the condition with ``initial.amplitude = 0`` where it has a
@@ -169,6 +165,10 @@ class Simulation:
                 self.store, self.scene, self.moments_start = run, scene, figures
         self._balance.measure(self.step_solver, self.transfer.to_grid(store))
 
+    # -- checkpoint state ---------------------------------------------------------------------
+    def state(self) -> tuple[dict, dict]:
+        """What a continued run needs besides the scene: (scalars, this rank's arrays).
+
         Scalars: t, step, the last dt, the running resistive helicity change, the next free
         particle id (``next_particle_id``, the same on every rank); arrays: the
         resistive term's sustained current J0 (set at the first step) where it exists, the
@@ -186,6 +186,10 @@ class Simulation:
         if res is not None and res.J0 is not None:
             arrays["J0"] = res.J0
         scalars["J0"] = "J0" in arrays
+        if self._balance is not None and self._balance.f is not None:
+            arrays["balance_force"] = self._balance.f.ravel().copy()
+        if self.transfer.coverage0 is not None:
+            arrays["shift_coverage"] = self.transfer.coverage0.copy()
         hel = self._fields.helicity if self._fields is not None else None
         if hel is not None:
             arrays["helicity_potential"] = hel._x.getArray(readonly=True).copy()
@@ -193,10 +197,6 @@ class Simulation:
         if guess is not None:           # the owned phi the last projection started from
             arrays["projection_guess"] = guess.copy()
         # solver.predictor = "extrapolate": the last step's change, per owned vertex
-        if self._balance is not None and self._balance.f is not None:
-            arrays["balance_force"] = self._balance.f.ravel().copy()
-        if self.transfer.coverage0 is not None:
-            arrays["shift_coverage"] = self.transfer.coverage0.copy()
         history = self.step_solver.history
         scalars["predictor_dt"] = 0.0 if history is None else float(history[1])
         if history is not None:
@@ -218,6 +218,11 @@ class Simulation:
             self.store.next_id = int(scalars["next_particle_id"])
         if scalars.get("J0"):
             self._resistive.J0 = np.array(arrays["J0"])
+        if "shift_coverage" in arrays:
+            self.transfer.coverage0 = np.array(arrays["shift_coverage"], dtype=float)
+        if self._balance is not None and "balance_force" in arrays:
+            self._balance.f = np.array(arrays["balance_force"], dtype=float).reshape(
+                -1, self.lm.dim)
         if "helicity_potential" in arrays:
             if self._fields is None:
                 self._fields = diagnostics.FieldDiagnostics(self.lm)
@@ -232,11 +237,6 @@ class Simulation:
         if scalars.get("predictor_dt") and "predictor_du" in arrays:
             self.step_solver.history = (
                 np.array(arrays["predictor_du"], dtype=float).reshape(-1, self.lm.dim),
-        if "shift_coverage" in arrays:
-            self.transfer.coverage0 = np.array(arrays["shift_coverage"], dtype=float)
-        if self._balance is not None and "balance_force" in arrays:
-            self._balance.f = np.array(arrays["balance_force"], dtype=float).reshape(
-                -1, self.lm.dim)
                 float(scalars["predictor_dt"]))
 
     def _start_moments(self) -> None:
