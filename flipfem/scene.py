@@ -188,11 +188,11 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                "consistent mass matrix; flipfem.grid.solver.LagrangianStep._wall_projection)",
                choices=("pointwise", "mass_matrix")),
         Option("well_balanced", "bool", False,
-               "subtract the force at rest F(0) of the initial condition's equilibrium (the "
-               "condition with initial.amplitude = 0) from every step's force: that "
-               "equilibrium (hydrostatic, magnetostatic) then stays one to round-off on any "
-               "mesh, and the particle shifting aims at the initial coverage "
-               "(flipfem.grid.physics.balance)"),
+               "subtract the force and the cells' volume change of the initial condition's "
+               "equilibrium (the condition with initial.amplitude = 0, at rest or in steady "
+               "flow) from every step's: a hydrostatic or magnetostatic equilibrium then stays "
+               "one to round-off on any mesh, a shear layer nearly; the particle shifting aims "
+               "at the equilibrium's coverage (flipfem.grid.physics.balance)"),
         Option("hourglass", "float", 3.0,
                "grid-scale hourglass viscosity kappa, against the ringing instability "
                "(0 = off; its work heats the cells; 1e300 overflowed the force)", lo=0.0,

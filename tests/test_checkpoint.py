@@ -22,8 +22,8 @@ SCENES = {
                              "control.enabled=true", "control.interval=2",
                              "output.particles=true", "output.snapshots=3",
                              "output.fields_every=2"], 3),
-    # the well-balanced step's F^eq and the particle shifting's target coverage, on a
-    # jittered mesh
+    # the well-balanced step (its F^eq and the particle shifting's target coverage measured
+    # again from the scene by the continued run), on a jittered mesh
     "balanced": ("rayleigh_taylor", ["mesh.cells=[6, 12]", "particles.per_cell=[2, 2]",
                                      "mesh.jitter=0.1"], 3),
     # 3D resistive: the running helicity change helicity_resistive; the helicity every 2
@@ -221,7 +221,7 @@ def _gathered(store, comm):
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("case", ["magnetic", "magnetic_3d", "balanced"])
+@pytest.mark.parametrize("case", ["magnetic", "magnetic_3d"])
 def test_restart_on_another_partition_redistributes_the_state(case, comm):
     """A checkpoint written on another mesh partition (here: each rank's state handed to the
     mirror rank, size - 1 - r) is fitted to this one: the same particles, each in its
@@ -258,11 +258,10 @@ def test_restart_on_another_partition_redistributes_the_state(case, comm):
     assert np.all(store.cell < lm.num_owned)
     x = natural_x(lm, store)
     np.testing.assert_allclose(x, store.x, rtol=0, atol=1e-12)
-    for k in ("J0", "helicity_potential", "balance_force", "shift_coverage"):
+    for k in ("J0", "helicity_potential"):
         if k in arrays:
             assert np.array_equal(np.asarray(fitted[k]), np.asarray(arrays[k])), k
     assert ("J0" in arrays) == (case == "magnetic")
-    assert ("balance_force" in arrays) == ("shift_coverage" in arrays) == (case == "balanced")
     sim.destroy()
 
 

@@ -15,8 +15,7 @@ A checkpoint ``RUN_DIR/checkpoints/ckpt_<step>.h5`` (``step`` zero-padded to 9 d
   of ranks, gives the new particles the ids the uninterrupted run would;
 * ``rank_<r>/arrays/<name>``: other per-rank state (the resistive term's sustained current J0,
   the 3D helicity diagnostic's vector potential, the step predictor's last change
-  ``predictor_du``, the well-balanced step's ``balance_force`` and the particle shifting's
-  target ``shift_coverage``, the snapshots' sampling generator) and the
+  ``predictor_du``, the snapshots' sampling generator) and the
   rank's owned cells and vertices by logical id (``cell_logical``, ``dof_logical``);
 * ``run/...``: what the run loop carries (rank 0): the growth-fit history, the snapshot
   records so far, the steps already written to fields/particles.
@@ -506,9 +505,8 @@ def repartition(lm, store, arrays: dict) -> tuple[bool, dict]:
     each rank's owned cells and vertices by logical id (``cell_logical``, ``dof_logical``);
     where any rank's differ from this run's, the particles are sent to the ranks owning their
     cells (their cells, natural coordinates and positions are unchanged: the same logical
-    cell) and the vertex arrays (J0, the helicity potential, the step predictor's history,
-    the well-balanced F^eq) are taken by logical vertex, the shifting's target coverage by
-    logical cell. The continued run is then the same computation in another
+    cell) and the vertex arrays (J0, the helicity potential, the step predictor's history)
+    are taken by logical vertex. The continued run is then the same computation in another
     summation order (round-off), not bit for bit. A checkpoint without the ids (written
     before they were recorded) is checked instead: each particle's cell and natural
     coordinates must give back its position.
@@ -629,24 +627,21 @@ def _carry_ids(lm, store, has_ids: bool) -> None:
 def _vertex_arrays(lm, old: list[dict]) -> dict:
     """The vertex arrays of the checkpoint groups ``old`` (this rank's; each with its
     ``dof_logical``) on this run's partition, by logical vertex (collective): J0 on the local
-    (owned, then ghost) vertex rows; the helicity potential (a blocked PETSc array), the step
-    predictor's history and the well-balanced step's F^eq on the owned ones; the particle
-    shifting's target coverage on the owned cells (by logical cell); with this partition's
-    ``cell_logical`` and ``dof_logical``."""
+    (owned, then ghost) vertex rows; the helicity potential (a blocked PETSc array) and the
+    step predictor's history on the owned ones; with this partition's ``cell_logical`` and
+    ``dof_logical``."""
     comm = lm.comm
     n_owned = lm.Q1.dofmap.index_map.size_local
     out = {}
-    for name, new_ids, key in (("J0", lm.dof_logical, "dof_logical"),
-                               ("helicity_potential", lm.dof_logical[:n_owned], "dof_logical"),
-                               ("predictor_du", lm.dof_logical[:n_owned], "dof_logical"),
-                               ("balance_force", lm.dof_logical[:n_owned], "dof_logical"),
-                               ("shift_coverage", lm.cell_logical, "cell_logical")):
+    for name, new_ids in (("J0", lm.dof_logical),
+                          ("helicity_potential", lm.dof_logical[:n_owned]),
+                          ("predictor_du", lm.dof_logical[:n_owned])):
         if not comm.allreduce(any(name in a for a in old), op=MPI.LOR):
             continue
         ids, rows = [], []
         for a in old:
             if name in a:
-                i = np.asarray(a[key], dtype=np.int64)
+                i = np.asarray(a["dof_logical"], dtype=np.int64)
                 v = np.asarray(a[name])
                 # J0: local rows, owned first; the potential and the step predictor's
                 # history: values per owned vertex

@@ -63,8 +63,8 @@ class Transfer:
         self._u0 = self._work
         self._scalar = fem.Function(lm.Q1)
         self._vertex_volume = None
-        self.well_balanced = scene.solver.well_balanced
-        #: the particle shifting's target coverage V*^0 with solver.well_balanced, else None
+        #: the particle shifting's target coverage V*^0 with solver.well_balanced (set by
+        #: Simulation._measure_equilibrium), else None
         self.coverage0 = None
         self.shocked_count = 0
         #: this rank's shocked cells, pro-rata cells, non-positive energies (_reduce_counts)
@@ -679,8 +679,8 @@ class Transfer:
 
         r_c = V*_c / V_c - 1, V*_c = sum_p V_p W_c, measures how far the particles' arrangement
         leaves cell c over- (r > 0) or under-covered (r < 0), whatever the density; with
-        ``solver.well_balanced``, r_c = (V*_c - V*_c^0) / V_c, V*^0 the first call's coverage
-        (``coverage0``, carried by checkpoints). Particles
+        ``solver.well_balanced``, r_c = (V*_c - V*_c^0) / V_c, V*^0 the seeded coverage of
+        the initial equilibrium (``coverage0``, set by the simulation). Particles
         are displaced down its gradient, dx_v = beta sum_c r_c H_c A_cv / V_v (= -beta H grad r;
         no normal component at walls), interpolated with S_v, then relocated. H_c = sum_a
         t_a t_a^T, t_a the cell's mean edge vector along logical direction a, is the cell's
@@ -691,13 +691,11 @@ class Transfer:
         """
         lm, d = self.lm, self.d
         vstar = transfer.p2g_cell(lm, store, store.extra["volume"], self.shape)[:, 0]
-        if self.well_balanced:
-            # r_c = (V*_c - V*_c^0) / V_c: the coverage of the first shift is the target, so
-            # that an initial equilibrium is not resampled (on non-affine cells the seeded
-            # coverage is not 1: the unseeded Rayleigh-Taylor layer, balanced, still reached
+        if self.coverage0 is not None:
+            # r_c = (V*_c - V*_c^0) / V_c: the seeded coverage is the target, so that an
+            # initial equilibrium is not resampled (on non-affine cells the seeded coverage
+            # is not 1: the unseeded Rayleigh-Taylor layer, balanced, still reached
             # |u| = 2.6e-3 on the jittered mesh by t = 0.5, shifted towards V* = V)
-            if self.coverage0 is None:
-                self.coverage0 = vstar.copy()
             coverage = (vstar - self.coverage0) / self.volume0
         else:
             coverage = vstar / self.volume0 - 1.0

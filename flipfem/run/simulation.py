@@ -96,10 +96,12 @@ class Simulation:
         self.step_solver = solver.LagrangianStep(self.lm, scene)
         self.t = 0.0
         self.step = 0
-        #: solver.well_balanced: the force of the initial equilibrium at rest (measured here
-        #: for a new run, restored from the checkpoint for a continued one)
+        #: solver.well_balanced: the initial equilibrium's force (and volume change), measured
+        #: from the scene, for a new run and for a continued one alike
         self._balance = next((t for t in self.step_solver.terms if t.name == "balance"), None)
-        if self._balance is not None and store is None:
+        #: the equilibrium's grid state, kept where it flows (its F^eq depends on dt)
+        self._eq_grid = None
+        if self._balance is not None:
             self._measure_equilibrium()
         self._resistive = next((t for t in self.step_solver.terms if t.name == "resistive"),
                                None)
@@ -148,7 +150,11 @@ class Simulation:
         condition's equilibrium, the condition with ``initial.amplitude = 0`` where it has a
         seed amplitude (its seed, which may perturb density and pressure too, must not be
         balanced away: the Rayleigh-Taylor mode's own eigenfunction then grew 12 % slowly),
-        seeded as the run's particles are (:mod:`flipfem.grid.physics.balance`)."""
+        seeded as the run's particles are (:mod:`flipfem.grid.physics.balance`); its
+        particles' volume coverage is the particle shifting's target. At rest F^eq is
+        measured here; an equilibrium that flows (a shear layer) is measured at each step
+        whose dt differs from the last measured one (:meth:`advance`). A continued run measures
+        the same from the scene: nothing of it is in the checkpoint."""
         scene = self.scene
         params = dict(scene.initial.params)
         if "amplitude" in params:
@@ -163,7 +169,17 @@ class Simulation:
                 self._start_moments()
             finally:
                 self.store, self.scene, self.moments_start = run, scene, figures
-        self._balance.measure(self.step_solver, self.transfer.to_grid(store))
+        if "volume" in store.extra:
+            from flipfem.particles import transfer
+
+            self.transfer.coverage0 = transfer.p2g_cell(self.lm, store, store.extra["volume"],
+                                                        self.transfer.shape)[:, 0]
+        grid = self.transfer.to_grid(store)
+        moving = self.comm.allreduce(float(np.abs(grid.u0).max(initial=0.0)), op=MPI.MAX) > 0
+        if moving:
+            self._eq_grid = grid
+        else:
+            self._balance.measure(self.step_solver, grid)
 
     # -- checkpoint state ---------------------------------------------------------------------
     def state(self) -> tuple[dict, dict]:
@@ -174,10 +190,7 @@ class Simulation:
         resistive term's sustained current J0 (set at the first step) where it exists, the
         3D helicity diagnostic's vector potential (the initial guess of its next CG solve),
         and the step predictor's history (``predictor_du`` per owned vertex, its dt the
-        scalar ``predictor_dt``, 0 without one: :meth:`LagrangianStep.predict`), and the
-        well-balanced step's F^eq (``balance_force`` per owned vertex,
-        :mod:`flipfem.grid.physics.balance`) and the particle shifting's target coverage
-        (``shift_coverage`` per owned cell, :meth:`Transfer.even_out`)."""
+        scalar ``predictor_dt``, 0 without one: :meth:`LagrangianStep.predict`)."""
         scalars = {"t": self.t, "step": self.step, "dt": self.last_dt,
                    "helicity_resistive": self.helicity_resistive,
                    "next_particle_id": particles.first_free_id(self.comm, self.store)}
@@ -186,10 +199,6 @@ class Simulation:
         if res is not None and res.J0 is not None:
             arrays["J0"] = res.J0
         scalars["J0"] = "J0" in arrays
-        if self._balance is not None and self._balance.f is not None:
-            arrays["balance_force"] = self._balance.f.ravel().copy()
-        if self.transfer.coverage0 is not None:
-            arrays["shift_coverage"] = self.transfer.coverage0.copy()
         hel = self._fields.helicity if self._fields is not None else None
         if hel is not None:
             arrays["helicity_potential"] = hel._x.getArray(readonly=True).copy()
@@ -218,11 +227,6 @@ class Simulation:
             self.store.next_id = int(scalars["next_particle_id"])
         if scalars.get("J0"):
             self._resistive.J0 = np.array(arrays["J0"])
-        if "shift_coverage" in arrays:
-            self.transfer.coverage0 = np.array(arrays["shift_coverage"], dtype=float)
-        if self._balance is not None and "balance_force" in arrays:
-            self._balance.f = np.array(arrays["balance_force"], dtype=float).reshape(
-                -1, self.lm.dim)
         if "helicity_potential" in arrays:
             if self._fields is None:
                 self._fields = diagnostics.FieldDiagnostics(self.lm)
@@ -283,6 +287,8 @@ class Simulation:
         where = f"step {self.step + 1} at t = {self.t:.6g}"
         grid = self._to_grid(where)
         dt = self._time_step(grid, dt_max, where)
+        if self._eq_grid is not None and self._balance.dt != dt:
+            self._balance.measure(self.step_solver, self._eq_grid, dt)
         self.step_solver.begin(grid)
         return self._try_step(grid, dt, where)
 

@@ -1,34 +1,48 @@
 """The discrete equilibrium of the initial state (``solver.well_balanced``): the step's force
-less the force that the first step's grid state exerts at rest,
+and volume change less those of the initial condition's equilibrium,
 
-    F_v(u) -> F_v(u) - F_v^eq,    F_v^eq = F_v(0) of the initial equilibrium's grid state,
+    F_v(u) -> F_v(u) - F_v^eq,    V_c^{n+1} -> V_c^{n+1} - dV_c^eq,
 
-so that R(u) = M (u - u^n) - dt (F(u^theta) - F^eq). F(0) is the net vertex force with the
-mesh at rest, sum_c p_c A_cv + m_v g + the magnetic stress (the hourglass and the artificial
-viscosity vanish at rest); it does not depend on dt. An equilibrium that the continuous
-equations hold, the hydrostatic layer of Rayleigh-Taylor or a magnetostatic one, is an exact
-discrete equilibrium only where the cells' pressure sums and the vertex masses balance
-exactly, on parallelogram cells nearly: on a 16 x 48 box the unseeded Rayleigh-Taylor layer
-reached max |u| = 4.5e-5 by t = 0.5, on the sine map (distortion 0.45) 3.2e-4, on the jittered
-mesh (0.1) 2.3e-3, against a seed of 1e-3. With F^eq subtracted the layer stays at rest to
-round-off: the reference-state subtraction of atmospheric models (-grad (p - p_ref) -
-(rho - rho_ref) g, the reference hydrostatic), with the discrete reference the initial state
-itself.
+so that R(u) = M (u - u^n) - dt (F(u^theta) - F^eq), and the pressure, the internal energy,
+the frozen-in field and the particles' volumes see the cells' volume change less the
+equilibrium's own. F^eq and dV^eq are those of the equilibrium's grid state moving with its
+own velocity u^eq for a step of dt: at rest (dV^eq = 0) F^eq = F(0), the net vertex force
+sum_c p_c A_cv + m_v g + the magnetic stress, independent of dt; for a steady flow (a shear
+layer) F^eq = -R^eq(u^eq) / dt and dV^eq = V(x^n + dt u^eq) - V^n, measured again whenever dt
+changes.
+
+Why. An equilibrium of the continuous equations is an exact discrete one only where the
+discretization holds it exactly, on parallelogram cells nearly:
+- the hydrostatic layer of Rayleigh-Taylor, unseeded, reached max |u| = 4.5e-5 by t = 0.5 on
+  a 16 x 48 box, 3.2e-4 on the sine map (distortion 0.45), 2.3e-3 on the jittered mesh
+  (0.1), against a seed of 1e-3 (the cells' pressure sums against the vertex masses); with
+  F^eq, round-off on all three;
+- the tanh shear layer of Kelvin-Helmholtz (16 x 32, sine map 0.45): the Q1 velocity of
+  U(y) e_x changes the volumes of non-affine cells, and the unseeded run grew the seeded
+  k-mode to |a| = 7.9e-5 by t = 0.5; with F^eq alone the first step is exact but the
+  volume changes accumulate in the particles' volumes and energies (back to 8.4e-4 in
+  v_y by step 5); with dV^eq too, |a| = 8.2e-7. The seeded fit, +40 % off the eigenvalue
+  without, comes out +5.1 %.
+This is the reference-state subtraction of atmospheric models (-grad (p - p_ref) - (rho -
+rho_ref) g), with the discrete reference the initial equilibrium itself.
 
 The equilibrium is the initial condition without its seed (``initial.amplitude = 0`` where
 the condition has one), seeded on the run's particles' positions
 (:meth:`flipfem.run.simulation.Simulation._measure_equilibrium`): the seed is not balanced
 away (the Rayleigh-Taylor eigenfunction perturbs density and pressure too; balancing the
-seeded state's F(0) slowed its growth by 12 %). F^eq is a fixed forcing of the size of the
-discretization error: it does work F^eq . u dt that the cells' energy does not supply (total
-energy is conserved to that, not to the solver tolerance), and it stays where it was while
-the flow departs from the equilibrium, an error of the order the discretization made anyway.
+seeded state's F(0) slowed its growth by 12 %). With it the particle shifting
+(``particles.shift``) aims at the equilibrium's seeded coverage instead of a uniform one
+(:meth:`flipfem.run.flip.Transfer.even_out`): on non-affine cells the seeded coverage is not
+uniform, and shifting it towards uniform resampled the layer (jittered mesh, balanced:
+|u| = 2.6e-3 by t = 0.5; with the target, round-off). A continued run measures all of it from
+its scene again.
 
-F^eq is measured once, when a run starts, and carried by checkpoints (``balance_force``).
-With it, the particle shifting (``particles.shift``) takes the first step's coverage as its
-target (:meth:`flipfem.run.flip.Transfer.even_out`): on non-affine cells the seeded coverage
-is not uniform, and shifting it towards uniform resampled the layer (jittered mesh, balanced:
-|u| = 2.6e-3 by t = 0.5; with the target, round-off).
+The cost of it. F^eq does work F^eq . u dt and dV^eq takes p dV^eq from no cell's energy: the
+total energy is kept to those (the size of the discretization error), not to the solver
+tolerance. Both stay fixed on the mesh as the flow departs from the equilibrium: an error of
+the order the discretization made anyway, but not zero. A step retried at dt/2 uses the
+figures of the dt they were measured for. dV^eq enters the compiled residual
+(:mod:`flipfem.grid.physics.fused`) only, not the terms' own methods.
 """
 
 from __future__ import annotations
@@ -36,17 +50,24 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from mpi4py import MPI
 
 
 class Balance:
-    """The ``well_balanced`` correction: a nodal force -F^eq (module docstring)."""
+    """The ``well_balanced`` correction: a nodal force -F^eq and a volume change -dV^eq
+    (module docstring)."""
 
     name = "balance"
 
     def __init__(self, scene, lm):
         self.d = lm.dim
-        #: F^eq on the owned vertex dofs, (n_owned, d), or None before the first step
+        self.cell_dofs = lm.cell_dofs
+        #: F^eq on the owned vertex dofs, (n_owned, d), or None before it is measured
         self.f = None
+        #: dV^eq per owned cell for a steady equilibrium flow, else None
+        self.dveq = None
+        #: the dt F^eq and dV^eq were measured for (None: at rest, any dt)
+        self.dt = None
 
     def begin(self, grid) -> None:
         """Nothing per step: F^eq is fixed."""
@@ -59,16 +80,26 @@ class Balance:
     def pc_blocks(self, a0, dt, theta, out) -> None:
         """F^eq does not depend on u: no preconditioner block."""
 
-    def measure(self, step, grid) -> None:
-        """Set F^eq = F(0) of ``grid`` (collective): the residual at u = u^n = 0 with dt = 1 is
-        R(0) = -F(0), its wall rows (I - Q) F(0) and its periodic slave rows 0, which is what
-        the constrained rows then need. The step is begun again with ``grid`` afterwards by
-        the caller."""
-        rest = dataclasses.replace(grid, u0=np.zeros_like(grid.u0), u0_particles=None)
-        self.f = None
+    def measure(self, step, grid, dt: float | None = None) -> None:
+        """Set F^eq (and for a flowing ``grid``, dV^eq at ``dt``) from the equilibrium's grid
+        state ``grid`` (collective). The residual at u = u^n = u^eq is R = -dt F^eq, its
+        wall rows (I - Q) F^eq and its periodic slave rows 0, what the constrained rows then
+        need; at rest it is taken with dt = 1. The caller begins the step with its own grid
+        afterwards."""
+        from flipfem.grid import operators
+
+        moving = dt is not None and step.comm.allreduce(
+            float(np.abs(grid.u0).max(initial=0.0)), op=MPI.MAX) > 0.0
+        eq = dataclasses.replace(grid, u0=grid.u0.copy() if moving else np.zeros_like(grid.u0),
+                                 u0_particles=None)
+        self.f = self.dveq = None
         saved_dt = getattr(step, "dt", None)
-        step.begin(rest)
-        step.dt = 1.0
-        R = step.residual(np.zeros((step.n_owned, self.d)))
+        step.begin(eq)        # the wall conditions on u^eq, as a run's u^n gets them
+        step.dt = dt if moving else 1.0
+        if moving:
+            _, v1, _ = operators.step_geometry(eq.x0, eq.a0, eq.u0, self.cell_dofs, dt)
+            self.dveq = v1 - eq.volume0
+        R = step.residual(eq.u0[: step.n_owned].copy())
+        self.f = -np.asarray(R, dtype=np.float64).reshape(step.n_owned, self.d) / step.dt
+        self.dt = dt if moving else None
         step.dt = saved_dt
-        self.f = -np.asarray(R, dtype=np.float64).reshape(step.n_owned, self.d)

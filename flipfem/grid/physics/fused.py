@@ -113,8 +113,9 @@ def _cells_body(d, nv, u, u0, th, dt, cell_dofs, x0, m0, a0, v0,
             vol = _quad_step(x0[c], dxc, ab)
         else:
             vol = hex_step_moments(m0[c], dxc, mh, dm, qq, ab)
-        v1[c] = vol
         vmin = min(vmin, vol)
+        vol -= v1[c]     # v1 holds dV^eq on entry (solver.well_balanced, a steady flow) or 0
+        v1[c] = vol
         dv = vol - v0[c]
         if pres:
             rv1 = r[c] * vol
@@ -364,6 +365,7 @@ class FusedResidual:
         self.pressure = by.get("hydro")
         self.magnetic = by.get("magnetic")
         self.hourglass = by.get("hourglass")
+        self.balance = by.get("balance")
         self.nodal = [t for t in step.terms if hasattr(t, "nodal_force")]
         imap = step.V.dofmap.index_map
         pf = step._pf
@@ -406,6 +408,11 @@ class FusedResidual:
                 self.hvec = lm.halo_vector(nk * d)
         self._n = n
         self._geo_work = None
+
+    def _dveq(self, dt: float) -> np.ndarray:
+        """The well-balanced step's dV^eq (0 without a steady equilibrium flow)."""
+        b = self.balance
+        return 0.0 if b is None or b.dveq is None else b.dveq
 
     def _new_step(self, grid) -> None:
         """Per-step outputs (fresh arrays, so that a step's results are not overwritten by the
@@ -469,6 +476,7 @@ class FusedResidual:
         if grid.x0 is not self._x0:  # the moments of the step-start mesh (3D)
             self.m0 = hex_moments(grid.x0) if d == 3 else _E3
             self._x0 = grid.x0
+        self.v1[:] = self._dveq(dt)
         vmin = cells(ua, grid.u0, th, dt, self.cell_dofs, grid.x0, self.m0, grid.a0,
                      grid.volume0, *pargs, *bargs, *hargs, self.ut, fa, self.v1, self.e1,
                      self.pstar, self.B1)
