@@ -189,8 +189,10 @@ class Simulation:
         particle id (``next_particle_id``, the same on every rank); arrays: the
         resistive term's sustained current J0 (set at the first step) where it exists, the
         3D helicity diagnostic's vector potential (the initial guess of its next CG solve),
-        and the step predictor's history (``predictor_du`` per owned vertex, its dt the
-        scalar ``predictor_dt``, 0 without one: :meth:`LagrangianStep.predict`)."""
+        the phi the last projection started from (``projection_guess`` per owned vertex: the
+        restart's first projection starts from it too), and the step predictor's history
+        (``predictor_du`` per owned vertex, its dt the scalar ``predictor_dt``, 0 without
+        one: :meth:`LagrangianStep.predict`)."""
         scalars = {"t": self.t, "step": self.step, "dt": self.last_dt,
                    "helicity_resistive": self.helicity_resistive,
                    "next_particle_id": particles.first_free_id(self.comm, self.store)}
