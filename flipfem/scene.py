@@ -265,8 +265,9 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
         Option("folder", "str", "", "output folder (default runs/<name>-<date>-<time>)"),
         Option("diagnostics_every", "int", 1, "steps between rows of diagnostics.csv", lo=1),
         Option("helicity_every", "int", 20, "steps between the diagnostics rows that have the "
-               "magnetic helicity (3D: its vector potential is a global CG solve, costing "
-               "about a step; the other rows write nan there)", lo=1),
+               "magnetic helicity: the first row of every helicity_every steps (3D: its vector "
+               "potential is a global CG solve, costing about a step; the other rows write "
+               "nan there)", lo=1),
         Option("fields_every", "int", 0, "steps between XDMF field frames (0: first and last)",
                lo=0),
         Option("particles_every", "int", 0, "steps between HDF5 particle dumps (0: first and "

@@ -45,6 +45,15 @@ def test_helicity_only_on_its_rows(shared_tmp, comm):
     comm.Barrier()
 
 
+def test_helicity_cadence_with_sparser_rows():
+    """With rows every 2 steps and the helicity every 3, the helicity rows are the first of
+    each 3 steps (0, 4, 6, 10, 12); with rows every 5 steps, every row has it."""
+    rows = range(0, 14, 2)
+    assert [s for s in rows if diagnostics.helicity_due(s, 3, 2)] == [0, 4, 6, 10, 12]
+    assert all(diagnostics.helicity_due(s, 3, 5) for s in range(0, 30, 5))
+    assert [s for s in range(7) if diagnostics.helicity_due(s, 2)] == [0, 2, 4, 6]
+
+
 def test_rows_reuse_the_steps_projection():
     """After a step the row's field is the projection the step made for the next one (no
     solve in the row; projecting the particles again gives it to 1e-10); helicity=False

@@ -331,6 +331,14 @@ FIELD_COLUMNS = ("current_max", "current_rms", "vorticity_rms", "j_dot_b",
                  "parallel_current_rms", "b_dot_omega")
 
 
+def helicity_due(step: int, every: int, rows_every: int = 1) -> bool:
+    """Whether the diagnostics row of ``step`` has the helicity (``output.helicity_every`` =
+    ``every``, rows every ``rows_every`` steps): the first row of every ``every`` steps, so
+    one row in each window [k every, (k + 1) every) where rows are denser, every row where
+    they are sparser (a function of the step: a restart continues the cadence)."""
+    return step % every < rows_every
+
+
 def has_helicity(lm) -> bool:
     """Whether the field diagnostics of ``lm`` include the helicity: 3D (periodic directions
     and perfectly conducting walls, where n x A = 0; :mod:`flipfem.field.helicity`)."""

@@ -1238,7 +1238,8 @@ def _step_outputs(run: _Run, diag, info: dict) -> None:
                       divb=sim.transfer.divb if sim.transfer.magnetic else None)
     if sim.step % o.diagnostics_every == 0:
         diag.write({"step": sim.step, "time": sim.t,
-                    **sim.totals(helicity=sim.step % o.helicity_every == 0), **run.mode_row(),
+                    **sim.totals(helicity=diagnostics.helicity_due(
+                        sim.step, o.helicity_every, o.diagnostics_every)), **run.mode_row(),
                     **run.scene_row(),
                     "particles": run.comm.allreduce(len(sim.store), op=MPI.SUM),
                     "wall_seconds": time.perf_counter() - run.t0,
