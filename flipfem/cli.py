@@ -53,7 +53,8 @@ EXIT_CODES = """exit status:
 #: scene keys a restart may change (--set); anything else would not continue the same run
 RESTART_SAFE = frozenset({
     "time.end", "time.max_steps",
-    "output.diagnostics_every", "output.fields_every", "output.particles_every",
+    "output.diagnostics_every", "output.helicity_every", "output.fields_every",
+    "output.particles_every",
     "output.checkpoint_every", "output.checkpoint_seconds", "output.checkpoint_keep",
     "solver.snes_rtol", "solver.snes_atol", "solver.snes_max_it", "solver.ksp_rtol",
     "solver.ksp_max_it", "solver.field_transfer_rtol", "solver.projection_rtol",

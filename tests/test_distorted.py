@@ -152,11 +152,12 @@ def kh_eigenvalue():
 
 def test_kelvin_helmholtz_growth_of_the_seeded_response_on_a_distorted_mesh():
     """KH 16 x 32, sine-distorted (mesh.distortion = 0.45, 8.5 degrees of skew at the layer):
-    the shear flow is not a discrete equilibrium on non-affine cells (the Q1 interpolant of
-    U(y) changes their volumes), and the sine's period along x is the seeded mode's, so an
-    unseeded run grows a k-mode of its own (at t = 0.5 as large as the seeded run's). The
-    response to the seed, a_seeded(t) - a_unseeded(t) (complex), grows at the eigenvalue:
-    measured -1.37 % (order-2 hourglass filter; -2.37 % with one pass, -0.36 % with the plain
+    without the scene's solver.well_balanced the shear flow is not a discrete equilibrium on
+    non-affine cells (the Q1 interpolant of U(y) changes their volumes), and the sine's period
+    along x is the seeded mode's, so an unseeded run grows a k-mode of its own (at t = 0.5 as
+    large as the seeded run's). The response to the seed, a_seeded(t) - a_unseeded(t)
+    (complex), grows at the eigenvalue: measured -1.30 % with the balance, -1.37 % without
+    (order-2 hourglass filter; -2.37 % with one pass, -0.36 % with the plain
     square L1^2, -0.02 % without any hourglass viscosity; the box -0.33 %). Bound: the box
     test's 5 %."""
     t, a = kh_history([KH_DISTORTION])
@@ -167,13 +168,16 @@ def test_kelvin_helmholtz_growth_of_the_seeded_response_on_a_distorted_mesh():
 
 
 def test_kelvin_helmholtz_seeded_growth_on_a_distorted_mesh():
-    """The user's view of the run above: the fit of |a_seeded| itself. The box test's 5 % is
-    not met: the shear layer's equilibrium error on non-affine cells drives the seeded
-    k-mode itself (the unseeded run's own k-mode adds to the seed's): measured +40.0 %
-    (seed 1e-4). Bounds: faster than the eigenvalue, within 60 % of it."""
+    """The user's view of the run above: the fit of |a_seeded| itself, with the scene's
+    solver.well_balanced (the shear layer's own volume change and force subtracted, so that
+    the unseeded layer's k-mode is 1.8e-7 at t = 0.5): measured +3.75 % (fit residual 0.021;
+    -1.22 % with particles.shift = 0). Without the balance the layer's equilibrium error on
+    non-affine cells drove the seeded k-mode itself: +40.0 % (residual 0.21). Bounds: the box
+    test's 5 %, residual below 0.05; the target of 1 % is not met."""
     t, a = kh_history([KH_DISTORTION])
     fit = diagnostics.fit_growth(t, np.abs(a), 0.25, 2.5)
-    assert 1.0 < fit.rate / kh_eigenvalue() < 1.6, fit
+    assert fit.residual < 0.05, fit
+    assert fit.rate == pytest.approx(kh_eigenvalue(), rel=0.05), fit
 
 
 # -- the validation tests' twins -------------------------------------------------------------

@@ -15,7 +15,8 @@ A checkpoint ``RUN_DIR/checkpoints/ckpt_<step>.h5`` (``step`` zero-padded to 9 d
   of ranks, gives the new particles the ids the uninterrupted run would;
 * ``rank_<r>/arrays/<name>``: other per-rank state (the resistive term's sustained current J0,
   the 3D helicity diagnostic's vector potential, the step predictor's last change
-  ``predictor_du``, the snapshots' sampling generator) and the
+  ``predictor_du``, the phi the last projection started from ``projection_guess``, the
+  snapshots' sampling generator) and the
   rank's owned cells and vertices by logical id (``cell_logical``, ``dof_logical``);
 * ``run/...``: what the run loop carries (rank 0): the growth-fit history, the snapshot
   records so far, the steps already written to fields/particles.
