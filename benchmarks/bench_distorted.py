@@ -20,7 +20,20 @@ wave (2n x n x 1, 4 n steps per period, one period: tests/test_waves.py's run) a
 32, each on the box, sine-distorted by the same map at every resolution (mesh.distortion =
 0.45 n / 16, in x and y) and randomly perturbed (mesh.jitter = 0.1: a different, non-smooth
 mesh at every resolution): phase-speed errors and their orders; for the Alfven wave also the
-amplitude loss per period and the order of the mode error |a(t)/a(0) - exp(-i omega t)|.
+amplitude loss per period and the orders of the loss and of the mode error
+|a(t)/a(0) - exp(-i omega t)|.
+
+``--case mhd``: the distorted-mesh twins of the MHD (and remaining) validation tests, each
+with the box test's own run function where it has one (tests/test_distorted.py,
+test_waves.py, test_field_loop_3d.py; tests/ is put on the path) on the box, the sine map
+(mesh.distortion = 0.45, or the same map 0.45 n / n0 under refinement where said) and the
+jittered mesh (mesh.jitter = 0.1): MHD KH growth (B along the flow, Alfven Mach 10; the
+seed's response, boosted by 5 V0), 2D fast / slow waves, resistive decay of a sine field,
+the 3D field loop (8 x 8 x 16 at three speeds, 12 x 12 x 24 and 16 x 16 x 32 moving), the
+2.5D Alfven wave over 10 periods, energy at theta = 1/2 over 200 steps, the Joule heat
+balance, the helicity of a helical field and its budget, the whole-cycle energy of the
+default MHD KH scene over 200 steps, Brio-Wu's normal field and Rayleigh-Taylor at Atwood
+0.98 with particle control; ``--twins`` picks some (a subset writes its own section).
 
 ``--case equilibrium``: which piece breaks the shear's equilibrium on the distorted KH mesh
 (16 x 32, mesh.distortion = 0.45, initial.amplitude = 0): max |v_y| of the particles after the
@@ -34,6 +47,7 @@ Usage::
     .venv/bin/python benchmarks/bench_distorted.py [--cells 16,32,64] [--variants "order 2"]
     .venv/bin/python benchmarks/bench_distorted.py --case waves
     .venv/bin/python benchmarks/bench_distorted.py --case equilibrium
+    .venv/bin/python benchmarks/bench_distorted.py --case mhd [--twins kh,loop3d]
 """
 
 from __future__ import annotations
@@ -45,7 +59,7 @@ import time
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 import numpy as np
-from _report import header, table, write_section
+from _report import header, load_average, table, write_section
 
 from flipfem import scene as scn
 from flipfem.geometry import mesh
@@ -131,7 +145,7 @@ def waves_case():
             cpu += time.process_time() - c0
             wall += time.perf_counter() - w0
         row = ["sound", name, " / ".join(f"{100 * e:+.3f} %" for e in errs), orders(errs),
-               "", "", f"{wall:.0f} s", f"{cpu:.0f} s"]
+               "", "", "", f"{wall:.0f} s", f"{cpu:.0f} s"]
         print(" | ".join(row), flush=True)
         rows.append(row)
     for name, make in meshes.items():
@@ -146,11 +160,12 @@ def waves_case():
                " / ".join(f"{100 * m.speed_error:+.3f} %" for m in ms),
                orders([m.speed_error for m in ms]),
                " / ".join(f"{100 * m.loss_per_period:.3f} %" for m in ms),
+               orders([m.loss_per_period for m in ms]),
                orders([m.mode_error for m in ms]), f"{wall:.0f} s", f"{cpu:.0f} s"]
         print(" | ".join(row), flush=True)
         rows.append(row)
     lines += table(["wave", "mesh", "phase-speed error", "order", "loss per period",
-                    "order (mode error)", "wall", "CPU"], rows)
+                    "order (loss)", "order (mode error)", "wall", "CPU"], rows)
     write_section("waves-distorted", lines)
 
 
@@ -198,12 +213,426 @@ def equilibrium_case():
     write_section("shear-equilibrium-distorted", lines)
 
 
+# -- --case mhd: the MHD validation twins --------------------------------------------------------
+def _tests():
+    """The test modules whose run functions the twins reuse (tests/ on the path)."""
+    import sys
+    from pathlib import Path
+
+    here = str(Path(__file__).resolve().parents[1] / "tests")
+    if here not in sys.path:
+        sys.path.insert(0, here)
+    import test_distorted
+
+    return test_distorted
+
+
+SINE, JITTER = "mesh.distortion=0.45", "mesh.jitter=0.1"
+TWIN_MESHES = {"box": [], "sine": [SINE], "jitter": [JITTER]}
+
+
+def _pct(x):
+    return f"{100 * x:+.2f} %"
+
+
+def twin_kh():
+    """MHD KH, B = 0.1 along the flow: the growth fit of |a| and of the seed's response
+    against the eigenvalue, and the response's rate change when boosted by 5 V0."""
+    td = _tests()
+    ref = td.mhd_kh_eigenvalue()
+    rows = []
+    for name, over in TWIN_MESHES.items():
+        seeded, resp = td.mhd_kh_fits(over)
+        seeded5, resp5 = td.mhd_kh_fits(over, boost=5.0)
+        r, r5 = (seeded, seeded5) if name == "box" else (resp, resp5)
+        rows.append((name, f"seeded {_pct(seeded.rate / ref - 1)} (residual "
+                     f"{seeded.residual:.2g}); response {_pct(resp.rate / ref - 1)} (residual "
+                     f"{resp.residual:.2g}); boosted by 5 V0: rate change "
+                     f"{r5.rate / r.rate - 1:+.1e}"))
+    return ("MHD KH 16 x 32, B = 0.1 along the flow (Alfven Mach 10): growth rate from the "
+            f"eigenvalue {ref:.5f}, fit over t in [0.25, 2.5]", rows)
+
+
+def twin_waves2d():
+    """test_waves' 2D fast and slow waves, 72 x 36 cells, half a period."""
+    import test_waves
+
+    _tests()
+    rows = []
+    for name, over in TWIN_MESHES.items():
+        out = []
+        for kind, steps in (("fast", 32), ("slow", 64)):
+            m = test_waves.run(kind, 36, "2d", steps, extra=tuple(over))
+            out.append(f"{kind} {_pct(m.speed_error)}, loss {_pct(m.loss_per_period)} per "
+                       "period")
+        rows.append((name, "; ".join(out)))
+    return "fast / slow waves (2D), 32.2 cells per wavelength, half a period", rows
+
+
+def twin_resistive():
+    """test_resistive's sine-field decay at 16 / 32 / 64 cells per wavelength."""
+    import tempfile
+    from pathlib import Path
+
+    td = _tests()
+    exact = 1e-2 * (2 * np.pi) ** 2
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, over in TWIN_MESHES.items():
+            err, drift, divb = [], [], 0.0
+            for n in (16, 32, 64):
+                rate, d, db = td.resistive_decay(Path(tmp), n, over)
+                err.append(rate / exact - 1.0)
+                drift.append(d)
+                divb = max(divb, db)
+            order = -np.polyfit(np.log([16, 32, 64]), np.log(np.abs(err)), 1)[0]
+            rows.append((name, " / ".join(_pct(e) for e in err) + f" (order {order:.2f}); "
+                         f"energy change at 64 cells {drift[-1]:+.1e} W0; max div B "
+                         f"{divb:.1e}"))
+    return ("resistive decay of B_x = B0 sin(2 pi z), 4 x n cells (sine 0.45 at every n: "
+            "a map of the cell scale), rate error", rows)
+
+
+def twin_loop3d():
+    """test_field_loop_3d's tilted loop: energy kept (moving, 5x, at rest), max |B . a| at
+    t = 0 and over the run; the moving loop at 12 x 12 x 24 and 16 x 16 x 32 too (sine:
+    the same map, mesh.distortion = 0.45 n / 8)."""
+    _tests()
+    import test_field_loop_3d as fl
+
+    rows = []
+    for name, over in TWIN_MESHES.items():
+        r = {v: fl.loop_run(v, *over) for v in ("[1.0, 1.0, 2.0]", "[5.0, 5.0, 10.0]",
+                                                 "[0.0, 0.0, 0.0]")}
+        m = r["[1.0, 1.0, 2.0]"]
+        text = (f"8x8x16: kept {m['kept']:.7f} (5x {r['[5.0, 5.0, 10.0]']['kept']:.7f}, at "
+                f"rest {r['[0.0, 0.0, 0.0]']['kept']:.7f}), max |B . a| {m['axial'][0]:.1e} "
+                f"A0 at t = 0, {m['axial'].max():.1e} over the run, div B "
+                f"{max(x['divb'] for x in r.values()):.1e}")
+        for n in (12, 16):
+            mo = [f"mesh.distortion={0.45 * n / 8}"] if name == "sine" else list(over)
+            q = fl.loop_run("[1.0, 1.0, 2.0]", f"mesh.cells=[{n}, {n}, {2 * n}]", *mo)
+            text += (f"; {n}x{n}x{2 * n}: kept {q['kept']:.7f}, |B . a| {q['axial'][0]:.1e} / "
+                     f"{q['axial'].max():.1e}")
+        rows.append((name, text))
+    return ("3D field loop, axis (1, 0, 2)/sqrt 5, v = (1, 1, 2), dt = 0.05, t = 1", rows)
+
+
+def alfven_periods(n, periods, over):
+    """The 2.5D Alfven wave (bench_alfven_transfer.py's run, interpolated field transfer)
+    over ``periods`` periods: cells per wavelength, fitted loss per period, |a| after the
+    last period, phase-speed error."""
+    from flipfem.run import waves
+
+    o = waves.box("alfven", n, "2.5d", 2 * n)
+    period = float(next(x for x in o if x.startswith("time.end=")).split("=")[1])
+    sim = simulation.Simulation(scn.load("alfven_wave", [*o, *over]))
+    try:
+        m = waves.measure(sim, "alfven", t_end=periods * period)
+    finally:
+        sim.destroy()
+    return m.cells_per_wavelength, m.loss_per_period, m.amplitude_at(
+        [periods * period])[0], m.speed_error
+
+
+def twin_alfven10(periods=10):
+    """The 2.5D Alfven wave over 10 periods at 7.2 / 16.1 / 32.2 cells per wavelength."""
+    rows = []
+    for name in TWIN_MESHES:
+        out = []
+        for n in (8, 18, 36):
+            over = {"box": [], "sine": [f"mesh.distortion={0.45 * n / 16}"],
+                    "jitter": [JITTER]}[name]
+            cpw, loss, amp, speed = alfven_periods(n, periods, over)
+            out.append((cpw, loss, amp, speed))
+        rows.append((name, " / ".join(f"{c:.1f}" for c, *_ in out) + " cells: loss per period "
+                     + " / ".join(_pct(x[1]) for x in out) + f"; |a| after {periods} periods "
+                     + " / ".join(f"{x[2]:.4f}" for x in out) + "; speed "
+                     + " / ".join(_pct(x[3]) for x in out)))
+    return (f"Alfven wave (2.5D), 2n x n x 1 cells (n = 8 / 18 / 36), 2n steps per period, "
+            f"{periods} periods, interpolated field transfer; sine: mesh.distortion = "
+            "0.45 n / 16 (the same map)", rows)
+
+
+def conservation_drift(over, density="particle_volume", shift=0.3):
+    """test_hydro's periodic-box conservation run (16 x 8, theta = 1/2, 200 steps) with
+    ``over``: |dE| / E_kin, mass and momentum changes."""
+    sim = simulation.Simulation(scn.load("sound_wave", [
+        f'solver.density="{density}"', f"particles.shift={shift}", "initial.amplitude=0.05",
+        "initial.modes=[1, 1]", "mesh.cells=[16, 8]", "mesh.size=[1.0, 0.5]",
+        "particles.per_cell=[2, 2]", "solver.snes_rtol=1e-10", "time.cfl=1.0", *over]))
+    u = sim.store.velocity
+    u += np.array([0.3, -0.2])
+    e0 = simulation.totals(sim.store)
+    scale = float(np.sum(sim.store.mass * np.linalg.norm(u, axis=1)))
+    for _ in range(200):
+        sim.advance()
+    e1 = simulation.totals(sim.store)
+    sim.destroy()
+    dm = abs(e1["mass"] / e0["mass"] - 1)
+    dp = max(abs(e1[c] - e0[c]) for c in ("momentum_x", "momentum_y")) / scale
+    return abs(e1["total"] - e0["total"]) / e0["kinetic"], dm, dp
+
+
+def twin_energy():
+    rows = []
+    for name, over in TWIN_MESHES.items():
+        out = []
+        for density, shift in (("particle_volume", 0.3), ("cell", 0.0)):
+            de, dm, dp = conservation_drift(over, density, shift)
+            out.append(f"{density}: dE {de:.1e} E_kin, mass {dm:.0e}, momentum {dp:.0e}")
+        rows.append((name, "; ".join(out)))
+    return ("energy, theta = 1/2, 200 steps (test_hydro's periodic box 16 x 8, CFL 1, "
+            "snes_rtol 1e-10; bound 1e-9 E_kin)", rows)
+
+
+def twin_joule():
+    """test_resistive's Joule balance: KH layer B = 0.3, eta = 1e-2, 3 grid steps."""
+    from flipfem.grid.solver import grid_energies
+
+    rows = []
+    for name, over in TWIN_MESHES.items():
+        sim = simulation.Simulation(scn.load("kelvin_helmholtz", [
+            'physics.terms=["hydro", "magnetic", "resistive"]', "physics.eta=1e-2",
+            "initial.field=0.3", "initial.amplitude=0.05", "initial.seed=simple",
+            "solver.snes_rtol=1e-12", "solver.snes_atol=1e-16", *over]))
+        step, worst_e, worst_j = sim.step_solver, 0.0, 0.0
+        for _ in range(3):
+            grid = sim.transfer.to_grid(sim.store)
+            step.begin(grid)
+            res = step.solve(0.02)
+            e = grid_energies(step, grid, res)
+            worst_e = max(worst_e, abs(e[1].sum() - e[0].sum()) / e[1, 0])
+            term = next(t for t in step.terms if t.name == "resistive")
+            worst_j = max(worst_j, abs(term.joule / term.magnetic_loss - 1.0))
+            sim.transfer.to_particles(sim.store, grid, res)
+            sim.transfer.move(sim.store, res, 0.02)
+        sim.destroy()
+        rows.append((name, f"Joule heat / field energy lost - 1: {worst_j:.1e}; grid-step "
+                     f"energy change {worst_e:.1e} of the kinetic energy"))
+    return ("Joule heat against the field energy lost in the grid step (KH layer, B = 0.3, "
+            "eta = 1e-2, 3 steps; required 1 %)", rows)
+
+
+def _helix_average(lm, k):
+    """Cell averages of B = (sin kz, cos kz, 0) over the trilinear cells (4^3 Gauss)."""
+    xc = lm.vertex_coords[lm.cell_vertices][: lm.num_owned]
+    g, w = np.polynomial.legendre.leggauss(4)
+    g, w = (g + 1) / 2, w / 2
+    corner = np.array([[(j >> a) & 1 for a in range(3)] for j in range(8)], dtype=float)
+    acc, vol = np.zeros((len(xc), 3)), np.zeros(len(xc))
+    for i in range(4):
+        for j in range(4):
+            for m in range(4):
+                xi = np.array([g[i], g[j], g[m]])
+                f = np.where(corner == 1, xi, 1 - xi)                  # (8, 3)
+                df = np.where(corner == 1, 1.0, -1.0)
+                N = f.prod(axis=1)
+                dN = np.stack([df[:, a] * np.prod(np.delete(f, a, axis=1), axis=1)
+                               for a in range(3)], axis=1)             # (8, 3)
+                x = np.einsum("v,cvi->ci", N, xc)
+                J = np.einsum("va,cvi->cai", dN, xc)
+                dv = w[i] * w[j] * w[m] * np.linalg.det(J)
+                acc += dv[:, None] * np.column_stack([np.sin(k * x[:, 2]),
+                                                      np.cos(k * x[:, 2]), 0 * x[:, 2]])
+                vol += dv
+    return acc / vol[:, None]
+
+
+def _helix_mesh(n, name):
+    """The periodic unit cube of n^3 cells: box, sine map (mesh.distortion = 0.45 n / 8:
+    the same map at every n) or jittered (0.1)."""
+    from mpi4py import MPI
+
+    cells, size, per = (n, n, n), (1.0, 1.0, 1.0), (True, True, True)
+    X = mesh.box_vertices(cells, size)
+    if name == "sine":
+        X = mesh.distort(X, 0.45 * n / 8, size, cells, periodic=per)
+    elif name == "jitter":
+        X = mesh.jitter(X, 0.1)
+    return mesh.build(X, per, MPI.COMM_WORLD)
+
+
+def _helix_budget(name, transfer, steps=5):
+    """test_helicity's budget run on 16^3 cells of the unit cube (mesh ``name``; sine
+    0.9, the map of :func:`_helix_mesh`): the worst per
+    step (mass matrix) or summed (interpolation) closure of Delta H against
+    -2 eta dt int J . B at the midpoint field, and H(0) / (B0^2 V / k) - 1."""
+    from flipfem.field.helicity import Helicity
+
+    over = {"box": [], "sine": ["mesh.distortion=0.9"], "jitter": [JITTER]}[name]
+    sim = simulation.Simulation(scn.load("field_helix", [
+        "mesh.cells=[16, 16, 16]", "mesh.size=[1.0, 1.0, 1.0]",
+        f"solver.field_transfer={transfer}", *over]))
+    hel = Helicity(sim.lm)
+    eta, dt = sim.scene.physics.eta, sim.scene.time.dt
+    B0, _ = sim.transfer.magnetic_field(sim.store)
+    H0 = h_start = hel.helicity(B0)
+    rows = []
+    for _ in range(steps):
+        sim.advance()
+        B1, _ = sim.transfer.magnetic_field(sim.store)
+        H1 = hel.helicity(B1)
+        rows.append((H1 - H0, -2.0 * eta * dt * hel.conducting_j_dot_b(0.5 * (B0 + B1))))
+        B0, H0 = B1, H1
+    exact = 1e-4 * hel.total_volume / (2.0 * np.pi)
+    hel.destroy()
+    sim.destroy()
+    rows = np.array(rows)
+    closure = (np.abs(rows[:, 0] / rows[:, 1] - 1).max() if transfer == "mass_matrix"
+               else rows[:, 0].sum() / rows[:, 1].sum() - 1)
+    return closure, h_start / exact - 1.0
+
+
+def twin_helicity():
+    from flipfem.field.helicity import Helicity
+    from flipfem.field.projection import Projection
+
+    k = 2 * np.pi
+    rows = []
+    for name in TWIN_MESHES:
+        err, its = [], []
+        for n in (8, 16, 32):
+            lm = _helix_mesh(n, name)
+            hel = Helicity(lm)
+            pr = Projection(lm)
+            B = pr.project(_helix_average(lm, k)).B     # the grid's field is projected
+            pr.destroy()
+            try:
+                err.append(hel.helicity(B) / (hel.total_volume / k) - 1.0)
+                its.append(str(hel.iterations))
+            except RuntimeError as e:                    # the vector potential's CG
+                err.append(np.nan)
+                its.append(f"failed ({e}) after {hel.ksp.getIterationNumber()}")
+            hel.destroy()
+        ok = np.isfinite(err)
+        order = (-np.polyfit(np.log(np.array([8, 16, 32])[ok]),
+                             np.log(np.abs(np.array(err)[ok])), 1)[0] if ok.sum() > 1
+                 else np.nan)
+        try:
+            mm, h0 = _helix_budget(name, "mass_matrix")
+            ip, _ = _helix_budget(name, "interpolate")
+            budget = (f"mass matrix {mm:.1e} per step, interpolation {_pct(ip)}; the "
+                      f"particles' H(0) {_pct(h0)}")
+        except RuntimeError as e:
+            budget = f"failed: {e}"
+        rows.append((name, " / ".join("-" if np.isnan(e) else _pct(e) for e in err)
+                     + f" (order {order:.2f}; CG iterations of A: {' / '.join(its)}); "
+                     f"budget (16^3 cells, 5 steps): {budget}"))
+    return ("magnetic helicity of B0 (sin kz, cos kz, 0), the periodic unit cube of n^3 "
+            "cells, n = 8 / 16 / 32 per wavelength (sine 0.45 n / 8: the same map): H of the "
+            "projected exact cell averages against B0^2 V / k (on thin 4 x 4 x n boxes, the "
+            "test's shape, the vector potential's CG fails on every distorted mesh from "
+            "n = 32)", rows)
+
+
+def twin_cycle():
+    rows = []
+    for name, over in TWIN_MESHES.items():
+        out = []
+        for ft in ("interpolate", "mass_matrix"):
+            sim = simulation.Simulation(scn.load("default", [
+                f"solver.field_transfer={ft}", *over]))
+            e0 = sim.totals()
+            for _ in range(200):
+                sim.advance()
+            e1 = sim.totals()
+            sim.destroy()
+            out.append(f"{ft} {(e1['total'] - e0['total']) / e0['total']:+.2e} E0 "
+                       f"({(e1['total'] - e0['total']) / e0['magnetic']:+.2e} W0)")
+        rows.append((name, "; ".join(out)))
+    return "whole-cycle energy drift, MHD KH (default scene, 24 x 48), 200 steps", rows
+
+
+def twin_briowu():
+    rows = []
+    for name, over in TWIN_MESHES.items():
+        sim = simulation.Simulation(scn.load("brio_wu", [
+            "mesh.cells=[400, 4]", "mesh.size=[2.0, 0.02]", *over]))
+        m0 = float(sim.store.mass.sum())
+        while sim.t < 0.1 * (1 - 1e-12):
+            sim.advance(dt_max=0.1 - sim.t)
+        B, _ = sim.transfer.magnetic_field(sim.store)
+        m1 = float(sim.store.mass.sum())
+        steps = sim.step
+        sim.destroy()
+        rows.append((name, f"B_x - 0.75 in [{B[:, 0].min() - 0.75:+.1e}, "
+                     f"{B[:, 0].max() - 0.75:+.1e}], max |B_y| {np.abs(B[:, 1]).max():.4f}, "
+                     f"mass {m1 / m0 - 1:+.0e}, {steps} steps"))
+    return ("Brio-Wu (gamma 2, B_x 0.75, t = 0.1), 400 x 4 cells of 2 x 0.02 (the test's "
+            "400 x 2 has no interior vertex row that the sine map moves)", rows)
+
+
+def twin_rt98():
+    from flipfem.particles import transfer
+    from flipfem.problems import conditions
+
+    rows = []
+    for name, over in TWIN_MESHES.items():
+        s = scn.load("rayleigh_taylor", ["initial.density_heavy=100.0",
+                                         "initial.density_light=1.0", "initial.pressure=20.0",
+                                         "control.enabled=true", "time.end=3.0", *over])
+        sim = simulation.Simulation(s)
+        t, a = diagnostics.mode_history(sim, np.array([4 * np.pi, 0.0]), 1, s.time.end)
+        ref = conditions.get("rayleigh_taylor").growth(s.initial.params,
+                                                      conditions.context(s, sim.lm))
+        fit = diagnostics.fit_growth(t, a, 0.5, s.time.end)
+        counts = np.bincount(sim.store.cell, minlength=sim.lm.num_owned)
+        rho = transfer.p2g_cell(sim.lm, sim.store, sim.store.mass)[:, 0]
+        ok = bool(np.all(rho > 0) and np.all(sim.store.energy > 0))
+        sim.destroy()
+        rows.append((name, f"{_pct(fit.rate / ref['rate'] - 1)} (residual "
+                     f"{fit.residual:.2g}), fewest particles in a cell {counts.min()} "
+                     f"(min_per_cell {s.control.min_per_cell}), densities and energies "
+                     f"positive: {ok}"))
+    return ("Rayleigh-Taylor, Atwood 0.98 (density ratio 100), particle control, 16 x 48, "
+            "t = 3: growth rate against the profile's eigenvalue (test bound 10 %)", rows)
+
+
+TWINS = {"kh": twin_kh, "waves2d": twin_waves2d, "resistive": twin_resistive,
+         "loop3d": twin_loop3d, "energy": twin_energy, "joule": twin_joule,
+         "helicity": twin_helicity, "cycle": twin_cycle, "briowu": twin_briowu,
+         "rt98": twin_rt98, "alfven10": twin_alfven10}
+
+
+def mhd_case(names):
+    title = "mhd-distorted" + ("" if names == list(TWINS) else " " + ",".join(names))
+    lines = [*header("The validation twins on distorted meshes (bench_distorted.py --case "
+                     "mhd" + ("" if names == list(TWINS) else f" --twins {','.join(names)}")
+                     + ")"), "",
+             "Each twin runs the box test's set-up (its own run function where the test has "
+             "one) on the box, the sine map (mesh.distortion = 0.45 unless said) and the "
+             "jittered mesh (mesh.jitter = 0.1).", ""]
+    rows = []
+    for key in names:
+        c0, w0 = time.process_time(), time.perf_counter()
+        try:
+            what, results = TWINS[key]()
+        except Exception as e:   # a twin that fails is reported as failing, the rest run
+            what, results = key, [("", f"failed: {type(e).__name__}: {e}")]
+        cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+        for i, (mesh_name, text) in enumerate(results):
+            row = [what if i == 0 else "", mesh_name, text.replace("|", "\\|"),
+                   f"{wall:.0f} s" if i == 0 else "", f"{cpu:.0f} s" if i == 0 else "",
+                   load_average() if i == 0 else ""]
+            print(" | ".join(row), flush=True)
+            rows.append(row)
+    lines += table(["twin", "mesh", "figures", "wall", "CPU", "load average at end"], rows,
+                   align="llllll")
+    write_section(title, lines)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--cells", default="16,32,64")
     p.add_argument("--variants", default=",".join(VARIANTS))
-    p.add_argument("--case", default="kh", choices=("kh", "waves", "equilibrium"))
+    p.add_argument("--case", default="kh", choices=("kh", "waves", "equilibrium", "mhd"))
+    p.add_argument("--twins", default=",".join(TWINS),
+                   help="with --case mhd: which twins (default all: " + ", ".join(TWINS) + ")")
     a = p.parse_args(argv)
+    if a.case == "mhd":
+        mhd_case(a.twins.split(","))
+        return
     if a.case == "waves":
         waves_case()
         return
