@@ -42,6 +42,8 @@ LONG_TESTS = (
     "test_kelvin_helmholtz_growth_of_the_seeded_response_on_a_distorted_mesh",
     "tests/test_distorted.py::test_kelvin_helmholtz_seeded_growth_on_a_distorted_mesh",
     "tests/test_distorted.py::test_fast_and_slow_waves_on_a_distorted_mesh[slow-jitter]",
+    "tests/test_distorted.py::test_fast_and_slow_waves_on_a_distorted_mesh[slow-sine]",
+    "tests/test_distorted.py::test_field_loop_3d_on_a_distorted_mesh",
     "tests/test_distorted.py::test_mhd_kelvin_helmholtz_growth_on_a_jittered_mesh",
     "tests/test_distorted.py::test_mhd_kelvin_helmholtz_growth_on_a_sine_distorted_mesh",
     "tests/test_distorted.py::test_resistive_decay_on_a_distorted_mesh",

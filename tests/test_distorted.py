@@ -338,25 +338,26 @@ def mhd_kh_fits(over, boost=0.0):
 
 
 def test_mhd_kelvin_helmholtz_growth_on_a_sine_distorted_mesh():
-    """test_mhd's MHD KH layer (16 x 32, B = 0.1 along the flow, Alfven Mach 10; box -0.39 %
-    from the eigenvalue with this fit of the complex mode) on the sine map (0.45): the
-    response to the seed grows at the eigenvalue, the box test's bound 5 %: measured
-    -1.73 % (fit residual 0.0048; bound 0.01). The fit of |a_seeded| alone is +39.0 %
-    (residual 0.19): the shear layer's own k-mode, as in the hydro twin above."""
+    """test_mhd's MHD KH layer (16 x 32, B = 0.1 along the flow, Alfven Mach 10; box -0.41 %
+    from the eigenvalue with this fit of the complex mode) on the sine map (0.45), the
+    scene's solver.well_balanced on: the response to the seed grows at the eigenvalue, the
+    box test's bound 5 %: measured -1.82 % (fit residual 0.0050; bound 0.01; boosted by 5 V0
+    the rate changes by 4.9e-3, benchmarks/bench_distorted.py --case mhd). The fit of
+    |a_seeded| alone is +19.7 % (residual 0.035; +39.0 % before the scene turned the balance
+    on): the layer's own k-mode (the hydro layer's seeded fit with the balance: +3.75 %)."""
     _, response = mhd_kh_fits([SINE])
     assert response.residual < 0.01, response
     assert response.rate == pytest.approx(mhd_kh_eigenvalue(), rel=0.05), response
 
 
 def test_mhd_kelvin_helmholtz_growth_on_a_jittered_mesh():
-    """The same on the jittered mesh (0.1). The box test's 5 % is not met: the response
-    grows at -6.01 % of the eigenvalue with fit residual 0.024 (|a_seeded| alone -17.3 %,
-    residual 0.18): the unseeded layer's k-mode (1.8e-5 at t = 0.5, the seed 1.5e-5) is
-    not a smooth truncation error here and the difference of the two runs is noisy. Bounds
-    it holds: within 10 %, residual below 0.05."""
+    """The same on the jittered mesh (0.1), the box test's bound 5 %: the response grows at
+    -0.91 % of the eigenvalue (fit residual 0.0015; boosted by 5 V0: -4.8e-3; |a_seeded|
+    alone -4.39 %, residual 0.014). Before the kelvin_helmholtz scene turned
+    solver.well_balanced on: -6.01 % (residual 0.024), which missed the bound."""
     _, response = mhd_kh_fits([JITTER])
-    assert response.residual < 0.05, response
-    assert response.rate == pytest.approx(mhd_kh_eigenvalue(), rel=0.10), response
+    assert response.residual < 0.01, response
+    assert response.rate == pytest.approx(mhd_kh_eigenvalue(), rel=0.05), response
 
 
 @pytest.mark.parametrize("kind, steps, over", [
