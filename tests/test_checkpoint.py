@@ -15,17 +15,16 @@ from flipfem.run import checkpoint, io
 CLOCK_COLUMNS = ("wall_seconds", "control_seconds")
 
 SCENES = {
-    "hydro": ("kelvin_helmholtz", ["mesh.cells=[8, 8]", "particles.per_cell=[2, 2]"], 4),
+    # the scene's solver.well_balanced: F^eq, dV^eq and the shifting's target coverage are
+    # measured again from the scene by the continued run
+    "hydro": ("kelvin_helmholtz", ["mesh.cells=[8, 8]", "particles.per_cell=[2, 2]",
+                                   "mesh.jitter=0.1"], 4),
     # magnetic, resistive with the sustained current J0, particle control every 2 steps,
     # the mass-matrix field transfer, snapshots (their records and sampling generator)
     "magnetic": ("tearing", ["mesh.cells=[6, 10]", "particles.per_cell=[3, 3]",
                              "control.enabled=true", "control.interval=2",
                              "output.particles=true", "output.snapshots=3",
                              "output.fields_every=2"], 3),
-    # the well-balanced step (its F^eq and the particle shifting's target coverage measured
-    # again from the scene by the continued run), on a jittered mesh
-    "balanced": ("rayleigh_taylor", ["mesh.cells=[6, 12]", "particles.per_cell=[2, 2]",
-                                     "mesh.jitter=0.1"], 3),
     # 3D resistive: the running helicity change helicity_resistive; the helicity every 2
     # steps (NaN rows between; the checkpoint carries its solve's warm start)
     "magnetic_3d": ("field_helix", ["mesh.cells=[3, 3, 3]", "particles.per_cell=[2, 2, 2]",

@@ -353,7 +353,12 @@ def sound_wave_aspect(aspect=50.0, n=32, along="long", oblique=False) -> Result:
     long side along the wave (h_y = h_x / aspect), ``"short"`` across it (h_y = aspect h_x).
     ``oblique=True``: an n x n box of the 50 : 1 cells (1 x 1/aspect) with one wavelength per
     edge, k = 2 pi (1, aspect): the phase changes by 2 pi / n across every cell in both
-    directions (``aspect=1``: the 45-degree wave on square cells, the same in index space)."""
+    directions (``aspect=1``: the 45-degree wave on square cells, the same in index space).
+
+    The solves are converged below the default absolute tolerance (``solver.snes_atol =
+    1e-16``): the comparisons are of the discretization at 1e-6, and at the default 1e-12 the
+    Newton predictor's guess met the tolerance with no Newton iteration, which moved the
+    50 : 1 cells' speed error by 1.6e-6 against the square cells' (2.6e-10 converged)."""
     c0 = time.process_time()
     gamma = 1.4
     if oblique:
@@ -365,7 +370,7 @@ def sound_wave_aspect(aspect=50.0, n=32, along="long", oblique=False) -> Result:
     period = 2 * np.pi / np.linalg.norm(k) / np.sqrt(gamma)
     sim = simulation.Simulation(scn.load("sound_wave", [
         f"mesh.cells={cells}", f"mesh.size={size!r}", f"initial.modes={modes}",
-        f"time.dt={period / 64!r}"]))
+        f"time.dt={period / 64!r}", "solver.snes_atol=1e-16"]))
     comp = int(np.argmax(np.abs(k)))
     a, t = [diagnostics.mode_coefficient(sim.store, k, comp)], [0.0]
     while sim.t < period * (1 - 1e-12):
@@ -383,7 +388,7 @@ def sound_wave_aspect(aspect=50.0, n=32, along="long", oblique=False) -> Result:
 def test_sound_wave_along_cells_of_aspect_ratio_50(along):
     """32 cells per wavelength along x, cells 50 : 1 along and across the wave (64 steps a
     period): the phase speed within 1 % (measured -3.83e-3), equal to that on square cells
-    to 1e-6 (the wave does not vary along y; measured differences 3e-8 / 5e-9), and the
+    to 1e-6 (the wave does not vary along y; measured differences 9e-11 / 8e-12), and the
     amplitude kept within 1 % (measured 0.99853)."""
     r = sound_wave_aspect(50.0, 32, along)
     square = sound_wave_aspect(1.0, 32, along)

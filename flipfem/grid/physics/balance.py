@@ -39,10 +39,10 @@ its scene again.
 
 The cost of it. F^eq does work F^eq . u dt and dV^eq takes p dV^eq from no cell's energy: the
 total energy is kept to those (the size of the discretization error), not to the solver
-tolerance: the seeded KH run on the sine map drifts +6.1e-7 of E0 by t = 2.5 (3.1e-13
-without the balance; the box 1.7e-16). Both stay fixed on the mesh as the flow departs from the equilibrium: an error of
-the order the discretization made anyway, but not zero. A step retried at dt/2 uses the
-figures of the dt they were measured for. dV^eq enters the compiled residual
+tolerance: the seeded KH run on the sine map drifts +6.1e-7 of E0 by t = 2.5 (3.1e-13 without
+the balance; the box 1.7e-16). Both stay fixed on the mesh as the flow departs from the
+equilibrium: an error of the order the discretization made anyway, but not zero. A step retried
+at dt/2 uses the figures of the dt they were measured for. dV^eq enters the compiled residual
 (:mod:`flipfem.grid.physics.fused`) only, not the terms' own methods.
 """
 

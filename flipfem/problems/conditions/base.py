@@ -254,6 +254,8 @@ def _simple_mode(amplitude, k, x, z, half=None):
 
 def _add_mode(p, x, z, k, half, state, profile, ctx):
     """Add the seeded perturbation to ``state`` (density, pressure, velocity) in place."""
+    if p["amplitude"] == 0.0:      # nothing to add: no eigenmode solve (0.7 s at N = 96-120)
+        return
     u = state["velocity"]
     if p["seed"] == "simple":
         vx, vz = _simple_mode(p["amplitude"], k, x, z, half)
