@@ -210,9 +210,11 @@ def test_sound_wave_phase_speed_and_order_on_a_distorted_mesh():
     assert np.all(order > 1.8), (errs, order)
 
 
+@pytest.mark.slow
 def test_confined_eddy_keeps_kinetic_energy_on_a_distorted_mesh():
     """test_hydro's confined eddy (32^2, 10 turnovers, box: 0.99924) on the sine-distorted
-    box, the box test's bound 0.99 (the PIC contrast is the box test's). Measured 0.99934."""
+    box, the box test's bound 0.99 (the PIC contrast is the box test's). Measured 0.99934.
+    Marked slow (28-42 s; the default suite's time is over its budget): run with -m slow."""
     flip = test_hydro.eddy_kinetic_ratio(["solver.density=particle_volume",
                                           "particles.shift=0.3", SINE], 10.0)
     assert flip >= 0.99, flip
