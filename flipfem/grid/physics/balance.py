@@ -51,7 +51,6 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from mpi4py import MPI
 
 
 class Balance:
@@ -82,15 +81,14 @@ class Balance:
         """F^eq does not depend on u: no preconditioner block."""
 
     def measure(self, step, grid, dt: float | None = None) -> None:
-        """Set F^eq (and for a flowing ``grid``, dV^eq at ``dt``) from the equilibrium's grid
-        state ``grid`` (collective). The residual at u = u^n = u^eq is R = -dt F^eq, its
-        wall rows (I - Q) F^eq and its periodic slave rows 0, what the constrained rows then
-        need; at rest it is taken with dt = 1. The caller begins the step with its own grid
-        afterwards."""
+        """Set F^eq from the equilibrium's grid state ``grid`` (collective); given ``dt``
+        (an equilibrium that flows: the caller tells), also dV^eq at ``dt``. The residual at
+        u = u^n = u^eq is R = -dt F^eq, its wall rows (I - Q) F^eq and its periodic slave rows
+        0, what the constrained rows then need; at rest it is taken with dt = 1. The caller
+        begins the step with its own grid afterwards."""
         from flipfem.grid import operators
 
-        moving = dt is not None and step.comm.allreduce(
-            float(np.abs(grid.u0).max(initial=0.0)), op=MPI.MAX) > 0.0
+        moving = dt is not None     # the caller passes dt for an equilibrium that flows
         eq = dataclasses.replace(grid, u0=grid.u0.copy() if moving else np.zeros_like(grid.u0),
                                  u0_particles=None)
         self.f = self.dveq = None
