@@ -150,10 +150,36 @@ def _git(*args: str) -> str | None:
 
 
 def _version_of(module: str) -> str:
+    """``module.__version__``; of a module not loaded yet, read from its source where that
+    states it (gmsh's import loads libgmsh: 0.3-0.5 s of a run's start for one string)."""
+    if module not in sys.modules:
+        found = _stated_version(module)
+        if found:
+            return found
     try:
         return str(__import__(module).__version__)
     except Exception:  # a missing optional package is recorded, not fatal
         return "not installed"
+
+
+def _stated_version(module: str) -> str | None:
+    """The version a module's source file assigns: ``__version__ = "x"``, or
+    ``__version__ = NAME`` with ``NAME = "x"`` (gmsh); None where it does not say so."""
+    import importlib.util
+    import re
+
+    try:
+        spec = importlib.util.find_spec(module)
+        origin = spec.origin if spec is not None else None
+        if not origin or not origin.endswith(".py"):
+            return None
+        text = Path(origin).read_text(errors="replace")
+    except (ImportError, OSError, ValueError):
+        return None
+    m = re.search(r"^__version__\s*=\s*(?:[\"']([^\"'\n]+)[\"']|(\w+))\s*$", text, re.M)
+    if m and m.group(2):
+        m = re.search(rf"^{m.group(2)}\s*=\s*[\"']([^\"'\n]+)[\"']\s*$", text, re.M)
+    return m.group(1) if m else None
 
 
 def versions(comm: MPI.Comm = MPI.COMM_WORLD) -> dict[str, str]:

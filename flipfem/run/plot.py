@@ -57,16 +57,19 @@ def linear_window(t: np.ndarray, amplitude: np.ndarray) -> tuple[float, float]:
     return float(t[0] + 0.1 * (t1 - t[0])), float(t1)
 
 
-def write_growth(folder: Path, t, amplitude, theory: float | None, fit, title: str = "") -> None:
-    """``growth.png`` and ``growth.json`` (the theory rate and the fit) of a run folder."""
+def write_growth(folder: Path, t, amplitude, theory: float | None, fit, title: str = "",
+                 draw: bool = True) -> None:
+    """``growth.png`` and ``growth.json`` (the theory rate and the fit) of a run folder;
+    growth.json only unless ``draw`` (a run whose :func:`run_pictures` redraws growth.png)."""
     folder = Path(folder)
     info = {"theory_rate": theory, "fitted_rate": fit.rate, "t0": fit.t0, "t1": fit.t1,
             "points": fit.points, "residual": fit.residual, "title": title}
     if theory:
         info["relative_error"] = fit.rate / theory - 1.0
     (folder / "growth.json").write_text(json.dumps(info, indent=2) + "\n")
-    plot_growth(folder / "growth.png", t, amplitude, theory, fit.rate, title,
-                   window=(fit.t0, fit.t1))
+    if draw:
+        plot_growth(folder / "growth.png", t, amplitude, theory, fit.rate, title,
+                    window=(fit.t0, fit.t1))
 
 
 def plot_growth(path: Path, t: np.ndarray, amplitude: np.ndarray, theory: float | None,

@@ -1505,7 +1505,7 @@ def _growth_fit(run: _Run) -> str:
                     "growth.png.")
         if run.comm.rank == 0:
             plot.write_growth(run.out, t, a, growth["rate"], fit, f"{scene.name}: "
-                              f"{scene.initial.kind}")
+                              f"{scene.initial.kind}", draw=run.snaps is None)
     return fit_text
 
 

@@ -65,28 +65,40 @@ def solve(N, z0, z1, k, rho0, U, psi0p, g=0.0, gam=5/3., p_at_top=1.0, eta=0.0, 
         [Z, -ik*gam*dg(p), -(dg(pp) + gam*dg(p)@Dz), -ik*dg(u), Z],
         [Z, Z, -dg(b), Z, -ik*dg(u) + eta*(Dz2 - k**2*I)],
     ])
-    Bm = np.eye(5*(N+1), dtype=complex)
-    # boundary rows: vz=0, psi=0 at both ends (indices 0 and N)
+    # boundary rows: vz=0, psi=0 at both ends (indices 0 and N). With those rows of A the
+    # identity and of B zero (the generalized problem A x = sigma B x), every finite eigenvalue
+    # has x = 0 there: the finite spectrum is that of A without those rows and columns, a
+    # standard problem (B = I), solved for its eigenvalues only (LAPACK's QR, 4-5x cheaper
+    # than the generalized QZ with vectors); the chosen eigenvalue's vector by inverse iteration
     n = N+1
-    for blk in (2, 4):
-        for j in (0, N):
-            row = blk*n + j
-            A[row, :] = 0; A[row, row] = 1; Bm[row, :] = 0
+    fixed = [blk*n + j for blk in (2, 4) for j in (0, N)]
+    keep = np.setdiff1d(np.arange(5*n), fixed)
+    Ar = A[np.ix_(keep, keep)]
+    w = sla.eigvals(Ar, check_finite=False)
+    ok = np.isfinite(w) & (np.abs(w) < SPURIOUS)
+    if not ok.any():
+        raise _no_eigenvalue(k, u_c)
+    i = np.flatnonzero(ok)[np.argmax(w[ok].real)]
     if vectors:  # flipfem addition: the fastest mode's eigenvector, split by variable
-        w, V = sla.eig(A, Bm)
-        ok = np.isfinite(w) & (np.abs(w) < SPURIOUS)
-        if not ok.any():
-            raise _no_eigenvalue(k, u_c)
-        i = np.flatnonzero(ok)[np.argmax(w[ok].real)]
-        v = V[:, i]
+        v = np.zeros(5*n, dtype=complex)
+        v[keep] = _inverse_iteration(Ar, w[i])
         names = ("rho", "vx", "vz", "p", "psi")
         return w[i] + shift, z, {nm: v[j * n:(j + 1) * n] for j, nm in enumerate(names)}
-    w = sla.eig(A, Bm, right=False)
-    w = w[np.isfinite(w)]
-    w = w[np.abs(w) < SPURIOUS]
-    if w.size == 0:
-        raise _no_eigenvalue(k, u_c)
-    return w[np.argmax(w.real)] + shift, z
+    return w[i] + shift, z
+
+
+def _inverse_iteration(A, sigma, iterations=3):
+    """The eigenvector of ``A`` for its (simple) eigenvalue ``sigma`` (to rounding): inverse
+    iteration with the LU factors of A - sigma I, shifted off sigma by a relative 1e-12 (so
+    that the factors are not exactly singular), from a fixed start; unit 2-norm."""
+    m = A.shape[0]
+    shift = sigma + 1e-12 * max(abs(sigma), 1.0)
+    lu = sla.lu_factor(A - shift * np.eye(m), check_finite=False)
+    v = np.ones(m, dtype=complex) / np.sqrt(m)
+    for _ in range(iterations):
+        v = sla.lu_solve(lu, v, check_finite=False)
+        v /= np.linalg.norm(v)
+    return v
 
 
 def _no_eigenvalue(k, u_c) -> NoEigenvalue:
