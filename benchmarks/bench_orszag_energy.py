@@ -1,45 +1,55 @@
-"""Energy budget of the Orszag-Tang vortex (scene ``orszag_tang``), step by step.
+"""Energy budget of the particle-grid cycle, phase by phase, for a scene (default
+``orszag_tang``): the diagnostics' budget columns (:meth:`flipfem.run.flip.Transfer.budget_row`)
+summed over the run, with the field's part split further.
 
-Each FLIP cycle is split into its three parts and the change of the total energy
-E = kinetic + internal + magnetic is summed over the run for each:
+E = kinetic + internal + magnetic of the particles (the diagnostics' ``total``). Per step:
 
-    P2G:     E of the grid at the step start (u^n with the consistent mass matrix M,
-             1/2 u.M u; cell internal energy; sum V |B|^2 / 2 of the projected field)
-             minus E of the particles (sum m u^2 / 2 + m e, and the field energy of their
-             re-deposited, projected moments);
-    solver:  E of the grid at the end of the implicit Lagrangian step minus at its start
-             (theta = 1/2: zero to the solver tolerance);
-    G2P:     E of the particles after the FLIP update, the move and the field transfer
-             minus E of the grid at the step end.
+    dE_p2g:        the grid's E at the step start minus the particles' (the deposit);
+    dE_solve:      the implicit Lagrangian step (theta = 1/2: zero to the solver tolerance);
+    dE_g2p:        the particles' kinetic + internal energy after G2P minus the grid's at the
+                   step end (with the consistent mass and pure FLIP, minus dE_p2g);
+    dE_control:    the particle control (with control.heat zero to round-off);
+    dE_field:      the deposit of the next step's magnetization M' minus the grid's field
+                   energy at the step end, plus the field heat returned (field_heat), split
+                   here into G2P of the field (the deposit at the particles' old positions),
+                   the move, the particle shifting and the rest (control, the mean-field fix);
+    dE_projection: B' = M' - G phi (the projection removes M''s divergent part).
+
+The split of dE_field costs one extra deposit before and after the move and after the
+shifting; the budget itself is timed against the steps (the "budget" line: its share of the
+step time in this process).
 
 Usage::
 
     .venv/bin/python benchmarks/bench_orszag_energy.py [--scene NAME] [key=value ...]
 
 (``--scene`` another scene than ``orszag_tang``, e.g. ``default``; the rest are overrides.)
-The cycle is driven here step by step; :meth:`flipfem.run.flip.Transfer.end_step` is called
-at each step's end as the driver does, so the field heating (``solver.field_heating``) shows
-as the internal energy of G2P.
 """
 
 from __future__ import annotations
 
+import functools
+import os
 import sys
 import time
 
 import numpy as np
-from mpi4py import MPI
 
 from flipfem import scene as scn
-from flipfem.grid.solver import grid_energies
-from flipfem.run import simulation
+from flipfem.run import flip, simulation
 
-KINDS = ("kinetic", "internal", "magnetic")
+PHASES = ("dE_p2g", "dE_solve", "dE_g2p", "dE_control", "dE_field", "dE_projection")
 
 
-def particle_energy(sim):
-    row = sim.totals()
-    return np.array([row[k] for k in KINDS])
+def _timed(clock, fn):
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        t0 = time.process_time()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            clock[0] += time.process_time() - t0
+    return wrapper
 
 
 def main(overrides):
@@ -47,44 +57,70 @@ def main(overrides):
     if overrides[:1] == ["--scene"]:
         name, overrides = overrides[1], overrides[2:]
     sim = simulation.Simulation(scn.load(name, overrides))
-    sc, step = sim.scene, sim.step_solver
-    t_end = sc.time.end
+    tr, comm = sim.transfer, sim.comm
+    budget_clock = [0.0]
+    # the budget's own work, timed: the particle sums, the grid energies, the reduction
+    flip._particle_energies = _timed(budget_clock, flip._particle_energies)
+    tr._grid_energies = _timed(budget_clock, tr._grid_energies)
+    tr.budget_row = _timed(budget_clock, tr.budget_row)
+    split = {"g2p_field": 0.0, "move": 0.0, "shift": 0.0, "rest": 0.0}
+    marks = {}
+
+    def deposit_energy():
+        M, _ = tr.magnetization(sim.store)
+        return comm.allreduce(0.5 * float(tr.volume0 @ np.sum(M * M, axis=1)))
+
+    if tr.magnetic:
+        move, even_out = tr.move, tr.even_out
+
+        def move_marked(*args):
+            marks["a"] = deposit_energy()
+            out = move(*args)
+            marks["b"] = marks["c"] = deposit_energy()
+            return out
+
+        def even_out_marked(*args):
+            out = even_out(*args)
+            marks["c"] = deposit_energy()
+            return out
+
+        tr.move, tr.even_out = move_marked, even_out_marked
     e_start = sim.totals()["total"]
-    parts = {"P2G": np.zeros(3), "solver": np.zeros(3), "G2P": np.zeros(3)}
-    worst_solver = 0.0
-    t0 = time.perf_counter()
+    sums = dict.fromkeys(PHASES, 0.0)
+    heat = worst_solve = 0.0
+    t_end = sim.scene.time.end
+    w0, c0 = time.perf_counter(), time.process_time()
     while sim.t < t_end * (1 - 1e-12):
-        e_particles = particle_energy(sim)
-        grid = sim.transfer.to_grid(sim.store)
-        dt = min(sc.time.dt if sc.time.dt is not None else sim.cfl_dt(grid), t_end - sim.t)
-        step.begin(grid)
-        res = step.solve(dt)
-        if not res.converged:
-            raise RuntimeError(f"step {sim.step + 1}: SNES reason {res.reason}")
-        g0, g1 = grid_energies(step, grid, res)
-        sim.transfer.to_particles(sim.store, grid, res)
-        sim.transfer.move(sim.store, res, dt)
-        if sc.particles.shift > 0.0 and "volume" in sim.store.extra:
-            sim.transfer.even_out(sim.store, sc.particles.shift)
-        sim.transfer.end_step(sim.store)
-        sim.t += dt
-        sim.step += 1
-        e_after = particle_energy(sim)
-        parts["P2G"] += g0 - e_particles
-        parts["solver"] += g1 - g0
-        parts["G2P"] += e_after - g1
-        worst_solver = max(worst_solver, abs(g1.sum() - g0.sum()) / g0.sum())
+        info = sim.advance(dt_max=t_end - sim.t)
+        for k in PHASES:
+            sums[k] += info.get(k, 0.0)
+        heat += info.get("field_heat", 0.0) + info.get("transfer_heat", 0.0)
+        worst_solve = max(worst_solve, abs(info["dE_solve"]) / e_start)
+        if tr.magnetic:
+            w_m = tr.magnetic_energy - info["dE_projection"]        # the deposit M'
+            w_g1 = w_m - (info["dE_field"] - info.get("field_heat", 0.0))
+            split["g2p_field"] += marks["a"] - w_g1
+            split["move"] += marks["b"] - marks["a"]
+            split["shift"] += marks["c"] - marks["b"]
+            split["rest"] += w_m - marks["c"]
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     e_end = sim.totals()["total"]
     sim.destroy()
-    if MPI.COMM_WORLD.rank == 0:
-        print(f"{name} {' '.join(overrides)}: {sim.step} steps to t = {sim.t:.4g} in "
-              f"{time.perf_counter() - t0:.1f} s; (E_end - E_0) / E_0 = "
-              f"{(e_end - e_start) / e_start:+.4e}")
-        for k, v in parts.items():
-            print(f"  {k:7s} sum of changes / E_0 = {v.sum() / e_start:+.4e}  ("
-                  + ", ".join(f"{n} {x / e_start:+.3e}" for n, x in zip(KINDS, v, strict=True))
-                  + ")")
-        print(f"  largest |solver change| / E in one step: {worst_solver:.2e}")
+    if comm.rank == 0:
+        print(f"{name} {' '.join(overrides)}: {sim.step} steps to t = {sim.t:.4g}, wall "
+              f"{wall:.1f} s, CPU {cpu:.1f} s, load {os.getloadavg()[0]:.2f}; "
+              f"(E_end - E_0) / E_0 = {(e_end - e_start) / e_start:+.4e}")
+        for k in PHASES:
+            print(f"  {k:14s} sum / E_0 = {sums[k] / e_start:+.4e}")
+        print(f"  sum of the phases - (E_end - E_0), / E_0: "
+              f"{(sum(sums.values()) - (e_end - e_start)) / e_start:+.1e}")
+        print(f"  heat returned / E_0 = {heat / e_start:+.4e}; largest |dE_solve| / E_0 in "
+              f"one step {worst_solve:.1e}")
+        if tr.magnetic:
+            print("  dE_field without the heat, split: " + ", ".join(
+                f"{k} {v / e_start:+.3e}" for k, v in split.items()))
+        print(f"  budget: {budget_clock[0]:.2f} CPU s of the steps' {cpu:.1f} "
+              f"({100 * budget_clock[0] / cpu:.2f} %; the split's extra deposits excluded)")
 
 
 if __name__ == "__main__":

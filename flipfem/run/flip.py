@@ -81,6 +81,17 @@ class Transfer:
         self._heats = (scene.has("magnetic") and scene.has("hydro")
                        and scene.solver.field_heating != "never")
         self.field_heat = 0.0
+        #: the per-phase energy budget of the step (:meth:`budget_row`; hydro scenes that
+        #: solve the momentum equation): this rank's sums, set phase by phase
+        self.budgeting = scene.has("hydro") and not scene.kinematic.enabled
+        self._budget = {}
+        self._budget_vecs = None
+        self._du2 = None
+        #: ``solver.transfer_heating``: the kinetic energy G2P loses (lumped mass, PIC blend)
+        #: returns as heat (:meth:`_heat_transfer`); :attr:`transfer_heat` is the step's
+        self._heats_transfer = (self.budgeting and scene.solver.transfer_heating
+                                and (not self.consistent or self.alpha < 1.0))
+        self.transfer_heat = 0.0
         self.relative_energy_cells = 0
         self.nonpositive_energies = 0
         self._mat = None
@@ -103,6 +114,8 @@ class Transfer:
     def to_grid(self, store: particles.ParticleStore) -> GridState:
         """P2G: the grid state at the start of a step (collective)."""
         lm, d = self.lm, self.d
+        if self.budgeting:
+            self._budget = {"p0": _particle_energies(store)}
         transfer.lumped_mass(lm, store, self._m)
         transfer.p2g_vertex(lm, store, store.mass[:, None] * store.velocity, self._mom)
         mv = self._m.x.array
@@ -133,6 +146,8 @@ class Transfer:
                     e_c = np.where(m_c > 0, e_c / np.where(m_c > 0, m_c, 1.0), 0.0)
             self._flux_start = self.volume0 @ B     # this rank's part (end_step reduces it)
         u0 = self._u0.x.array.reshape(-1, d).copy()
+        if self.budgeting:
+            self._budget["w0"] = self.magnetic_energy if self.magnetic else 0.0
         shocked = speed = None
         if vstar is not None and self.scene.has("hydro"):
             shocked, speed = self._shock_sensor(u0, m_c, e_c, B)
@@ -154,9 +169,13 @@ class Transfer:
         lm = self.lm
         m_c = transfer.p2g_cell(lm, store, store.mass, self.shape)[:, 0]
         B, gphi = self.magnetic_field(store)
+        if self.budgeting:      # the deposit's energy, before the projection: M = B + G phi
+            self._budget["wm"] = 0.5 * float(self.volume0 @ np.einsum("ci,ci->c", B + gphi,
+                                                                     B + gphi))
         if self._by_particle_volume and "volume" in store.extra:
             B = self._keep_mean_field(store, B)
-        self._heat_field(store, B, m_c)
+        if self._heat_field(store, B, m_c) and self.budgeting:
+            self._budget["ie_end"] = _particle_energies(store)[1]
         self._field_cache = (store, B, gphi, self.divb, self.magnetic_energy)
         self._flux_start = None
 
@@ -322,12 +341,22 @@ class Transfer:
                      result: StepResult) -> None:
         """G2P (FLIP/PIC blend) of velocity and internal energy (collective)."""
         lm, a = self.lm, self.alpha
+        if self.budgeting:
+            self._budget = {k: self._budget[k] for k in ("p0", "w0")}  # a retry's: anew
+            self._budget["grid"] = self._grid_energies(grid, result)
         w = self._work.x.array.reshape(-1, self.d)
         w[:] = result.u1 - (grid.u0 if grid.u0_particles is None else grid.u0_particles)
+        loss = self._lumped_loss(store) if self._heats_transfer else None
         if a < 1.0:
             du = transfer.g2p_vertex(lm, store, self._work)
             w[:] = result.u1
             unew = transfer.g2p_vertex(lm, store, self._work)
+            if loss is not None:
+                # the blend damps the particle's deviation from the grid velocity,
+                # u_p + du_p - unew_p, to a times it: (1 - a^2) of its energy
+                dev = store.velocity + du - unew
+                loss += 0.5 * (1.0 - a * a) * store.mass * np.einsum("pi,pi->p", dev, dev)
+                del dev
             # a (u_p + du) + (1 - a) unew, into the store's own array (the migration keeps
             # spare rows behind it: ParticleStore.exchange)
             np.add(store.velocity, du, out=du)
@@ -368,7 +397,11 @@ class Transfer:
                 store.energy[:] = a * (store.energy + flip_de) + (1.0 - a) * at["enew"]
             else:
                 store.energy += flip_de
+            if loss is not None:
+                self._heat_transfer(store, grid, loss)
             self._count_nonpositive(store)
+        if self.budgeting:
+            self._budget["g2p"] = _particle_energies(store)
         if "volume" in store.extra:
             vp = store.extra["volume"]
             vp *= 1.0 + at["ratio"]
@@ -385,6 +418,124 @@ class Transfer:
                 self._field_energy_end = 0.5 * result.volume1 * np.sum(
                     result.magnetic_field**2, axis=1)
         self._reduce_counts(store, flux_change)
+
+    def _grid_energies(self, grid: GridState, result: StepResult) -> np.ndarray:
+        """This rank's grid kinetic and internal energy at the step's start and end and its
+        field energy at the end, (5,): 1/2 u.M u over the owned, non-slave vertex rows (M the
+        step's consistent or lumped mass), sum m_c e_c, sum V_c^{n+1} |B_c^{n+1}|^2 / 2."""
+        lm, d = self.lm, self.d
+        n = lm.Q1.dofmap.index_map.size_local
+        slaves = lm.periodic_fold.slaves
+
+        def kinetic(u):
+            u = u[:n]
+            if self.consistent:
+                if self._budget_vecs is None:
+                    self._budget_vecs = grid.mass_matrix.createVecs()
+                x, y = self._budget_vecs
+                x.getArray()[:] = u.ravel()
+                grid.mass_matrix.mult(x, y)
+                prod = np.einsum("vi,vi->v", u, y.getArray(readonly=True).reshape(-1, d))
+            else:
+                prod = grid.lumped_mass[:n] * np.einsum("vi,vi->v", u, u)
+            prod[slaves] = 0.0
+            return 0.5 * float(prod.sum())
+
+        w1 = 0.0
+        if result.magnetic_field is not None:
+            B = result.magnetic_field
+            w1 = 0.5 * float(result.volume1 @ np.einsum("ci,ci->c", B, B))
+        return np.array([kinetic(grid.u0), float(grid.cell_mass @ grid.cell_energy),
+                         kinetic(result.u1), float(grid.cell_mass @ result.cell_energy), w1])
+
+    def _lumped_loss(self, store) -> np.ndarray:
+        """Each particle's share of the kinetic energy G2P of the change du (in the work
+        function) loses with the lumped mass: 1/2 m_p (sum_v S_v |du_v|^2 - |sum_v S_v du_v|^2)
+        >= 0 (the lumped grid's 1/2 du.M_L du minus the particles' 1/2 sum_p m_p |du_p|^2, the
+        spread of du over the particle's vertices); zeros with the consistent mass."""
+        n = len(store)
+        if self.consistent:
+            return np.zeros(n)
+        if self._du2 is None:
+            self._du2 = fem.Function(self.lm.Q1)
+        w = self._work.x.array.reshape(-1, self.d)
+        self._du2.x.array[:] = np.einsum("vi,vi->v", w, w)
+        du = transfer.g2p_vertex(self.lm, store, self._work)
+        spread = transfer.g2p_vertex(self.lm, store, self._du2)[:, 0]
+        spread -= np.einsum("pi,pi->p", du, du)
+        return 0.5 * store.mass * np.maximum(spread, 0.0)
+
+    def _heat_transfer(self, store, grid: GridState, loss: np.ndarray) -> None:
+        """Return the kinetic energy G2P lost (``solver.transfer_heating``) to the internal
+        energy of the cells where it was lost (collective).
+
+        The loss L is measured: the grid's kinetic energy change in the step minus the
+        particles' in G2P (exactly zero with the consistent mass and pure FLIP, which is why
+        those skip this). The particles' shares ``loss`` (the lumped mass's spread of du,
+        :meth:`_lumped_loss`, and the PIC blend's damping of each particle's deviation from
+        the grid velocity, 1/2 (1 - a^2) m_p |u_p - u_p^grid|^2) are deposited to the cells,
+        l_c = sum_p W_c l_p, and L is spread over them pro rata, h_c = L l_c / sum_c l_c, and
+        from each cell to its particles by the cell shape, e_p += sum_c W_c(x_p) h_c / m_c,
+        as the field heating does (:meth:`_heat_field`): sum_p m_p e_p grows by exactly L. A
+        step with L <= 0 (round-off) returns nothing. :attr:`transfer_heat` is the step's L."""
+        g = self._budget["grid"]
+        k_after = 0.5 * float(np.einsum("p,pi,pi->", store.mass, store.velocity,
+                                        store.velocity))
+        l_c = transfer.p2g_cell(self.lm, store, loss, self.shape)[:, 0]
+        lost, spread = self.lm.comm.allreduce(
+            np.array([(g[2] - g[0]) - (k_after - self._budget["p0"][0]), l_c.sum()]),
+            op=MPI.SUM)
+        self.transfer_heat = 0.0
+        if not (lost > 0.0 and spread > 0.0):
+            return
+        m_c = grid.cell_mass
+        h = (lost / spread) * l_c / np.where(m_c > 0, m_c, np.inf)
+        store.energy += transfer.g2p_cell(self.lm, store, h, self.shape)[:, 0]
+        self.transfer_heat = lost
+
+    def budget_mark(self, store) -> None:
+        """Record the particles' kinetic and internal energy after the particle control (the
+        control phase of :meth:`budget_row`)."""
+        self._budget["ctl"] = _particle_energies(store)
+
+    def budget_row(self) -> dict:
+        """The step's energy budget (after :meth:`end_step`; collective: one reduction):
+        each phase's change of E = kinetic + internal + magnetic, summed over ranks, the
+        columns summing to the step's change of the particles' E (the diagnostics' total) to
+        round-off:
+
+        - ``dE_p2g``: the grid's E at the step start minus the particles' (the deposit does
+          not see the particles' velocity spread about the grid's, and the walls remove
+          u^n's normal component, ``solver.wall_projection``; zero for the internal and the
+          magnetic energy by construction);
+        - ``dE_solve``: the grid step (zero to the solver tolerance at theta = 1/2);
+        - ``dE_g2p``: the particles' kinetic and internal energy after G2P (and its heat,
+          ``solver.transfer_heating``) minus the grid's at the step end (with the consistent
+          mass and pure FLIP, minus ``dE_p2g`` but for the walls' part);
+        - ``dE_control``: the particle control's (zero to round-off with ``control.heat``);
+        - magnetic scenes, ``dE_field``: the energy of the next step's deposited magnetization
+          M' minus the grid's field energy at the step end (G2P of the field, the move, the
+          particle shifting, the control and the deposit), plus the field heat returned for
+          it and the projection (``field_heat``); ``dE_projection``: the projection
+          B' = M' - G phi's (it removes M''s divergent part; never positive).
+
+        The particle shifting carries masses, velocities and energies unchanged: its only
+        change is that of the deposit, in ``dE_field``."""
+        b = self._budget
+        p0, g, g2p = b["p0"], b["grid"], b["g2p"]
+        ctl = b.get("ctl", g2p)
+        local = np.concatenate([p0, g, g2p, ctl, [b.get("ie_end", ctl[1]), b.get("wm", 0.0)]])
+        t = self.lm.comm.allreduce(local, op=MPI.SUM)
+        p0, g, g2p, ctl, (ie_end, wm) = t[0:2], t[2:7], t[7:9], t[9:11], t[11:13]
+        w0 = b["w0"]
+        row = {"dE_p2g": (g[0] + g[1]) - (p0[0] + p0[1]),
+               "dE_solve": (g[2] + g[3] + g[4]) - (g[0] + g[1] + w0),
+               "dE_g2p": (g2p[0] + g2p[1]) - (g[2] + g[3]),
+               "dE_control": (ctl[0] + ctl[1]) - (g2p[0] + g2p[1])}
+        if self.magnetic:
+            row["dE_field"] = (wm - g[4]) + (ie_end - ctl[1])
+            row["dE_projection"] = self.magnetic_energy - wm
+        return row
 
     def _reduce_counts(self, store, flux_change) -> None:
         """One reduction for the step's counts (shocked cells, cells with pro-rata energy
@@ -734,8 +885,18 @@ class Transfer:
             self._field_finalizer()
         if self._mat is not None:
             self._mat.destroy()
+        for v in self._budget_vecs or ():
+            v.destroy()
+        self._budget_vecs = None
         if self.magnetic:
             self.projection.destroy()
+
+
+def _particle_energies(store) -> np.ndarray:
+    """This rank's particle kinetic and internal energy, (2,)."""
+    m = store.mass
+    return np.array([0.5 * float(np.einsum("p,pi,pi->", m, store.velocity, store.velocity)),
+                     float(m @ store.energy)])
 
 
 @njit(cache=True)

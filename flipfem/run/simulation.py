@@ -391,6 +391,8 @@ class Simulation:
                         heat=ctl.heat and self.scene.has("hydro"))
             controlled = {"control_created": c["created"], "control_removed": c["removed"],
                           "control_skipped": c["skipped"], "control_seconds": c["seconds"]}
+            if self.transfer.budgeting:
+                self.transfer.budget_mark(self.store)
         if res is not None and self.lm.dim == 3:
             self.helicity_resistive += res.helicity_source
         if self.kinematic is not None:
@@ -405,12 +407,16 @@ class Simulation:
         if self.transfer.magnetic and self.scene.has("hydro"):
             field["field_heat"] = self.transfer.field_heat
         if self.transfer.magnetic and self.transfer.field_transfer == "mass_matrix":
-            field = {"field_iterations": self.transfer.field_iterations,
+            field |= {"field_iterations": self.transfer.field_iterations,
                      "field_residual": self.transfer.field_residual}
         if self.scene.has("hydro"):
             field |= {"shocked_cells": self.transfer.shocked_count,
                       "relative_energy_cells": self.transfer.relative_energy_cells,
                       "nonpositive_energies": self.transfer.nonpositive_energies}
+        if self.transfer.budgeting:     # the step's energy budget (Transfer.budget_row)
+            field |= self.transfer.budget_row()
+            if self.scene.solver.transfer_heating:
+                field["transfer_heat"] = self.transfer.transfer_heat
         return {"dt": dt, "snes_iterations": result.snes_iterations,
                 "krylov_iterations": result.krylov_iterations, **moved, **controlled, **field}
 
@@ -771,6 +777,10 @@ _CONTROL_COLUMNS = ("control_created", "control_removed", "control_skipped", "co
 #: to their particles pro rata (flipfem.run.flip.Transfer._relative_energy_cells), and the
 #: particles left with a non-positive internal energy
 _HYDRO_COLUMNS = ("shocked_cells", "relative_energy_cells", "nonpositive_energies")
+#: the step's energy budget (flipfem.run.flip.Transfer.budget_row): hydro scenes that solve
+#: the momentum equation; the field's two, magnetic scenes
+_BUDGET_COLUMNS = ("dE_p2g", "dE_solve", "dE_g2p", "dE_control")
+_BUDGET_FIELD_COLUMNS = ("dE_field", "dE_projection")
 
 
 @dataclass
@@ -1054,6 +1064,10 @@ def _diagnostics_columns(sim: Simulation, growth, scene_rec) -> tuple[str, ...]:
         columns += _HYDRO_COLUMNS
         if sim.transfer.magnetic:
             columns += ("field_heat",)
+    if sim.transfer.budgeting:
+        columns += _BUDGET_COLUMNS + (_BUDGET_FIELD_COLUMNS if sim.transfer.magnetic else ())
+        if sim.scene.solver.transfer_heating:
+            columns += ("transfer_heat",)
     if sim.scene.control.enabled:
         columns += _CONTROL_COLUMNS
     if sim.transfer.magnetic:
@@ -1246,7 +1260,8 @@ def _step_outputs(run: _Run, diag, info: dict) -> None:
                     **{k: info[k] for k in ("dt", "snes_iterations", "krylov_iterations",
                                             "retries", "reflected", "migrated",
                                             *_HYDRO_COLUMNS, "field_heat",
-                                            *_CONTROL_COLUMNS)
+                                            *_BUDGET_COLUMNS, *_BUDGET_FIELD_COLUMNS,
+                                            "transfer_heat", *_CONTROL_COLUMNS)
                        if k in info}})
     if info.get("nonpositive_energies"):
         run.log(f"warning: step {sim.step}: {info['nonpositive_energies']} particles with a "
