@@ -16,6 +16,13 @@ Usage::
 
     .venv/bin/python benchmarks/bench_shocks.py [--cells 100,200,400] [--noh 50,100]
         [--sedov 50,100] [--plot]
+    .venv/bin/python benchmarks/bench_shocks.py --mhd 200,400
+
+``--mhd`` runs only the MHD tubes, Brio-Wu and Ryu-Jones 2a (their scenes, x periodic with the
+tube's mirror image), at those cells along the measured window, against the Athena++
+references of benchmarks/data/ (:func:`flipfem.run.shocks.run_mhd_tube`), and writes RESULTS.md
+"Shock tubes, MHD": the plateaus, the wave positions, the L1 errors of rho and B_y and their
+order, the mean B_x over the run.
 """
 
 from __future__ import annotations
@@ -51,7 +58,11 @@ def main(argv=None) -> int:
     ap.add_argument("--noh", default="50,100", help="Noh's cells per side")
     ap.add_argument("--sedov", default="50,100", help="Sedov's cells per side")
     ap.add_argument("--plot", action="store_true")
+    ap.add_argument("--mhd", default="", help="only the MHD tubes, at these cells along the "
+                    "window (e.g. 200,400)")
     a = ap.parse_args(argv)
+    if a.mhd:
+        return mhd([int(c) for c in a.mhd.split(",")], a.plot)
     cells = [int(c) for c in a.cells.split(",")]
     lines = header("Shock tubes")
     lines += ["", "n x 2 cells between walls, 4 x 4 particles per cell, CFL 0.5 "
@@ -166,6 +177,106 @@ def main(argv=None) -> int:
     if a.plot:
         _plot(runs, cells)
     return 0
+
+
+DATA = Path(__file__).resolve().parent / "data"
+MHD_CASES = {"Brio-Wu": shocks.BRIO_WU, "Ryu-Jones 2a": shocks.RYU_JONES_2A}
+
+
+def mhd(cells, plot=False) -> int:
+    """The MHD tubes (``--mhd``): RESULTS.md "Shock tubes, MHD"."""
+    lines = header("Shock tubes, MHD")
+    lines += ["", "The `brio_wu` and `ryu_jones_2a` scenes (x periodic, the tube meeting its "
+              "mirror image at the seam; n columns along the measured window of length 1, two "
+              "cells across, one more in z for RJ2a's 2.5D, 4 x 4 (x 1) particles per cell, "
+              "CFL 0.5, the shock sensor 0.05) against the Athena++ references of "
+              "benchmarks/data/ (12800 cells, PLM + HLLD, averaged onto the same columns; "
+              "benchmarks/data/README.md). flipfem/run/shocks.py, run_mhd_tube. L1: (1/n) "
+              "sum |f_i - f_ref,i| over the window; order: log2 of the L1 ratio to the "
+              "previous resolution; plateau worst: the largest relative error of the plateau "
+              "means of rho, p, B_y (and B_z) over the named plateaus; <B_x> drift: the largest "
+              "|box mean of B_x - B_x(0)| over the steps; spread: the largest |B_x - B_x(0)| of "
+              "a cell at the end.", ""]
+    runs = {}
+    for case, problem in MHD_CASES.items():
+        ref = shocks.load_reference(DATA / problem["reference"])
+        rows, prev = [], None
+        for n in cells:
+            t0 = time.perf_counter()
+            try:
+                m = shocks.run_mhd_tube(problem, n, ref)
+            except Exception as e:     # a failed run is a result too
+                rows.append([str(n), f"failed: {' '.join(str(e).split())[:80]}",
+                             *[""] * 8])
+                prev = None
+                continue
+            wall = time.perf_counter() - t0
+            runs[(case, n)] = m
+            order = (f"{np.log2(prev[0] / m.l1_density):.2f} / "
+                     f"{np.log2(prev[1] / m.l1_field_y):.2f}") if prev else ""
+            prev = (m.l1_density, m.l1_field_y)
+            rows.append([str(n), f"{m.l1_density:.3e}", f"{m.l1_field_y:.3e}", order,
+                         f"{m.plateau_worst * 100:.2f} %", f"{m.field_x_drift:.1e}",
+                         f"{m.field_x_spread:.1e}", f"{m.min_energy:.4g}", str(m.steps),
+                         f"{m.cpu_seconds:.1f} / {wall:.1f}"])
+            print(case, rows[-1], flush=True)
+        lines += [f"### {case}", ""]
+        lines += table(["cells", "L1 rho", "L1 B_y", "order rho / B_y", "plateau worst",
+                        "<B_x> drift", "B_x spread", "min e_p", "steps", "CPU / wall s"], rows)
+        lines += [""]
+        done = [m for (c, _), m in runs.items() if c == case]
+        if not done:
+            continue
+        names = list(done[0].profile)
+        prow = []
+        for pl in problem["plateaus"]:
+            lo, hi = problem["plateaus"][pl]
+            for k in names:
+                r = done[0].plateaus[pl][k][1]
+                prow.append([f"{pl} ({lo:g}..{hi:g})", k, f"{r:.4f}",
+                             *[f"{m.plateaus[pl][k][0]:.4f} ({m.plateaus[pl][k][0] - r:+.4f})"
+                               for m in done]])
+        lines += ["Plateaus: the mean over the interval of the reference's x, the reference "
+                  "(on the columns of the first resolution) and flipfem's (its difference).", ""]
+        lines += table(["plateau", "variable", "reference", *[f"n = {m.cells}" for m in done]],
+                       prow)
+        wrow = []
+        for w, (k, left, right) in problem["waves"].items():
+            r = done[0].waves[w][1]
+            wrow.append([w, f"{k}, {left} | {right}", f"{r:.4f}",
+                         *[f"{m.waves[w][0]:.4f} ({(m.waves[w][0] - r) * m.cells:+.2f} cells)"
+                           for m in done]])
+        lines += ["", "Waves: where the variable crosses half way between the plateaus either "
+                  "side (reference x; the difference in flipfem's cells).", ""]
+        lines += table(["wave", "variable, between", "reference",
+                        *[f"n = {m.cells}" for m in done]], wrow)
+        lines += [""]
+    write_section("Shock tubes, MHD", lines)
+    if plot:
+        _plot_mhd(runs, cells)
+    return 0
+
+
+def _plot_mhd(runs, cells) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7))
+    for row, case in zip(axes, MHD_CASES, strict=True):
+        m = runs.get((case, cells[-1]))
+        if m is None:
+            continue
+        for ax, k in zip(row, ("rho", "by"), strict=True):
+            ax.plot(m.x, m.profile[k], "r.", ms=2.5, label=f"flipfem, {m.cells}")
+            ax.plot(m.x, m.reference[k], "k-", lw=1, label="Athena++ 12800")
+            ax.set_title(f"{case}, t = {m.t:.3g}")
+            ax.set_xlabel("x")
+            ax.set_ylabel(k)
+            ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(Path(__file__).resolve().parent / "shock_tubes_mhd.png", dpi=110)
 
 
 def _plot(runs, cells) -> None:

@@ -10,6 +10,12 @@ contact..shock, relative to the exact rho*_R, and its largest deviation), the sh
 smallest particle internal energy. Where a wall has reflected a wave into the region of
 interest before the end, the L1 error counts only the cells the exact unbounded solution
 still describes (:func:`_unbounded_region`).
+
+The MHD tubes (Brio-Wu, Ryu-Jones 2a: :data:`BRIO_WU`, :data:`RYU_JONES_2A`, their scenes x
+periodic with the tube's mirror image at the seam) have no exact solver here: they are measured
+against converged Athena++ solutions (benchmarks/data/README.md) by :func:`run_mhd_tube`, the
+column means of rho, p, u and B along the measured window: plateau means, wave positions, L1
+errors of rho and B_y, and the box mean of B_x after every step.
 """
 
 from __future__ import annotations
@@ -301,3 +307,193 @@ def run_sedov(cells: int, per_cell: int = 4, cfl: float = 0.5, t_end: float | No
         l1_density=err / max(count, 1) / rho0, min_energy=min_e, energy_drift=drift,
         cpu_seconds=comm.allreduce(time.process_time() - c0, op=MPI.MAX), radius=rb,
         profile=prof)
+
+
+# -- MHD shock tubes against a converged reference -----------------------------------------------
+#: The MHD tubes. ``window``: the left end of the measured window in the scene's box (its length
+#: is 1, the reference's [0, 1] with the plane at 0.5); ``plateaus``: named intervals of the
+#: reference's x between the waves (their mean states are compared); ``waves``: name ->
+#: (variable, plateau left of it, plateau right of it): the wave's position is where the
+#: variable crosses half way between the two plateaus' reference values (first crossing from
+#: the left, searched between the plateaus, linear between the columns). The intervals were
+#: read off the references (benchmarks/data/README.md).
+BRIO_WU = {"scene": "brio_wu", "reference": "brio_wu_athena.npz", "window": 0.5, "length": 2.0,
+           "time": 0.1, "field_x": 0.75, "dim": 2,
+           "plateaus": {"left": (0.05, 0.28), "rarefaction | compound": (0.43, 0.46),
+                        "compound | contact": (0.495, 0.535),
+                        "contact | slow shock": (0.575, 0.625),
+                        "slow shock | rarefaction": (0.67, 0.80), "right": (0.9, 0.98)},
+           "waves": {"fast rarefaction (left)": ("rho", "left", "rarefaction | compound"),
+                     "slow compound": ("by", "rarefaction | compound", "compound | contact"),
+                     "contact": ("rho", "compound | contact", "contact | slow shock"),
+                     "slow shock": ("rho", "contact | slow shock", "slow shock | rarefaction"),
+                     "fast rarefaction (right)": ("by", "slow shock | rarefaction", "right")}}
+RYU_JONES_2A = {"scene": "ryu_jones_2a", "reference": "ryu_jones_2a_athena.npz", "window": 0.7,
+                "length": 2.4, "time": 0.2, "field_x": 2.0 / np.sqrt(4.0 * np.pi), "dim": 3,
+                "plateaus": {"left": (0.05, 0.28), "fast | rotational": (0.33, 0.51),
+                             "slow shock | contact": (0.565, 0.60),
+                             "contact | slow shock": (0.63, 0.665),
+                             "rotational | fast": (0.73, 0.93), "right": (0.97, 0.995)},
+                "waves": {"fast shock (left)": ("rho", "left", "fast | rotational"),
+                          "rotational (left)": ("w", "fast | rotational",
+                                                "slow shock | contact"),
+                          "slow shock (left)": ("rho", "fast | rotational",
+                                                "slow shock | contact"),
+                          "contact": ("rho", "slow shock | contact", "contact | slow shock"),
+                          "slow shock (right)": ("rho", "contact | slow shock",
+                                                 "rotational | fast"),
+                          "rotational (right)": ("w", "contact | slow shock",
+                                                 "rotational | fast"),
+                          "fast shock (right)": ("rho", "rotational | fast", "right")}}
+#: the profiles compared: name -> (flipfem's cell quantity, its index)
+MHD_VARIABLES = ("rho", "p", "u", "v", "w", "by", "bz")
+
+
+@dataclass(frozen=True)
+class MHDTubeMeasurement:
+    cells: int                   # columns along the window (the reference's [0, 1])
+    t: float
+    steps: int
+    x: np.ndarray                # the window's column centres in the reference's x
+    profile: dict                # variable -> the window's column means
+    reference: dict              # variable -> the reference averaged onto the same columns
+    plateaus: dict               # plateau -> variable -> (measured, reference)
+    plateau_worst: float         # largest plateau error of rho, p, B_y (B_z) (see _plateau_error)
+    waves: dict                  # wave -> (measured x, reference x)
+    l1_density: float            # (1/N) sum |rho - rho_ref| over the window
+    l1_field_y: float            # the same of B_y
+    field_x_drift: float         # largest |<B_x>(t) - B_x(0)| over the steps, <.> the box mean
+    field_x_spread: float        # largest |B_x - B_x(0)| of a cell at the end
+    min_energy: float
+    cpu_seconds: float
+
+
+def load_reference(path) -> dict:
+    """A stored reference (benchmarks/data/*_athena.npz): the cell averages ``rho``, ``p``,
+    ``u``, ``v``, ``w``, ``by``, ``bz`` on equal cells of [0, 1], and ``time``, ``gamma``,
+    ``field_x``."""
+    with np.load(path) as f:
+        return {k: f[k] for k in f.files}
+
+
+def block_average(values: np.ndarray, cells: int) -> np.ndarray:
+    """The cell averages of the piecewise constant ``values`` (equal cells of [0, 1]) on
+    ``cells`` equal cells (exact: the integral's linear interpolation between the edges)."""
+    n = values.size
+    F = np.concatenate([[0.0], np.cumsum(values)]) / n
+    return np.diff(np.interp(np.linspace(0.0, 1.0, cells + 1), np.linspace(0.0, 1.0, n + 1), F)
+                   ) * cells
+
+
+def mhd_overrides(problem: dict, cells: int, per_cell: int = 4) -> list:
+    """``--set`` strings of ``problem``'s scene with ``cells`` columns along the window (the
+    box, ``problem["length"]`` long, has that many per unit length), two across in y (one in z
+    of a 3D scene), square cells."""
+    n = round(cells * problem["length"])
+    h = 1.0 / cells
+    if problem["dim"] == 2:
+        mesh = [f"mesh.cells=[{n}, 2]", f"mesh.size=[{problem['length']!r}, {2 * h!r}]",
+                f"particles.per_cell=[{per_cell}, {per_cell}]"]
+    else:
+        mesh = [f"mesh.cells=[{n}, 2, 1]",
+                f"mesh.size=[{problem['length']!r}, {2 * h!r}, {h!r}]",
+                f"particles.per_cell=[{per_cell}, {per_cell}, 1]"]
+    return [*mesh, f"time.end={problem['time']!r}"]
+
+
+def run_mhd_tube(problem: dict, cells: int, reference: dict, per_cell: int = 4,
+                 extra=()) -> MHDTubeMeasurement:
+    """Run ``problem`` (:data:`BRIO_WU`, :data:`RYU_JONES_2A`) with ``cells`` columns along
+    the measured window to its time, recording the box mean of B_x after every step, and
+    measure the window against ``reference`` (:func:`load_reference`; collective)."""
+    c0 = time.process_time()
+    sim = simulation.Simulation(scn.load(problem["scene"],
+                                         [*mhd_overrides(problem, cells, per_cell), *extra]))
+    comm, lm = sim.comm, sim.lm
+    end, bx0 = problem["time"], problem["field_x"]
+    V = lm.cell_volumes[: lm.num_owned]
+    box = comm.allreduce(float(V.sum()), op=MPI.SUM)
+    drift = 0.0
+    while sim.t < end * (1 - 1e-12):
+        sim.advance(dt_max=end - sim.t)
+        bx = comm.allreduce(float(V @ sim.field()[:, 0]), op=MPI.SUM) / box
+        drift = max(drift, abs(bx - bx0))
+    st = sim.store
+    B = sim.field()
+    spread = comm.allreduce(float(np.abs(B[:, 0] - bx0).max()), op=MPI.MAX)
+    min_e = comm.allreduce(float(st.energy.min()) if len(st) else np.inf, op=MPI.MIN)
+    d = lm.dim
+    q = transfer.p2g_cell(lm, st, np.column_stack([st.mass, st.mass * st.energy,
+                                                   st.mass[:, None] * st.velocity]),
+                          sim.scene.particles.cell_shape)
+    m = np.where(q[:, 0] > 0, q[:, 0], 1.0)
+    gamma = sim.scene.physics.gamma
+    cols = {"rho": q[:, 0] / V, "p": (gamma - 1.0) * q[:, 1] / V,
+            **{k: q[:, 2 + a] / m for a, k in enumerate("uvw"[:d])},
+            **{k: B[:, 1 + a] for a, k in enumerate(("by", "bz")[: d - 1])}}
+    nbox = round(cells * problem["length"])
+    i = lm.cell_ijk[:, 0]
+    count = comm.allreduce(np.bincount(i, minlength=nbox).astype(float), op=MPI.SUM)
+    prof = {k: comm.allreduce(np.bincount(i, weights=v, minlength=nbox), op=MPI.SUM) / count
+            for k, v in cols.items()}
+    t, steps = sim.t, sim.step
+    sim.destroy()
+    i0 = round(problem["window"] * cells)
+    prof = {k: v[i0: i0 + cells] for k, v in prof.items()}
+    return measure_mhd_profile(problem, prof, reference, t, steps, drift, spread, min_e,
+                               comm.allreduce(time.process_time() - c0, op=MPI.MAX))
+
+
+def _plateau_error(var: str, measured: float, ref: float, scale: float) -> float:
+    """(measured - reference) / max(|reference|, scale / 10), ``scale`` the variable's largest
+    |value| in the reference window: relative, except for a component that is near zero
+    there (v, w, B_z of Brio-Wu), whose error is relative to a tenth of its scale."""
+    return (measured - ref) / max(abs(ref), 0.1 * scale, 1e-300)
+
+
+def _crossing(x: np.ndarray, f: np.ndarray, level: float, lo: float, hi: float) -> float:
+    """The first x in [lo, hi] where the piecewise-linear f through (x, f) crosses ``level``."""
+    k = np.flatnonzero((x >= lo) & (x <= hi))
+    if k.size < 2:
+        return np.nan
+    g = f[k] - level
+    s = np.flatnonzero(np.sign(g[:-1]) != np.sign(g[1:]))
+    if not s.size:
+        return np.nan
+    j = s[0]
+    return float(x[k[j]] + g[j] / (g[j] - g[j + 1]) * (x[k[j + 1]] - x[k[j]]))
+
+
+def measure_mhd_profile(problem: dict, prof: dict, reference: dict, t: float, steps: int = 0,
+                        drift: float = np.nan, spread: float = np.nan,
+                        min_energy: float = np.nan, cpu: float = np.nan
+                        ) -> MHDTubeMeasurement:
+    """The figures of the window's column means ``prof`` (variable -> (N,)) against the
+    reference averaged onto the same N columns (:func:`block_average`)."""
+    cells = prof["rho"].size
+    x = (np.arange(cells) + 0.5) / cells
+    ref = {k: block_average(reference[k], cells) for k in prof}
+    plateaus, worst = {}, 0.0
+    for name, (a, b) in problem["plateaus"].items():
+        inside = (x > a) & (x < b)
+        row = {}
+        for k in prof:
+            mv, rv = float(prof[k][inside].mean()), float(ref[k][inside].mean())
+            row[k] = (mv, rv)
+            if k in ("rho", "p", "by", "bz"):
+                err = _plateau_error(k, mv, rv, float(np.abs(ref[k]).max()))
+                if abs(rv) > 0.1 * float(np.abs(ref[k]).max()):
+                    worst = max(worst, abs(err))
+        plateaus[name] = row
+    waves = {}
+    for name, (k, left, right) in problem["waves"].items():
+        (la, lb), (ra, rb) = problem["plateaus"][left], problem["plateaus"][right]
+        level = 0.5 * (plateaus[left][k][1] + plateaus[right][k][1])
+        waves[name] = (_crossing(x, prof[k], level, 0.5 * (la + lb), 0.5 * (ra + rb)),
+                       _crossing(x, ref[k], level, 0.5 * (la + lb), 0.5 * (ra + rb)))
+    return MHDTubeMeasurement(
+        cells=cells, t=t, steps=steps, x=x, profile=prof, reference=ref, plateaus=plateaus,
+        plateau_worst=worst, waves=waves,
+        l1_density=float(np.mean(np.abs(prof["rho"] - ref["rho"]))),
+        l1_field_y=float(np.mean(np.abs(prof["by"] - ref["by"]))),
+        field_x_drift=drift, field_x_spread=spread, min_energy=min_energy, cpu_seconds=cpu)
