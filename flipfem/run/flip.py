@@ -719,7 +719,7 @@ class Transfer:
         store.extra["moment"] = np.zeros((len(store), self.d))
         _, vstar = self.magnetization(store)
         store.extra["moment"] = np.ascontiguousarray(self.field_increments(store, vp, B,
-                                                                           vstar))
+                                                                           vstar, lattice=True))
         M, _ = self.magnetization(store)
         comm = lm.comm
         scale = comm.allreduce(float(np.abs(B).max(initial=0.0)), op=MPI.MAX)
@@ -729,7 +729,7 @@ class Transfer:
                 "deposit_error": err / scale if scale > 0 else 0.0}
 
     def field_increments(self, store, vp: np.ndarray, dM: np.ndarray,
-                         vnorm: np.ndarray | None = None) -> np.ndarray:
+                         vnorm: np.ndarray | None = None, lattice: bool = False) -> np.ndarray:
         """The mass-matrix field transfer (Burgess, Sulsky & Brackbill 1992, applied to the
         magnetization): moment increments whose re-deposit reproduces dM exactly (collective).
 
@@ -764,10 +764,17 @@ class Transfer:
         among its particles), "interpolate" is unchanged, and both work with either
         ``solver.density``.
 
+        With ``lattice`` (the initial moments, :meth:`moments_from_cell_field`) CG is
+        preconditioned by :class:`_LatticePreconditioner` instead of Jacobi (unless the
+        options set ``flipfem_field_pc_type``): on the seeded lattice of a box mesh it is A
+        itself up to a factor, and the solve takes max_a k_a + a few products with A (k_a = 5-8,
+        the field loop 3D 32^3: 152 -> 11), to the same tolerance.
+
         Args:
             vp: the particle volumes V_p, shape (n,).
             dM: the magnetization change of the owned cells, shape (num_owned, d).
             vnorm: the deposit's volumes V*_c (num_owned,), default V_c.
+            lattice: precondition with :class:`_LatticePreconditioner` (a one-off KSP).
 
         Returns:
             dmu_p, shape (n, d).
@@ -803,13 +810,28 @@ class Transfer:
         b.array[:] = rhs.ravel()
         y.array[:] = guess.ravel()
         ksp = self._field_ksp
+        if lattice and not PETSc.Options().hasName("flipfem_field_pc_type"):
+            ksp = PETSc.KSP().create(lm.comm)
+            ksp.setOptionsPrefix("flipfem_field_")
+            ksp.setType("cg")
+            ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
+            ksp.setTolerances(rtol=self.scene.solver.field_transfer_rtol, atol=1e-300,
+                              max_it=500)
+            ksp.setInitialGuessNonzero(True)
+            ksp.setFromOptions()
+            pc = ksp.getPC()
+            pc.setType(PETSc.PC.Type.PYTHON)
+            pc.setPythonContext(_LatticePreconditioner(lm, self._field_mat, d))
         ksp.setOperators(self._field_mat)
         ksp.solve(b, y)
         self.field_iterations = ksp.getIterationNumber()
         self.field_reason = ksp.getConvergedReason()
         bnorm = b.norm()
         self.field_residual = ksp.getResidualNorm() / bnorm if bnorm > 0 else 0.0
-        ksp.reset()   # its CG vectors are not held through the step (0.14 KB per cell)
+        if ksp is not self._field_ksp:
+            ksp.destroy()
+        else:
+            ksp.reset()   # its CG vectors are not held through the step (0.14 KB per cell)
         if self.field_reason < 0 and self.field_reason != PETSc.KSP.ConvergedReason.DIVERGED_MAX_IT:
             raise RuntimeError(f"field transfer solve failed (KSP reason {self.field_reason})")
         yc = y.array.reshape(n, d)
@@ -965,3 +987,93 @@ class _CellMassOperator:
 
     def getDiagonal(self, mat, diag) -> None:
         diag.array[:] = np.repeat(np.where(self.empty, 1.0, self.diag), self.d)
+
+
+class _LatticePreconditioner:
+    """A PCG preconditioner of the particle-weighted cell mass matrix A
+    (:class:`_CellMassOperator`) for the seeded particle lattice (PETSc Python PC,
+    collective): y = K^{-1} x with
+
+        K = K_0 (x) ... (x) K_{d-1},   (K_a)_{ii'} = sum_{c in plane i, c' in plane i'} A_cc'
+
+    the Kronecker product of A's marginals along the logical axes (plane i of axis a: the
+    cells of logical index i along a), on each of the d components alike. A regular lattice
+    of particles of equal volume in the cells of a box mesh (uniform or separably graded)
+    has A = V M_0 (x) M_1 (x) ... (1D shape products along each axis), whose marginals are
+    the M_a up to factors: K is A up to a factor (which PCG does not see) and CG converges in
+    a few iterations; for other particle sets K is an SPD approximation, and CG converges to
+    the same tolerance either way. A couples planes at most 2 apart, so the columns of K_a
+    of the planes i' = r mod k_a (k_a >= 5) come from one product A X, and since A acts on
+    each component alike, component a carries axis a: max_a k_a products in all. Applying
+    K^{-1} takes the whole field on every rank (an allreduce of N d values) and the
+    Cholesky factors of the K_a (n_a x n_a).
+    """
+
+    def __init__(self, lm, mat, d: int):
+        import scipy.linalg as sla
+
+        self.lm, self.d, self.dims = lm, d, tuple(int(n) for n in lm.ncells)
+        self.gid = np.ravel_multi_index(tuple(np.asarray(lm.cell_ijk, dtype=np.int64).T),
+                                        self.dims)
+        ijk = np.asarray(lm.cell_ijk, dtype=np.int64)
+        ks = [self._spacing(n, per) for n, per in zip(self.dims, lm.periodic, strict=True)]
+        marg = [np.zeros((n, n)) for n in self.dims]
+        x, y = mat.createVecs()
+        try:
+            for r in range(max(ks)):
+                X = np.zeros((len(ijk), d))
+                for a in range(d):
+                    if r < ks[a]:
+                        X[:, a] = (ijk[:, a] % ks[a] == r)
+                x.array[:] = X.ravel()
+                mat.mult(x, y)
+                Y = y.array_r.reshape(-1, d)
+                for a in range(d):
+                    if r >= ks[a]:
+                        continue
+                    plane = np.bincount(ijk[:, a], weights=Y[:, a], minlength=self.dims[a])
+                    plane = lm.comm.allreduce(plane, op=MPI.SUM)
+                    self._columns(marg[a], plane, r, ks[a], lm.periodic[a])
+        finally:
+            x.destroy()
+            y.destroy()
+        self.factors = [sla.cho_factor(0.5 * (m + m.T), check_finite=False) for m in marg]
+
+    @staticmethod
+    def _spacing(n: int, periodic: bool) -> int:
+        """k: planes i' = r mod k are >= 5 apart (also across a periodic seam), or k = n."""
+        if not periodic:
+            return min(5, n)
+        return next((k for k in range(5, n + 1) if n % k == 0), n)
+
+    @staticmethod
+    def _columns(m, plane, r, k, periodic) -> None:
+        """Columns i' = r mod k of the marginal m from the plane sums of A X (rows within 2
+        of i'; every row when k = n)."""
+        n = m.shape[0]
+        for col in range(r, n, k):
+            if k == n:
+                m[:, col] = plane
+                continue
+            for off in range(-2, 3):
+                row = col + off
+                if periodic:
+                    row %= n
+                elif not 0 <= row < n:
+                    continue
+                m[row, col] = plane[row]
+
+    def apply(self, pc, x, y) -> None:
+        import scipy.linalg as sla
+
+        d, dims = self.d, self.dims
+        full = np.zeros((int(np.prod(dims)), d))
+        full[self.gid] = x.array_r.reshape(-1, d)
+        full = self.lm.comm.allreduce(full, op=MPI.SUM) if self.lm.comm.size > 1 else full
+        g = full.reshape(*dims, d)
+        for a, fac in enumerate(self.factors):
+            g = np.moveaxis(g, a, 0)
+            shape = g.shape
+            g = sla.cho_solve(fac, g.reshape(shape[0], -1), check_finite=False).reshape(shape)
+            g = np.moveaxis(g, 0, a)
+        y.array[:] = g.reshape(-1, d)[self.gid].ravel()
