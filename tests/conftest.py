@@ -32,6 +32,7 @@ LONG_TESTS = (
     "tests/test_control.py::test_positivity_for_concentrated_particles",
     "tests/test_control_scenes.py::test_contact_moves_1000_steps_sharp_and_mass_exact",
     "tests/test_control_scenes.py::test_rayleigh_taylor_density_ratio_100_with_control",
+    "tests/test_demos.py::test_demo_on_two_ranks",
     "tests/test_demos.py::test_demo_serial_and_two_ranks_agree",
     "tests/test_diagnostics_cost.py::test_helicity_only_on_its_rows",
     "tests/test_distorted.py::test_alfven_wave_oblique_on_a_distorted_mesh",
@@ -85,6 +86,7 @@ LONG_TESTS = (
     "tests/test_health.py::test_a_clean_run_has_no_warnings_under_strict",
     "tests/test_health.py::test_a_run_retried_at_every_step_warns_and_strict_fails",
     "tests/test_hydro.py::test_confined_eddy_keeps_kinetic_energy_10_turnovers",
+    "tests/test_hydro.py::test_confined_eddy_keeps_kinetic_energy_2_turnovers",
     "tests/test_hydro.py::test_conservation_periodic_box_200_steps",
     "tests/test_hydro.py::test_kelvin_helmholtz_growth_and_galilean_invariance",
     "tests/test_hydro.py::test_rayleigh_taylor_growth_rate",
@@ -169,11 +171,26 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.long)
 
 
+#: serial runs: a full garbage collection after every this many tests (see _collect_and_sync)
+SERIAL_COLLECT_EVERY = 25
+_tests_run = [0]
+
+
 @pytest.fixture(autouse=True)
 def _collect_and_sync():
-    """Free PETSc objects and keep ranks in step after each test (as DOLFINx's own suite)."""
+    """Free PETSc objects and keep ranks in step after each test (as DOLFINx's own suite).
+
+    Under MPI a full collection after every test, on every rank at the same point: a PETSc
+    object left to Python's own collector would be destroyed at a different moment on each
+    rank. Serially nothing can get out of step, and a full collection of this suite's heap
+    (numba's and DOLFINx's objects) costs about 0.35 s: after every test that was 300 of the
+    serial suite's 1250 s (pytest --durations=0, 2026-12-25). There the interpreter's own
+    collector runs, and a full collection every SERIAL_COLLECT_EVERY tests bounds what the
+    cycles between PETSc objects and their Python contexts hold."""
     yield
-    gc.collect()
+    _tests_run[0] += 1
+    if MPI.COMM_WORLD.size > 1 or _tests_run[0] % SERIAL_COLLECT_EVERY == 0:
+        gc.collect()
     MPI.COMM_WORLD.Barrier()
 
 

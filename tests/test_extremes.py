@@ -558,6 +558,7 @@ def tearing_ideal(cells=(32, 96), dt=3.0, end=600.0, lundquist=None) -> Result:
                    "growth": a[-1] / a[1]}, steps, time.process_time() - c0)
 
 
+@pytest.mark.slow
 def test_ideal_harris_sheet_does_not_tear_faster_than_s_1e5():
     """The Harris sheet of the tearing scene with no resistivity (ideal MHD: stable; the
     tearing rate tends to 0 as eta -> 0), seeded with the simple velocity mode (1e-7),

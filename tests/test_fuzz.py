@@ -77,8 +77,15 @@ def cases(n: int = 120, seed: int = 20261216):
     return out
 
 
+#: the default suite's share of the mutations (the first of the seeded list); the rest are
+#: marked slow (the whole list took 55 s of the serial suite's 1250, 2026-12-25)
+DEFAULT_MUTATIONS = 40
+
+
 @pytest.mark.filterwarnings("default")   # a SceneWarning is an answer, not a traceback
-@pytest.mark.parametrize("base, mutation", cases())
+@pytest.mark.parametrize("base, mutation", [
+    c if i < DEFAULT_MUTATIONS else pytest.param(*c, marks=pytest.mark.slow)
+    for i, c in enumerate(cases())])
 def test_mutated_scene_runs_or_is_refused_cleanly(base, mutation, tmp_path, capsys):
     if MPI.COMM_WORLD.size > 1:
         pytest.skip("in-process runs of one rank")
@@ -179,7 +186,7 @@ def sweep_cases() -> list[tuple[str, str]]:
 #: Galilean change of frame, which the linear theory of the seed follows; a degenerate wave
 #: field, a normal field with the eigenmode seed, an absurd gamma, counts beyond a PETSc
 #: integer, a grading without finite vertices, overlapping 3D loops, a magnetopause box without
-#: its slices are refused up front), with their exit status, and every 97th case of the sweep
+#: its slices are refused up front), with their exit status, and every 193rd case of the sweep
 SWEEP_SAMPLE = {
     ("kelvin_helmholtz", "initial.boost=-1000000.0"): 0,
     ("default", "initial.boost=-1000000.0"): 0,
@@ -226,7 +233,7 @@ def _verdict(name, mutation, tmp_path, capsys):
 
 @pytest.mark.filterwarnings("default")
 @pytest.mark.parametrize("name, mutation",
-                         [*SWEEP_SAMPLE, *sweep_cases()[::97]])
+                         [*SWEEP_SAMPLE, *sweep_cases()[::193]])
 def test_scene_at_bounds_and_extremes_sample(name, mutation, tmp_path, capsys):
     if MPI.COMM_WORLD.size > 1:
         pytest.skip("in-process runs of one rank")

@@ -205,6 +205,19 @@ def eddy_kinetic_ratio(overrides, end):
     return ratio
 
 
+def test_confined_eddy_keeps_kinetic_energy_2_turnovers():
+    """The run of the 10-turnover test below (marked slow), for 2 turnovers L/U: measured
+    E_k 0.99976 at t = 2 (2026-12-25); bound 0.999, four times the loss. PIC with the
+    lumped mass matrix keeps 0.52 after one turnover: the contrast that catches an
+    accidental PIC. Bounds: 0.999, and < 0.8."""
+    opts = ["solver.density=particle_volume", "particles.shift=0.3"]
+    flip = eddy_kinetic_ratio(opts, 2.0)
+    assert flip >= 0.999, flip
+    pic = eddy_kinetic_ratio([*opts, "solver.flip=0", "solver.mass_matrix=lumped"], 1.0)
+    assert pic < 0.8, pic
+
+
+@pytest.mark.slow
 def test_confined_eddy_keeps_kinetic_energy_10_turnovers():
     """32^2 x 16 per cell, Mach 0.077, dt = 0.01, the pressure from the particles' own volumes
     (solver.density = "particle_volume") and particle shifting (particles.shift = 0.3, both
@@ -212,11 +225,7 @@ def test_confined_eddy_keeps_kinetic_energy_10_turnovers():
     turnovers L/U (t = 10, five rotation periods at the centre): FLIP keeps E_k 0.99924
     (measured; 0.99872 after 10 rotation periods, t = 20, benchmarks/bench_eddy.py: an
     effective viscosity nu = -(1/4 pi^2) d ln E/dt = 1.6e-6). With the cell density the same
-    run gains 12 % by t = 6; without the shifting it decays to 0.959 by t = 6. PIC with the
-    lumped mass matrix keeps 0.52 after one turnover: the contrast that catches an accidental
-    PIC. Bounds: the required 0.99, and < 0.8."""
-    opts = ["solver.density=particle_volume", "particles.shift=0.3"]
-    flip = eddy_kinetic_ratio(opts, 10.0)
+    run gains 12 % by t = 6; without the shifting it decays to 0.959 by t = 6. Bound: the
+    required 0.99."""
+    flip = eddy_kinetic_ratio(["solver.density=particle_volume", "particles.shift=0.3"], 10.0)
     assert flip >= 0.99, flip
-    pic = eddy_kinetic_ratio([*opts, "solver.flip=0", "solver.mass_matrix=lumped"], 1.0)
-    assert pic < 0.8, pic
