@@ -23,7 +23,8 @@ Usage::
 
     .venv/bin/python benchmarks/bench_orszag_energy.py [--scene NAME] [key=value ...]
 
-(``--scene`` another scene than ``orszag_tang``, e.g. ``default``; the rest are overrides.)
+(``--scene`` another scene than ``orszag_tang``, e.g. ``default``; ``--no-split`` without the
+split of dE_field and its extra deposits, for the budget's cost; the rest are overrides.)
 """
 
 from __future__ import annotations
@@ -54,6 +55,8 @@ def _timed(clock, fn):
 
 def main(overrides):
     name = "orszag_tang"
+    split_field = "--no-split" not in overrides
+    overrides = [o for o in overrides if o != "--no-split"]
     if overrides[:1] == ["--scene"]:
         name, overrides = overrides[1], overrides[2:]
     sim = simulation.Simulation(scn.load(name, overrides))
@@ -70,7 +73,8 @@ def main(overrides):
         M, _ = tr.magnetization(sim.store)
         return comm.allreduce(0.5 * float(tr.volume0 @ np.sum(M * M, axis=1)))
 
-    if tr.magnetic:
+    split_field = split_field and tr.magnetic
+    if split_field:
         move, even_out = tr.move, tr.even_out
 
         def move_marked(*args):
@@ -96,7 +100,7 @@ def main(overrides):
             sums[k] += info.get(k, 0.0)
         heat += info.get("field_heat", 0.0) + info.get("transfer_heat", 0.0)
         worst_solve = max(worst_solve, abs(info["dE_solve"]) / e_start)
-        if tr.magnetic:
+        if split_field:
             w_m = tr.magnetic_energy - info["dE_projection"]        # the deposit M'
             w_g1 = w_m - (info["dE_field"] - info.get("field_heat", 0.0))
             split["g2p_field"] += marks["a"] - w_g1
@@ -116,11 +120,13 @@ def main(overrides):
               f"{(sum(sums.values()) - (e_end - e_start)) / e_start:+.1e}")
         print(f"  heat returned / E_0 = {heat / e_start:+.4e}; largest |dE_solve| / E_0 in "
               f"one step {worst_solve:.1e}")
-        if tr.magnetic:
+        if split_field:
             print("  dE_field without the heat, split: " + ", ".join(
                 f"{k} {v / e_start:+.3e}" for k, v in split.items()))
         print(f"  budget: {budget_clock[0]:.2f} CPU s of the steps' {cpu:.1f} "
-              f"({100 * budget_clock[0] / cpu:.2f} %; the split's extra deposits excluded)")
+              f"({100 * budget_clock[0] / cpu:.2f} %"
+              + ("; the steps' time includes the split's extra deposits)" if split_field
+                 else ")"))
 
 
 if __name__ == "__main__":

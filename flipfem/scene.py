@@ -219,11 +219,12 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                "that lost it: always, in the steps with shocked cells (shocks), or never "
                "(flipfem/run/flip.py, Transfer._heat_field)",
                choices=("shocks", "always", "never")),
-        Option("transfer_heating", "bool", False,
+        Option("transfer_heating", "bool", True,
                "scenes with hydro: the kinetic energy G2P loses with the lumped mass matrix or "
                "a FLIP/PIC blend (solver.flip < 1) goes to the internal energy of the cells "
-               "where it was lost (diagnostics column transfer_heat; the consistent mass with "
-               "pure FLIP loses none; flipfem/run/flip.py, Transfer._heat_transfer)"),
+               "where it was lost, so that the total energy is kept (diagnostics column "
+               "transfer_heat; the consistent mass with pure FLIP loses none; "
+               "flipfem/run/flip.py, Transfer._heat_transfer)"),
         Option("flip", "float", 1.0, "FLIP/PIC blend: 1 = pure FLIP, 0 = pure PIC", lo=0.0,
                hi=1.0),
         Option("field_transfer", "str", "interpolate",

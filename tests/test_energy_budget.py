@@ -39,7 +39,7 @@ def test_the_phases_sum_to_the_step_change_of_the_total(case):
     gives back exactly what P2G's deposit did not see (dE_p2g + dE_g2p: measured 1e-16), and
     the particle control with its heat keeps the energy; the projection never gains (it
     removes the deposit's divergent part); the lumped mass and the blend lose energy in
-    G2P."""
+    G2P (here without solver.transfer_heating, which returns it)."""
     if case == "mhd":
         # periodic: no wall removes a normal velocity from u^n (which dE_p2g + dE_g2p holds)
         sim = simulation.Simulation(scn.load("orszag_tang", [
@@ -48,7 +48,8 @@ def test_the_phases_sum_to_the_step_change_of_the_total(case):
     else:
         sim = simulation.Simulation(scn.load("kelvin_helmholtz", [
             "mesh.cells=[8, 16]", "particles.per_cell=[2, 2]", "time.dt=0.05",
-            "initial.amplitude=1e-2", "solver.mass_matrix=lumped", "solver.flip=0.9"]))
+            "initial.amplitude=1e-2", "solver.mass_matrix=lumped", "solver.flip=0.9",
+            "solver.transfer_heating=false"]))
         names = PHASES
     rows, e = _steps(sim, 4)
     sim.destroy()
@@ -98,3 +99,24 @@ def test_the_budget_columns_of_diagnostics_csv(shared_tmp):
     budget = sum(np.asarray(d[k]) for k in PHASES + FIELD)
     assert len(total) == 4
     assert np.abs(budget[1:] - np.diff(total)).max() < 1e-12 * total[0]
+
+
+@pytest.mark.mpi
+def test_transfer_heating_keeps_the_energy_of_a_lumped_pic_run():
+    """The hydro KH layer seeded at 1e-2 (8 x 16 cells, 6 steps) with the lumped mass and a
+    FLIP/PIC blend of 0.9: G2P loses 3.65e-4 of the total energy without
+    solver.transfer_heating; with it the loss returns as heat and the total is kept to 1e-12
+    (measured 3.5e-14), the heat equal to the loss without it to 1 %."""
+    out = {}
+    for heat in (False, True):
+        sim = simulation.Simulation(scn.load("kelvin_helmholtz", [
+            "mesh.cells=[8, 16]", "particles.per_cell=[2, 2]", "time.dt=0.05",
+            "initial.amplitude=1e-2", "solver.mass_matrix=lumped", "solver.flip=0.9",
+            f"solver.transfer_heating={str(heat).lower()}"]))
+        e0 = sim.totals()["total"]
+        returned = sum(sim.advance().get("transfer_heat", 0.0) for _ in range(6))
+        out[heat] = ((sim.totals()["total"] - e0) / e0, returned / e0)
+        sim.destroy()
+    assert out[False][0] < -1e-4 and out[False][1] == 0.0
+    assert abs(out[True][0]) < 1e-12
+    assert out[True][1] == pytest.approx(-out[False][0], rel=0.01)

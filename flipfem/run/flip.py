@@ -89,8 +89,8 @@ class Transfer:
         self._du2 = None
         #: ``solver.transfer_heating``: the kinetic energy G2P loses (lumped mass, PIC blend)
         #: returns as heat (:meth:`_heat_transfer`); :attr:`transfer_heat` is the step's
-        self._heats_transfer = (self.budgeting and scene.solver.transfer_heating
-                                and (not self.consistent or self.alpha < 1.0))
+        self.heats_transfer = (self.budgeting and scene.solver.transfer_heating
+                               and (not self.consistent or self.alpha < 1.0))
         self.transfer_heat = 0.0
         self.relative_energy_cells = 0
         self.nonpositive_energies = 0
@@ -346,7 +346,7 @@ class Transfer:
             self._budget["grid"] = self._grid_energies(grid, result)
         w = self._work.x.array.reshape(-1, self.d)
         w[:] = result.u1 - (grid.u0 if grid.u0_particles is None else grid.u0_particles)
-        loss = self._lumped_loss(store) if self._heats_transfer else None
+        loss = self._lumped_loss(store) if self.heats_transfer else None
         if a < 1.0:
             du = transfer.g2p_vertex(lm, store, self._work)
             w[:] = result.u1

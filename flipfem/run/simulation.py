@@ -415,7 +415,7 @@ class Simulation:
                       "nonpositive_energies": self.transfer.nonpositive_energies}
         if self.transfer.budgeting:     # the step's energy budget (Transfer.budget_row)
             field |= self.transfer.budget_row()
-            if self.scene.solver.transfer_heating:
+            if self.transfer.heats_transfer:
                 field["transfer_heat"] = self.transfer.transfer_heat
         return {"dt": dt, "snes_iterations": result.snes_iterations,
                 "krylov_iterations": result.krylov_iterations, **moved, **controlled, **field}
@@ -1066,7 +1066,7 @@ def _diagnostics_columns(sim: Simulation, growth, scene_rec) -> tuple[str, ...]:
             columns += ("field_heat",)
     if sim.transfer.budgeting:
         columns += _BUDGET_COLUMNS + (_BUDGET_FIELD_COLUMNS if sim.transfer.magnetic else ())
-        if sim.scene.solver.transfer_heating:
+        if sim.transfer.heats_transfer:     # the lumped mass or a PIC blend
             columns += ("transfer_heat",)
     if sim.scene.control.enabled:
         columns += _CONTROL_COLUMNS
