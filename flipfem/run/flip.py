@@ -225,7 +225,9 @@ class Transfer:
         Why "shocks" by default: in a shock the lost field energy is the dissipation that must
         become heat. In a smooth flow the loss is a numerical error, and the heat makes the
         flow depend more on the frame: the nonlinear MHD KH peak (tests/test_mhd.py, 16 x 32,
-        boosted by 5 V0) moved by -1.01e-3 with it in every step, -6.6e-4 without."""
+        boosted by 5 V0) moved by -1.01e-3 with it in every step, -7.0e-4 without: the loss
+        itself depends on the frame there (1.415e-3 of E at rest, 3.30e-4 boosted;
+        benchmarks/RESULTS.md, "Energy budget of the particle-grid cycle")."""
         self.field_heat = 0.0
         w_end, self._field_energy_end = self._field_energy_end, None
         if w_end is None or not self._heats:
