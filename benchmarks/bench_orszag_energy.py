@@ -15,9 +15,10 @@ E = kinetic + internal + magnetic of the particles (the diagnostics' ``total``).
                    the move, the particle shifting and the rest (control, the mean-field fix);
     dE_projection: B' = M' - G phi (the projection removes M''s divergent part).
 
-The split of dE_field costs one extra deposit before and after the move and after the
-shifting; the budget itself is timed against the steps (the "budget" line: its share of the
-step time in this process).
+The field's loss is also summed per cell over the run (the field heating's dW_c), to say how
+concentrated it is. The split of dE_field costs one extra deposit before and after the move
+and after the shifting; the budget itself is timed against the steps (the "budget" line: its
+share of the step time in this process).
 
 Usage::
 
@@ -89,6 +90,18 @@ def main(overrides):
             return out
 
         tr.move, tr.even_out = move_marked, even_out_marked
+    # where the field's loss happens: each owned cell's dW_c = W_c^{n+1} - V_c |B'_c|^2 / 2
+    # (Transfer._heat_field's), summed over the steps
+    cell_loss = np.zeros(len(tr.volume0))
+    if tr.magnetic and tr._heats:
+        heat_field = tr._heat_field
+
+        def heat_field_marked(store, B, m_c):
+            if tr._field_energy_end is not None:
+                cell_loss[:] += tr._field_energy_end - 0.5 * tr.volume0 * np.sum(B * B, axis=1)
+            return heat_field(store, B, m_c)
+
+        tr._heat_field = heat_field_marked
     e_start = sim.totals()["total"]
     sums = dict.fromkeys(PHASES, 0.0)
     heat = worst_solve = 0.0
@@ -123,6 +136,14 @@ def main(overrides):
         if split_field:
             print("  dE_field without the heat, split: " + ", ".join(
                 f"{k} {v / e_start:+.3e}" for k, v in split.items()))
+        if cell_loss.any() and comm.size == 1:
+            top = np.sort(np.maximum(cell_loss, 0.0))[::-1]
+            n5 = max(1, len(top) // 20)
+            print(f"  field loss by cell: net {cell_loss.sum() / e_start:+.3e}, gross "
+                  f"{top.sum() / e_start:+.3e} (cells that gained: "
+                  f"{np.minimum(cell_loss, 0.0).sum() / e_start:+.3e}); the 5 % of cells that "
+                  f"lost most hold {top[:n5].sum() / top.sum():.1%} of the gross, the 25 % "
+                  f"{top[:5 * n5].sum() / top.sum():.1%}")
         print(f"  budget: {budget_clock[0]:.2f} CPU s of the steps' {cpu:.1f} "
               f"({100 * budget_clock[0] / cpu:.2f} %"
               + ("; the steps' time includes the split's extra deposits)" if split_field
