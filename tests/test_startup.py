@@ -10,9 +10,10 @@
   marginals (``flip._LatticePreconditioner``) converges in one iteration on the seeded
   lattice of a box mesh (here graded 2D) to the moments of the Jacobi-preconditioned
   solve (measured: graded 2D 16 x 8, 1 iteration against 64 at 24 x 12, moments agree to
-  1.5e-10 of their largest; the 3D field loop 32^3: 1 against 151, 4e-10).
+  1.5e-10 of their largest; the 3D field loop 32^3: 1 against 151, 4e-10); where a marginal
+  has no Cholesky factor the solve is the Jacobi one.
 
-Runtime: about 3 s.
+Runtime: about 1-3 s.
 """
 
 import importlib.util
@@ -104,3 +105,17 @@ def _jacobi_moments(sim):
     return sim.store.extra["moment"].copy()
 
 
+
+
+def test_a_singular_marginal_falls_back_to_jacobi(monkeypatch):
+    """Where a marginal has no Cholesky factor the moments' solve is the Jacobi one."""
+    import scipy.linalg
+
+    def singular(*a, **k):
+        raise np.linalg.LinAlgError("not positive definite")
+
+    monkeypatch.setattr(scipy.linalg, "cho_factor", singular)
+    sim = simulation.Simulation(scn.load("field_loop", ["mesh.cells=[16, 8]"]))
+    assert sim.moments_start["field_iterations"] > 10
+    assert sim.moments_start["deposit_error"] < 1e-9
+    sim.destroy()

@@ -768,7 +768,8 @@ class Transfer:
 
         With ``lattice`` (the initial moments, :meth:`moments_from_cell_field`) CG is
         preconditioned by :class:`_LatticePreconditioner` instead of Jacobi (unless the
-        options set ``flipfem_field_pc_type``): on the seeded lattice of a box mesh it is A
+        options set ``flipfem_field_pc_type`` or a marginal of A is singular, where A is:
+        Jacobi then): on the seeded lattice of a box mesh it is A
         itself up to a factor, and the solve takes max_a k_a + a few products with A (k_a = 5-8,
         the field loop 3D 32^3: 152 -> 11), to the same tolerance.
 
@@ -812,7 +813,13 @@ class Transfer:
         b.array[:] = rhs.ravel()
         y.array[:] = guess.ravel()
         ksp = self._field_ksp
+        pc_context = None
         if lattice and not PETSc.Options().hasName("flipfem_field_pc_type"):
+            try:    # the same on every rank (replicated marginals): Jacobi where one is singular
+                pc_context = _LatticePreconditioner(lm, self._field_mat, d)
+            except np.linalg.LinAlgError:
+                pc_context = None
+        if pc_context is not None:
             ksp = PETSc.KSP().create(lm.comm)
             ksp.setOptionsPrefix("flipfem_field_")
             ksp.setType("cg")
@@ -823,7 +830,7 @@ class Transfer:
             ksp.setFromOptions()
             pc = ksp.getPC()
             pc.setType(PETSc.PC.Type.PYTHON)
-            pc.setPythonContext(_LatticePreconditioner(lm, self._field_mat, d))
+            pc.setPythonContext(pc_context)
         ksp.setOperators(self._field_mat)
         ksp.solve(b, y)
         self.field_iterations = ksp.getIterationNumber()
