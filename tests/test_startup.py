@@ -5,7 +5,7 @@
   module's ``__version__``;
 * the layer eigenmode's vector by inverse iteration (``linmhd._inverse_iteration``) solves
   the eigenproblem to rounding, and a symmetric profile (two equal peaks of |v_z|) is
-  normalised at the lower one, whatever rounding does;
+  normalised at the upper one, whatever rounding does;
 * the initial moments' CG preconditioned by the Kronecker product of the mass matrix's
   marginals (``flip._LatticePreconditioner``) converges in one iteration on the seeded
   lattice of a box mesh (here graded 2D) to the moments of the Jacobi-preconditioned
@@ -55,7 +55,7 @@ def test_inverse_iteration_gives_the_eigenvector():
 
 def test_symmetric_layer_mode_is_normalised_at_its_lower_peak():
     """The default scene's profile: |v_z| has equal peaks at -z0 and z0 of different phase;
-    v_z = 1 (real) at the lower one."""
+    v_z = 1 (real) at the upper one."""
     k = 2 * np.pi / 0.706611033196
     m = eigenmode.fastest(k, 0.5, np.ones_like, lambda z: 0.5 * np.tanh(z / 0.05),
                           lambda z: np.full_like(z, 0.2), gamma=5 / 3, p_top=2.4, N=64,
@@ -68,8 +68,8 @@ def test_symmetric_layer_mode_is_normalised_at_its_lower_peak():
     peaks = np.flatnonzero(mag >= (1 - 1e-8) * mag.max())
     lower, upper = z[peaks].min(), z[peaks].max()
     assert lower < 0 < upper
-    assert m.field("vz", np.array([lower]))[0] == pytest.approx(1.0, abs=1e-7)
-    assert abs(m.field("vz", np.array([upper]))[0] - 1.0) > 1e-3
+    assert m.field("vz", np.array([upper]))[0] == pytest.approx(1.0, abs=1e-7)
+    assert abs(m.field("vz", np.array([lower]))[0] - 1.0) > 1e-3
 
 
 def test_lattice_preconditioned_moments_are_the_jacobi_moments():

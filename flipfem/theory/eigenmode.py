@@ -64,10 +64,12 @@ def fastest(k, half_height, rho, U, Bx, g=0.0, gamma=5 / 3, p_top=1.0, eta=0.0, 
     xi = np.cos(np.pi * np.arange(N + 1) / N)  # collocation points of linmhd.cheb
     coeffs = {name: C.chebfit(xi, v, N) for name, v in vec.items()}
     vz = C.chebval(np.linspace(-1, 1, 4001), coeffs["vz"])
-    # the first peak (lowest z) within 1e-8 of the largest: a symmetric profile has two equal
-    # ones, of different phase, which rounding would otherwise choose between
+    # the last peak (highest z) within 1e-8 of the largest: a symmetric profile has two equal
+    # ones, of different phase (the two choices seed mirror images, z -> -z, x -> -x), which
+    # rounding would otherwise choose between (the last one is what the default scene, the
+    # tearing and the magnetopause scenes were seeded with)
     mag = np.abs(vz)
-    peak = vz[np.argmax(mag >= (1.0 - 1e-8) * mag.max())]
+    peak = vz[np.flatnonzero(mag >= (1.0 - 1e-8) * mag.max())[-1]]
     with np.errstate(divide="ignore", invalid="ignore"):
         scale = 1.0 / peak if peak != 0 else np.inf
     return Eigenmode(sigma=complex(sigma), k=float(k), coefficients=coeffs, L=float(L),
