@@ -181,6 +181,7 @@ def main(argv=None) -> int:
 
 DATA = Path(__file__).resolve().parent / "data"
 MHD_CASES = {"Brio-Wu": shocks.BRIO_WU, "Ryu-Jones 2a": shocks.RYU_JONES_2A}
+MHD_VARIANTS = {"defaults": (), "sensor off": ("solver.shock_compression=0",)}
 
 
 def mhd(cells, plot=False) -> int:
@@ -189,7 +190,8 @@ def mhd(cells, plot=False) -> int:
     lines += ["", "The `brio_wu` and `ryu_jones_2a` scenes (x periodic, the tube meeting its "
               "mirror image at the seam; n columns along the measured window of length 1, two "
               "cells across, one more in z for RJ2a's 2.5D, 4 x 4 (x 1) particles per cell, "
-              "CFL 0.5, the shock sensor 0.05) against the Athena++ references of "
+              "CFL 0.5, the shock sensor 0.05; variant: the sensor off) against the Athena++ "
+              "references of "
               "benchmarks/data/ (12800 cells, PLM + HLLD, averaged onto the same columns; "
               "benchmarks/data/README.md). flipfem/run/shocks.py, run_mhd_tube. L1: (1/n) "
               "sum |f_i - f_ref,i| over the window; order: log2 of the L1 ratio to the "
@@ -200,61 +202,70 @@ def mhd(cells, plot=False) -> int:
     runs = {}
     for case, problem in MHD_CASES.items():
         ref = shocks.load_reference(DATA / problem["reference"])
-        rows, prev = [], None
-        for n in cells:
-            t0 = time.perf_counter()
-            try:
-                m = shocks.run_mhd_tube(problem, n, ref)
-            except Exception as e:     # a failed run is a result too
-                rows.append([str(n), f"failed: {' '.join(str(e).split())[:80]}",
-                             *[""] * 8])
-                prev = None
-                continue
-            wall = time.perf_counter() - t0
-            runs[(case, n)] = m
-            order = (f"{np.log2(prev[0] / m.l1_density):.2f} / "
-                     f"{np.log2(prev[1] / m.l1_field_y):.2f}") if prev else ""
-            prev = (m.l1_density, m.l1_field_y)
-            rows.append([str(n), f"{m.l1_density:.3e}", f"{m.l1_field_y:.3e}", order,
-                         f"{m.plateau_worst * 100:.2f} %", f"{m.field_x_drift:.1e}",
-                         f"{m.field_x_spread:.1e}", f"{m.min_energy:.4g}", str(m.steps),
-                         f"{m.cpu_seconds:.1f} / {wall:.1f}"])
-            print(case, rows[-1], flush=True)
+        rows = []
+        for variant, extra in MHD_VARIANTS.items():
+            prev = None
+            for n in cells:
+                t0 = time.perf_counter()
+                try:
+                    m = shocks.run_mhd_tube(problem, n, ref, extra=extra)
+                except Exception as e:     # a failed run is a result too
+                    rows.append([variant, str(n), f"failed: {' '.join(str(e).split())[:80]}",
+                                 *[""] * 8])
+                    prev = None
+                    continue
+                wall = time.perf_counter() - t0
+                runs[(case, variant, n)] = m
+                order = (f"{np.log2(prev[0] / m.l1_density):.2f} / "
+                         f"{np.log2(prev[1] / m.l1_field_y):.2f}") if prev else ""
+                prev = (m.l1_density, m.l1_field_y)
+                rows.append([variant, str(n), f"{m.l1_density:.3e}", f"{m.l1_field_y:.3e}",
+                             order, f"{m.plateau_worst * 100:.2f} %", f"{m.field_x_drift:.1e}",
+                             f"{m.field_x_spread:.1e}", f"{m.min_energy:.4g}", str(m.steps),
+                             f"{m.cpu_seconds:.1f} / {wall:.1f}"])
+                print(case, rows[-1], flush=True)
         lines += [f"### {case}", ""]
-        lines += table(["cells", "L1 rho", "L1 B_y", "order rho / B_y", "plateau worst",
-                        "<B_x> drift", "B_x spread", "min e_p", "steps", "CPU / wall s"], rows)
+        lines += table(["variant", "cells", "L1 rho", "L1 B_y", "order rho / B_y",
+                        "plateau worst", "<B_x> drift", "B_x spread", "min e_p", "steps",
+                        "CPU / wall s"], rows)
         lines += [""]
-        done = [m for (c, _), m in runs.items() if c == case]
+        done = [(v, m) for (c, v, _), m in runs.items() if c == case]
         if not done:
             continue
-        names = list(done[0].profile)
+        heads = [f"{v}, n = {m.cells}" for v, m in done]
+        first = done[0][1]
         prow = []
         for pl in problem["plateaus"]:
             lo, hi = problem["plateaus"][pl]
-            for k in names:
-                r = done[0].plateaus[pl][k][1]
-                prow.append([f"{pl} ({lo:g}..{hi:g})", k, f"{r:.4f}",
+            for k in first.profile:
+                r = first.plateaus[pl][k][1]
+                prow.append([f"{_cell(pl)} ({lo:g}..{hi:g})", k, f"{r:.4f}",
                              *[f"{m.plateaus[pl][k][0]:.4f} ({m.plateaus[pl][k][0] - r:+.4f})"
-                               for m in done]])
+                               for _, m in done]])
         lines += ["Plateaus: the mean over the interval of the reference's x, the reference "
                   "(on the columns of the first resolution) and flipfem's (its difference).", ""]
-        lines += table(["plateau", "variable", "reference", *[f"n = {m.cells}" for m in done]],
-                       prow)
+        lines += table(["plateau", "variable", "reference", *heads], prow)
         wrow = []
         for w, (k, left, right) in problem["waves"].items():
-            r = done[0].waves[w][1]
-            wrow.append([w, f"{k}, {left} | {right}", f"{r:.4f}",
-                         *[f"{m.waves[w][0]:.4f} ({(m.waves[w][0] - r) * m.cells:+.2f} cells)"
-                           for m in done]])
+            r = first.waves[w][1]
+            wrow.append([w, _cell(f"{k}, {left} | {right}"), f"{r:.4f}",
+                         *[f"{m.waves[w][0]:.4f} ({(m.waves[w][0] - m.waves[w][1]) * m.cells:+.2f}"
+                           " cells)" for _, m in done]])
         lines += ["", "Waves: where the variable crosses half way between the plateaus either "
-                  "side (reference x; the difference in flipfem's cells).", ""]
-        lines += table(["wave", "variable, between", "reference",
-                        *[f"n = {m.cells}" for m in done]], wrow)
+                  "side (x of the reference on the first resolution's columns; flipfem's, and "
+                  "in brackets its difference from the reference's on the same columns, in "
+                  "flipfem's cells).", ""]
+        lines += table(["wave", "variable, between", "reference", *heads], wrow)
         lines += [""]
     write_section("Shock tubes, MHD", lines)
     if plot:
         _plot_mhd(runs, cells)
     return 0
+
+
+def _cell(text: str) -> str:
+    """``text`` for a markdown table's cell (its | escaped)."""
+    return text.replace("|", "\\|")
 
 
 def _plot_mhd(runs, cells) -> None:
@@ -265,10 +276,14 @@ def _plot_mhd(runs, cells) -> None:
 
     fig, axes = plt.subplots(2, 2, figsize=(11, 7))
     for row, case in zip(axes, MHD_CASES, strict=True):
-        m = runs.get((case, cells[-1]))
+        m = runs.get((case, "defaults", cells[-1]))
+        off = runs.get((case, "sensor off", cells[-1]))
         if m is None:
             continue
         for ax, k in zip(row, ("rho", "by"), strict=True):
+            if off is not None:
+                ax.plot(off.x, off.profile[k], "b.", ms=2.5,
+                        label=f"flipfem, sensor off, {off.cells}")
             ax.plot(m.x, m.profile[k], "r.", ms=2.5, label=f"flipfem, {m.cells}")
             ax.plot(m.x, m.reference[k], "k-", lw=1, label="Athena++ 12800")
             ax.set_title(f"{case}, t = {m.t:.3g}")
