@@ -197,6 +197,11 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                "grid-scale hourglass viscosity kappa, against the ringing instability "
                "(0 = off; its work heats the cells; 1e300 overflowed the force)", lo=0.0,
                hi=1e6),
+        Option("vacuum_mass", "float", 0.0,
+               "gas next to vacuum (vertices without particles): a vertex whose particles "
+               "give it less than this fraction of the mass its cells would give it gets "
+               "the rest as mass at rest, and the empty cells beside it no mass (0 = off; "
+               "flipfem/run/flip.py, Transfer._vacuum_lift)", lo=0.0, hi=1.0),
         Option("density", "str", "particle_volume",
                "cell density m_c / V_c, or particle_volume: m_c over the deposit of the "
                "particles' own volumes (arrangement noise cancels)",

@@ -54,6 +54,7 @@ LONG_TESTS = (
     "tests/test_distorted.py::test_uniform_field_free_stream_on_a_distorted_mesh",
     "tests/test_docs.py::test_every_cited_path_exists",
     "tests/test_free_stream.py",
+    "tests/test_vacuum.py",
     "tests/test_extremes.py::test_alfven_wave_at_beta_0_0001",
     "tests/test_extremes.py::test_confined_eddy_at_courant_number_128",
     "tests/test_extremes.py::test_confined_eddy_at_courant_number_32",

@@ -442,7 +442,7 @@ def element_mass_matrices(lm, store) -> np.ndarray:
 
 
 def mass_matrix(lm, store, bs: int = 1, mat: PETSc.Mat | None = None,
-                symmetric: bool = False) -> PETSc.Mat:
+                symmetric: bool = False, diagonal: np.ndarray | None = None) -> PETSc.Mat:
     """The particle-weighted consistent mass matrix M_vw = sum_p m_p S_v S_w (collective).
 
     Rows and columns of periodic slave vertices are folded onto their masters; a slave row holds
@@ -455,6 +455,8 @@ def mass_matrix(lm, store, bs: int = 1, mat: PETSc.Mat | None = None,
             14 of the 27 entries of a 3D row (M is symmetric): 3D, bs = 3, 0.50 KB per
             vertex instead of 0.97; its product is one halo exchange as AIJ's, summed in
             another order (round-off).
+        diagonal: a mass to add on the diagonal of each owned vertex (n_owned,), e.g. the
+            lift of ``solver.vacuum_mass`` (flipfem.run.flip.Transfer._vacuum_lift).
     """
     ae = element_mass_matrices(lm, store)
     gdofs = _folded_global_dofs(lm)
@@ -471,6 +473,17 @@ def mass_matrix(lm, store, bs: int = 1, mat: PETSc.Mat | None = None,
     if slaves.size:
         r = slaves.astype(PETSc.IntType)[:, None]
         mat.setValuesRCV(r, r, np.ones((r.shape[0], 1)), addv=PETSc.InsertMode.ADD_VALUES)
+    if diagonal is not None:
+        pf = lm.periodic_fold
+        add = diagonal.copy()
+        if pf.active:
+            add[pf.slaves] = 0.0
+        rows = np.flatnonzero(add)
+        if rows.size:
+            g = (lm.Q1.dofmap.index_map.local_range[0] + rows).astype(np.int64)
+            g = (g[:, None] * bs + np.arange(bs)[None]).ravel().astype(PETSc.IntType)[:, None]
+            mat.setValuesRCV(g, g, np.repeat(add[rows], bs)[:, None],
+                             addv=PETSc.InsertMode.ADD_VALUES)
     mat.assemble()
     return mat
 

@@ -96,6 +96,10 @@ class Transfer:
         self.nonpositive_energies = 0
         self._mat = None
         self._ksp = None
+        #: ``solver.vacuum_mass`` (0 = off) and the step's count of vertices it lifted
+        self.vacuum_mass = scene.solver.vacuum_mass
+        self._expected = fem.Function(lm.Q1) if self.vacuum_mass > 0.0 else None
+        self.light_vertices = 0
         self.x0 = lm.vertex_coords[lm.cell_vertices]
         self.volume0, self.a0 = operators.volume_gradients(self.x0)
         self._total_volume = lm.comm.allreduce(float(self.volume0.sum()), op=MPI.SUM)
@@ -118,19 +122,22 @@ class Transfer:
             self._budget = {"p0": _particle_energies(store)}
         transfer.lumped_mass(lm, store, self._m)
         transfer.p2g_vertex(lm, store, store.mass[:, None] * store.velocity, self._mom)
-        mv = self._m.x.array
-        if self.consistent:
-            self._mat = transfer.mass_matrix(lm, store, bs=d, mat=self._mat, symmetric=True)
-            self._solve_mass(self._mom, self._u0)
-        else:
-            u = self._u0.x.array.reshape(-1, d)
-            u[:] = self._mom.x.array.reshape(-1, d) / np.where(mv > 0, mv, 1.0)[:, None]
         # one deposit for m_p, m_p e_p (and V_p): the kernel sums each column on its own
         cols = [store.mass, store.mass * store.energy]
         if "volume" in store.extra:
             cols.append(store.extra["volume"])
         q = transfer.p2g_cell(lm, store, np.column_stack(cols), self.shape)
         m_c = q[:, 0]
+        lift = self._vacuum_lift(store, q) if self._expected is not None else None
+        mv = self._m.x.array
+        if self.consistent:
+            self._mat = transfer.mass_matrix(lm, store, bs=d, mat=self._mat, symmetric=True,
+                                             diagonal=None if lift is None
+                                             else lift[: lm.Q1.dofmap.index_map.size_local])
+            self._solve_mass(self._mom, self._u0)
+        else:
+            u = self._u0.x.array.reshape(-1, d)
+            u[:] = self._mom.x.array.reshape(-1, d) / np.where(mv > 0, mv, 1.0)[:, None]
         e_c = np.where(m_c > 0, q[:, 1] / np.where(m_c > 0, m_c, 1.0), 0.0)
         vstar = q[:, 2].copy() if "volume" in store.extra else None
         B = gphi = None
@@ -156,6 +163,49 @@ class Transfer:
                          cell_mass=m_c, cell_energy=e_c, x0=self.x0, volume0=self.volume0,
                          a0=self.a0, particle_volume=vstar, magnetic_field=B, grad_phi=gphi,
                          shocked=shocked, signal_speed=speed)
+
+    def _vacuum_lift(self, store: particles.ParticleStore, q: np.ndarray) -> np.ndarray | None:
+        """``solver.vacuum_mass`` = f: the mass each vertex lacks of f times the mass its cells
+        would give it, m_v -> max(m_v, f m*_v), m*_v = sum_{c of v} m_c / 2^d (the lumped mass
+        of a uniform gas of the cells' masses; f times the mean of those over the mesh where
+        no cell of v has mass); None when no vertex lacks any (collective). Where a gas meets
+        vacuum its last vertices carry a small share of one or two particles, and the
+        pressure of the cell behind them accelerates them without bound within a step (Sod's
+        gas expanding into vacuum stopped at step 16 with dt 1.3e-5, a vertex without any
+        particle failed the mass-matrix solve). The lifted mass is at rest: it takes the
+        momentum the particles deposit, none of its own. The cells without particles next to
+        a lifted vertex are given no mass (``q`` rows zeroed in place): the cell shape gives
+        them the mass and pressure of the particles beside them, and the gas could not expand
+        into them. In place: the lumped mass; returns the lift, local array."""
+        lm = self.lm
+        n = lm.num_owned
+        nv = lm.cell_dofs.shape[1]
+        e = self._expected.x.array
+        e[:] = 0.0
+        np.add.at(e, lm.cell_dofs[:n].ravel(), np.repeat(q[:, 0] / nv, nv))
+        lm.complete_vertex_sums(self._expected)
+        comm = lm.comm
+        pos = e > 0.0
+        tot = comm.allreduce(np.array([float(e[: lm.Q1.dofmap.index_map.size_local].sum()),
+                                       float(np.count_nonzero(pos[: lm.Q1.dofmap.index_map
+                                                                  .size_local]))]), op=MPI.SUM)
+        mean = tot[0] / max(tot[1], 1.0)
+        mv = self._m.x.array
+        lift = np.maximum(self.vacuum_mass * np.maximum(e, mean) - mv, 0.0)
+        self.light_vertices = comm.allreduce(
+            int(np.count_nonzero(lift[: lm.Q1.dofmap.index_map.size_local])), op=MPI.SUM)
+        if self.light_vertices == 0:
+            return None
+        count = np.bincount(store.cell, minlength=n)[:n]
+        edge = (count == 0) & (lift[lm.cell_dofs[:n]] > 0.0).any(axis=1)
+        q[edge] = 0.0
+        # the lifted mass moves with the particles' own (lumped) velocity there: held at
+        # rest, it took a share of the vertex's momentum every step, and Sod's gas expanded
+        # into vacuum at a third of the exact front speed
+        mom = self._mom.x.array.reshape(-1, self.d)
+        mom += (lift / np.where(mv > 0.0, mv, np.inf) * (mv > 0.0))[:, None] * mom
+        mv += lift
+        return lift
 
     def end_step(self, store: particles.ParticleStore) -> None:
         """The end of a FLIP cycle, after every change to the particles (collective): in
@@ -379,7 +429,8 @@ class Transfer:
             relative = self._relative_energy_cells(store, de)
             # those cells' changes go to their particles pro rata; elsewhere the column is 0
             # and the update the additive one bit for bit (x + e_p 0 = x)
-            cols["rel"] = np.where(relative, de / grid.cell_energy, 0.0)
+            cols["rel"] = np.divide(de, grid.cell_energy, out=np.zeros_like(de),
+                                    where=relative)
             cols["de"] = np.where(relative, 0.0, de)
             if a < 1.0:
                 cols["enew"] = result.cell_energy

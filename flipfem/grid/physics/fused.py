@@ -125,7 +125,7 @@ def _cells_body(d, nv, u, u0, th, dt, cell_dofs, x0, m0, a0, v0,
             if visc and dv < 0.0:      # the artificial viscosity q joins p* (pressure.py)
                 x = -dv / dt
                 ps += (qv[c, 0] * x + qv[c, 1]) * x
-            e1[c] = e0[c] - ps * dv / m[c]
+            e1[c] = e0[c] - ps * dv / m[c] if m[c] > 0.0 else e0[c]   # a cell without mass
             for v in range(nv):
                 for i in range(d):
                     fc[v, i] += ps * ab[v, i]

@@ -76,7 +76,8 @@ class Pressure:
         self.v0 = grid.volume0
         # equation-of-state volume r V_c(x), r = V*_c / V_c^n (V*_c: the particles' own volumes
         # deposited like their masses, solver.density = "particle_volume"; else r = 1)
-        self.r = 1.0 if grid.particle_volume is None else grid.particle_volume / grid.volume0
+        self.r = (1.0 if grid.particle_volume is None else
+                  np.where(grid.particle_volume > 0.0, grid.particle_volume / grid.volume0, 1.0))
         self.qa = self.qb = None
         if grid.shocked is not None and grid.shocked.any():   # the cell's own volume there
             self.r = np.where(grid.shocked, 1.0, self.r)
@@ -108,7 +109,7 @@ class Pressure:
         (ndofs, d)."""
         self.p_star = self.pressure_star(geo.v1, theta)
         total = self.p_star + self.viscosity(geo.v1, geo.dt)
-        self.e1 = self.e0 - total * (geo.v1 - self.v0) / self.m
+        self.e1 = self.e0 - total * (geo.v1 - self.v0) / np.where(self.m > 0.0, self.m, np.inf)
         cell_to_vertex(geo.abar, total, self.cell_dofs, out)
 
     def pc_blocks(self, a0: np.ndarray, dt: float, theta: float, out: np.ndarray) -> None:
@@ -127,4 +128,5 @@ class Pressure:
 
     def sound_speed(self) -> np.ndarray:
         """c_s of the owned cells at the step start."""
-        return np.sqrt(self.gamma * self.p0 * self.r * self.v0 / self.m)
+        return np.sqrt(self.gamma * self.p0 * self.r * self.v0
+                       / np.where(self.m > 0.0, self.m, np.inf))
