@@ -55,6 +55,8 @@ LONG_TESTS = (
     "tests/test_docs.py::test_every_cited_path_exists",
     "tests/test_free_stream.py",
     "tests/test_vacuum.py",
+    "tests/test_shocks.py::test_brio_wu_against_athena",
+    "tests/test_shocks.py::test_ryu_jones_2a_against_athena",
     "tests/test_extremes.py::test_alfven_wave_at_beta_0_0001",
     "tests/test_extremes.py::test_confined_eddy_at_courant_number_128",
     "tests/test_extremes.py::test_confined_eddy_at_courant_number_32",

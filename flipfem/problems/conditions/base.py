@@ -326,9 +326,16 @@ def _layer_growth(profile_of, quantity="velocity"):
         mode = _fastest_mode(k, 0.5 * ctx.size[-1], profile, ctx, _mode_key(p, ctx))
         kv = np.zeros(d)
         kv[0] = k
-        return {"k": kv, "component": d - 1, "quantity": quantity,
-                "rate": max(mode.sigma.real, 0.0)}
+        # a stable layer's eigenvalues are imaginary to the eigenvalue solve's rounding
+        # (+8e-13 for a magnetic RT layer at 1.2 B_c, whose fastest mode has |sigma| 399):
+        # no growth below a relative 1e-8 of |sigma|
+        rate = mode.sigma.real if mode.sigma.real > STABLE_TOLERANCE * abs(mode.sigma) else 0.0
+        return {"k": kv, "component": d - 1, "quantity": quantity, "rate": rate}
     return growth
+
+
+#: a layer mode whose growth rate is below this fraction of |sigma| is stable (rate 0)
+STABLE_TOLERANCE = 1e-8
 
 
 def position_noise(x: np.ndarray, m: int) -> np.ndarray:
