@@ -74,9 +74,10 @@ def test_synchronisations_of_one_step(case, deep, comm, monkeypatch):
         assert per["halo"] == 0.0, c.calls  # serial: every exchange is skipped
     else:
         assert per["halo"] <= halo_bound, c.calls
-    # outside the residuals: a fixed number per step, independent of the Krylov count
+    # outside the residuals: a fixed number per step, independent of the Krylov count (13
+    # since the energy budget's one reduction per step, flipfem.run.flip.Transfer.budget_row)
     outside = c["reduction"] - c["residual_reduction"]
-    assert outside <= 12, c.calls
+    assert outside <= 13, c.calls
     # two relocations (move, even-out) and the mass matrix's rows of other ranks
     # (flipfem.grid.assembly), two each
     assert c["alltoall"] <= 6, c.calls
