@@ -70,7 +70,6 @@ class Transfer:
         #: this rank's shocked cells, pro-rata cells, non-positive energies (_reduce_counts)
         self._local_counts = np.zeros(3, dtype=np.int64)
         self._free = None
-        self._moment_change = None
         #: the magnetic energy of the last grid step's end per owned cell (field heating)
         self._field_energy_end = None
         self._field_cache = None
@@ -603,8 +602,7 @@ class Transfer:
         self.shocked_count, self.relative_energy_cells, self.nonpositive_energies = (
             int(v) for v in total[:3])     # sums of counts: exact in float64
         if flux_change is not None:
-            d = self.d
-            self._keep_flux(store, total[3: 3 + d], total[-1], total[3 + d: 3 + 2 * d])
+            self._keep_flux(store, total[3: 3 + self.d], total[-1])
 
     def _relative_energy_cells(self, store, de: np.ndarray) -> np.ndarray:
         """The cells whose energy change the particles take in proportion to their own
@@ -675,7 +673,7 @@ class Transfer:
         halo = transfer.halo_cell_values(lm, cols)
         del cols
         by_vp = self._by_particle_volume and "volume" in store.extra
-        before = None if by_vp else store.extra["moment"].copy()
+        before = None if by_vp else self._local_moment(store)
         _gather_update_moments(transfer._kind(self.shape), store.cell, store.xi, halo,
                                lm.neighbours, lm.wall_lo, lm.wall_hi, store.extra["moment"],
                                store.mass, interpolate, vp)
@@ -685,23 +683,14 @@ class Transfer:
                 vnorm = transfer.p2g_cell(lm, store, store.extra["volume"], self.shape)[:, 0]
                 vnorm[~(vnorm > 0.0)] = self.volume0[~(vnorm > 0.0)]
             store.extra["moment"] += self.field_increments(store, vp, dM, vnorm)
-        if before is None:
-            return None
-        # the update's change of each moment, |d mu_p| per component: where _keep_flux
-        # returns the change of their sum
-        before -= store.extra["moment"]
-        change = before.sum(axis=0) if len(before) else np.zeros(self.d)
-        np.abs(before, out=before)
-        self._moment_change = before
-        return np.concatenate([change, before.sum(axis=0) if len(before) else np.zeros(self.d)])
+        return None if before is None else before - self._local_moment(store)
 
     def _local_moment(self, store) -> np.ndarray:
         """sum_p mu_p of this rank's particles, (d,)."""
         mu = store.extra["moment"]
         return mu.sum(axis=0) if len(mu) else np.zeros(mu.shape[1])
 
-    def _keep_flux(self, store, change: np.ndarray, weight: float,
-                   moved: np.ndarray | None = None) -> None:
+    def _keep_flux(self, store, change: np.ndarray, weight: float) -> None:
         """Restore sum_p mu_p along the free directions after the moments' update: ``change``
         is the update's change of it and ``weight`` sum_p V_p, both over all ranks.
 
@@ -712,27 +701,13 @@ class Transfer:
         direction that no wall's normal has a component in (the free directions). The FLIP
         update of the moments does not keep sum_p mu_p: Brio-Wu's uniform normal field B_x
         drifted from 0.75 to 0.744 by t = 0.1 (0.727 with the shock sensor's volumes), where in
-        1D it must stay constant. The change along each free direction i is put back where the
-        update made it, in proportion to each particle's |d mu_p,i| (``moved``: their sum over
-        all ranks; the particles' own |d mu_p| from :meth:`_moments_to_particles`):
-        mu_p,i += |d mu_p,i| delta_i / sum_q |d mu_q,i|. Since D B = 0 makes B_x uniform in
-        1D, B_x stays 0.75 to round-off. Put back as a uniform magnetization instead (mu_p +=
-        V_p delta / sum_p V_p, still where no moment changed), the transverse field of the
-        undisturbed gas drifted: Brio-Wu's B_y states 0.9940 / -1.0059 for 1 / -1 at 200
-        columns, now 1.0000 / -0.9999, and the L1 error of B_y against Athena++ fell from
-        2.56e-2 / 2.79e-2 to 2.26e-2 / 1.87e-2 at 200 / 400 columns (with the shock sensor
-        off: 1.79e-2 to 1.39e-2 at 400; Ryu-Jones 2a at 200: 9.96e-3 to 9.22e-3; flipfem.run.
-        shocks.run_mhd_tube)."""
+        1D it must stay constant. The change along the free directions is put back as a
+        uniform magnetization, mu_p += V_p delta / sum_p V_p; since D B = 0 makes B_x uniform
+        in 1D, B_x then stays 0.75 to round-off."""
         free = self._free_field_directions()
-        dmu, self._moment_change = self._moment_change, None
         if not free.any():
             return
         delta = np.where(free, change, 0.0)
-        if moved is not None:
-            local = free & (moved > 0.0)
-            share = np.where(local, delta / np.where(local, moved, 1.0), 0.0)
-            store.extra["moment"] += dmu * share[None, :]
-            delta = np.where(local, 0.0, delta)
         w = store.extra["volume"] if "volume" in store.extra else store.mass
         store.extra["moment"] += (w / weight)[:, None] * delta[None, :]
 
