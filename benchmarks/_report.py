@@ -90,6 +90,16 @@ def machine() -> dict[str, str]:
             "caches": f"L2 {l2}, L3 {l3}", "memory": mem}
 
 
+def status_kb() -> dict[str, float]:
+    """This process's resident set size now and at its peak (VmRSS, VmHWM, KB: Linux)."""
+    out = {}
+    for line in Path("/proc/self/status").read_text().splitlines():
+        key, _, val = line.partition(":")
+        if key in ("VmRSS", "VmHWM"):
+            out[key] = float(val.split()[0])
+    return out
+
+
 def load_average() -> str:
     try:
         return ", ".join(f"{x:.2f}" for x in os.getloadavg())

@@ -104,15 +104,6 @@ def parse_args(argv=None):
 
 
 # -- child ---------------------------------------------------------------------------------------
-def _rss_kb() -> dict[str, float]:
-    out = {}
-    for line in Path("/proc/self/status").read_text().splitlines():
-        key, _, val = line.partition(":")
-        if key in ("VmRSS", "VmHWM"):
-            out[key] = float(val.split()[0])
-    return out
-
-
 def child(spec: dict) -> None:
     """One run with its parts timed (exclusive CPU); print the figures' JSON last."""
     wall0 = time.perf_counter()
@@ -123,7 +114,7 @@ def child(spec: dict) -> None:
     from flipfem.grid import solver
     from flipfem.run import flip, simulation
 
-    rss_imports = _rss_kb()["VmRSS"]
+    rss_imports = _report.status_kb()["VmRSS"]
     parts = ("transfer", "projection", "solve", "diagnostics")
     acc = dict.fromkeys(parts, 0.0)
     stack: list[float] = []     # CPU of the parts called from the part being timed
@@ -178,7 +169,7 @@ def child(spec: dict) -> None:
                          default_name=path.stem)
     simulation.run(scene, folder=spec["out"], quiet=True, comm=MPI.COMM_WORLD)
     total = (time.process_time(), time.perf_counter() - wall0)
-    mem = _rss_kb()
+    mem = _report.status_kb()
     # the diagnostics rows after the last step (the end's row) are the fixed cost's
     loop_parts = state["at_last"] or acc
     cells = 1

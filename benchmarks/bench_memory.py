@@ -34,7 +34,6 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import _report
 
@@ -65,15 +64,6 @@ def parse_args(argv=None):
 
 
 # -- child ---------------------------------------------------------------------------------------
-def status_kb() -> dict[str, float]:
-    out = {}
-    for line in Path("/proc/self/status").read_text().splitlines():
-        key, _, val = line.partition(":")
-        if key in ("VmRSS", "VmHWM"):
-            out[key] = float(val.split()[0])
-    return out
-
-
 def _walk(obj, path, seen, depth=0):
     """(path, object) of everything reachable from ``obj`` through flipfem objects' attributes,
     dicts, lists and tuples."""
@@ -108,12 +98,13 @@ def child(spec: str) -> None:
     name, overrides, steps = json.loads(spec)
     sc = scn.load(name, overrides)
     rec = {"stages": {}}
-    rec["stages"]["imports"] = status_kb()
+    rec["stages"]["imports"] = _report.status_kb()
     tracemalloc.start()
     lm = mesh.from_scene(sc, MPI.COMM_WORLD)
-    rec["stages"]["mesh"] = status_kb() | {"numpy": tracemalloc.get_traced_memory()[0]}
+    rec["stages"]["mesh"] = _report.status_kb() | {"numpy": tracemalloc.get_traced_memory()[0]}
     sim = simulation.Simulation(sc, lm=lm)
-    rec["stages"]["simulation"] = status_kb() | {"numpy": tracemalloc.get_traced_memory()[0]}
+    rec["stages"]["simulation"] = (_report.status_kb()
+                                   | {"numpy": tracemalloc.get_traced_memory()[0]})
     step_peak = 0
     for k in range(steps):
         before = tracemalloc.get_traced_memory()[0]
@@ -121,7 +112,7 @@ def child(spec: str) -> None:
         sim.advance()
         cur, peak = tracemalloc.get_traced_memory()
         step_peak = max(step_peak, peak - before)
-        rec["stages"][f"step {k + 1}"] = status_kb() | {"numpy": cur}
+        rec["stages"][f"step {k + 1}"] = _report.status_kb() | {"numpy": cur}
     # inventory
     store = sim.store
     inv = {"particle arrays": sum(a.nbytes for a in store.arrays().values())}
