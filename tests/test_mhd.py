@@ -256,7 +256,8 @@ def test_mhd_kelvin_helmholtz_nonlinear_peak_is_galilean_invariant():
     reconnects (16 x 32 cells, dt = 0.03, to t = 4.5; benchmarks/bench_kh_boost.py has 24 x 48
     and 48 x 96). Boosted by 5 V0 along the layer (the boosted flow crosses 3.4 cells per
     step) the peak changes by -6.6e-4 relative and the whole history by at most 2.4e-3 of the
-    peak's rise (measured 2026-12-25; an earlier version measured -8.5e-5 and 2.2e-3). Athena++ loses 7-14 % of the peak when boosted (the mission's bar). Bounds:
+    peak's rise (measured 2026-12-25; an earlier version measured -8.5e-5 and 2.2e-3).
+    Athena++ loses 7-14 % of the peak when boosted (the mission's bar). Bounds:
     the peak rises above 1.3 W(0) (the nonlinear phase is reached), boosted peak within 1e-3,
     history within 1 % of the rise (runtime about 16 s)."""
     rest, boosted = _kh_magnetic_history(0.0), _kh_magnetic_history(5.0)
