@@ -199,8 +199,9 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                hi=1e6),
         Option("vacuum_mass", "float", 0.0,
                "gas next to vacuum (vertices without particles): a vertex whose particles "
-               "give it less than this fraction of the mass its cells would give it gets "
-               "the rest as mass at rest, and the empty cells beside it no mass (0 = off; "
+               "give it less than this fraction of the mean vertex mass (or of the mass its "
+               "cells would give it, if more) gets the rest as mass moving with them, and "
+               "the empty cells beside it no mass (0 = off; the noh scene sets 0.25; "
                "flipfem/run/flip.py, Transfer._vacuum_lift)", lo=0.0, hi=1.0),
         Option("density", "str", "particle_volume",
                "cell density m_c / V_c, or particle_volume: m_c over the deposit of the "

@@ -165,15 +165,18 @@ class Transfer:
                          shocked=shocked, signal_speed=speed)
 
     def _vacuum_lift(self, store: particles.ParticleStore, q: np.ndarray) -> np.ndarray | None:
-        """``solver.vacuum_mass`` = f: the mass each vertex lacks of f times the mass its cells
-        would give it, m_v -> max(m_v, f m*_v), m*_v = sum_{c of v} m_c / 2^d (the lumped mass
-        of a uniform gas of the cells' masses; f times the mean of those over the mesh where
-        no cell of v has mass); None when no vertex lacks any (collective). Where a gas meets
-        vacuum its last vertices carry a small share of one or two particles, and the
+        """``solver.vacuum_mass`` = f: the mass each vertex lacks of f max(m*_v, <m*>),
+        m_v -> max(m_v, f max(m*_v, <m*>)), m*_v = sum_{c of v} m_c / 2^d (the lumped mass of a
+        uniform gas of the cells' masses) and <m*> its mean over the vertices where it is
+        positive; None when no vertex lacks any (collective). The mean sets the floor where
+        the cells themselves hold little (at a gas's edge m*_v is as small as m_v). Where a
+        gas meets vacuum its last vertices carry a small share of one or two particles, and the
         pressure of the cell behind them accelerates them without bound within a step (Sod's
         gas expanding into vacuum stopped at step 16 with dt 1.3e-5, a vertex without any
-        particle failed the mass-matrix solve). The lifted mass is at rest: it takes the
-        momentum the particles deposit, none of its own. The cells without particles next to
+        particle failed the mass-matrix solve). The lifted mass moves with the particles'
+        lumped velocity at the vertex (momentum lift m_v^-1 p_v added; a vertex of no mass
+        gets it at rest): held at rest it took a share of the momentum every step and slowed
+        the front. The cells without particles next to
         a lifted vertex are given no mass (``q`` rows zeroed in place): the cell shape gives
         them the mass and pressure of the particles beside them, and the gas could not expand
         into them. In place: the lumped mass; returns the lift, local array."""
