@@ -184,8 +184,8 @@ class Transfer:
         n = lm.num_owned
         nv = lm.cell_dofs.shape[1]
         e = self._expected.x.array
-        e[:] = 0.0
-        np.add.at(e, lm.cell_dofs[:n].ravel(), np.repeat(q[:, 0] / nv, nv))
+        e[:] = np.bincount(lm.cell_dofs[:n].ravel(), weights=np.repeat(q[:, 0] / nv, nv),
+                           minlength=e.size)
         lm.complete_vertex_sums(self._expected)
         comm = lm.comm
         pos = e > 0.0
