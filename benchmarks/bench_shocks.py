@@ -1,5 +1,5 @@
 """Shock tubes against their exact solutions: Sod (Toro's test 1) and the Mach 10 tube; Noh's
-cylindrical implosion; Sedov's cylindrical blast.
+cylindrical implosion; Sedov's cylindrical blast; Noh's planar problem and Saltzman's piston.
 
 Each case runs :func:`flipfem.run.shocks.run_tube` at several resolutions (n x 2 cells between
 walls, 4 x 4 particles per cell, CFL 0.5) with the defaults (the ``sod`` scene's: the sensor
@@ -17,6 +17,14 @@ Usage::
     .venv/bin/python benchmarks/bench_shocks.py [--cells 100,200,400] [--noh 50,100]
         [--sedov 50,100] [--plot]
     .venv/bin/python benchmarks/bench_shocks.py --mhd 200,400
+
+``--planar`` and ``--saltzman`` run only Noh's planar problem (the ``noh_planar`` scene, n x 2
+cells) and Saltzman's piston (the ``saltzman`` scene, n x n/10 cells, skewed and not), at those
+cells along x, with the defaults, without the viscosity and with the sensor off
+(:func:`flipfem.run.shocks.run_noh_planar`), and write RESULTS.md "Shock tubes: planar Noh and
+Saltzman" (``--plot``: ``benchmarks/noh_planar_saltzman.png``)::
+
+    .venv/bin/python benchmarks/bench_shocks.py --planar 100,200,400 --saltzman 100,200 --plot
 
 ``--mhd`` runs only the MHD tubes, Brio-Wu and Ryu-Jones 2a (their scenes, x periodic with the
 tube's mirror image), at those cells along the measured window, against the Athena++
@@ -60,7 +68,14 @@ def main(argv=None) -> int:
     ap.add_argument("--plot", action="store_true")
     ap.add_argument("--mhd", default="", help="only the MHD tubes, at these cells along the "
                     "window (e.g. 200,400)")
+    ap.add_argument("--planar", default="", help="only planar Noh and Saltzman: Noh's planar "
+                    "cells (e.g. 100,200,400)")
+    ap.add_argument("--saltzman", default="", help="only planar Noh and Saltzman: Saltzman's "
+                    "cells along x (e.g. 100,200)")
     a = ap.parse_args(argv)
+    if a.planar or a.saltzman:
+        return planar([int(c) for c in a.planar.split(",") if c],
+                      [int(c) for c in a.saltzman.split(",") if c], a.plot)
     if a.mhd:
         return mhd([int(c) for c in a.mhd.split(",")], a.plot)
     cells = [int(c) for c in a.cells.split(",")]
@@ -177,6 +192,111 @@ def main(argv=None) -> int:
     if a.plot:
         _plot(runs, cells)
     return 0
+
+
+PLANAR_VARIANTS = {"defaults": (), "no viscosity": ("solver.viscosity_quadratic=0",),
+                   "sensor off": ("solver.shock_compression=0",)}
+
+
+def planar(cells, saltzman_cells, plot=False) -> int:
+    """Noh's planar problem and Saltzman's piston (``--planar``, ``--saltzman``): RESULTS.md
+    "Shock tubes: planar Noh and Saltzman"."""
+    lines = header("Shock tubes: planar Noh and Saltzman")
+    lines += ["", "Cold gas (rho 1, p 1e-6, gamma 5/3) at u = -1 into the wall x = 0, to t = 0.6 "
+              "(flipfem/run/shocks.py, run_noh_planar): exact, a shock at x_s = t / 3 = 0.2 "
+              "with the gas at rest at density 4 behind it, density 1 ahead. 4 x 4 particles "
+              "per cell, CFL 0.5, the scenes' sensor 0.05 and viscosity c2 = 0.5; variants "
+              "without the viscosity and with the sensor off. Plateau: the mean density of the "
+              "cells with 0.25 x_s < x < 0.75 x_s / 4 - 1, and its worst cell; wall: the "
+              "column next to x = 0 / 4 (wall heating: below 1); ahead: the stream's mean "
+              "density from x_s + 3 dx to 3 dx short of its end (0.39) / 1; shock: each row's "
+              "position (where its density coming from the wall last exceeds 2.5) - x_s, the "
+              "rows' mean in cells dx = 1/n, and spread: their largest - smallest; |v|: the "
+              "largest y velocity of a cell short of 0.39; |u| plateau: the largest speed of a "
+              "plateau cell (exact: 0); dE: the particles' total energy drift.", ""]
+    heads = ["variant", "cells", "plateau", "worst", "wall", "ahead", "shock (cells)",
+             "spread", "max abs v", "max abs u plateau", "min e_p", "dE / E", "steps",
+             "CPU / wall s"]
+    runs = {}
+
+    def row(key, variant, label, fn):
+        t0 = time.perf_counter()
+        try:
+            m = fn()
+        except Exception as e:     # a failed run is a result too
+            return [variant, label, f"failed: {' '.join(str(e).split())[:100]}",
+                    *[""] * (len(heads) - 3)]
+        runs[key] = m
+        r = [variant, label, f"{m.plateau:+.4f}", f"{m.plateau_worst:.4f}",
+             f"{m.wall_density:.3f}", f"{m.ahead_density:.4f}", f"{m.shock_error_cells:+.2f}",
+             f"{m.shock_spread_cells:.2f}", f"{m.velocity_y:.1e}", f"{m.plateau_velocity:.1e}",
+             f"{m.min_energy:.3g}", f"{m.energy_drift:+.1e}", str(m.steps),
+             f"{m.cpu_seconds:.1f} / {time.perf_counter() - t0:.1f}"]
+        print(key, r, flush=True)
+        return r
+
+    if cells:
+        rows = [row(("planar", v, n), v, f"{n} x 2",
+                    lambda n=n, e=e: shocks.run_noh_planar(n, extra=e))
+                for v, e in PLANAR_VARIANTS.items() for n in cells]
+        lines += ["### Noh, planar", "",
+                  "The `noh_planar` scene: n x 2 cells on [0, 1] x [0, 2/n], y periodic.", ""]
+        lines += [*table(heads, rows), ""]
+    if saltzman_cells:
+        rows = [row(("saltzman", v, skew, n), f"{v}, skew {skew:g}", f"{n} x {n // 10}",
+                    lambda n=n, e=e, skew=skew: shocks.run_saltzman(n, skew, extra=e))
+                for v, e in PLANAR_VARIANTS.items() for skew in (1.0, 0.0)
+                for n in saltzman_cells]
+        lines += ["### Saltzman's piston, in the piston's frame", "",
+                  "The `saltzman` scene: n x n/10 cells on [0, 1] x [0, 0.1] between walls, "
+                  "mesh.skew = 1 (x += (0.1 - y) sin(pi x): at 100 x 10 Saltzman's mesh "
+                  "x_ij = i dx + (10 - j) dy sin(pi i dx), the cells sheared by up to 45 "
+                  "degrees, 30 at the shock's x = 0.2) against the same box unskewed "
+                  "(skew 0). The piston frame keeps the walls fixed; t = 0.6 keeps the shocked "
+                  "gas (it started within 4 t / 3 = 0.8 of the wall) inside the uniform stream "
+                  "(x < 0.99 at t = 0). Spread: the planarity of the shock across the rows, in "
+                  "cells.", ""]
+        lines += [*table(heads, rows), ""]
+    write_section("Shock tubes: planar Noh and Saltzman", lines)
+    if plot:
+        _plot_planar(runs, cells, saltzman_cells)
+    return 0
+
+
+def _plot_planar(runs, cells, saltzman_cells) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    x = np.linspace(0.0, 0.45, 901)
+    exact = np.where(x < 0.2, 4.0, 1.0)
+    ax = axes[0]
+    for n in cells:
+        m = runs.get(("planar", "defaults", n))
+        if m is not None:
+            ax.plot(m.x, m.profile, ".-", ms=3, lw=0.5, label=f"{n} x 2")
+    m = runs.get(("planar", "sensor off", cells[-1])) if cells else None
+    if m is not None:
+        ax.plot(m.x, m.profile, "b.", ms=2, label=f"{cells[-1]} x 2, sensor off")
+    ax.plot(x, exact, "k-", lw=1, label="exact")
+    ax.set_title("Noh planar, t = 0.6, column densities")
+    for ax, skew in zip(axes[1:], (1.0, 0.0), strict=True):
+        for n, style in zip(saltzman_cells, ("r.", "b."), strict=False):
+            m = runs.get(("saltzman", "defaults", skew, n))
+            if m is not None:
+                ax.plot(m.cell_x.ravel(), m.cell_density.ravel(), style, ms=2,
+                        label=f"{n} x {n // 10}, every cell")
+        ax.plot(x, exact, "k-", lw=1, label="exact")
+        ax.set_title(f"Saltzman, skew {skew:g}, t = 0.6, cell densities vs x")
+    for ax in axes:
+        ax.set_xlim(0.0, 0.45)
+        ax.set_xlabel("x")
+        ax.set_ylabel("density")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(Path(__file__).resolve().parent / "noh_planar_saltzman.png", dpi=110)
 
 
 DATA = Path(__file__).resolve().parent / "data"

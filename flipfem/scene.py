@@ -88,6 +88,11 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                "box: interior vertices moved at random by up to jitter x the shorter adjacent "
                "edge, per coordinate (fixed seed; zero on every face; below 1/4 no cell "
                "tangles; combines with distortion)", lo=0.0),
+        Option("skew", "float", 0.0,
+               "box: Saltzman's skew, x += skew (y_max - y) sin(pi (x - x_min) / size_x) (x "
+               "only: zero on the x faces, the y faces slide along themselves; skew = 1 on "
+               "[0, 1] x [0, 0.1], 100 x 10 cells, is Saltzman's piston mesh; y not periodic; "
+               "a value that tangles cells is refused; combines with distortion and jitter)"),
         Option("periodic", "bool_list", None, "periodic directions (default none); a mesh "
                "file's faces <a>min and <a>max of a periodic direction must match by a "
                "translation; the faces of the other directions are walls (free-slip, "
@@ -409,7 +414,7 @@ class Scene:
 #: mesh keys of a box only (a gmsh file fixes the cells; mesh.cells of a gmsh scene is read
 #: from its file): refused in a gmsh scene and left out of its effective scene.toml
 BOX_ONLY = ("cells", "size", "origin", "grading", "grading_ratio", "grading_centre",
-            "distortion", "jitter")
+            "distortion", "jitter", "skew")
 
 
 # -- loading ---------------------------------------------------------------------------------
@@ -570,10 +575,10 @@ def validate(raw: Mapping, where: str, base_dir: Path = Path("."),
         mesh["grading"] = mesh["grading"] or ("uniform",) * dim
         _check_grading(mesh, dim, at)
     else:
-        for key in ("distortion", "jitter"):
+        for key in ("distortion", "jitter", "skew"):
             if mesh[key]:
                 raise SceneError(at("mesh", key), f"mesh.{key}", "only for kind = 'box'")
-        for key in BOX_ONLY[:6]:          # (distortion and jitter default to 0, not None)
+        for key in BOX_ONLY[:6]:   # (distortion, jitter, skew default to 0, not None)
             if mesh[key] is not None:
                 raise SceneError(at("mesh", key), f"mesh.{key}",
                                  f"only for kind = 'box' (a {kind} file fixes the cells)")
@@ -764,8 +769,11 @@ def _check_grading(mesh, dim, at):
 
 
 def _check_distortion(mesh, at):
-    if not (mesh["distortion"] or mesh["jitter"]):
+    if not (mesh["distortion"] or mesh["jitter"] or mesh["skew"]):
         return
+    if mesh["skew"] and mesh["periodic"][1]:
+        raise SceneError(at("mesh", "skew"), "mesh.skew",
+                         "needs y not periodic (the faces y_min and y_max move apart in x)")
     from flipfem.geometry import mesh as fmesh
 
     X = fmesh.box_vertices(mesh["cells"], mesh["size"], mesh["origin"], mesh["grading"],
@@ -774,7 +782,7 @@ def _check_distortion(mesh, at):
         X = fmesh.perturbed(X, mesh)
         jac = fmesh.corner_jacobians(X) if np.all(np.isfinite(X)) else np.zeros(1)
     if not np.all(np.isfinite(jac)) or np.any(jac <= 0.0):
-        key = "distortion" if mesh["distortion"] else "jitter"
+        key = next(k for k in ("skew", "distortion", "jitter") if mesh[k])
         raise SceneError(at("mesh", key), f"mesh.{key}",
                          f"{mesh[key]:g} tangles cells of this mesh (a corner angle "
                          "reaches 180 degrees); use a smaller value")

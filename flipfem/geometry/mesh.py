@@ -131,6 +131,39 @@ def distort(X: np.ndarray, amplitude: float, size, cells, origin=None,
     return X + amplitude * (np.where(thick, L / np.asarray(cells), 0.0))[None] * s[..., None]
 
 
+def skew(X: np.ndarray, amount: float, size, origin=None) -> np.ndarray:
+    """A box's vertices sheared in x by Saltzman's pattern (the piston test of Lagrangian
+    codes, Dukowicz and Meltz 1992):
+
+        x += amount (y_max - y) sin(pi (x - x_min) / L_x),
+
+    x only, from the unskewed positions: the x faces stay where they are, the y faces stay
+    flat (their vertices slide along them), the cells are non-affine everywhere but at
+    y = y_max. ``amount`` = 1 on [0, 1] x [0, 0.1] with 100 x 10 cells is Saltzman's mesh
+    x_ij = i dx + (10 - j) dy sin(pi i dx). The map's Jacobian is
+    1 + amount (y_max - y) (pi / L_x) cos(...), so cells tangle near |amount| = L_x / (pi L_y)
+    (the scene refuses a value that tangles its cells). 3D: z is not touched.
+
+    Args:
+        X: box vertices (nx+1, ny+1[, nz+1], d) (not modified).
+        amount: the shear; 0 returns ``X``.
+        size, origin: the box (origin default 0).
+
+    Returns:
+        the moved vertex array, same shape.
+    """
+    if amount == 0.0:
+        return X
+    d = X.shape[-1]
+    o = np.zeros(d) if origin is None else np.asarray(origin, dtype=np.float64)
+    Lx, Ly = float(size[0]), float(size[1])
+    Y = X.copy()
+    s = np.sin(np.pi * (X[..., 0] - o[0]) / Lx)
+    s[0], s[-1] = 0.0, 0.0                    # exact zeros on the x faces
+    Y[..., 0] += amount * (o[1] + Ly - X[..., 1]) * s
+    return Y
+
+
 def jitter(X: np.ndarray, amplitude: float, seed: int = 0) -> np.ndarray:
     """A box's interior vertices moved at random, independently per vertex and coordinate:
 
@@ -188,9 +221,11 @@ def _interior(shape, thick) -> np.ndarray:
 
 
 def perturbed(X: np.ndarray, m) -> np.ndarray:
-    """A box's vertices with the scene's ``mesh.distortion`` and ``mesh.jitter`` applied
-    (``m``: the ``[mesh]`` table, as attributes or a dict)."""
+    """A box's vertices with the scene's ``mesh.skew``, ``mesh.distortion`` and
+    ``mesh.jitter`` applied, in that order (``m``: the ``[mesh]`` table, as attributes or a
+    dict)."""
     get = m.get if isinstance(m, dict) else lambda k: getattr(m, k)
+    X = skew(X, get("skew") or 0.0, get("size"), get("origin"))
     X = distort(X, get("distortion") or 0.0, get("size"), get("cells"), get("origin"),
                 get("periodic"))
     return jitter(X, get("jitter") or 0.0)

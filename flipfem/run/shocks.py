@@ -16,6 +16,11 @@ periodic with the tube's mirror image at the seam) have no exact solver here: th
 against converged Athena++ solutions (benchmarks/data/README.md) by :func:`run_mhd_tube`, the
 column means of rho, p, u and B along the measured window: plateau means, wave positions, L1
 errors of rho and B_y, and the box mean of B_x after every step.
+
+Noh's planar problem and Saltzman's piston (:func:`run_noh_planar`, :func:`run_saltzman`:
+cold gas at u = -1 into the wall x = 0, the piston's frame, on a strip or on Saltzman's skewed
+mesh, ``mesh.skew``) are measured cell by cell: the plateau against 4, each row of cells' shock
+position (its spread across y is the shock's planarity), the y velocity.
 """
 
 from __future__ import annotations
@@ -217,6 +222,121 @@ def run_noh(cells: int, t_end: float = 0.6, per_cell: int = 4, cfl: float = 0.5,
                           energy_drift=drift,
                           cpu_seconds=comm.allreduce(time.process_time() - c0, op=MPI.MAX),
                           radius=rb, profile=prof)
+
+
+@dataclass(frozen=True)
+class PlanarNohMeasurement:
+    cells: int               # along x (the box [0, 1])
+    cells_y: int
+    skew: float              # mesh.skew (1: Saltzman's mesh)
+    t: float
+    steps: int
+    plateau: float           # mean density of the cells with 0.25 x_s < x < 0.75 x_s / 4 - 1
+    plateau_worst: float     # the largest |rho / 4 - 1| of a cell there
+    wall_density: float      # the column next to the wall x = 0, mean density / 4 (wall
+                             # heating: below 1)
+    ahead_density: float     # the mean density of the stream between x_s + 3 dx and 3 dx
+                             # before the uniform stream's end / rho_0 (exact: 1)
+    shock_error_cells: float     # mean over the rows of the measured - exact x_s, in dx
+    shock_spread_cells: float    # the rows' largest - smallest shock position, in dx
+    velocity_y: float        # the largest |v| / U of a cell short of the uniform stream's end
+    plateau_velocity: float  # the largest |u| / U of a plateau cell (exact: 0)
+    min_energy: float
+    energy_drift: float
+    cpu_seconds: float
+    x: np.ndarray            # the column centres (logical columns) and their mean densities
+    profile: np.ndarray
+    shock_rows: np.ndarray   # each row's shock position
+    cell_x: np.ndarray       # (cells_y, cells): every cell's centre x and density, row by row
+    cell_density: np.ndarray
+
+
+def run_noh_planar(cells: int, cells_y: int = 2, skew: float = 0.0, t_end: float = 0.6,
+                   per_cell: int = 4, cfl: float = 0.5, extra=(),
+                   scene: str = "noh_planar") -> PlanarNohMeasurement:
+    """Noh's planar problem (``noh`` with ``geometry = "planar"``, gamma 5/3): gas at u = -1
+    into the wall x = 0 on [0, 1] x [0, cells_y / cells] (the ``noh_planar`` scene: y
+    periodic) or, ``scene = "saltzman"``, on [0, 1] x [0, 0.1] between walls with
+    ``mesh.skew = skew`` (Saltzman's piston in the piston's frame; ``cells_y`` its cells
+    across), to ``t_end`` (collective). The gas shocked by t started within 4 t / 3 of the
+    wall: at the default 0.6 inside the uniform stream (the scenes' gas starts to slow at
+    x = 0.99, initial.rest_radius: the uniform stream ends at 0.99 - U t = 0.39).
+
+    The cell densities m_c / V_c and velocities (mass-weighted deposits) by logical cell: the
+    plateau (cells between a quarter and three quarters of the exact x_s = t / 3, clear of the
+    wall-heated cells and of the shock) against 4; each row's shock position, where its
+    densities coming from the wall last exceed 2.5 (linear between the cell centres),
+    against x_s: the rows' mean error and spread, in cells of width dx = 1 / cells."""
+    c0 = time.process_time()
+    ly = 0.1 if scene == "saltzman" else cells_y / cells
+    over = [f"mesh.cells=[{cells}, {cells_y}]", f"mesh.size=[1.0, {ly!r}]",
+            f"particles.per_cell=[{per_cell}, {per_cell}]", f"time.cfl={cfl!r}",
+            f"time.end={t_end!r}"]
+    if scene == "saltzman":
+        over.append(f"mesh.skew={skew!r}")
+    sim = simulation.Simulation(scn.load(scene, [*over, *extra]))
+    comm, lm = sim.comm, sim.lm
+    e0 = _energy(sim)
+    while sim.t < t_end * (1 - 1e-12):
+        sim.advance(dt_max=t_end - sim.t)
+    st = sim.store
+    min_e = comm.allreduce(float(st.energy.min()) if len(st) else np.inf, op=MPI.MIN)
+    drift = _energy(sim) / e0 - 1.0
+    q = transfer.p2g_cell(lm, st, np.column_stack([st.mass, st.mass[:, None] * st.velocity]))
+    rho = q[:, 0] / lm.cell_volumes[: lm.num_owned]
+    u = q[:, 1:] / np.where(q[:, :1] > 0, q[:, :1], 1.0)
+    xc = lm.vertex_coords[lm.cell_vertices].mean(axis=1)[:, 0]
+    ijk = lm.cell_ijk
+    t, steps = sim.t, sim.step
+    gamma, U = sim.scene.physics.gamma, sim.scene.initial.params["speed"]
+    rest = sim.scene.initial.params["rest_radius"] - sim.scene.initial.params["rest_width"]
+    sim.destroy()
+    rho, u, xc, ijk = (np.concatenate(comm.allgather(a)) for a in (rho, u, xc, ijk))
+    order = np.lexsort((ijk[:, 0], ijk[:, 1]))
+    rho, u, xc = (a[order].reshape(cells_y, cells, *a.shape[1:]) for a in (rho, u, xc))
+    xs = U * (gamma - 1.0) * t / 2.0
+    inside = (gamma + 1.0) / (gamma - 1.0)
+    dx = 1.0 / cells
+    band = (xc > 0.25 * xs) & (xc < 0.75 * xs)
+    rel = rho[band] / inside - 1.0
+    rows = np.array([_last_above(xc[j], rho[j], 0.5 * (inside + 1.0)) for j in range(cells_y)])
+    stream = rest - U * t
+    ahead = (xc > xs + 3 * dx) & (xc < stream - 3 * dx)
+    valid = xc < stream
+    return PlanarNohMeasurement(
+        cells=cells, cells_y=cells_y, skew=skew, t=t, steps=steps,
+        plateau=float(rel.mean()), plateau_worst=float(np.abs(rel).max()),
+        wall_density=float(rho[:, 0].mean() / inside),
+        ahead_density=float(rho[ahead].mean()) if ahead.any() else np.nan,
+        shock_error_cells=float((rows.mean() - xs) / dx),
+        shock_spread_cells=float((rows.max() - rows.min()) / dx),
+        velocity_y=float(np.abs(u[..., 1][valid]).max() / U),
+        plateau_velocity=float(np.linalg.norm(u[band], axis=-1).max() / U),
+        min_energy=min_e, energy_drift=drift,
+        cpu_seconds=comm.allreduce(time.process_time() - c0, op=MPI.MAX),
+        x=xc.mean(axis=0), profile=rho.mean(axis=0), shock_rows=rows, cell_x=xc,
+        cell_density=rho)
+
+
+def run_saltzman(cells: int = 100, skew: float = 1.0, t_end: float = 0.6, per_cell: int = 4,
+                 cfl: float = 0.5, extra=()) -> PlanarNohMeasurement:
+    """Saltzman's piston (the ``saltzman`` scene) with ``cells`` x ``cells / 10`` cells on
+    [0, 1] x [0, 0.1] and ``mesh.skew = skew`` (1: Saltzman's mesh; 0: the same box
+    unskewed): :func:`run_noh_planar` (collective)."""
+    return run_noh_planar(cells, max(cells // 10, 1), skew, t_end, per_cell, cfl, extra,
+                          scene="saltzman")
+
+
+def _last_above(x: np.ndarray, f: np.ndarray, level: float) -> float:
+    """Where f, through the points (x, f) in increasing x, last falls below ``level`` (linear
+    between the points; nan if it never reaches it)."""
+    above = np.flatnonzero(f >= level)
+    if not above.size:
+        return np.nan
+    i = above[-1]
+    if i + 1 >= len(f):
+        return float(x[i])
+    return float(x[i] + (f[i] - level) / (f[i] - f[i + 1]) * (x[i + 1] - x[i]))
 
 
 @dataclass(frozen=True)

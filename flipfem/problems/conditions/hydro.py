@@ -184,14 +184,31 @@ def _noh_state(p, x, ctx):
     """u = -U (x - c) / |x - c| toward the centre c (the box's lower corner: the quadrant of
     the cylindrical or spherical problem between symmetry walls), uniform rho and a cold p;
     the speed falls linearly to 0 over [R - w, R + w] (R = rest_radius times the box's
-    smallest side, w a twentieth of it), so that no void opens at the outer walls, which the
-    inflow would leave (there is no inflow boundary). Gas that is shocked by time t started
-    within r_s + U t of the centre: R - w above it leaves the exact solution there intact."""
+    smallest side, w = rest_width times it, a twentieth by default), so that no void opens
+    at the outer walls, which the inflow would leave (there is no inflow boundary). Gas that
+    is shocked by time t started within r_s + U t of the centre: R - w above it leaves the
+    exact solution there intact.
+
+    ``geometry = "planar"``: u = -U e_x toward the wall x = x_min (the same taper in x, R and
+    w fractions of the box's x size; the piston problem in the piston's frame), and u = 0 on
+    that wall itself, the gas the shock stops at t = 0+ (every particle starts off it). The
+    planar scenes taper only in the last half cell and let a void open at x = x_max (a taper
+    to rest stretches its gas to a particle column per cell, which the grid step's solver did
+    not survive)."""
     n = len(x)
+    if p["geometry"] == "planar":
+        dist = x[:, 0] - ctx.lo[0]
+        side = float(ctx.size[0])
+        R, w = p["rest_radius"] * side, p["rest_width"] * side
+        u = np.zeros((n, x.shape[1]))
+        u[:, 0] = np.where(dist > 0.0, -p["speed"] * np.clip((R + w - dist) / (2.0 * w),
+                                                             0.0, 1.0), 0.0)
+        return {"density": np.full(n, p["density"]), "pressure": np.full(n, p["pressure"]),
+                "velocity": u}
     r = x - ctx.lo
     dist = np.linalg.norm(r, axis=1, keepdims=True)
     side = float(np.min(ctx.size))
-    R, w = p["rest_radius"] * side, 0.05 * side
+    R, w = p["rest_radius"] * side, p["rest_width"] * side
     taper = np.clip((R + w - dist) / (2.0 * w), 0.0, 1.0)
     u = -p["speed"] * taper * r / np.where(dist > 0, dist, 1.0)
     return {"density": np.full(n, p["density"]), "pressure": np.full(n, p["pressure"]),
@@ -203,13 +220,21 @@ register(InitialCondition(
     help="Noh's implosion: cold gas streaming toward the box's lower corner at a uniform "
          "speed (the quadrant (2D) or octant (3D) between the symmetry walls at the corner); "
          "a shock stands up from the centre, with the exact post-shock density "
-         "rho ((gamma + 1) / (gamma - 1))^d and speed U (gamma - 1) / 2 (Noh 1987)",
+         "rho ((gamma + 1) / (gamma - 1))^d and speed U (gamma - 1) / 2 (Noh 1987); "
+         "planar: toward the wall x = x_min, d = 1 in both",
     params=(_density(1.0), _pressure(1e-6, help="uniform gas pressure (cold: small)"),
             Option("speed", "float", 1.0, "U: the inflow speed toward the centre",
                    unit="length/time", lo=0.0, lo_open=True),
             Option("rest_radius", "float", 0.9, "the gas beyond this radius (a fraction of "
-                   "the box's smallest side; tapered over a twentieth of it) starts at rest",
-                   lo=0.1, hi=2.0)),
+                   "the box's smallest side, planar: of its x size; tapered over "
+                   "initial.rest_width) starts at rest", lo=0.1, hi=2.0),
+            Option("rest_width", "float", 0.05, "the taper's half width, a fraction of the "
+                   "same side (the speed falls linearly to 0 between rest_radius -/+ this)",
+                   lo=0.0, lo_open=True, hi=1.0),
+            Option("geometry", "str", "radial", "'radial': toward the box's lower corner "
+                   "(cylindrical in 2D, spherical in 3D); 'planar': u = -U e_x toward the "
+                   "wall x = x_min (Saltzman's piston in the piston's frame)",
+                   choices=("radial", "planar"))),
     state=_noh_state,
 ))
 
@@ -217,7 +242,8 @@ register(InitialCondition(
 def noh_exact(gamma: float, d: int, t: float, r, density: float = 1.0, speed: float = 1.0):
     """Noh's exact density at radius r and time t (Noh 1987): inside the shock radius
     r_s = U (gamma - 1) t / 2 the shocked gas at rest, rho_0 ((gamma + 1) / (gamma - 1))^d;
-    outside it the converging stream, rho_0 (1 + U t / r)^(d - 1)."""
+    outside it the converging stream, rho_0 (1 + U t / r)^(d - 1). ``d`` = 1 is the planar
+    problem (r the distance from the wall: 4 rho_0 behind the shock, rho_0 ahead, gamma 5/3)."""
     r = np.asarray(r, dtype=float)
     rs = speed * (gamma - 1.0) * t / 2.0
     inside = density * ((gamma + 1.0) / (gamma - 1.0)) ** d
