@@ -145,6 +145,8 @@ LONG_TESTS = (
     "tests/test_shocks.py::test_brio_wu_keeps_its_normal_field",
     "tests/test_shocks.py::test_sod_plateau_and_convergence",
     "tests/test_shocks.py::test_sedov_blast_radius_symmetry_and_undisturbed_gas",
+    "tests/test_shocks.py::test_noh_planar_plateau_shock_and_wall_heating",
+    "tests/test_shocks.py::test_saltzman_piston_shock_stays_planar_on_the_skewed_mesh",
     "tests/test_tradeoff.py::test_one_tiny_loop_case_end_to_end",
     "tests/test_user_path.py",
     "tests/test_transfer.py::test_deposited_totals_equal_particle_totals",

@@ -11,6 +11,7 @@ from flipfem import scene as scn
 from flipfem.geometry import mesh
 from flipfem.grid import operators
 from flipfem.grid.shocks import dilate, shocked_cells
+from flipfem.options import SceneError
 from flipfem.problems.conditions.hydro import riemann_sample
 from flipfem.run import shocks, simulation
 
@@ -198,6 +199,75 @@ def test_the_mass_matrix_wall_projection_turns_the_walls_gain_into_a_loss():
     print(drift)
     assert drift["pointwise"] > 1e-4
     assert -1e-4 < drift["mass_matrix"] < 0.0
+
+
+def test_mesh_skew_is_saltzmans_mesh_and_a_tangling_skew_is_refused():
+    """mesh.skew = 1 on the ``saltzman`` scene's [0, 1] x [0, 0.1], 100 x 10 cells, is
+    Saltzman's mesh x_ij = i dx + (10 - j) dy sin(pi i dx), y_ij = j dy (the x faces and the
+    top row unmoved, the bottom wall's vertices sliding along it, every cell untangled and
+    skewed by up to 45 degrees); a skew that tangles cells (the map's Jacobian
+    1 - s 0.1 pi < 0 beyond s = 3.18) and a skew with y periodic are scene errors naming the
+    key."""
+    X = mesh.vertices_from_scene(scn.load("saltzman"))
+    i, j = np.meshgrid(np.arange(101), np.arange(11), indexing="ij")
+    dx = dy = 0.01
+    assert np.abs(X[..., 0] - (i * dx + (10 - j) * dy * np.sin(np.pi * i * dx))).max() < 1e-15
+    assert np.abs(X[..., 1] - j * dy).max() < 1e-15
+    assert np.all(X[0, :, 0] == 0.0) and np.all(X[-1, :, 0] == 1.0)
+    assert np.all(mesh.corner_jacobians(X) > 0.0)
+    assert 44.0 < mesh.max_skew_degrees(X) < 46.0       # measured 45.0: atan(sin(pi / 2))
+    assert np.all(mesh.corner_jacobians(
+        mesh.vertices_from_scene(scn.load("saltzman", ["mesh.skew=3.0"]))) > 0.0)
+    with pytest.raises(SceneError, match="mesh.skew.*tangles"):
+        scn.load("saltzman", ["mesh.skew=3.3"])
+    with pytest.raises(SceneError, match="mesh.skew.*y not periodic"):
+        scn.load("saltzman", ["mesh.periodic=[false, true]"])
+
+
+def test_noh_planar_plateau_shock_and_wall_heating():
+    """Noh's planar problem (the ``noh_planar`` scene: gas at u = -1 into the wall x = 0,
+    gamma 5/3, t = 0.6) on 50 x 2 cells: the plateau within 3 % of the exact 4 (measured
+    +1.14 %, at 100 / 200 / 400 cells +1.10 / +1.01 / +1.01 %), its worst cell within 5 %
+    (2.0 %), the shock within a cell of x = 1/3 t (-0.11; -0.16 / -0.46 / -0.98 at 100 /
+    200 / 400: the same -0.002 in x), the stream ahead at 1 to 2 % (1.0001), the wall-heating
+    dip next to x = 0 between 0.9 and 1 of 4 (0.959), the energy within 3 % (-1.8e-2: the
+    stream's kinetic energy the wall row removes where the shock forms, proportional to the
+    cell width, -8.7e-3 / -4.3e-3 / -2.2e-3 at 100 / 200 / 400) and every particle energy
+    positive. Without the artificial viscosity the plateau's worst cell is 68 % off and the
+    shock 3.9 cells behind; with the shock sensor off 41 % and 3.6 cells, the density next to
+    the wall 12 (RESULTS.md "Shock tubes: planar Noh and Saltzman"): both fail here."""
+    m = shocks.run_noh_planar(50)
+    print(f"Noh planar 50: plateau {m.plateau:+.4f} (worst {m.plateau_worst:.4f}), wall "
+          f"{m.wall_density:.3f}, ahead {m.ahead_density:.4f}, shock {m.shock_error_cells:+.2f}"
+          f" cells, dE {m.energy_drift:+.1e}")
+    assert abs(m.plateau) < 0.03 and m.plateau_worst < 0.05
+    assert abs(m.shock_error_cells) < 1.0
+    assert abs(m.ahead_density - 1.0) < 0.02
+    assert 0.9 < m.wall_density < 1.0
+    assert abs(m.energy_drift) < 0.03
+    assert m.min_energy > 0.0
+
+
+def test_saltzman_piston_shock_stays_planar_on_the_skewed_mesh():
+    """Saltzman's piston in the piston's frame (the ``saltzman`` scene at 50 x 5 cells,
+    mesh.skew = 1: cells sheared by up to 45 degrees, 30 at the shock's x = 0.2 at t = 0.6):
+    the shock stays planar, its rows within half a cell of each other (measured 0.08; 0.34 /
+    0.37 at 100 x 10 / 200 x 20), their mean within a cell of the exact (-0.10), the plateau's
+    mean within 3 % of 4 (-0.3 %), every plateau cell within 15 % (9.5 %: on the skewed mesh
+    the rows' plateaus part, the bottom row's high and the top row's low, 7.0 / 7.8 % at 100 x
+    10 / 200 x 20 against 1.2 / 1.1 % unskewed), the spurious y velocity below 5 % of U (1.4
+    %), every particle energy positive. Without the artificial viscosity the plateau is 23 %
+    low and the shock 4.8 cells behind."""
+    m = shocks.run_saltzman(50)
+    print(f"Saltzman 50 x 5: plateau {m.plateau:+.4f} (worst {m.plateau_worst:.4f}), shock "
+          f"{m.shock_error_cells:+.2f} cells, spread {m.shock_spread_cells:.2f}, |v| "
+          f"{m.velocity_y:.1e}, dE {m.energy_drift:+.1e}")
+    assert m.cells_y == 5 and m.skew == 1.0
+    assert m.shock_spread_cells < 0.5
+    assert abs(m.shock_error_cells) < 1.0
+    assert abs(m.plateau) < 0.03 and m.plateau_worst < 0.15
+    assert m.velocity_y < 0.05
+    assert m.min_energy > 0.0
 
 
 def _mhd_reference(problem):

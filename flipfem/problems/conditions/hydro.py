@@ -201,8 +201,9 @@ def _noh_state(p, x, ctx):
         side = float(ctx.size[0])
         R, w = p["rest_radius"] * side, p["rest_width"] * side
         u = np.zeros((n, x.shape[1]))
-        u[:, 0] = np.where(dist > 0.0, -p["speed"] * np.clip((R + w - dist) / (2.0 * w),
-                                                             0.0, 1.0), 0.0)
+        with np.errstate(over="ignore"):       # a taper of width ~1e-308: a step
+            taper = np.clip((R + w - dist) / (2.0 * w), 0.0, 1.0)
+        u[:, 0] = np.where(dist > 0.0, -p["speed"] * taper, 0.0)
         return {"density": np.full(n, p["density"]), "pressure": np.full(n, p["pressure"]),
                 "velocity": u}
     r = x - ctx.lo
