@@ -210,7 +210,8 @@ def _noh_state(p, x, ctx):
     dist = np.linalg.norm(r, axis=1, keepdims=True)
     side = float(np.min(ctx.size))
     R, w = p["rest_radius"] * side, p["rest_width"] * side
-    taper = np.clip((R + w - dist) / (2.0 * w), 0.0, 1.0)
+    with np.errstate(over="ignore"):
+        taper = np.clip((R + w - dist) / (2.0 * w), 0.0, 1.0)
     u = -p["speed"] * taper * r / np.where(dist > 0, dist, 1.0)
     return {"density": np.full(n, p["density"]), "pressure": np.full(n, p["pressure"]),
             "velocity": u}
