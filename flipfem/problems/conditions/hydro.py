@@ -192,9 +192,9 @@ def _noh_state(p, x, ctx):
     ``geometry = "planar"``: u = -U e_x toward the wall x = x_min (the same taper in x, R and
     w fractions of the box's x size; the piston problem in the piston's frame), and u = 0 on
     that wall itself, the gas the shock stops at t = 0+ (every particle starts off it). The
-    planar scenes taper only in the last half cell and let a void open at x = x_max (a taper
-    to rest stretches its gas to a particle column per cell, which the grid step's solver did
-    not survive)."""
+    planar scenes taper over the last hundredth of x only and let a void open at x = x_max (a
+    taper to rest stretches its gas to a particle column per cell, which the grid step's
+    solver did not survive)."""
     n = len(x)
     if p["geometry"] == "planar":
         dist = x[:, 0] - ctx.lo[0]
