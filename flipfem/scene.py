@@ -215,9 +215,15 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
         Option("shock_compression", "float", 0.0,
                "shock sensor (with solver.density = particle_volume): a cell whose step-start "
                "compression -div(u) h / c exceeds this (and dominates its velocity gradient) "
-               "takes its pressure from the cell volume, and its particles their volumes "
-               "from the cell density (0 = never, the default; the shock scenes set 0.05; "
-               "flipfem/grid/shocks.py)", lo=0.0),
+               "takes its pressure from the cell volume, and its particles' volumes are "
+               "scaled to deposit the cell volume (0 = never, the default; the shock scenes "
+               "set 0.05; flipfem/grid/shocks.py)", lo=0.0),
+        Option("shock_volumes", "str", "cell_density",
+               "the particles' volumes in the shocked cells (solver.shock_compression > 0), "
+               "scaled so that their deposit is the cell volume: keeping their ratios "
+               "(scaled) or first from the interpolated cell density (cell_density; "
+               "flipfem/run/flip.py, "
+               "Transfer._shocked_volumes)", choices=("cell_density", "scaled")),
         Option("viscosity_linear", "float", 0.0,
                "artificial viscosity in the shocked cells (solver.shock_compression > 0): "
                "q = rho (c1 c Du + c2 Du^2), Du = -div(u) h the velocity jump across the "
@@ -238,15 +244,18 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                "flipfem/run/flip.py, Transfer._heat_transfer)"),
         Option("flip", "float", 1.0, "FLIP/PIC blend: 1 = pure FLIP, 0 = pure PIC", lo=0.0,
                hi=1.0),
-        Option("field_transfer", "str", "interpolate",
-               "G2P of the magnetization change dM: interpolate (mu_p += V_p sum_c W_c dM_c; "
-               "re-depositing smooths dM: a mode loses ~ (kh)^2/4 of its dM, a numerical "
-               "diffusion) "
-               "or mass_matrix (CG on the particle-weighted cell mass matrix, so that "
-               "re-depositing gives dM to solver.field_transfer_rtol; CG iterations per step: "
-               "~5 on a particle lattice, ~40-70 in the MHD Kelvin-Helmholtz scene, each a cell "
-               "G2P + P2G)",
-               choices=("interpolate", "mass_matrix")),
+        Option("field_transfer", "str", "flux",
+               "G2P of the field change: flux (mu_p += m_p sum_c W_c dPhi_c / m_c, the cells' "
+               "flux changes dPhi_c shared by mass as momentum is: sum_p mu_p kept cell by "
+               "cell, a compression changes no moment; flipfem/run/flip.py, "
+               "Transfer._flux_to_particles); interpolate (the magnetization change, "
+               "mu_p += V_p sum_c W_c dM_c after mu_p *= rho1_p / rho0_p; the flux it does not "
+               "keep is put back as a uniform field); both smooth dM when re-deposited: a mode "
+               "loses ~ (kh)^2/4 of its dM, a numerical diffusion; or mass_matrix (CG on the "
+               "particle-weighted cell mass matrix, so that re-depositing gives dM to "
+               "solver.field_transfer_rtol; CG iterations per step: ~5 on a particle lattice, "
+               "~40-70 in the MHD Kelvin-Helmholtz scene, each a cell G2P + P2G)",
+               choices=("flux", "interpolate", "mass_matrix")),
         Option("field_transfer_rtol", "float", 1e-10,
                "mass_matrix: CG tolerance on the re-deposit error ||V dM - A y|| / ||V dM||",
                lo=0.0, lo_open=True, hi=1.0, hi_open=True),

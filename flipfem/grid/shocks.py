@@ -20,13 +20,14 @@ default KH scene is flagged. The second keeps shear and rotation out
 the implicit step's residual stays a smooth function of u^{n+1}.
 
 What a shocked cell changes (:mod:`flipfem.grid.physics.pressure`, :meth:`flipfem.run.flip
-.Transfer.to_particles`): its pressure uses the cell's own volume m_c / V_c instead of the
-particles' deposited volumes, and the particles in it take their volumes from the cell
-density again. The particles' volumes V_p, carried through a shock by the interpolated
-compression sum_c W_c V_c^{n+1} / V_c^n and moved by the particle shifting, do not keep
-the Rankine-Hugoniot jump. Sod's post-shock plateau was 1.9 / 2.3 / 2.3 % low at 100 / 200 / 400
-cells, and in the Mach 10 tube the particles at the contact reached e_p = -14. With the cell
-volume Sod's plateau is exact at 400 cells (benchmarks/RESULTS.md, "Shock tubes").
+._rescale_shocked_volumes`): its pressure uses the cell's own volume m_c / V_c instead of the
+particles' deposited volumes, and its particles' volumes are scaled so that their deposit is
+the cell's volume again. The particles' volumes V_p, carried through a shock by the
+interpolated compression sum_c W_c V_c^{n+1} / V_c^n and moved by the particle shifting, do
+not keep the Rankine-Hugoniot jump. Sod's post-shock plateau was 1.9 / 2.3 / 2.3 % low at
+100 / 200 / 400 cells, and in the Mach 10 tube the particles at the contact reached e_p = -14.
+With the cell volume Sod's plateau is within 0.2 % at every resolution
+(benchmarks/RESULTS.md, "Shock tubes").
 """
 
 from __future__ import annotations

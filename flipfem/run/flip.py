@@ -36,9 +36,10 @@ from flipfem.particles import store as particles
 from flipfem.particles import transfer
 
 #: the shock sensor's cells widened by this many layers of neighbours: the particles' volumes
-#: are taken from the cell density before the shock reaches them and after it has passed
-#: (Sod's plateau at 100 / 200 / 400 cells: +1.2 / +1.4 / +1.5 % with 0, +0.45 / +0.69 / +0.75 %
-#: with 1, +0.06 / -0.07 / -0.11 % with 2; benchmarks/RESULTS.md, "Shock tubes")
+#: are reset (:meth:`Transfer._shocked_volumes`) before the shock reaches them and after it
+#: has passed (measured with the volumes from the cell density alone, before they were also
+#: scaled: Sod's plateau at 100 / 200 / 400 cells +1.2 / +1.4 / +1.5 % with 0 layers,
+#: +0.45 / +0.69 / +0.75 % with 1, +0.06 / -0.07 / -0.11 % with 2)
 SHOCK_HOPS = 2
 #: a cell whose energy loss is at least this fraction of the smallest particle energy near it
 #: gives its particles relative increments (:meth:`Transfer._relative_energy_cells`)
@@ -74,6 +75,7 @@ class Transfer:
         self._field_energy_end = None
         self._field_cache = None
         self._flux_start = None
+        self.shock_volumes = scene.solver.shock_volumes
         fv = scene.particles.field_volume
         self._by_particle_volume = fv == "particle" or (fv == "auto" and lm.box_axes is None)
         if scene.has("magnetic"):
@@ -440,10 +442,6 @@ class Transfer:
         if "volume" in store.extra:
             # V_p follows its cells' compression: V_p *= sum_c W_c V_c^{n+1} / V_c^n
             cols["ratio"] = result.volume1 / grid.volume0 - 1.0
-            if grid.shocked is not None:
-                # ... and in shocked cells takes the cell's: V_p = m_p / sum_c W_c rho_c^{n+1}
-                cols["shocked"] = grid.shocked.astype(float)
-                cols["rho1"] = grid.cell_mass / result.volume1
         if cols:
             g = transfer.g2p_cell(lm, store, np.column_stack(list(cols.values())), self.shape)
             at = {k: g[:, j] for j, k in enumerate(cols)}
@@ -461,12 +459,10 @@ class Transfer:
         if "volume" in store.extra:
             vp = store.extra["volume"]
             vp *= 1.0 + at["ratio"]
-            if grid.shocked is not None:
-                w = at["shocked"]
-                vp *= 1.0 - w
-                vp += w * store.mass / at["rho1"]
         if cols:     # the (n, columns) gather is not held through the moments' update
             del g, at
+        if "volume" in store.extra and grid.shocked is not None:
+            self._shocked_volumes(store, grid.cell_mass, result.volume1, grid.shocked)
         flux_change = None
         if result.magnetic_field is not None:
             flux_change = self._moments_to_particles(store, grid, result)
@@ -474,6 +470,45 @@ class Transfer:
                 self._field_energy_end = 0.5 * result.volume1 * np.sum(
                     result.magnetic_field**2, axis=1)
         self._reduce_counts(store, flux_change)
+
+    def _shocked_volumes(self, store, m_c: np.ndarray, v1: np.ndarray,
+                         shocked: np.ndarray) -> None:
+        """The particles' volumes in the shocked cells, by ``solver.shock_volumes``
+        (collective). Both ways end with the cell's volume as their deposit:
+
+            scaled:        V_p *= sum_c W_c(x_p) f_c,   f_c = V_c^{n+1} / sum_p V_p W_c;
+            cell_density:  V_p = m_p / rho_p (rho_p = sum_c W_c m_c / V_c^{n+1}, blended
+                           by the interpolated flag), then scaled the same way
+
+        (f_c = 1 in the cells not shocked). Through a shock the volumes carried by the
+        interpolated compression do not keep the Rankine-Hugoniot jump, so behind it, where
+        the equation of state takes r_c = V*_c / V_c again, the pressure was off (Sod's
+        plateau -2.3 % at 400 cells with the sensor off). The scaling leaves each shocked
+        cell with r_c = 1 at the step's end, the value its pressure had, so a cell that
+        leaves the sensor's set keeps its pressure. Without it (V_p = m_p / rho_p alone,
+        as before) the deposit of the interpolated density is not V_c, and r jumped each
+        time a cell left the set.
+
+        "scaled" keeps the particles' volumes relative to one another; "cell_density"
+        replaces the arrangement they record with the cell density's. Measured
+        (benchmarks/RESULTS.md "Shock tubes"; L1 rho at 400 cells, with the old reset, scaled,
+        cell_density): Sod 1.69e-3, 1.55e-3, 1.53e-3 (plateau worst cell at 100: 0.66 %, 1.04 %,
+        0.49 %); Mach 10 1.78e-2, 1.59e-2, 1.47e-2; Brio-Wu (400 columns, field transfer
+        "flux") 1.24e-2, 5.7e-3, 7.7e-3, where the sensor's set flickers over the compound
+        wave, the contact and the slow shock and the cell density's arrangement grew into
+        grid-scale noise (u +-0.4 column to column with the old reset). Hence "auto":
+        scaled in magnetic scenes, cell_density in the others."""
+        vp = store.extra["volume"]
+        if self.shock_volumes == "cell_density":
+            cols = np.column_stack([shocked.astype(float), m_c / v1])
+            g = transfer.g2p_cell(self.lm, store, cols, self.shape)
+            vp *= 1.0 - g[:, 0]
+            vp += g[:, 0] * store.mass / g[:, 1]
+            del g
+        deposit = transfer.p2g_cell(self.lm, store, vp, self.shape)[:, 0]
+        f = np.where(shocked & (deposit > 0.0),
+                     v1 / np.where(deposit > 0.0, deposit, 1.0), 1.0)
+        vp *= transfer.g2p_cell(self.lm, store, f, self.shape)[:, 0]
 
     def _grid_energies(self, grid: GridState, result: StepResult) -> np.ndarray:
         """This rank's grid kinetic and internal energy at the step's start and end and its
@@ -654,7 +689,9 @@ class Transfer:
         magnetosonic wave then ran at sqrt(a^2 + 2 b^2) instead of sqrt(a^2 + b^2)). With it,
         d mu_p = V_p (dB + B div u dt) = V_p (B . grad) u dt: the frozen-in flux of a particle.
 
-        The increment V_p^{n+1} dM_p, by ``solver.field_transfer``: ``"interpolate"``,
+        ``solver.field_transfer = "flux"`` (the default) shares the cells' flux changes
+        among their particles instead (:meth:`_flux_to_particles`). Otherwise the increment
+        V_p^{n+1} dM_p, by ``solver.field_transfer``: ``"interpolate"``,
         V_p sum_c W_c dM_c. Re-depositing these increments gives
         sum_p dmu_p W_c / V_c = (A dM)_c / V_c, A the particle-weighted cell mass matrix of
         :meth:`field_increments`: a smoothing of dM (its row sums are ~ V_c), the numerical
@@ -664,6 +701,9 @@ class Transfer:
         lm = self.lm
         carried = np.einsum("cij,cj->ci", result.gradient_map, grid.grad_phi)
         dM = result.magnetic_field - grid.magnetic_field + carried - grid.grad_phi
+        by_vp = self._by_particle_volume and "volume" in store.extra
+        if self.field_transfer == "flux":
+            return self._flux_to_particles(store, grid, result, dM, by_vp)
         rho0 = grid.cell_mass / grid.volume0
         rho1 = grid.cell_mass / result.volume1
         cols = np.column_stack([dM, rho0, rho1])
@@ -675,7 +715,6 @@ class Transfer:
         vp = np.empty(len(store)) if not interpolate else np.empty(0)
         halo = transfer.halo_cell_values(lm, cols)
         del cols
-        by_vp = self._by_particle_volume and "volume" in store.extra
         before = None if by_vp else self._local_moment(store)
         _gather_update_moments(transfer._kind(self.shape), store.cell, store.xi, halo,
                                lm.neighbours, lm.wall_lo, lm.wall_hi, store.extra["moment"],
@@ -686,6 +725,37 @@ class Transfer:
                 vnorm = transfer.p2g_cell(lm, store, store.extra["volume"], self.shape)[:, 0]
                 vnorm[~(vnorm > 0.0)] = self.volume0[~(vnorm > 0.0)]
             store.extra["moment"] += self.field_increments(store, vp, dM, vnorm)
+        return None if before is None else before - self._local_moment(store)
+
+    def _flux_to_particles(self, store, grid, result, dM: np.ndarray, by_vp: bool):
+        """``solver.field_transfer = "flux"``: the cells' flux changes shared by mass, as
+        momentum is,
+
+            mu_p += m_p sum_c W_c(x_p) dPhi_c / m_c,
+            dPhi_c = (V*_c / V_c^n) (V_c^{n+1} (M_c + dM_c) - V_c^n M_c),
+
+        M_c the step start's magnetization (B + G phi), M_c + dM_c the moved cell's and V*_c
+        the volume its deposit divides by (V_c^n, or sum_p V_p W_c with the particles' own
+        volumes): V*_c M_c = sum_p mu_p W_c is the particles' flux in c, and dPhi_c that of
+        the grid's step. The specific flux b_p = mu_p / m_p (B / rho) takes the FLIP
+        increment of b_c = Phi_c / m_c, so sum_p mu_p changes by sum_c dPhi_c exactly, cell
+        by cell (sum_p m_p W_c = m_c), and a pure compression (V^{n+1} (M + dM) = V^n M)
+        changes no moment. The "interpolate" update, mu_p (rho1_p / rho0_p) + V_p dM_p with
+        rho_p and dM_p interpolated, keeps neither: across a shock the two interpolants do
+        not cancel, and the flux it loses came back as a uniform field (:meth:`_keep_flux`):
+        Brio-Wu's undisturbed B_y took an offset of -1.2 % at 400 columns. Returns the
+        change of sum_p mu_p (this rank's), or None with ``by_vp`` (the deposit's mean is
+        then restored by :meth:`_keep_mean_field`)."""
+        v0, v1 = grid.volume0, result.volume1
+        vs = grid.particle_volume if by_vp and grid.particle_volume is not None else v0
+        vs = np.where(vs > 0.0, vs, v0)
+        M0 = grid.magnetic_field + grid.grad_phi
+        dphi = (vs / v0)[:, None] * (v1[:, None] * dM + (v1 - v0)[:, None] * M0)
+        m = grid.cell_mass
+        db = np.where(m[:, None] > 0.0, dphi / np.where(m > 0.0, m, 1.0)[:, None], 0.0)
+        before = None if by_vp else self._local_moment(store)
+        store.extra["moment"] += store.mass[:, None] * transfer.g2p_cell(self.lm, store, db,
+                                                                         self.shape)
         return None if before is None else before - self._local_moment(store)
 
     def _local_moment(self, store) -> np.ndarray:
