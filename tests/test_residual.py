@@ -32,6 +32,14 @@ CASES = {
     "mhd_viscosity_3d": ("field_loop_3d", ["mesh.cells=[4,4,6]", "particles.per_cell=[2,2,2]",
                                            "solver.viscosity_linear=0.5",
                                            "solver.viscosity_quadratic=1.5"]),
+    # the tensor viscosity sigma = mu sym(grad u) in the same cells
+    "tensor_2d": ("kelvin_helmholtz", ["mesh.cells=[8,12]", "solver.viscosity_linear=0.5",
+                                       "solver.viscosity_quadratic=1.5",
+                                       'solver.viscosity_form="tensor"']),
+    "mhd_tensor_3d": ("field_loop_3d", ["mesh.cells=[4,4,6]", "particles.per_cell=[2,2,2]",
+                                        "solver.viscosity_linear=0.5",
+                                        "solver.viscosity_quadratic=1.5",
+                                        'solver.viscosity_form="tensor"']),
 }
 
 
@@ -92,6 +100,10 @@ def test_compiled_residual_equals_reference(case, deep, comm, monkeypatch):
         if "viscosity" in case:   # q is on in compressed shocked cells
             hydro = next(t for t in st.terms if t.name == "hydro")
             assert hydro.qa is not None and hydro.qa.max() > 0
+        if "tensor" in case:   # sigma is on in the shocked cells compressed at u^n
+            hydro = next(t for t in st.terms if t.name == "hydro")
+            assert hydro.qa is None
+            assert comm.allreduce(int(np.count_nonzero(hydro.tv)), op=MPI.SUM) > 0
         R = st.residual(u)
         assert isinstance(st._fused, FusedResidual)
         if "viscosity" in case:

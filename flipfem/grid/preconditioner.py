@@ -135,6 +135,10 @@ class StepOperators:
                     # the artificial viscosity: -dt dF/du = theta dt (qb + 2 qa x) A A^T
                     x = np.maximum(term.v0 - geo.v1, 0.0) / dt
                     wp = wp + th * dt * (term.qb + 2.0 * term.qa * x)
+                if term.tv is not None and term.tensor_pc:
+                    # the tensor viscosity: theta dt (mu / V^n) A A^T (exact for a planar
+                    # compression, pressure.py)
+                    wp = wp + th * dt * term.tv
                 out["hydro"] = (abar[:, None], wp[:, None])
             elif term.name == "magnetic" and field_rows:
                 a1 = 2.0 * abar - a0        # A(x^{n+1}): exact in 2D (A is linear in x there)

@@ -9,6 +9,8 @@ One evaluation of R(u) = M (u - u^n) - dt F(u^theta) (:mod:`flipfem.grid.solver`
 
        p*_c   (:mod:`flipfem.grid.physics.pressure`),   F_v += p*_c Abar_cv,
        e_c^{n+1} = e_c^n - p*_c (V_c^{n+1} - V_c^n) / m_c,
+       (tensor viscosity) H_c = sum_v u^theta_v (x) Abar_cv, sigma_c = (mu_c / V^n) sym(H_c),
+       F_v -= sigma_c Abar_cv, e_c^{n+1} += dt sigma_c : H_c / m_c,
        F_v += (V^n / V^{n+1}) [ |B^n|^2 / 2 Abar_cv - (F_c^{n+1/2} B^n) (A_cv^n . B^n) ],
        B_c^{n+1} = (V^n / V^{n+1}) F_c B^n     (:mod:`flipfem.grid.physics.magnetic`),
        q_c = G_c u^theta                        (the hourglass content),
@@ -101,7 +103,10 @@ def _cells_body(d, nv, u, u0, th, dt, cell_dofs, x0, m0, a0, v0,
     dm = np.empty((6, 3))
     qq = np.empty((6, 3))
     nk = gam.shape[1] if hg else 0
-    visc = qv.shape[0] > 0
+    # qv (n, 2): the scalar q's coefficients; (n, 1): the tensor one's mu / V^n; (0, 0): none
+    tens = qv.shape[0] > 0 and qv.shape[1] == 1
+    visc = qv.shape[0] > 0 and not tens
+    hm = np.empty((d, d))
     vmin = np.inf
     for c in range(n):
         for v in range(nv):
@@ -129,6 +134,24 @@ def _cells_body(d, nv, u, u0, th, dt, cell_dofs, x0, m0, a0, v0,
             for v in range(nv):
                 for i in range(d):
                     fc[v, i] += ps * ab[v, i]
+            if tens and qv[c, 0] > 0.0:   # the tensor viscosity sigma = tv sym(H) (pressure.py)
+                for i in range(d):
+                    for j in range(d):
+                        hm[i, j] = 0.0
+                for v in range(nv):
+                    dof = cell_dofs[c, v]
+                    for i in range(d):
+                        for j in range(d):
+                            hm[i, j] += ut[dof, i] * ab[v, j]
+                work = 0.0
+                for i in range(d):
+                    for j in range(d):
+                        sij = 0.5 * qv[c, 0] * (hm[i, j] + hm[j, i])
+                        work += sij * hm[i, j]
+                        for v in range(nv):
+                            fc[v, i] -= sij * ab[v, j]
+                if m[c] > 0.0:
+                    e1[c] += dt * work / m[c]
         if mag:
             ratio = v0[c] / vol
             for i in range(d):
@@ -461,7 +484,8 @@ class FusedResidual:
                 if self._r.size != self._n or self._r[0] != r:
                     self._r = np.full(self._n, float(r))
                 r = self._r
-            visc = P.qab if P.qa is not None else _E2
+            visc = (P.qab if P.qa is not None else
+                    P.tvq if P.tv is not None else _E2)
             pargs = (True, P.m, P.e0, P.p0, r, P.gamma - 1.0, visc)
         else:
             pargs = (False, _E1, _E1, _E1, _E1, 0.0, _E2)
