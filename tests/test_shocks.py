@@ -228,17 +228,17 @@ def test_mesh_skew_is_saltzmans_mesh_and_a_tangling_skew_is_refused():
 def test_noh_planar_plateau_shock_and_wall_heating():
     """Noh's planar problem (the ``noh_planar`` scene: gas at u = -1 into the wall x = 0,
     gamma 5/3, t = 0.6) on 50 x 2 cells: the plateau within 3 % of the exact 4 (measured
-    +1.06 %, at 100 / 200 / 400 cells +1.10 / +1.01 / +1.01 %), its worst cell within 5 %
-    (1.5 %), the shock within a cell of x = 1/3 t (-0.02; -0.16 / -0.46 / -0.98 at 100 /
-    200 / 400: the same -0.002 in x), the wall-heating dip next to x = 0 between 0.9 and 1
-    of 4 (0.959), the energy within 3 % (-1.9e-2: the
+    +1.38 %, at 100 / 200 / 400 cells +1.56 / +1.57 / +1.56 %), its worst cell within 5 %
+    (2.0 %), the shock within a cell of x = 1/3 t (-0.11; -0.35 / -0.80 / -1.63 at 100 /
+    200 / 400: the same -0.004 in x), the wall-heating dip next to x = 0 between 0.9 and 1
+    of 4 (0.967), the energy within 3 % (-1.9e-2: the
     stream's kinetic energy the wall row removes where the shock forms, proportional to the
-    cell width, -8.7e-3 / -4.3e-3 / -2.2e-3 at 100 / 200 / 400) and every particle energy
-    positive. Without the artificial viscosity the plateau's worst cell is 65 % off and the
-    shock 3.9 cells behind; with the shock sensor off 41 % and 3.6 cells, the density next to
+    cell width, -8.6e-3 / -4.3e-3 / -2.1e-3 at 100 / 200 / 400) and every particle energy
+    positive. Without the artificial viscosity the plateau's worst cell is 72 % off and the
+    shock 4.0 cells behind; with the shock sensor off 41 % and 3.6 cells, the density next to
     the wall 12.6 (RESULTS.md "Shock tubes: planar Noh and Saltzman"): both fail here. (The
     stream ahead, ``ahead_density``, is not asserted at this size: its 4 cells reach the
-    disturbance that the void's edge at the stream's end spreads over some 5 cells: 1.047.)"""
+    pile-up 4 to 5 cells behind the void's edge at the stream's end: 1.056.)"""
     m = shocks.run_noh_planar(50)
     print(f"Noh planar 50: plateau {m.plateau:+.4f} (worst {m.plateau_worst:.4f}), wall "
           f"{m.wall_density:.3f}, ahead {m.ahead_density:.4f}, shock {m.shock_error_cells:+.2f}"
@@ -253,13 +253,13 @@ def test_noh_planar_plateau_shock_and_wall_heating():
 def test_saltzman_piston_shock_stays_planar_on_the_skewed_mesh():
     """Saltzman's piston in the piston's frame (the ``saltzman`` scene at 50 x 5 cells,
     mesh.skew = 1: cells sheared by up to 45 degrees, 30 at the shock's x = 0.2 at t = 0.6):
-    the shock stays planar, its rows within half a cell of each other (measured 0.30; 0.34 /
-    0.37 at 100 x 10 / 200 x 20), their mean within a cell of the exact (+0.08), the plateau's
-    mean within 3 % of 4 (-0.1 %), every plateau cell within 15 % (10.7 %: on the skewed mesh
-    the rows' plateaus part, the bottom row's high and the top row's low, 7.0 / 7.8 % at 100 x
-    10 / 200 x 20 against 1.2 / 1.1 % unskewed), the spurious y velocity below 5 % of U (2.4
-    %), every particle energy positive. Without the artificial viscosity the plateau is 16 %
-    low, a cell 79 % off, and the shock 4.8 cells behind."""
+    the shock stays planar, its rows within half a cell of each other (measured 0.23; 0.19 /
+    0.15 at 100 x 10 / 200 x 20), their mean within a cell of the exact (-0.09), the plateau's
+    mean within 3 % of 4 (+0.5 %), every plateau cell within 15 % (6.1 %: on the skewed mesh
+    the rows' plateaus part, the bottom row's high and the top row's low, 6.5 / 6.5 % at 100 x
+    10 / 200 x 20 against 1.9 / 1.7 % unskewed), the spurious y velocity below 5 % of U (1.9
+    %), every particle energy positive. Without the artificial viscosity the plateau is 21 %
+    low, a cell 77 % off, and the shock 4.9 cells behind."""
     m = shocks.run_saltzman(50)
     print(f"Saltzman 50 x 5: plateau {m.plateau:+.4f} (worst {m.plateau_worst:.4f}), shock "
           f"{m.shock_error_cells:+.2f} cells, spread {m.shock_spread_cells:.2f}, |v| "
