@@ -5,8 +5,10 @@ Runs each shock problem of :mod:`flipfem.run.shocks` with the scene's viscosity 
 has none, so both forms get c2 = 0.5 there) once with ``solver.viscosity_form = "scalar"`` and
 once with ``"tensor"`` (flipfem/grid/physics/pressure.py), and for Sod 200 and Noh 50^2 the
 tensor form again without its preconditioner row (``Pressure.tensor_pc = False``, to measure
-that row): Sod 100 / 200 / 400 (L1 density, plateau, shock position), Noh's planar problem
-(n x 2) and Saltzman's piston (n x n/10, skew 1: the rows' shock spread and the worst plateau
+that row; Sod 200 also with c1 = 0.5, c2 = 1, where the row is larger), and every problem but
+Orszag-Tang with mu and the compression switch lagged at u^n (``Pressure.tensor_lag``):
+Sod 100 / 200 / 400 (L1 density, plateau, shock position), Noh's planar problem (n x 2)
+and Saltzman's piston (n x n/10, skew 1: the rows' shock spread and the worst plateau
 cell), Noh's cylindrical implosion n^2 (plateau, the axis density: wall heating, the shock
 radius), Orszag-Tang n^2 (L1 density against Athena++, benchmarks/bench_orszag_tang.py); with
 the steps, Newton and Krylov iterations per step and CPU / wall seconds of each run. One run at
@@ -38,7 +40,10 @@ from flipfem.run import shocks, simulation
 SECTION = "Artificial viscosity: scalar against tensor"
 FORMS = {"scalar": ('solver.viscosity_form="scalar"',),
          "tensor": ('solver.viscosity_form="tensor"',),
-         "tensor, no pc row": ('solver.viscosity_form="tensor"',)}
+         "tensor, no pc row": ('solver.viscosity_form="tensor"',),
+         "tensor, lagged": ('solver.viscosity_form="tensor"',)}
+#: Sod 200 again with a linear term, where the preconditioner row is larger
+LINEAR = ("solver.viscosity_linear=0.5", "solver.viscosity_quadratic=1.0")
 
 
 class Counter:
@@ -63,16 +68,17 @@ class Counter:
 
 
 def measured(fn, form):
-    """fn() under ``form`` (the preconditioner row off for "no pc row"), its iterations and
-    CPU / wall seconds."""
+    """fn() under ``form`` (the preconditioner row off for "no pc row", mu at u^n for
+    "lagged"), its iterations and CPU / wall seconds."""
     Pressure.tensor_pc = form != "tensor, no pc row"
+    Pressure.tensor_lag = form == "tensor, lagged"
     c = Counter()
     c0, w0 = time.process_time(), time.perf_counter()
     try:
         res = fn()
     finally:
         c.close()
-        Pressure.tensor_pc = True
+        Pressure.tensor_pc, Pressure.tensor_lag = True, False
     cpu, wall = time.process_time() - c0, time.perf_counter() - w0
     it = (f"{c.steps}", f"{c.newton / max(c.steps, 1):.2f}", f"{c.krylov / max(c.steps, 1):.1f}",
           f"{cpu:.1f} / {wall:.1f}")
@@ -95,15 +101,19 @@ def main(argv=None) -> int:
         for form in FORMS:
             if form == "tensor, no pc row" and n != 200:
                 continue
-            r, it = measured(lambda n=n, form=form: shocks.run_tube(
-                shocks.SOD, n, extra=FORMS[form]), form)
-            tubes.append([f"Sod {n}", form, f"{r.l1_density:.3e}",
-                          f"{100 * r.plateau_error:+.2f} %", f"{100 * r.plateau_worst:.2f} %",
-                          f"{r.shock_error_cells:+.2f}", f"{r.energy_drift:+.1e}", *it])
-            print(tubes[-1], flush=True)
+            for label, coef in ((f"Sod {n}", ()), (f"Sod {n}, c1 = 0.5, c2 = 1", LINEAR)):
+                if coef and n != 200:
+                    continue
+                r, it = measured(lambda n=n, form=form, coef=coef: shocks.run_tube(
+                    shocks.SOD, n, extra=(*FORMS[form], *coef)), form)
+                tubes.append([label, form, f"{r.l1_density:.3e}",
+                              f"{100 * r.plateau_error:+.2f} %",
+                              f"{100 * r.plateau_worst:.2f} %", f"{r.shock_error_cells:+.2f}",
+                              f"{r.energy_drift:+.1e}", *it])
+                print(tubes[-1], flush=True)
     for kind, cells in (("planar Noh", ints(a.planar)), ("Saltzman", ints(a.saltzman))):
         for n in cells:
-            for form in ("scalar", "tensor"):
+            for form in ("scalar", "tensor", "tensor, lagged"):
                 if kind == "planar Noh":
                     fn = lambda n=n, form=form: shocks.run_noh_planar(  # noqa: E731
                         n, extra=FORMS[form])
@@ -145,7 +155,9 @@ def main(argv=None) -> int:
     lines += ["", "Each problem with the scalar q and with the tensor stress "
               "(solver.viscosity_form), the scene's coefficients c1 = 0, c2 = 0.5 (cylindrical "
               "Noh: c2 = 0.5 set for both); \"no pc row\": the tensor form without its "
-              "theta dt mu / V row in the preconditioner. Iterations per step over the run."]
+              "theta dt (mu + mu' x) / V row in the preconditioner; \"lagged\": mu and the "
+              "compression switch from u^n (Pressure.tensor_lag), the stress linear in u. "
+              "Iterations per step over the run."]
     if tubes:
         lines += ["", "Sod (n x 2 cells, 4 x 4 particles per cell, CFL 0.5): L1 density, "
                   "post-shock plateau (mean, worst cell), shock position in cells, energy "

@@ -232,7 +232,7 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                "the artificial viscosity's c2 (solver.viscosity_linear)", lo=0.0),
         Option("viscosity_form", "str", "scalar",
                "the artificial viscosity's form: a scalar q added to the pressure, or a "
-               "tensor one, the stress mu sym(grad u) with mu = rho h (c1 c + c2 h |div u|) "
+               "tensor one, the stress mu sym(grad u) with mu = rho h (c1 c - c2 h div(u)) "
                "in the compressed shocked cells (no stress tangential to a planar shock; "
                "flipfem/grid/physics/pressure.py)", choices=("scalar", "tensor")),
         Option("field_heating", "str", "shocks",

@@ -10,6 +10,7 @@ from flipfem import scene as scn
 from flipfem.grid import operators
 from flipfem.grid.physics import reference
 from flipfem.grid.physics.fused import FusedResidual
+from flipfem.grid.physics.pressure import Pressure
 from flipfem.run import simulation
 
 pytestmark = pytest.mark.mpi
@@ -36,6 +37,9 @@ CASES = {
     "tensor_2d": ("kelvin_helmholtz", ["mesh.cells=[8,12]", "solver.viscosity_linear=0.5",
                                        "solver.viscosity_quadratic=1.5",
                                        'solver.viscosity_form="tensor"']),
+    "tensor_lagged_2d": ("kelvin_helmholtz", ["mesh.cells=[8,12]", "solver.viscosity_linear=0.5",
+                                              "solver.viscosity_quadratic=1.5",
+                                              'solver.viscosity_form="tensor"']),
     "mhd_tensor_3d": ("field_loop_3d", ["mesh.cells=[4,4,6]", "particles.per_cell=[2,2,2]",
                                         "solver.viscosity_linear=0.5",
                                         "solver.viscosity_quadratic=1.5",
@@ -92,6 +96,7 @@ def test_compiled_residual_equals_reference(case, deep, comm, monkeypatch):
     if deep and comm.size == 1:
         pytest.skip("the deep cell halo is a parallel path")
     monkeypatch.setattr(FusedResidual, "deep_halo_max_redundant", np.inf if deep else -1.0)
+    monkeypatch.setattr(Pressure, "tensor_lag", "lagged" in case)   # mu at u^n (measuring)
     sim, st, u = _distorted_step(*CASES[case])
     try:
         if "lumped" in case:  # the lumped mass and r = 1 paths are the ones taken

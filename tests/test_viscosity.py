@@ -8,6 +8,7 @@ import pytest
 
 from flipfem import scene as scn
 from flipfem.grid import operators
+from flipfem.grid.physics.pressure import Pressure
 from flipfem.grid.state import Geometry
 from flipfem.run import shocks, simulation
 
@@ -62,12 +63,15 @@ def _force(P, grid, ut, dt, tensor=True):
     return out, geo
 
 
-def test_tensor_viscosity_work_is_its_heat():
+@pytest.mark.parametrize("lag", [False, True])
+def test_tensor_viscosity_work_is_its_heat(lag, monkeypatch):
     """A step with a random u^theta about a compression: the forces' work over the step,
     sum_v F_v . dt u^theta_v, is exactly the internal energy the cells lose,
     -sum_c m_c (e^{n+1} - e^n) (the pressure's p* dV and the stress's dt sigma : H, which
     is >= 0 in every cell), to round-off: kinetic + internal energy is conserved to the
-    solver's tolerance at theta = 1/2."""
+    solver's tolerance at theta = 1/2. With mu from u^theta (the default) and lagged at u^n
+    (Pressure.tensor_lag)."""
+    monkeypatch.setattr(Pressure, "tensor_lag", lag)
     sim, grid, P, xd, _ = _pressure("tensor")
     try:
         ut, dt = _linear_step([[-0.8, 0.3], [0.1, -0.4]], xd)
@@ -107,7 +111,8 @@ def test_tensor_viscosity_vanishes_in_rigid_motion(motion):
         F0, _ = _force(P, grid, ut, dt, tensor=False)
         sigma, H = P.stress(geo)
         assert np.abs(H).max() > 0 or motion == "translation"
-        assert np.abs(sigma).max() <= 1e-12 * P.tv.max() * max(np.abs(H).max(), h * h)
+        scale = (P.tv[:, 0] + P.tv[:, 1]).max() * max(np.abs(H).max(), h * h)
+        assert np.abs(sigma).max() <= 1e-12 * scale
         assert np.abs(F - F0).max() <= 1e-12 * np.abs(F0).max()
     finally:
         sim.destroy()
@@ -140,18 +145,22 @@ def test_tensor_viscosity_has_no_force_tangential_to_a_planar_compression():
 
 
 def test_sod_with_the_tensor_viscosity_is_close_to_the_scalar_one():
-    """Sod on 50 cells, c1 = 0.5, c2 = 1: in 1D sigma_xx is the scalar q (its Du^2 lagged to
-    Du^n Du), so the profiles are close (L1 density within 10 %, the shock within a cell),
-    the total energy is kept to the solver's tolerance (drift < 1e-8) and no energy goes
-    negative; the stress does act (the profile differs from the one without viscosity).
-    Measured: L1 1.032e-2 against the scalar's 1.027e-2 (8.89e-3 without viscosity), drift
-    -1.8e-12."""
+    """Sod on 50 cells, c1 = 0.5, c2 = 1: in 1D sigma_xx is the scalar q (mu from u^theta:
+    mu div u = -rho (c1 c Du + c2 Du^2)), and on the tube's rectangular cells neither form
+    pushes along y, so the profiles agree (to 1e-6; L1 density within 1 %, the shocks within a
+    cell of each other), the total energy is kept to the solver's tolerance (drift < 1e-8) and no
+    energy goes negative; the stress does act (the profile differs from the one without
+    viscosity)."""
     off = shocks.run_tube(shocks.SOD, 50, extra=("solver.viscosity_quadratic=0",))
     scalar = shocks.run_tube(shocks.SOD, 50, extra=VISC)
     tensor = shocks.run_tube(shocks.SOD, 50, extra=(*VISC, 'solver.viscosity_form="tensor"'))
     print(f"L1 off {off.l1_density:.3e} scalar {scalar.l1_density:.3e} "
-          f"tensor {tensor.l1_density:.3e}, dE {tensor.energy_drift:+.1e}")
+          f"tensor {tensor.l1_density:.3e}, dE {tensor.energy_drift:+.1e}, profiles "
+          f"{np.abs(tensor.profile - scalar.profile).max():.1e} apart")
     assert abs(tensor.energy_drift) < 1e-8 and tensor.negative_energies == 0
-    assert abs(tensor.l1_density / scalar.l1_density - 1.0) < 0.1
-    assert abs(tensor.shock_error_cells - scalar.shock_error_cells) <= 1.0
+    assert abs(tensor.l1_density / scalar.l1_density - 1.0) < 0.01
+    # measured 5.6e-11 apart: the same equations up to round-off (in another order)
+    assert np.abs(tensor.profile - scalar.profile).max() < 1e-6 * scalar.profile.max()
+    # the shock position is that of a cell centre: the two differ by whole cells
+    assert abs(tensor.shock_error_cells - scalar.shock_error_cells) < 1.5
     assert np.abs(tensor.profile - off.profile).max() > 1e-3

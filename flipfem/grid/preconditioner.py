@@ -136,9 +136,12 @@ class StepOperators:
                     x = np.maximum(term.v0 - geo.v1, 0.0) / dt
                     wp = wp + th * dt * (term.qb + 2.0 * term.qa * x)
                 if term.tv is not None and term.tensor_pc:
-                    # the tensor viscosity: theta dt (mu / V^n) A A^T (exact for a planar
-                    # compression, pressure.py)
-                    wp = wp + th * dt * term.tv
+                    # the tensor viscosity: theta dt (ta + 2 tb x) A A^T, x = -div u^theta
+                    # (exact for a planar compression, pressure.py)
+                    ta, tb, ts = term.tv.T
+                    div = (geo.v1 - term.v0) / (dt * term.v0)
+                    on = (ts <= 0.0) | (div < 0.0)
+                    wp = wp + th * dt * np.where(on, ta + 2.0 * tb * np.maximum(-div, 0.0), 0.0)
                 out["hydro"] = (abar[:, None], wp[:, None])
             elif term.name == "magnetic" and field_rows:
                 a1 = 2.0 * abar - a0        # A(x^{n+1}): exact in 2D (A is linear in x there)

@@ -103,8 +103,9 @@ def _cells_body(d, nv, u, u0, th, dt, cell_dofs, x0, m0, a0, v0,
     dm = np.empty((6, 3))
     qq = np.empty((6, 3))
     nk = gam.shape[1] if hg else 0
-    # qv (n, 2): the scalar q's coefficients; (n, 1): the tensor one's mu / V^n; (0, 0): none
-    tens = qv.shape[0] > 0 and qv.shape[1] == 1
+    # qv (n, 2): the scalar q's coefficients; (n, 3): the tensor one's mu / V^n = qv[c, 0] +
+    # qv[c, 1] max(0, -div u^theta), off where div u^theta >= 0 if qv[c, 2] > 0; (0, 0): none
+    tens = qv.shape[0] > 0 and qv.shape[1] == 3
     visc = qv.shape[0] > 0 and not tens
     hm = np.empty((d, d))
     vmin = np.inf
@@ -134,7 +135,7 @@ def _cells_body(d, nv, u, u0, th, dt, cell_dofs, x0, m0, a0, v0,
             for v in range(nv):
                 for i in range(d):
                     fc[v, i] += ps * ab[v, i]
-            if tens and qv[c, 0] > 0.0:   # the tensor viscosity sigma = tv sym(H) (pressure.py)
+            if tens and (qv[c, 0] > 0.0 or qv[c, 1] > 0.0):   # sigma = tv sym(H) (pressure.py)
                 for i in range(d):
                     for j in range(d):
                         hm[i, j] = 0.0
@@ -143,10 +144,17 @@ def _cells_body(d, nv, u, u0, th, dt, cell_dofs, x0, m0, a0, v0,
                     for i in range(d):
                         for j in range(d):
                             hm[i, j] += ut[dof, i] * ab[v, j]
+                div = 0.0
+                for i in range(d):
+                    div += hm[i, i]
+                div /= v0[c]
+                tvc = 0.0
+                if qv[c, 2] <= 0.0 or div < 0.0:
+                    tvc = qv[c, 0] + qv[c, 1] * max(-div, 0.0)
                 work = 0.0
                 for i in range(d):
                     for j in range(d):
-                        sij = 0.5 * qv[c, 0] * (hm[i, j] + hm[j, i])
+                        sij = 0.5 * tvc * (hm[i, j] + hm[j, i])
                         work += sij * hm[i, j]
                         for v in range(nv):
                             fc[v, i] -= sij * ab[v, j]
@@ -485,7 +493,7 @@ class FusedResidual:
                     self._r = np.full(self._n, float(r))
                 r = self._r
             visc = (P.qab if P.qa is not None else
-                    P.tvq if P.tv is not None else _E2)
+                    P.tv if P.tv is not None else _E2)
             pargs = (True, P.m, P.e0, P.p0, r, P.gamma - 1.0, visc)
         else:
             pargs = (False, _E1, _E1, _E1, _E1, 0.0, _E2)

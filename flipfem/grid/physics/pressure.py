@@ -45,34 +45,41 @@ the velocity jump across the cell over the step (-div u h), so q acts in compres
 with the sensor's |div u| / |grad u| switch, not in shear or rotation. Its force is that of a
 pressure, F_v = sum_c q_c Abar_cv, and its work goes into the cell:
 e^{n+1} = e^n - (p* + q) (V^{n+1} - V^n) / m, so kinetic + internal energy stays conserved to
-the solver's tolerance (q (V^n - V^{n+1}) >= 0 is heat). A scalar q, not a tensor one: the
-sensor keeps it to the cells of a shock, where the compression is along the shock normal, so
-it adds no pressure tangential to the shock front that a tensor q would avoid elsewhere.
+the solver's tolerance (q (V^n - V^{n+1}) >= 0 is heat). The sensor keeps q to the cells of a
+shock, where the compression is mostly along the shock normal; the pressure q adds tangential
+to the front there is what the tensor form below avoids.
 
 Tensor form (``solver.viscosity_form = "tensor"``, same c1, c2): in the shocked cells a
 viscous stress instead of q. With H_c = sum_v u^theta_v (x) Abar_cv (H_c / V_c the cell's
 velocity gradient at the step's geometry),
 
     eps_c = sym(H_c) / V_c^n,   sigma_c = mu_c eps_c,
-    mu_c = rho_c h_c (c1 c_c + c2 h_c |div_c u^n|)   where div_c u^n < 0, else 0,
+    mu_c = rho_c h_c (c1 c_c + c2 Du_c)   where div_c u^theta < 0, else 0,
 
-div_c u^n = sum_v u^n_v . A^n_cv / V^n the sensor's step-start divergence: mu (and whether the
-cell is compressed) is lagged at u^n like the sensor, so the stress is linear in u^theta and the
-residual stays smooth (a switch at u^theta would make it non-differentiable where a cell's
-compression changes sign within a Newton solve). The force is that of the Cauchy stress
--p I + sigma: F_v = -sum_c sigma_c Abar_cv (the pressure's sum_c p Abar_cv is the case sigma =
--p I), and its work heats the cell,
+div_c u^theta = tr H_c / V^n = (V^{n+1} - V^n) / (dt V^n) and Du_c = -div_c u^theta h_c, the
+scalar q's Du: mu and the compression switch are those of q, taken at u^theta. The force is
+that of the Cauchy stress -p I + sigma: F_v = -sum_c sigma_c Abar_cv (the pressure's
+sum_c p Abar_cv is the case sigma = -p I), and its work heats the cell,
 
     e_c^{n+1} += dt sigma_c : H_c / m_c = dt mu_c |sym H_c|^2 / (V_c^n m_c) >= 0,
 
-the same sum as the work -sum_v F_v . dt u^theta_v, so kinetic + internal energy stays
-conserved to the solver's tolerance at theta = 1/2. In 1D sigma_xx = -rho (c1 c Du + c2 Du^2)
-with Du = -div u h: the scalar q (its Du^2 lagged to Du^n Du). In a planar compression along x
-eps has only its xx entry on any mesh (Abar sums to the exact velocity gradient of a linear
-field), so no stress acts tangential to the shock (Caramana, Shashkov & Whalen 1998), where the
-scalar q adds q to sigma_yy too; rigid rotation and translation have eps = 0. The
-preconditioner's pressure row gets theta dt mu / V^n (exact for a planar compression, where
-|sym H|^2 = (tr H)^2).
+the same sum as the work -sum_v F_v . dt u^theta_v (whatever mu is), so kinetic + internal
+energy stays conserved to the solver's tolerance at theta = 1/2 (tests/test_viscosity.py). In
+1D sigma_xx = mu div u = -rho (c1 c Du + c2 Du^2) = -q: the scalar q (a Sod tube with either
+form gives the same profile to 1e-10). In a planar compression along x eps has only its xx
+entry on any mesh (Abar sums a linear field's vertex values to its exact gradient), so no stress
+acts tangential to the shock (Caramana, Shashkov & Whalen 1998), where the scalar q adds q to
+sigma_yy too and, varying from cell to cell with h_c, pushes distorted cells' vertices along y;
+rigid rotation and translation have eps = 0.
+
+Lagged at u^n instead (mu_c = rho h (c1 c + c2 h |div_c u^n|) and the switch div_c u^n < 0, the
+sensor's divergence; :attr:`Pressure.tensor_lag`, for measuring) the stress is linear in
+u^theta: Newton takes 2.0 iterations per step against 2.5-2.95, 10-25 % less CPU, but the
+plateaus are worse where the shock enters a cell within the step (its u^n compression is still
+small): planar Noh 100 +2.33 % against +1.56 %, Sod 400 L1 1.573e-3 against 1.528e-3
+(benchmarks/bench_viscosity.py). The preconditioner's pressure row gets theta dt (ta + 2 tb x)
+A A^T (mu / V^n = ta + tb x, x = -div u^theta; exact for a planar compression, where
+|sym H|^2 = (tr H)^2), as q's linear and quadratic parts do.
 """
 
 from __future__ import annotations
@@ -88,6 +95,8 @@ class Pressure:
     name = "hydro"
     #: the tensor viscosity's stiffness in the preconditioner (off only to measure it)
     tensor_pc = True
+    #: the tensor viscosity's mu and switch lagged at u^n (True only to measure it)
+    tensor_lag = False
 
     def __init__(self, scene, lm):
         self.gamma = scene.physics.gamma
@@ -110,14 +119,21 @@ class Pressure:
         if grid.shocked is not None and grid.shocked.any():   # the cell's own volume there
             self.r = np.where(grid.shocked, 1.0, self.r)
             if (self.c1 > 0.0 or self.c2 > 0.0) and self.tensor:
-                # sigma = tv sym(H), tv = mu / V^n, mu lagged at u^n (module docstring)
-                un = grid.u0[self.cell_dofs]                       # (n, 2^d, d)
-                div = np.einsum("cvi,cvi->c", un, grid.a0) / self.v0
+                # sigma = tv sym(H), tv = mu / V^n = ta + tb max(0, -div u^theta) where
+                # div u^theta < 0 (ts = 1), or lagged at u^n (ts = 0, tb = 0; module docstring)
                 rho = self.m / self.v0
                 h = self.v0 ** (1.0 / self.d)
-                mu = rho * h * (self.c1 * grid.signal_speed + self.c2 * h * np.abs(div))
-                self.tv = np.where(grid.shocked & (div < 0.0), mu / self.v0, 0.0)
-                self.tvq = np.ascontiguousarray(self.tv[:, None])   # the fused path's
+                flag = grid.shocked.astype(float)
+                lin = flag * rho * h * self.c1 * grid.signal_speed / self.v0
+                quad = flag * rho * h * h * self.c2 / self.v0
+                if self.tensor_lag:
+                    un = grid.u0[self.cell_dofs]                       # (n, 2^d, d)
+                    div = np.einsum("cvi,cvi->c", un, grid.a0) / self.v0
+                    self.tv = np.stack([np.where(div < 0.0, lin + quad * np.abs(div), 0.0),
+                                        np.zeros_like(lin), np.zeros_like(lin)], axis=1)
+                else:
+                    self.tv = np.stack([lin, quad, flag], axis=1)
+                self.tv = np.ascontiguousarray(self.tv)
             elif self.c1 > 0.0 or self.c2 > 0.0:
                 # q = qa (x / dt)^2 + qb x / dt, x = max(0, V^n - V^{n+1})
                 rho = self.m / self.v0
@@ -135,13 +151,20 @@ class Pressure:
         x = np.maximum(self.v0 - v1, 0.0) / dt
         return (self.qa * x + self.qb) * x
 
+    def stress_coefficient(self, div: np.ndarray) -> np.ndarray:
+        """mu_c / V_c^n at the divergences div_c u^theta = (V^{n+1} - V^n) / (dt V^n)."""
+        ta, tb, ts = self.tv.T
+        x = np.maximum(-div, 0.0)
+        return np.where((ts > 0.0) & (div >= 0.0), 0.0, ta + tb * x)
+
     def stress(self, geo) -> tuple[np.ndarray, np.ndarray] | None:
         """The tensor viscosity's sigma_c (n, d, d) and H_c (n, d, d) at the geometry ``geo``
         (None without it)."""
         if self.tv is None:
             return None
         H = np.einsum("cvi,cvj->cij", geo.utheta[self.cell_dofs], geo.abar)
-        sigma = self.tv[:, None, None] * 0.5 * (H + H.transpose(0, 2, 1))
+        tv = self.stress_coefficient(np.trace(H, axis1=1, axis2=2) / self.v0)
+        sigma = tv[:, None, None] * 0.5 * (H + H.transpose(0, 2, 1))
         return sigma, H
 
     def pressure_star(self, v1: np.ndarray, theta: float) -> np.ndarray:
@@ -176,7 +199,7 @@ class Pressure:
         if self.qb is not None:     # the viscosity's linear part: theta dt qb A A^T
             k = k + theta * dt * self.qb
         if self.tv is not None and self.tensor_pc:   # the tensor's: theta dt (mu / V) A A^T
-            k = k + theta * dt * self.tv
+            k = k + theta * dt * self.tv[:, 0]
         blocks = k[:, None, None, None] * a0[:, :, :, None] * a0[:, :, None, :]
         d = a0.shape[2]
         flat = self.cell_dofs.ravel()
