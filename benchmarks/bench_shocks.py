@@ -57,6 +57,7 @@ MACH10["time"] = 0.5 / riemann_exact(MACH10["left"], MACH10["right"],
 CASES = {"Sod": shocks.SOD, "Mach 10": MACH10}
 VARIANTS = {"defaults": (), "no viscosity": ("solver.viscosity_quadratic=0",),
             "sensor off": ("solver.shock_compression=0",),
+            "volumes scaled": ("solver.shock_volumes=scaled",),
             "cell density": ("solver.density=cell",)}
 
 
@@ -301,7 +302,9 @@ def _plot_planar(runs, cells, saltzman_cells) -> None:
 
 DATA = Path(__file__).resolve().parent / "data"
 MHD_CASES = {"Brio-Wu": shocks.BRIO_WU, "Ryu-Jones 2a": shocks.RYU_JONES_2A}
-MHD_VARIANTS = {"defaults": (), "sensor off": ("solver.shock_compression=0",)}
+MHD_VARIANTS = {"defaults": (), "sensor off": ("solver.shock_compression=0",),
+                "volumes scaled": ("solver.shock_volumes=scaled",),
+                "field interpolated": ("solver.field_transfer=interpolate",)}
 
 
 def mhd(cells, plot=False) -> int:
@@ -310,7 +313,9 @@ def mhd(cells, plot=False) -> int:
     lines += ["", "The `brio_wu` and `ryu_jones_2a` scenes (x periodic, the tube meeting its "
               "mirror image at the seam; n columns along the measured window of length 1, two "
               "cells across, one more in z for RJ2a's 2.5D, 4 x 4 (x 1) particles per cell, "
-              "CFL 0.5, the shock sensor 0.05; variant: the sensor off) against the Athena++ "
+              "CFL 0.5, the shock sensor 0.05; variants: the sensor off, the shocked cells' "
+              "particle volumes scaled (`solver.shock_volumes`), the field transfer "
+              "`interpolate`, the default before `flux`) against the Athena++ "
               "references of "
               "benchmarks/data/ (12800 cells, PLM + HLLD, averaged onto the same columns; "
               "benchmarks/data/README.md). flipfem/run/shocks.py, run_mhd_tube. L1: (1/n) "
