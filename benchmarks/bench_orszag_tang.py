@@ -39,12 +39,17 @@ REFERENCE = HERE / "data" / "orszag_tang_athena_t0.5.npz"
 VARIANTS = {"defaults": (), "always": ("solver.field_heating=always",),
             "off": ("solver.shock_compression=0", "solver.field_heating=never"),
             "no_viscosity": ("solver.viscosity_quadratic=0",),
-            "linear_viscosity": ("solver.viscosity_linear=0.5", "solver.viscosity_quadratic=1")}
-LABEL = {"defaults": "defaults (shock sensor, viscosity c2 = 0.5, heating in shocked steps)",
+            "linear_viscosity": ("solver.viscosity_linear=0.5", "solver.viscosity_quadratic=1"),
+            "interpolate": ("solver.field_transfer=interpolate",),
+            "scaled": ("solver.shock_volumes=scaled",)}
+LABEL = {"defaults": "defaults (shock sensor, viscosity c2 = 0.5, heating in shocked steps, "
+                     "field transfer flux)",
          "always": "heating in every step",
          "off": "shock sensor and heating off (as before both)",
          "no_viscosity": "no artificial viscosity (the scene's c2 = 0.5 set to 0)",
-         "linear_viscosity": "artificial viscosity c1 = 0.5, c2 = 1"}
+         "linear_viscosity": "artificial viscosity c1 = 0.5, c2 = 1",
+         "interpolate": "field transfer interpolate (the default before flux)",
+         "scaled": "the shocked cells' particle volumes scaled, not from the cell density"}
 
 
 def run(n: int, extra=()) -> dict:

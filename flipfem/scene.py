@@ -230,11 +230,12 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                "cell; this is c1 (flipfem/grid/physics/pressure.py)", lo=0.0),
         Option("viscosity_quadratic", "float", 0.0,
                "the artificial viscosity's c2 (solver.viscosity_linear)", lo=0.0),
-        Option("viscosity_form", "str", "scalar",
-               "the artificial viscosity's form: a scalar q added to the pressure, or a "
-               "tensor one, the stress mu sym(grad u) with mu = rho h (c1 c - c2 h div(u)) "
-               "in the compressed shocked cells (no stress tangential to a planar shock; "
-               "flipfem/grid/physics/pressure.py)", choices=("scalar", "tensor")),
+        Option("viscosity_form", "str", "tensor",
+               "the artificial viscosity's form: the tensor one, the stress mu sym(grad u) "
+               "with mu = rho h (c1 c - c2 h div(u)) in the compressed shocked cells (no "
+               "stress tangential to a planar shock; the same as the scalar q in 1D), or a "
+               "scalar q added to the pressure (flipfem/grid/physics/pressure.py)",
+               choices=("tensor", "scalar")),
         Option("field_heating", "str", "shocks",
                "magnetic scenes: the field energy the particle-grid cycle loses (the field "
                "transfer's smoothing, the projection) goes to the internal energy of the cells "

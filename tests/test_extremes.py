@@ -697,7 +697,7 @@ def test_mach_10_shock():
     the run completes, every particle's internal energy stays positive, the shock sits
     within 2 cells of the exact position, and the post-shock density plateau is within 5 %
     of the exact jump 3.88 at every cell of its middle half. Measured: lowest particle
-    energy 1.50, shock -0.5 cells, plateau +0.19 % (worst cell 2.2 %). Before the shock
+    energy 1.42, shock -0.5 cells, plateau +0.92 % (worst cell 2.3 %). Before the shock
     sensor and the pro-rata energy increments (flipfem/grid/shocks.py,
     flipfem/run/flip.py): 8 particles at the contact reached e_p = -26, plateau -7.3 %
     (worst 19 %)."""

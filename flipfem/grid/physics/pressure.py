@@ -49,7 +49,7 @@ the solver's tolerance (q (V^n - V^{n+1}) >= 0 is heat). The sensor keeps q to t
 shock, where the compression is mostly along the shock normal; the pressure q adds tangential
 to the front there is what the tensor form below avoids.
 
-Tensor form (``solver.viscosity_form = "tensor"``, same c1, c2): in the shocked cells a
+Tensor form (``solver.viscosity_form = "tensor"``, the default; same c1, c2): in the shocked cells a
 viscous stress instead of q. With H_c = sum_v u^theta_v (x) Abar_cv (H_c / V_c the cell's
 velocity gradient at the step's geometry),
 
