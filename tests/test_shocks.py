@@ -159,12 +159,12 @@ def test_sedov_solution_against_the_published_constants(gamma, d, xi0):
 def test_sedov_blast_radius_symmetry_and_undisturbed_gas(comm):
     """Sedov's cylindrical blast (the ``sedov`` scene, gamma 1.4, E = 1) at 50^2 to
     t = 0.15 (R = 0.39, 20 cells): the shock's radius within 5 % of the self-similar R(t) of
-    the energy deposited (measured +3.0 %; to t = 0.5 at 50^2 +2.01 %, at 100^2 +0.76 %:
-    benchmarks/RESULTS.md "Shock tubes"), the same along the walls and along the diagonal
-    within 1 % of R (a box mesh keeps the blast round; measured 0.38 %), the gas ahead of the
-    front undisturbed to 1 % (measured 1.0000; with the default particle shifting, 0.901: it
+    the energy deposited (measured +0.01 %, +3.0 % with the scalar q; to t = 0.5 at 50^2
+    +0.23 %: benchmarks/RESULTS.md "Shock tubes"), the same along the walls and along the
+    diagonal within 1 % of R (a box mesh keeps the blast round; measured 0.16 %), the gas
+    ahead of the front undisturbed to 1 % (measured 1.0000; with the default particle shifting, 0.901: it
     read the shocked cells' coverage as under-covered and drew the cold gas into the shock),
-    the total energy within 2e-3 (+5.5e-4: the wall condition on u^n, which is not
+    the total energy within 2e-3 (+6.0e-4: the wall condition on u^n, which is not
     M-orthogonal, gains it where the blast meets the symmetry walls; the control passes keep
     it to 5e-14) and every particle energy positive."""
     m = shocks.run_sedov(50, t_end=0.15)
@@ -254,11 +254,13 @@ def test_saltzman_piston_shock_stays_planar_on_the_skewed_mesh():
     """Saltzman's piston in the piston's frame (the ``saltzman`` scene at 50 x 5 cells,
     mesh.skew = 1: cells sheared by up to 45 degrees, 30 at the shock's x = 0.2 at t = 0.6):
     the shock stays planar, its rows within half a cell of each other (measured 0.23; 0.19 /
-    0.15 at 100 x 10 / 200 x 20), their mean within a cell of the exact (-0.09), the plateau's
-    mean within 3 % of 4 (+0.5 %), every plateau cell within 15 % (6.1 %: on the skewed mesh
-    the rows' plateaus part, the bottom row's high and the top row's low, 6.5 / 6.5 % at 100 x
-    10 / 200 x 20 against 1.9 / 1.7 % unskewed), the spurious y velocity below 5 % of U (1.9
-    %), every particle energy positive. Without the artificial viscosity the plateau is 21 %
+    0.16 / 0.17 at 100 x 10 / 200 x 20), their mean within a cell of the exact (-0.08), the
+    plateau's mean within 3 % of 4 (+0.8 %), every plateau cell within 15 % (6.4 %: on the
+    skewed mesh the rows' plateaus part, the bottom row's high and the top row's low, 5.9 /
+    6.2 % at 100 x 10 / 200 x 20 against 1.9 / 1.7 % unskewed; with the scalar q 6.5 / 6.5 %),
+    the spurious y velocity below 5 % of U (1.3 %), every particle energy positive (the tensor
+    viscosity, the default; benchmarks/RESULTS.md "Artificial viscosity: scalar against
+    tensor"). Without the artificial viscosity the plateau is 21 %
     low, a cell 77 % off, and the shock 4.9 cells behind."""
     m = shocks.run_saltzman(50)
     print(f"Saltzman 50 x 5: plateau {m.plateau:+.4f} (worst {m.plateau_worst:.4f}), shock "
