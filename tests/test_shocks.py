@@ -162,8 +162,9 @@ def test_sedov_blast_radius_symmetry_and_undisturbed_gas(comm):
     the energy deposited (measured +0.01 %, +3.0 % with the scalar q; to t = 0.5 at 50^2
     +0.23 %: benchmarks/RESULTS.md "Shock tubes"), the same along the walls and along the
     diagonal within 1 % of R (a box mesh keeps the blast round; measured 0.16 %), the gas
-    ahead of the front undisturbed to 1 % (measured 1.0000; with the default particle shifting, 0.901: it
-    read the shocked cells' coverage as under-covered and drew the cold gas into the shock),
+    ahead of the front undisturbed to 1 % (measured 1.0000; with the default particle
+    shifting, 0.901: it read the shocked cells' coverage as under-covered and drew the cold
+    gas into the shock),
     the total energy within 2e-3 (+6.0e-4: the wall condition on u^n, which is not
     M-orthogonal, gains it where the blast meets the symmetry walls; the control passes keep
     it to 5e-14) and every particle energy positive."""
