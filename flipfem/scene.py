@@ -251,8 +251,8 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
         Option("flip", "float", 1.0, "FLIP/PIC blend: 1 = pure FLIP, 0 = pure PIC", lo=0.0,
                hi=1.0),
         Option("field_transfer", "str", "flux",
-               "G2P of the field change: flux (mu_p += m_p sum_c W_c dPhi_c / m_c, the cells' "
-               "flux changes dPhi_c shared by mass as momentum is: sum_p mu_p kept cell by "
+               "G2P of the field change: flux (mu_p += V_p sum_c W_c dPhi_c / V*_c, the cells' "
+               "flux changes dPhi_c shared by the particles' volumes: sum_p mu_p kept cell by "
                "cell, a compression changes no moment; flipfem/run/flip.py, "
                "Transfer._flux_to_particles); interpolate (the magnetization change, "
                "mu_p += V_p sum_c W_c dM_c after mu_p *= rho1_p / rho0_p; the flux it does not "

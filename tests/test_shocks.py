@@ -285,16 +285,16 @@ def _mhd_reference(problem):
 def test_brio_wu_against_athena():
     """Brio-Wu (the ``brio_wu`` scene, 200 columns along the window [0.5, 1.5], t = 0.1)
     against the Athena++ reference (12800 cells, benchmarks/data/README.md), measured: the box
-    mean of B_x constant to 1.9e-13 over the run (bound 1e-10) and every cell's B_x within
-    1.4e-11 of 0.75 (bound 1e-9); the undisturbed states' B_y within 1.1e-5 of +-1 (bound
+    mean of B_x constant to 1.8e-13 over the run (bound 1e-10) and every cell's B_x within
+    9.0e-12 of 0.75 (bound 1e-9); the undisturbed states' B_y within 2.1e-5 of +-1 (bound
     1e-4: with the field transfer "interpolate" the flux it lost came back as a uniform field,
     -0.6 % here and -1.2 % at 400 columns); the plateau behind the left fast rarefaction rho
-    -3.5 %, p -7.1 % (bounds 4.5 %, 9 %: a plateau 6 columns wide, -0.07 % and -0.4 % at 800
-    columns), the one behind the slow shock rho -1.1 %, B_y -1.6 % (bounds 1.5 %, 2 %);
-    between the contact and the slow shock rho +2.9 % (bound 4 %; -9.9 % before the volumes
-    of the shocked cells were scaled to their deposit); the left fast rarefaction and the
-    contact within 0.03 columns (bound 0.5), the compound wave 1.13 (bound 1.5), the slow
-    shock -2.1 (bound 3; -6.9 before); L1 rho 1.13e-2, B_y 3.07e-2 (bounds 1.3e-2, 3.5e-2)."""
+    -0.27 %, p -0.60 % (bounds 1 %, 1.5 %), the one behind the slow shock rho -0.56 %, B_y
+    -0.86 % (bounds 1 %, 1.5 %); between the contact and the slow shock rho -3.7 % (bound 5 %;
+    -9.9 % before the shocked cells' particle volumes were scaled to their deposit and the
+    flux transfer); the left fast rarefaction and the contact within 0.10 columns (bound 0.5),
+    the compound wave 0.72 (bound 1), the slow shock -0.53 (bound 1; -6.9 before); L1 rho
+    8.68e-3, B_y 2.03e-2 (bounds 1.1e-2, 2.6e-2; before 1.09e-2, 2.56e-2)."""
     P = shocks.BRIO_WU
     m = shocks.run_mhd_tube(P, 200, _mhd_reference(P))
     pl = {k: {v: a / b - 1.0 for v, (a, b) in row.items() if abs(b) > 1e-3}
@@ -302,26 +302,26 @@ def test_brio_wu_against_athena():
     print(pl, m.waves, m.l1_density, m.l1_field_y, m.field_x_drift, m.field_x_spread)
     assert m.field_x_drift < 1e-10 and m.field_x_spread < 1e-9
     assert abs(pl["left"]["by"]) < 1e-4 and abs(pl["right"]["by"]) < 1e-4
-    assert abs(pl["rarefaction | compound"]["rho"]) < 0.045
-    assert abs(pl["rarefaction | compound"]["p"]) < 0.09
-    assert abs(pl["slow shock | rarefaction"]["rho"]) < 0.015
-    assert abs(pl["slow shock | rarefaction"]["by"]) < 0.02
-    assert abs(pl["contact | slow shock"]["rho"]) < 0.04
+    assert abs(pl["rarefaction | compound"]["rho"]) < 0.01
+    assert abs(pl["rarefaction | compound"]["p"]) < 0.015
+    assert abs(pl["slow shock | rarefaction"]["rho"]) < 0.01
+    assert abs(pl["slow shock | rarefaction"]["by"]) < 0.015
+    assert abs(pl["contact | slow shock"]["rho"]) < 0.05
     for w in ("fast rarefaction (left)", "contact"):
         assert abs(m.waves[w][0] - m.waves[w][1]) * m.cells < 0.5
-    assert abs(m.waves["slow compound"][0] - m.waves["slow compound"][1]) * m.cells < 1.5
-    assert abs(m.waves["slow shock"][0] - m.waves["slow shock"][1]) * m.cells < 3.0
-    assert m.l1_density < 1.3e-2 and m.l1_field_y < 3.5e-2
+    for w in ("slow compound", "slow shock"):
+        assert abs(m.waves[w][0] - m.waves[w][1]) * m.cells < 1.0
+    assert m.l1_density < 1.1e-2 and m.l1_field_y < 2.6e-2
 
 
 def test_ryu_jones_2a_against_athena():
     """Ryu-Jones 2a (the ``ryu_jones_2a`` scene, 2.5D, 100 columns along the window
     [0.7, 1.7], t = 0.2) against the Athena++ reference (12800 cells), measured: the box mean of
-    B_x constant to 3.0e-14 (bound 1e-10), every cell's within 2.5e-12 (bound 1e-9); the six
-    plateaus' rho, p and B_y within 1.06 % of the reference (bound 2 %), B_z within 2.23 %
+    B_x constant to 3.0e-14 (bound 1e-10), every cell's within 3.2e-12 (bound 1e-9); the six
+    plateaus' rho, p and B_y within 1.04 % of the reference (bound 2 %), B_z within 2.14 %
     (bound 4 %: the narrow plateau between the left slow shock and the contact, 3.5 columns);
-    all seven waves (fast shocks, rotational discontinuities, slow shocks, contact) within 0.63
-    columns (bound 1); L1 rho 1.03e-2, B_y 1.38e-2 (bounds 1.3e-2, 1.7e-2)."""
+    all seven waves (fast shocks, rotational discontinuities, slow shocks, contact) within 0.61
+    columns (bound 1); L1 rho 1.02e-2, B_y 1.37e-2 (bounds 1.3e-2, 1.7e-2)."""
     P = shocks.RYU_JONES_2A
     m = shocks.run_mhd_tube(P, 100, _mhd_reference(P))
     print(m.plateaus, m.waves, m.l1_density, m.l1_field_y, m.field_x_drift)

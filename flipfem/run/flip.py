@@ -728,34 +728,41 @@ class Transfer:
         return None if before is None else before - self._local_moment(store)
 
     def _flux_to_particles(self, store, grid, result, dM: np.ndarray, by_vp: bool):
-        """``solver.field_transfer = "flux"``: the cells' flux changes shared by mass, as
-        momentum is,
+        """``solver.field_transfer = "flux"``: the cells' flux changes shared among their
+        particles by volume (collective),
 
-            mu_p += m_p sum_c W_c(x_p) dPhi_c / m_c,
-            dPhi_c = (V*_c / V_c^n) (V_c^{n+1} (M_c + dM_c) - V_c^n M_c),
+            mu_p += V_p sum_c W_c(x_p) dPhi_c / V*_c,   V*_c = sum_p V_p W_c,
+            dPhi_c = (V*^n_c / V_c^n) (V_c^{n+1} (M_c + dM_c) - V_c^n M_c),
 
-        M_c the step start's magnetization (B + G phi), M_c + dM_c the moved cell's and V*_c
-        the volume its deposit divides by (V_c^n, or sum_p V_p W_c with the particles' own
-        volumes): V*_c M_c = sum_p mu_p W_c is the particles' flux in c, and dPhi_c that of
-        the grid's step. The specific flux b_p = mu_p / m_p (B / rho) takes the FLIP
-        increment of b_c = Phi_c / m_c, so sum_p mu_p changes by sum_c dPhi_c exactly, cell
-        by cell (sum_p m_p W_c = m_c), and a pure compression (V^{n+1} (M + dM) = V^n M)
-        changes no moment. The "interpolate" update, mu_p (rho1_p / rho0_p) + V_p dM_p with
-        rho_p and dM_p interpolated, keeps neither: across a shock the two interpolants do
-        not cancel, and the flux it loses came back as a uniform field (:meth:`_keep_flux`):
-        Brio-Wu's undisturbed B_y took an offset of -1.2 % at 400 columns. Returns the
-        change of sum_p mu_p (this rank's), or None with ``by_vp`` (the deposit's mean is
-        then restored by :meth:`_keep_mean_field`)."""
+        V_p the particles' volumes after the step's update (by mass, m_p and m_c, in a scene
+        whose particles carry no volumes), M_c the step start's magnetization (B + G phi),
+        M_c + dM_c the moved cell's, and V*^n_c the volume the step start's deposit divided
+        by (V_c^n, or the deposit of the particles' volumes): V*^n_c M_c = sum_p mu_p W_c is
+        the particles' flux in c, and dPhi_c the grid step's change of it. sum_p mu_p then
+        changes by sum_c dPhi_c exactly, cell by cell (sum_p V_p W_c = V*_c), and a pure
+        compression (V^{n+1} (M + dM) = V^n M) changes no moment. The "interpolate" update,
+        mu_p (rho1_p / rho0_p) + V_p dM_p with rho_p and dM_p interpolated, keeps neither:
+        across a shock the two interpolants do not cancel, and the flux it lost came back as
+        a uniform field (:meth:`_keep_flux`): Brio-Wu's undisturbed B_y took an offset of
+        -1.2 % at 400 columns. Shared by mass instead of volume, the particles of the dense
+        side of a contact took more than their share of a mixed cell's flux change (Brio-Wu
+        at 400 columns: L1 rho 7.67e-3 by mass, 5.63e-3 by volume, 6.33e-3 "interpolate").
+        Returns the change of sum_p mu_p (this rank's), or None with ``by_vp`` (the
+        deposit's mean is then restored by :meth:`_keep_mean_field`)."""
         v0, v1 = grid.volume0, result.volume1
         vs = grid.particle_volume if by_vp and grid.particle_volume is not None else v0
         vs = np.where(vs > 0.0, vs, v0)
         M0 = grid.magnetic_field + grid.grad_phi
         dphi = (vs / v0)[:, None] * (v1[:, None] * dM + (v1 - v0)[:, None] * M0)
-        m = grid.cell_mass
+        if "volume" in store.extra:
+            w = store.extra["volume"]
+            m = transfer.p2g_cell(self.lm, store, w, self.shape)[:, 0]
+        else:
+            w, m = store.mass, grid.cell_mass
         db = np.where(m[:, None] > 0.0, dphi / np.where(m > 0.0, m, 1.0)[:, None], 0.0)
         before = None if by_vp else self._local_moment(store)
-        store.extra["moment"] += store.mass[:, None] * transfer.g2p_cell(self.lm, store, db,
-                                                                         self.shape)
+        store.extra["moment"] += w[:, None] * transfer.g2p_cell(self.lm, store, db,
+                                                                self.shape)
         return None if before is None else before - self._local_moment(store)
 
     def _local_moment(self, store) -> np.ndarray:
