@@ -158,28 +158,24 @@ def main(argv=None) -> int:
               "theta dt (mu + mu' x) / V row in the preconditioner; \"lagged\": mu and the "
               "compression switch from u^n (Pressure.tensor_lag), the stress linear in u. "
               "Iterations per step over the run."]
-    if tubes:
-        lines += ["", "Sod (n x 2 cells, 4 x 4 particles per cell, CFL 0.5): L1 density, "
-                  "post-shock plateau (mean, worst cell), shock position in cells, energy "
-                  "drift.", ""]
-        lines += table(["case", "form", "L1", "plateau", "worst", "shock", "dE / E",
-                        *it_head], tubes)
-    if planar:
-        lines += ["", "Planar Noh and Saltzman's piston (skew 1) at t = 0.6: plateau density "
-                  "/ 4 - 1 (mean, worst cell), the wall column / 4 (wall heating), the rows' "
-                  "mean shock position and spread in cells, the largest |v| / U.", ""]
-        lines += table(["case", "form", "plateau", "worst", "wall", "shock", "spread",
-                        "|v| / U", "dE / E", *it_head], planar)
-    if noh:
-        lines += ["", "Cylindrical Noh at t = 0.6: plateau (mean, worst radial bin), the axis "
-                  "cells' density / 16 (wall heating), the shock radius / exact.", ""]
-        lines += table(["case", "form", "plateau", "worst", "axis", "radius", "dE / E",
-                        *it_head], noh)
-    if ot:
-        lines += ["", "Orszag-Tang at t = 0.5 against Athena++ 512^2 averaged onto n^2: "
-                  "L1 density, kinetic energy against the reference's, total energy drift, "
-                  "the most shocked cells in a step.", ""]
-        lines += table(["case", "form", "L1", "kinetic", "dE / E", "shocked", *it_head], ot)
+    parts = (
+        (tubes, "Sod (n x 2 cells, 4 x 4 particles per cell, CFL 0.5): L1 density, post-shock "
+                "plateau (mean, worst cell), shock position in cells, energy drift.",
+         ["L1", "plateau", "worst", "shock", "dE / E"]),
+        (planar, "Planar Noh and Saltzman's piston (skew 1) at t = 0.6: plateau density / 4 - 1 "
+                 "(mean, worst cell), the wall column / 4 (wall heating), the rows' mean shock "
+                 "position and spread in cells, the largest |v| / U.",
+         ["plateau", "worst", "wall", "shock", "spread", "|v| / U", "dE / E"]),
+        (noh, "Cylindrical Noh at t = 0.6: plateau (mean, worst radial bin), the axis cells' "
+              "density / 16 (wall heating), the shock radius / exact.",
+         ["plateau", "worst", "axis", "radius", "dE / E"]),
+        (ot, "Orszag-Tang at t = 0.5 against Athena++ 512^2 averaged onto n^2: L1 density, "
+             "kinetic energy against the reference's, total energy drift, the most shocked "
+             "cells in a step.", ["L1", "kinetic", "dE / E", "shocked"]))
+    for rows, caption, head in parts:
+        if rows:
+            lines += ["", caption, ""]
+            lines += table(["case", "form", *head, *it_head], rows)
     write_section(SECTION, lines, Path(a.results))
     return 0
 

@@ -29,10 +29,12 @@ CASES = {
     "hydro_walls_3d": ("graded_box_3d", ["mesh.cells=[6,4,4]"]),
     # the artificial viscosity q in the cells a random half of which is taken as shocked
     "viscosity_2d": ("kelvin_helmholtz", ["mesh.cells=[8,12]", "solver.viscosity_linear=0.5",
-                                          "solver.viscosity_quadratic=1.5"]),
+                                          "solver.viscosity_quadratic=1.5",
+                                          'solver.viscosity_form="scalar"']),
     "mhd_viscosity_3d": ("field_loop_3d", ["mesh.cells=[4,4,6]", "particles.per_cell=[2,2,2]",
                                            "solver.viscosity_linear=0.5",
-                                           "solver.viscosity_quadratic=1.5"]),
+                                           "solver.viscosity_quadratic=1.5",
+                                           'solver.viscosity_form="scalar"']),
     # the tensor viscosity sigma = mu sym(grad u) in the same cells
     "tensor_2d": ("kelvin_helmholtz", ["mesh.cells=[8,12]", "solver.viscosity_linear=0.5",
                                        "solver.viscosity_quadratic=1.5",

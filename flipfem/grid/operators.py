@@ -184,6 +184,21 @@ def _step_geometry2(x0, ut, cell_dofs, dt, dx, v1, abar):
 
 
 @njit(cache=True, inline="always")
+def cell_velocity_gradient(u, a, dofs, g):
+    """g = sum_v u_{dofs[v]} (x) a_v (d x d): V_c times the cell's velocity gradient, for the
+    gradients ``a`` (2^d, d) of the cell volume (A_cv, or Abar_cv at a step's geometry)."""
+    d = g.shape[0]
+    for i in range(d):
+        for j in range(d):
+            g[i, j] = 0.0
+    for v in range(a.shape[0]):
+        dof = dofs[v]
+        for i in range(d):
+            for j in range(d):
+                g[i, j] += u[dof, i] * a[v, j]
+
+
+@njit(cache=True, inline="always")
 def _cross_add(a, b, w, out):
     """out += w (a x b) for 3-vectors."""
     out[0] += w * (a[1] * b[2] - a[2] * b[1])

@@ -35,20 +35,15 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from flipfem.grid.operators import cell_velocity_gradient
+
 
 @njit(cache=True)
 def _compression(A, V, u, cell_dofs, c, s0, out):
-    n, nv, d = A.shape
+    n, _, d = A.shape
     g = np.empty((d, d))
     for k in range(n):
-        for i in range(d):
-            for j in range(d):
-                g[i, j] = 0.0
-        for v in range(nv):
-            dof = cell_dofs[k, v]
-            for i in range(d):
-                for j in range(d):
-                    g[i, j] += u[dof, i] * A[k, v, j]
+        cell_velocity_gradient(u, A[k], cell_dofs[k], g)
         div = 0.0
         frob = 0.0
         for i in range(d):

@@ -362,15 +362,7 @@ class SedovMeasurement:
 def _front(rb: np.ndarray, prof: np.ndarray, ambient: float) -> float:
     """The radius at which the binned density, coming in from outside, first reaches half
     way between the ambient density and its peak (linear between the bins)."""
-    peak = float(prof.max())
-    half = 0.5 * (ambient + peak)
-    above = np.flatnonzero(prof >= half)
-    if not above.size:
-        return np.nan
-    i = above[-1]
-    if i + 1 >= len(prof):
-        return float(rb[i])
-    return float(rb[i] + (prof[i] - half) / (prof[i] - prof[i + 1]) * (rb[i + 1] - rb[i]))
+    return _last_above(rb, prof, 0.5 * (ambient + float(prof.max())))
 
 
 def run_sedov(cells: int, per_cell: int = 4, cfl: float = 0.5, t_end: float | None = None,

@@ -42,7 +42,7 @@ import numpy as np
 from mpi4py import MPI
 from numba import njit
 
-from flipfem.grid.operators import hex_moments, hex_step_moments
+from flipfem.grid.operators import cell_velocity_gradient, hex_moments, hex_step_moments
 from flipfem.grid.physics.hourglass import _force as _hourglass_G_T
 
 #: the terms this module knows how to fuse (by ``name``); others leave the generic path on
@@ -136,14 +136,7 @@ def _cells_body(d, nv, u, u0, th, dt, cell_dofs, x0, m0, a0, v0,
                 for i in range(d):
                     fc[v, i] += ps * ab[v, i]
             if tens and (qv[c, 0] > 0.0 or qv[c, 1] > 0.0):   # sigma = tv sym(H) (pressure.py)
-                for i in range(d):
-                    for j in range(d):
-                        hm[i, j] = 0.0
-                for v in range(nv):
-                    dof = cell_dofs[c, v]
-                    for i in range(d):
-                        for j in range(d):
-                            hm[i, j] += ut[dof, i] * ab[v, j]
+                cell_velocity_gradient(ut, ab, cell_dofs[c], hm)
                 div = 0.0
                 for i in range(d):
                     div += hm[i, i]
