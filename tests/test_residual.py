@@ -15,6 +15,18 @@ from flipfem.run import simulation
 
 pytestmark = pytest.mark.mpi
 
+_KH_2D = ("kelvin_helmholtz", ["mesh.cells=[8,12]"])
+_LOOP_3D = ("field_loop_3d", ["mesh.cells=[4,4,6]", "particles.per_cell=[2,2,2]"])
+
+
+def _viscous(case, form):
+    """``case`` (scene, overrides) with the artificial viscosity c1 = 0.5, c2 = 1.5 of
+    ``form``."""
+    scene, over = case
+    return scene, [*over, "solver.viscosity_linear=0.5", "solver.viscosity_quadratic=1.5",
+                   f'solver.viscosity_form="{form}"']
+
+
 CASES = {
     # 2D: periodic x, walls in z, graded; hydro; MHD (field along x) with gravity, lumped mass
     # and the cell density (r = 1)
@@ -27,25 +39,13 @@ CASES = {
     # 3D: triply periodic MHD; graded box with walls in x and z, hydro
     "mhd_3d": ("field_loop_3d", ["mesh.cells=[4,4,6]", "particles.per_cell=[2,2,2]"]),
     "hydro_walls_3d": ("graded_box_3d", ["mesh.cells=[6,4,4]"]),
-    # the artificial viscosity q in the cells a random half of which is taken as shocked
-    "viscosity_2d": ("kelvin_helmholtz", ["mesh.cells=[8,12]", "solver.viscosity_linear=0.5",
-                                          "solver.viscosity_quadratic=1.5",
-                                          'solver.viscosity_form="scalar"']),
-    "mhd_viscosity_3d": ("field_loop_3d", ["mesh.cells=[4,4,6]", "particles.per_cell=[2,2,2]",
-                                           "solver.viscosity_linear=0.5",
-                                           "solver.viscosity_quadratic=1.5",
-                                           'solver.viscosity_form="scalar"']),
-    # the tensor viscosity sigma = mu sym(grad u) in the same cells
-    "tensor_2d": ("kelvin_helmholtz", ["mesh.cells=[8,12]", "solver.viscosity_linear=0.5",
-                                       "solver.viscosity_quadratic=1.5",
-                                       'solver.viscosity_form="tensor"']),
-    "tensor_lagged_2d": ("kelvin_helmholtz", ["mesh.cells=[8,12]", "solver.viscosity_linear=0.5",
-                                              "solver.viscosity_quadratic=1.5",
-                                              'solver.viscosity_form="tensor"']),
-    "mhd_tensor_3d": ("field_loop_3d", ["mesh.cells=[4,4,6]", "particles.per_cell=[2,2,2]",
-                                        "solver.viscosity_linear=0.5",
-                                        "solver.viscosity_quadratic=1.5",
-                                        'solver.viscosity_form="tensor"']),
+    # the artificial viscosity in the cells a random half of which is taken as shocked: the
+    # scalar q, and the tensor sigma = mu sym(grad u) (mu at u^theta, or lagged at u^n)
+    "viscosity_2d": _viscous(_KH_2D, "scalar"),
+    "mhd_viscosity_3d": _viscous(_LOOP_3D, "scalar"),
+    "tensor_2d": _viscous(_KH_2D, "tensor"),
+    "tensor_lagged_2d": _viscous(_KH_2D, "tensor"),
+    "mhd_tensor_3d": _viscous(_LOOP_3D, "tensor"),
 }
 
 
