@@ -489,15 +489,17 @@ class Transfer:
         as before) the deposit of the interpolated density is not V_c, and r jumped each
         time a cell left the set.
 
-        "scaled" keeps the particles' volumes relative to one another; "cell_density"
-        replaces the arrangement they record with the cell density's. Measured
-        (benchmarks/RESULTS.md "Shock tubes"; L1 rho at 400 cells, with the old reset, scaled,
-        cell_density): Sod 1.69e-3, 1.55e-3, 1.53e-3 (plateau worst cell at 100: 0.66 %, 1.04 %,
-        0.49 %); Mach 10 1.78e-2, 1.59e-2, 1.47e-2; Brio-Wu (400 columns, field transfer
-        "flux") 1.24e-2, 5.7e-3, 7.7e-3, where the sensor's set flickers over the compound
-        wave, the contact and the slow shock and the cell density's arrangement grew into
-        grid-scale noise (u +-0.4 column to column with the old reset). Hence "auto":
-        scaled in magnetic scenes, cell_density in the others."""
+        "scaled" keeps the particles' volumes relative to one another; "cell_density" (the
+        default) replaces the arrangement they record with the cell density's. Measured
+        (benchmarks/RESULTS.md "Shock tubes", "Shock tubes, MHD", "Orszag-Tang against
+        Athena++"; with the old reset, scaled, cell_density): L1 rho at 400 cells, Sod
+        1.69e-3, 1.55e-3, 1.53e-3 (the plateau's worst cell at 100: 0.66 %, 1.04 %, 0.49 %),
+        Mach 10 1.78e-2, 1.59e-2, 1.47e-2; Ryu-Jones 2a at 400 columns 7.45e-3 (old reset and
+        "interpolate"), 6.72e-3, 5.36e-3; Orszag-Tang 128^2 3.47 % (the same), 3.27 %, 3.04 %;
+        Brio-Wu at 400 columns 1.06e-2 (the same), 5.17e-3, 5.63e-3: there the sensor's set
+        flickers over the compound wave, the contact and the slow shock, and with the old
+        reset the jumps of r grew into grid-scale noise (u from 0.07 to 1.01 between
+        neighbouring columns)."""
         vp = store.extra["volume"]
         if self.shock_volumes == "cell_density":
             cols = np.column_stack([shocked.astype(float), m_c / v1])
