@@ -1,8 +1,9 @@
 """Stability at the extremes: each case pushes one parameter far past the validated range and
 checks a criterion that can fail (CI-sized; benchmarks/bench_extremes.py runs the longer
 versions and writes their figures to benchmarks/RESULTS.md, "Extremes: <case>"; the README
-table "Stability at the extremes" sums them up). A case the code fails is a strict expected
-failure whose reason gives the measured figures.
+table "Stability at the extremes" sums them up). A case the code fails must stop with one line
+naming its cause, or, if it runs through (another CPU's rounding), meet its bounds
+(:func:`_stops_cleanly_or_passes`); its docstring gives the measured figures.
 
 The measurement functions here are shared with the benchmark, which calls them with larger
 sizes. Figures quoted in the docstrings were measured at the CI sizes below.
