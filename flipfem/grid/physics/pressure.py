@@ -104,7 +104,7 @@ class Pressure:
         self.d = lm.dim
         self.c1 = scene.solver.viscosity_linear
         self.c2 = scene.solver.viscosity_quadratic
-        self.tensor = getattr(scene.solver, "viscosity_form", "scalar") == "tensor"
+        self.tensor = scene.solver.viscosity_form == "tensor"
 
     def begin(self, grid) -> None:
         """Step start: cell masses, energies and volumes (owned cells)."""
