@@ -136,12 +136,13 @@ class StepOperators:
                     x = np.maximum(term.v0 - geo.v1, 0.0) / dt
                     wp = wp + th * dt * (term.qb + 2.0 * term.qa * x)
                 if term.tv is not None and term.tensor_pc:
-                    # the tensor viscosity: theta dt (ta + 2 tb x) A A^T, x = -div u^theta
-                    # (exact for a planar compression, pressure.py)
+                    # the tensor viscosity: theta dt d(tv x)/dx A A^T, tv = ta min(1, ts x)
+                    # + tb x, x = max(0, -div u^theta) (exact for a planar compression,
+                    # pressure.py; ts = 0: lagged, tv = ta)
                     ta, tb, ts = term.tv.T
-                    div = (geo.v1 - term.v0) / (dt * term.v0)
-                    on = (ts <= 0.0) | (div < 0.0)
-                    wp = wp + th * dt * np.where(on, ta + 2.0 * tb * np.maximum(-div, 0.0), 0.0)
+                    x = np.maximum((term.v0 - geo.v1) / (dt * term.v0), 0.0)
+                    lin = np.where(ts > 0.0, ta * np.where(ts * x < 1.0, 2.0 * ts * x, 1.0), ta)
+                    wp = wp + th * dt * (lin + 2.0 * tb * x)
                 out["hydro"] = (abar[:, None], wp[:, None])
             elif term.name == "magnetic" and field_rows:
                 a1 = 2.0 * abar - a0        # A(x^{n+1}): exact in 2D (A is linear in x there)

@@ -103,8 +103,9 @@ def _cells_body(d, nv, u, u0, th, dt, cell_dofs, x0, m0, a0, v0,
     dm = np.empty((6, 3))
     qq = np.empty((6, 3))
     nk = gam.shape[1] if hg else 0
-    # qv (n, 2): the scalar q's coefficients; (n, 3): the tensor one's mu / V^n = qv[c, 0] +
-    # qv[c, 1] max(0, -div u^theta), off where div u^theta >= 0 if qv[c, 2] > 0; (0, 0): none
+    # qv (n, 2): the scalar q's coefficients; (n, 3): the tensor one's mu / V^n = qv[c, 0]
+    # min(1, qv[c, 2] x) + qv[c, 1] x, x = max(0, -div u^theta) (qv[c, 2] = 0: qv[c, 0] + qv[c, 1]
+    # x, lagged); (0, 0): none
     tens = qv.shape[0] > 0 and qv.shape[1] == 3
     visc = qv.shape[0] > 0 and not tens
     hm = np.empty((d, d))
@@ -141,9 +142,11 @@ def _cells_body(d, nv, u, u0, th, dt, cell_dofs, x0, m0, a0, v0,
                 for i in range(d):
                     div += hm[i, i]
                 div /= v0[c]
-                tvc = 0.0
-                if qv[c, 2] <= 0.0 or div < 0.0:
-                    tvc = qv[c, 0] + qv[c, 1] * max(-div, 0.0)
+                x = max(-div, 0.0)
+                if qv[c, 2] > 0.0:      # the linear term ramps in over x (pressure.py)
+                    tvc = qv[c, 0] * min(1.0, qv[c, 2] * x) + qv[c, 1] * x
+                else:                   # lagged at u^n
+                    tvc = qv[c, 0] + qv[c, 1] * x
                 work = 0.0
                 for i in range(d):
                     for j in range(d):

@@ -54,10 +54,16 @@ viscous stress instead of q. With H_c = sum_v u^theta_v (x) Abar_cv (H_c / V_c t
 velocity gradient at the step's geometry),
 
     eps_c = sym(H_c) / V_c^n,   sigma_c = mu_c eps_c,
-    mu_c = rho_c h_c (c1 c_c + c2 Du_c)   where div_c u^theta < 0, else 0,
+    mu_c = rho_c h_c (c1 c_c min(1, Du_c / (s_r c_c)) + c2 Du_c),
+    Du_c = max(0, -div_c u^theta h_c),
 
-div_c u^theta = tr H_c / V^n = (V^{n+1} - V^n) / (dt V^n) and Du_c = -div_c u^theta h_c, the
-scalar q's Du: mu and the compression switch are those of q, taken at u^theta. The force is
+div_c u^theta = tr H_c / V^n = (V^{n+1} - V^n) / (dt V^n): Du_c is the scalar q's Du, and mu is
+0 where the cell expands, as q is. The linear term ramps in over Du from 0 to s_r c_c
+(s_r = :data:`LINEAR_RAMP`, 0.02, the MHD tubes' sensor threshold, so a cell the sensor flags
+for a steady compression has all of it): switched on at once, its stress jumped from 0 to
+rho h c1 c eps where div u^theta crosses 0, and Newton stalled in the cells that a shear
+keeps near it (Brio-Wu on the jittered mesh, Orszag-Tang 128^2: DIVERGED_LOCAL_MIN at
+t = 0.08 and 0.21); the quadratic term vanishes there by itself. The force is
 that of the Cauchy stress -p I + sigma: F_v = -sum_c sigma_c Abar_cv (the pressure's
 sum_c p Abar_cv is the case sigma = -p I), and its work heats the cell,
 
@@ -72,14 +78,14 @@ acts tangential to the shock (Caramana, Shashkov & Whalen 1998), where the scala
 sigma_yy too and, varying from cell to cell with h_c, pushes distorted cells' vertices along y;
 rigid rotation and translation have eps = 0.
 
-Lagged at u^n instead (mu_c = rho h (c1 c + c2 h |div_c u^n|) and the switch div_c u^n < 0, the
-sensor's divergence; :attr:`Pressure.tensor_lag`, for measuring) the stress is linear in
+Lagged at u^n instead (mu_c = rho h (c1 c + c2 h |div_c u^n|) where div_c u^n < 0, the
+sensor's divergence, else 0; :attr:`Pressure.tensor_lag`, for measuring) the stress is linear in
 u^theta: Newton takes 2.0 iterations per step against 2.5-2.95, 10-25 % less CPU, but the
 plateaus are worse where the shock enters a cell within the step (its u^n compression is still
 small): planar Noh 100 +2.33 % against +1.56 %, Sod 400 L1 1.573e-3 against 1.528e-3
-(benchmarks/bench_viscosity.py). The preconditioner's pressure row gets theta dt (ta + 2 tb x)
-A A^T (mu / V^n = ta + tb x, x = -div u^theta; exact for a planar compression, where
-|sym H|^2 = (tr H)^2), as q's linear and quadratic parts do.
+(benchmarks/bench_viscosity.py). The preconditioner's pressure row gets theta dt d(tv x)/dx A A^T
+(tv = mu / V^n = ta min(1, ts x) + tb x, x = -div u^theta, ts = h / (s_r c); exact for a
+planar compression, where |sym H|^2 = (tr H)^2), as q's linear and quadratic parts do.
 """
 
 from __future__ import annotations
@@ -87,6 +93,10 @@ from __future__ import annotations
 import numpy as np
 
 from flipfem.grid.operators import cell_to_vertex
+
+#: s_r: the compression Du / c over which the tensor viscosity's linear term ramps in (module
+#: docstring)
+LINEAR_RAMP = 0.02
 
 
 class Pressure:
@@ -119,12 +129,14 @@ class Pressure:
         if grid.shocked is not None and grid.shocked.any():   # the cell's own volume there
             self.r = np.where(grid.shocked, 1.0, self.r)
             if (self.c1 > 0.0 or self.c2 > 0.0) and self.tensor:
-                # sigma = tv sym(H), tv = mu / V^n = ta + tb max(0, -div u^theta) where
-                # div u^theta < 0 (ts = 1), or lagged at u^n (ts = 0, tb = 0; module docstring)
+                # sigma = tv sym(H), tv = mu / V^n = ta min(1, ts x) + tb x, x = max(0,
+                # -div u^theta), ts = h / (s_r c); or lagged at u^n (ts = 0, tb = 0: tv = ta;
+                # module docstring)
                 rho = self.m / self.v0
                 h = self.v0 ** (1.0 / self.d)
                 flag = grid.shocked.astype(float)
-                lin = flag * rho * h * self.c1 * grid.signal_speed / self.v0
+                c = grid.signal_speed
+                lin = flag * rho * h * self.c1 * c / self.v0
                 quad = flag * rho * h * h * self.c2 / self.v0
                 if self.tensor_lag:
                     un = grid.u0[self.cell_dofs]                       # (n, 2^d, d)
@@ -132,7 +144,9 @@ class Pressure:
                     self.tv = np.stack([np.where(div < 0.0, lin + quad * np.abs(div), 0.0),
                                         np.zeros_like(lin), np.zeros_like(lin)], axis=1)
                 else:
-                    self.tv = np.stack([lin, quad, flag], axis=1)
+                    ramp = flag * h / (LINEAR_RAMP * np.where(c > 0.0, c, np.inf))
+                    self.tv = np.stack([lin, quad, np.where(flag > 0.0, ramp + 1e-300, 0.0)],
+                                       axis=1)
                 self.tv = np.ascontiguousarray(self.tv)
             elif self.c1 > 0.0 or self.c2 > 0.0:
                 # q = qa (x / dt)^2 + qb x / dt, x = max(0, V^n - V^{n+1})
@@ -155,7 +169,7 @@ class Pressure:
         """mu_c / V_c^n at the divergences div_c u^theta = (V^{n+1} - V^n) / (dt V^n)."""
         ta, tb, ts = self.tv.T
         x = np.maximum(-div, 0.0)
-        return np.where((ts > 0.0) & (div >= 0.0), 0.0, ta + tb * x)
+        return np.where(ts > 0.0, ta * np.minimum(1.0, ts * x), ta) + tb * x
 
     def stress(self, geo) -> tuple[np.ndarray, np.ndarray] | None:
         """The tensor viscosity's sigma_c (n, d, d) and H_c (n, d, d) at the geometry ``geo``
