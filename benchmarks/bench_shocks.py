@@ -302,8 +302,12 @@ def _plot_planar(runs, cells, saltzman_cells) -> None:
 
 DATA = Path(__file__).resolve().parent / "data"
 MHD_CASES = {"Brio-Wu": shocks.BRIO_WU, "Ryu-Jones 2a": shocks.RYU_JONES_2A}
-MHD_VARIANTS = {"defaults": (), "sensor off": ("solver.shock_compression=0",),
-                "volumes scaled": ("solver.shock_volumes=scaled",),
+MHD_VARIANTS = {"defaults": (),
+                "sensor 0.05, no viscosity (before)": (
+                    "solver.shock_compression=0.05", "solver.viscosity_linear=0",
+                    "solver.viscosity_quadratic=0"),
+                "no viscosity": ("solver.viscosity_linear=0", "solver.viscosity_quadratic=0"),
+                "sensor off": ("solver.shock_compression=0",),
                 "field interpolated": ("solver.field_transfer=interpolate",)}
 
 
@@ -313,9 +317,10 @@ def mhd(cells, plot=False) -> int:
     lines += ["", "The `brio_wu` and `ryu_jones_2a` scenes (x periodic, the tube meeting its "
               "mirror image at the seam; n columns along the measured window of length 1, two "
               "cells across, one more in z for RJ2a's 2.5D, 4 x 4 (x 1) particles per cell, "
-              "CFL 0.5, the shock sensor 0.05; variants: the sensor off, the shocked cells' "
-              "particle volumes scaled (`solver.shock_volumes`), the field transfer "
-              "`interpolate`, the default before `flux`) against the Athena++ "
+              "CFL 0.5, the shock sensor 0.02 with the viscosity c1 = 0.25, c2 = 0.5; variants: "
+              "the scenes before (sensor 0.05, no viscosity), no viscosity, the sensor off, "
+              "the field transfer `interpolate`, the default before `flux`) against the "
+              "Athena++ "
               "references of "
               "benchmarks/data/ (12800 cells, PLM + HLLD, averaged onto the same columns; "
               "benchmarks/data/README.md). flipfem/run/shocks.py, run_mhd_tube. L1: (1/n) "

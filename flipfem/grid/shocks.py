@@ -7,7 +7,9 @@ compression that is strong on the cell's own scale and dominates the gradient:
 
 with c_c the cell's signal speed, sqrt(gamma (gamma - 1) e_c + |B_c|^2 / rho_c) (the fast
 speed's upper bound), and s_0 = ``solver.shock_compression`` (0, the default: never; the
-shock scenes sod, brio_wu, noh, orszag_tang and benchmarks/shock_tube.toml set 0.05). It is
+shock scenes sod, noh, orszag_tang and benchmarks/shock_tube.toml set 0.05, the MHD tubes
+brio_wu and ryu_jones_2a 0.02, since a slow shock compresses little against the fast
+speed). It is
 off by default because the switch of the equation-of-state volume in a flagged cell is a
 pressure jump of the particles' volume noise (about 1 % of p): in the confined eddy at
 acoustic CFL 32 (Mach 0.077) the corners' grid-scale compressions trip the sensor from step
