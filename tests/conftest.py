@@ -146,6 +146,7 @@ LONG_TESTS = (
     "tests/test_shocks.py::test_sod_plateau_and_convergence",
     "tests/test_shocks.py::test_sedov_blast_radius_symmetry_and_undisturbed_gas",
     "tests/test_shocks.py::test_noh_planar_plateau_shock_and_wall_heating",
+    "tests/test_shocks.py::test_noh_cylindrical_plateau_radius_and_wall_heating",
     "tests/test_shocks.py::test_saltzman_piston_shock_stays_planar_on_the_skewed_mesh",
     "tests/test_tradeoff.py::test_one_tiny_loop_case_end_to_end",
     "tests/test_viscosity.py::test_sod_with_the_tensor_viscosity_is_close_to_the_scalar_one",

@@ -251,6 +251,26 @@ def test_noh_planar_plateau_shock_and_wall_heating():
     assert m.min_energy > 0.0
 
 
+def test_noh_cylindrical_plateau_radius_and_wall_heating():
+    """Noh's cylindrical implosion (the ``noh`` scene, gamma 5/3, t = 0.6) on 50 x 50 cells of
+    the quadrant: the plateau 0.25-0.75 of the shock radius within 5 % of the exact 16
+    (measured -3.0 %; at 100^2 -0.0 %), its worst radial bin within 9 % (5.9 %), the shock
+    radius within 8 % of 0.2 (+5.0 %: half a bin of 1/50), the wall heating at the axis between
+    0.6 and 1 of 16 (0.783), the energy within 1e-3 (-2.3e-4) and every particle energy
+    positive. Without the artificial viscosity the plateau is +14.3 % (worst bin 31 %), the
+    axis 1.34 of 16, the radius -5 % and the energy -3.8e-3; with the scene's c2 = 0.5 before,
+    -7.3 %."""
+    m = shocks.run_noh(50)
+    print(f"Noh 50^2: plateau {m.plateau:+.4f}, worst {m.plateau_worst:.4f}, axis "
+          f"{m.axis_density:.3f}, radius {m.shock_radius:.3f}, dE {m.energy_drift:+.1e}, "
+          f"min e {m.min_energy:.3g}")
+    assert abs(m.plateau) < 0.05 and m.plateau_worst < 0.09
+    assert abs(m.shock_radius - 1.0) < 0.08
+    assert 0.6 < m.axis_density < 1.0
+    assert abs(m.energy_drift) < 1e-3
+    assert m.min_energy > 0.0
+
+
 def test_saltzman_piston_shock_stays_planar_on_the_skewed_mesh():
     """Saltzman's piston in the piston's frame (the ``saltzman`` scene at 50 x 5 cells,
     mesh.skew = 1: cells sheared by up to 45 degrees, 30 at the shock's x = 0.2 at t = 0.6):
@@ -286,15 +306,16 @@ def test_brio_wu_against_athena():
     """Brio-Wu (the ``brio_wu`` scene, 200 columns along the window [0.5, 1.5], t = 0.1)
     against the Athena++ reference (12800 cells, benchmarks/data/README.md), measured: the box
     mean of B_x constant to 1.8e-13 over the run (bound 1e-10) and every cell's B_x within
-    9.0e-12 of 0.75 (bound 1e-9); the undisturbed states' B_y within 2.1e-5 of +-1 (bound
+    1.0e-10 of 0.75 (bound 1e-9); the undisturbed states' B_y within 1.0e-5 of +-1 (bound
     1e-4: with the field transfer "interpolate" the flux it lost came back as a uniform field,
     -0.6 % here and -1.2 % at 400 columns); the plateau behind the left fast rarefaction rho
-    -0.27 %, p -0.60 % (bounds 1 %, 1.5 %), the one behind the slow shock rho -0.56 %, B_y
-    -0.86 % (bounds 1 %, 1.5 %); between the contact and the slow shock rho -3.7 % (bound 5 %;
-    -9.9 % before the shocked cells' particle volumes were scaled to their deposit and the
-    flux transfer); the left fast rarefaction and the contact within 0.10 columns (bound 0.5),
-    the compound wave 0.72 (bound 1), the slow shock -0.53 (bound 1; -6.9 before); L1 rho
-    8.68e-3, B_y 2.03e-2 (bounds 1.1e-2, 2.6e-2; before 1.09e-2, 2.56e-2)."""
+    -0.05 %, p -0.13 % (bounds 1 %, 1.5 %), the one behind the slow shock rho +0.21 %, B_y
+    +0.36 % (bounds 1 %, 1.5 %); between the contact and the slow shock rho -2.5 % (bound 4 %;
+    -3.7 % with the sensor at 0.05 and no viscosity, -9.9 % before the shocked cells'
+    particle volumes were scaled to their deposit and the flux transfer); the left fast
+    rarefaction and the contact within 0.07 columns (bound 0.5), the compound wave 0.44 and the
+    slow shock 0.21 (bound 1; -6.9 before); L1 rho 7.45e-3, B_y 1.06e-2 (bounds 8.3e-3,
+    1.3e-2; with the sensor at 0.05 and no viscosity 8.68e-3, 2.03e-2)."""
     P = shocks.BRIO_WU
     m = shocks.run_mhd_tube(P, 200, _mhd_reference(P))
     pl = {k: {v: a / b - 1.0 for v, (a, b) in row.items() if abs(b) > 1e-3}
@@ -306,30 +327,33 @@ def test_brio_wu_against_athena():
     assert abs(pl["rarefaction | compound"]["p"]) < 0.015
     assert abs(pl["slow shock | rarefaction"]["rho"]) < 0.01
     assert abs(pl["slow shock | rarefaction"]["by"]) < 0.015
-    assert abs(pl["contact | slow shock"]["rho"]) < 0.05
+    assert abs(pl["contact | slow shock"]["rho"]) < 0.04
     for w in ("fast rarefaction (left)", "contact"):
         assert abs(m.waves[w][0] - m.waves[w][1]) * m.cells < 0.5
     for w in ("slow compound", "slow shock"):
         assert abs(m.waves[w][0] - m.waves[w][1]) * m.cells < 1.0
-    assert m.l1_density < 1.1e-2 and m.l1_field_y < 2.6e-2
+    assert m.l1_density < 8.3e-3 and m.l1_field_y < 1.3e-2
 
 
 def test_ryu_jones_2a_against_athena():
-    """Ryu-Jones 2a (the ``ryu_jones_2a`` scene, 2.5D, 100 columns along the window
+    """Ryu-Jones 2a (the ``ryu_jones_2a`` scene, 2.5D, 200 columns along the window
     [0.7, 1.7], t = 0.2) against the Athena++ reference (12800 cells), measured: the box mean of
-    B_x constant to 3.0e-14 (bound 1e-10), every cell's within 3.2e-12 (bound 1e-9); the six
-    plateaus' rho, p and B_y within 1.04 % of the reference (bound 2 %), B_z within 2.14 %
-    (bound 4 %: the narrow plateau between the left slow shock and the contact, 3.5 columns);
-    all seven waves (fast shocks, rotational discontinuities, slow shocks, contact) within 0.61
-    columns (bound 1); L1 rho 1.02e-2, B_y 1.37e-2 (bounds 1.3e-2, 1.7e-2)."""
+    B_x constant to 9.2e-14 (bound 1e-10), every cell's within 1.4e-11 (bound 1e-9); the six
+    plateaus' rho, p and B_y within 0.25 % of the reference (bound 1 %), B_z within 0.59 %
+    (bound 2 %: the narrow plateau between the left slow shock and the contact, 7 columns);
+    all seven waves (fast shocks, rotational discontinuities, slow shocks, contact) within 0.86
+    columns (bound 1: the rotational discontinuities, which nothing steepens); L1 rho 5.72e-3,
+    B_y 6.70e-3 (bounds 6.3e-3, 7.4e-3; with the sensor at 0.05 and no viscosity 7.38e-3,
+    8.67e-3). At 100 columns the linear viscosity spreads the right fast shock over the
+    2.5-column "right" plateau (p +2.5 % there)."""
     P = shocks.RYU_JONES_2A
-    m = shocks.run_mhd_tube(P, 100, _mhd_reference(P))
-    print(m.plateaus, m.waves, m.l1_density, m.l1_field_y, m.field_x_drift)
+    m = shocks.run_mhd_tube(P, 200, _mhd_reference(P))
+    print(m.plateaus, m.waves, m.l1_density, m.l1_field_y, m.field_x_drift, m.field_x_spread)
     assert m.field_x_drift < 1e-10 and m.field_x_spread < 1e-9
     for row in m.plateaus.values():
         for v in ("rho", "p", "by"):
-            assert abs(row[v][0] / row[v][1] - 1.0) < 0.02, (row, v)
-        assert abs(row["bz"][0] / row["bz"][1] - 1.0) < 0.04
+            assert abs(row[v][0] / row[v][1] - 1.0) < 0.01, (row, v)
+        assert abs(row["bz"][0] / row["bz"][1] - 1.0) < 0.02
     for w, (a, b) in m.waves.items():
         assert abs(a - b) * m.cells < 1.0, w
-    assert m.l1_density < 1.3e-2 and m.l1_field_y < 1.7e-2
+    assert m.l1_density < 6.3e-3 and m.l1_field_y < 7.4e-3
