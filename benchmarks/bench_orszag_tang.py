@@ -8,11 +8,12 @@ onto n^2 cells (Athena++ itself at 128^2: 2.46 %), the kinetic and magnetic ener
 the reference's, the total energy drift over the run, the steps, Newton and Krylov iterations,
 and CPU seconds. The density is the particles' cell deposit m_c / V_c in logical order (axis 0
 x, as the reference). Writes RESULTS.md "Orszag-Tang against Athena++" and, with ``--plot``,
-docs/orszag_tang.png (flipfem beside the reference at the largest n).
+docs/orszag_tang.png (a row per n: the runs beside the reference).
 
 Usage::
 
     .venv/bin/python benchmarks/bench_orszag_tang.py [--cells 128] [--variants defaults,off]
+    .venv/bin/python benchmarks/bench_orszag_tang.py --cells 128:defaults,off 256:defaults
 """
 
 from __future__ import annotations
@@ -41,7 +42,8 @@ VARIANTS = {"defaults": (), "always": ("solver.field_heating=always",),
             "no_viscosity": ("solver.viscosity_quadratic=0",),
             "linear_viscosity": ("solver.viscosity_linear=0.5", "solver.viscosity_quadratic=1"),
             "interpolate": ("solver.field_transfer=interpolate",),
-            "scaled": ("solver.shock_volumes=scaled",)}
+            "scaled": ("solver.shock_volumes=scaled",),
+            "control_3x3": ("particles.per_cell=[3, 3]", "control.enabled=true")}
 LABEL = {"defaults": "defaults (shock sensor, viscosity c2 = 0.5, heating in shocked steps, "
                      "field transfer flux)",
          "always": "heating in every step",
@@ -49,7 +51,8 @@ LABEL = {"defaults": "defaults (shock sensor, viscosity c2 = 0.5, heating in sho
          "no_viscosity": "no artificial viscosity (the scene's c2 = 0.5 set to 0)",
          "linear_viscosity": "artificial viscosity c1 = 0.5, c2 = 1",
          "interpolate": "field transfer interpolate (the default before flux)",
-         "scaled": "the shocked cells' particle volumes scaled, not from the cell density"}
+         "scaled": "the shocked cells' particle volumes scaled, not from the cell density",
+         "control_3x3": "3 x 3 particles per cell and particle control (every 10 steps)"}
 
 
 def run(n: int, extra=()) -> dict:
@@ -59,8 +62,13 @@ def run(n: int, extra=()) -> dict:
                                                          "output.fields_every=0", *extra]))
     e0 = sim.totals()
     newton = krylov = shocked = 0
+    stopped = None
     while sim.t < sim.scene.time.end * (1 - 1e-12):
-        out = sim.advance(dt_max=sim.scene.time.end - sim.t)
+        try:
+            out = sim.advance(dt_max=sim.scene.time.end - sim.t)
+        except simulation.STEP_ERRORS as exc:
+            stopped = f"stops at step {sim.step + 1}, t = {sim.t:.3f}: {exc}"
+            break
         newton += out["snes_iterations"]
         krylov += out["krylov_iterations"]
         shocked = max(shocked, out.get("shocked_cells", 0))
@@ -73,31 +81,62 @@ def run(n: int, extra=()) -> dict:
     steps = sim.step
     sim.destroy()
     return {"rho": field, "e0": e0, "e1": e1, "steps": steps, "newton": newton,
-            "krylov": krylov, "max_shocked": shocked,
+            "stopped": stopped, "krylov": krylov, "max_shocked": shocked,
             "cpu": sim.comm.allreduce(time.process_time() - c0, op=MPI.SUM),
             "wall": time.perf_counter() - w0}
 
 
+def ripple(rho: np.ndarray, rref: np.ndarray, y: float = 0.3125) -> float:
+    """The largest grid-scale ripple of the density along the line y = ``y`` (the mean of the
+    two rows of cells beside it): the error rho - rho_ref minus its 5-cell running mean
+    (periodic), more than 3 cells from the reference's jumps (cells whose neighbour differs
+    by more than 0.02), where a shock's own displacement would count."""
+    n = rho.shape[1]
+    j = round(y * n)
+    f, g = 0.5 * (rho[:, j - 1] + rho[:, j]), 0.5 * (rref[:, j - 1] + rref[:, j])
+    e = f - g
+    high = e - np.convolve(np.r_[e[-2:], e, e[:2]], np.ones(5) / 5, "valid")
+    jump = np.abs(np.roll(g, -1) - g) > 0.02
+    near = np.zeros(e.size, dtype=bool)
+    for k in range(-3, 4):
+        near |= np.roll(jump, k)
+    return float(np.abs(high[~near]).max())
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cells", default="128")
+    ap.add_argument("--cells", default=["128"], nargs="+",
+                    help="n[,n...] (with --variants) or n:variant[,variant...], one per n")
     ap.add_argument("--variants", default="defaults,always,off")
     ap.add_argument("--plot", action="store_true")
+    ap.add_argument("--save", help="write each run's density to this .npz")
     a = ap.parse_args(argv)
+    runs = []
+    for item in a.cells:
+        cells, _, variants = item.partition(":")
+        runs += [(int(n), (variants or a.variants).split(",")) for n in cells.split(",")]
     ref = np.load(REFERENCE)
     rows, kept = [], {}
-    for n in (int(c) for c in a.cells.split(",")):
+    for n, variants in runs:
         rref = ref[f"rho_{n}"]
-        for v in a.variants.split(","):
+        for v in variants:
             r = run(n, VARIANTS[v])
+            kept[(n, v)] = r
+            if r["stopped"]:
+                rows.append([f"{n}^2", LABEL[v], r["stopped"], *["-"] * 4, str(r["steps"]),
+                             f"{r['newton'] / max(r['steps'], 1):.2f}",
+                             f"{r['krylov'] / max(r['steps'], 1):.1f}", str(r["max_shocked"]),
+                             f"{r['cpu']:.1f} / {r['wall']:.1f}"])
+                print(rows[-1], flush=True)
+                continue
             err = float(np.mean(np.abs(r["rho"] - rref)) / np.mean(rref))
             e0, e1 = r["e0"], r["e1"]
-            kept[(n, v)] = r
             rows.append([f"{n}^2", LABEL[v], f"{100 * err:.2f} %",
                          f"{100 * (e1['kinetic'] / float(ref['kinetic']) - 1):+.1f} %",
                          f"{100 * (e1['magnetic'] / float(ref['magnetic']) - 1):+.1f} %",
                          f"{(e1['total'] - e0['total']) / e0['total']:+.2e}",
-                         str(r["steps"]), f"{r['newton'] / r['steps']:.2f}",
+                         f"{ripple(r['rho'], rref):.4f}", str(r["steps"]),
+                         f"{r['newton'] / r['steps']:.2f}",
                          f"{r['krylov'] / r['steps']:.1f}", str(r["max_shocked"]),
                          f"{r['cpu']:.1f} / {r['wall']:.1f}"])
             print(rows[-1], flush=True)
@@ -108,40 +147,55 @@ def main(argv=None) -> int:
                   "(benchmarks/data/README.md; Athena++ at 128^2: 2.46 %, kinetic -2.4 %, "
                   "magnetic -2.6 %, 4.6 CPU s). L1: mean |rho - rho_ref| / mean rho_ref; "
                   "kinetic, magnetic: at t = 0.5 against the reference's; dE: the total "
-                  "energy's drift over the run; shocked: the most cells the shock sensor "
-                  "flagged in a step.", ""]
+                  "energy's drift over the run; ripple: the largest grid-scale ripple of the "
+                  "density along y = 0.3125 (`ripple`: the error minus its 5-cell running "
+                  "mean, more than 3 cells from the reference's jumps; target 0.005); "
+                  "shocked: the most cells the shock sensor flagged in a step.", ""]
         lines += table(["cells", "variant", "L1 density", "kinetic", "magnetic", "dE / E",
-                        "steps", "Newton / step", "Krylov / step", "shocked",
+                        "ripple", "steps", "Newton / step", "Krylov / step", "shocked",
                         "CPU / wall s"], rows)
         write_section("Orszag-Tang against Athena++", lines)
+        if a.save:
+            np.savez(a.save, **{f"rho_{n}_{v}": r["rho"] for (n, v), r in kept.items()})
         if a.plot:
-            n = max(k[0] for k in kept)
-            _plot(kept, n, ref[f"rho_{n}"])
+            _plot(kept, ref)
     return 0
 
 
-def _plot(kept, n, rref) -> None:
+def _plot(kept: dict, ref) -> None:
+    """docs/orszag_tang.png: a row per resolution, its runs (``kept``: (n, variant) -> the
+    run's figures) beside Athena++'s 512^2 averaged onto n^2."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = [(LABEL[v], kept[(n, v)]["rho"]) for v in VARIANTS if (n, v) in kept]
-    panels.append(("Athena++ 512^2, averaged", rref))
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4.2))
-    lo, hi = float(rref.min()), float(rref.max())
-    for ax, (title, rho) in zip(np.atleast_1d(axes), panels, strict=True):
-        im = ax.imshow(rho.T, origin="lower", extent=(0, 1, 0, 1), vmin=lo, vmax=hi,
-                       cmap="viridis")
-        err = np.mean(np.abs(rho - rref)) / np.mean(rref)
-        label = textwrap.fill(title, 30)
-        ax.set_title(f"{label}\nL1 {100 * err:.2f} %" if rho is not rref else label,
-                     fontsize=9)
-        ax.set_xticks([0, 0.5, 1])
-        ax.set_yticks([0, 0.5, 1])
-    fig.colorbar(im, ax=np.atleast_1d(axes).tolist(), shrink=0.8, label="density")
-    fig.suptitle(f"Orszag-Tang, density at t = 0.5, {n}^2 cells", fontsize=11)
-    fig.savefig(HERE.parent / "docs" / "orszag_tang.png", dpi=100, bbox_inches="tight")
+    sizes = sorted({n for n, _ in kept})
+    rows = [[(LABEL[v], kept[(n, v)]["rho"]) for v in VARIANTS
+             if (n, v) in kept and not kept[(n, v)]["stopped"]] for n in sizes]
+    ncol = 1 + max(len(r) for r in rows)
+    fig, axes = plt.subplots(len(sizes), ncol, figsize=(3.2 * ncol, 3.4 * len(sizes)),
+                             squeeze=False)
+    for n, row, line in zip(sizes, rows, axes, strict=True):
+        rref = ref[f"rho_{n}"]
+        lo, hi = float(rref.min()), float(rref.max())
+        for k, ax in enumerate(line):
+            if k > len(row):
+                ax.axis("off")
+                continue
+            title, rho = row[k] if k < len(row) else ("Athena++ 512^2, averaged", rref)
+            im = ax.imshow(rho.T, origin="lower", extent=(0, 1, 0, 1), vmin=lo, vmax=hi,
+                           cmap="viridis")
+            label = f"{n}^2: " + textwrap.fill(title, 26)
+            if k < len(row):
+                err = np.mean(np.abs(rho - rref)) / np.mean(rref)
+                label += f"\nL1 {100 * err:.2f} %"
+            ax.set_title(label, fontsize=8)
+            ax.set_xticks([0, 0.5, 1])
+            ax.set_yticks([0, 0.5, 1])
+        fig.colorbar(im, ax=line.tolist(), shrink=0.8, label="density")
+    fig.suptitle("Orszag-Tang, density at t = 0.5", fontsize=11)
+    fig.savefig(HERE.parent / "docs" / "orszag_tang.png", dpi=90, bbox_inches="tight")
 
 
 if __name__ == "__main__":

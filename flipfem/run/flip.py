@@ -387,7 +387,9 @@ class Transfer:
         self._ksp.reset()   # its CG vectors are not held through the step (0.1 KB per cell)
         if reason <= 0:
             raise RuntimeError(f"mass-matrix solve failed (KSP reason "
-                               f"{reason}): a vertex without particles?")
+                               f"{reason}): a vertex without particles? Particle control "
+                               f"(control.enabled = true, at least 3^d particles per cell) "
+                               f"refills the cells that empty")
         pf = self.lm.periodic_fold
         arr = out.x.array.reshape(-1, self.d)
         if pf.active:
