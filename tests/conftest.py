@@ -130,6 +130,7 @@ LONG_TESTS = (
     "tests/test_plot.py::test_slice_of_a_3d_run",
     "tests/test_preconditioner.py::test_assembled_jacobian_approximation_is_close",
     "tests/test_preconditioner.py::test_schur_preconditioner_gives_the_same_step",
+    "tests/test_preconditioner.py::test_schur_preconditioner_with_the_smoother_gives_the_same_step",
     "tests/test_residual.py::test_compiled_residual_equals_reference",
     "tests/test_resistive.py::test_resistive_decay_of_a_sine_field_converges_at_second_order",
     "tests/test_resistive.py::test_tearing_mode_grows_at_the_resistive_eigenvalue",

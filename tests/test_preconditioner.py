@@ -61,6 +61,25 @@ def test_schur_preconditioner_gives_the_same_step(name):
 
 
 @pytest.mark.mpi
+@pytest.mark.parametrize("name", ["kelvin_helmholtz", "default"])
+def test_schur_preconditioner_with_the_smoother_gives_the_same_step(name):
+    """``-flipfem_step_smooth_ksp_max_it 1`` (Chebyshev sweeps on the assembled P, consistent
+    mass included, around the V-cycle): the same step as block Jacobi at CFL 4 (as above; the
+    option's path used to fail in its set-up, on a name deleted before it was used)."""
+    extra = ["time.cfl=4.0"]
+    u_ref, _ = one_step(name, "block_jacobi", extra)
+    opts = PETSc.Options()
+    opts.setValue("flipfem_step_smooth_ksp_max_it", "1")
+    try:
+        u, info = one_step(name, "schur_hypre", extra)
+    finally:
+        opts.delValue("flipfem_step_smooth_ksp_max_it")
+    assert info["snes_iterations"] >= 1
+    scale = float(np.abs(u_ref).max())
+    assert float(np.abs(u - u_ref).max()) <= 1e-6 * scale
+
+
+@pytest.mark.mpi
 def test_schur_preconditioner_needs_fewer_krylov_iterations_at_large_steps():
     """KH at CFL 16 on 16 x 16 cells: the Schur-complement AMG preconditioner needs at most half
     the Krylov iterations of block Jacobi (measured 19.5 against 115.5 at CFL 8; block Jacobi's

@@ -433,7 +433,7 @@ class SchurAMG(_Reduced):
         if rows is not None:
             # only the scaled C D^-1/2 is held (C itself is not kept: :meth:`coarse`)
             Cs = self.C = ops.matrix_C(rows)
-            del rows, parts
+            del rows
             x, y = Cs.createVecs()              # x: velocity layout, y: cell rows
             x.getArray()[:] = np.repeat(self.dsqrt.ravel(), self.d)
             Cs.diagonalScale(R=x)
