@@ -45,19 +45,33 @@ def one_step(name, preconditioner, extra=(), steps=1):
     return u_all, info
 
 
-@pytest.mark.mpi
-@pytest.mark.parametrize("name", list(SCENES))
-def test_schur_preconditioner_gives_the_same_step(name):
-    """Walls, periodic faces, gravity, the field (2D and 3D): one step at CFL 4 with the Schur
-    preconditioner equals the block-Jacobi step to the Newton tolerance (snes_rtol 1e-10: the
-    grid velocities agree to 1e-6 of their scale, far below any physical change in a step)."""
+def _same_step_as_block_jacobi(name, options=()):
+    """One step at CFL 4 with the Schur preconditioner (and the PETSc ``options``, set for
+    that run only) against the block-Jacobi step: equal to the Newton tolerance (snes_rtol
+    1e-10: the grid velocities agree to 1e-6 of their scale, far below any physical change
+    in a step)."""
     extra = ["time.cfl=4.0"]
     u_ref, info_ref = one_step(name, "block_jacobi", extra)
-    u, info = one_step(name, "schur_hypre", extra)
+    opts = PETSc.Options()
+    for key, value in options:
+        opts.setValue(key, value)
+    try:
+        u, info = one_step(name, "schur_hypre", extra)
+    finally:
+        for key, _ in options:
+            opts.delValue(key)
     assert info["snes_iterations"] >= 1 and info_ref["snes_iterations"] >= 1
     scale = float(np.abs(u_ref).max())
     diff = float(np.abs(u - u_ref).max())
     assert diff <= 1e-6 * scale, (diff, scale)
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("name", list(SCENES))
+def test_schur_preconditioner_gives_the_same_step(name):
+    """Walls, periodic faces, gravity, the field (2D and 3D): one step at CFL 4 with the Schur
+    preconditioner equals the block-Jacobi step to the Newton tolerance."""
+    _same_step_as_block_jacobi(name)
 
 
 @pytest.mark.mpi
@@ -66,17 +80,7 @@ def test_schur_preconditioner_with_the_smoother_gives_the_same_step(name):
     """``-flipfem_step_smooth_ksp_max_it 1`` (Chebyshev sweeps on the assembled P, consistent
     mass included, around the V-cycle): the same step as block Jacobi at CFL 4 (as above; the
     option's path used to fail in its set-up, on a name deleted before it was used)."""
-    extra = ["time.cfl=4.0"]
-    u_ref, _ = one_step(name, "block_jacobi", extra)
-    opts = PETSc.Options()
-    opts.setValue("flipfem_step_smooth_ksp_max_it", "1")
-    try:
-        u, info = one_step(name, "schur_hypre", extra)
-    finally:
-        opts.delValue("flipfem_step_smooth_ksp_max_it")
-    assert info["snes_iterations"] >= 1
-    scale = float(np.abs(u_ref).max())
-    assert float(np.abs(u - u_ref).max()) <= 1e-6 * scale
+    _same_step_as_block_jacobi(name, [("flipfem_step_smooth_ksp_max_it", "1")])
 
 
 @pytest.mark.mpi
