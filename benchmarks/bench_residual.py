@@ -144,9 +144,11 @@ def run_case(label, scene_name, n, d, target, args, comm):
 
 
 def copy_store(store):
-    return particles.ParticleStore(**{k: v.copy() if isinstance(v, np.ndarray) else
-                                      {n: a.copy() for n, a in v.items()}
-                                      for k, v in vars(store).items()})
+    def copy(v):
+        if isinstance(v, np.ndarray):
+            return v.copy()
+        return {n: a.copy() for n, a in v.items()} if isinstance(v, dict) else v
+    return particles.ParticleStore(**{k: copy(v) for k, v in vars(store).items()})
 
 
 def whole_steps(scene_name, steps, comm):

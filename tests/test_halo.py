@@ -97,10 +97,10 @@ def test_deep_cell_halo_filter_equals_collective_passes(case, order, comm):
     lq, lt = np.empty((n, m)), np.empty((n, m))
     dh.array[:n] = q
     dh.forward()
-    fused._deep_poly(False, order, dh.array, dh.faces, dh.count, rows, a, b, lq)
+    fused._deep_poly(False, order, dh.array, dh.faces, dh.half_inv, rows, a, b, lq)
     dh.array[:n] = C[:, None] * lq
     dh.forward()
-    fused._deep_poly(True, order, dh.array, dh.faces, dh.count, rows, a, b, lt)
+    fused._deep_poly(True, order, dh.array, dh.faces, dh.half_inv, rows, a, b, lt)
     scale = max(np.abs(want_lt).max(initial=0.0), 1.0)
     np.testing.assert_allclose(lq, want_lq, rtol=0, atol=1e-13)
     np.testing.assert_allclose(lt, want_lt, rtol=0, atol=1e-13 * scale)

@@ -145,8 +145,9 @@ class DeepCellHalo:
     away, two hops, ... (each ring sorted by global index), so that the cells within k hops
     are the first :attr:`rows` [k] rows. :attr:`faces` holds the face neighbours (rows of this
     layout, -1 behind walls) of the cells within ``depth - 1`` hops, :attr:`count` the number
-    of existing face neighbours of every cell of the layout: what the filter's passes in
-    gather form need (:func:`flipfem.grid.physics.fused._pass_L`, ``_pass_LT``).
+    of existing face neighbours of every cell of the layout (:attr:`half_inv`: 1 / (2 count)):
+    what the filter's passes in gather form need (:func:`flipfem.grid.physics.fused._pass_L`,
+    ``_pass_LT``).
     """
 
     def __init__(self, lm, depth: int, m: int):
@@ -185,6 +186,7 @@ class DeepCellHalo:
         self.faces = np.ascontiguousarray(
             np.where(nbr >= 0, row_of[np.maximum(nbr, 0)], -1), dtype=np.int32)
         self.count = np.maximum((nb_all[layout] >= 0).sum(axis=1), 1).astype(np.float64)
+        self.half_inv = 0.5 / self.count
         self.vec = compat.vector(self.map, m)
         self.array = self.vec.array.reshape(-1, m)
         self.depth = depth

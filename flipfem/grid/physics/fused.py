@@ -202,40 +202,85 @@ def _cells3(u, u0, th, dt, cell_dofs, x0, m0, a0, v0, pres, m, e0, p0, r, g1, qv
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _pass_L(src, faces, count, dst):
-    """dst_c = (src_c - sum_{faces nb of c} src_nb / count_c) / 2 (one filter pass, owned
-    cells; no rank has halo cells)."""
+def _pass_L(src, faces, half_inv, dst):
+    """dst_c = src_c / 2 - (1 / (2 count_c)) sum_{faces nb of c} src_nb (one filter pass,
+    owned cells; no rank has halo cells). ``half_inv`` = 1 / (2 count). Accumulated in dst
+    (no per-cell scratch, no division: 2.5x faster than a sum per value in 3D, 12 values per
+    cell; the two values of 2D unrolled, 1.9x)."""
     n, nf = faces.shape
     mm = src.shape[1]
-    for c in range(n):
-        for j in range(mm):
-            t = 0.0
+    if mm == 2:
+        for c in range(n):
+            t0 = 0.0
+            t1 = 0.0
             for a in range(nf):
                 nb = faces[c, a]
                 if nb >= 0:
-                    t += src[nb, j]
-            dst[c, j] = 0.5 * (src[c, j] - t / count[c])
+                    t0 += src[nb, 0]
+                    t1 += src[nb, 1]
+            h = half_inv[c]
+            dst[c, 0] = 0.5 * src[c, 0] - h * t0
+            dst[c, 1] = 0.5 * src[c, 1] - h * t1
+        return
+    for c in range(n):
+        h = half_inv[c]
+        for j in range(mm):
+            dst[c, j] = 0.5 * src[c, j]
+        for a in range(nf):
+            nb = faces[c, a]
+            if nb >= 0:
+                for j in range(mm):
+                    dst[c, j] -= h * src[nb, j]
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _pass_LT(src, faces, count, dst):
+def _pass_LT(src, faces, half_inv, dst):
     """dst = L1^T src in gather form: dst_c = src_c / 2 - sum_{faces nb of c} src_nb /
     (2 count_nb) (the face relation is symmetric: walls on both sides, periodic wrap both
     ways)."""
     n, nf = faces.shape
     mm = src.shape[1]
-    for c in range(n):
-        for j in range(mm):
-            t = 0.0
+    if mm == 2:
+        for c in range(n):
+            t0 = 0.0
+            t1 = 0.0
             for a in range(nf):
                 nb = faces[c, a]
                 if nb >= 0:
-                    t += src[nb, j] / count[nb]
-            dst[c, j] = 0.5 * (src[c, j] - t)
+                    h = half_inv[nb]
+                    t0 += h * src[nb, 0]
+                    t1 += h * src[nb, 1]
+            dst[c, 0] = 0.5 * src[c, 0] - t0
+            dst[c, 1] = 0.5 * src[c, 1] - t1
+        return
+    for c in range(n):
+        for j in range(mm):
+            dst[c, j] = 0.5 * src[c, j]
+        for a in range(nf):
+            nb = faces[c, a]
+            if nb >= 0:
+                h = half_inv[nb]
+                for j in range(mm):
+                    dst[c, j] -= h * src[nb, j]
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _hourglass_local_body(d, nk, nv, order, qh, faces, count, C, gam, cell_dofs, lq, cl,
+def _hourglass_G_T2(gam, cell_dofs, cl, force):
+    """:func:`flipfem.grid.physics.hourglass._force` for quadrilaterals (one mode, two
+    components) unrolled: 2.7x faster."""
+    n = gam.shape[0]
+    for c in range(n):
+        r0 = cl[c, 0]
+        r1 = cl[c, 1]
+        for v in range(4):
+            dof = cell_dofs[c, v]
+            g = gam[c, 0, v]
+            force[dof, 0] -= g * r0
+            force[dof, 1] -= g * r1
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _hourglass_local_body(d, nk, nv, order, qh, faces, half_inv, C, gam, cell_dofs, lq, cl,
                           force):
     """Pass 3 when no rank has halo cells, in gather form: lq = L q (order 1: L1 q; order 2:
     3 L1^2 q - 2 L1^3 q), cl = L^T (C lq) (the same polynomial of L1^T), then
@@ -245,12 +290,12 @@ def _hourglass_local_body(d, nk, nv, order, qh, faces, count, C, gam, cell_dofs,
     mm = nk * d
     w = np.empty((n, mm))
     if order == 1:
-        _pass_L(qh, faces, count, lq)
+        _pass_L(qh, faces, half_inv, lq)
     else:
         a2 = np.empty((n, mm))
-        _pass_L(qh, faces, count, cl)
-        _pass_L(cl, faces, count, a2)
-        _pass_L(a2, faces, count, cl)
+        _pass_L(qh, faces, half_inv, cl)
+        _pass_L(cl, faces, half_inv, a2)
+        _pass_L(a2, faces, half_inv, cl)
         for c in range(n):
             for j in range(mm):
                 lq[c, j] = 3.0 * a2[c, j] - 2.0 * cl[c, j]
@@ -258,49 +303,52 @@ def _hourglass_local_body(d, nk, nv, order, qh, faces, count, C, gam, cell_dofs,
         for j in range(mm):
             w[c, j] = C[c] * lq[c, j]
     if order == 1:
-        _pass_LT(w, faces, count, cl)
+        _pass_LT(w, faces, half_inv, cl)
     else:
-        _pass_LT(w, faces, count, cl)
-        _pass_LT(cl, faces, count, a2)
-        _pass_LT(a2, faces, count, cl)
+        _pass_LT(w, faces, half_inv, cl)
+        _pass_LT(cl, faces, half_inv, a2)
+        _pass_LT(a2, faces, half_inv, cl)
         for c in range(n):
             for j in range(mm):
                 cl[c, j] = 3.0 * a2[c, j] - 2.0 * cl[c, j]
-    _hourglass_G_T(gam, cell_dofs, cl, force)
+    if d == 2:
+        _hourglass_G_T2(gam, cell_dofs, cl, force)
+    else:
+        _hourglass_G_T(gam, cell_dofs, cl, force)
 
 
 @njit(cache=True, error_model="numpy")
-def _hourglass_local2(order, qh, faces, count, C, gam, cell_dofs, lq, cl, force):
+def _hourglass_local2(order, qh, faces, half_inv, C, gam, cell_dofs, lq, cl, force):
     """:func:`_hourglass_local_body` for quadrilaterals (one hourglass mode)."""
-    _hourglass_local_body(2, 1, 4, order, qh, faces, count, C, gam, cell_dofs, lq, cl, force)
+    _hourglass_local_body(2, 1, 4, order, qh, faces, half_inv, C, gam, cell_dofs, lq, cl, force)
 
 
 @njit(cache=True, error_model="numpy")
-def _hourglass_local3(order, qh, faces, count, C, gam, cell_dofs, lq, cl, force):
+def _hourglass_local3(order, qh, faces, half_inv, C, gam, cell_dofs, lq, cl, force):
     """:func:`_hourglass_local_body` for hexahedra (four hourglass modes)."""
-    _hourglass_local_body(3, 4, 8, order, qh, faces, count, C, gam, cell_dofs, lq, cl, force)
+    _hourglass_local_body(3, 4, 8, order, qh, faces, half_inv, C, gam, cell_dofs, lq, cl, force)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _deep_pass(adjoint, src, faces, count, dst):
+def _deep_pass(adjoint, src, faces, half_inv, dst):
     if adjoint:
-        _pass_LT(src, faces, count, dst)
+        _pass_LT(src, faces, half_inv, dst)
     else:
-        _pass_L(src, faces, count, dst)
+        _pass_L(src, faces, half_inv, dst)
 
 
 @njit(cache=True, error_model="numpy")
-def _deep_poly(adjoint, order, src, faces, count, rows, a, b, out):
+def _deep_poly(adjoint, order, src, faces, half_inv, rows, a, b, out):
     """Pass 3 in parallel: out = L src (``adjoint``: L^T src, in gather form) on the owned
     cells from src on the deep cell halo: order 1 one pass; order 2 a = L1 src on the cells
     within 2 hops, b = L1 a within 1, a = L1 b on the owned ones, out = 3 b - 2 a."""
     n, mm = out.shape
     if order == 1:
-        _deep_pass(adjoint, src, faces[:n], count, out)
+        _deep_pass(adjoint, src, faces[:n], half_inv, out)
     else:
-        _deep_pass(adjoint, src, faces[: rows[2]], count, a)
-        _deep_pass(adjoint, a, faces[: rows[1]], count, b)
-        _deep_pass(adjoint, b, faces[:n], count, a)
+        _deep_pass(adjoint, src, faces[: rows[2]], half_inv, a)
+        _deep_pass(adjoint, a, faces[: rows[1]], half_inv, b)
+        _deep_pass(adjoint, b, faces[:n], half_inv, a)
         for c in range(n):
             for j in range(mm):
                 out[c, j] = 3.0 * b[c, j] - 2.0 * a[c, j]
@@ -513,11 +561,11 @@ class FusedResidual:
             if self.deep is not None:  # q, then C L q, over the deep cell halo
                 dh = self.deep
                 dh.forward()
-                _deep_poly(False, flt.order, harr, dh.faces, dh.count, dh.rows, self._da,
+                _deep_poly(False, flt.order, harr, dh.faces, dh.half_inv, dh.rows, self._da,
                            self._db, self.lq)
                 np.multiply(H.C[:, None], self.lq, out=harr[: self._n])
                 dh.forward()
-                _deep_poly(True, flt.order, harr, dh.faces, dh.count, dh.rows, self._da,
+                _deep_poly(True, flt.order, harr, dh.faces, dh.half_inv, dh.rows, self._da,
                            self._db, self.cl)
                 _hourglass_G_T(H.g, self.cell_dofs, self.cl, fa)
             elif self.halo_ghosts:  # the filter's collective passes: one exchange each
@@ -526,7 +574,7 @@ class FusedResidual:
                 _hourglass_G_T(H.g, self.cell_dofs, rh, fa)
             else:
                 local = _hourglass_local2 if d == 2 else _hourglass_local3
-                local(flt.order, harr, flt.faces, flt.count, H.C, H.g, self.cell_dofs,
+                local(flt.order, harr, flt.faces, flt.half_inv, H.C, H.g, self.cell_dofs,
                       self.lq, self.cl, fa)
             H._lq, H._dt = self.lq, dt
         # this rank's cells only: no reduction per residual (the SNES callback turns a local

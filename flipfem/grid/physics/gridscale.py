@@ -80,6 +80,7 @@ class GridScaleFilter:
         order: 1 or 2.
         faces: halo-space indices of the 2d face neighbours, (n_owned, 2d), -1 at walls.
         count: number of existing face neighbours per owned cell, (n_owned,).
+        half_inv: 1 / (2 count), what the compiled residual's passes take.
         diagonal: a rough diagonal of L^T L, for diagonal preconditioners: 1/4 for order 1
             (the value used so far; the spectral mean on a uniform periodic 2D mesh is 5/16),
             1/3 for order 2 (spectral mean 0.34 in 2D, 0.32 in 3D).
@@ -97,6 +98,7 @@ class GridScaleFilter:
         self.faces = np.ascontiguousarray(lm.neighbours[:, faces])   # (n, 2d), -1 at walls
         self.valid = self.faces >= 0
         self.count = np.maximum(self.valid.sum(axis=1), 1).astype(np.float64)
+        self.half_inv = 0.5 / self.count
         self.diagonal = 0.25 if order == 1 else 1.0 / 3.0
 
     def _vector(self, f: np.ndarray):
