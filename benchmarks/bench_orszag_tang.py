@@ -14,6 +14,12 @@ Usage::
 
     .venv/bin/python benchmarks/bench_orszag_tang.py [--cells 128] [--variants defaults,off]
     .venv/bin/python benchmarks/bench_orszag_tang.py --cells 128:defaults,off 256:defaults
+    # the step preconditioner's consistent-mass smoothing, in one process, its own section
+    .venv/bin/python benchmarks/bench_orszag_tang.py --variants defaults,mass_jacobi,\
+        mass_jacobi2 --tag "mass smoothing"
+
+A variant's entries are scene overrides, or PETSc options (``-name=value``) set for its run
+only.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ if __name__ == "__main__":
 import numpy as np
 from _report import header, table, write_section
 from mpi4py import MPI
+from petsc4py import PETSc
 
 from flipfem import scene as scn
 from flipfem.particles import transfer
@@ -43,7 +50,9 @@ VARIANTS = {"defaults": (), "always": ("solver.field_heating=always",),
             "linear_viscosity": ("solver.viscosity_linear=0.5", "solver.viscosity_quadratic=1"),
             "interpolate": ("solver.field_transfer=interpolate",),
             "scaled": ("solver.shock_volumes=scaled",),
-            "control_3x3": ("particles.per_cell=[3, 3]", "control.enabled=true")}
+            "control_3x3": ("particles.per_cell=[3, 3]", "control.enabled=true"),
+            "mass_jacobi": ("-flipfem_step_mass_sweeps=1",),
+            "mass_jacobi2": ("-flipfem_step_mass_sweeps=2",)}
 LABEL = {"defaults": "defaults (shock sensor, viscosity c2 = 0.5, heating in shocked steps, "
                      "field transfer flux)",
          "always": "heating in every step",
@@ -52,11 +61,27 @@ LABEL = {"defaults": "defaults (shock sensor, viscosity c2 = 0.5, heating in sho
          "linear_viscosity": "artificial viscosity c1 = 0.5, c2 = 1",
          "interpolate": "field transfer interpolate (the default before flux)",
          "scaled": "the shocked cells' particle volumes scaled, not from the cell density",
-         "control_3x3": "3 x 3 particles per cell and particle control (every 10 steps)"}
+         "control_3x3": "3 x 3 particles per cell and particle control (every 10 steps)",
+         "mass_jacobi": "step preconditioner with the consistent-mass smoothing, 1 sweep each "
+                        "side",
+         "mass_jacobi2": "step preconditioner with the consistent-mass smoothing, 2 sweeps "
+                         "each side"}
 
 
 def run(n: int, extra=()) -> dict:
     """One run to t = 0.5 and its figures (collective; the density on every rank)."""
+    petsc = dict(e[1:].split("=", 1) for e in extra if e.startswith("-"))
+    opts = PETSc.Options()
+    for k, v in petsc.items():
+        opts[k] = v
+    try:
+        return _run(n, [e for e in extra if not e.startswith("-")])
+    finally:
+        for k in petsc:
+            opts.delValue(k)
+
+
+def _run(n: int, extra) -> dict:
     c0, w0 = time.process_time(), time.perf_counter()
     sim = simulation.Simulation(scn.load("orszag_tang", [f"mesh.cells=[{n}, {n}]",
                                                          "output.fields_every=0", *extra]))
@@ -110,6 +135,8 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", default="defaults,always,off")
     ap.add_argument("--plot", action="store_true")
     ap.add_argument("--save", help="write each run's density to this .npz")
+    ap.add_argument("--tag", default="",
+                    help="name of this run's RESULTS.md section (default: the main one)")
     a = ap.parse_args(argv)
     runs = []
     for item in a.cells:
@@ -141,7 +168,8 @@ def main(argv=None) -> int:
                          f"{r['cpu']:.1f} / {r['wall']:.1f}"])
             print(rows[-1], flush=True)
     if MPI.COMM_WORLD.rank == 0:
-        lines = header("Orszag-Tang against Athena++")
+        title = "Orszag-Tang against Athena++" + (f" ({a.tag})" if a.tag else "")
+        lines = header(title)
         lines += ["", "The `orszag_tang` scene at n^2 cells, 2 x 2 particles per cell, to "
                   "t = 0.5, against Athena++'s 512^2 solution averaged onto n^2 "
                   "(benchmarks/data/README.md; Athena++ at 128^2: 2.46 %, kinetic -2.4 %, "
@@ -154,7 +182,7 @@ def main(argv=None) -> int:
         lines += table(["cells", "variant", "L1 density", "kinetic", "magnetic", "dE / E",
                         "ripple", "steps", "Newton / step", "Krylov / step", "shocked",
                         "CPU / wall s"], rows)
-        write_section("Orszag-Tang against Athena++", lines)
+        write_section(title, lines)
         if a.save:
             np.savez(a.save, **{f"rho_{n}_{v}": r["rho"] for (n, v), r in kept.items()})
         if a.plot:

@@ -21,6 +21,10 @@ Usage::
 
     .venv/bin/python benchmarks/bench_step.py            # writes its section of RESULTS.md
     .venv/bin/python benchmarks/bench_step.py --quick    # 16 x 16 cells, prints only
+    # the consistent-mass smoothing of the Schur preconditioner: off (default), 1, 2 sweeps
+    .venv/bin/python benchmarks/bench_step.py --cfl 0.5,2,8,32 \
+        --preconditioners schur_hypre,schur_hypre_mass,schur_hypre_mass2 \
+        --tag "mass smoothing, KH 64^2"
     # the Newton iteration's initial guess: u^n against the extrapolated last change
     .venv/bin/python benchmarks/bench_step.py --cfl 0.5,8,32 --steps 10 \
         --preconditioners schur_hypre_u0,schur_hypre_extrapolate --tag "predictor, KH 64^2"
@@ -132,6 +136,9 @@ VARIANTS = {
     "schur_hypre_extrapolate": ("schur_hypre", {}, ["solver.predictor='extrapolate'"]),
     "schur_hypre_extrapolate_lag": ("schur_hypre", {"flipfem_step_pc_lag": "true"},
                                     ["solver.predictor='extrapolate'"]),
+    # the consistent-mass smoothing around the V-cycle (default off): 1 or 2 sweeps each side
+    "schur_hypre_mass": ("schur_hypre", {"flipfem_step_mass_sweeps": "1"}),
+    "schur_hypre_mass2": ("schur_hypre", {"flipfem_step_mass_sweeps": "2"}),
 }
 
 

@@ -21,6 +21,7 @@ SCENES = {
     "rayleigh_taylor": ["mesh.cells=[8, 16]", "particles.per_cell=[2, 2]"],
     "field_loop": ["mesh.cells=[16, 8]", "particles.per_cell=[2, 2]"],
     "field_loop_3d": ["mesh.cells=[4, 4, 8]", "particles.per_cell=[2, 2, 2]"],
+    "orszag_tang": ["mesh.cells=[24, 24]"],
 }
 
 
@@ -81,6 +82,40 @@ def test_schur_preconditioner_with_the_smoother_gives_the_same_step(name):
     mass included, around the V-cycle): the same step as block Jacobi at CFL 4 (as above; the
     option's path used to fail in its set-up, on a name deleted before it was used)."""
     _same_step_as_block_jacobi(name, [("flipfem_step_smooth_ksp_max_it", "1")])
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("name", ["kelvin_helmholtz", "default", "field_loop_3d"])
+def test_schur_preconditioner_with_the_mass_sweeps_gives_the_same_step(name):
+    """``-flipfem_step_mass_sweeps 1`` (damped Jacobi sweeps with the consistent mass around
+    the Woodbury inverse, P applied unassembled): walls, the field, 3D, the same step as block
+    Jacobi at CFL 4."""
+    _same_step_as_block_jacobi(name, [("flipfem_step_mass_sweeps", "1")])
+
+
+def _krylov_per_step(name, options, steps=3):
+    opts = PETSc.Options()
+    for key, value in options:
+        opts.setValue(key, value)
+    try:
+        sim = simulation.Simulation(scn.load(name, [*SCENES[name], "output.particles=false"]))
+        krylov = sum(sim.advance()["krylov_iterations"] for _ in range(steps))
+        sim.destroy()
+    finally:
+        for key, _ in options:
+            opts.delValue(key)
+    return krylov / steps
+
+
+@pytest.mark.mpi
+def test_mass_sweeps_hold_the_consistent_mass():
+    """Orszag-Tang at 24^2, its own CFL (shocks forming, MHD, periodic): the Krylov count a
+    step is mostly the lumped diagonal standing in for the consistent mass; one sweep each side
+    cuts it (measured 15.3 -> 8.0 a step over three steps; 128^2, the whole run: 46.9 ->
+    28.0). Limit 0.75 of the count without."""
+    without = _krylov_per_step("orszag_tang", [])
+    with_sweeps = _krylov_per_step("orszag_tang", [("flipfem_step_mass_sweeps", "1")])
+    assert with_sweeps <= 0.75 * without, (with_sweeps, without)
 
 
 @pytest.mark.mpi

@@ -379,6 +379,21 @@ class SchurAMG(_Reduced):
     count at CFL 8, but with the compiled residual each sweep costs more than the iterations it
     saves (benchmarks/RESULTS.md).
 
+    ``-flipfem_step_mass_sweeps k`` (k > 0; with the consistent mass matrix, the smoother
+    above off) holds the consistent mass without assembling P: k damped Jacobi sweeps each
+    side of the Woodbury inverse B = (D + C^T W C)^-1 on P = Pi M Pi + H + C^T W C (H the
+    hourglass diagonal), applied as products with M (assembled once a step) and the held C,
+
+        t <- t + omega J^-1 (r - P t),   J = diag(Pi M Pi) + H + |C|^T W |C| 1,
+
+    t_0 = 0, then t <- t + B (r - P t), then the k sweeps again (omega =
+    ``-flipfem_step_mass_omega``, 0.7; the l1 rows of C^T W C keep the sweep convergent on the
+    wave part at any CFL). Measured (benchmarks/RESULTS.md, "mass smoothing"): Orszag-Tang
+    128^2 46.9 -> 28.0 Krylov iterations a step, 7.6-8.4 % less CPU; KH 64^2 (hydro, walls)
+    4.4 -> 2.4 at CFL 0.5 but no fewer from CFL 2 on, and the sweeps' products cost more than
+    the iterations saved (the solve 50-57 % dearer); 3D field loop 16^3 6.7 -> 4.3 at CFL 1 at
+    the same cost. Off by default for that reason.
+
     ``amg`` is "hypre" (BoomerAMG) or "gamg". Options prefixes: ``flipfem_step_schur_`` (the
     AMG KSP on S), ``flipfem_step_smooth_`` (the smoother).
     """
@@ -397,6 +412,11 @@ class SchurAMG(_Reduced):
         self.exact_hourglass = False
         self._own_mpi = False
         self.C = self.S = self.P = None
+        # the consistent mass by damped Jacobi sweeps around the Woodbury inverse, P applied
+        # without assembly (off by default: it pays only where the mass error dominates)
+        self.mass_sweeps = opts.getInt("flipfem_step_mass_sweeps", 0)
+        self.mass_omega = opts.getReal("flipfem_step_mass_omega", 0.7)
+        self._mw = self._wj = self._mt = self._my = self._mdiag = None
 
     def _new_step(self) -> None:
         if self._own_mpi:
@@ -420,6 +440,18 @@ class SchurAMG(_Reduced):
         # (n, 1): the same for the d components (broadcast), not held d times
         self.dinv = (1.0 / D)[:, None]
         self.dsqrt = np.sqrt(self.dinv)
+        self._mdiag = None
+        if self.mass_sweeps > 0 and self.step.grid.mass_matrix is not None and not self.smooth:
+            M = self._mass()
+            if self._mt is None:
+                self._mt, self._my = M.createVecs()
+            M.getDiagonal(self._my)
+            no = self.step.n_owned
+            hg = (D - self.step.grid.lumped_mass[:no])[:, None]
+            hg[self.ops.slave_mask] = 0.0
+            self._mdiag = self._my.getArray(readonly=True).reshape(-1, self.d) + hg
+            self._hgdiag = hg
+            self._droot = np.sqrt(D)[:, None]
 
     def update(self, geo) -> None:
         """Each Newton iterate: C, W, S (and P) at its moved mesh ``geo``; the AMG set-up."""
@@ -459,6 +491,12 @@ class SchurAMG(_Reduced):
                 self.ksp = self._amg_ksp()
             self.ksp.setOperators(self.S)
             self.ksp.setUp()
+            if self._mdiag is not None:
+                self._mw = w.copy()
+                self._wj = self.mass_omega / (self._mdiag + self._k_l1(w))
+        elif self._mdiag is not None:
+            self._mw = None
+            self._wj = self.mass_omega / self._mdiag
         if self.smooth:
             self.P = self.assemble_P(parts)
             if self.ksp_smooth is None:
@@ -617,6 +655,52 @@ class SchurAMG(_Reduced):
             t = t - self.dsqrt * self._x.getArray(readonly=True).reshape(-1, d)
         return t
 
+    def _k_l1(self, weights) -> np.ndarray:
+        """The l1 row sums of C^T W C bounded from above, |C|^T W |C| 1 (n_owned, d), from the
+        held Cs = C D^-1/2 (|C| = |Cs| D^1/2)."""
+        indptr, indices, vals = self.C.getValuesCSR()
+        A = PETSc.Mat().createAIJ((self.C.getSizes()), csr=(indptr, indices, np.abs(vals)),
+                                  comm=self.comm)
+        A.assemble()
+        xv, yv = A.createVecs()
+        xv.getArray().reshape(-1, self.d)[:] = self._droot
+        A.mult(xv, yv)
+        yv.getArray()[:] *= weights
+        A.multTranspose(yv, xv)
+        out = xv.getArray(readonly=True).reshape(-1, self.d) * self._droot
+        destroy_all(A, xv, yv)
+        return out
+
+    def _apply_P(self, t: np.ndarray) -> np.ndarray:
+        """P t = (Pi M Pi + the hourglass diagonal + C^T W C) t without assembling P (reduced
+        space: t is zero on the slaves), with the held Cs = C D^-1/2: C^T W C t =
+        D^1/2 Cs^T W Cs D^1/2 t."""
+        d = self.d
+        self._mt.getArray().reshape(-1, d)[:] = t
+        self._mpi.mult(self._mt, self._my)
+        out = self._my.getArray(readonly=True).reshape(-1, d) + self._hgdiag * t
+        if self.C is not None:
+            np.multiply(t, self._droot, out=self._x.getArray().reshape(-1, d))
+            self.C.mult(self._x, self._y)
+            y = self._y.getArray()
+            y *= self._mw
+            self.C.multTranspose(self._y, self._x)
+            out += self._x.getArray(readonly=True).reshape(-1, d) * self._droot
+        return out
+
+    def _mass_smoothed(self, rr: np.ndarray) -> np.ndarray:
+        """Symmetric multiplicative: k damped Jacobi sweeps on P (with the consistent mass)
+        from t = 0, t += B (r - P t) with B the Woodbury inverse of D + C^T W C, the k sweeps
+        again (``_wj`` = omega J^-1, the class docstring)."""
+        wj = self._wj
+        t = wj * rr
+        for _ in range(self.mass_sweeps - 1):
+            t += wj * (rr - self._apply_P(t))
+        t += self.coarse(rr - self._apply_P(t))
+        for _ in range(self.mass_sweeps):
+            t += wj * (rr - self._apply_P(t))
+        return t
+
     def _smooth(self, e: np.ndarray) -> np.ndarray:
         self._e.getArray()[:] = e.ravel()
         self.ksp_smooth.solve(self._e, self._v)
@@ -637,6 +721,8 @@ class SchurAMG(_Reduced):
             else:
                 t = self.coarse(rr)
             t = t + self._smooth(self._residual(rr, t))
+        elif self._mdiag is not None:
+            t = self._mass_smoothed(rr)
         else:
             t = self.coarse(rr)
         y.getArray()[:] = self.expand(t, r).ravel()
@@ -662,7 +748,7 @@ class SchurAMG(_Reduced):
         self._destroy_mats()
         self._new_step()
         for name in ("ksp", "ksp_smooth", "_P", "_L", "_Khg", "_x", "_y", "_z", "_v", "_w",
-                     "_e"):
+                     "_e", "_mt", "_my"):
             obj = getattr(self, name)
             if obj is not None:
                 obj.destroy()
