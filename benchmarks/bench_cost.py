@@ -95,8 +95,10 @@ def parse_args(argv=None):
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true",
                    help="small sizes and end times (a few minutes), prints only")
-    p.add_argument("--only", default=None, help="the runs whose label contains this")
-    p.add_argument("--skip", default=None, help="leave out the runs whose label contains this")
+    p.add_argument("--only", default=None,
+                   help="the runs whose label contains this (any case)")
+    p.add_argument("--skip", default=None,
+                   help="leave out the runs whose label contains this (any case)")
     p.add_argument("--no-write", action="store_true", help="print only")
     p.add_argument("--tag", default="", help="name of this run's RESULTS.md section")
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -260,7 +262,9 @@ def main():
                             + (f", {args.tag}" if args.tag else ""))
     with tempfile.TemporaryDirectory(prefix="flipfem-cost-") as tmp:
         for k, (label, athena, scene, sets, cfl) in enumerate(_configs(args.quick)):
-            if (args.only and args.only not in label) or (args.skip and args.skip in label):
+            low = label.lower()   # --only 3D matches field_loop_3d
+            if ((args.only and args.only.lower() not in low)
+                    or (args.skip and args.skip.lower() in low)):
                 continue
             if scene not in warmed:     # compile: a short run of the scene at this size
                 warm = [s for s in sets if not s.startswith("time.end")]
