@@ -158,8 +158,10 @@ def test_mhd_kelvin_helmholtz_growth_stability_and_boost():
     """Field along the flow: B = 0.1 (Alfven Mach number 10, sub-critical): growth within
     5 % of the eigenvalue (measured -0.82 % with the defaults since the moment G2P follows
     the particle volume (-0.47 % before); boosted by 5 V0 the rate changes by < 2 % (measured
-    1.3e-5); B = 0.6 (Alfven Mach 1.7 < 2: stable): the mode does not grow
-    (measured: its amplitude falls to 0.005 of the seed)."""
+    1.3e-5); B = 0.6 (Alfven Mach 1.7 < 2: stable, seeded with the simple shape): the mode
+    does not grow (measured: its amplitude falls from 1.1e-5 to 7.3e-7). Seeded instead with
+    the eigenvalue solve's neutral mode, whose growth rate is +-3e-12 by the machine's
+    rounding, it started at the noise level and the verdict was a coin toss."""
     a, L = 0.05, 0.706611033196
     k = 2 * np.pi / L
     m = eigenmode.fastest(k, 0.5, lambda z: 1 + 0 * z, lambda z: 0.5 * np.tanh(z / a),

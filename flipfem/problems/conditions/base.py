@@ -263,7 +263,7 @@ def _add_mode(p, x, z, k, half, state, profile, ctx):
         u[:, -1] += vz
         return
     mode = _fastest_mode(k, half, profile, ctx, _mode_key(p, ctx))
-    if not (np.isfinite(mode.scale) and mode.sigma.real > 0):
+    if not growing(mode):
         # a stable profile has no growing mode to seed: perturb with the simple shape
         vx, vz = _simple_mode(p["amplitude"], k, x, z, half)
         u[:, 0] += vx
@@ -326,16 +326,23 @@ def _layer_growth(profile_of, quantity="velocity"):
         mode = _fastest_mode(k, 0.5 * ctx.size[-1], profile, ctx, _mode_key(p, ctx))
         kv = np.zeros(d)
         kv[0] = k
-        # a stable layer's eigenvalues are imaginary to the eigenvalue solve's rounding
-        # (+8e-13 for a magnetic RT layer at 1.2 B_c, whose fastest mode has |sigma| 399):
-        # no growth below a relative 1e-8 of |sigma|
-        rate = mode.sigma.real if mode.sigma.real > STABLE_TOLERANCE * abs(mode.sigma) else 0.0
+        rate = mode.sigma.real if growing(mode) else 0.0
         return {"k": kv, "component": d - 1, "quantity": quantity, "rate": rate}
     return growth
 
 
 #: a layer mode whose growth rate is below this fraction of |sigma| is stable (rate 0)
 STABLE_TOLERANCE = 1e-8
+
+
+def growing(mode) -> bool:
+    """Whether an eigenmode grows: a stable layer's eigenvalues are imaginary to the
+    eigenvalue solve's rounding (+8e-13 for a magnetic RT layer at 1.2 B_c, whose fastest mode
+    has |sigma| 399; +2.7e-12 for the MHD KH layer at B = 0.6, |sigma| 1083), and which sign
+    that rounding takes depends on the machine: no growth below a relative
+    :data:`STABLE_TOLERANCE` of |sigma|. A stable profile is seeded with the simple shape, not
+    with such a mode."""
+    return bool(np.isfinite(mode.scale) and mode.sigma.real > STABLE_TOLERANCE * abs(mode.sigma))
 
 
 def position_noise(x: np.ndarray, m: int) -> np.ndarray:

@@ -55,6 +55,7 @@ from flipfem.problems.conditions.base import (
     _pressure,
     _seeding,
     _simple_mode,
+    growing,
     register,
 )
 
@@ -134,7 +135,7 @@ def _state(p, x, ctx):
     env = f if p["envelope"] == "drive" else 1.0
     A, xs = p["amplitude"], x[:, FLOW]
     mode = equatorial_mode(p, ctx) if p["seed"] == "eigenmode" else None
-    if mode is None or not (np.isfinite(mode.scale) and mode.sigma.real > 0):
+    if mode is None or not growing(mode):
         vx, vy = _simple_mode(A, k, x, y, half)      # v_y = 0 on the walls at y ends
         u[:, FLOW] += env * vx
         u[:, ACROSS] += env * vy
@@ -157,7 +158,7 @@ def _potential(p, x, ctx):
     A[:, FLOW] = -p["field"] * y
     if p["seed"] == "eigenmode":
         mode = equatorial_mode(p, ctx)
-        if np.isfinite(mode.scale) and mode.sigma.real > 0:
+        if growing(mode):
             gamma, p0, B0 = ctx.physics.gamma, p["pressure"], p["field"]
             bz = B0 / (gamma * p0 + B0**2) * mode.field("p", y) * p["amplitude"]
             A[:, ACROSS] = np.real(bz / (1j * k) * np.exp(1j * k * x[:, FLOW]))
