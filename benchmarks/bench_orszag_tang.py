@@ -52,7 +52,8 @@ VARIANTS = {"defaults": (), "always": ("solver.field_heating=always",),
             "scaled": ("solver.shock_volumes=scaled",),
             "control_3x3": ("particles.per_cell=[3, 3]", "control.enabled=true"),
             "mass_jacobi": ("-flipfem_step_mass_sweeps=1",),
-            "mass_jacobi2": ("-flipfem_step_mass_sweeps=2",)}
+            "mass_jacobi2": ("-flipfem_step_mass_sweeps=2",),
+            "pc_lag": ("-flipfem_step_pc_lag=true",)}
 LABEL = {"defaults": "defaults (shock sensor, viscosity c2 = 0.5, heating in shocked steps, "
                      "field transfer flux)",
          "always": "heating in every step",
@@ -65,7 +66,9 @@ LABEL = {"defaults": "defaults (shock sensor, viscosity c2 = 0.5, heating in sho
          "mass_jacobi": "step preconditioner with the consistent-mass smoothing, 1 sweep each "
                         "side",
          "mass_jacobi2": "step preconditioner with the consistent-mass smoothing, 2 sweeps "
-                         "each side"}
+                         "each side",
+         "pc_lag": "step preconditioner built once a step (at u^n), not at every Newton "
+                   "iterate"}
 
 
 def run(n: int, extra=()) -> dict:
