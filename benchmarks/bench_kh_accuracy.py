@@ -1,6 +1,6 @@
 """CPU seconds at equal accuracy: a smooth Kelvin-Helmholtz roll-up against a converged run.
 
-The comparison of the cost issue's KH layer with Athena++: the ``kelvin_helmholtz`` scene's
+The KH layer of the cost comparison with Athena++: the ``kelvin_helmholtz`` scene's
 hydro shear layer U = (V0/2) tanh(z/a) (V0 = 1, a = 0.05, sonic Mach 0.5, one wavelength of
 k a = 0.4446 along x, periodic), here in the square box L x L with walls at z = +-L/2 and
 uniform cells (the set-up Athena++ was measured on), its fastest eigenmode seeded at 0.01,
