@@ -12,14 +12,16 @@ the diagnostics), against that of the converged run (default 128^2).
 Each run is a Simulation in this process, serially, after a warm-up run (numba and FFCx
 caches). Reported per resolution: steps, process CPU seconds of the steps, the peak and its
 time, the error against the reference; then the CPU seconds at which the ladder reaches 5 %
-and 1 % (the cheapest run within the target, and the log-log interpolation between the two
-runs that bracket it), against Athena++'s figures measured on these machines (cited, not
+and 1 % (from the coarsest run on which every finer one stays within the target, with the
+log-log interpolation to the coarser run before it; and the cheapest run within it at all,
+where the error is not monotone), against Athena++'s figures measured on these machines (cited, not
 rebuilt: 0.96 CPU s at 5 %, 2.1 CPU s at 1 %).
 
 Usage::
 
     .venv/bin/python benchmarks/bench_kh_accuracy.py                  # RESULTS.md section
     .venv/bin/python benchmarks/bench_kh_accuracy.py --quick             # prints only
+    .venv/bin/python benchmarks/bench_kh_accuracy.py --cfl 4 --tag "CFL 4"
     .venv/bin/python benchmarks/bench_kh_accuracy.py --ladder 16,32 --reference 48 --no-write
 """
 
@@ -75,23 +77,45 @@ def run(n: int, cfl: float, end: float = T_END) -> dict:
             "wall": wall}
 
 
-def cpu_at(rows: list[dict], target: float) -> tuple[float | None, float | None]:
-    """CPU of the cheapest run within ``target``, and the log-log interpolation of CPU
-    against error between the last run above it and the first within it (None where the
-    ladder does not reach it)."""
-    within = [r for r in rows if r["err"] <= target]
-    if not within:
-        return None, None
-    first = min(within, key=lambda r: r["cpu"])
-    above = [r for r in rows if r["err"] > target and r["cpu"] < first["cpu"]]
-    if not above:
-        return first["cpu"], first["cpu"]
-    a = max(above, key=lambda r: r["cpu"])
-    if first["err"] <= 0.0:
-        return first["cpu"], first["cpu"]
-    s = (np.log(target) - np.log(a["err"])) / (np.log(first["err"]) - np.log(a["err"]))
-    return first["cpu"], float(np.exp(np.log(a["cpu"]) + s * (np.log(first["cpu"])
-                                                               - np.log(a["cpu"]))))
+def reached(rows: list[dict], target: float) -> dict | None:
+    """Where the ladder (ordered by resolution) reaches ``target``: ``kept``, the coarsest run
+    from which every finer run stays within it (what a user who refines can rely on), its CPU
+    and the log-log interpolation of CPU against error between it and the coarser run
+    before it; ``cheapest``, the cheapest run within the target at all (below ``kept`` only
+    where the error is not monotone). None where the finest run is not within it."""
+    if rows[-1]["err"] > target:
+        return None
+    k = len(rows) - 1
+    while k > 0 and rows[k - 1]["err"] <= target:
+        k -= 1
+    kept = rows[k]
+    interp = kept["cpu"]
+    if k > 0 and kept["err"] > 0.0:
+        a = rows[k - 1]
+        s = (np.log(target) - np.log(a["err"])) / (np.log(kept["err"]) - np.log(a["err"]))
+        interp = float(np.exp(np.log(a["cpu"]) + s * (np.log(kept["cpu"]) - np.log(a["cpu"]))))
+    cheapest = min((r for r in rows if r["err"] <= target), key=lambda r: r["cpu"])
+    return {"kept": kept, "interp": interp, "cheapest": cheapest}
+
+
+def summary(rows: list[dict]) -> list[str]:
+    """A line per target: where the ladder reaches it, against Athena++'s figure."""
+    lines = []
+    for target, athena in ATHENA.items():
+        got = reached(rows, target)
+        if got is None:
+            lines.append(f"- {100 * target:g} %: not reached by the ladder")
+            continue
+        kept, cheap = got["kept"], got["cheapest"]
+        line = (f"- {100 * target:g} %: every run from {kept['n']}^2 on within it; "
+                f"{got['interp']:.1f} CPU s interpolated ({kept['cpu']:.1f} at "
+                f"{kept['n']}^2): {got['interp'] / athena:.1f}x Athena++'s {athena} CPU s")
+        if cheap is not kept:
+            line += (f"; the cheapest run within it, {cheap['n']}^2 ({100 * cheap['err']:.2f} "
+                     f"%), {cheap['cpu']:.1f} CPU s ({cheap['cpu'] / athena:.1f}x), but "
+                     "coarser than runs outside it")
+        lines.append(line)
+    return lines
 
 
 def main(argv=None) -> int:
@@ -101,12 +125,14 @@ def main(argv=None) -> int:
     p.add_argument("--reference", type=int, default=128, help="cells of the converged run")
     p.add_argument("--cfl", type=float, default=1.0, help="time.cfl of every run (default 1)")
     p.add_argument("--no-write", action="store_true", help="print only")
+    p.add_argument("--tag", default="", help="name of this run's RESULTS.md section")
     p.add_argument("--quick", action="store_true",
                    help="ladder 8,12 and reference 16 (a smoke check; prints only)")
     a = p.parse_args(argv)
     if a.quick:
         a.ladder, a.reference, a.no_write = "8,12", 16, True
-    head = _report.header("KH roll-up at equal accuracy (bench_kh_accuracy.py)")
+    title = "KH roll-up at equal accuracy" + (f", {a.tag}" if a.tag else "")
+    head = _report.header(title + " (bench_kh_accuracy.py)")
     run(16, a.cfl, end=0.2)                                   # warm-up: compiled caches
     rows = []
     for n in [int(v) for v in a.ladder.split(",")]:
@@ -131,17 +157,10 @@ def main(argv=None) -> int:
     lines += _report.table(["cells", "steps", "CPU s (wall)", "peak kinetic_y", "at t",
                             "error"], body)
     lines.append("")
-    for target, athena in ATHENA.items():
-        cheapest, interp = cpu_at(rows, target)
-        if cheapest is None:
-            lines.append(f"- {100 * target:g} %: not reached by the ladder")
-            continue
-        lines.append(f"- {100 * target:g} %: the cheapest run within it {cheapest:.1f} CPU s, "
-                     f"interpolated {interp:.1f} CPU s; Athena++ {athena} CPU s: ratio "
-                     f"{interp / athena:.1f} (cheapest {cheapest / athena:.1f})")
+    lines += summary(rows)
     print("\n".join(lines))
     if not a.no_write:
-        _report.write_section("KH roll-up at equal accuracy", lines)
+        _report.write_section(title, lines)
     return 0
 
 
