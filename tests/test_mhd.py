@@ -175,6 +175,21 @@ def test_mhd_kelvin_helmholtz_growth_stability_and_boost():
     assert amp[-1] < amp[0]
 
 
+def test_a_neutral_mode_is_not_seeded_as_a_growing_one():
+    """The seeding's and the growth diagnostic's test of growth: the eigenvalue solve returns a
+    stable layer's fastest mode with a growth rate at its rounding (+2.7e-12 for the B = 0.6
+    layer above, |sigma| 1083; the sign depends on the machine), which must count as stable;
+    a growing mode and a mode without a finite normalization are told apart."""
+    from types import SimpleNamespace
+
+    from flipfem.problems.conditions.base import growing
+
+    assert not growing(SimpleNamespace(scale=1.0, sigma=complex(2.7e-12, 1082.5)))
+    assert not growing(SimpleNamespace(scale=1.0, sigma=complex(-2.7e-12, 1082.5)))
+    assert growing(SimpleNamespace(scale=1.0, sigma=complex(1.6826, 2e-14)))
+    assert not growing(SimpleNamespace(scale=np.inf, sigma=complex(1.6826, 0.0)))
+
+
 def grid_energy(step, grid, res):
     """Total grid energy at both ends of one Lagrangian step and the final kinetic energy."""
     from flipfem.grid.solver import grid_energies
