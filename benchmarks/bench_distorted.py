@@ -416,27 +416,9 @@ def twin_joule():
 
 def _helix_average(lm, k):
     """Cell averages of B = (sin kz, cos kz, 0) over the trilinear cells (4^3 Gauss)."""
-    xc = lm.vertex_coords[lm.cell_vertices][: lm.num_owned]
-    g, w = np.polynomial.legendre.leggauss(4)
-    g, w = (g + 1) / 2, w / 2
-    corner = np.array([[(j >> a) & 1 for a in range(3)] for j in range(8)], dtype=float)
-    acc, vol = np.zeros((len(xc), 3)), np.zeros(len(xc))
-    for i in range(4):
-        for j in range(4):
-            for m in range(4):
-                xi = np.array([g[i], g[j], g[m]])
-                f = np.where(corner == 1, xi, 1 - xi)                  # (8, 3)
-                df = np.where(corner == 1, 1.0, -1.0)
-                N = f.prod(axis=1)
-                dN = np.stack([df[:, a] * np.prod(np.delete(f, a, axis=1), axis=1)
-                               for a in range(3)], axis=1)             # (8, 3)
-                x = np.einsum("v,cvi->ci", N, xc)
-                J = np.einsum("va,cvi->cai", dN, xc)
-                dv = w[i] * w[j] * w[m] * np.linalg.det(J)
-                acc += dv[:, None] * np.column_stack([np.sin(k * x[:, 2]),
-                                                      np.cos(k * x[:, 2]), 0 * x[:, 2]])
-                vol += dv
-    return acc / vol[:, None]
+    return np.column_stack([_cell_average(lm, lambda x: np.sin(k * x[:, 2]), 4),
+                            _cell_average(lm, lambda x: np.cos(k * x[:, 2]), 4),
+                            np.zeros(lm.num_owned)])
 
 
 def _helix_mesh(n, name):
@@ -589,10 +571,195 @@ def twin_rt98():
             "t = 3: growth rate against the profile's eigenvalue (test bound 10 %)", rows)
 
 
+# -- the shock and Orszag-Tang twins (the README rows that had none) -----------------------------
+def _cell_average(lm, f, q=8):
+    """Cell averages of f(x) ((N, d) -> (N,)) over the owned cells' multilinear maps (q^d
+    Gauss points)."""
+    from flipfem.problems.kinematic import cell_quadrature
+
+    xq, wq = cell_quadrature(lm.vertex_coords[lm.cell_vertices][: lm.num_owned], q)
+    vals = f(xq.reshape(-1, lm.dim)).reshape(wq.shape)
+    return np.sum(wq * vals, axis=1) / np.sum(wq, axis=1)
+
+
+def twin_sod(cells=(100, 200, 400)):
+    """Sod's tube on n x 4 cells (shocks.run_tube_cells: y periodic, measured cell by cell),
+    the sine map 0.45 and jitter 0.1 (the box being 4 cells high, the cells have the same
+    shapes at every n: the map is not refined), to t = 0.2."""
+    from flipfem.run import shocks
+
+    rows = []
+    for name, over in TWIN_MESHES.items():
+        ms = [shocks.run_tube_cells(shocks.SOD, n, extra=over) for n in cells]
+        l1 = np.array([m.l1_density for m in ms])
+        rows.append((name, "L1 rho " + " / ".join(f"{v:.2e}" for v in l1) + " (orders "
+                     + ", ".join(f"{v:.2f}" for v in np.log2(l1[:-1] / l1[1:])) + "); plateau "
+                     + " / ".join(f"{100 * m.plateau_error:+.2f}" for m in ms) + " % (worst "
+                     "cell " + " / ".join(f"{100 * m.plateau_worst:.2f}" for m in ms)
+                     + " %); max |v_y| / u* " + " / ".join(f"{m.transverse_velocity:.1e}"
+                                                          for m in ms)
+                     + f"; min e_p {min(m.min_energy for m in ms):.3f}; energy "
+                     + " / ".join(f"{m.energy_drift:+.0e}" for m in ms)))
+    return (f"Sod (gamma 1.4, t = 0.2), {' / '.join(map(str, cells))} x 4 cells (y "
+            "periodic; sine 0.45: 39 degrees of largest skew, jitter 19; the cells keep their "
+            "shapes under refinement): L1 rho against the exact cell averages, post-shock "
+            "plateau, transverse velocity", rows)
+
+
+def _square_twin(name, amplitude):
+    """The twins' overrides of a square n x n box: the sine map of ``amplitude`` mean cell
+    widths, or the jitter."""
+    return {"box": [], "sine": [f"mesh.distortion={amplitude!r}"], "jitter": [JITTER]}[name]
+
+
+def twin_sedov(cells=(50, 100)):
+    """shocks.run_sedov on each mesh (sine 0.045 n: the same map at every n, 9.4 degrees of
+    largest skew)."""
+    from flipfem.run import shocks
+
+    rows = []
+    for name in TWIN_MESHES:
+        ms = [shocks.run_sedov(n, extra=_square_twin(name, 0.045 * n)) for n in cells]
+        rows.append((name, "radius " + " / ".join(_pct(m.shock_radius - 1) for m in ms)
+                     + ", walls against diagonal " + " / ".join(
+                         f"{100 * abs(m.axis_radius - m.diagonal_radius):.2f} %" for m in ms)
+                     + ", L1 rho " + " / ".join(f"{m.l1_density:.3f}" for m in ms)
+                     + ", peak " + " / ".join(f"{m.peak_density:.2f}" for m in ms)
+                     + ", ahead " + " / ".join(f"{m.ahead_density:.4f}" for m in ms)
+                     + ", energy " + " / ".join(f"{m.energy_drift:+.1e}" for m in ms)
+                     + f", min e_p {min(m.min_energy for m in ms):.2e}"))
+    return (f"Sedov (cylindrical, gamma 1.4, t = 0.5), {' / '.join(f'{n}^2' for n in cells)}"
+            " (sine 0.045 n, 9.4 degrees): shock radius against R(t), walls against diagonal, peak "
+            "density against the exact", rows)
+
+
+def twin_noh(cells=(50, 100)):
+    """shocks.run_noh on each mesh (sine 0.045 n: the same map at every n, 9.4 degrees of
+    largest skew)."""
+    from flipfem.run import shocks
+
+    rows = []
+    for name in TWIN_MESHES:
+        ms = [shocks.run_noh(n, extra=_square_twin(name, 0.045 * n)) for n in cells]
+        rows.append((name, "plateau " + " / ".join(_pct(m.plateau) for m in ms)
+                     + " (worst bin " + " / ".join(f"{100 * m.plateau_worst:.1f}" for m in ms)
+                     + " %), radius " + " / ".join(f"{m.shock_radius:.3f}" for m in ms)
+                     + ", axis " + " / ".join(f"{m.axis_density:.2f}" for m in ms)
+                     + ", energy " + " / ".join(f"{m.energy_drift:+.1e}" for m in ms)
+                     + f", min e_p {min(m.min_energy for m in ms):.2e}"))
+    return (f"Noh cylindrical (gamma 5/3, t = 0.6), {' / '.join(f'{n}^2' for n in cells)} "
+            "(sine 0.045 n, 9.4 degrees): plateau against 16, shock radius and the axis density "
+            "against the exact", rows)
+
+
+def twin_orszag_tang(n=128, n_energy=64):
+    """Orszag-Tang to t = 0.5 at n^2 (the scene's defaults): the relative L1 density error
+    against Athena++'s solution (benchmarks/data, its 256^2 cell averages) averaged over each
+    cell (8^2 points, nearest reference cell), kinetic and magnetic energies against the
+    reference's, the total energy drift; and at n_energy^2 the drift with the field heating in
+    every step, in the default (shocked) steps and never."""
+    from pathlib import Path
+
+    from flipfem.particles import transfer
+
+    ref = np.load(Path(__file__).resolve().parent / "data" / "orszag_tang_athena_t0.5.npz")
+    r256 = ref["rho_256"]
+
+    def rho_ref(x):
+        i = np.floor(np.mod(x, 1.0) * 256).astype(int) % 256
+        return r256[i[:, 0], i[:, 1]]
+
+    rows = []
+    for name in TWIN_MESHES:
+        over = _square_twin(name, 0.45 * n / 16)       # 12.1 degrees
+        sim = simulation.Simulation(scn.load("orszag_tang", [
+            f"mesh.cells=[{n}, {n}]", "output.fields_every=0", *over]))
+        e0 = sim.totals()
+        while sim.t < 0.5 * (1 - 1e-12):
+            sim.advance(dt_max=0.5 - sim.t)
+        e1 = sim.totals()
+        lm, st = sim.lm, sim.store
+        V = lm.cell_volumes[: lm.num_owned]
+        rho = transfer.p2g_cell(lm, st, st.mass)[:, 0] / V
+        rr = _cell_average(lm, rho_ref)
+        l1 = float(np.sum(V * np.abs(rho - rr)) / np.sum(V * rr))
+        steps = sim.step
+        sim.destroy()
+        drift = []
+        for heating in ("always", "shocks", "never"):
+            s2 = simulation.Simulation(scn.load("orszag_tang", [
+                f"mesh.cells=[{n_energy}, {n_energy}]", "output.fields_every=0",
+                f"solver.field_heating={heating}", *_square_twin(name, 0.45 * n_energy / 16)]))
+            a0 = s2.totals()["total"]
+            while s2.t < 0.5 * (1 - 1e-12):
+                s2.advance(dt_max=0.5 - s2.t)
+            drift.append(f"{heating} {(s2.totals()['total'] - a0) / a0:+.1e}")
+            s2.destroy()
+        rows.append((name, f"{n}^2: L1 rho {100 * l1:.2f} %, kinetic "
+                     f"{_pct(e1['kinetic'] / float(ref['kinetic']) - 1)}, magnetic "
+                     f"{_pct(e1['magnetic'] / float(ref['magnetic']) - 1)}, dE "
+                     f"{(e1['total'] - e0['total']) / e0['total']:+.1e}, {steps} steps; "
+                     f"{n_energy}^2 energy drift, field heating " + ", ".join(drift)))
+    return (f"Orszag-Tang (t = 0.5) at {n}^2 (sine 0.45 n / 16, 12.1 degrees; jitter 23.8) "
+            "against Athena++ (its 256^2 cell averages "
+            "averaged over each cell: on the box this gives the bench_orszag_tang figure to "
+            f"the reference's resolution), and the whole-cycle energy at {n_energy}^2", rows)
+
+
+def twin_helicity_walls(f=0.3):
+    """The helical field B0 (sin(kz + f), cos(kz + f), 0) between walls at z = 0, 1 of the
+    unit cube (periodic in x and y), n^3 cells (sine 0.45 n / 8, jitter 0.1): H of the
+    projected exact cell averages against B0^2 V / k (the wall-gauge potential)."""
+    from mpi4py import MPI
+
+    from flipfem.field.helicity import Helicity
+    from flipfem.field.projection import Projection
+
+    k = 2 * np.pi
+    per = (True, True, False)
+    rows = []
+    for name in TWIN_MESHES:
+        err, its = [], []
+        for n in (8, 16, 32):
+            cells, size = (n, n, n), (1.0, 1.0, 1.0)
+            X = mesh.box_vertices(cells, size)
+            if name == "sine":
+                X = mesh.distort(X, 0.45 * n / 8, size, cells, periodic=per)
+            elif name == "jitter":
+                X = mesh.jitter(X, 0.1)
+            lm = mesh.build(X, per, MPI.COMM_WORLD)
+            B = np.column_stack([_cell_average(lm, lambda x: np.sin(k * x[:, 2] + f), q=4),
+                                 _cell_average(lm, lambda x: np.cos(k * x[:, 2] + f), q=4),
+                                 np.zeros(lm.num_owned)])
+            pr = Projection(lm)
+            B = pr.project(B).B
+            pr.destroy()
+            hel = Helicity(lm)
+            try:
+                err.append(hel.helicity(B) / (hel.total_volume / k) - 1.0)
+                its.append(str(hel.iterations))
+            except RuntimeError as e:
+                err.append(np.nan)
+                its.append(f"failed ({e}) after {hel.ksp.getIterationNumber()}")
+            hel.destroy()
+        ok = np.isfinite(err)
+        order = (-np.polyfit(np.log(np.array([8, 16, 32])[ok]),
+                             np.log(np.abs(np.array(err)[ok])), 1)[0] if ok.sum() > 1
+                 else np.nan)
+        rows.append((name, " / ".join("-" if np.isnan(e) else _pct(e) for e in err)
+                     + f" (order {order:.2f}; CG iterations of A: {' / '.join(its)})"))
+    return ("helicity between conducting walls at z = 0, 1 of B0 (sin(kz + 0.3), cos(kz + "
+            "0.3), 0), the unit cube of n^3 cells, n = 8 / 16 / 32 per wavelength (sine "
+            "0.45 n / 8: the same map): H of the projected exact cell averages against "
+            "B0^2 V / k", rows)
+
+
 TWINS = {"kh": twin_kh, "waves2d": twin_waves2d, "resistive": twin_resistive,
          "loop3d": twin_loop3d, "energy": twin_energy, "joule": twin_joule,
          "helicity": twin_helicity, "cycle": twin_cycle, "briowu": twin_briowu,
-         "rt98": twin_rt98, "alfven10": twin_alfven10}
+         "rt98": twin_rt98, "alfven10": twin_alfven10, "sod": twin_sod, "sedov": twin_sedov,
+         "noh": twin_noh, "orszag_tang": twin_orszag_tang,
+         "helicity_walls": twin_helicity_walls}
 
 
 def mhd_case(names):

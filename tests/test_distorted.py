@@ -20,7 +20,7 @@ from flipfem.geometry import mesh
 from flipfem.grid import operators
 from flipfem.grid.physics.hourglass import Hourglass
 from flipfem.options import SceneError
-from flipfem.run import diagnostics, simulation, waves
+from flipfem.run import diagnostics, shocks, simulation, waves
 
 KH_DISTORTION = "mesh.distortion=0.45"   # KH 16 x 32: 8.5 degrees of maximum skew
 SINE = "mesh.distortion=0.45"             # the twins' smooth distortion
@@ -448,3 +448,26 @@ def test_field_loop_3d_on_a_distorted_mesh(over):
     assert r["divb"] < 1e-10
     assert abs(r["kept"] - 1.0) < 2e-2
     assert r["axial"].max() < 0.3
+
+
+@pytest.mark.parametrize("over, plateau", [(SINE, 0.04), (JITTER, 0.005)], ids=["sine", "jitter"])
+def test_sod_on_a_distorted_mesh(over, plateau):
+    """test_shocks' Sod tube (t = 0.2) on 100 x 4 cells (y periodic; the box test's 100 x 2
+    has no interior vertex row to move), measured cell by cell (shocks.run_tube_cells). The
+    box test's bounds, plateau within 0.3 % and every plateau cell within 1 %, are missed:
+    measured sine 0.45 -2.57 % (worst cell 5.50 %), jitter 0.1 -0.02 % (6.43 %), with a
+    transverse velocity max |v_y| of 0.14 / 0.064 u* that a planar flow does not have (box
+    4e-11) and L1 rho 9.11e-3 / 7.43e-3 (box 5.32e-3; at 400 cells 8.0e-3 / 5.7e-3 against
+    1.55e-3: on cells of a fixed shape it does not converge). The bounds here are those it
+    holds on every machine: plateau within 4 % / 0.5 %, every cell within 10 %, |v_y| below
+    0.3 u*, L1 below 1.2e-2, the energy to 1e-8, no particle energy below zero."""
+    m = shocks.run_tube_cells(shocks.SOD, 100, extra=[over])
+    print(f"Sod 100 x 4, {over}: L1 {m.l1_density:.3e}, plateau {m.plateau_error:+.4f} "
+          f"(worst {m.plateau_worst:.4f}), |v_y| / u* {m.transverse_velocity:.2e}, "
+          f"dE {m.energy_drift:+.1e}")
+    assert abs(m.plateau_error) < plateau
+    assert m.plateau_worst < 0.1
+    assert m.transverse_velocity < 0.3
+    assert m.l1_density < 1.2e-2
+    assert abs(m.energy_drift) < 1e-8
+    assert m.negative_energies == 0

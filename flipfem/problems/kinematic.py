@@ -320,27 +320,29 @@ EXACT_COLUMNS = ("field_error", "parallel_current_exact")
 
 
 def cell_quadrature(xc: np.ndarray, order: int = 3) -> tuple[np.ndarray, np.ndarray]:
-    """Gauss-Legendre points and weights (``order`` per direction) of trilinear 3D cells.
+    """Gauss-Legendre points and weights (``order`` per direction) of multilinear cells
+    (quadrilaterals in 2D, trilinear hexahedra in 3D).
 
     Args:
         xc: the cells' vertices in tensor order (vertex v has logical offset bit a along
-            direction a), (n, 8, 3).
+            direction a), (n, 2^d, d).
 
     Returns:
-        points (n, order^3, 3) and weights (n, order^3): w = w_a w_b w_c det(dx/dxi), whose
-        sum is the cell's volume (exactly, for trilinear cells).
+        points (n, order^d, d) and weights (n, order^d): w = prod_a w_a det(dx/dxi), whose
+        sum is the cell's volume (exactly, for multilinear cells).
     """
+    d = xc.shape[2]
     g, w = np.polynomial.legendre.leggauss(order)
     g, w = 0.5 * (g + 1.0), 0.5 * w
-    xi = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
-    wxi = np.prod(np.stack(np.meshgrid(w, w, w, indexing="ij"), axis=-1).reshape(-1, 3),
+    xi = np.stack(np.meshgrid(*[g] * d, indexing="ij"), axis=-1).reshape(-1, d)
+    wxi = np.prod(np.stack(np.meshgrid(*[w] * d, indexing="ij"), axis=-1).reshape(-1, d),
                   axis=1)
-    bits = np.array([[(v >> a) & 1 for a in range(3)] for v in range(8)], dtype=float)
-    # S_v(xi) = prod_a (bit ? xi_a : 1 - xi_a) and its derivatives, (q, 8) and (q, 8, 3)
+    bits = np.array([[(v >> a) & 1 for a in range(d)] for v in range(2**d)], dtype=float)
+    # S_v(xi) = prod_a (bit ? xi_a : 1 - xi_a) and its derivatives, (q, 2^d) and (q, 2^d, d)
     f = np.where(bits[None], xi[:, None, :], 1.0 - xi[:, None, :])
     S = np.prod(f, axis=2)
     dS = np.empty(f.shape)
-    for a in range(3):
+    for a in range(d):
         others = np.prod(np.delete(f, a, axis=2), axis=2)
         dS[:, :, a] = np.where(bits[None, :, a] > 0, 1.0, -1.0) * others
     pts = np.einsum("qv,cvi->cqi", S, xc)

@@ -107,6 +107,76 @@ def run_tube(problem: dict, cells: int, per_cell: int = 4, cfl: float = 0.5,
                            comm.allreduce(time.process_time() - c0, op=MPI.MAX))
 
 
+@dataclass(frozen=True)
+class CellTubeMeasurement:
+    cells: int
+    rows: int
+    t: float
+    steps: int
+    l1_density: float        # sum_c V_c |rho_c - rho_exact,c| / sum_c V_c, every cell
+    plateau_error: float     # mean rho_c / rho*_R - 1 of the cells whose centre lies in the
+                             # middle half between the contact and the shock
+    plateau_worst: float     # the largest |rho_c / rho*_R - 1| of those cells
+    transverse_velocity: float   # the largest particle |v_y| / u* (exact: 0)
+    min_energy: float
+    negative_energies: int
+    energy_drift: float
+    cpu_seconds: float
+
+
+def run_tube_cells(problem: dict, cells: int, rows: int = 4, per_cell: int = 4,
+                   cfl: float = 0.5, extra=(), scene: str = "sod") -> CellTubeMeasurement:
+    """The tube of :func:`run_tube` on ``cells`` x ``rows`` cells of [0, 1] x [0, rows /
+    cells] (y periodic), measured cell by cell, not by logical column, so that it holds on a
+    distorted mesh (``extra``: e.g. ``mesh.distortion``, ``mesh.jitter``; the box's n x 2
+    has no interior vertex row to move): each cell's density m_c / V_c against the exact
+    solution's average over that cell (:func:`flipfem.problems.kinematic.cell_quadrature`,
+    8^2 points), the plateau by the cells' centres, and the transverse velocity a planar
+    flow must not have (collective)."""
+    from flipfem.problems.kinematic import cell_quadrature
+
+    c0 = time.process_time()
+    over = [*scene_overrides(problem, cells, per_cell, cfl), f"mesh.cells=[{cells}, {rows}]",
+            f"mesh.size=[1.0, {rows / cells!r}]"]
+    sim = simulation.Simulation(scn.load(scene, [*over, *extra]))
+    comm, end = sim.comm, problem["time"]
+    e0 = _energy(sim)
+    while sim.t < end * (1 - 1e-12):
+        sim.advance(dt_max=end - sim.t)
+    st, lm = sim.store, sim.lm
+    g, x0 = problem["gamma"], problem["position"]
+    ex = riemann_exact(problem["left"], problem["right"], g)
+    V = lm.cell_volumes[: lm.num_owned]
+    rho = transfer.p2g_cell(lm, st, st.mass)[:, 0] / V
+    xc = lm.vertex_coords[lm.cell_vertices][: lm.num_owned]
+    xq, wq = cell_quadrature(xc, 8)
+    exact = riemann_sample(problem["left"], problem["right"], g,
+                           (xq[..., 0] - x0) / sim.t)["density"]
+    exact = np.sum(wq * exact, axis=1) / np.sum(wq, axis=1)
+    xm = xc.mean(axis=1)[:, 0]
+    xs, xk = x0 + ex["speed_right"] * sim.t, x0 + ex["u_star"] * sim.t
+    band = (xm > xk + 0.25 * (xs - xk)) & (xm < xk + 0.75 * (xs - xk))
+    pl = rho[band] / ex["rho_star_right"] - 1.0
+
+    def total(x, op=MPI.SUM):
+        return comm.allreduce(x, op=op)
+
+    n_band = total(int(band.sum()))
+    out = CellTubeMeasurement(
+        cells=cells, rows=rows, t=sim.t, steps=sim.step,
+        l1_density=total(float(np.sum(V * np.abs(rho - exact)))) / total(float(V.sum())),
+        plateau_error=total(float(pl.sum())) / max(n_band, 1),
+        plateau_worst=total(float(np.abs(pl).max()) if pl.size else 0.0, MPI.MAX),
+        transverse_velocity=total(float(np.abs(st.velocity[:, 1]).max()) if len(st) else 0.0,
+                                  MPI.MAX) / ex["u_star"],
+        min_energy=total(float(st.energy.min()) if len(st) else np.inf, MPI.MIN),
+        negative_energies=total(int(np.sum(st.energy <= 0.0))),
+        energy_drift=_energy(sim) / e0 - 1.0,
+        cpu_seconds=total(time.process_time() - c0, MPI.MAX))
+    sim.destroy()
+    return out
+
+
 def _energy(sim) -> float:
     st = sim.store
     e = float(np.sum(st.mass * (0.5 * np.sum(st.velocity**2, axis=1) + st.energy)))
