@@ -35,6 +35,12 @@ balance, the helicity of a helical field and its budget, the whole-cycle energy 
 default MHD KH scene over 200 steps, Brio-Wu's normal field and Rayleigh-Taylor at Atwood
 0.98 with particle control; ``--twins`` picks some (a subset writes its own section).
 
+``--case shocks``: Sod (shocks.run_tube_cells) on n x 4 cells on the box, the sine map 0.45 and
+the jittered mesh, one setting of the ``sod`` scene changed at a time (the artificial
+viscosity, the particle shifting, the hourglass viscosity, the mass matrix, the shocked
+volumes, the time step, the particles per cell): which piece makes the transverse velocity
+and the plateau's bias of a planar shock on skewed cells.
+
 ``--case equilibrium``: which piece breaks the shear's equilibrium on the distorted KH mesh
 (16 x 32, mesh.distortion = 0.45, initial.amplitude = 0): max |v_y| of the particles after the
 first step and at t = 0.5 and the unseeded |a_k| at t = 0.5, for the tanh layer and for a
@@ -48,6 +54,8 @@ Usage::
     .venv/bin/python benchmarks/bench_distorted.py --case waves
     .venv/bin/python benchmarks/bench_distorted.py --case equilibrium
     .venv/bin/python benchmarks/bench_distorted.py --case mhd [--twins kh,loop3d]
+    .venv/bin/python benchmarks/bench_distorted.py --case shocks [--cells 100,200,400]
+        [--shock-variants "defaults,viscosity_linear 0.25"]
 """
 
 from __future__ import annotations
@@ -789,14 +797,69 @@ def mhd_case(names):
     write_section(title, lines)
 
 
+# -- --case shocks: Sod on the skewed cells, one setting at a time ------------------------------
+SHOCK_VARIANTS = {
+    "defaults": [], "viscosity_linear 0.25": ["solver.viscosity_linear=0.25"],
+    "viscosity_linear 0.5": ["solver.viscosity_linear=0.5"],
+    "viscosity_linear 0.25 + shift 0.6": ["solver.viscosity_linear=0.25", "particles.shift=0.6"],
+    "shift 0": ["particles.shift=0"], "shift 0.03": ["particles.shift=0.03"],
+    "shift 0.1": ["particles.shift=0.1"], "shift 0.6": ["particles.shift=0.6"],
+    "hourglass 0": ["solver.hourglass=0"], "viscosity scalar": ["solver.viscosity_form=scalar"],
+    "viscosity_quadratic 0": ["solver.viscosity_quadratic=0"],
+    "sensor and viscosity off": ["solver.shock_compression=0", "solver.viscosity_quadratic=0"],
+    "mass lumped": ["solver.mass_matrix=lumped"], "shock volumes scaled":
+        ["solver.shock_volumes=scaled"],
+    "cfl 0.1": ["time.cfl=0.1"], "8 x 8 particles": ["particles.per_cell=[8, 8]"]}
+
+
+def shocks_case(cells, variants):
+    """Sod (shocks.run_tube_cells) at each n of ``cells`` x 4 on the box, the sine map 0.45
+    and the jittered mesh, for each variant of :data:`SHOCK_VARIANTS`."""
+    from flipfem.run import shocks
+
+    rows = []
+    for n in cells:
+        for name in variants:
+            for mesh_name, over in TWIN_MESHES.items():
+                m = shocks.run_tube_cells(shocks.SOD, n, extra=[*over, *SHOCK_VARIANTS[name]])
+                row = [str(n), name, mesh_name, f"{m.l1_density:.2e}",
+                       f"{100 * m.plateau_error:+.2f} %", f"{100 * m.plateau_worst:.2f} %",
+                       f"{m.transverse_velocity:.2e}", f"{m.min_energy:.3f}", str(m.steps),
+                       f"{m.cpu_seconds:.1f}"]
+                print(" | ".join(row), flush=True)
+                rows.append(row)
+    lines = [*header("Sod on the skewed cells: what each piece does (bench_distorted.py --case "
+                     "shocks" + ("" if list(cells) == [100] else
+                                 " --cells " + ",".join(map(str, cells))) + ")"), "",
+             "Sod (gamma 1.4, t = 0.2) on n x 4 cells of [0, 1] x [0, 4 / n], y periodic "
+             "(shocks.run_tube_cells: each cell against the exact solution's average over it): "
+             "the box, the sine map 0.45 (39 degrees of largest skew) and the jittered mesh "
+             "(0.1, 19 degrees), one setting changed from the `sod` scene's at a time. Plateau: "
+             "the cells whose centre lies in the middle half between contact and shock; v_y: "
+             "the largest particle |v_y| / u* (exact 0).", "",
+             *table(["cells", "variant", "mesh", "L1 rho", "plateau", "worst cell",
+                     "max |v_y| / u*", "min e_p", "steps", "CPU s"], rows)]
+    write_section("shocks-distorted" + ("" if list(cells) == [100] else
+                                        " " + ",".join(map(str, cells))), lines)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--cells", default="16,32,64")
     p.add_argument("--variants", default=",".join(VARIANTS))
-    p.add_argument("--case", default="kh", choices=("kh", "waves", "equilibrium", "mhd"))
+    p.add_argument("--case", default="kh",
+                   choices=("kh", "waves", "equilibrium", "mhd", "shocks"))
+    p.add_argument("--shock-variants", default=",".join(SHOCK_VARIANTS),
+                   help="with --case shocks: which (default all: " + ", ".join(SHOCK_VARIANTS)
+                   + "); --cells gives the resolutions (default there 100)")
     p.add_argument("--twins", default=",".join(TWINS),
                    help="with --case mhd: which twins (default all: " + ", ".join(TWINS) + ")")
     a = p.parse_args(argv)
+    if a.case == "shocks":
+        cells = [100] if a.cells == p.get_default("cells") else [int(c) for c in
+                                                                 a.cells.split(",")]
+        shocks_case(cells, a.shock_variants.split(","))
+        return
     if a.case == "mhd":
         mhd_case(a.twins.split(","))
         return

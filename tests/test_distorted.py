@@ -11,6 +11,7 @@ import pytest
 import test_hydro
 import test_mhd
 import test_resistive
+import test_shocks
 import test_waves
 from dolfinx import fem, la
 from mpi4py import MPI
@@ -156,7 +157,7 @@ def test_kelvin_helmholtz_growth_of_the_seeded_response_on_a_distorted_mesh():
     non-affine cells (the Q1 interpolant of U(y) changes their volumes), and the sine's period
     along x is the seeded mode's, so an unseeded run grows a k-mode of its own (at t = 0.5 as
     large as the seeded run's). The response to the seed, a_seeded(t) - a_unseeded(t)
-    (complex), grows at the eigenvalue: measured -1.30 % with the balance, -1.37 % without
+    (complex), grows at the eigenvalue: measured -1.34 % with the balance, -1.44 % without
     (order-2 hourglass filter; -2.37 % with one pass, -0.36 % with the plain
     square L1^2, -0.02 % without any hourglass viscosity; the box -0.33 %). Bound: the box
     test's 5 %."""
@@ -170,9 +171,11 @@ def test_kelvin_helmholtz_growth_of_the_seeded_response_on_a_distorted_mesh():
 def test_kelvin_helmholtz_seeded_growth_on_a_distorted_mesh():
     """The user's view of the run above: the fit of |a_seeded| itself, with the scene's
     solver.well_balanced (the shear layer's own volume change and force subtracted, so that
-    the unseeded layer's k-mode is 1.8e-7 at t = 0.5): measured +3.75 % (fit residual 0.021;
-    -1.22 % with particles.shift = 0). Without the balance the layer's equilibrium error on
-    non-affine cells drove the seeded k-mode itself: +40.0 % (residual 0.21). Bounds: the box
+    the unseeded layer's k-mode is 1.8e-7 at t = 0.5): measured -3.67 % (fit residual 0.010;
+    -2.37 % with particles.shift = 0, -1.79 % without the hourglass viscosity; on distortion
+    0.3 / 0.6 -2.90 / -3.90 %, at 32 x 64 on the same maps -1.00 / -0.22 %; box -0.34 %).
+    Without the balance the layer's equilibrium error on non-affine cells drove the seeded
+    k-mode itself: +33.8 % (residual 0.17). Bounds: the box
     test's 5 %, residual below 0.05; the target of 1 % is not met."""
     t, a = kh_history([KH_DISTORTION])
     fit = diagnostics.fit_growth(t, np.abs(a), 0.25, 2.5)
@@ -346,7 +349,7 @@ def test_mhd_kelvin_helmholtz_growth_on_a_sine_distorted_mesh():
     box test's bound 5 %: measured -1.82 % (fit residual 0.0050; bound 0.01; boosted by 5 V0
     the rate changes by 4.9e-3, benchmarks/bench_distorted.py --case mhd). The fit of
     |a_seeded| alone is +19.7 % (residual 0.035; +39.0 % before the scene turned the balance
-    on): the layer's own k-mode (the hydro layer's seeded fit with the balance: +3.75 %)."""
+    on): the layer's own k-mode (the hydro layer's seeded fit with the balance: -3.67 %)."""
     _, response = mhd_kh_fits([SINE])
     assert response.residual < 0.01, response
     assert response.rate == pytest.approx(mhd_kh_eigenvalue(), rel=0.05), response
@@ -471,3 +474,14 @@ def test_sod_on_a_distorted_mesh(over, plateau):
     assert m.l1_density < 1.2e-2
     assert abs(m.energy_drift) < 1e-8
     assert m.negative_energies == 0
+
+
+def test_noh_cylindrical_on_a_distorted_mesh():
+    """test_shocks' Noh implosion (50^2, t = 0.6) on the sine map of 2.25 mean cell widths
+    (9.4 degrees of largest skew), the box test's bounds: plateau within 5 % of 16, worst bin
+    9 %, radius 8 %, axis between 0.6 and 1, energy 1e-3. Measured -4.02 % (box -3.03 %;
+    at 100^2 on the same map -0.27 %, box -0.02 %), worst bin 6.2 %, radius 1.050, axis 0.78,
+    energy -2.3e-4; on the jittered mesh (0.1) -2.94 % (benchmarks/bench_distorted.py
+    --case mhd --twins noh)."""
+    test_shocks.noh_within_bounds(shocks.run_noh(50, extra=["mesh.distortion=2.25"]),
+                                  "Noh 50^2, sine 2.25")

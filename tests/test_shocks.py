@@ -260,8 +260,12 @@ def test_noh_cylindrical_plateau_radius_and_wall_heating():
     positive. Without the artificial viscosity the plateau is +14.3 % (worst bin 31 %), the
     axis 1.34 of 16, the radius -5 % and the energy -3.8e-3; with the scene's c2 = 0.5 before,
     -7.3 %."""
-    m = shocks.run_noh(50)
-    print(f"Noh 50^2: plateau {m.plateau:+.4f}, worst {m.plateau_worst:.4f}, axis "
+    noh_within_bounds(shocks.run_noh(50))
+
+
+def noh_within_bounds(m, what="Noh 50^2"):
+    """The bounds of the Noh test on a measurement of :func:`shocks.run_noh`."""
+    print(f"{what}: plateau {m.plateau:+.4f}, worst {m.plateau_worst:.4f}, axis "
           f"{m.axis_density:.3f}, radius {m.shock_radius:.3f}, dE {m.energy_drift:+.1e}, "
           f"min e {m.min_energy:.3g}")
     assert abs(m.plateau) < 0.05 and m.plateau_worst < 0.09
