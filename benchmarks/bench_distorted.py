@@ -660,6 +660,29 @@ def twin_noh(cells=(50, 100)):
             "against the exact", rows)
 
 
+def twin_mhd_tubes(cells=400):
+    """Brio-Wu and Ryu-Jones 2a (shocks.run_mhd_tube_cells: 4 rows across, each window cell
+    against Athena++'s 12800-cell reference averaged over it) on the box, the sine map 0.45
+    and the jittered mesh."""
+    from pathlib import Path
+
+    from flipfem.run import shocks
+
+    data = Path(__file__).resolve().parent / "data"
+    rows = []
+    for name, over in TWIN_MESHES.items():
+        out = []
+        for prob in (shocks.BRIO_WU, shocks.RYU_JONES_2A):
+            ref = shocks.load_reference(data / prob["reference"])
+            m = shocks.run_mhd_tube_cells(prob, cells, ref, extra=over)
+            out.append(f"{prob['scene']}: L1 rho {m.l1_density:.2e}, worst plateau "
+                       f"{100 * m.plateau_worst:.1f} %, max |B_x - B_x0| "
+                       f"{m.field_x_spread:.1e}, min e_p {m.min_energy:.3g}")
+        rows.append((name, "; ".join(out)))
+    return (f"Brio-Wu and Ryu-Jones 2a MHD tubes, {cells} columns x 4 rows, each cell against "
+            "Athena++'s 12800-cell reference averaged over it (sine 0.45: 39 degrees)", rows)
+
+
 def twin_orszag_tang(n=128, n_energy=64):
     """Orszag-Tang to t = 0.5 at n^2 (the scene's defaults): the relative L1 density error
     against Athena++'s solution (benchmarks/data, its 256^2 cell averages) averaged over each
@@ -766,7 +789,7 @@ TWINS = {"kh": twin_kh, "waves2d": twin_waves2d, "resistive": twin_resistive,
          "loop3d": twin_loop3d, "energy": twin_energy, "joule": twin_joule,
          "helicity": twin_helicity, "cycle": twin_cycle, "briowu": twin_briowu,
          "rt98": twin_rt98, "alfven10": twin_alfven10, "sod": twin_sod, "sedov": twin_sedov,
-         "noh": twin_noh, "orszag_tang": twin_orszag_tang,
+         "noh": twin_noh, "orszag_tang": twin_orszag_tang, "mhd_tubes": twin_mhd_tubes,
          "helicity_walls": twin_helicity_walls}
 
 

@@ -626,6 +626,88 @@ def run_mhd_tube(problem: dict, cells: int, reference: dict, per_cell: int = 4,
                                comm.allreduce(time.process_time() - c0, op=MPI.MAX))
 
 
+@dataclass(frozen=True)
+class CellMHDTubeMeasurement:
+    cells: int               # columns per unit length (the window's)
+    rows: int
+    t: float
+    steps: int
+    l1_density: float        # sum_c V_c |rho_c - rho_ref,c| / sum_c V_c over the window's cells
+    plateau_worst: float     # the largest plateau error of rho, p, B_y, B_z (_plateau_error)
+    plateaus: dict           # name -> variable -> (measured, reference) means over the cells
+    field_x_spread: float    # max_c |B_x - B_x0| (exact: 0)
+    min_energy: float
+    cpu_seconds: float
+
+
+def run_mhd_tube_cells(problem: dict, cells: int, reference: dict, rows: int = 4,
+                       per_cell: int = 4, extra=()) -> CellMHDTubeMeasurement:
+    """The MHD tube of :func:`run_mhd_tube` on ``rows`` cells across (the box's two rows have
+    no interior vertex row for ``mesh.distortion`` or ``mesh.jitter`` to move), measured cell
+    by cell so that it holds on a distorted mesh: each window cell's values against the
+    reference's average over that cell (8^d points of
+    :func:`flipfem.problems.kinematic.cell_quadrature` in the piecewise-constant reference),
+    the plateaus over the cells whose centre lies in them (collective)."""
+    from flipfem.problems.kinematic import cell_quadrature
+
+    c0 = time.process_time()
+    h, d = 1.0 / cells, problem["dim"]
+    over = mhd_overrides(problem, cells, per_cell)
+    n = round(cells * problem["length"])
+    if d == 2:
+        over += [f"mesh.cells=[{n}, {rows}]", f"mesh.size=[{problem['length']!r}, {rows * h!r}]"]
+    else:
+        over += [f"mesh.cells=[{n}, {rows}, 1]",
+                 f"mesh.size=[{problem['length']!r}, {rows * h!r}, {h!r}]"]
+    sim = simulation.Simulation(scn.load(problem["scene"], [*over, *extra]))
+    comm, lm, end = sim.comm, sim.lm, problem["time"]
+    while sim.t < end * (1 - 1e-12):
+        sim.advance(dt_max=end - sim.t)
+    st, B = sim.store, sim.field()
+    V = lm.cell_volumes[: lm.num_owned]
+    q = transfer.p2g_cell(lm, st, np.column_stack([st.mass, st.mass * st.energy]),
+                          sim.scene.particles.cell_shape)
+    gamma = sim.scene.physics.gamma
+    cols = {"rho": q[:, 0] / V, "p": (gamma - 1.0) * q[:, 1] / V,
+            **{k: B[:, 1 + a] for a, k in enumerate(("by", "bz")[: d - 1])}}
+    xc = lm.vertex_coords[lm.cell_vertices][: lm.num_owned]
+    xq, wq = cell_quadrature(xc, 8 if d == 2 else 4)
+    xr = xq[..., 0] - problem["window"]           # the reference's coordinate, [0, 1]
+    inside = (xr.min(axis=1) >= 0.0) & (xr.max(axis=1) <= 1.0)
+    ref = {}
+    for k in cols:
+        r = reference[k]
+        vals = r[np.clip((xr * r.size).astype(int), 0, r.size - 1)]
+        ref[k] = np.sum(wq * vals, axis=1) / np.sum(wq, axis=1)
+
+    def total(x, op=MPI.SUM):
+        return comm.allreduce(x, op=op)
+
+    Vin = V * inside
+    l1 = total(float(Vin @ np.abs(cols["rho"] - ref["rho"]))) / total(float(Vin.sum()))
+    xm = xc.mean(axis=1)[:, 0] - problem["window"]
+    plateaus, worst = {}, 0.0
+    for name, (a, b) in problem["plateaus"].items():
+        w = V * ((xm > a) & (xm < b))
+        vol = total(float(w.sum()))
+        row = {}
+        for k in cols:
+            mv, rv = total(float(w @ cols[k])) / vol, total(float(w @ ref[k])) / vol
+            row[k] = (mv, rv)
+            scale = float(np.abs(reference[k]).max())
+            if abs(rv) > 0.1 * scale:
+                worst = max(worst, abs(_plateau_error(k, mv, rv, scale)))
+        plateaus[name] = row
+    out = CellMHDTubeMeasurement(
+        cells=cells, rows=rows, t=sim.t, steps=sim.step, l1_density=l1, plateau_worst=worst,
+        plateaus=plateaus,
+        field_x_spread=total(float(np.abs(B[:, 0] - problem["field_x"]).max()), MPI.MAX),
+        min_energy=total(float(st.energy.min()) if len(st) else np.inf, MPI.MIN),
+        cpu_seconds=total(time.process_time() - c0, MPI.MAX))
+    sim.destroy()
+    return out
+
+
 def _plateau_error(var: str, measured: float, ref: float, scale: float) -> float:
     """(measured - reference) / max(|reference|, scale / 10), ``scale`` the variable's largest
     |value| in the reference window: relative, except for a component that is near zero
