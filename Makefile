@@ -53,7 +53,9 @@ run: setup
 # Serial suite, then the tests marked `mpi` on 2 ranks, and on 3 the particle/transfer layer
 # (where partitions and migration differ most with the rank count) and the step's exchanges.
 # `python -m mpi4py` aborts every rank on an uncaught exception, and `timeout` turns a hang
-# into a failure.
+# into a failure: 1800 s each. The 2-rank run takes about 130 s on an idle machine, but on a
+# shared one each rank waits for the other at every exchange while a third job has the core
+# (with two other jobs on the two cores it passed 900 s at half way).
 MPI3_TESTS := tests/test_mesh.py tests/test_transfer.py tests/test_particles.py tests/test_control.py \
 	tests/test_halo.py tests/test_residual.py tests/test_mpi_sync.py tests/test_assembly.py \
 	tests/test_checkpoint.py tests/test_particle_ids.py
@@ -70,8 +72,8 @@ test-fast: setup
 	$(PY) -m pytest -q --durations=10 -m "not slow and not long" $(PYTEST_ARGS)
 
 test-mpi: setup
-	timeout 900 $(MPIRUN) -n 2 $(PY) -m mpi4py -m pytest -q -m mpi -p no:cacheprovider $(PYTEST_ARGS)
-	timeout 900 $(MPIRUN) -n 3 $(PY) -m mpi4py -m pytest -q -m mpi -p no:cacheprovider $(PYTEST_ARGS) $(MPI3_TESTS)
+	timeout 1800 $(MPIRUN) -n 2 $(PY) -m mpi4py -m pytest -q -m mpi -p no:cacheprovider $(PYTEST_ARGS)
+	timeout 1800 $(MPIRUN) -n 3 $(PY) -m mpi4py -m pytest -q -m mpi -p no:cacheprovider $(PYTEST_ARGS) $(MPI3_TESTS)
 
 bench: setup
 	$(PY) benchmarks/bench_transfer.py
