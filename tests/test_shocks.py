@@ -361,3 +361,27 @@ def test_ryu_jones_2a_against_athena():
     for w, (a, b) in m.waves.items():
         assert abs(a - b) * m.cells < 1.0, w
     assert m.l1_density < 6.3e-3 and m.l1_field_y < 7.4e-3
+
+
+def test_the_cell_by_cell_measurement_agrees_with_the_columns_on_the_box():
+    """shocks.run_tube_cells and run_mhd_tube_cells (the distorted-mesh twins' measurement:
+    each cell against the exact or reference average over that cell) on the box the column
+    measurement uses (2 rows), the same run: Sod 50, the plateau the same to 1e-12 and L1
+    within 3 % (measured 8.72e-3 against 8.87e-3: 8 Gauss points per direction against 16
+    sub-cells); Brio-Wu at 100 columns, L1 within 2 % (1.2519e-2 against 1.2588e-2) and
+    the worst plateau within 0.005 (0.1282 both)."""
+    a = shocks.run_tube(shocks.SOD, 50)
+    b = shocks.run_tube_cells(shocks.SOD, 50, rows=2)
+    assert b.plateau_error == pytest.approx(a.plateau_error, abs=1e-12)
+    assert b.plateau_worst == pytest.approx(a.plateau_worst, abs=1e-12)
+    assert b.l1_density == pytest.approx(a.l1_density, rel=0.03)
+    assert b.transverse_velocity < 1e-9 and b.negative_energies == 0
+    ref = _mhd_reference(shocks.BRIO_WU)
+    c = shocks.run_mhd_tube(shocks.BRIO_WU, 100, ref)
+    d = shocks.run_mhd_tube_cells(shocks.BRIO_WU, 100, ref, rows=2)
+    print(f"Sod 50 L1 {a.l1_density:.4e} / {b.l1_density:.4e}; Brio-Wu 100 L1 "
+          f"{c.l1_density:.4e} / {d.l1_density:.4e}, worst {c.plateau_worst:.4f} / "
+          f"{d.plateau_worst:.4f}")
+    assert d.l1_density == pytest.approx(c.l1_density, rel=0.02)
+    assert d.plateau_worst == pytest.approx(c.plateau_worst, abs=0.005)
+    assert d.field_x_spread < 1e-9
