@@ -422,25 +422,55 @@ def twin_joule():
             "eta = 1e-2, 3 steps; required 1 %)", rows)
 
 
-def _helix_average(lm, k):
-    """Cell averages of B = (sin kz, cos kz, 0) over the trilinear cells (4^3 Gauss)."""
-    return np.column_stack([_cell_average(lm, lambda x: np.sin(k * x[:, 2]), 4),
-                            _cell_average(lm, lambda x: np.cos(k * x[:, 2]), 4),
+def _helix_average(lm, k, phase=0.0):
+    """Cell averages of B = (sin(kz + phase), cos(kz + phase), 0) over the trilinear cells
+    (4^3 Gauss)."""
+    return np.column_stack([_cell_average(lm, lambda x: np.sin(k * x[:, 2] + phase), 4),
+                            _cell_average(lm, lambda x: np.cos(k * x[:, 2] + phase), 4),
                             np.zeros(lm.num_owned)])
 
 
-def _helix_mesh(n, name):
-    """The periodic unit cube of n^3 cells: box, sine map (mesh.distortion = 0.45 n / 8:
-    the same map at every n) or jittered (0.1)."""
+def _helix_mesh(n, name, periodic=(True, True, True)):
+    """The unit cube of n^3 cells (periodic, or with walls where ``periodic`` says): box, sine
+    map (mesh.distortion = 0.45 n / 8: the same map at every n) or jittered (0.1)."""
     from mpi4py import MPI
 
-    cells, size, per = (n, n, n), (1.0, 1.0, 1.0), (True, True, True)
+    cells, size = (n, n, n), (1.0, 1.0, 1.0)
     X = mesh.box_vertices(cells, size)
     if name == "sine":
-        X = mesh.distort(X, 0.45 * n / 8, size, cells, periodic=per)
+        X = mesh.distort(X, 0.45 * n / 8, size, cells, periodic=periodic)
     elif name == "jitter":
         X = mesh.jitter(X, 0.1)
-    return mesh.build(X, per, MPI.COMM_WORLD)
+    return mesh.build(X, periodic, MPI.COMM_WORLD)
+
+
+def _helicity_ladder(name, periodic=(True, True, True), phase=0.0, cells=(8, 16, 32)):
+    """H of the projected exact cell averages of the helical field against B0^2 V / k on the
+    unit cube at each n of ``cells`` (mesh ``name``): the errors, the CG iterations of the
+    vector potential (or its failure) and the fitted order."""
+    from flipfem.field.helicity import Helicity
+    from flipfem.field.projection import Projection
+
+    k = 2 * np.pi
+    err, its = [], []
+    for n in cells:
+        lm = _helix_mesh(n, name, periodic)
+        hel = Helicity(lm)
+        pr = Projection(lm)
+        B = pr.project(_helix_average(lm, k, phase)).B     # the grid's field is projected
+        pr.destroy()
+        try:
+            err.append(hel.helicity(B) / (hel.total_volume / k) - 1.0)
+            its.append(str(hel.iterations))
+        except RuntimeError as e:                           # the vector potential's CG
+            err.append(np.nan)
+            its.append(f"failed ({e}) after {hel.ksp.getIterationNumber()}")
+        hel.destroy()
+    ok = np.isfinite(err)
+    order = (-np.polyfit(np.log(np.array(cells)[ok]), np.log(np.abs(np.array(err)[ok])), 1)[0]
+             if ok.sum() > 1 else np.nan)
+    return (" / ".join("-" if np.isnan(e) else _pct(e) for e in err)
+            + f" (order {order:.2f}; CG iterations of A: {' / '.join(its)})")
 
 
 def _helix_budget(name, transfer, steps=5):
@@ -475,30 +505,9 @@ def _helix_budget(name, transfer, steps=5):
 
 
 def twin_helicity():
-    from flipfem.field.helicity import Helicity
-    from flipfem.field.projection import Projection
-
-    k = 2 * np.pi
     rows = []
     for name in TWIN_MESHES:
-        err, its = [], []
-        for n in (8, 16, 32):
-            lm = _helix_mesh(n, name)
-            hel = Helicity(lm)
-            pr = Projection(lm)
-            B = pr.project(_helix_average(lm, k)).B     # the grid's field is projected
-            pr.destroy()
-            try:
-                err.append(hel.helicity(B) / (hel.total_volume / k) - 1.0)
-                its.append(str(hel.iterations))
-            except RuntimeError as e:                    # the vector potential's CG
-                err.append(np.nan)
-                its.append(f"failed ({e}) after {hel.ksp.getIterationNumber()}")
-            hel.destroy()
-        ok = np.isfinite(err)
-        order = (-np.polyfit(np.log(np.array([8, 16, 32])[ok]),
-                             np.log(np.abs(np.array(err)[ok])), 1)[0] if ok.sum() > 1
-                 else np.nan)
+        ladder = _helicity_ladder(name)
         try:
             mm, h0 = _helix_budget(name, "mass_matrix")
             ip, _ = _helix_budget(name, "interpolate")
@@ -506,9 +515,7 @@ def twin_helicity():
                       f"particles' H(0) {_pct(h0)}")
         except RuntimeError as e:
             budget = f"failed: {e}"
-        rows.append((name, " / ".join("-" if np.isnan(e) else _pct(e) for e in err)
-                     + f" (order {order:.2f}; CG iterations of A: {' / '.join(its)}); "
-                     f"budget (16^3 cells, 5 steps): {budget}"))
+        rows.append((name, f"{ladder}; budget (16^3 cells, 5 steps): {budget}"))
     return ("magnetic helicity of B0 (sin kz, cos kz, 0), the periodic unit cube of n^3 "
             "cells, n = 8 / 16 / 32 per wavelength (sine 0.45 n / 8: the same map): H of the "
             "projected exact cell averages against B0^2 V / k (on thin 4 x 4 x n boxes, the "
@@ -620,44 +627,47 @@ def _square_twin(name, amplitude):
     return {"box": [], "sine": [f"mesh.distortion={amplitude!r}"], "jitter": [JITTER]}[name]
 
 
+def _figures(ms, spec):
+    """ "label a / b, ..." of the measurements ``ms`` (one per resolution): ``spec`` is
+    (label, function of a measurement -> str) pairs."""
+    return ", ".join(f"{label} " + " / ".join(f(m) for m in ms) for label, f in spec)
+
+
+SEDOV_FIGURES = (
+    ("radius", lambda m: _pct(m.shock_radius - 1)),
+    ("walls against diagonal", lambda m: f"{100 * abs(m.axis_radius - m.diagonal_radius):.2f} %"),
+    ("L1 rho", lambda m: f"{m.l1_density:.3f}"), ("peak", lambda m: f"{m.peak_density:.2f}"),
+    ("ahead", lambda m: f"{m.ahead_density:.4f}"), ("energy", lambda m: f"{m.energy_drift:+.1e}"),
+    ("min e_p", lambda m: f"{m.min_energy:.2e}"))
+NOH_FIGURES = (
+    ("plateau", lambda m: _pct(m.plateau)),
+    ("worst bin", lambda m: f"{100 * m.plateau_worst:.1f} %"),
+    ("radius", lambda m: f"{m.shock_radius:.3f}"), ("axis", lambda m: f"{m.axis_density:.2f}"),
+    ("energy", lambda m: f"{m.energy_drift:+.1e}"), ("min e_p", lambda m: f"{m.min_energy:.2e}"))
+
+
+def _square_shock_twin(run, spec, cells):
+    """``run(n, extra=...)`` at each n of ``cells`` on each mesh (sine 0.045 n: the same map
+    at every n, 9.4 degrees of largest skew), reported by ``spec`` (:func:`_figures`)."""
+    return [(name, _figures([run(n, extra=_square_twin(name, 0.045 * n)) for n in cells], spec))
+            for name in TWIN_MESHES]
+
+
 def twin_sedov(cells=(50, 100)):
-    """shocks.run_sedov on each mesh (sine 0.045 n: the same map at every n, 9.4 degrees of
-    largest skew)."""
     from flipfem.run import shocks
 
-    rows = []
-    for name in TWIN_MESHES:
-        ms = [shocks.run_sedov(n, extra=_square_twin(name, 0.045 * n)) for n in cells]
-        rows.append((name, "radius " + " / ".join(_pct(m.shock_radius - 1) for m in ms)
-                     + ", walls against diagonal " + " / ".join(
-                         f"{100 * abs(m.axis_radius - m.diagonal_radius):.2f} %" for m in ms)
-                     + ", L1 rho " + " / ".join(f"{m.l1_density:.3f}" for m in ms)
-                     + ", peak " + " / ".join(f"{m.peak_density:.2f}" for m in ms)
-                     + ", ahead " + " / ".join(f"{m.ahead_density:.4f}" for m in ms)
-                     + ", energy " + " / ".join(f"{m.energy_drift:+.1e}" for m in ms)
-                     + f", min e_p {min(m.min_energy for m in ms):.2e}"))
     return (f"Sedov (cylindrical, gamma 1.4, t = 0.5), {' / '.join(f'{n}^2' for n in cells)}"
-            " (sine 0.045 n, 9.4 degrees): shock radius against R(t), walls against diagonal, peak "
-            "density against the exact", rows)
+            " (sine 0.045 n, 9.4 degrees): shock radius against R(t), walls against "
+            "diagonal, peak density against the exact",
+            _square_shock_twin(shocks.run_sedov, SEDOV_FIGURES, cells))
 
 
 def twin_noh(cells=(50, 100)):
-    """shocks.run_noh on each mesh (sine 0.045 n: the same map at every n, 9.4 degrees of
-    largest skew)."""
     from flipfem.run import shocks
 
-    rows = []
-    for name in TWIN_MESHES:
-        ms = [shocks.run_noh(n, extra=_square_twin(name, 0.045 * n)) for n in cells]
-        rows.append((name, "plateau " + " / ".join(_pct(m.plateau) for m in ms)
-                     + " (worst bin " + " / ".join(f"{100 * m.plateau_worst:.1f}" for m in ms)
-                     + " %), radius " + " / ".join(f"{m.shock_radius:.3f}" for m in ms)
-                     + ", axis " + " / ".join(f"{m.axis_density:.2f}" for m in ms)
-                     + ", energy " + " / ".join(f"{m.energy_drift:+.1e}" for m in ms)
-                     + f", min e_p {min(m.min_energy for m in ms):.2e}"))
     return (f"Noh cylindrical (gamma 5/3, t = 0.6), {' / '.join(f'{n}^2' for n in cells)} "
-            "(sine 0.045 n, 9.4 degrees): plateau against 16, shock radius and the axis density "
-            "against the exact", rows)
+            "(sine 0.045 n, 9.4 degrees): plateau against 16, shock radius and the axis "
+            "density against the exact", _square_shock_twin(shocks.run_noh, NOH_FIGURES, cells))
 
 
 def twin_mhd_tubes(cells=400):
@@ -741,44 +751,7 @@ def twin_helicity_walls(f=0.3):
     """The helical field B0 (sin(kz + f), cos(kz + f), 0) between walls at z = 0, 1 of the
     unit cube (periodic in x and y), n^3 cells (sine 0.45 n / 8, jitter 0.1): H of the
     projected exact cell averages against B0^2 V / k (the wall-gauge potential)."""
-    from mpi4py import MPI
-
-    from flipfem.field.helicity import Helicity
-    from flipfem.field.projection import Projection
-
-    k = 2 * np.pi
-    per = (True, True, False)
-    rows = []
-    for name in TWIN_MESHES:
-        err, its = [], []
-        for n in (8, 16, 32):
-            cells, size = (n, n, n), (1.0, 1.0, 1.0)
-            X = mesh.box_vertices(cells, size)
-            if name == "sine":
-                X = mesh.distort(X, 0.45 * n / 8, size, cells, periodic=per)
-            elif name == "jitter":
-                X = mesh.jitter(X, 0.1)
-            lm = mesh.build(X, per, MPI.COMM_WORLD)
-            B = np.column_stack([_cell_average(lm, lambda x: np.sin(k * x[:, 2] + f), q=4),
-                                 _cell_average(lm, lambda x: np.cos(k * x[:, 2] + f), q=4),
-                                 np.zeros(lm.num_owned)])
-            pr = Projection(lm)
-            B = pr.project(B).B
-            pr.destroy()
-            hel = Helicity(lm)
-            try:
-                err.append(hel.helicity(B) / (hel.total_volume / k) - 1.0)
-                its.append(str(hel.iterations))
-            except RuntimeError as e:
-                err.append(np.nan)
-                its.append(f"failed ({e}) after {hel.ksp.getIterationNumber()}")
-            hel.destroy()
-        ok = np.isfinite(err)
-        order = (-np.polyfit(np.log(np.array([8, 16, 32])[ok]),
-                             np.log(np.abs(np.array(err)[ok])), 1)[0] if ok.sum() > 1
-                 else np.nan)
-        rows.append((name, " / ".join("-" if np.isnan(e) else _pct(e) for e in err)
-                     + f" (order {order:.2f}; CG iterations of A: {' / '.join(its)})"))
+    rows = [(name, _helicity_ladder(name, (True, True, False), f)) for name in TWIN_MESHES]
     return ("helicity between conducting walls at z = 0, 1 of B0 (sin(kz + 0.3), cos(kz + "
             "0.3), 0), the unit cube of n^3 cells, n = 8 / 16 / 32 per wavelength (sine "
             "0.45 n / 8: the same map): H of the projected exact cell averages against "
