@@ -694,11 +694,12 @@ def twin_mhd_tubes(cells=400):
 
 
 def twin_orszag_tang(n=128, n_energy=64):
-    """Orszag-Tang to t = 0.5 at n^2 (the scene's defaults): the relative L1 density error
-    against Athena++'s solution (benchmarks/data, its 256^2 cell averages) averaged over each
-    cell (8^2 points, nearest reference cell), kinetic and magnetic energies against the
-    reference's, the total energy drift; and at n_energy^2 the drift with the field heating in
-    every step, in the default (shocked) steps and never."""
+    """Orszag-Tang to t = 0.5 at n^2, the scene's defaults (2 x 2 particles) and with 3 x 3
+    particles and particle control: the relative L1 density error against Athena++'s
+    solution (benchmarks/data, its 256^2 cell averages) averaged over each cell (8^2 points,
+    nearest reference cell), kinetic and magnetic energies against the reference's, the total
+    energy drift, or where the run stops; and at n_energy^2 (defaults) the drift with the field
+    heating in every step, in the default (shocked) steps and never."""
     from pathlib import Path
 
     from flipfem.particles import transfer
@@ -710,41 +711,48 @@ def twin_orszag_tang(n=128, n_energy=64):
         i = np.floor(np.mod(x, 1.0) * 256).astype(int) % 256
         return r256[i[:, 0], i[:, 1]]
 
-    rows = []
-    for name in TWIN_MESHES:
-        over = _square_twin(name, 0.45 * n / 16)       # 12.1 degrees
+    def run(cells, over):
+        """(the run's figures, its total energy drift) or (why it stopped, None)."""
         sim = simulation.Simulation(scn.load("orszag_tang", [
-            f"mesh.cells=[{n}, {n}]", "output.fields_every=0", *over]))
+            f"mesh.cells=[{cells}, {cells}]", "output.fields_every=0", *over]))
         e0 = sim.totals()
-        while sim.t < 0.5 * (1 - 1e-12):
-            sim.advance(dt_max=0.5 - sim.t)
+        try:
+            while sim.t < 0.5 * (1 - 1e-12):
+                sim.advance(dt_max=0.5 - sim.t)
+        except simulation.STEP_ERRORS as exc:
+            text = f"stops at step {sim.step + 1}, t = {sim.t:.3f} ({type(exc).__name__})"
+            sim.destroy()
+            return text, None
         e1 = sim.totals()
         lm, st = sim.lm, sim.store
         V = lm.cell_volumes[: lm.num_owned]
         rho = transfer.p2g_cell(lm, st, st.mass)[:, 0] / V
         rr = _cell_average(lm, rho_ref)
         l1 = float(np.sum(V * np.abs(rho - rr)) / np.sum(V * rr))
-        steps = sim.step
+        drift = (e1["total"] - e0["total"]) / e0["total"]
+        text = (f"L1 rho {100 * l1:.2f} %, kinetic "
+                f"{_pct(e1['kinetic'] / float(ref['kinetic']) - 1)}, magnetic "
+                f"{_pct(e1['magnetic'] / float(ref['magnetic']) - 1)}, dE {drift:+.1e}, "
+                f"{sim.step} steps")
         sim.destroy()
+        return text, drift
+
+    rows = []
+    for name in TWIN_MESHES:
+        over = _square_twin(name, 0.45 * n / 16)        # 12.1 degrees
+        defaults, _ = run(n, over)
+        control, _ = run(n, [*over, "particles.per_cell=[3, 3]", "control.enabled=true"])
         drift = []
         for heating in ("always", "shocks", "never"):
-            s2 = simulation.Simulation(scn.load("orszag_tang", [
-                f"mesh.cells=[{n_energy}, {n_energy}]", "output.fields_every=0",
-                f"solver.field_heating={heating}", *_square_twin(name, 0.45 * n_energy / 16)]))
-            a0 = s2.totals()["total"]
-            while s2.t < 0.5 * (1 - 1e-12):
-                s2.advance(dt_max=0.5 - s2.t)
-            drift.append(f"{heating} {(s2.totals()['total'] - a0) / a0:+.1e}")
-            s2.destroy()
-        rows.append((name, f"{n}^2: L1 rho {100 * l1:.2f} %, kinetic "
-                     f"{_pct(e1['kinetic'] / float(ref['kinetic']) - 1)}, magnetic "
-                     f"{_pct(e1['magnetic'] / float(ref['magnetic']) - 1)}, dE "
-                     f"{(e1['total'] - e0['total']) / e0['total']:+.1e}, {steps} steps; "
-                     f"{n_energy}^2 energy drift, field heating " + ", ".join(drift)))
+            text, d = run(n_energy, [*_square_twin(name, 0.45 * n_energy / 16),
+                                     f"solver.field_heating={heating}"])
+            drift.append(f"{heating} {d:+.1e}" if d is not None else f"{heating} {text}")
+        rows.append((name, f"{n}^2, defaults: {defaults}; 3 x 3 particles with control: "
+                     f"{control}; {n_energy}^2 energy drift, field heating " + ", ".join(drift)))
     return (f"Orszag-Tang (t = 0.5) at {n}^2 (sine 0.45 n / 16, 12.1 degrees; jitter 23.8) "
-            "against Athena++ (its 256^2 cell averages "
-            "averaged over each cell: on the box this gives the bench_orszag_tang figure to "
-            f"the reference's resolution), and the whole-cycle energy at {n_energy}^2", rows)
+            "against Athena++ (its 256^2 cell averages averaged over each cell: on the box "
+            "this gives the bench_orszag_tang figure to the reference's resolution), and the "
+            f"whole-cycle energy at {n_energy}^2", rows)
 
 
 def twin_helicity_walls(f=0.3):
