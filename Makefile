@@ -53,7 +53,7 @@ run: setup
 # Serial suite, then the tests marked `mpi` on 2 ranks, and on 3 the particle/transfer layer
 # (where partitions and migration differ most with the rank count) and the step's exchanges.
 # `python -m mpi4py` aborts every rank on an uncaught exception, and `timeout` turns a hang
-# into a failure: 1800 s each. The 2-rank run takes about 130 s on an idle machine, but on a
+# into a failure: 1800 s each. The 2-rank run takes about 150 s on an idle machine, but on a
 # shared one each rank waits for the other at every exchange while a third job has the core
 # (with two other jobs on the two cores it passed 900 s at half way).
 MPI3_TESTS := tests/test_mesh.py tests/test_transfer.py tests/test_particles.py tests/test_control.py \
