@@ -590,11 +590,10 @@ def twin_rt98():
 def _cell_average(lm, f, q=8):
     """Cell averages of f(x) ((N, d) -> (N,)) over the owned cells' multilinear maps (q^d
     Gauss points)."""
-    from flipfem.problems.kinematic import cell_quadrature
+    from flipfem.problems.kinematic import cell_average
 
-    xq, wq = cell_quadrature(lm.vertex_coords[lm.cell_vertices][: lm.num_owned], q)
-    vals = f(xq.reshape(-1, lm.dim)).reshape(wq.shape)
-    return np.sum(wq * vals, axis=1) / np.sum(wq, axis=1)
+    return cell_average(lm.vertex_coords[lm.cell_vertices][: lm.num_owned],
+                        lambda x: f(x.reshape(-1, lm.dim)).reshape(x.shape[:2]), q)
 
 
 def twin_sod(cells=(100, 200, 400)):

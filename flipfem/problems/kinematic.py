@@ -348,3 +348,15 @@ def cell_quadrature(xc: np.ndarray, order: int = 3) -> tuple[np.ndarray, np.ndar
     pts = np.einsum("qv,cvi->cqi", S, xc)
     jac = np.einsum("qva,cvi->cqia", dS, xc)
     return pts, wxi[None] * np.linalg.det(jac)
+
+
+def cell_average(xc: np.ndarray, f, order: int = 3) -> np.ndarray:
+    """The average of f over each multilinear cell by :func:`cell_quadrature`:
+    sum_q w_q f(x_q) / sum_q w_q.
+
+    Args:
+        xc: the cells' vertices in tensor order, (n, 2^d, d).
+        f: values at the points (n, order^d, d) -> (n, order^d).
+    """
+    pts, w = cell_quadrature(xc, order)
+    return np.sum(w * f(pts), axis=1) / np.sum(w, axis=1)

@@ -133,27 +133,22 @@ def run_tube_cells(problem: dict, cells: int, rows: int = 4, per_cell: int = 4,
     solution's average over that cell (:func:`flipfem.problems.kinematic.cell_quadrature`,
     8^2 points), the plateau by the cells' centres, and the transverse velocity a planar
     flow must not have (collective)."""
-    from flipfem.problems.kinematic import cell_quadrature
+    from flipfem.problems.kinematic import cell_average
 
     c0 = time.process_time()
     over = [*scene_overrides(problem, cells, per_cell, cfl), f"mesh.cells=[{cells}, {rows}]",
             f"mesh.size=[1.0, {rows / cells!r}]"]
     sim = simulation.Simulation(scn.load(scene, [*over, *extra]))
-    comm, end = sim.comm, problem["time"]
-    e0 = _energy(sim)
-    while sim.t < end * (1 - 1e-12):
-        sim.advance(dt_max=end - sim.t)
+    comm = sim.comm
+    min_e, drift, rho, xm = _run_to(sim, problem["time"], _energy(sim))
+    xm = xm[: sim.lm.num_owned, 0]
     st, lm = sim.store, sim.lm
-    g, x0 = problem["gamma"], problem["position"]
+    g, x0, t = problem["gamma"], problem["position"], sim.t
     ex = riemann_exact(problem["left"], problem["right"], g)
     V = lm.cell_volumes[: lm.num_owned]
-    rho = transfer.p2g_cell(lm, st, st.mass)[:, 0] / V
-    xc = lm.vertex_coords[lm.cell_vertices][: lm.num_owned]
-    xq, wq = cell_quadrature(xc, 8)
-    exact = riemann_sample(problem["left"], problem["right"], g,
-                           (xq[..., 0] - x0) / sim.t)["density"]
-    exact = np.sum(wq * exact, axis=1) / np.sum(wq, axis=1)
-    xm = xc.mean(axis=1)[:, 0]
+    exact = cell_average(lm.vertex_coords[lm.cell_vertices][: lm.num_owned], lambda x:
+                         riemann_sample(problem["left"], problem["right"], g,
+                                        (x[..., 0] - x0) / t)["density"], 8)
     xs, xk = x0 + ex["speed_right"] * sim.t, x0 + ex["u_star"] * sim.t
     band = (xm > xk + 0.25 * (xs - xk)) & (xm < xk + 0.75 * (xs - xk))
     pl = rho[band] / ex["rho_star_right"] - 1.0
@@ -169,10 +164,8 @@ def run_tube_cells(problem: dict, cells: int, rows: int = 4, per_cell: int = 4,
         plateau_worst=total(float(np.abs(pl).max()) if pl.size else 0.0, MPI.MAX),
         transverse_velocity=total(float(np.abs(st.velocity[:, 1]).max()) if len(st) else 0.0,
                                   MPI.MAX) / ex["u_star"],
-        min_energy=total(float(st.energy.min()) if len(st) else np.inf, MPI.MIN),
-        negative_energies=total(int(np.sum(st.energy <= 0.0))),
-        energy_drift=_energy(sim) / e0 - 1.0,
-        cpu_seconds=total(time.process_time() - c0, MPI.MAX))
+        min_energy=min_e, negative_energies=total(int(np.sum(st.energy <= 0.0))),
+        energy_drift=drift, cpu_seconds=total(time.process_time() - c0, MPI.MAX))
     sim.destroy()
     return out
 
