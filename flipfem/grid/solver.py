@@ -54,6 +54,7 @@ class LagrangianStep:
     def __init__(self, lm, scene):
         self.lm, self.scene = lm, scene
         self.comm = lm.comm
+        self._epoch = 0           # begin / solve / prescribe: what a residual's state rests on
         self.d = lm.dim
         s = scene.solver
         self.theta = s.theta
@@ -241,9 +242,27 @@ class LagrangianStep:
         if fused is False:
             from flipfem.grid.physics import reference
 
-            return reference.residual(self, u_owned)
-        R, self.geo = fused.residual(u_owned)
+            R = reference.residual(self, u_owned)
+        else:
+            R, self.geo = fused.residual(u_owned)
+        self._last_evaluation = (self._epoch, np.array(u_owned, dtype=np.float64, copy=True),
+                                 R.copy())
         return R
+
+    def _evaluated_at(self, u_owned: np.ndarray) -> np.ndarray | None:
+        """R of the last residual evaluation (a copy) if it was at ``u_owned`` in this try
+        of this step (the terms' state is then that of u_owned), else None. The SNES's last
+        evaluation before the Jacobian, and before it returns, is at the iterate it hands
+        on: evaluating there again (the preconditioner's update; the momentum restoration,
+        or the final state where there is none) was 2 of the 12 evaluations of a 1-Newton
+        step (2D field loop). Collective."""
+        last = getattr(self, "_last_evaluation", None)
+        here = not (last is None or last[0] != self._epoch or last[1].shape != u_owned.shape
+                    or not np.array_equal(last[1], u_owned))
+        # collective: an evaluation has halo exchanges, so every rank evaluates or none
+        if not self.comm.allreduce(here, op=MPI.LAND):
+            return None
+        return last[2]
 
     def _mass_times(self, du: np.ndarray) -> np.ndarray:
         M = self.grid.mass_matrix
@@ -275,7 +294,9 @@ class LagrangianStep:
         if self._mffd:                    # MatMFFD takes its base (x, F(x)) from the SNES
             J.assemble()
             if rebuild:                   # the terms' state at x, for the preconditioner
-                self.residual(x.getArray(readonly=True).reshape(-1, self.d))
+                xa = x.getArray(readonly=True).reshape(-1, self.d)
+                if self._evaluated_at(xa) is None:
+                    self.residual(xa)
         else:
             J.getPythonContext().set_base(x)
         if rebuild:
@@ -291,6 +312,7 @@ class LagrangianStep:
         near it feel the wall through Delta u.
         """
         self.grid = grid
+        self._epoch += 1
         self._step_history = self.history   # the tries of this step extrapolate the last one
         grid.u0_particles = grid.u0.copy()
         w, Q = self.wall_dofs, self.wall_q
@@ -310,6 +332,7 @@ class LagrangianStep:
         """Solve R(u^{n+1}) = 0 from the initial guess of :meth:`predict` (collective); a
         solve from a predicted guess that fails is done again from u^n."""
         self.dt = dt
+        self._epoch += 1
         self._pc.setup(dt)
         self._krylov_type()
         u0 = self.grid.u0[: self.n_owned]
@@ -382,18 +405,23 @@ class LagrangianStep:
             utheta: the vertex velocity of the step at the local dofs, (n_local_dofs, d).
         """
         self.dt = dt
+        self._epoch += 1
         n, th = self.n_owned, self.theta
         u1 = (utheta[:n] - (1.0 - th) * self.grid.u0[:n]) / th
         return self._finish(u1, True, 0, 0, 0)
 
     def _finish(self, u1, ok, reason, iterations, krylov) -> StepResult:
         """The terms' state at u^{n+1} and the step's result (collective)."""
-        R = self.residual(u1)  # final state of the terms (p*, e^{n+1}) at the solution
+        # the final state of the terms (p*, e^{n+1}) at the solution
+        R = self._evaluated_at(u1)
+        if R is None:
+            R = self.residual(u1)
+        norm2 = float(np.sum(R * R))
         for term in self.terms:  # updates made once per step, at the solution (resistivity)
             if hasattr(term, "finish"):
                 term.finish(self.geo, self.terms)
         # the one reduction of the step's verdict: |R|^2 and whether any rank's mesh tangles
-        glob = self.comm.allreduce(np.array([float(np.sum(R * R)), float(self.tangled_here)]),
+        glob = self.comm.allreduce(np.array([norm2, float(self.tangled_here)]),
                                    op=MPI.SUM)
         rnorm, self.tangled = float(np.sqrt(glob[0])), bool(glob[1] > 0)
         ua = self._local_velocity(u1).copy()
@@ -469,7 +497,9 @@ class LagrangianStep:
         (a rigid translation of the mesh) and removes it."""
         if self.free_directions.size == 0:
             return u1
-        R = self.residual(u1)
+        R = self._evaluated_at(u1)
+        if R is None:
+            R = self.residual(u1)
         owned = np.ones(self.n_owned, bool)
         if self._pf.active:
             owned[self._pf.slaves] = False
