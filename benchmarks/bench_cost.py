@@ -35,6 +35,8 @@ Usage::
     .venv/bin/python benchmarks/bench_cost.py            # the reference runs; RESULTS.md
     .venv/bin/python benchmarks/bench_cost.py --quick    # small sizes and end times, prints
     .venv/bin/python benchmarks/bench_cost.py --only "3D" --tag "3D only"
+    git worktree add ../before <rev>   # then this version against that one, alternating:
+    .venv/bin/python benchmarks/bench_cost.py --against ../before --repeat 2 --tag "..."
 """
 
 from __future__ import annotations
@@ -99,6 +101,12 @@ def parse_args(argv=None):
                    help="the runs whose label contains this (any case)")
     p.add_argument("--skip", default=None,
                    help="leave out the runs whose label contains this (any case)")
+    p.add_argument("--against", default=None, metavar="DIR",
+                   help="also run each configuration with the flipfem of another checkout "
+                        "(e.g. `git worktree add DIR <rev>`), alternating with this one, and "
+                        "report this version's CPU over that one's")
+    p.add_argument("--repeat", type=int, default=1,
+                   help="runs of each configuration (each version); the least CPU is kept")
     p.add_argument("--no-write", action="store_true", help="print only")
     p.add_argument("--tag", default="", help="name of this run's RESULTS.md section")
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -185,11 +193,17 @@ def child(spec: dict) -> None:
 
 
 # -- parent --------------------------------------------------------------------------------------
-def run_child(spec: dict) -> dict:
+def run_child(spec: dict, source: str | None = None) -> dict:
+    """One run in a fresh child process; ``source``: a checkout of flipfem (a git worktree
+    of another version) that the child imports instead of this one."""
     env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1",
                OPENBLAS_NUM_THREADS="1")
+    if source is not None:
+        env["PYTHONPATH"] = os.pathsep.join(
+            [str(Path(source).resolve()), *filter(None, [env.get("PYTHONPATH")])])
     cmd = [sys.executable, __file__, "--child", json.dumps(spec)]
-    p = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env,
+                       cwd=None if source is None else str(Path(source).resolve()))
     if p.returncode:
         sys.exit(f"{spec} failed:\n{p.stdout[-2000:]}\n{p.stderr[-3000:]}")
     return json.loads(p.stdout.strip().splitlines()[-1])
@@ -223,13 +237,23 @@ def report(args, rows_in, lines) -> list[str]:
               "and M cell-steps / CPU s from the step loop's CPU (first step to last), "
               "'whole' from the run's CPU; parts exclusive, % of the run's CPU; peak memory "
               "VmHWM per cell (and above the RSS after the imports)",
-              f"- {ATHENA_NOTES}", ""]
+              f"- {ATHENA_NOTES}"]
+    if args.against:
+        rev = subprocess.run(["git", "-C", args.against, "log", "-1", "--format=%h %s"],
+                             capture_output=True, text=True).stdout.strip()[:90]
+        rev = rev or "not a git checkout"
+        lines += [f"- other version: the flipfem of `{args.against}` ({rev}), each "
+                  "configuration run alternately with this one "
+                  f"{args.repeat} time(s); the least step-loop CPU of each is kept"]
+    lines += [""]
     head = ["run", "cells", "steps", "CPU s (wall)", "load before / after", "us CPU / cell-step",
             "M cell-steps / CPU s (whole run)", "CPU s / sim. time",
             *(f"{p} %" for p in PART_NAMES), "peak KB / cell (above imports)",
             "Athena++ CPU ratio (per cell-step)", "before"]
+    if args.against:
+        head += ["other version: CPU s, us / cell-step", "this / other (step loop CPU)"]
     body = []
-    for label, athena, f, load in rows_in:
+    for label, athena, f, load, other in rows_in:
         cpu = f["cpu"]
         ratio = ""
         if athena in ATHENA:
@@ -246,6 +270,9 @@ def report(args, rows_in, lines) -> list[str]:
                      *(f"{100 * f['parts'][p] / cpu:.0f}" for p in PART_NAMES),
                      f"{f['peak_kb_per_cell']:.1f} ({f['above_imports_kb_per_cell']:.1f})",
                      ratio, BEFORE.get(label, "")])
+        if args.against:
+            body[-1] += [f"{other['cpu']:.1f}, {other['us_per_cell_step']:.2f}",
+                         f"{f['loop_cpu'] / other['loop_cpu']:.3f}"]
     lines += [*_report.table(head, body), "",
               f"- load average at end: {_report.load_average()}", ""]
     return lines
@@ -266,22 +293,33 @@ def main():
             if ((args.only and args.only.lower() not in low)
                     or (args.skip and args.skip.lower() in low)):
                 continue
+            sources = [None] + ([args.against] if args.against else [])
             if scene not in warmed:     # compile: a short run of the scene at this size
                 warm = [s for s in sets if not s.startswith("time.end")]
-                run_child({"scene": scene, "sets": [*warm, "time.end=1e-3"], "cfl": cfl,
-                           "out": str(Path(tmp) / f"warm_{k}")})
+                for src in sources:
+                    run_child({"scene": scene, "sets": [*warm, "time.end=1e-3"], "cfl": cfl,
+                               "out": str(Path(tmp) / f"warm_{k}_{src is None}")}, src)
                 warmed.add(scene)
             load0 = _report.load_average()
             t0 = time.perf_counter()
-            r = run_child({"scene": scene, "sets": sets, "cfl": cfl,
-                           "out": str(Path(tmp) / f"run_{k}")})
-            f = figures(r)
-            f["steps"] = r["steps"]
+            best = {}
+            for rep in range(max(args.repeat, 1)):     # alternating: the same conditions
+                for src in sources:
+                    r = run_child({"scene": scene, "sets": sets, "cfl": cfl,
+                                   "out": str(Path(tmp) / f"run_{k}_{rep}_{src is None}")},
+                                  src)
+                    f = figures(r)
+                    f["steps"] = r["steps"]
+                    if src not in best or f["loop_cpu"] < best[src]["loop_cpu"]:
+                        best[src] = f
+            f = best[None]
             load = f"{load0} / {_report.load_average()}"
-            rows.append((label, athena, f, load))
-            print(f"{label}: {r['steps']} steps, {f['cpu']:.1f} CPU s ({f['wall']:.1f} wall, "
-                  f"{time.perf_counter() - t0:.1f} with the child's start), "
-                  f"{f['us_per_cell_step']:.2f} us/cell-step, load {load}", flush=True)
+            rows.append((label, athena, f, load, best.get(args.against)))
+            print(f"{label}: {f['steps']} steps, {f['cpu']:.1f} CPU s ({f['wall']:.1f} wall, "
+                  f"{time.perf_counter() - t0:.1f} with the children's start), "
+                  f"{f['us_per_cell_step']:.2f} us/cell-step, load {load}"
+                  + (f"; other version {best[args.against]['us_per_cell_step']:.2f} us/cell-step"
+                     if args.against else ""), flush=True)
     lines = report(args, rows, header)
     print("\n".join(lines))
     if not args.no_write and not args.quick:
