@@ -308,6 +308,31 @@ def test_cfl_step_uses_the_fast_magnetosonic_speed():
     assert cf_max > 1.5 * np.sqrt(cs2.max())
 
 
+@pytest.mark.parametrize("magnetic", [True, False])
+def test_the_compiled_cfl_bound_is_the_formula(magnetic):
+    """The compiled min_c h_c / (c_c + max_v |u_v|) of :meth:`Simulation.cfl_dt` against
+    its numpy form on random cells, with empty cells (m = 0: no field term), negative
+    energies (clipped at 0) and without a field: equal to round-off (measured: bit for
+    bit); a NaN energy gives a NaN bound, as numpy's min does."""
+    rng = np.random.default_rng(7)
+    n, d = 400, 2
+    dofs = rng.integers(0, 300, size=(n, 4))
+    h, e, m, v0 = rng.random(n) + 0.1, rng.standard_normal(n), rng.random(n), rng.random(n)
+    m[::7] = 0.0
+    u0 = rng.standard_normal((300, d))
+    B = rng.standard_normal((n, d)) if magnetic else np.zeros((0, 1))
+    g1 = (5 / 3) * (2 / 3)
+    c2 = g1 * np.maximum(e, 0.0)
+    if magnetic:
+        c2 = c2 + np.sum(B**2, axis=1) * v0 / np.where(m > 0, m, np.inf)
+    speed = np.linalg.norm(u0[dofs], axis=2).max(axis=1)
+    ref = np.min(h / np.maximum(np.sqrt(c2) + speed, 1e-300))
+    got = simulation._cfl_min(h, e, m, v0, B, u0, dofs, g1)
+    assert got == pytest.approx(ref, rel=1e-14)
+    e[5] = np.nan
+    assert np.isnan(simulation._cfl_min(h, e, m, v0, B, u0, dofs, g1))
+
+
 @pytest.mark.mpi
 def test_the_cycle_returns_its_field_energy_loss_as_heat():
     """Orszag-Tang, 32^2, to t = 0.25 (shocks form): kinetic + internal + magnetic energy of

@@ -24,6 +24,7 @@ from typing import NoReturn
 
 import numpy as np
 from mpi4py import MPI
+from numba import njit
 
 from flipfem.geometry import mesh
 from flipfem.options import SceneError
@@ -269,14 +270,10 @@ class Simulation:
         along the worst direction, c_f^2 = c_s^2 + |B_c|^2 / rho_c (across the field); the
         solve is implicit, so cfl > 1 is allowed."""
         gamma = self.scene.physics.gamma
-        c2 = gamma * (gamma - 1.0) * np.maximum(grid.cell_energy, 0.0)
-        if grid.magnetic_field is not None:
-            m = grid.cell_mass
-            c2 = c2 + np.sum(grid.magnetic_field**2, axis=1) * grid.volume0 / np.where(
-                m > 0, m, np.inf)
-        c = np.sqrt(c2)
-        speed = np.linalg.norm(grid.u0[self.lm.cell_dofs], axis=2).max(axis=1)
-        local = np.min(self.h / np.maximum(c + speed, 1e-300)) if self.h.size else np.inf
+        B = grid.magnetic_field
+        local = _cfl_min(self.h, grid.cell_energy, grid.cell_mass, grid.volume0,
+                         np.zeros((0, 1)) if B is None else B, grid.u0, self.lm.cell_dofs,
+                         gamma * (gamma - 1.0))
         return self.scene.time.cfl * self.comm.allreduce(local, op=MPI.MIN)
 
     def advance(self, dt_max: float | None = None) -> dict:
@@ -1542,3 +1539,31 @@ def _restore_snapshots(snaps, restart: dict, run_state: dict) -> None:
         snaps.records.append(rec)
     if snaps.sim.comm.rank != 0:    # only rank 0 keeps records (io.Snapshots._record)
         snaps.records = [{} for _ in snaps.records]
+
+
+@njit(cache=True, error_model="numpy")
+def _cfl_min(h, e, m, v0, B, u0, cell_dofs, g1):
+    """min_c h_c / (c_c + max_v |u_v|) over the owned cells (inf for none; NaN if any is),
+    c_c^2 = g1 max(e_c, 0) + |B_c|^2 V_c / m_c (no field term where m_c = 0 or B is empty):
+    the numpy form took 1.5 ms of a 55 ms step on the 128 x 64 field loop."""
+    n, nv = cell_dofs.shape
+    d = u0.shape[1]
+    out = np.inf
+    for c in range(n):
+        c2 = g1 * max(e[c], 0.0)
+        if B.shape[0] > 0 and m[c] > 0:
+            b2 = 0.0
+            for i in range(B.shape[1]):
+                b2 += B[c, i] * B[c, i]
+            c2 += b2 * v0[c] / m[c]
+        speed = 0.0
+        for v in range(nv):
+            s2 = 0.0
+            for i in range(d):
+                s2 += u0[cell_dofs[c, v], i] * u0[cell_dofs[c, v], i]
+            speed = max(speed, np.sqrt(s2))
+        r = h[c] / max(np.sqrt(c2) + speed, 1e-300)
+        if np.isnan(r):         # as numpy's min: a NaN state gives a NaN step
+            return np.nan
+        out = min(out, r)
+    return out
