@@ -51,6 +51,7 @@ VARIANTS = {"defaults": (), "always": ("solver.field_heating=always",),
             "interpolate": ("solver.field_transfer=interpolate",),
             "scaled": ("solver.shock_volumes=scaled",),
             "control_3x3": ("particles.per_cell=[3, 3]", "control.enabled=true"),
+            "no_mass_sweeps": ("solver.mass_sweeps=0",),
             "mass_jacobi": ("-flipfem_step_mass_sweeps=1",),
             "mass_jacobi2": ("-flipfem_step_mass_sweeps=2",),
             "pc_lag": ("-flipfem_step_pc_lag=true",)}
@@ -63,8 +64,10 @@ LABEL = {"defaults": "defaults (shock sensor, viscosity c2 = 0.5, heating in sho
          "interpolate": "field transfer interpolate (the default before flux)",
          "scaled": "the shocked cells' particle volumes scaled, not from the cell density",
          "control_3x3": "3 x 3 particles per cell and particle control (every 10 steps)",
+         "no_mass_sweeps": "step preconditioner without the consistent-mass smoothing (the "
+                           "scene's solver.mass_sweeps = 1 set to 0)",
          "mass_jacobi": "step preconditioner with the consistent-mass smoothing, 1 sweep each "
-                        "side",
+                        "side (the scene's default since 2026-12-25)",
          "mass_jacobi2": "step preconditioner with the consistent-mass smoothing, 2 sweeps "
                          "each side",
          "pc_lag": "step preconditioner built once a step (at u^n), not at every Newton "

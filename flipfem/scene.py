@@ -176,6 +176,14 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                "matrix; block_jacobi (d x d per vertex), jacobi, or none",
                choices=("schur_hypre", "schur_gamg", "vertex_hypre", "vertex_gamg",
                         "block_jacobi", "jacobi", "none")),
+        Option("mass_sweeps", "int", 0,
+               "damped Jacobi sweeps with the consistent mass matrix each side of the "
+               "preconditioner's Woodbury inverse (schur_hypre / schur_gamg): they pay where "
+               "the mass matrix makes the Krylov count (shocks and small steps: Orszag-Tang "
+               "128^2 46.9 -> 28.0 iterations a step), not at large steps, where the hourglass "
+               "viscosity does (KH 64^2 from CFL 2: the solve 1.5x dearer); "
+               "-flipfem_step_mass_sweeps overrides it (flipfem.grid.preconditioner.SchurAMG)",
+               lo=0, hi=8),
         Option("predictor", "str", "extrapolate",
                "initial guess of each step's Newton iteration: none (u^n) or extrapolate "
                "(u^n plus the last step's change u^{n} - u^{n-1}, scaled by dt_n / dt_{n-1}); "

@@ -112,10 +112,13 @@ def test_mass_sweeps_hold_the_consistent_mass():
     """Orszag-Tang at 24^2, its own CFL (shocks forming, MHD, periodic): the Krylov count a
     step is mostly the lumped diagonal standing in for the consistent mass; one sweep each side
     cuts it (measured 15.3 -> 8.0 a step over three steps; 128^2, the whole run: 46.9 ->
-    28.0). Limit 0.75 of the count without."""
-    without = _krylov_per_step("orszag_tang", [])
+    28.0). Limit 0.75 of the count without. The scene's ``solver.mass_sweeps = 1`` is what
+    its runs use: the same count as the option's."""
+    without = _krylov_per_step("orszag_tang", [("flipfem_step_mass_sweeps", "0")])
     with_sweeps = _krylov_per_step("orszag_tang", [("flipfem_step_mass_sweeps", "1")])
+    scene_default = _krylov_per_step("orszag_tang", [])
     assert with_sweeps <= 0.75 * without, (with_sweeps, without)
+    assert scene_default == with_sweeps
 
 
 @pytest.mark.mpi

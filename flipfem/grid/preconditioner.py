@@ -379,8 +379,9 @@ class SchurAMG(_Reduced):
     count at CFL 8, but with the compiled residual each sweep costs more than the iterations it
     saves (benchmarks/RESULTS.md).
 
-    ``-flipfem_step_mass_sweeps k`` (k > 0; with the consistent mass matrix, the smoother
-    above off) holds the consistent mass without assembling P: k damped Jacobi sweeps each
+    ``solver.mass_sweeps`` = k (or ``-flipfem_step_mass_sweeps k``; k > 0; with the
+    consistent mass matrix, the smoother above off) holds the consistent mass without
+    assembling P: k damped Jacobi sweeps each
     side of the Woodbury inverse B = (D + C^T W C)^-1 on P = Pi M Pi + H + C^T W C (H the
     hourglass diagonal), applied as products with M (assembled once a step) and the held C,
 
@@ -392,7 +393,7 @@ class SchurAMG(_Reduced):
     128^2 46.9 -> 28.0 Krylov iterations a step, 7.6-8.4 % less CPU; KH 64^2 (hydro, walls)
     4.4 -> 2.4 at CFL 0.5 but no fewer from CFL 2 on, and the sweeps' products cost more than
     the iterations saved (the solve 50-57 % dearer); 3D field loop 16^3 6.7 -> 4.3 at CFL 1 at
-    the same cost. Off by default for that reason.
+    the same cost. Off by default for that reason; the Orszag-Tang scene sets 1.
 
     ``amg`` is "hypre" (BoomerAMG) or "gamg". Options prefixes: ``flipfem_step_schur_`` (the
     AMG KSP on S), ``flipfem_step_smooth_`` (the smoother).
@@ -414,7 +415,8 @@ class SchurAMG(_Reduced):
         self.C = self.S = self.P = None
         # the consistent mass by damped Jacobi sweeps around the Woodbury inverse, P applied
         # without assembly (off by default: it pays only where the mass error dominates)
-        self.mass_sweeps = opts.getInt("flipfem_step_mass_sweeps", 0)
+        self.mass_sweeps = opts.getInt("flipfem_step_mass_sweeps",
+                                       int(step.scene.solver.mass_sweeps))
         self.mass_omega = opts.getReal("flipfem_step_mass_omega", 0.7)
         self._mw = self._wj = self._mt = self._my = self._mdiag = None
 

@@ -245,20 +245,14 @@ class LagrangianStep:
             R = reference.residual(self, u_owned)
         else:
             R, self.geo = fused.residual(u_owned)
-        self._last_evaluation = (self._epoch, np.array(u_owned, dtype=np.float64, copy=True),
-                                 self._sums(R))
+        # R itself, not its sums: they cost 0.45 ms an evaluation (Orszag-Tang 128^2), and
+        # are wanted once a step; the callers do not write into R
+        self._last_evaluation = (self._epoch, np.array(u_owned, dtype=np.float64, copy=True), R)
         return R
 
-    def _sums(self, R: np.ndarray) -> tuple[float, np.ndarray]:
-        """The local |R|^2 and sum_v R_v over the owned non-slave rows (d,)."""
-        rsum = R.sum(axis=0)
-        if self._pf.active:
-            rsum = rsum - R[self._pf.slaves].sum(axis=0)
-        return float(np.sum(R * R)), rsum
-
-    def _evaluated_at(self, u_owned: np.ndarray) -> tuple[float, np.ndarray] | None:
-        """:meth:`_sums` of the last residual evaluation if it was at ``u_owned`` in this try
-        of this step (the terms' state is then that of u_owned), else None. The SNES's last
+    def _evaluated_at(self, u_owned: np.ndarray) -> np.ndarray | None:
+        """R of the last residual evaluation if it was at ``u_owned`` in this try of this
+        step (the terms' state is then that of u_owned), else None. The SNES's last
         evaluation before the Jacobian, and before it returns, is at the iterate it hands
         on: evaluating there again (the preconditioner's update; the momentum restoration,
         or the final state where there is none) was 2 of the 12 evaluations of a 1-Newton
@@ -293,8 +287,9 @@ class LagrangianStep:
     def _snes_residual(self, snes, x, f) -> None:
         R = self.residual(x.getArray(readonly=True).reshape(-1, self.d))
         if self.tangled_here:  # an inverted cell here: NaN rows, which PETSc's norms spread
-            R[:] = np.nan      # to every rank (SNES stops with DIVERGED_FNORM_NAN)
-        f.getArray()[:] = R.ravel()
+            f.getArray()[:] = np.nan   # to every rank (SNES stops with DIVERGED_FNORM_NAN)
+        else:
+            f.getArray()[:] = R.ravel()
 
     def _snes_jacobian(self, snes, x, J, P) -> None:
         rebuild = getattr(self._pc, "assembled", False) and (self._pc_fresh or not self._pc_lag)
@@ -420,8 +415,8 @@ class LagrangianStep:
     def _finish(self, u1, ok, reason, iterations, krylov) -> StepResult:
         """The terms' state at u^{n+1} and the step's result (collective)."""
         # the final state of the terms (p*, e^{n+1}) at the solution
-        sums = self._evaluated_at(u1)
-        norm2 = (sums or self._sums(self.residual(u1)))[0]
+        R = self._evaluated_at(u1)
+        norm2 = float(np.sum(R * R)) if R is not None else float(np.sum(self.residual(u1)**2))
         for term in self.terms:  # updates made once per step, at the solution (resistivity)
             if hasattr(term, "finish"):
                 term.finish(self.geo, self.terms)
@@ -502,12 +497,15 @@ class LagrangianStep:
         (a rigid translation of the mesh) and removes it."""
         if self.free_directions.size == 0:
             return u1
-        rsum = (self._evaluated_at(u1) or self._sums(self.residual(u1)))[1]
+        R = self._evaluated_at(u1)
+        if R is None:
+            R = self.residual(u1)
         owned = np.ones(self.n_owned, bool)
         if self._pf.active:
             owned[self._pf.slaves] = False
         m = self.grid.lumped_mass[: self.n_owned]
-        sums = self.comm.allreduce(np.append(rsum, m[owned].sum()), op=MPI.SUM)
+        sums = self.comm.allreduce(np.append(R[owned].sum(axis=0), m[owned].sum()),
+                                   op=MPI.SUM)
         rsum, mtot = sums[: self.d], float(sums[self.d])
         shift = np.zeros(self.d)
         a = self.free_directions
