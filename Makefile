@@ -58,7 +58,7 @@ run: setup
 # (with two other jobs on the two cores it passed 900 s at half way).
 MPI3_TESTS := tests/test_mesh.py tests/test_transfer.py tests/test_particles.py tests/test_control.py \
 	tests/test_halo.py tests/test_residual.py tests/test_mpi_sync.py tests/test_assembly.py \
-	tests/test_checkpoint.py tests/test_particle_ids.py
+	tests/test_checkpoint.py tests/test_particle_ids.py tests/test_step_evaluations.py
 test: setup
 	$(MAKE) --no-print-directory test-serial test-mpi
 

@@ -11,8 +11,10 @@ import itertools
 
 import numpy as np
 import pytest
+from mpi4py import MPI
 
 from flipfem import scene as scn
+from flipfem.geometry import mesh
 from flipfem.grid import solver
 from flipfem.grid.physics.magnetic import Magnetic, _inverse_transposed_deformation
 from flipfem.run import simulation
@@ -39,20 +41,25 @@ def test_the_gradient_map_is_the_inverse_transposed_deformation(d):
                        rtol=0, atol=1e-12 * np.abs(ref).max())
 
 
-def _steps(name, overrides, reuse: bool, monkeypatch, steps=3):
-    """The results of ``steps`` steps of the scene, and the sequence of evaluated
-    velocities (as hashes of their bytes)."""
+def _steps(name, overrides, reuse: bool, monkeypatch, lm, steps=3):
+    """The results of ``steps`` steps of the scene on the mesh ``lm`` (one mesh for both
+    runs: two meshes of one scene may be partitioned differently, and the sums' order with
+    them), and the sequence of evaluated velocities (as hashes of their bytes on all
+    ranks)."""
     if not reuse:
         monkeypatch.setattr(solver.LagrangianStep, "_evaluated_at", lambda self, u: None)
     evaluated = []
     residual = solver.LagrangianStep.residual
 
     def counting(self, u):
-        evaluated.append(hash(np.ascontiguousarray(u, dtype=np.float64).tobytes()))
+        # the global velocity's identity (an evaluation is collective): one rank's part can
+        # repeat where the whole does not (a Krylov direction that is zero there)
+        local = hash(np.ascontiguousarray(u, dtype=np.float64).tobytes())
+        evaluated.append(hash(tuple(self.comm.allgather(local))))
         return residual(self, u)
 
     monkeypatch.setattr(solver.LagrangianStep, "residual", counting)
-    sim = simulation.Simulation(scn.load(name, overrides))
+    sim = simulation.Simulation(scn.load(name, overrides), lm=lm)
     out = []
     for _ in range(steps):
         info = sim.advance()
@@ -63,6 +70,7 @@ def _steps(name, overrides, reuse: bool, monkeypatch, steps=3):
     return out, evaluated
 
 
+@pytest.mark.mpi
 @pytest.mark.parametrize("name, extra", [
     ("default", ["mesh.periodic=[true, true]"]), ("default", []),
     ("confined_eddy", ["mesh.cells=[16, 16]"])], ids=["periodic", "walls_y", "walls"])
@@ -74,8 +82,9 @@ def test_no_residual_is_evaluated_twice_at_one_iterate(name, extra, monkeypatch)
     solution's. No two successive evaluations at the same velocity; with the reuse one
     evaluation fewer per Newton iteration, and one per step, than without it; the
     particles' velocities and energies the same bit for bit."""
-    kept, ev_kept = _steps(name, extra, True, monkeypatch)
-    every, ev_every = _steps(name, extra, False, monkeypatch)
+    lm = mesh.from_scene(scn.load(name, extra), MPI.COMM_WORLD)
+    kept, ev_kept = _steps(name, extra, True, monkeypatch, lm)
+    every, ev_every = _steps(name, extra, False, monkeypatch, lm)
     assert all(a != b for a, b in itertools.pairwise(ev_kept))
     assert any(a == b for a, b in itertools.pairwise(ev_every))     # the test can fail
     newton = sum(k[0] for k in kept)

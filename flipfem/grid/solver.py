@@ -131,6 +131,8 @@ class LagrangianStep:
         if own_mf:
             opts.delValue(mf_key)
         self.snes = snes
+        # newtonls evaluates F(x) (the line search's accepted point) just before J(x)
+        self._f_before_j = snes.getType() == "newtonls"
         # (rtol, atol, stol, max_it) as the scene and the command line set them
         self._tolerances = snes.getTolerances()
         # -flipfem_step_pc_lag: build an assembled preconditioner once per step (at u^n), not
@@ -253,15 +255,21 @@ class LagrangianStep:
     def _evaluated_at(self, u_owned: np.ndarray) -> np.ndarray | None:
         """R of the last residual evaluation if it was at ``u_owned`` in this try of this
         step (the terms' state is then that of u_owned), else None. The SNES's last
-        evaluation before the Jacobian, and before it returns, is at the iterate it hands
-        on: evaluating there again (the preconditioner's update; the momentum restoration,
-        or the final state where there is none) was 2 of the 12 evaluations of a 1-Newton
-        step (2D field loop). Collective."""
+        evaluation before the Jacobian (newtonls), and before it returns a converged
+        solve, is at the iterate it hands on: evaluating there again (the preconditioner's
+        update; the momentum restoration, or the final state where there is none) was 2 of
+        the 12 evaluations of a 1-Newton step (2D field loop).
+
+        Local, no reduction: the callers ask only where PETSc's Newton iteration makes that
+        last evaluation at the same global vector, so that every rank answers alike (an
+        evaluation has halo exchanges: every rank evaluates or none). After a failed solve
+        the last evaluation may be a Jacobian product's, x + h v, which can equal x on one
+        rank's part (v = 0 there) and not on another's: the step's final state is then
+        evaluated anew; so is the state at a u1 the momentum restoration shifted (a shift
+        below the rounding of one rank's velocities leaves its part unchanged)."""
         last = getattr(self, "_last_evaluation", None)
-        here = not (last is None or last[0] != self._epoch or last[1].shape != u_owned.shape
-                    or not np.array_equal(last[1], u_owned))
-        # collective: an evaluation has halo exchanges, so every rank evaluates or none
-        if not self.comm.allreduce(here, op=MPI.LAND):
+        if (last is None or last[0] != self._epoch or last[1].shape != u_owned.shape
+                or not np.array_equal(last[1], u_owned)):
             return None
         return last[2]
 
@@ -297,7 +305,7 @@ class LagrangianStep:
             J.assemble()
             if rebuild:                   # the terms' state at x, for the preconditioner
                 xa = x.getArray(readonly=True).reshape(-1, self.d)
-                if self._evaluated_at(xa) is None:
+                if not self._f_before_j or self._evaluated_at(xa) is None:
                     self.residual(xa)
         else:
             J.getPythonContext().set_base(x)
@@ -364,8 +372,12 @@ class LagrangianStep:
             u1 = self._restore_momentum(u1)
             if self.predictor != "none":
                 self.history = (u1 - u0, dt)
+        # the final state reuses the SNES's last evaluation only where u1 is the SNES's own
+        # solution: a restored u1 is evaluated anew on every rank (the uniform shift can vanish
+        # in the rounding on one rank's part and not on another's: their answers differed)
+        reuse = ok and self.free_directions.size == 0
         return self._finish(u1, ok, reason, spent[0] + self.snes.getIterationNumber(),
-                            spent[1] + self.snes.getLinearSolveIterations())
+                            spent[1] + self.snes.getLinearSolveIterations(), reuse=reuse)
 
     def predict(self, dt: float) -> np.ndarray | None:
         """The Newton iteration's initial guess over the owned dofs (collective), by
@@ -412,10 +424,11 @@ class LagrangianStep:
         u1 = (utheta[:n] - (1.0 - th) * self.grid.u0[:n]) / th
         return self._finish(u1, True, 0, 0, 0)
 
-    def _finish(self, u1, ok, reason, iterations, krylov) -> StepResult:
-        """The terms' state at u^{n+1} and the step's result (collective)."""
+    def _finish(self, u1, ok, reason, iterations, krylov, reuse=False) -> StepResult:
+        """The terms' state at u^{n+1} and the step's result (collective); ``reuse``: u1 is
+        the converged SNES's solution, whose evaluation may be reused."""
         # the final state of the terms (p*, e^{n+1}) at the solution
-        R = self._evaluated_at(u1)
+        R = self._evaluated_at(u1) if reuse else None
         norm2 = float(np.sum(R * R)) if R is not None else float(np.sum(self.residual(u1)**2))
         for term in self.terms:  # updates made once per step, at the solution (resistivity)
             if hasattr(term, "finish"):
