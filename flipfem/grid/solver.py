@@ -430,6 +430,8 @@ class LagrangianStep:
         # the final state of the terms (p*, e^{n+1}) at the solution
         R = self._evaluated_at(u1) if reuse else None
         norm2 = float(np.sum(R * R)) if R is not None else float(np.sum(self.residual(u1)**2))
+        # the held u and R are not needed after this (3D MHD: 48 B a vertex through G2P/P2G)
+        self._last_evaluation = None
         for term in self.terms:  # updates made once per step, at the solution (resistivity)
             if hasattr(term, "finish"):
                 term.finish(self.geo, self.terms)
